@@ -1,0 +1,441 @@
+"""Measurement validation, NED/FRD -> ENU/FLU conversion and assembly of measurement sets.
+
+Pure: no sockets, no clocks.  :class:`Assembler` takes decoded pymavlink messages (plant ->
+companion: HIGHRES_IMU, LOCAL_POSITION_NED, ATTITUDE, the SYSTEM_TIME end-of-set marker,
+HEARTBEAT, STATUSTEXT) and returns :class:`MeasurementSet` records: one per sensor time stamp,
+the (14,) vector ``y`` in :data:`design.measurements.CHANNEL_NAMES` order (ENU/FLU, SI) and a
+(14,) ``valid`` mask.  Rejected input is counted by reason in :class:`RejectCounters` and
+never reaches a set.
+
+Rules (the contract with the plant is ``notes/INTERFACES.md``):
+
+* Sets are keyed by the sensor time in milliseconds (``time_boot_ms``, or
+  ``HIGHRES_IMU.time_usec // 1000``).  A set is closed by its SYSTEM_TIME marker, or by a
+  message with a later stamp.  A marker for a tick whose every message was rejected still
+  closes an (all-invalid) set, because in lockstep the plant waits for an answer to each tick.
+* A message is checked in this order: parse (BAD_DATA -> ``parse_error`` / ``bad_crc`` /
+  ``unsigned`` / ``bad_signature``), MAVLink 1 framing (``mavlink1``), message id
+  (``unknown_message``: not in the dialect; ``unexpected_message``: not consumed here),
+  source (``wrong_sysid`` / ``wrong_compid``), time stamp (``duplicate``: same stamp as the
+  last message of that type; ``backwards``: older than it; ``stale``: for a set already
+  answered or older than the set being assembled; ``out_of_range``: a jump forward of more
+  than ``max_forward_jump_s``), then each field (``non_finite``, ``out_of_range``).
+* Fields are validated one by one on the wire values (before conversion, so a yaw outside
+  [-pi, pi] is not hidden by wrapping): a bad field invalidates only the channel it feeds.
+  HIGHRES_IMU fields whose ``fields_updated`` bit is clear are not fresh: their channels are
+  left invalid for that set (counted in ``stats['not_updated']``, not as rejections).
+* ``z_baro = pressure_alt - home_alt_m``.  ``home_alt_m`` comes from the scenario
+  (``home_alt_m``, default 0 m, the plant's convention: pressure_alt is AMSL through the ISA
+  atmosphere, home at ``home_alt_m``); ``home_alt_m=None`` zeroes the barometer at start
+  instead: home = first valid pressure_alt - ``z_init_m``.
+* ``psi_mag`` = :func:`design.conventions.heading_from_mag` of the FLU magnetometer vector,
+  tilt-compensated with the ATTITUDE pitch/roll of the same set (or of the last valid
+  ATTITUDE no older than ``attitude_max_age_s``; otherwise psi_mag is invalid).
+* Invalid channels carry the last valid value (hold), never NaN, so a consumer that ignores
+  the mask still gets finite numbers; before the first valid value they carry ``y_init``.
+* A sensor (:func:`design.measurements.sensors`) with no valid channel for longer than
+  ``sensor_timeout_s`` of sensor time is listed in ``MeasurementSet.invalid_sensors``.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from typing import Any, Final
+
+import numpy as np
+
+from design.conventions import (DEFAULT_EARTH_FIELD_ENU_G, MS_PER_S, US_PER_S,
+                                attitude_ned_to_enu, frd_to_flu, heading_from_mag, ned_to_enu,
+                                rates_frd_to_flu)
+from design.measurements import CHANNEL_INDEX, CHANNELS, N_CHANNEL, sensors
+
+# --------------------------------------------------------------------------- reasons
+#: Every reason input is rejected for (the keys of :attr:`RejectCounters.by_reason`).
+REJECT_REASONS: Final[tuple[str, ...]] = (
+    "parse_error", "bad_crc", "unsigned", "bad_signature", "mavlink1", "unknown_message",
+    "unexpected_message", "wrong_sysid", "wrong_compid", "non_finite", "out_of_range",
+    "backwards", "duplicate", "stale",
+)
+
+#: Messages the assembler consumes (others known to the dialect are ``unexpected_message``).
+SENSOR_MESSAGES: Final[tuple[str, ...]] = ("HIGHRES_IMU", "LOCAL_POSITION_NED", "ATTITUDE")
+MARKER_MESSAGE: Final[str] = "SYSTEM_TIME"
+INFO_MESSAGES: Final[tuple[str, ...]] = ("HEARTBEAT", "STATUSTEXT")
+
+# HIGHRES_IMU.fields_updated bits (MAVLink HIGHRES_IMU_UPDATED_FLAGS).
+_UPD_XGYRO, _UPD_YGYRO, _UPD_ZGYRO = 0x08, 0x10, 0x20
+_UPD_MAG = 0x40 | 0x80 | 0x100
+_UPD_PRESSURE_ALT = 0x800
+
+_MAVLINK1_MAGIC: Final[int] = 0xFE
+_MAVLINK2_MAGIC: Final[int] = 0xFD
+_IFLAG_SIGNED: Final[int] = 0x01
+
+
+@dataclass(frozen=True)
+class FieldLimits:
+    """Physical ranges of the wire fields (inclusive; MAVLink units as on the wire)."""
+
+    position_m: float = 1.0e4            # |LOCAL_POSITION_NED.x/y/z|, m from home
+    velocity_m_s: float = 100.0          # |vx/vy/vz|, m/s
+    roll_rad: float = math.pi + 1e-6     # |ATTITUDE.roll|, rad (MAVLink range [-pi, pi])
+    pitch_rad: float = math.pi / 2 + 1e-6  # |ATTITUDE.pitch|, rad
+    yaw_rad: float = math.pi + 1e-6      # |ATTITUDE.yaw|, rad
+    gyro_rad_s: float = 35.0             # |HIGHRES_IMU.x/y/zgyro|, rad/s (2000 deg/s parts)
+    mag_gauss: float = 16.0              # |HIGHRES_IMU.x/y/zmag| per axis, gauss
+    mag_min_norm_gauss: float = 0.02     # below this the field direction is meaningless
+    pressure_alt_m: tuple[float, float] = (-1000.0, 20000.0)  # m AMSL
+
+
+@dataclass(frozen=True)
+class AssemblyConfig:
+    """Tunables of :class:`Assembler` (times are sensor/simulation time)."""
+
+    plant_sysid: int = 1
+    plant_compid: int = 1
+    home_alt_m: float | None = 0.0       # None: zero the barometer at start
+    z_init_m: float = 0.0                # height (ENU z, m) assumed when zeroing the barometer
+    earth_field_enu_g: tuple[float, float, float] = DEFAULT_EARTH_FIELD_ENU_G
+    attitude_max_age_s: float = 0.05     # oldest ATTITUDE usable to tilt-compensate the mag
+    sensor_timeout_s: float = 0.25       # no valid channel for this long -> sensor invalid
+    max_forward_jump_s: float = 10.0     # larger jumps of the stamp are out_of_range
+    respect_fields_updated: bool = True
+    limits: FieldLimits = field(default_factory=FieldLimits)
+
+
+class RejectCounters:
+    """Rejected input, by reason (:data:`REJECT_REASONS`) and by ``MESSAGE.field:reason``."""
+
+    def __init__(self) -> None:
+        self.by_reason: dict[str, int] = {r: 0 for r in REJECT_REASONS}
+        self.by_detail: dict[str, int] = {}
+
+    def count(self, reason: str, detail: str | None = None) -> None:
+        """Count one rejected item (a packet, a message or one field of it)."""
+        self.by_reason[reason] = self.by_reason.get(reason, 0) + 1
+        if detail is not None:
+            key = f"{detail}:{reason}"
+            self.by_detail[key] = self.by_detail.get(key, 0) + 1
+
+    @property
+    def total(self) -> int:
+        return sum(self.by_reason.values())
+
+    def as_dict(self) -> dict[str, int]:
+        """Non-zero reasons only (what status payloads and summaries carry)."""
+        return {k: v for k, v in self.by_reason.items() if v}
+
+
+@dataclass
+class MeasurementSet:
+    """One measurement set: everything the plant sent for one sensor time stamp.
+
+    ``y`` (14,) in CHANNEL_NAMES order, ENU/FLU, SI units (m, rad, m/s, rad/s), angles
+    wrapped to [-pi, pi) (the caller unwraps them near its estimate); ``valid`` (14,) bool.
+    """
+
+    t_us: int                  # sensor time of the set, us (the answer's time_usec)
+    t_s: float                 # the same in s
+    key_ms: int                # set key (ms)
+    y: np.ndarray
+    valid: np.ndarray
+    messages: tuple[str, ...]  # message types accepted into this set
+    closed_by: str             # "marker" | "later" | "flush"
+    invalid_sensors: tuple[str, ...] = ()
+
+
+# --------------------------------------------------------------------------- helpers
+def classify_bad_data(reason: str, data: bytes | bytearray) -> str:
+    """Rejection reason of a pymavlink BAD_DATA record (its ``reason`` text and raw bytes)."""
+    text = reason.lower()
+    if "signature" in text:
+        signed = (len(data) > 2 and data[0] == _MAVLINK2_MAGIC
+                  and bool(data[2] & _IFLAG_SIGNED))
+        return "bad_signature" if signed else "unsigned"
+    if "crc" in text:
+        return "bad_crc"
+    return "parse_error"
+
+
+def _bad(value: float, limit: float) -> str | None:
+    """None if ``value`` is finite and within +-limit, else the rejection reason."""
+    if not math.isfinite(value):
+        return "non_finite"
+    if abs(value) > limit:
+        return "out_of_range"
+    return None
+
+
+_S_CHANNELS = {s: np.array([i for i, c in enumerate(CHANNELS) if c.sensor == s])
+               for s in sensors()}
+_IX, _IY, _IZ = CHANNEL_INDEX["x"], CHANNEL_INDEX["y"], CHANNEL_INDEX["z"]
+_IPSI, _ITHETA, _IPHI = CHANNEL_INDEX["psi"], CHANNEL_INDEX["theta"], CHANNEL_INDEX["phi"]
+_IU, _IV, _IW = CHANNEL_INDEX["u"], CHANNEL_INDEX["v"], CHANNEL_INDEX["w"]
+_IP, _IQ, _IR = CHANNEL_INDEX["p"], CHANNEL_INDEX["q"], CHANNEL_INDEX["r"]
+_IBARO, _IMAG = CHANNEL_INDEX["z_baro"], CHANNEL_INDEX["psi_mag"]
+
+
+class Assembler:
+    """Validate messages and assemble measurement sets (see the module docstring)."""
+
+    def __init__(self, config: AssemblyConfig | None = None,
+                 counters: RejectCounters | None = None,
+                 y_init: np.ndarray | None = None) -> None:
+        self.cfg = config or AssemblyConfig()
+        self.counters = counters if counters is not None else RejectCounters()
+        self.stats: dict[str, int] = {"sets": 0, "empty_sets": 0, "heartbeats": 0,
+                                      "statustext": 0, "not_updated": 0}
+        self.accepted: dict[str, int] = {}
+        self.plant_statustext: list[str] = []
+        self._home_alt_m = self.cfg.home_alt_m
+        self._hold = (np.zeros(N_CHANNEL) if y_init is None
+                      else np.asarray(y_init, dtype=float).copy())
+        if self._hold.shape != (N_CHANNEL,) or not np.all(np.isfinite(self._hold)):
+            raise ValueError("y_init must be a finite (14,) vector")
+        self._y = np.zeros(N_CHANNEL)
+        self._valid = np.zeros(N_CHANNEL, dtype=bool)
+        self.reset_time_base()
+
+    # ------------------------------------------------------------------ state
+    def reset_time_base(self) -> None:
+        """Forget stamps and the pending set (after a link loss: accept a restarted plant)."""
+        self._last_t_us: dict[str, int] = {}
+        self._last_emitted_ms: int | None = None
+        self._pending_ms: int | None = None
+        self._pending_t_us: int | None = None
+        self._pending_msgs: list[str] = []
+        self._pending_mag: np.ndarray | None = None
+        self._pending_att_ok = False
+        self._last_att: tuple[int, float, float] | None = None  # (t_us, theta, phi)
+        self._sensor_last_s: dict[str, float | None] = {s: None for s in _S_CHANNELS}
+        self._first_set_s: float | None = None
+        self._valid[:] = False
+
+    @property
+    def home_alt_m(self) -> float | None:
+        """Barometer home altitude (m AMSL) in use; None until zeroed (zero-at-start mode)."""
+        return self._home_alt_m
+
+    # ------------------------------------------------------------------ entry point
+    def ingest(self, msg: Any) -> list[MeasurementSet]:
+        """Take one decoded message; return the measurement sets it completes (0, 1 or 2)."""
+        mtype = msg.get_type()
+        if mtype == "BAD_DATA":
+            self.counters.count(classify_bad_data(str(getattr(msg, "reason", "")),
+                                                  bytes(getattr(msg, "data", b""))))
+            return []
+        if mtype.startswith("UNKNOWN"):
+            self.counters.count("unknown_message", mtype)
+            return []
+        buf = getattr(msg, "_msgbuf", None)
+        if buf and buf[0] == _MAVLINK1_MAGIC:
+            self.counters.count("mavlink1", mtype)
+            return []
+        if mtype not in SENSOR_MESSAGES and mtype != MARKER_MESSAGE and mtype not in INFO_MESSAGES:
+            self.counters.count("unexpected_message", mtype)
+            return []
+        if msg.get_srcSystem() != self.cfg.plant_sysid:
+            self.counters.count("wrong_sysid", mtype)
+            return []
+        if msg.get_srcComponent() != self.cfg.plant_compid:
+            self.counters.count("wrong_compid", mtype)
+            return []
+        if mtype == "HEARTBEAT":
+            self.stats["heartbeats"] += 1
+            return []
+        if mtype == "STATUSTEXT":
+            self.stats["statustext"] += 1
+            text = msg.text if isinstance(msg.text, str) else bytes(msg.text).decode(
+                "utf-8", "replace")
+            self.plant_statustext.append(text[:50])
+            del self.plant_statustext[:-20]  # keep the last few only
+            return []
+        t_us = int(msg.time_usec) if mtype == "HIGHRES_IMU" else int(msg.time_boot_ms) * 1000
+        if not self._check_time(mtype, t_us):
+            return []
+        key = t_us // 1000
+        out: list[MeasurementSet] = []
+        if self._pending_ms is not None and key > self._pending_ms:
+            out.append(self._emit("later"))
+        if mtype == MARKER_MESSAGE:
+            if self._pending_ms is None:
+                self._open(key, t_us)
+            self.accepted[mtype] = self.accepted.get(mtype, 0) + 1
+            out.append(self._emit("marker"))
+            return out
+        if self._pending_ms is None:
+            self._open(key, t_us)
+        if mtype == "HIGHRES_IMU":
+            self._pending_t_us = t_us  # the finest stamp of the tick: answer with it
+            self._take_imu(msg)
+        elif mtype == "LOCAL_POSITION_NED":
+            self._take_local_position(msg)
+        else:
+            self._take_attitude(msg, t_us)
+        self._pending_msgs.append(mtype)
+        self.accepted[mtype] = self.accepted.get(mtype, 0) + 1
+        return out
+
+    def flush(self) -> MeasurementSet | None:
+        """Close the pending set without a marker (e.g. at shutdown); None if there is none."""
+        return self._emit("flush") if self._pending_ms is not None else None
+
+    # ------------------------------------------------------------------ time stamps
+    def _check_time(self, mtype: str, t_us: int) -> bool:
+        last = self._last_t_us.get(mtype)
+        key = t_us // 1000
+        reason = None
+        if last is not None and t_us == last:
+            reason = "duplicate"
+        elif last is not None and t_us < last:
+            reason = "backwards"
+        elif ((self._last_emitted_ms is not None and key <= self._last_emitted_ms)
+              or (self._pending_ms is not None and key < self._pending_ms)):
+            reason = "stale"
+        else:
+            ref_ms = self._pending_ms if self._pending_ms is not None else self._last_emitted_ms
+            if ref_ms is not None and (key - ref_ms) > self.cfg.max_forward_jump_s * MS_PER_S:
+                reason = "out_of_range"
+        if reason is not None:
+            self.counters.count(reason, f"{mtype}.time")
+            return False
+        self._last_t_us[mtype] = t_us
+        return True
+
+    def _open(self, key_ms: int, t_us: int) -> None:
+        self._pending_ms = key_ms
+        self._pending_t_us = t_us
+        self._pending_msgs = []
+        self._pending_mag = None
+        self._pending_att_ok = False
+        self._valid[:] = False
+
+    # ------------------------------------------------------------------ fields
+    def _field_ok(self, mtype: str, name: str, value: float, limit: float) -> bool:
+        reason = _bad(value, limit)
+        if reason is None:
+            return True
+        self.counters.count(reason, f"{mtype}.{name}")
+        return False
+
+    def _take_local_position(self, m: Any) -> None:
+        lim = self.cfg.limits
+        mt = "LOCAL_POSITION_NED"
+        for names, vals, limit, chans in (
+                (("x", "y", "z"), (m.x, m.y, m.z), lim.position_m, (_IX, _IY, _IZ)),
+                (("vx", "vy", "vz"), (m.vx, m.vy, m.vz), lim.velocity_m_s, (_IU, _IV, _IW))):
+            ned = np.array([float(v) for v in vals])
+            ok = np.array([self._field_ok(mt, n, float(v), limit) for n, v in zip(names, vals)])
+            enu = ned_to_enu(np.where(ok, ned, 0.0))
+            # The same conversion maps each wire field's validity to its ENU component.
+            ok_enu = np.abs(ned_to_enu(ok.astype(float))) > 0.5
+            for k, ch in enumerate(chans):
+                if ok_enu[k]:
+                    self._y[ch] = enu[k]
+                    self._valid[ch] = True
+
+    def _take_attitude(self, m: Any, t_us: int) -> None:
+        lim = self.cfg.limits
+        mt = "ATTITUDE"
+        roll, pitch, yaw = float(m.roll), float(m.pitch), float(m.yaw)
+        ok_r = self._field_ok(mt, "roll", roll, lim.roll_rad)
+        ok_p = self._field_ok(mt, "pitch", pitch, lim.pitch_rad)
+        ok_y = self._field_ok(mt, "yaw", yaw, lim.yaw_rad)
+        psi, theta, phi = attitude_ned_to_enu(roll if ok_r else 0.0, pitch if ok_p else 0.0,
+                                              yaw if ok_y else 0.0)
+        # roll is phi, pitch is theta, yaw is psi (by name); conventions owns the signs.
+        for ok, ch, v in ((ok_y, _IPSI, psi), (ok_p, _ITHETA, theta), (ok_r, _IPHI, phi)):
+            if ok:
+                self._y[ch] = v
+                self._valid[ch] = True
+        if ok_r and ok_p:
+            self._pending_att_ok = True
+            self._last_att = (t_us, theta, phi)
+
+    def _take_imu(self, m: Any) -> None:
+        lim = self.cfg.limits
+        mt = "HIGHRES_IMU"
+        upd = int(m.fields_updated) if self.cfg.respect_fields_updated else 0xFFFF
+        # gyro -> p, q, r
+        g = (float(m.xgyro), float(m.ygyro), float(m.zgyro))
+        fresh = (bool(upd & _UPD_XGYRO), bool(upd & _UPD_YGYRO), bool(upd & _UPD_ZGYRO))
+        ok = [f and self._field_ok(mt, n, v, lim.gyro_rad_s)
+              for f, n, v in zip(fresh, ("xgyro", "ygyro", "zgyro"), g)]
+        self.stats["not_updated"] += 3 - sum(fresh)
+        flu = rates_frd_to_flu(*(v if o else 0.0 for v, o in zip(g, ok)))
+        for o, ch, v in zip(ok, (_IP, _IQ, _IR), flu):
+            if o:
+                self._y[ch] = v
+                self._valid[ch] = True
+        # magnetometer -> psi_mag (computed at emit, needs the attitude of the set)
+        if (upd & _UPD_MAG) == _UPD_MAG:
+            mag = (float(m.xmag), float(m.ymag), float(m.zmag))
+            oks = [self._field_ok(mt, n, v, lim.mag_gauss)
+                   for n, v in zip(("xmag", "ymag", "zmag"), mag)]
+            if all(oks):
+                v = frd_to_flu(np.array(mag))
+                if float(np.linalg.norm(v)) < lim.mag_min_norm_gauss:
+                    self.counters.count("out_of_range", f"{mt}.mag_norm")
+                else:
+                    self._pending_mag = v
+        else:
+            self.stats["not_updated"] += 1
+        # barometer -> z_baro
+        if upd & _UPD_PRESSURE_ALT:
+            alt = float(m.pressure_alt)
+            lo, hi = lim.pressure_alt_m
+            if not math.isfinite(alt):
+                self.counters.count("non_finite", f"{mt}.pressure_alt")
+            elif not lo <= alt <= hi:
+                self.counters.count("out_of_range", f"{mt}.pressure_alt")
+            else:
+                if self._home_alt_m is None:
+                    self._home_alt_m = alt - self.cfg.z_init_m
+                self._y[_IBARO] = alt - self._home_alt_m
+                self._valid[_IBARO] = True
+        else:
+            self.stats["not_updated"] += 1
+
+    # ------------------------------------------------------------------ emit
+    def _emit(self, closed_by: str) -> MeasurementSet:
+        assert self._pending_ms is not None and self._pending_t_us is not None
+        t_us = self._pending_t_us
+        t_s = t_us / US_PER_S
+        if self._pending_mag is not None:
+            att = None
+            if self._pending_att_ok and self._last_att is not None:
+                att = self._last_att
+            elif (self._last_att is not None
+                  and (t_us - self._last_att[0]) <= self.cfg.attitude_max_age_s * US_PER_S):
+                att = self._last_att
+            if att is not None:
+                self._y[_IMAG] = heading_from_mag(self._pending_mag, att[1], att[2],
+                                                  self.cfg.earth_field_enu_g)
+                self._valid[_IMAG] = True
+        valid = self._valid.copy()
+        self._hold[valid] = self._y[valid]
+        if self._first_set_s is None:
+            self._first_set_s = t_s
+        invalid: list[str] = []
+        for s, chans in _S_CHANNELS.items():
+            if valid[chans].any():
+                self._sensor_last_s[s] = t_s
+            last = self._sensor_last_s[s]
+            since = last if last is not None else self._first_set_s
+            if t_s - since > self.cfg.sensor_timeout_s:
+                invalid.append(s)
+        ms = MeasurementSet(t_us=t_us, t_s=t_s, key_ms=self._pending_ms, y=self._hold.copy(),
+                            valid=valid, messages=tuple(self._pending_msgs),
+                            closed_by=closed_by, invalid_sensors=tuple(invalid))
+        self.stats["sets"] += 1
+        if not valid.any():
+            self.stats["empty_sets"] += 1
+        self._last_emitted_ms = self._pending_ms
+        self._pending_ms = None
+        self._pending_t_us = None
+        self._pending_msgs = []
+        self._pending_mag = None
+        self._pending_att_ok = False
+        self._valid[:] = False
+        return ms

@@ -1,0 +1,262 @@
+"""The companion's MAVLink 2 endpoint: a thin socket shell around a pure decoder.
+
+* :class:`Decoder` (pure, no sockets): bytes of one datagram -> decoded pymavlink messages.
+  pymavlink's robust parser turns garbage, bad CRCs and rejected signatures into BAD_DATA
+  records (which :class:`companion.assembly.Assembler` counts by reason); anything else the
+  parser raises is caught and counted as ``parse_error``, so hostile bytes are never fatal.
+* :class:`MavlinkEndpoint`: opens a pymavlink connection string (``udpout:127.0.0.1:14540``
+  by default: the plant listens with ``udpin``), forces MAVLink 2 (a v2.0 ``common``
+  MAVLink object is installed whatever the ``MAVLINK20`` environment says), reads raw
+  datagrams itself (``select`` on the connection's socket, non-blocking) and sends
+  HEARTBEAT (1 Hz, MAV_TYPE_ONBOARD_CONTROLLER), HIL_ACTUATOR_CONTROLS and STATUSTEXT as
+  system 1, component 191 (MAV_COMP_ID_ONBOARD_COMPUTER).
+
+Signing key file (shared with the plant): a text file whose first line that is neither
+empty nor a ``#`` comment is either 64 hexadecimal digits (the 32-byte secret key itself) or
+any other text, a passphrase whose SHA-256 digest is the key (what MAVProxy's ``signing
+setup <passphrase>`` does).  :func:`write_signing_key` writes the hex form (mode 0600).  With
+a key, outgoing packets are signed and incoming unsigned or wrongly signed packets are
+dropped by the parser and counted (``unsigned`` / ``bad_signature``).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import logging
+import os
+import re
+import select
+import time
+from pathlib import Path
+from typing import Any, Final, Sequence
+
+from pymavlink import mavutil
+from pymavlink.dialects.v20 import common as mavlink2
+
+from companion.assembly import RejectCounters
+
+log = logging.getLogger(__name__)
+
+COMPANION_SYSID: Final[int] = 1
+COMPANION_COMPID: Final[int] = mavlink2.MAV_COMP_ID_ONBOARD_COMPUTER  # 191
+DEFAULT_URL: Final[str] = "udpout:127.0.0.1:14540"
+HEARTBEAT_PERIOD_S: Final[float] = 1.0
+#: HIL_ACTUATOR_CONTROLS.flags bit 0: the plant runs in lockstep (INTERFACES.md).
+HIL_FLAG_LOCKSTEP: Final[int] = 1
+STATUSTEXT_MAX: Final[int] = 50  # characters in one STATUSTEXT (no chunking)
+
+SEVERITY: Final[dict[str, int]] = {
+    "EMERGENCY": mavlink2.MAV_SEVERITY_EMERGENCY, "ALERT": mavlink2.MAV_SEVERITY_ALERT,
+    "CRITICAL": mavlink2.MAV_SEVERITY_CRITICAL, "ERROR": mavlink2.MAV_SEVERITY_ERROR,
+    "WARNING": mavlink2.MAV_SEVERITY_WARNING, "NOTICE": mavlink2.MAV_SEVERITY_NOTICE,
+    "INFO": mavlink2.MAV_SEVERITY_INFO, "DEBUG": mavlink2.MAV_SEVERITY_DEBUG,
+}
+
+_HEX_KEY = re.compile(r"^[0-9a-fA-F]{64}$")
+
+
+class SigningKeyError(ValueError):
+    """A signing key file is missing, empty or unreadable."""
+
+
+# --------------------------------------------------------------------------- key file
+def parse_signing_key(text: str) -> bytes:
+    """32-byte key from the text of a key file (64 hex digits, or a passphrase -> SHA-256)."""
+    for line in text.splitlines():
+        line = line.strip()
+        if not line or line.startswith("#"):
+            continue
+        if _HEX_KEY.match(line):
+            return bytes.fromhex(line)
+        return hashlib.sha256(line.encode("utf-8")).digest()
+    raise SigningKeyError("signing key file holds no key (only empty or # comment lines)")
+
+
+def load_signing_key(path: str | Path) -> bytes:
+    """Read a signing key file (format in the module docstring)."""
+    try:
+        return parse_signing_key(Path(path).read_text())
+    except FileNotFoundError as exc:
+        raise SigningKeyError(f"{path}: signing key file not found") from exc
+    except (OSError, UnicodeDecodeError) as exc:
+        raise SigningKeyError(f"{path}: cannot read signing key file: {exc}") from exc
+    except SigningKeyError as exc:
+        raise SigningKeyError(f"{path}: {exc}") from exc
+
+
+def write_signing_key(path: str | Path, key: bytes | None = None) -> bytes:
+    """Write ``key`` (32 bytes; random if None) as a hex key file, mode 0600; return it."""
+    key = os.urandom(32) if key is None else bytes(key)
+    if len(key) != 32:
+        raise SigningKeyError("a MAVLink 2 signing key has 32 bytes")
+    path = Path(path)
+    fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600)
+    with os.fdopen(fd, "w") as f:
+        f.write("# quadfdi MAVLink 2 signing key (32 bytes, hex)\n" + key.hex() + "\n")
+    return key
+
+
+def signing_timestamp_now() -> int:
+    """MAVLink signing timestamp: 10 us units since 2015-01-01 UTC (the pymavlink rule)."""
+    return int(max(time.time() - 1420070400, 0.0) * 100_000)
+
+
+def configure_signing(mav: Any, key: bytes | None, link_id: int = 0) -> None:
+    """Sign outgoing and require signed incoming packets on ``mav`` (None: signing off)."""
+    if key is None:
+        mav.signing.secret_key = None
+        mav.signing.sign_outgoing = False
+        mav.signing.allow_unsigned_callback = None
+        return
+    mav.signing.secret_key = bytes(key)
+    mav.signing.sign_outgoing = True
+    mav.signing.allow_unsigned_callback = None  # no exception list: every packet signed
+    mav.signing.link_id = int(link_id)
+    mav.signing.timestamp = signing_timestamp_now()
+
+
+def new_mavlink(file: Any = None, sysid: int = COMPANION_SYSID,
+                compid: int = COMPANION_COMPID, key: bytes | None = None) -> Any:
+    """A MAVLink 2 ``common`` protocol object (robust parsing on) for encoding/decoding."""
+    mav = mavlink2.MAVLink(file, srcSystem=sysid, srcComponent=compid)
+    mav.robust_parsing = True
+    configure_signing(mav, key)
+    return mav
+
+
+# --------------------------------------------------------------------------- decoder
+class Decoder:
+    """Pure datagram decoder around one pymavlink MAVLink object (shared signing state)."""
+
+    def __init__(self, mav: Any, counters: RejectCounters) -> None:
+        self.mav = mav
+        self.counters = counters
+        self.datagrams = 0
+        self.bytes = 0
+
+    def feed(self, data: bytes | bytearray, datagram: bool = True) -> list[Any]:
+        """Decode ``data``; return the messages (BAD_DATA records included, for counting).
+
+        With ``datagram`` (UDP), a packet cut at the end of the datagram cannot continue in
+        the next one, so the leftover bytes are dropped (counted ``parse_error``) instead of
+        corrupting the next datagram.
+        """
+        self.datagrams += 1
+        self.bytes += len(data)
+        try:
+            msgs = self.mav.parse_buffer(data) or []
+        except Exception as exc:  # hostile bytes must never end the process
+            log.debug("parser raised %r; buffer reset", exc)
+            self.counters.count("parse_error", "parser_exception")
+            self._reset_parser()
+            return []
+        if datagram and len(self.mav.buf) - self.mav.buf_index > 0:
+            self.counters.count("parse_error", "truncated")
+            self._reset_parser()
+        return msgs
+
+    def _reset_parser(self) -> None:
+        self.mav.buf = bytearray()
+        self.mav.buf_index = 0
+        self.mav.expected_length = mavlink2.HEADER_LEN_V1 + 2
+        self.mav.have_prefix_error = False
+
+
+# --------------------------------------------------------------------------- endpoint
+class MavlinkEndpoint:
+    """UDP (or any pymavlink connection string) endpoint of the companion; never blocks long.
+
+    Parameters
+    ----------
+    url : pymavlink connection string, e.g. ``udpout:127.0.0.1:14540``.
+    counters : where rejected input is counted (shared with the assembler).
+    signing_key : 32-byte key, or None for no signing.
+    sysid, compid : our identity (1, 191).
+    """
+
+    def __init__(self, url: str, counters: RejectCounters, signing_key: bytes | None = None,
+                 sysid: int = COMPANION_SYSID, compid: int = COMPANION_COMPID,
+                 max_datagrams_per_poll: int = 512) -> None:
+        self.url = url
+        self.conn = mavutil.mavlink_connection(url, source_system=sysid,
+                                               source_component=compid, input=False)
+        # Force MAVLink 2 regardless of the MAVLINK20 environment variable and import order.
+        self.conn.mav = new_mavlink(self.conn, sysid, compid, signing_key)
+        self.conn.WIRE_PROTOCOL_VERSION = "2.0"
+        self.conn.first_byte = False
+        self.mav = self.conn.mav
+        self.signing = signing_key is not None
+        self.decoder = Decoder(self.mav, counters)
+        self.max_datagrams = max_datagrams_per_poll
+        self._next_heartbeat = 0.0
+        self.sent = {"HEARTBEAT": 0, "HIL_ACTUATOR_CONTROLS": 0, "STATUSTEXT": 0}
+        self._fd = self.conn.fd
+        log.info("MAVLink endpoint %s (sysid %d, compid %d, MAVLink 2, signing %s)",
+                 url, sysid, compid, "on" if self.signing else "off")
+
+    # ------------------------------------------------------------------ receive
+    def poll(self, timeout_s: float) -> list[Any]:
+        """Wait up to ``timeout_s`` for data, then read every waiting datagram; decode them."""
+        out: list[Any] = []
+        try:
+            ready, _, _ = select.select([self._fd], [], [], max(timeout_s, 0.0))
+        except (OSError, ValueError) as exc:
+            log.error("select on the MAVLink socket failed: %s", exc)
+            time.sleep(min(max(timeout_s, 0.0), 0.1))
+            return out
+        if not ready:
+            return out
+        for _ in range(self.max_datagrams):
+            try:
+                data = self.conn.recv()  # one datagram; "" when none is waiting
+            except OSError as exc:
+                log.debug("recv failed: %s", exc)
+                break
+            if not data:
+                break
+            out.extend(self.decoder.feed(bytes(data) if isinstance(data, (bytes, bytearray))
+                                         else data.encode("latin-1")))
+        return out
+
+    # ------------------------------------------------------------------ send
+    def heartbeat(self, now_s: float | None = None) -> bool:
+        """Send a HEARTBEAT if one is due (1 Hz, monotonic time ``now_s``); True if sent."""
+        now_s = time.monotonic() if now_s is None else now_s
+        if now_s < self._next_heartbeat:
+            return False
+        self._next_heartbeat = now_s + HEARTBEAT_PERIOD_S
+        self.mav.heartbeat_send(mavlink2.MAV_TYPE_ONBOARD_CONTROLLER,
+                                mavlink2.MAV_AUTOPILOT_INVALID, 0, 0,
+                                mavlink2.MAV_STATE_ACTIVE)
+        self.sent["HEARTBEAT"] += 1
+        return True
+
+    def send_actuator_controls(self, t_us: int, motors: Sequence[float],
+                               lockstep: bool) -> None:
+        """HIL_ACTUATOR_CONTROLS answering sensor time ``t_us`` (us): controls[0..3] = motors.
+
+        ``motors``: normalised motor thrusts (thrust / thrust_max_per_motor, [0, 1]) in
+        :data:`design.vehicle.MOTOR_NAMES` order; the other 12 controls are 0.
+        """
+        controls = [float(motors[0]), float(motors[1]), float(motors[2]), float(motors[3]),
+                    0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0]
+        self.mav.hil_actuator_controls_send(int(t_us), controls, 0,
+                                            HIL_FLAG_LOCKSTEP if lockstep else 0)
+        self.sent["HIL_ACTUATOR_CONTROLS"] += 1
+
+    def send_statustext(self, severity: str, text: str) -> None:
+        """STATUSTEXT with a :data:`SEVERITY` name; text cut to 50 characters."""
+        self.mav.statustext_send(SEVERITY[severity], text[:STATUSTEXT_MAX].encode("utf-8"))
+        self.sent["STATUSTEXT"] += 1
+
+    def signing_counters(self) -> dict[str, int]:
+        """pymavlink's own signing counters (good/bad signatures, rejected unsigned)."""
+        s = self.mav.signing
+        return {"goodsig": s.goodsig_count, "badsig": s.badsig_count,
+                "unsigned_rejected": s.reject_count}
+
+    def close(self) -> None:
+        try:
+            self.conn.close()
+        except OSError:
+            pass
