@@ -1,0 +1,362 @@
+"""The companion's LPV observer bank: nominal observer plus one GOS observer per monitored sensor.
+
+Pure numpy (no cvxpy, no design.synthesis).  Each observer ``j`` of the gains file runs the
+discrete update of :mod:`design.gains` at ``gains.sample_time_s``:
+
+.. math::
+
+    \\hat x_j[k] = z_j[k] + T_{2,j} y_j[k], \\qquad
+    r_j[k] = W_j (y_j[k] - C_j \\hat x_j[k])
+
+    z_j[k+1] = \\sum_i \\mu_i(\\hat\\psi[k]) (\\Phi_{j,i} z_j[k] + \\Gamma_{u,j,i} \\delta u[k]
+               + \\Gamma_{y,j,i} y_j[k])
+
+with ``du = u_applied - u0`` (N, N, N, N m) and ``y`` the 14 measured channels in
+``gains.channel_names`` order, internal frames (ENU world, FLU body, SI units).
+
+Layout (prepared once, in ``__init__``): every observer's matrices are scattered into the full
+14-channel y vector (zero columns for the channels it ignores), so the whole bank is
+
+* correct: one ``matmul`` (n_obs, 12, 14) x (14,) for xhat, one for the residuals;
+* propagate: ``mu (h,) @ M (h, n_obs * 12 * (16 + 14))`` for the blend, then one batched
+  ``matmul`` (n_obs, 12, 30) x (n_obs, 30).
+
+Measurement hygiene (what ``correct`` does before the observers see ``y``):
+
+* non-finite entries are treated as invalid (never reach the state);
+* invalid channels hold their last valid value (before the first valid sample: the value
+  ``C x0`` of the initial estimate).  Holding keeps the observer linear and bounded for a short
+  dropout; it is wrong for a long one, so :attr:`ObserverBank.affected` flags every observer
+  that is currently fed a held channel, for the I/O layer to report "sensor-invalid" and for
+  the FTC selector to move away from it;
+* the yaw channels (``psi``, ``psi_mag``), which arrive wrapped to [-pi, pi), are unwrapped near
+  the current yaw estimate of the scheduling observer (:func:`unwrap_near`), so the linear
+  observer never sees a 2 pi jump; its psi estimate is therefore continuous and unbounded.
+  Every observer gets the same unwrapped y, so all of them stay on the same branch.
+
+Scheduling: one set of weights ``mu`` for the whole bank, from the psi estimate of the
+observer named by :attr:`ObserverBank.schedule_source` (default ``nominal``; the FTC selector
+moves it to the observer it feeds the tracker from).
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+
+import numpy as np
+
+from design.conventions import IPSI, N_INPUT, N_STATE, STATE_INDEX, wrap_pi
+from design.gains import Gains, observer_name
+
+log = logging.getLogger(__name__)
+
+_PI = math.pi
+_TWO_PI = 2.0 * math.pi
+
+__all__ = ["ObserverBank", "unwrap_near", "output_matrix_from_gains", "initial_estimate_from_y"]
+
+
+def unwrap_near(angle_rad: float | np.ndarray, reference_rad: float) -> float | np.ndarray:
+    """The representative of ``angle_rad`` (mod 2 pi) closest to ``reference_rad``.
+
+    ``reference + wrap(angle - reference)``, so the result lies in
+    [reference - pi, reference + pi).  Idempotent: an already unwrapped angle is unchanged.
+    """
+    return reference_rad + wrap_pi(angle_rad - reference_rad)
+
+
+def output_matrix_from_gains(gains: Gains) -> np.ndarray:
+    """C (n_y x 12): row k selects the state measured by channel ``gains.channels[k]``."""
+    C = np.zeros((len(gains.channels), N_STATE))
+    for k, ch in enumerate(gains.channels):
+        C[k, STATE_INDEX[ch["state"]]] = 1.0
+    return C
+
+
+def initial_estimate_from_y(C: np.ndarray, y: np.ndarray, valid: np.ndarray) -> np.ndarray:
+    """State (12,) from one measurement set: mean of the valid channels of each state, else 0.
+
+    Used when no initial estimate is given (the paper's remark: initial conditions "correspond
+    to the initial measured value of the states").
+    """
+    Cv = C[valid]
+    counts = Cv.sum(axis=0)
+    sums = Cv.T @ y[valid]
+    return np.where(counts > 0, sums / np.maximum(counts, 1.0), 0.0)
+
+
+def _weights_function(vertices_rad: np.ndarray, sigma_rad: float):
+    """A fast closure equal to :func:`design.lpv.scheduling_weights` for fixed vertices.
+
+    Same formula (wrapped yaw differences, Gaussian, max-shift, normalised); scalar math
+    because h is small and numpy call overhead dominates (tested equal to 1e-15).
+    """
+    verts = tuple(float(v) for v in vertices_rad)
+    inv = 1.0 / float(sigma_rad)
+    two_pi, pi, exp = 2.0 * math.pi, math.pi, math.exp
+
+    def weights(psi: float) -> np.ndarray:
+        e = [-0.5 * ((((psi - v + pi) % two_pi) - pi) * inv) ** 2 for v in verts]
+        m = max(e)
+        w = [exp(a - m) for a in e]
+        s = 1.0 / sum(w)
+        return np.array([a * s for a in w])
+
+    return weights
+
+
+class ObserverBank:
+    """Discrete LPV observer bank (nominal + GOS), all observers advanced together.
+
+    Parameters
+    ----------
+    gains : the loaded gains file (:func:`design.gains.load`).
+    x0 : (12,) initial state estimate (STATE_NAMES order, SI, ENU/FLU), e.g. the scenario's
+        ``initial.estimate``; every observer starts at it: at the first :meth:`correct`,
+        ``z = x0 - T2 y0`` so that ``xhat = x0``.  ``None``: start from the first measurement
+        (:func:`initial_estimate_from_y`).
+    schedule_source : name of the observer whose psi estimate schedules the bank.
+
+    Attributes (read-only for callers; refreshed by :meth:`correct`)
+    ----------
+    names : observer names, gains order (``nominal`` first, then ``no_<sensor>``).
+    xhat : (n_obs, 12) state estimates.
+    residual : (n_obs, n_y) weighted residuals ``W_j (y_j - C_j xhat_j)`` scattered into the
+        14-channel order (zero where observer j does not use the channel); dimensionless.
+    residual_norm : (n_obs,) RMS of each observer's weighted residual vector,
+        ``||r_j||_2 / sqrt(p_j)``; with W normalising by the channel noise, about 1 or below
+        in fault-free steady state.
+    affected : (n_obs,) True where the observer was fed at least one held (invalid) channel.
+    """
+
+    def __init__(self, gains: Gains, x0: np.ndarray | None = None,
+                 schedule_source: str = "nominal") -> None:
+        self.dt: float = float(gains.sample_time_s)
+        self.names: tuple[str, ...] = tuple(o.name for o in gains.observers)
+        self.channel_names: tuple[str, ...] = gains.channel_names
+        self.monitored_sensors: tuple[str, ...] = tuple(gains.monitored_sensors)
+        n_obs, ny, h = len(gains.observers), len(gains.channels), len(gains.vertices_rad)
+        self.n_obs, self.n_y = n_obs, ny
+        col = {n: k for k, n in enumerate(self.channel_names)}
+
+        self.C = output_matrix_from_gains(gains)
+        # Per-observer matrices scattered into the 14-channel y (zero columns where unused).
+        T2 = np.zeros((n_obs, N_STATE, ny))
+        W = np.zeros((n_obs, ny, ny))
+        uses = np.zeros((n_obs, ny), dtype=bool)
+        self.channel_index: list[np.ndarray] = []
+        for j, o in enumerate(gains.observers):
+            idx = np.array([col[c] for c in o.channels], dtype=np.intp)
+            self.channel_index.append(idx)
+            uses[j, idx] = True
+            T2[j][:, idx] = o.T2
+            W[j][np.ix_(idx, idx)] = o.W
+        self.uses_channel: np.ndarray = uses
+        self.T2_full: np.ndarray = T2    # (n_obs, 12, n_y), read-only
+        self.W_full: np.ndarray = W      # (n_obs, n_y, n_y), read-only
+
+        # The whole bank lives in one work vector v = [z_1 .. z_nobs; du; y] (length nz+4+ny),
+        # so each half-step is one dense matvec.  correct: [xhat; r] = E v, with
+        #   xhat_j = z_j + T2_j y,   r_j = W_j (y - C xhat_j) = -W_j C z_j + W_j (I - C T2_j) y.
+        nz = n_obs * N_STATE
+        self._nz, self._iu, self._iy = nz, nz, nz + N_INPUT
+        nv = nz + N_INPUT + ny
+        E = np.zeros((nz + n_obs * ny, nv))
+        I_y = np.eye(ny)
+        for j in range(n_obs):
+            zs = slice(j * N_STATE, (j + 1) * N_STATE)
+            rs = slice(nz + j * ny, nz + (j + 1) * ny)
+            E[zs, zs] = np.eye(N_STATE)
+            E[zs, self._iy:] = T2[j]
+            E[rs, zs] = -W[j] @ self.C
+            E[rs, self._iy:] = W[j] @ (I_y - self.C @ T2[j])
+        self._E = np.ascontiguousarray(E)
+        # propagate: per vertex i, z_i+ = [blockdiag(Phi_ji) | Gamma_u_ji | Gamma_y_ji] v;
+        # stacked (h * nz, nv) so one matvec gives every vertex's update, then mu blends.
+        M = np.zeros((h, nz, nv))
+        for j, o in enumerate(gains.observers):
+            zs = slice(j * N_STATE, (j + 1) * N_STATE)
+            M[:, zs, zs] = o.Phi
+            M[:, zs, self._iu:self._iy] = o.Gamma_u
+            M[:, zs, self._iy + self.channel_index[j]] = o.Gamma_y
+        self._M = np.ascontiguousarray(M.reshape(h * nz, nv))
+        self._h = h
+        self._v = np.zeros(nv)
+        self._p = uses.sum(axis=1).astype(float)
+        self._inv_p = 1.0 / self._p
+        self._ones_y = np.ones(ny)
+        self._psi_channels = np.array([k for k, ch in enumerate(gains.channels)
+                                       if ch["state"] == "psi"], dtype=np.intp)
+        self._psi_list = [int(k) for k in self._psi_channels]
+        self._vertices = np.ascontiguousarray(gains.vertices_rad, dtype=float)
+        self._sigma = float(gains.sigma_rad)
+        self._weights = _weights_function(self._vertices, self._sigma)
+        self._gos_index = np.array([self.names.index(observer_name(s))
+                                    for s in self.monitored_sensors], dtype=np.intp)
+        self._sched = self.index(schedule_source)
+        self.reset(x0)
+
+    # ------------------------------------------------------------------ bookkeeping
+    def index(self, name: str) -> int:
+        """Row of observer ``name`` in :attr:`xhat` (KeyError naming the choices)."""
+        try:
+            return self.names.index(name)
+        except ValueError:
+            raise KeyError(f"no observer '{name}' in the bank; have {self.names}") from None
+
+    @property
+    def gos_index(self) -> np.ndarray:
+        """Rows of the GOS observers, in ``monitored_sensors`` order (residual k <-> sensor k)."""
+        return self._gos_index
+
+    @property
+    def gos_residual_norm(self) -> np.ndarray:
+        """(n_gos,) residual norms of the GOS observers, ``monitored_sensors`` order."""
+        return self.residual_norm[self._gos_index]
+
+    @property
+    def schedule_source(self) -> str:
+        """Name of the observer whose psi estimate gives the scheduling weights."""
+        return self.names[self._sched]
+
+    @schedule_source.setter
+    def schedule_source(self, name: str) -> None:
+        self._sched = self.index(name)
+
+    @property
+    def initialised(self) -> bool:
+        """True once the first measurement set has set z."""
+        return self._initialised
+
+    def estimate(self, name: str = "nominal") -> np.ndarray:
+        """(12,) copy of observer ``name``'s current estimate."""
+        return self.xhat[self.index(name)].copy()
+
+    def reset(self, x0: np.ndarray | None = None) -> None:
+        """Forget all state; the next :meth:`correct` re-initialises from ``x0`` (or from y)."""
+        self._x0 = None if x0 is None else np.asarray(x0, dtype=float).copy()
+        self._v[:] = 0.0
+        self.xhat = np.zeros((self.n_obs, N_STATE)) if x0 is None else np.tile(self._x0, (self.n_obs, 1))
+        self.residual = np.zeros((self.n_obs, self.n_y))
+        self.residual_norm = np.zeros(self.n_obs)
+        self.affected = np.zeros(self.n_obs, dtype=bool)
+        self.valid = np.zeros(self.n_y, dtype=bool)
+        self._y = np.zeros(self.n_y) if x0 is None else self.C @ self._x0
+        self._initialised = False
+        self.mu = self._weights(0.0 if x0 is None else float(self._x0[IPSI]))
+        self.nonfinite_samples = 0
+
+    @property
+    def z(self) -> np.ndarray:
+        """(n_obs, 12) observer states (a copy)."""
+        return self._v[:self._nz].reshape(self.n_obs, N_STATE).copy()
+
+    @property
+    def y_used(self) -> np.ndarray:
+        """(n_y,) the measurement vector of the last correct (held, unwrapped); a copy."""
+        return self._y.copy()
+
+    def set_estimate(self, name: str, xhat: np.ndarray) -> None:
+        """Move observer ``name`` so that its estimate is ``xhat`` with the current y.
+
+        ``z = xhat - T2 y``; its residual is refreshed at the next :meth:`correct`.
+        """
+        j = self.index(name)
+        x = np.asarray(xhat, dtype=float)
+        self._v[j * N_STATE:(j + 1) * N_STATE] = x - self.T2_full[j] @ self._y
+        self.xhat[j] = x
+
+    # ------------------------------------------------------------------ the update
+    def correct(self, y: np.ndarray, valid: np.ndarray | None = None) -> None:
+        """Measurement update: refresh :attr:`xhat`, :attr:`residual`, :attr:`residual_norm`.
+
+        Parameters
+        ----------
+        y : (n_y,) measurements, ``gains.channel_names`` order, SI, ENU/FLU; yaw channels
+            wrapped or not (they are unwrapped here).
+        valid : (n_y,) bool, False for channels not received this step (default all True).
+            Non-finite entries are invalid whatever ``valid`` says.
+        """
+        y = np.asarray(y, dtype=float)
+        finite = np.isfinite(y)
+        ok = finite if valid is None else np.logical_and(finite, valid)
+        n = self.n_y
+        if np.count_nonzero(finite) != n:
+            self.nonfinite_samples += 1
+            if self.nonfinite_samples == 1 or self.nonfinite_samples % 1000 == 0:
+                log.warning("non-finite measurement(s) on %s treated as invalid (%d sets so far)",
+                            [self.channel_names[k] for k in np.flatnonzero(~finite)],
+                            self.nonfinite_samples)
+        if not self._initialised:
+            self._initialise(y, ok)
+        if np.count_nonzero(ok) == n:           # the usual case: skip the masking work
+            yh = y.copy()
+            self.affected = np.zeros(self.n_obs, dtype=bool)
+        else:
+            # Hold invalid channels at their last valid value (where() never reads a NaN).
+            yh = np.where(ok, y, self._y)
+            self.affected = (self.uses_channel & ~ok).any(axis=1)
+        if self._psi_list:
+            ref = float(self.xhat[self._sched, IPSI])
+            for k in self._psi_list:
+                yh[k] = ref + ((float(yh[k]) - ref + _PI) % _TWO_PI - _PI)
+        self._y = yh
+        self.valid = ok
+
+        v = self._v
+        v[self._iy:] = yh
+        out = self._E @ v
+        nz = self._nz
+        self.xhat = out[:nz].reshape(self.n_obs, N_STATE)
+        r = out[nz:].reshape(self.n_obs, n)
+        self.residual = r
+        self.residual_norm = np.sqrt(((r * r) @ self._ones_y) * self._inv_p)
+
+    def _initialise(self, y: np.ndarray, ok: np.ndarray) -> None:
+        """First measurement set: z = x0 - T2 y0 for every observer (so xhat = x0)."""
+        psi = self._psi_channels
+        if self._x0 is None:
+            y_ok = np.where(ok, y, 0.0)
+            vpsi = psi[ok[psi]]
+            if vpsi.size:  # unwrap the yaw channels near the first so the mean cannot straddle pi
+                y_ok[vpsi] = unwrap_near(y_ok[vpsi], float(y_ok[vpsi[0]]))
+            self._x0 = initial_estimate_from_y(self.C, y_ok, ok)
+        x0 = self._x0
+        # Channels not valid at start are held at what the initial estimate predicts.
+        y0 = np.where(ok, y, self.C @ x0)
+        if psi.size:
+            y0[psi] = unwrap_near(y0[psi], float(x0[IPSI]))
+        self._y = y0
+        self.xhat = np.tile(x0, (self.n_obs, 1))
+        self._v[:self._nz] = (x0[None, :] - self.T2_full @ y0).ravel()
+        self._initialised = True
+        log.debug("observer bank initialised at xhat = %s", np.array2string(x0, precision=3))
+
+    def propagate(self, du: np.ndarray) -> None:
+        """Time update z[k] -> z[k+1] with the input deviation applied over the step.
+
+        Parameters
+        ----------
+        du : (4,) ``u_applied - u0`` (N, N, N, N m): the generalised input that the plant
+            actually received for [t_k, t_k+1) (after saturation).  Non-finite entries are
+            replaced by 0 (hover trim) so that nothing non-finite reaches z.
+        """
+        if not self._initialised:
+            log.debug("propagate before the first correct: ignored")
+            return
+        du = np.asarray(du, dtype=float)
+        if not np.isfinite(du).all():
+            log.warning("non-finite input deviation %s replaced by 0", du)
+            du = np.where(np.isfinite(du), du, 0.0)
+        self.mu = self._weights(float(self.xhat[self._sched, IPSI]))
+        v = self._v
+        v[self._iu:self._iy] = du
+        per_vertex = (self._M @ v).reshape(self._h, self._nz)
+        v[:self._nz] = self.mu @ per_vertex
+
+    def step(self, y: np.ndarray, valid: np.ndarray | None, du_previous: np.ndarray) -> None:
+        """Convenience for simulations: ``propagate(du_previous)`` then ``correct(y, valid)``."""
+        self.propagate(du_previous)
+        self.correct(y, valid)
+

@@ -1,0 +1,158 @@
+"""TEST SCAFFOLDING ONLY -- not the design.  Builds a :class:`design.gains.Gains` without cvxpy.
+
+The companion core tests need a gain set that does not depend on the LMI solver (so that they
+run in a second and keep working while the design changes).  This module makes one with
+classical tools:
+
+* observers: per vertex, a Kalman-dual gain from the continuous Riccati equation on the pair
+  ``(T1 A_i, C)`` restricted to the observable states (the dead-reckoned state of ``no_x`` /
+  ``no_y`` keeps a zero gain row, so its row of ``N = T1 A - K C`` is the model's, as
+  :mod:`design.gains` describes); ``L = K + N T2``, ``G = T1 B``; ZOH discretisation by the
+  matrix exponential of the augmented matrix;
+* tracker: LQR on the augmented integral-comparator model (SPEC section 6), heading-frame
+  (one gain at psi = 0) or paper-lpv (one gain per vertex).
+
+Nothing here is certified; ``certified`` is False.  The real gains come from
+``python -m design``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import numpy as np
+import scipy.linalg as sla
+
+from design.conventions import IX, IY, N_STATE, STATE_INDEX, STATE_NAMES, TRACKED_INDEX, TRACKED_STATES
+from design.gains import Gains, ObserverGains, TrackerGains, observer_name
+from design.lpv import build_lpv
+from design.measurements import (CHANNEL_INDEX, CHANNELS, CHANNEL_NAMES, DEFAULT_MONITORED_SENSORS,
+                                 channels_without, output_matrix)
+from design.vehicle import Airframe, load_airframe
+
+#: Observer tuning of the scaffolding (process noise intensity per state, units^2/s).
+_Q_OBS = np.array([1e-2, 1e-2, 1e-2, 1e-3, 1e-3, 1e-3, 1.0, 1.0, 1.0, 1e-1, 1e-1, 1e-1])
+
+
+def _zoh(N: np.ndarray, inputs: np.ndarray, dt: float) -> tuple[np.ndarray, np.ndarray]:
+    """Exact ZOH discretisation of ``z' = N z + inputs v``: (Phi, Gamma)."""
+    n, m = inputs.shape
+    M = np.zeros((n + m, n + m))
+    M[:n, :n] = N
+    M[:n, n:] = inputs
+    E = sla.expm(M * dt)
+    return E[:n, :n], E[:n, n:]
+
+
+def _dead_reckoned(channels: tuple[str, ...]) -> tuple[str, ...]:
+    """Position states no channel measures (nothing in the model depends on them)."""
+    measured = {CHANNELS[CHANNEL_INDEX[c]].state for c in channels}
+    return tuple(s for s in ("x", "y", "z") if s not in measured)
+
+
+def observer_gains(lpv, channels: tuple[str, ...], excluded: str | None, dt: float,
+                   q_scale: float = 1.0) -> ObserverGains:
+    """Kalman-dual observer at every vertex of ``lpv`` for the given channels."""
+    C = output_matrix(channels)
+    p = len(channels)
+    T = np.linalg.pinv(np.vstack([np.eye(N_STATE), C]))
+    T1, T2 = T[:, :N_STATE], T[:, N_STATE:]
+    noise = np.array([CHANNELS[CHANNEL_INDEX[c]].noise_std for c in channels])
+    dead = _dead_reckoned(channels)
+    obs = [i for i, s in enumerate(STATE_NAMES) if s not in dead]
+    Rn = np.diag(noise ** 2)
+    Ns, Gs, Ls, Ks, Phis, Gus, Gys = [], [], [], [], [], [], []
+    for A, B in zip(lpv.A, lpv.B):
+        TA = T1 @ A
+        As = TA[np.ix_(obs, obs)]
+        Cs = C[:, obs]
+        Pc = sla.solve_continuous_are(As.T, Cs.T, np.diag(q_scale * _Q_OBS[obs]), Rn)
+        K = np.zeros((N_STATE, p))
+        K[obs, :] = Pc @ Cs.T @ np.linalg.inv(Rn)
+        N = TA - K @ C
+        L = K + N @ T2
+        G = T1 @ B
+        Phi, Gam = _zoh(N, np.hstack([G, L]), dt)
+        Ns.append(N); Gs.append(G); Ls.append(L); Ks.append(K)
+        Phis.append(Phi); Gus.append(Gam[:, :4]); Gys.append(Gam[:, 4:])
+    return ObserverGains(
+        name=observer_name(excluded), excluded_sensor=excluded, channels=tuple(channels),
+        dead_reckoned_states=dead, lyapunov_states=tuple(s for s in STATE_NAMES if s not in dead),
+        gamma=float("nan"), alpha=0.0, radius=0.0, T2=T2, W=np.diag(1.0 / noise),
+        N=np.stack(Ns), G=np.stack(Gs), L=np.stack(Ls), K=np.stack(Ks), Phi=np.stack(Phis),
+        Gamma_u=np.stack(Gus), Gamma_y=np.stack(Gys), P=np.eye(len(obs)),
+        certificate={"scaffolding": True})
+
+
+def _augmented(A: np.ndarray, B: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    nt = len(TRACKED_STATES)
+    Ct = np.zeros((nt, N_STATE))
+    Ct[range(nt), list(TRACKED_INDEX)] = 1.0
+    Ac = np.zeros((N_STATE + nt, N_STATE + nt))
+    Ac[:N_STATE, :N_STATE] = A
+    Ac[N_STATE:, :N_STATE] = -Ct
+    Bc = np.vstack([B, np.zeros((nt, B.shape[1]))])
+    return Ac, Bc
+
+
+#: LQR weights of the scaffolding tracker: (x, y, z, psi, theta, phi, u, v, w, p, q, r, xi x4).
+_Q_TRK = np.array([4.0, 4.0, 4.0, 2.0, 1.0, 1.0, 1.0, 1.0, 1.0, 0.5, 0.5, 0.5, 1.0, 1.0, 1.0, 0.5])
+_R_TRK = np.array([1.0, 1.0, 1.0, 1.0])
+
+
+def tracker_gains(lpv, formulation: str = "heading-frame", r_scale: float = 1.0,
+                  alpha: float = 1.0) -> TrackerGains:
+    """Shifted LQR gains (decay rate ``alpha``, 1/s) on the augmented model.
+
+    One gain at psi = 0 (heading-frame) or one per vertex (paper-lpv).
+    """
+    Ks = []
+    idx = range(1) if formulation == "heading-frame" else range(lpv.h)
+    for i in idx:
+        Ac, Bc = _augmented(lpv.A[i], lpv.B[i])
+        X = sla.solve_continuous_are(Ac + alpha * np.eye(len(Ac)), Bc, np.diag(_Q_TRK), np.diag(r_scale * _R_TRK))
+        Ks.append(np.linalg.solve(np.diag(r_scale * _R_TRK), Bc.T @ X))
+    K = np.stack(Ks)
+    verts = lpv.vertices_rad[:1] if formulation == "heading-frame" else lpv.vertices_rad
+    return TrackerGains(formulation=formulation, tracked_states=TRACKED_STATES,
+                        vertices_rad=np.asarray(verts, dtype=float), sigma_rad=lpv.sigma_rad,
+                        K=K, gamma=float("nan"), alpha=alpha, X=np.eye(K.shape[2]),
+                        certificate={"scaffolding": True})
+
+
+def build_fixture_gains(airframe: str | Airframe = "paper", sample_time_s: float = 0.004,
+                        monitored: tuple[str, ...] = DEFAULT_MONITORED_SENSORS,
+                        formulation: str = "heading-frame", tracker_r_scale: float = 1.0) -> Gains:
+    """A complete, uncertified gain set for tests (see the module docstring)."""
+    af = load_airframe(airframe) if isinstance(airframe, str) else airframe
+    lpv = build_lpv(af)
+    observers = [observer_gains(lpv, CHANNEL_NAMES, None, sample_time_s)]
+    for s in monitored:
+        observers.append(observer_gains(lpv, channels_without(s), s, sample_time_s))
+    return Gains(
+        created_utc="1970-01-01T00:00:00Z", airframe=dataclasses.asdict(af),
+        model_sha256=lpv.digest(), sample_time_s=sample_time_s, trim_input=lpv.u0,
+        vertices_rad=lpv.vertices_rad, sigma_rad=lpv.sigma_rad, A=lpv.A, B=lpv.B, R=lpv.R,
+        channels=[dataclasses.asdict(c) for c in CHANNELS], monitored_sensors=tuple(monitored),
+        observers=observers, tracker=tracker_gains(lpv, formulation, tracker_r_scale),
+        certified=False, solve_seconds={}, state_names=STATE_NAMES,
+        input_names=("U1", "U2", "U3", "U4"))
+
+
+def continuous_poles(g: Gains) -> dict[str, tuple[float, float]]:
+    """(slowest real part, largest magnitude) of every observer's N over the vertices."""
+    out = {}
+    for o in g.observers:
+        ev = np.concatenate([np.linalg.eigvals(N) for N in o.N])
+        out[o.name] = (float(np.max(ev.real)), float(np.max(np.abs(ev))))
+    return out
+
+
+if __name__ == "__main__":  # quick look at the scaffolding's poles
+    g = build_fixture_gains()
+    for k, v in continuous_poles(g).items():
+        print(k, v)
+    Ac, Bc = _augmented(g.A[0], g.B[0])
+    print("tracker", np.sort(np.linalg.eigvals(Ac - Bc @ g.tracker.K[0]).real)[-4:])
+    _ = (IX, IY, STATE_INDEX, math)
