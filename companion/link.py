@@ -27,6 +27,7 @@ import os
 import re
 import select
 import time
+import types
 from pathlib import Path
 from typing import Any, Final, Sequence
 
@@ -101,6 +102,33 @@ def signing_timestamp_now() -> int:
     return int(max(time.time() - 1420070400, 0.0) * 100_000)
 
 
+def _check_signature_first(mav: Any, msgbuf: bytearray, src_system: int,
+                           src_component: int) -> bool:
+    """pymavlink's ``check_signature`` with the HMAC checked *before* the replay window.
+
+    pymavlink 2.4 records a stream's timestamp before comparing the signature, so a packet
+    signed with a wrong key and a future timestamp would make every genuine packet of that
+    stream look like a replay.  Here only a correctly signed packet moves the window.
+    """
+    s = mav.signing
+    h = hashlib.sha256()
+    h.update(s.secret_key)
+    h.update(msgbuf[:-6])
+    if h.digest()[:6] != bytes(msgbuf[-6:]):
+        return False
+    tlow, thigh = mav.mav_sign_unpacker.unpack(msgbuf[-12:-6])
+    timestamp = tlow + (thigh << 32)
+    stream_key = (msgbuf[-13], src_system, src_component)
+    last = s.stream_timestamps.get(stream_key)
+    if last is not None and timestamp <= last:
+        return False  # replayed or reordered
+    if last is None and timestamp + 6000 * 1000 < s.timestamp:
+        return False  # a new stream more than a minute behind us
+    s.stream_timestamps[stream_key] = timestamp
+    s.timestamp = max(s.timestamp, timestamp)
+    return True
+
+
 def configure_signing(mav: Any, key: bytes | None, link_id: int = 0) -> None:
     """Sign outgoing and require signed incoming packets on ``mav`` (None: signing off)."""
     if key is None:
@@ -113,6 +141,7 @@ def configure_signing(mav: Any, key: bytes | None, link_id: int = 0) -> None:
     mav.signing.allow_unsigned_callback = None  # no exception list: every packet signed
     mav.signing.link_id = int(link_id)
     mav.signing.timestamp = signing_timestamp_now()
+    mav.check_signature = types.MethodType(_check_signature_first, mav)
 
 
 def new_mavlink(file: Any = None, sysid: int = COMPANION_SYSID,
