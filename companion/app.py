@@ -1,0 +1,684 @@
+"""The companion's main loop: MAVLink in -> observer bank -> decision -> FTC -> tracker -> out.
+
+Per measurement set (one per plant tick, :mod:`companion.assembly`)::
+
+    bank.correct(y, valid)                       # companion.estimation
+    diagnosis = decision.update(t, r_gos)        # companion.decision
+    source = selector (FTC)                      # companion.control
+    command = tracker.step(xhat[source], ref)    # companion.control
+    HIL_ACTUATOR_CONTROLS(time_usec = t, controls[0..3] = command.motor_normalised)
+    bank.propagate(U_applied - u0)
+
+then logging (``companion.csv``), Zenoh publishing (queued, never blocking) and STATUSTEXT on
+diagnosis changes.  Between sets the loop waits on the socket (at most 50 ms) and does the
+housekeeping: HEARTBEAT 1 Hz, status 1 Hz, diagnosis keep-alive 1 Hz, link-loss detection,
+``--exit-after-silence-s`` and ``--max-duration-s``.
+
+Published diagnosis state, first that applies: ``link-lost`` (no accepted measurement set for
+``link_timeout_s`` of wall time), ``sensor-invalid`` (a sensor has had no valid channel for
+``sensor_timeout_s`` of sensor time; ``sensor`` names the first such monitored sensor, else
+the first such sensor), then the fault decision's state (``nominal`` / ``detected`` /
+``isolated`` / ``ambiguous``).
+
+The numerical core is reached only through :class:`Core` (a thin adapter over the API of
+``notes/INTERFACES.md``), so the I/O shell can be tested with a stand-in core.
+"""
+
+from __future__ import annotations
+
+import bisect
+import dataclasses
+import json
+import logging
+import math
+import os
+import time
+from array import array
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Protocol, Sequence
+
+import numpy as np
+
+from companion import schema
+from companion.assembly import Assembler, AssemblyConfig, MeasurementSet, RejectCounters
+from companion.link import DEFAULT_URL, MavlinkEndpoint, load_signing_key
+from companion.zenoh_io import LatestValue, NullPublisher, ZenohPublisher, ZenohSettings
+from design.conventions import DEFAULT_EARTH_FIELD_ENU_G, IZ, N_STATE, STATE_NAMES
+from design.measurements import CHANNEL_INDEX, CHANNEL_NAMES
+
+log = logging.getLogger(__name__)
+
+NOMINAL = "nominal"
+
+
+# =========================================================================== configuration
+@dataclass
+class AppConfig:
+    """Everything the loop needs (the CLI fills it; see ``python -m companion --help``)."""
+
+    gains_path: Path
+    scenario: str | None = None
+    vehicle: str = schema.DEFAULT_VEHICLE
+    mavlink_url: str = DEFAULT_URL
+    zenoh: ZenohSettings | None = field(default_factory=ZenohSettings)  # None: --no-zenoh
+    ftc: bool = True
+    log_dir: Path | None = None
+    signing_key_file: Path | None = None
+    lockstep: bool = True
+    max_duration_s: float | None = None        # wall clock
+    exit_after_silence_s: float | None = None  # wall clock, no accepted set for this long
+    setpoint: tuple[float, float, float, float] | None = None  # x_m, y_m, z_m, psi_rad
+    link_timeout_s: float = 0.5                # wall clock -> link-lost
+    reinit_gap_s: float = 0.5                  # sensor time gap that re-initialises the bank
+    sensor_timeout_s: float = 0.25             # sensor time -> sensor-invalid
+    residual_rate_hz: float = 10.0             # sensor time decimation of the residual topic
+    home_alt_m: float | None = None            # None: scenario value (or 0); see baro_zero
+    baro_zero_at_start: bool = False
+    plant_sysid: int = 1
+    plant_compid: int = 1
+    zenoh_queue_size: int = 256
+
+
+# =========================================================================== reference
+class ReferenceSchedule:
+    """Piecewise-constant reference (x_m, y_m, z_m, psi_rad), ENU, by sensor time (s)."""
+
+    def __init__(self, entries: Sequence[tuple[float, float, float, float, float]]) -> None:
+        if not entries:
+            raise ValueError("a reference schedule needs at least one entry")
+        rows = sorted((float(e[0]), *map(float, e[1:5])) for e in entries)
+        self.times = [r[0] for r in rows]
+        self.values = [np.array(r[1:5]) for r in rows]
+
+    @classmethod
+    def constant(cls, x: float, y: float, z: float, psi: float) -> "ReferenceSchedule":
+        return cls([(0.0, x, y, z, psi)])
+
+    def at(self, t_s: float) -> np.ndarray:
+        """Reference in force at ``t_s`` (the first entry before the schedule starts)."""
+        k = bisect.bisect_right(self.times, t_s) - 1
+        return self.values[max(k, 0)]
+
+
+def parse_setpoint_arg(text: str) -> tuple[float, float, float, float]:
+    """``"x,y,z,psi"`` (m, m, m, rad; ENU) -> tuple; raises ValueError with the reason."""
+    parts = [p.strip() for p in text.split(",")]
+    if len(parts) != 4:
+        raise ValueError(f"--setpoint needs 4 comma-separated numbers x,y,z,psi, got {text!r}")
+    vals = tuple(float(p) for p in parts)
+    if not all(math.isfinite(v) for v in vals):
+        raise ValueError(f"--setpoint values must be finite, got {text!r}")
+    return vals  # type: ignore[return-value]
+
+
+@dataclass
+class ScenarioInputs:
+    """What the companion takes from a scenario file (plant_sim.scenario.load_scenario)."""
+
+    name: str
+    initial_estimate: np.ndarray | None
+    reference: list[tuple[float, float, float, float, float]]
+    home_alt_m: float
+    earth_field_enu_g: tuple[float, float, float]
+    control_rate_hz: float | None
+
+
+def _get(obj: Any, *names: str, default: Any = None) -> Any:
+    """First attribute or key of ``obj`` among ``names`` (scenario objects or dicts)."""
+    for n in names:
+        if isinstance(obj, dict) and n in obj:
+            return obj[n]
+        if hasattr(obj, n):
+            return getattr(obj, n)
+    return default
+
+
+def scenario_inputs(name_or_path: str) -> ScenarioInputs:
+    """Load a scenario through ``plant_sim.scenario.load_scenario`` (pure parsing)."""
+    from plant_sim.scenario import load_scenario
+
+    scn = load_scenario(name_or_path)
+    initial = _get(scn, "initial")
+    est = _get(initial, "estimate") if initial is not None else _get(scn, "initial_estimate")
+    refs = []
+    for r in _get(scn, "reference", "references", default=()) or ():
+        refs.append((float(_get(r, "t_s")), float(_get(r, "x_m")), float(_get(r, "y_m")),
+                     float(_get(r, "z_m")), float(_get(r, "psi_rad"))))
+    rates = _get(scn, "rates")
+    control = _get(rates, "control") if rates is not None else None
+    sensors = _get(scn, "sensors", default=None)
+    field_g = (_get(scn, "earth_field_enu_g", "mag_field_enu_g", default=None)
+               or (_get(sensors, "earth_field_enu_g", default=None) if sensors else None)
+               or DEFAULT_EARTH_FIELD_ENU_G)
+    home = _get(scn, "home_alt_m", default=None)
+    if home is None and sensors is not None:
+        home = _get(sensors, "home_alt_m", default=None)
+    return ScenarioInputs(
+        name=str(_get(scn, "name", default=name_or_path)),
+        initial_estimate=None if est is None else np.asarray(est, dtype=float),
+        reference=refs, home_alt_m=float(home) if home is not None else 0.0,
+        earth_field_enu_g=tuple(float(v) for v in field_g),  # type: ignore[arg-type]
+        control_rate_hz=float(control) if control is not None else None)
+
+
+# =========================================================================== core adapter
+@dataclass
+class StepResult:
+    """What one control step produced (the loop logs and publishes it)."""
+
+    xhat_source: np.ndarray     # (12,) estimate fed to the tracker
+    xhat_nominal: np.ndarray    # (12,)
+    residual_norm: np.ndarray   # (n_obs,) observer order
+    statistic: np.ndarray       # (n_obs,) decision statistic (NaN where none)
+    threshold: np.ndarray       # (n_obs,) (NaN where none)
+    state: str                  # decision state (nominal/detected/isolated/ambiguous)
+    sensor: str | None
+    onset_t_s: float | None
+    signature: dict[str, bool]  # monitored sensor -> residual of no_<sensor> fired
+    source: str                 # observer feeding the tracker
+    U: np.ndarray               # (4,) generalised input applied (N, N, N, N m)
+    motors: np.ndarray          # (4,) normalised motor commands, MOTOR_NAMES order
+    saturated: bool
+    du: np.ndarray              # (4,) U - u0 for bank.propagate
+
+
+class CoreLike(Protocol):
+    """The narrow interface the loop uses (the real :class:`Core`, or a test stand-in)."""
+
+    observer_names: tuple[str, ...]
+    monitored_sensors: tuple[str, ...]
+
+    def reset(self, x0: np.ndarray | None) -> None: ...
+    def step(self, t_s: float, y: np.ndarray, valid: np.ndarray, reference: np.ndarray,
+             invalid_sensors: Sequence[str]) -> StepResult: ...
+    def propagate(self, du: np.ndarray) -> None: ...
+
+
+class Core:
+    """Adapter over companion.estimation / decision / control (INTERFACES.md API)."""
+
+    def __init__(self, gains: Any, x0: np.ndarray | None, ftc: bool) -> None:
+        from companion.control import EstimateSelector, Tracker
+        from companion.decision import FaultDecision
+        from companion.estimation import ObserverBank
+        from design.vehicle import Airframe, airframe_from_dict
+
+        self.gains = gains
+        self.ftc = ftc
+        self._x0 = None if x0 is None else np.asarray(x0, dtype=float)
+        self.bank = ObserverBank(gains, self._x0)
+        self.observer_names = tuple(self.bank.names)
+        self.monitored_sensors = tuple(gains.monitored_sensors)
+        known = {f.name for f in dataclasses.fields(Airframe)}
+        self.airframe = airframe_from_dict({k: v for k, v in gains.airframe.items()
+                                            if k in known}, source=f"gains airframe")
+        self._decision_factory = lambda: FaultDecision(self.monitored_sensors, None)
+        self.decision = self._decision_factory()
+        self.tracker = Tracker(gains, self.airframe)
+        self.selector = EstimateSelector(gains) if ftc else None
+        self.u0 = np.asarray(gains.trim_input, dtype=float)
+        self._gos = np.asarray(self.bank.gos_index)
+        n = len(self.observer_names)
+        self._stat = np.full(n, np.nan)
+        self._thr = np.full(n, np.nan)
+
+    def reset(self, x0: np.ndarray | None) -> None:
+        self.bank.reset(x0)
+        self.decision = self._decision_factory()
+        if hasattr(self.tracker, "reset"):
+            self.tracker.reset()
+
+    def step(self, t_s: float, y: np.ndarray, valid: np.ndarray, reference: np.ndarray,
+             invalid_sensors: Sequence[str]) -> StepResult:
+        bank = self.bank
+        bank.correct(y, valid)
+        diag = self.decision.update(t_s, bank.gos_residual_norm)
+        if self.selector is not None:
+            source = self.selector.select(diag, bank)
+        else:
+            source = NOMINAL
+        j = bank.index(source)
+        cmd = self.tracker.step(bank.xhat[j], reference)
+        stat = getattr(diag, "statistics", None)
+        thr = getattr(diag, "thresholds", None)
+        if stat is not None:
+            self._stat[self._gos] = np.asarray(stat, dtype=float)
+        if thr is not None:
+            self._thr[self._gos] = np.asarray(thr, dtype=float)
+        fired = getattr(diag, "fired", None)
+        signature = ({s: bool(f) for s, f in zip(self.monitored_sensors, fired)}
+                     if fired is not None else {})
+        U = np.asarray(cmd.U, dtype=float)
+        return StepResult(
+            xhat_source=bank.xhat[j], xhat_nominal=bank.xhat[0],
+            residual_norm=bank.residual_norm, statistic=self._stat, threshold=self._thr,
+            state=str(diag.state), sensor=getattr(diag, "sensor", None),
+            onset_t_s=getattr(diag, "onset_t_s", None), signature=signature, source=source,
+            U=U, motors=np.asarray(cmd.motor_normalised, dtype=float),
+            saturated=bool(cmd.saturated), du=U - self.u0)
+
+    def propagate(self, du: np.ndarray) -> None:
+        self.bank.propagate(du)
+
+
+# =========================================================================== step log
+class StepLog:
+    """``companion.csv``: one row per measurement set (columns in companion/README.md)."""
+
+    def __init__(self, path: Path, observer_names: Sequence[str]) -> None:
+        self.path = path
+        cols = ["t_s", "t_us"]
+        cols += [f"xhat_{s}" for s in STATE_NAMES]
+        cols += [f"xnom_{s}" for s in STATE_NAMES]
+        cols += [f"y_{c}" for c in CHANNEL_NAMES]
+        cols += ["valid_mask"]
+        for o in observer_names:
+            cols += [f"res_{o}", f"stat_{o}", f"thr_{o}"]
+        cols += ["state", "sensor", "decision_state", "decision_sensor", "source"]
+        cols += ["ref_x", "ref_y", "ref_z", "ref_psi"]
+        cols += ["U1", "U2", "U3", "U4", "m1", "m2", "m3", "m4", "saturated", "compute_us"]
+        self.columns = cols
+        self._f = open(path, "w", buffering=1 << 16)
+        self._f.write(",".join(cols) + "\n")
+        self._bits = (1 << np.arange(len(CHANNEL_NAMES))).astype(np.int64)
+        self.rows = 0
+
+    def write(self, ms: MeasurementSet, r: StepResult, state: str, sensor: str | None,
+              ref: np.ndarray, compute_us: float) -> None:
+        """Append one row (buffered; flushed at close)."""
+        rp = repr
+        obs = np.column_stack((r.residual_norm, r.statistic, r.threshold)).ravel().tolist()
+        line = (f"{ms.t_s!r},{ms.t_us},"
+                + ",".join(map(rp, r.xhat_source.tolist())) + ","
+                + ",".join(map(rp, r.xhat_nominal.tolist())) + ","
+                + ",".join(map(rp, ms.y.tolist())) + ","
+                + str(int(self._bits[ms.valid].sum())) + ","
+                + ",".join("" if v != v else rp(v) for v in obs) + ","  # NaN -> empty
+                + f"{state},{sensor or ''},{r.state},{r.sensor or ''},{r.source},"
+                + ",".join(map(rp, ref.tolist())) + ","
+                + ",".join(map(rp, r.U.tolist())) + ","
+                + ",".join(map(rp, r.motors.tolist()))
+                + f",{int(r.saturated)},{compute_us:.1f}\n")
+        self._f.write(line)
+        self.rows += 1
+
+    def close(self) -> None:
+        self._f.close()
+
+
+# =========================================================================== the loop
+def _percentile_ms(samples_us: array, q: float) -> float | None:
+    if not samples_us:
+        return None
+    return float(np.percentile(np.frombuffer(samples_us, dtype=np.float64), q)) / 1000.0
+
+
+def public_state(decision_state: str, decision_sensor: str | None, link_lost: bool,
+                 invalid_sensors: Sequence[str], monitored: Sequence[str]) -> tuple[str, str | None]:
+    """The published (state, sensor) by the precedence of the module docstring."""
+    if link_lost:
+        return "link-lost", None
+    if invalid_sensors:
+        mon = [s for s in invalid_sensors if s in monitored]
+        return "sensor-invalid", (mon[0] if mon else invalid_sensors[0])
+    return decision_state, decision_sensor
+
+
+STATUSTEXT_SEVERITY = {"isolated": "WARNING", "ambiguous": "CRITICAL",
+                       "sensor-invalid": "WARNING", "nominal": "INFO", "detected": "NOTICE"}
+
+
+class CompanionApp:
+    """The I/O shell around a :class:`CoreLike` (see the module docstring).
+
+    Parameters
+    ----------
+    cfg : configuration.
+    core : the numerical core (built from the gains file by :func:`build_app` normally).
+    link : MAVLink endpoint (anything with poll/heartbeat/send_* like MavlinkEndpoint).
+    publisher : ZenohPublisher or NullPublisher.
+    reference : schedule; None: hold the position/yaw of the first measurement set.
+    """
+
+    def __init__(self, cfg: AppConfig, core: CoreLike, link: Any, publisher: Any,
+                 assembler: Assembler, counters: RejectCounters,
+                 reference: ReferenceSchedule | None, x0: np.ndarray | None,
+                 zenoh_setpoint: LatestValue | None = None) -> None:
+        self.cfg = cfg
+        self.core = core
+        self.link = link
+        self.pub = publisher
+        self.asm = assembler
+        self.counters = counters
+        self.reference = reference
+        self.x0 = x0
+        self.zenoh_setpoint = zenoh_setpoint
+        self.stop_reason: str | None = None
+        self.steps = 0
+        self.compute_us = array("d")
+        self.step_us = array("d")
+        self.diagnoses: list[dict[str, Any]] = []
+        self.link_events: list[dict[str, Any]] = []
+        self.link_state = "waiting"
+        self._t_start = time.monotonic()
+        self._last_set_wall: float | None = None
+        self._last_set_t_s: float | None = None
+        self._last_public: tuple[str, str | None, str] | None = None
+        self._last_result: StepResult | None = None
+        self._last_invalid: tuple[str, ...] = ()
+        self._seq = {"diagnosis": 0, "residuals": 0, "status": 0}
+        self._next_keepalive = 0.0
+        self._next_status = 0.0
+        self._next_residual_t = -math.inf
+        self._residual_period = 1.0 / cfg.residual_rate_hz if cfg.residual_rate_hz > 0 else math.inf
+        self._zenoh_sp_seen = 0
+        self.steplog: StepLog | None = None
+        if cfg.log_dir is not None:
+            cfg.log_dir.mkdir(parents=True, exist_ok=True)
+            self.steplog = StepLog(cfg.log_dir / "companion.csv", core.observer_names)
+
+    # ------------------------------------------------------------------ reference
+    def _reference(self, ms: MeasurementSet) -> np.ndarray:
+        sp = self.zenoh_setpoint.get() if self.zenoh_setpoint is not None else None
+        if sp is not None:
+            if self.zenoh_setpoint.updates != self._zenoh_sp_seen:
+                self._zenoh_sp_seen = self.zenoh_setpoint.updates
+                self.reference = ReferenceSchedule.constant(*sp)
+        if self.reference is None:
+            # No schedule given: hover where the first set says the vehicle is.
+            y = ms.y
+            self.reference = ReferenceSchedule.constant(
+                float(y[CHANNEL_INDEX["x"]]), float(y[CHANNEL_INDEX["y"]]),
+                float(y[CHANNEL_INDEX["z"]]), float(y[CHANNEL_INDEX["psi"]]))
+            log.info("no reference given: holding the first measured position %s",
+                     self.reference.values[0].round(3).tolist())
+        return self.reference.at(ms.t_s)
+
+    # ------------------------------------------------------------------ one set
+    def on_set(self, ms: MeasurementSet) -> None:
+        """Run one control step for measurement set ``ms`` and answer the plant."""
+        t0 = time.perf_counter_ns()
+        now = time.monotonic()
+        if self.link_state != "up":
+            self._link_up(ms, now)
+        self._last_set_wall = now
+        self._last_set_t_s = ms.t_s
+        ref = self._reference(ms)
+        r = self.core.step(ms.t_s, ms.y, ms.valid, ref, ms.invalid_sensors)
+        self.link.send_actuator_controls(ms.t_us, r.motors, self.cfg.lockstep)
+        t1 = time.perf_counter_ns()
+        self.core.propagate(r.du)
+        compute_us = (t1 - t0) / 1000.0
+        self.compute_us.append(compute_us)
+        self.steps += 1
+        self._last_result = r
+        self._last_invalid = ms.invalid_sensors
+        state, sensor = public_state(r.state, r.sensor, False, ms.invalid_sensors,
+                                     self.core.monitored_sensors)
+        if self.steplog is not None:
+            self.steplog.write(ms, r, state, sensor, ref, compute_us)
+        self._maybe_diagnosis(ms.t_s, state, sensor, r, now)
+        if ms.t_s >= self._next_residual_t:
+            self._next_residual_t = ms.t_s + self._residual_period
+            self._publish_residuals(ms.t_s, state, r)
+        self.step_us.append((time.perf_counter_ns() - t0) / 1000.0)
+
+    def _link_up(self, ms: MeasurementSet, now: float) -> None:
+        previous = self.link_state
+        self.link_state = "up"
+        if previous == "waiting":
+            log.info("first measurement set at t=%.3f s", ms.t_s)
+            return
+        gap_s = None if self._last_set_t_s is None else ms.t_s - self._last_set_t_s
+        reinit = gap_s is None or gap_s < 0 or gap_s > self.cfg.reinit_gap_s
+        log.warning("link restored at t=%.3f s (sensor-time gap %s s)%s", ms.t_s,
+                    "?" if gap_s is None else f"{gap_s:.3f}",
+                    "; observer bank re-initialised from this set" if reinit else "")
+        self.link_events.append({"event": "restored", "t_sim_s": ms.t_s,
+                                 "t_wall_unix_s": time.time(), "gap_sim_s": gap_s,
+                                 "reinitialised": reinit})
+        if reinit:
+            self.core.reset(None)  # None: start from this measurement set
+        self.link.send_statustext("INFO", "quadfdi: link restored")
+
+    def _maybe_diagnosis(self, t_s: float | None, state: str, sensor: str | None,
+                         r: StepResult | None, now: float) -> None:
+        source = r.source if r is not None else NOMINAL
+        key = (state, sensor, source)
+        if key != self._last_public:
+            prev = self._last_public
+            self._last_public = key
+            self._publish_diagnosis(t_s, state, sensor, r, reason="change")
+            self._next_keepalive = now + 1.0
+            entry = {"t_sim_s": t_s, "t_wall_unix_s": time.time(), "state": state,
+                     "sensor": sensor, "source": source,
+                     "onset_t_s": r.onset_t_s if r is not None else None}
+            self.diagnoses.append(entry)
+            log.info("diagnosis %s%s (ftc source %s) at t=%s", state,
+                     f" sensor {sensor}" if sensor else "", source,
+                     "?" if t_s is None else f"{t_s:.3f} s")
+            if prev is not None and (prev[0], prev[1]) != (state, sensor):
+                self._statustext(state, sensor, source, prev[0])
+        elif now >= self._next_keepalive:
+            self._next_keepalive = now + 1.0
+            self._publish_diagnosis(t_s, state, sensor, r, reason="keepalive")
+
+    def _statustext(self, state: str, sensor: str | None, source: str, prev: str) -> None:
+        if state == "link-lost":
+            return  # nobody to tell over a lost link
+        if state == "isolated":
+            text = f"quadfdi: sensor {sensor} isolated, FTC {source}"
+        elif state == "ambiguous":
+            text = "quadfdi: fault detected, ambiguous signature"
+        elif state == "sensor-invalid":
+            text = f"quadfdi: sensor {sensor} invalid (no data)"
+        elif state == "nominal" and prev in ("isolated", "ambiguous", "sensor-invalid",
+                                             "detected"):
+            text = "quadfdi: fault cleared, nominal"
+        else:
+            return
+        self.link.send_statustext(STATUSTEXT_SEVERITY.get(state, "INFO"), text)
+
+    # ------------------------------------------------------------------ publishing
+    def _names_map(self, values: np.ndarray) -> dict[str, float]:
+        return {n: float(v) for n, v in zip(self.core.observer_names, values.tolist())}
+
+    def _publish_diagnosis(self, t_s: float | None, state: str, sensor: str | None,
+                           r: StepResult | None, reason: str) -> None:
+        self._seq["diagnosis"] += 1
+        p = schema.diagnosis_payload(
+            vehicle=self.cfg.vehicle, seq=self._seq["diagnosis"], t_sim_s=t_s,
+            t_wall_unix_s=time.time(), state=state, sensor=sensor,
+            onset_t_s=r.onset_t_s if r is not None else None,
+            signature=r.signature if r is not None else {},
+            residuals=self._names_map(r.residual_norm) if r is not None else {},
+            thresholds=self._names_map(r.threshold) if r is not None else {},
+            ftc_enabled=self.cfg.ftc, ftc_source=r.source if r is not None else NOMINAL,
+            invalid_sensors=list(self._last_invalid), reason=reason)
+        self.pub.publish("diagnosis", p)
+
+    def _publish_residuals(self, t_s: float, state: str, r: StepResult) -> None:
+        self._seq["residuals"] += 1
+        self.pub.publish("residuals", schema.residuals_payload(
+            vehicle=self.cfg.vehicle, seq=self._seq["residuals"], t_sim_s=t_s,
+            t_wall_unix_s=time.time(), state=state, residuals=self._names_map(r.residual_norm),
+            statistics=self._names_map(r.statistic), thresholds=self._names_map(r.threshold),
+            ftc_source=r.source))
+
+    def loop_timing(self) -> dict[str, Any]:
+        """Compute time per step (set ready -> command sent), ms."""
+        return {"steps": self.steps, "compute_median_ms": _percentile_ms(self.compute_us, 50),
+                "compute_p99_ms": _percentile_ms(self.compute_us, 99),
+                "compute_max_ms": (max(self.compute_us) / 1000.0) if self.compute_us else None,
+                "step_median_ms": _percentile_ms(self.step_us, 50),
+                "step_p99_ms": _percentile_ms(self.step_us, 99)}
+
+    def _publish_status(self, now: float) -> None:
+        self._seq["status"] += 1
+        age = None if self._last_set_wall is None else now - self._last_set_wall
+        # The last 1000 steps only: a status must not cost a sort of the whole run.
+        recent = array("d", self.compute_us[-1000:])
+        self.pub.publish("status", schema.status_payload(
+            vehicle=self.cfg.vehicle, seq=self._seq["status"], t_sim_s=self._last_set_t_s,
+            t_wall_unix_s=time.time(),
+            link={"state": self.link_state, "last_set_age_s": age,
+                  "url": self.cfg.mavlink_url, "signing": self.cfg.signing_key_file is not None,
+                  "sets": self.asm.stats["sets"], "answered": self.steps},
+            rejected=self.counters.as_dict(),
+            loop={"steps": self.steps, "compute_median_ms": _percentile_ms(recent, 50),
+                  "compute_p99_ms": _percentile_ms(recent, 99)},
+            zenoh=self.pub.counters(), lockstep=self.cfg.lockstep, ftc_enabled=self.cfg.ftc))
+
+    # ------------------------------------------------------------------ housekeeping
+    def housekeeping(self, now: float) -> None:
+        """Heartbeat, link loss, keep-alives, status and exit conditions (wall clock)."""
+        self.link.heartbeat(now)
+        if (self.link_state == "up" and self._last_set_wall is not None
+                and now - self._last_set_wall > self.cfg.link_timeout_s):
+            self.link_state = "lost"
+            log.warning("link lost: no measurement set for %.2f s (last at t=%.3f s)",
+                        now - self._last_set_wall, self._last_set_t_s or float("nan"))
+            self.link_events.append({"event": "lost", "t_sim_s": self._last_set_t_s,
+                                     "t_wall_unix_s": time.time()})
+            # Accept whatever stamps come next (a restarted plant starts at t = 0 again).
+            self.asm.reset_time_base()
+            self._maybe_diagnosis(self._last_set_t_s, "link-lost", None, self._last_result,
+                                  now)
+        elif self.link_state == "lost":
+            self._maybe_diagnosis(self._last_set_t_s, "link-lost", None, self._last_result,
+                                  now)
+        elif self.link_state == "up" and self._last_result is not None and now >= self._next_keepalive:
+            st, se = self._last_public[0], self._last_public[1]  # type: ignore[index]
+            self._maybe_diagnosis(self._last_set_t_s, st, se, self._last_result, now)
+        if now >= self._next_status:
+            self._next_status = now + 1.0
+            self._publish_status(now)
+        silence_ref = self._last_set_wall if self._last_set_wall is not None else self._t_start
+        if (self.cfg.exit_after_silence_s is not None
+                and now - silence_ref > self.cfg.exit_after_silence_s):
+            self.stop_reason = f"no measurement set for {self.cfg.exit_after_silence_s} s"
+        if self.cfg.max_duration_s is not None and now - self._t_start > self.cfg.max_duration_s:
+            self.stop_reason = f"max duration {self.cfg.max_duration_s} s reached"
+
+    def run(self) -> str:
+        """Serve until a stop condition or :meth:`request_stop`; return the stop reason."""
+        log.info("companion running (vehicle %s, %s, FTC %s)", self.cfg.vehicle,
+                 "lockstep" if self.cfg.lockstep else "real time",
+                 "on" if self.cfg.ftc else "off")
+        self.housekeeping(time.monotonic())  # HEARTBEAT first: announces us to the plant
+        next_hk = time.monotonic() + 0.05
+        while self.stop_reason is None:
+            timeout = max(0.0, min(0.05, next_hk - time.monotonic()))
+            for msg in self.link.poll(timeout):
+                for ms in self.asm.ingest(msg):
+                    self.on_set(ms)
+            now = time.monotonic()
+            if now >= next_hk:
+                next_hk = now + 0.05
+                self.housekeeping(now)
+        log.info("stopping: %s", self.stop_reason)
+        return self.stop_reason
+
+    def request_stop(self, reason: str) -> None:
+        """Ask :meth:`run` to return (safe from a signal handler)."""
+        self.stop_reason = reason
+
+    # ------------------------------------------------------------------ shutdown
+    def summary(self) -> dict[str, Any]:
+        """``companion_summary.json`` content."""
+        return {
+            "schema": "quadfdi.companion_summary", "version": 1,
+            "vehicle": self.cfg.vehicle, "stop_reason": self.stop_reason,
+            "wall_s": time.monotonic() - self._t_start,
+            "lockstep": self.cfg.lockstep, "ftc": self.cfg.ftc,
+            "mavlink": {"url": self.cfg.mavlink_url,
+                        "signing": self.cfg.signing_key_file is not None,
+                        "sent": dict(getattr(self.link, "sent", {})),
+                        "signing_counters": (self.link.signing_counters()
+                                             if hasattr(self.link, "signing_counters") else {})},
+            "last_t_sim_s": self._last_set_t_s,
+            "steps": self.steps, "sets": dict(self.asm.stats),
+            "accepted": dict(self.asm.accepted),
+            "rejected": dict(self.counters.by_reason),
+            "rejected_detail": dict(self.counters.by_detail),
+            "rejected_total": self.counters.total,
+            "loop_timing": self.loop_timing(),
+            "diagnoses": self.diagnoses, "link_events": self.link_events,
+            "baro_home_alt_m": self.asm.home_alt_m,
+            "zenoh": self.pub.counters(),
+            "plant_statustext": list(self.asm.plant_statustext),
+        }
+
+    def close(self) -> dict[str, Any]:
+        """Flush logs, write the summary, close Zenoh and the link; return the summary."""
+        if self.steplog is not None:
+            self.steplog.close()
+        self.pub.close()
+        summary = self.summary()
+        if self.cfg.log_dir is not None:
+            path = self.cfg.log_dir / "companion_summary.json"
+            tmp = path.with_suffix(".json.tmp")
+            tmp.write_text(json.dumps(schema._clean(summary), indent=1))
+            os.replace(tmp, path)
+            log.info("summary written to %s", path)
+        self.link.close()
+        return summary
+
+
+# =========================================================================== wiring
+def build_app(cfg: AppConfig, core: CoreLike | None = None) -> CompanionApp:
+    """Load gains/scenario/key, open the link and Zenoh, build the core; ready to run."""
+    from design.gains import load as load_gains
+
+    scn = scenario_inputs(cfg.scenario) if cfg.scenario else None
+    gains = load_gains(cfg.gains_path) if core is None else None
+    if gains is not None:
+        if tuple(gains.channel_names) != CHANNEL_NAMES:
+            raise ValueError(f"{cfg.gains_path}: channel order {gains.channel_names} differs "
+                             f"from design.measurements {CHANNEL_NAMES}")
+        if not gains.certified:
+            log.warning("%s: gains are NOT certified", cfg.gains_path)
+        if scn is not None and scn.control_rate_hz:
+            dt = 1.0 / scn.control_rate_hz
+            if abs(dt - gains.sample_time_s) > 1e-9:
+                log.warning("gains sample time %.6f s differs from the scenario control "
+                            "period %.6f s", gains.sample_time_s, dt)
+    x0 = scn.initial_estimate if scn is not None else None
+    if x0 is not None and x0.shape != (N_STATE,):
+        raise ValueError(f"scenario initial.estimate has shape {x0.shape}, expected (12,)")
+    reference: ReferenceSchedule | None = None
+    if cfg.setpoint is not None:
+        reference = ReferenceSchedule.constant(*cfg.setpoint)
+    elif scn is not None and scn.reference:
+        reference = ReferenceSchedule(scn.reference)
+    home = cfg.home_alt_m if cfg.home_alt_m is not None else (scn.home_alt_m if scn else 0.0)
+    acfg = AssemblyConfig(
+        plant_sysid=cfg.plant_sysid, plant_compid=cfg.plant_compid,
+        home_alt_m=None if cfg.baro_zero_at_start else home,
+        z_init_m=float(x0[IZ]) if x0 is not None else 0.0,
+        earth_field_enu_g=scn.earth_field_enu_g if scn else DEFAULT_EARTH_FIELD_ENU_G,
+        sensor_timeout_s=cfg.sensor_timeout_s)
+    counters = RejectCounters()
+    y_init = None
+    if x0 is not None:
+        from design.measurements import output_matrix
+        y_init = output_matrix() @ x0
+    assembler = Assembler(acfg, counters, y_init)
+    if core is None:
+        core = Core(gains, x0, cfg.ftc)
+    key = load_signing_key(cfg.signing_key_file) if cfg.signing_key_file else None
+    link = MavlinkEndpoint(cfg.mavlink_url, counters, key)
+    setpoint = LatestValue()
+    if cfg.zenoh is None:
+        pub: Any = NullPublisher()
+    else:
+        pub = ZenohPublisher(cfg.vehicle, cfg.zenoh, cfg.zenoh_queue_size, setpoint=setpoint)
+        log.info("Zenoh: listen %s connect %s, key expressions %s/...", pub.settings.listen,
+                 pub.settings.connect, f"{schema.PREFIX}/{cfg.vehicle}")
+    return CompanionApp(cfg, core, link, pub, assembler, counters, reference, x0,
+                        zenoh_setpoint=setpoint if cfg.zenoh is not None else None)
+
+
+__all__ = ["AppConfig", "CompanionApp", "Core", "CoreLike", "ReferenceSchedule", "StepResult",
+           "build_app", "parse_setpoint_arg", "public_state", "scenario_inputs"]
