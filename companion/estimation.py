@@ -51,10 +51,19 @@ from design.gains import Gains, observer_name
 
 log = logging.getLogger(__name__)
 
+#: Scalars per observer the decision can evaluate.  ``peak`` (the infinity norm of the
+#: weighted residual) is the default: a sensor fault shows in essentially one residual
+#: component (the faulty channel's), so the RMS over the 11-14 components dilutes it by
+#: about sqrt(p) while the noise floor of the peak grows only like sqrt(2 ln p); on the paper
+#: airframe this doubles the fault-to-threshold ratio of the paper's faults.
+RESIDUAL_KINDS: tuple[str, ...] = ("peak", "rms")
+DEFAULT_RESIDUAL_KIND: str = "peak"
+
 _PI = math.pi
 _TWO_PI = 2.0 * math.pi
 
-__all__ = ["ObserverBank", "unwrap_near", "output_matrix_from_gains", "initial_estimate_from_y"]
+__all__ = ["ObserverBank", "unwrap_near", "output_matrix_from_gains", "initial_estimate_from_y",
+           "RESIDUAL_KINDS", "DEFAULT_RESIDUAL_KIND"]
 
 
 def unwrap_near(angle_rad: float | np.ndarray, reference_rad: float) -> float | np.ndarray:
@@ -117,6 +126,7 @@ class ObserverBank:
         ``z = x0 - T2 y0`` so that ``xhat = x0``.  ``None``: start from the first measurement
         (:func:`initial_estimate_from_y`).
     schedule_source : name of the observer whose psi estimate schedules the bank.
+    residual_kind : ``"peak"`` (default) or ``"rms"``, see :data:`RESIDUAL_KINDS`.
 
     Attributes (read-only for callers; refreshed by :meth:`correct`)
     ----------
@@ -124,14 +134,21 @@ class ObserverBank:
     xhat : (n_obs, 12) state estimates.
     residual : (n_obs, n_y) weighted residuals ``W_j (y_j - C_j xhat_j)`` scattered into the
         14-channel order (zero where observer j does not use the channel); dimensionless.
-    residual_norm : (n_obs,) RMS of each observer's weighted residual vector,
-        ``||r_j||_2 / sqrt(p_j)``; with W normalising by the channel noise, about 1 or below
-        in fault-free steady state.
+    residual_rms : (n_obs,) RMS of each observer's weighted residual vector,
+        ``||r_j||_2 / sqrt(p_j)`` (the paper's ``||r^p||``, normalised by the channel count).
+    residual_peak : (n_obs,) largest weighted residual component, ``||r_j||_inf``.
+    residual_norm : (n_obs,) the one of the two chosen by ``residual_kind`` (what the
+        decision evaluates and the Zenoh stream publishes).  With W normalising by the
+        channel noise both are O(1) in fault-free steady state.
     affected : (n_obs,) True where the observer was fed at least one held (invalid) channel.
     """
 
     def __init__(self, gains: Gains, x0: np.ndarray | None = None,
-                 schedule_source: str = "nominal") -> None:
+                 schedule_source: str = "nominal",
+                 residual_kind: str = DEFAULT_RESIDUAL_KIND) -> None:
+        if residual_kind not in RESIDUAL_KINDS:
+            raise ValueError(f"residual_kind must be one of {RESIDUAL_KINDS}, got {residual_kind!r}")
+        self.residual_kind = residual_kind
         self.dt: float = float(gains.sample_time_s)
         self.names: tuple[str, ...] = tuple(o.name for o in gains.observers)
         self.channel_names: tuple[str, ...] = gains.channel_names
@@ -195,6 +212,10 @@ class ObserverBank:
         self._gos_index = np.array([self.names.index(observer_name(s))
                                     for s in self.monitored_sensors], dtype=np.intp)
         self._sched = self.index(schedule_source)
+        self._peak = residual_kind == "peak"
+        self.dead_reckoned_index: dict[str, np.ndarray] = {
+            o.name: np.array([STATE_INDEX[s] for s in o.dead_reckoned_states], dtype=np.intp)
+            for o in gains.observers}
         self.reset(x0)
 
     # ------------------------------------------------------------------ bookkeeping
@@ -240,6 +261,8 @@ class ObserverBank:
         self.xhat = np.zeros((self.n_obs, N_STATE)) if x0 is None else np.tile(self._x0, (self.n_obs, 1))
         self.residual = np.zeros((self.n_obs, self.n_y))
         self.residual_norm = np.zeros(self.n_obs)
+        self.residual_rms = np.zeros(self.n_obs)
+        self.residual_peak = np.zeros(self.n_obs)
         self.affected = np.zeros(self.n_obs, dtype=bool)
         self.valid = np.zeros(self.n_y, dtype=bool)
         self._y = np.zeros(self.n_y) if x0 is None else self.C @ self._x0
@@ -256,6 +279,18 @@ class ObserverBank:
     def y_used(self) -> np.ndarray:
         """(n_y,) the measurement vector of the last correct (held, unwrapped); a copy."""
         return self._y.copy()
+
+    def shift_estimate(self, name: str, delta: np.ndarray) -> None:
+        """Add ``delta`` (12,) to observer ``name``'s state (z and xhat alike).
+
+        Meant for the dead-reckoned states (:attr:`dead_reckoned_index`), which no channel
+        of that observer measures and nothing else depends on, so the shift changes
+        neither its residual nor its other estimates (the FTC selector re-anchors them).
+        """
+        j = self.index(name)
+        d = np.asarray(delta, dtype=float)
+        self._v[j * N_STATE:(j + 1) * N_STATE] += d
+        self.xhat[j] = self.xhat[j] + d
 
     def set_estimate(self, name: str, xhat: np.ndarray) -> None:
         """Move observer ``name`` so that its estimate is ``xhat`` with the current y.
@@ -311,7 +346,9 @@ class ObserverBank:
         self.xhat = out[:nz].reshape(self.n_obs, N_STATE)
         r = out[nz:].reshape(self.n_obs, n)
         self.residual = r
-        self.residual_norm = np.sqrt(((r * r) @ self._ones_y) * self._inv_p)
+        self.residual_rms = np.sqrt(((r * r) @ self._ones_y) * self._inv_p)
+        self.residual_peak = np.abs(r).max(axis=1)
+        self.residual_norm = self.residual_peak if self._peak else self.residual_rms
 
     def _initialise(self, y: np.ndarray, ok: np.ndarray) -> None:
         """First measurement set: z = x0 - T2 y0 for every observer (so xhat = x0)."""

@@ -35,6 +35,19 @@ from design.vehicle import Airframe, load_airframe
 _Q_OBS = np.array([1e-2, 1e-2, 1e-2, 1e-3, 1e-3, 1e-3, 1.0, 1.0, 1.0, 1e-1, 1e-1, 1e-1])
 
 
+def _make(cls, **kw):
+    """Build a gains dataclass, filling fields this scaffolding does not know with 0 / {}.
+
+    The gains schema grows while the design is written; the scaffolding must not break on
+    a new scalar field.
+    """
+    for f in dataclasses.fields(cls):
+        if f.name not in kw and f.default is dataclasses.MISSING \
+                and f.default_factory is dataclasses.MISSING:
+            kw[f.name] = {} if "dict" in str(f.type) else 0.0
+    return cls(**{k: v for k, v in kw.items() if k in {f.name for f in dataclasses.fields(cls)}})
+
+
 def _zoh(N: np.ndarray, inputs: np.ndarray, dt: float) -> tuple[np.ndarray, np.ndarray]:
     """Exact ZOH discretisation of ``z' = N z + inputs v``: (Phi, Gamma)."""
     n, m = inputs.shape
@@ -76,7 +89,7 @@ def observer_gains(lpv, channels: tuple[str, ...], excluded: str | None, dt: flo
         Phi, Gam = _zoh(N, np.hstack([G, L]), dt)
         Ns.append(N); Gs.append(G); Ls.append(L); Ks.append(K)
         Phis.append(Phi); Gus.append(Gam[:, :4]); Gys.append(Gam[:, 4:])
-    return ObserverGains(
+    return _make(ObserverGains,
         name=observer_name(excluded), excluded_sensor=excluded, channels=tuple(channels),
         dead_reckoned_states=dead, lyapunov_states=tuple(s for s in STATE_NAMES if s not in dead),
         gamma=float("nan"), alpha=0.0, radius=0.0, T2=T2, W=np.diag(1.0 / noise),
@@ -115,7 +128,7 @@ def tracker_gains(lpv, formulation: str = "heading-frame", r_scale: float = 1.0,
         Ks.append(np.linalg.solve(np.diag(r_scale * _R_TRK), Bc.T @ X))
     K = np.stack(Ks)
     verts = lpv.vertices_rad[:1] if formulation == "heading-frame" else lpv.vertices_rad
-    return TrackerGains(formulation=formulation, tracked_states=TRACKED_STATES,
+    return _make(TrackerGains, formulation=formulation, tracked_states=TRACKED_STATES,
                         vertices_rad=np.asarray(verts, dtype=float), sigma_rad=lpv.sigma_rad,
                         K=K, gamma=float("nan"), alpha=alpha, X=np.eye(K.shape[2]),
                         certificate={"scaffolding": True})
@@ -130,7 +143,7 @@ def build_fixture_gains(airframe: str | Airframe = "paper", sample_time_s: float
     observers = [observer_gains(lpv, CHANNEL_NAMES, None, sample_time_s)]
     for s in monitored:
         observers.append(observer_gains(lpv, channels_without(s), s, sample_time_s))
-    return Gains(
+    return _make(Gains,
         created_utc="1970-01-01T00:00:00Z", airframe=dataclasses.asdict(af),
         model_sha256=lpv.digest(), sample_time_s=sample_time_s, trim_input=lpv.u0,
         vertices_rad=lpv.vertices_rad, sigma_rad=lpv.sigma_rad, A=lpv.A, B=lpv.B, R=lpv.R,

@@ -1,0 +1,351 @@
+"""Integral-comparator tracker (SPEC section 6, paper eq. 8-9) and the FTC estimate selector.
+
+Pure numpy.  The tracker regulates deviations about hover, fed by the observer estimate:
+
+.. math::
+
+    \\xi[k+1] = \\xi[k] + \\Delta t\\,(w[k] - C_t \\hat x[k]), \\qquad
+    U[k] = u_0 - K(\\hat\\psi) [\\hat x[k]; \\xi[k]]
+
+with ``C_t`` selecting (x, y, z, psi) (:data:`design.conventions.TRACKED_STATES`) and the
+reference ``w = (x_m, y_m, z_m, psi_rad)`` (ENU, rad) entering only through the integrator,
+as in the paper.  With ``xi' = w - C_t x`` and ``u = -K [x; xi]`` a stabilising K gives
+``xi' -> 0``, hence ``C_t x -> w`` (zero steady-state error for piecewise-constant w).
+
+* ``K(psi)``: ``heading-frame`` -> ``K[0] @ heading_transform(psi)``;
+  ``paper-lpv`` -> ``sum_i mu_i(psi) K_i`` with the tracker's own vertices and sigma.
+* yaw: the estimate's psi is continuous and unbounded (the bank unwraps the yaw channels);
+  the integrator's psi error is wrapped to [-pi, pi), so a reference of +3.1 rad with an
+  estimate of -3.1 rad is a small turn, not a full one.  K acts on the unbounded psi; the
+  integrator absorbs the 2 pi multiple (for the heading-frame gain only cos/sin of psi enter).
+* saturation: U -> motor thrusts with :func:`design.vehicle.allocation_matrix`, clipped to
+  the airframe's per-motor limits unless ``airframe.ignore_saturation``; the returned ``U`` is
+  the *applied* input (mixer of the clipped thrusts), which is what the bank must propagate
+  with (``du = U - u0``).  Anti-windup by conditional integration: while saturated, each
+  integrator component whose increment would push a saturated motor further past its limit
+  is frozen for that step.
+* start: :meth:`Tracker.reset` puts the integrator where the feedback is zero at the given
+  estimate (``K_xi xi = -K_x xhat``), so the first command is the hover trim (no kick).
+
+FTC (:class:`EstimateSelector`, ``--ftc on|off``): once a monitored sensor is isolated (or
+marked invalid), the tracker is fed the estimate of the GOS observer that ignores it
+(``observer_name(sensor)``); when the diagnosis returns to nominal it is fed the nominal
+observer again.  Every switch is bumpless by *offset decay*: at the switch the offset
+``delta = (estimate fed so far) - (new source's estimate)`` is stored and the fed estimate is
+``new source + lambda delta`` with ``lambda`` ramping linearly from 1 to 0 over ``ramp_s``
+(default 0.5 s).  The fed estimate is therefore continuous at the switch, and the added
+rate is at most ``|delta| / ramp_s``.  This was preferred to re-initialising the nominal
+observer from the FTC one before switching back because it leaves every observer (and so
+every residual the decision watches) untouched, and it handles a switch in the middle of a
+ramp the same way.  Detected / ambiguous / link-lost keep the current source.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+from dataclasses import dataclass, field
+from typing import Any, Mapping
+
+import numpy as np
+
+from design.conventions import IPSI, IU, IV, IX, IY, N_STATE, STATE_INDEX, STATE_NAMES, wrap_pi
+from design.gains import Gains, observer_name
+from design.vehicle import Airframe, airframe_from_dict, allocation_matrix, mixer_matrix
+
+log = logging.getLogger(__name__)
+
+__all__ = ["Command", "Tracker", "EstimateSelector", "airframe_of_gains"]
+
+FORMULATIONS = ("heading-frame", "paper-lpv")
+
+
+@dataclass(frozen=True)
+class Command:
+    """One control output.
+
+    Attributes
+    ----------
+    U : (4,) applied generalised input (U1 N, U2 N, U3 N, U4 N m), after saturation.
+    motor_normalised : (4,) motor thrust / ``thrust_max_per_motor_N``, MOTOR_NAMES order
+        (in [thrust_min/thrust_max, 1] unless the airframe ignores saturation).
+    saturated : True when at least one motor was clipped this step.
+    U_demand : (4,) the tracker's demand before saturation.
+    thrust_N : (4,) applied motor thrusts (N), MOTOR_NAMES order.
+    """
+
+    U: np.ndarray
+    motor_normalised: np.ndarray
+    saturated: bool
+    U_demand: np.ndarray = field(default_factory=lambda: np.zeros(4))
+    thrust_N: np.ndarray = field(default_factory=lambda: np.zeros(4))
+
+
+def airframe_of_gains(gains: Gains) -> Airframe:
+    """The :class:`~design.vehicle.Airframe` recorded in a gains file (``sha256`` dropped)."""
+    raw: Mapping[str, Any] = gains.airframe
+    d = {k: (list(v) if isinstance(v, tuple) else v) for k, v in raw.items() if k != "sha256"}
+    return airframe_from_dict(d, source="gains.airframe")
+
+
+def _weights_function(vertices_rad: np.ndarray, sigma_rad: float):
+    # The same closure as the bank's (shared formula of design.lpv.scheduling_weights).
+    from companion.estimation import _weights_function as wf
+    return wf(vertices_rad, sigma_rad)
+
+
+class Tracker:
+    """Integral-comparator tracker on the estimate, with saturation and anti-windup.
+
+    Parameters
+    ----------
+    gains : gains file (``gains.tracker``, ``trim_input``, ``sample_time_s``).
+    airframe : the airframe the motors belong to (thrust limits, mixer); default: the one
+        recorded in the gains file.
+    anti_windup : conditional integration while saturated (on by default).
+    """
+
+    def __init__(self, gains: Gains, airframe: Airframe | None = None,
+                 anti_windup: bool = True) -> None:
+        tr = gains.tracker
+        if tr.formulation not in FORMULATIONS:
+            raise ValueError(f"unknown tracker formulation {tr.formulation!r}; "
+                             f"expected one of {FORMULATIONS}")
+        self.formulation = tr.formulation
+        self.af = airframe if airframe is not None else airframe_of_gains(gains)
+        self.dt = float(gains.sample_time_s)
+        self.u0 = np.asarray(gains.trim_input, dtype=float).copy()
+        self.tracked = np.array([STATE_INDEX[s] for s in tr.tracked_states], dtype=np.intp)
+        self.nt = len(self.tracked)
+        names = list(tr.tracked_states)
+        self._psi_pos = names.index("psi") if "psi" in names else None
+        self.K = np.ascontiguousarray(tr.K, dtype=float)          # (h, 4, 12 + nt)
+        self._Kflat = np.ascontiguousarray(self.K.reshape(len(self.K), -1))
+        self._weights = _weights_function(np.asarray(tr.vertices_rad, dtype=float),
+                                          float(tr.sigma_rad))
+        # heading-frame: pairs of augmented-state indices rotated by Rz(psi)^T.
+        pairs = [(IX, IY), (IU, IV)]
+        if "x" in names and "y" in names:
+            pairs.append((N_STATE + names.index("x"), N_STATE + names.index("y")))
+        self._rot_a = np.array([a for a, _ in pairs], dtype=np.intp)
+        self._rot_b = np.array([b for _, b in pairs], dtype=np.intp)
+        self.alloc = allocation_matrix(self.af)
+        self.mixer = mixer_matrix(self.af)
+        self.f_max = float(self.af.thrust_max_per_motor_N)
+        self.f_min = float(self.af.thrust_min_per_motor_N)
+        self.clip = not self.af.ignore_saturation
+        self.anti_windup = anti_windup
+        self.xi = np.zeros(self.nt)
+        self._xc = np.zeros(N_STATE + self.nt)
+        self.last: Command | None = None
+
+    # ------------------------------------------------------------------ gains
+    def gain(self, psi: float) -> np.ndarray:
+        """K(psi) (4 x (12 + nt)) acting on ``[x; xi]`` (see the module docstring)."""
+        if self.formulation == "paper-lpv":
+            return (self._weights(psi) @ self._Kflat).reshape(self.K.shape[1:])
+        c, s = math.cos(psi), math.sin(psi)
+        K0 = self.K[0]
+        K = K0.copy()
+        a, b = self._rot_a, self._rot_b
+        # (K0 T)[:, (a, b)] = K0[:, (a, b)] Rz(psi)^T, T block diagonal (heading_transform).
+        K[:, a] = c * K0[:, a] - s * K0[:, b]
+        K[:, b] = s * K0[:, a] + c * K0[:, b]
+        return K
+
+    def _feedback(self, xc: np.ndarray, psi: float) -> np.ndarray:
+        """K(psi) @ xc without forming K(psi) for the heading-frame gain."""
+        if self.formulation == "paper-lpv":
+            return self.gain(psi) @ xc
+        c, s = math.cos(psi), math.sin(psi)
+        a, b = self._rot_a, self._rot_b
+        xa, xb = xc[a], xc[b]
+        xr = xc.copy()
+        xr[a] = c * xa + s * xb
+        xr[b] = -s * xa + c * xb
+        return self.K[0] @ xr
+
+    # ------------------------------------------------------------------ run
+    def reset(self, xhat: np.ndarray | None = None) -> None:
+        """Set the integrator so that the feedback vanishes at ``xhat`` (None: xi = 0)."""
+        if xhat is None:
+            self.xi = np.zeros(self.nt)
+        else:
+            x = np.asarray(xhat, dtype=float)
+            K = self.gain(float(x[IPSI]))
+            Kx, Kxi = K[:, :N_STATE], K[:, N_STATE:]
+            self.xi = np.linalg.lstsq(Kxi, -(Kx @ x), rcond=None)[0]
+        self.last = None
+
+    def tracking_error(self, xhat: np.ndarray, reference: np.ndarray) -> np.ndarray:
+        """``w - C_t xhat`` (nt,) with the psi component wrapped to [-pi, pi)."""
+        e = np.asarray(reference, dtype=float) - xhat[self.tracked]
+        if self._psi_pos is not None:
+            p = self._psi_pos
+            e[p] = (e[p] + math.pi) % (2.0 * math.pi) - math.pi
+        return e
+
+    def step(self, xhat: np.ndarray, reference: np.ndarray) -> Command:
+        """One control step.
+
+        Parameters
+        ----------
+        xhat : (12,) state estimate (STATE_NAMES order, SI, ENU/FLU; psi unwrapped).
+        reference : (nt,) ``(x_m, y_m, z_m, psi_rad)`` ENU (psi any branch).
+
+        Returns
+        -------
+        :class:`Command`; the integrator advances by one step after the command is formed.
+        """
+        xhat = np.asarray(xhat, dtype=float)
+        ref = np.asarray(reference, dtype=float)
+        if not (np.isfinite(xhat).all() and np.isfinite(ref).all()):
+            log.warning("non-finite estimate or reference: holding the previous command")
+            return self.last if self.last is not None else self._hover()
+        psi = float(xhat[IPSI])
+        xc = self._xc
+        xc[:N_STATE] = xhat
+        xc[N_STATE:] = self.xi
+        U_dem = self.u0 - self._feedback(xc, psi)
+        F = self.alloc @ U_dem
+        if self.clip:
+            hi = F > self.f_max
+            lo = F < self.f_min
+            saturated = bool(hi.any() or lo.any())
+            F_app = np.clip(F, self.f_min, self.f_max) if saturated else F
+        else:
+            saturated = False
+            F_app = F
+        U = self.mixer @ F_app if saturated else U_dem
+
+        dxi = self.dt * self.tracking_error(xhat, ref)
+        if saturated and self.anti_windup:
+            # Motor-thrust effect of each integrator increment: dF = alloc (-K_xi) dxi.
+            G = self.alloc @ (-self.gain(psi)[:, N_STATE:])       # (4 motors, nt)
+            contrib = G * dxi[None, :]
+            deepen = ((contrib > 0.0) & hi[:, None]) | ((contrib < 0.0) & lo[:, None])
+            dxi[deepen.any(axis=0)] = 0.0
+        self.xi = self.xi + dxi
+        cmd = Command(U=U, motor_normalised=F_app / self.f_max, saturated=saturated,
+                      U_demand=U_dem, thrust_N=F_app)
+        self.last = cmd
+        return cmd
+
+    def _hover(self) -> Command:
+        F = self.alloc @ self.u0
+        return Command(U=self.u0.copy(), motor_normalised=F / self.f_max, saturated=False,
+                       U_demand=self.u0.copy(), thrust_N=F)
+
+
+class EstimateSelector:
+    """Which observer feeds the tracker (fault-tolerant control), with bumpless switching.
+
+    Parameters
+    ----------
+    gains : gains file (observer names, monitored sensors, dead-reckoned states, sample time).
+    ftc : False -> always ``nominal``; True -> switch as in the module docstring.
+    ramp_s : duration of the offset decay after a switch (s); 0 switches instantly.
+    drive_schedule : also make the bank schedule on the selected observer's psi.
+    anchor_guard_s : how far before the diagnosed onset the dead-reckoned states are
+        re-anchored (s), see :meth:`update`.
+    history_s : length of the estimate history kept for the re-anchoring (s).
+    """
+
+    def __init__(self, gains: Gains, ftc: bool = True, ramp_s: float = 0.5,
+                 drive_schedule: bool = True, anchor_guard_s: float = 0.5,
+                 history_s: float = 6.0) -> None:
+        self.ftc = bool(ftc)
+        self.names = tuple(o.name for o in gains.observers)
+        self.monitored = tuple(gains.monitored_sensors)
+        self.ramp_steps = max(int(round(ramp_s / gains.sample_time_s)), 0)
+        self.drive_schedule = drive_schedule
+        self.anchor_guard_s = float(anchor_guard_s)
+        self.dead_reckoned = {o.name: np.array([STATE_INDEX[s] for s in o.dead_reckoned_states],
+                                               dtype=np.intp)
+                              for o in gains.observers if o.dead_reckoned_states}
+        n_hist = max(int(round(history_s / gains.sample_time_s)), 1) if self.ftc else 0
+        self._hist_t = np.full(n_hist, -np.inf)
+        self._hist_x = np.zeros((n_hist, len(self.names), N_STATE))
+        self._pos = 0
+        self.source = "nominal"
+        self.output: np.ndarray | None = None
+        self._offset = np.zeros(N_STATE)
+        self._left = 0
+        self.switches = 0
+
+    def target(self, state: str | None, sensor: str | None) -> str:
+        """The observer that should feed the tracker for a diagnosis (state, sensor)."""
+        if not self.ftc:
+            return "nominal"
+        if state in ("isolated", "sensor-invalid") and sensor in self.monitored:
+            name = observer_name(sensor)
+            if name in self.names:
+                return name
+        if state == "nominal":
+            return "nominal"
+        return self.source  # detected / ambiguous / link-lost / unmonitored invalid: hold
+
+    def update(self, diagnosis: Any, bank: Any) -> np.ndarray:
+        """The estimate (12,) to feed the tracker this step (also kept in :attr:`output`).
+
+        On a switch to an observer with dead-reckoned states (``no_x``: x, ``no_y``: y),
+        those states are first re-anchored in the bank: they take the nominal estimate of
+        ``anchor_guard_s`` before the diagnosed onset (before the faulty sensor corrupted
+        it) plus the observer's own dead-reckoned motion since then.  Otherwise they would
+        carry the error they started with (nothing corrects them).
+
+        Parameters
+        ----------
+        diagnosis : the step's :class:`companion.decision.Diagnosis` (None: keep the source).
+        bank : the :class:`companion.estimation.ObserverBank`, after ``correct``.
+        """
+        t = None if diagnosis is None else float(diagnosis.t_s)
+        new = self.source if diagnosis is None else self.target(diagnosis.state, diagnosis.sensor)
+        if new != self.source:
+            if new in self.dead_reckoned:
+                onset = getattr(diagnosis, "onset_s", None)
+                self._reanchor(bank, new, (t if onset is None else onset) - self.anchor_guard_s)
+            x_new = bank.xhat[bank.index(new)]
+            if self.output is not None and self.ramp_steps > 0:
+                off = self.output - x_new
+                off[IPSI] = wrap_pi(float(off[IPSI]))
+                self._offset = off
+                self._left = self.ramp_steps
+            log.info("FTC: tracker fed by '%s' (was '%s')", new, self.source)
+            self.source = new
+            self.switches += 1
+            if self.drive_schedule:
+                bank.schedule_source = new
+        if self._hist_t.size and t is not None:
+            self._hist_t[self._pos] = t
+            self._hist_x[self._pos] = bank.xhat
+            self._pos = (self._pos + 1) % self._hist_t.size
+        x = bank.xhat[bank.index(self.source)].copy()
+        if self._left > 0:
+            x += (self._left / self.ramp_steps) * self._offset
+            self._left -= 1
+        self.output = x
+        return x
+
+    def select(self, diagnosis: Any, bank: Any) -> str:
+        """:meth:`update`, returning the source name; the estimate is :attr:`output`."""
+        self.update(diagnosis, bank)
+        return self.source
+
+    def _reanchor(self, bank: Any, name: str, t_anchor: float) -> None:
+        """Shift ``name``'s dead-reckoned states to the nominal estimate at ``t_anchor``."""
+        if not self._hist_t.size or not np.isfinite(self._hist_t).any():
+            return
+        past = np.flatnonzero(self._hist_t <= t_anchor)
+        if past.size:
+            row = past[np.argmax(self._hist_t[past])]
+        else:  # older than the history: use the oldest sample kept
+            row = int(np.argmin(np.where(np.isfinite(self._hist_t), self._hist_t, np.inf)))
+        idx = self.dead_reckoned[name]
+        j, nom = bank.index(name), bank.index("nominal")
+        delta = np.zeros(N_STATE)
+        delta[idx] = self._hist_x[row, nom, idx] - self._hist_x[row, j, idx]
+        bank.shift_estimate(name, delta)
+        log.info("FTC: re-anchored %s of '%s' to the nominal estimate at t = %.3f s (shift %s)",
+                 [STATE_NAMES[i] for i in idx], name, self._hist_t[row],
+                 np.array2string(delta[idx], precision=3))
