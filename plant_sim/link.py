@@ -1,0 +1,396 @@
+"""MAVLink 2 over UDP: the thin I/O shell around :class:`plant_sim.session.PlantSession`.
+
+The plant is the vehicle (system 1, component 1, HEARTBEAT MAV_TYPE_QUADROTOR /
+MAV_AUTOPILOT_GENERIC).  It listens (``udpin:127.0.0.1:14560`` by default) and answers
+whoever sends to it, so the companion, MAVProxy or any pymavlink client can connect.  Each
+tick it sends LOCAL_POSITION_NED, ATTITUDE, HIGHRES_IMU (those due), then SYSTEM_TIME
+(time_unix_usec = 0, time_boot_ms = t_k) as the end-of-set marker, and a HEARTBEAT at
+``rates.heartbeat`` (simulation time).  It takes HIL_ACTUATOR_CONTROLS (controls[0..3] =
+normalised motor thrust, MOTOR_NAMES order); bad ones are dropped and counted.  Anything
+else that arrives -- garbage bytes, bad CRC, unknown ids, unsigned packets when signing is
+on -- is counted, never fatal.
+
+Lockstep (:func:`run_lockstep`): after the first peer HEARTBEAT, set k is sent, the plant
+waits for the command with ``time_usec == t_k`` (timeout: :class:`LockstepTimeoutError`),
+integrates [t_k, t_k+1) and sends set k+1.  Real time (:func:`run_realtime`): ticks follow
+the wall clock (times ``speed``), the last command is held, and after
+``command_loss_timeout_s`` without a valid command a failsafe runs: equal motor thrusts at
+hover for ``failsafe_hold_s``, then 90 % of hover (a slow sink) for
+``failsafe_descend_s``, then motors cut to their minimum; a valid command ends it.
+
+Signing (optional): the key file holds 32 raw bytes, or 64 hex digits, or a passphrase
+(text, stripped) hashed with SHA-256 -- the same derivation as MAVProxy's
+``signing setup <passphrase>``.  With a key, outgoing packets are signed and unsigned or
+wrongly signed incoming packets are rejected and counted.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import logging
+import os
+import select
+import threading
+import time
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Any
+
+os.environ.setdefault("MAVLINK20", "1")  # before mavutil is imported: MAVLink 2 framing
+
+from pymavlink import mavutil  # noqa: E402
+from pymavlink.dialects.v20 import common as mavlink2  # noqa: E402
+
+from plant_sim.errors import CommandError, LockstepTimeoutError, PeerTimeoutError  # noqa: E402
+from plant_sim.logs import TlogWriter  # noqa: E402
+from plant_sim.physics import hover_command, validate_command  # noqa: E402
+from plant_sim.sensors import SensorSet  # noqa: E402
+from plant_sim.session import (CMD_FAILSAFE_CUT, CMD_FAILSAFE_DESCEND,  # noqa: E402
+                               CMD_FAILSAFE_HOLD, CMD_FRESH, CMD_HELD, PlantSession)
+
+log = logging.getLogger("plant_sim.link")
+
+DEFAULT_MAVLINK: str = "udpin:127.0.0.1:14560"
+PLANT_SYSID, PLANT_COMPID = 1, 1
+FLAG_LOCKSTEP = 1  # HIL_ACTUATOR_CONTROLS.flags bit 0
+
+
+def ensure_mavlink2() -> None:
+    """Make mavutil use the MAVLink 2 ``common`` dialect even if imported earlier without it."""
+    os.environ["MAVLINK20"] = "1"
+    if mavutil.mavlink.WIRE_PROTOCOL_VERSION != "2.0" or mavutil.current_dialect != "common":
+        mavutil.set_dialect("common")
+
+
+def load_signing_key(path: str | Path) -> bytes:
+    """32-byte signing key from a file: raw 32 bytes, 64 hex digits, or a passphrase (SHA-256).
+
+    Raises ValueError for an empty file.
+    """
+    data = Path(path).read_bytes()
+    if len(data) == 32:
+        return data
+    text = data.decode("utf-8", errors="strict").strip()
+    if not text:
+        raise ValueError(f"{path}: empty signing key file")
+    if len(text) == 64 and all(c in "0123456789abcdefABCDEF" for c in text):
+        return bytes.fromhex(text)
+    return hashlib.sha256(text.encode("utf-8")).digest()
+
+
+@dataclass
+class LinkStats:
+    """Counters of one run (link_stats.json)."""
+
+    tx_packets: int = 0
+    tx_errors: int = 0
+    rx_packets: int = 0
+    rx_bad_data: int = 0
+    rx_bad_signature: int = 0
+    rx_unknown_id: int = 0
+    rx_heartbeats: int = 0
+    rx_commands_ok: int = 0
+    rx_commands_invalid: int = 0
+    rx_commands_stale: int = 0
+    rx_other: int = 0
+    rx_socket_errors: int = 0
+    failsafe_ticks: int = 0
+    overruns: int = 0
+
+
+class MavlinkLink:
+    """The plant's MAVLink endpoints: the main link, an optional GCS output, the tlog.
+
+    Parameters
+    ----------
+    device : pymavlink connection string of the main link (e.g. ``udpin:127.0.0.1:14560``).
+    gcs : optional second output for a ground station (e.g. ``udpout:127.0.0.1:14550``).
+    signing_key : 32-byte key, or None for no signing.
+    tlog : where sent and received packets are logged, or None.
+    sim_stamps : stamp the tlog with simulation time (lockstep) instead of wall time.
+    """
+
+    def __init__(self, device: str, gcs: str | None = None, signing_key: bytes | None = None,
+                 tlog: TlogWriter | None = None, sim_stamps: bool = True) -> None:
+        ensure_mavlink2()
+        self.conn = mavutil.mavlink_connection(device, source_system=PLANT_SYSID,
+                                               source_component=PLANT_COMPID)
+        self.mav = self.conn.mav
+        self.mav.robust_parsing = True
+        self.gcs = (mavutil.mavlink_connection(gcs, source_system=PLANT_SYSID,
+                                               source_component=PLANT_COMPID) if gcs else None)
+        if signing_key is not None:
+            # Reject every unsigned packet: the callback is asked and always says no.
+            self.conn.setup_signing(signing_key, sign_outgoing=True,
+                                    allow_unsigned_callback=lambda _mav, _msgid: False)
+            if self.gcs is not None:
+                self.gcs.setup_signing(signing_key, sign_outgoing=True,
+                                       allow_unsigned_callback=lambda _mav, _msgid: False)
+        self.signing = signing_key is not None
+        self.tlog = tlog
+        self.sim_stamps = sim_stamps
+        self.stats = LinkStats()
+        self.peer: tuple[int, int] | None = None
+        self.stamp_us = 0                 # tlog stamp of received packets (sim time)
+        self._fd = self.conn.fd if self.conn.fd is not None else self.conn.port.fileno()
+
+    def close(self) -> None:
+        for c in (self.conn, self.gcs):
+            if c is not None:
+                try:
+                    c.close()
+                except OSError:
+                    pass
+
+    def _stamp(self, t_us: int) -> int:
+        return t_us if self.sim_stamps else int(time.time() * 1e6)
+
+    def _send(self, msg: Any, t_us: int) -> None:
+        try:
+            self.mav.send(msg)
+        except (OverflowError, ValueError, TypeError) as exc:
+            # e.g. a scale fault pushed a float past float32: drop the message, keep running.
+            self.stats.tx_errors += 1
+            log.debug("cannot pack %s: %s", msg.get_type(), exc)
+            return
+        buf = msg.get_msgbuf()
+        self.stats.tx_packets += 1
+        if self.gcs is not None:
+            if self.signing:
+                self.gcs.mav.send(msg)    # its own sequence numbers and signature
+            else:
+                self.gcs.write(buf)
+        if self.tlog is not None:
+            self.tlog.write(self._stamp(t_us), buf)
+
+    def send_heartbeat(self, t_us: int, state: int = mavlink2.MAV_STATE_ACTIVE) -> None:
+        """HEARTBEAT: quadrotor, generic autopilot, HIL enabled (armed while running)."""
+        mode = mavlink2.MAV_MODE_FLAG_HIL_ENABLED
+        if state in (mavlink2.MAV_STATE_ACTIVE, mavlink2.MAV_STATE_CRITICAL):
+            mode |= mavlink2.MAV_MODE_FLAG_SAFETY_ARMED
+        self._send(self.mav.heartbeat_encode(mavlink2.MAV_TYPE_QUADROTOR,
+                                             mavlink2.MAV_AUTOPILOT_GENERIC, mode, 0, state), t_us)
+
+    def send_statustext(self, t_us: int, severity: int, text: str) -> None:
+        self._send(self.mav.statustext_encode(severity, text.encode()[:50]), t_us)
+
+    def send_set(self, sset: SensorSet) -> None:
+        """The due sensor messages of one tick, then the SYSTEM_TIME end-of-set marker."""
+        t_us = sset.t_us
+        mav = self.mav
+        if sset.local_position_ned is not None:
+            self._send(mav.local_position_ned_encode(*sset.local_position_ned), t_us)
+        if sset.attitude is not None:
+            self._send(mav.attitude_encode(*sset.attitude), t_us)
+        if sset.highres_imu is not None:
+            self._send(mav.highres_imu_encode(*sset.highres_imu), t_us)
+        self._send(mav.system_time_encode(0, t_us // 1000), t_us)
+
+    def poll(self, timeout_s: float) -> list[Any]:
+        """Wait up to ``timeout_s`` for input; return the valid decoded messages (all counted)."""
+        try:
+            ready, _, _ = select.select([self._fd], [], [], max(0.0, timeout_s))
+        except (OSError, ValueError):
+            ready = [self._fd]
+        out: list[Any] = []
+        if self.gcs is not None:
+            self._drain(self.gcs, None)
+        if ready:
+            self._drain(self.conn, out)
+        return out
+
+    def _drain(self, conn: Any, out: list[Any] | None) -> None:
+        stats = self.stats
+        for _ in range(1000):  # bounded: a flood must not starve the simulation
+            try:
+                data = conn.recv()
+            except OSError:
+                stats.rx_socket_errors += 1
+                return
+            if not data:
+                return
+            if out is None:
+                continue       # the GCS link is output only; its input is discarded
+            try:
+                msgs = conn.mav.parse_buffer(data) or []
+            except Exception:  # noqa: BLE001 - a corrupt packet must never stop the plant
+                stats.rx_bad_data += 1
+                conn.mav.buf, conn.mav.buf_index = bytearray(), 0
+                continue
+            for m in msgs:
+                mtype = m.get_type()
+                if mtype == "BAD_DATA":
+                    if "signature" in str(getattr(m, "reason", "")).lower():
+                        stats.rx_bad_signature += 1
+                    else:
+                        stats.rx_bad_data += 1
+                    continue
+                if mtype.startswith("UNKNOWN_"):
+                    stats.rx_unknown_id += 1
+                    continue
+                stats.rx_packets += 1
+                if self.tlog is not None:
+                    self.tlog.write(self._stamp(self.stamp_us), m.get_msgbuf())
+                if mtype == "HEARTBEAT":
+                    src = (m.get_srcSystem(), m.get_srcComponent())
+                    if src != (PLANT_SYSID, PLANT_COMPID):
+                        stats.rx_heartbeats += 1
+                        if self.peer is None:
+                            log.info("peer HEARTBEAT from system %d component %d", *src)
+                        self.peer = src
+                    continue
+                if mtype != "HIL_ACTUATOR_CONTROLS":
+                    stats.rx_other += 1
+                out.append(m)
+
+    def wait_for_peer(self, timeout_s: float, stop: threading.Event) -> None:
+        """Send HEARTBEAT at 1 Hz (wall clock) until a peer's HEARTBEAT arrives.
+
+        ``timeout_s`` <= 0 waits forever (until ``stop``).  Raises PeerTimeoutError.
+        """
+        t0 = time.monotonic()
+        next_hb = t0
+        log.info("waiting for a peer HEARTBEAT on %s", self.conn.address)
+        while self.peer is None and not stop.is_set():
+            now = time.monotonic()
+            if timeout_s > 0 and now - t0 > timeout_s:
+                raise PeerTimeoutError(f"no peer HEARTBEAT within {timeout_s} s on "
+                                       f"{self.conn.address}")
+            if now >= next_hb:
+                self.send_heartbeat(0, mavlink2.MAV_STATE_STANDBY)
+                next_hb += 1.0
+            self.poll(min(0.1, max(0.0, next_hb - now)))
+
+
+def _valid_controls(m: Any, session: PlantSession) -> tuple[float, float, float, float] | None:
+    try:
+        return validate_command(list(m.controls[:4]), session.scenario.airframe)
+    except (CommandError, TypeError, ValueError):
+        return None
+
+
+def run_lockstep(session: PlantSession, link: MavlinkLink, command_timeout_s: float,
+                 peer_timeout_s: float, stop: threading.Event) -> None:
+    """Lockstep loop (see module docstring).  Raises LockstepTimeoutError / PeerTimeoutError.
+
+    Returns normally at the end of the scenario or when ``stop`` is set.
+    """
+    link.wait_for_peer(peer_timeout_s, stop)
+    hb_every = session.scenario.rates.period_ticks("heartbeat")
+    stats = link.stats
+    while not session.done and not stop.is_set():
+        k, t_us = session.k, session.t_us
+        link.stamp_us = t_us
+        if k % hb_every == 0:
+            link.send_heartbeat(t_us)
+        link.send_set(session.tick())
+        deadline = time.monotonic() + command_timeout_s
+        cmd = None
+        while cmd is None:
+            remaining = deadline - time.monotonic()
+            if remaining <= 0:
+                raise LockstepTimeoutError(k, t_us, command_timeout_s)
+            if stop.is_set():
+                return
+            for m in link.poll(min(remaining, 0.2)):
+                if m.get_type() != "HIL_ACTUATOR_CONTROLS":
+                    continue
+                if m.time_usec != t_us:
+                    stats.rx_commands_stale += 1
+                    continue
+                c = _valid_controls(m, session)
+                if c is None:
+                    stats.rx_commands_invalid += 1
+                    continue
+                stats.rx_commands_ok += 1
+                cmd = c
+                break
+        session.apply(cmd, CMD_FRESH)
+
+
+@dataclass(frozen=True)
+class FailsafeConfig:
+    """Real-time command-loss failsafe (wall-clock seconds since the last valid command)."""
+
+    command_loss_timeout_s: float = 0.5
+    hold_s: float = 2.0
+    descend_s: float = 5.0
+    descend_fraction_of_hover: float = 0.9
+
+
+def failsafe_command(age_s: float, cfg: FailsafeConfig, hover: tuple[float, ...]
+                     ) -> tuple[tuple[float, ...] | None, int]:
+    """(command, cmd_source) for a command ``age_s`` old: None = keep the last command."""
+    if age_s <= cfg.command_loss_timeout_s:
+        return None, CMD_HELD
+    t = age_s - cfg.command_loss_timeout_s
+    if t <= cfg.hold_s:
+        return tuple(hover), CMD_FAILSAFE_HOLD
+    if t <= cfg.hold_s + cfg.descend_s:
+        return tuple(c * cfg.descend_fraction_of_hover for c in hover), CMD_FAILSAFE_DESCEND
+    return (0.0, 0.0, 0.0, 0.0), CMD_FAILSAFE_CUT
+
+
+def run_realtime(session: PlantSession, link: MavlinkLink, speed: float, peer_timeout_s: float,
+                 failsafe: FailsafeConfig, stop: threading.Event) -> None:
+    """Real-time loop (see module docstring): the wall clock (x ``speed``) paces the ticks."""
+    link.wait_for_peer(peer_timeout_s, stop)
+    hb_every = session.scenario.rates.period_ticks("heartbeat")
+    period = session.tick_us * 1e-6 / speed
+    hover = hover_command(session.scenario.airframe)
+    stats = link.stats
+    t0 = time.monotonic()
+    last_cmd_wall = t0          # the initial hover command counts as the first one
+    in_failsafe = False
+    start_k = session.k
+    while not session.done and not stop.is_set():
+        k, t_us = session.k, session.t_us
+        link.stamp_us = t_us
+        if k % hb_every == 0:
+            link.send_heartbeat(t_us, mavlink2.MAV_STATE_CRITICAL if in_failsafe
+                                else mavlink2.MAV_STATE_ACTIVE)
+        link.send_set(session.tick())
+        deadline = t0 + (k + 1 - start_k) * period
+        fresh: tuple[float, float, float, float] | None = None
+        while True:
+            now = time.monotonic()
+            if now >= deadline:
+                break
+            for m in link.poll(deadline - now):
+                if m.get_type() != "HIL_ACTUATOR_CONTROLS":
+                    continue
+                c = _valid_controls(m, session)
+                if c is None:
+                    stats.rx_commands_invalid += 1
+                    continue
+                stats.rx_commands_ok += 1
+                fresh, last_cmd_wall = c, time.monotonic()
+        if now - deadline > 0.1:
+            # Far behind the wall clock (slow machine, debugger): re-anchor instead of
+            # racing through ticks to catch up.
+            stats.overruns += 1
+            t0 = now - (k + 1 - start_k) * period
+        if fresh is not None:
+            if in_failsafe:
+                log.warning("t = %.3f s: commands are back, failsafe ends", t_us * 1e-6)
+                in_failsafe = False
+            session.apply(fresh, CMD_FRESH)
+            continue
+        cmd, source = failsafe_command(time.monotonic() - last_cmd_wall, failsafe, hover)
+        if cmd is not None:
+            if not in_failsafe:
+                log.warning("t = %.3f s: no valid command for %.2f s, failsafe (hold hover, "
+                            "then descend, then cut)", t_us * 1e-6, failsafe.command_loss_timeout_s)
+                in_failsafe = True
+            stats.failsafe_ticks += 1
+        session.apply(cmd, source)
+
+
+def stats_dict(link: MavlinkLink) -> dict[str, Any]:
+    """Counters of the link, with the signing counters of pymavlink when signing is on."""
+    d = asdict(link.stats)
+    if link.signing:
+        s = link.mav.signing
+        d.update({"signing_goodsig": s.goodsig_count, "signing_badsig": s.badsig_count,
+                  "signing_rejected_unsigned": s.reject_count})
+    return d

@@ -1,0 +1,221 @@
+"""Pure physics: fixed-step RK4 of design.vehicle.dynamics with motors, mixer and d(t).
+
+No sockets, no clocks: :class:`Plant` advances by ``dt_s`` each :meth:`Plant.step`.
+
+Motor model: a normalised command ``c`` (MOTOR_NAMES order) asks for ``c * thrust_max`` per
+motor, clipped by :func:`design.vehicle.saturate_motors` (unless the airframe ignores
+saturation), and each motor follows it with a first-order lag ``tau`` =
+``motor_time_constant_s`` (0: instantaneous).  The lag is solved exactly inside the step,
+``F(t) = F_cmd + (F_0 - F_cmd) exp(-t / tau)``, and the RK4 stages see the thrust at their
+own times, so the motor lag costs no extra state.  Generalised inputs ``U = M F`` with the
+"+" mixer :func:`design.vehicle.mixer_matrix`.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Callable, Sequence
+
+import numpy as np
+
+from design.conventions import N_STATE
+from design.vehicle import Airframe, dynamics, mixer_matrix, saturate_motors
+from plant_sim.errors import CommandError
+from plant_sim.scenario import DisturbanceSpec
+
+
+def rk4_step(f: Callable[[float, np.ndarray], np.ndarray], t: float, x: np.ndarray,
+             dt: float) -> np.ndarray:
+    """One classical Runge-Kutta step of ``x' = f(t, x)`` from ``t`` to ``t + dt``.
+
+    Parameters
+    ----------
+    f : right-hand side, ``f(t, x) -> x'`` (same shape as x).
+    t : time at the start of the step (s; whatever origin ``f`` expects).
+    x : state at ``t``.
+    dt : step (s).
+    """
+    h = 0.5 * dt
+    k1 = f(t, x)
+    k2 = f(t + h, x + h * k1)
+    k3 = f(t + h, x + h * k2)
+    k4 = f(t + dt, x + dt * k3)
+    return x + (dt / 6.0) * (k1 + 2.0 * (k2 + k3) + k4)
+
+
+def validate_command(controls: Sequence[float], af: Airframe) -> tuple[float, float, float, float]:
+    """Check a normalised motor command; return its first four entries as floats.
+
+    Valid: at least 4 finite values, each in [0, 1] -- or any finite value >= 0 when the
+    airframe ignores saturation (the paper airframe).  Raises :class:`CommandError`.
+    """
+    if len(controls) < 4:
+        raise CommandError(f"need 4 motor commands, got {len(controls)}")
+    c = (float(controls[0]), float(controls[1]), float(controls[2]), float(controls[3]))
+    for i, v in enumerate(c):
+        if not math.isfinite(v) or v < 0.0 or (v > 1.0 and not af.ignore_saturation):
+            raise CommandError(f"motor {i + 1} command {v!r} outside "
+                               f"{'[0, inf)' if af.ignore_saturation else '[0, 1]'}")
+    return c
+
+
+def hover_command(af: Airframe) -> tuple[float, float, float, float]:
+    """Normalised command that gives equal motor thrusts summing to m g (zero torques)."""
+    c = af.hover_thrust_N / 4.0 / af.thrust_max_per_motor_N
+    return (c, c, c, c)
+
+
+class Plant:
+    """Nonlinear quadrotor with motors and disturbance, advanced by fixed RK4 steps.
+
+    Parameters
+    ----------
+    af : airframe.
+    x0 : initial state (12,), :data:`design.conventions.STATE_NAMES` order, SI, ENU/FLU.
+    dt_s : physics step (s).
+    motor_thrust0_N : initial motor thrusts (4,) (N); default: hover (the lag starts settled).
+
+    Attributes
+    ----------
+    x : state (12,) at time :attr:`t_s`; psi is not wrapped (continuous).
+    thrust_N : actual motor thrusts (4,) at :attr:`t_s`, N, MOTOR_NAMES order.
+    thrust_cmd_N : commanded (clipped) motor thrusts (4,), N.
+    """
+
+    def __init__(self, af: Airframe, x0: Sequence[float], dt_s: float,
+                 motor_thrust0_N: Sequence[float] | None = None) -> None:
+        self.af = af
+        self.dt_s = float(dt_s)
+        self.t_s = 0.0
+        self.x = np.array(x0, dtype=float)
+        if self.x.shape != (N_STATE,):
+            raise ValueError(f"x0 must have shape ({N_STATE},), got {self.x.shape}")
+        hover = np.full(4, af.hover_thrust_N / 4.0)
+        self.thrust_N = hover.copy() if motor_thrust0_N is None else np.array(motor_thrust0_N, float)
+        self.thrust_cmd_N = self.thrust_N.copy()
+        self.M = mixer_matrix(af)
+        self._tau = af.motor_time_constant_s
+        # exp(-t/tau) at the RK4 stage offsets 0, dt/2, dt (tau = 0: the motor jumps).
+        if self._tau > 0.0:
+            self._lag = {0.0: 1.0, 0.5 * dt_s: math.exp(-0.5 * dt_s / self._tau),
+                         dt_s: math.exp(-dt_s / self._tau)}
+        else:
+            self._lag = {0.0: 0.0, 0.5 * dt_s: 0.0, dt_s: 0.0}
+        self._Uc: list[float] = (self.M @ self.thrust_cmd_N).tolist()
+        self._U0: list[float] = (self.M @ self.thrust_N).tolist()
+        self._dist: np.ndarray | None = None
+
+    @property
+    def U(self) -> np.ndarray:
+        """Generalised input U = M F (4,) from the actual motor thrusts at :attr:`t_s`."""
+        return self.M @ self.thrust_N
+
+    def set_command(self, commands_normalised: Sequence[float]) -> np.ndarray:
+        """Set the motor command (normalised, MOTOR_NAMES order); returns the clipped thrusts (N).
+
+        Values are not validated here (see :func:`validate_command`).
+        """
+        cmd = np.asarray(commands_normalised, dtype=float)[:4] * self.af.thrust_max_per_motor_N
+        self.thrust_cmd_N = saturate_motors(cmd, self.af)
+        self._Uc = (self.M @ self.thrust_cmd_N).tolist()
+        self._U0 = (self.M @ self.thrust_N).tolist()
+        return self.thrust_cmd_N
+
+    def _rhs(self, tau: float, x: np.ndarray) -> np.ndarray:
+        a = self._lag[tau]
+        U0, Uc = self._U0, self._Uc
+        # Lists, not arrays: dynamics() is several times faster on Python floats.
+        u = [Uc[0] + (U0[0] - Uc[0]) * a, Uc[1] + (U0[1] - Uc[1]) * a,
+             Uc[2] + (U0[2] - Uc[2]) * a, Uc[3] + (U0[3] - Uc[3]) * a]
+        return dynamics(x.tolist(), u, self.af, self._dist)
+
+    def step(self, commands_normalised: Sequence[float] | None = None,
+             disturbance: np.ndarray | None = None) -> np.ndarray:
+        """Advance one physics step.
+
+        Parameters
+        ----------
+        commands_normalised : new motor command (4,), or None to keep the current one.
+        disturbance : ``R d`` (12,) held over the step (state units / s), or None.
+
+        Returns
+        -------
+        The new state (12,) (also :attr:`x`).
+        """
+        if commands_normalised is not None:
+            self.set_command(commands_normalised)
+        self._dist = disturbance
+        self.x = rk4_step(self._rhs, 0.0, self.x, self.dt_s)
+        if self._tau > 0.0:
+            a = self._lag[self.dt_s]
+            self.thrust_N = self.thrust_cmd_N + (self.thrust_N - self.thrust_cmd_N) * a
+            # U is linear in F: advance it the same way instead of a matrix product per step.
+            Uc, U0 = self._Uc, self._U0
+            self._U0 = [Uc[0] + (U0[0] - Uc[0]) * a, Uc[1] + (U0[1] - Uc[1]) * a,
+                        Uc[2] + (U0[2] - Uc[2]) * a, Uc[3] + (U0[3] - Uc[3]) * a]
+        else:
+            self.thrust_N = self.thrust_cmd_N.copy()
+            self._U0 = self._Uc
+        self.t_s += self.dt_s
+        return self.x
+
+
+class DisturbanceGenerator:
+    """Sample-and-hold d(t) of a scenario; call :meth:`at_step` once per physics step.
+
+    Parameters
+    ----------
+    spec : the scenario's disturbance.
+    physics_hz : physics rate (Hz); a new sample every ``physics_hz / spec.rate_hz`` steps.
+    rng : random generator (its own stream).
+    """
+
+    _BLOCK = 4096  # samples drawn at once: far cheaper than one draw per step
+
+    def __init__(self, spec: DisturbanceSpec, physics_hz: int, rng: np.random.Generator) -> None:
+        self.spec = spec
+        self.R = spec.R
+        self.every = physics_hz // spec.rate_hz
+        self.enabled = spec.kind != "none" and spec.amplitude > 0.0
+        self.rng = rng
+        self.d = np.zeros(spec.n_d)
+        self.Rd: np.ndarray | None = None
+        self._block = np.empty((0, spec.n_d))
+        self._block_Rd = np.empty((0, 12))
+        self._i = 0
+        ts = 1.0 / spec.rate_hz
+        self._phi = (math.exp(-ts / spec.correlation_time_s)
+                     if spec.kind == "gaussian" and spec.correlation_time_s > 0 else 0.0)
+        self._first = True
+
+    def _refill(self) -> None:
+        a, nd = self.spec.amplitude, self.spec.n_d
+        if self.spec.kind == "uniform":
+            self._block = self.rng.uniform(-a, a, size=(self._BLOCK, nd))
+        else:
+            self._block = a * self.rng.standard_normal((self._BLOCK, nd))
+        if not self._phi:
+            # White samples: R d for the whole block at once (one product, not one per step).
+            self._block_Rd = self._block @ self.R.T
+        self._i = 0
+
+    def at_step(self, step_index: int) -> np.ndarray | None:
+        """``R d`` (12,) to hold over physics step ``step_index``, or None when disabled."""
+        if not self.enabled:
+            return None
+        if step_index % self.every == 0:
+            if self._i >= len(self._block):
+                self._refill()
+            i = self._i
+            self._i += 1
+            if not self._phi:
+                self.d = self._block[i]
+                self.Rd = self._block_Rd[i]
+            else:
+                w = self._block[i]
+                # Gauss-Markov: stationary sigma = amplitude whatever the correlation time.
+                self.d = w.copy() if self._first else (
+                    self._phi * self.d + math.sqrt(1.0 - self._phi ** 2) * w)
+                self._first = False
+                self.Rd = self.R @ self.d
+        return self.Rd

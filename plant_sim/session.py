@@ -1,0 +1,138 @@
+"""In-process plant: scenario -> ticks of sensor sets, commands in; no sockets.
+
+:class:`PlantSession` is what the MAVLink shell (:mod:`plant_sim.link`) drives, and what a
+Monte Carlo study or a test can drive directly::
+
+    s = PlantSession(load_scenario("paper"))
+    while not s.done:
+        sset = s.tick()                  # sensor set at t_k (records it)
+        s.apply(my_controller(sset))     # command for [t_k, t_k+1), integrates to t_k+1
+    s.write_logs("runs/x")               # truth.csv + run_meta.json
+
+Random streams: one SeedSequence(scenario.seed) is split into disturbance, sensor noise and
+faults, so that the same seed gives the same disturbance and noise with or without faults.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import asdict
+from pathlib import Path
+from typing import Any, Callable, Sequence
+
+import numpy as np
+
+from plant_sim.logs import TruthRecorder, run_meta
+from plant_sim.physics import DisturbanceGenerator, Plant, hover_command, validate_command
+from plant_sim.scenario import Scenario
+from plant_sim.sensors import SensorSet, SensorSuite
+
+#: cmd_source codes of truth.csv: where the command applied over a tick came from.
+CMD_FRESH, CMD_HELD, CMD_FAILSAFE_HOLD, CMD_FAILSAFE_DESCEND, CMD_FAILSAFE_CUT, CMD_INITIAL = range(6)
+CMD_SOURCE_NAMES = ("fresh", "held", "failsafe_hold", "failsafe_descend", "failsafe_cut", "initial")
+
+
+class PlantSession:
+    """One run of a scenario, tick by tick (see the module docstring).
+
+    Parameters
+    ----------
+    scenario : validated scenario (``with_overrides`` for a shorter run or another seed).
+    record : keep the ground-truth rows (needed for :meth:`write_logs`; off for speed).
+    """
+
+    def __init__(self, scenario: Scenario, record: bool = True) -> None:
+        self.scenario = scenario
+        r = scenario.rates
+        self.tick_us = r.tick_us
+        self.n_ticks = scenario.n_ticks
+        self.steps_per_tick = r.physics_steps_per_tick
+        ss = np.random.SeedSequence(scenario.seed)
+        dist_seed, noise_seed, fault_seed = ss.spawn(3)
+        self.plant = Plant(scenario.airframe, scenario.x0(), 1.0 / r.physics)
+        self.disturbance = DisturbanceGenerator(scenario.disturbance, r.physics,
+                                                np.random.default_rng(dist_seed))
+        self.sensors = SensorSuite(scenario, noise_seed, fault_seed)
+        self.k = 0                 # index of the next tick
+        self._step = 0             # physics steps done
+        self._awaiting = False     # tick() done, apply() pending
+        self.last_command: tuple[float, float, float, float] = hover_command(scenario.airframe)
+        self.recorder = TruthRecorder(scenario) if record else None
+
+    @property
+    def t_us(self) -> int:
+        """Simulation time of the next (or pending) tick, us."""
+        return self.k * self.tick_us
+
+    @property
+    def done(self) -> bool:
+        """True once every tick of the scenario has been answered."""
+        return self.k >= self.n_ticks
+
+    def tick(self) -> SensorSet:
+        """Measure at the current time t_k and return the sensor set (recorded if ``record``)."""
+        if self._awaiting:
+            raise RuntimeError(f"tick {self.k}: tick() called twice without apply()")
+        if self.done:
+            raise RuntimeError("the run is over (all ticks answered)")
+        p = self.plant
+        U = p.U
+        sset = self.sensors.measure(self.k, self.t_us, p.x, U)
+        if self.recorder is not None:
+            self.recorder.record_tick(self.k, self.t_us, p.x, p.thrust_N, U, sset)
+        self._awaiting = True
+        return sset
+
+    def apply(self, command: Sequence[float] | None, source: int = CMD_FRESH) -> None:
+        """Apply a normalised motor command over [t_k, t_k+1) and integrate to t_k+1.
+
+        Parameters
+        ----------
+        command : 4 normalised motor thrusts (MOTOR_NAMES order, thrust / thrust_max), or
+            None to hold the previous command.  Validated (:func:`validate_command`);
+            raises :class:`plant_sim.errors.CommandError` without changing anything.
+        source : ``CMD_*`` code written to truth.csv (the MAVLink shell marks held and
+            failsafe commands).
+        """
+        if not self._awaiting:
+            raise RuntimeError(f"tick {self.k}: apply() called before tick()")
+        if command is None:
+            cmd = self.last_command
+            if source == CMD_FRESH:
+                source = CMD_HELD
+        else:
+            cmd = validate_command(command, self.scenario.airframe)
+        self.last_command = cmd
+        p = self.plant
+        thrust_cmd = p.set_command(cmd)
+        dist = self.disturbance
+        for i in range(self.steps_per_tick):
+            p.step(None, dist.at_step(self._step))
+            self._step += 1
+            if i == 0 and self.recorder is not None:
+                # Log the d of the first physics step of the tick: the one in effect at t_k.
+                self.recorder.record_command(cmd, thrust_cmd, source,
+                                             dist.d if dist.enabled else None)
+        self.k += 1
+        self._awaiting = False
+
+    def run(self, controller: Callable[[SensorSet], Sequence[float] | None]) -> "PlantSession":
+        """Run to the end with ``controller(sensor_set) -> command`` answering every tick."""
+        while not self.done:
+            self.apply(controller(self.tick()))
+        return self
+
+    def meta(self, extra: dict[str, Any] | None = None) -> dict[str, Any]:
+        """run_meta.json content (deterministic for a given scenario and seed)."""
+        return run_meta(self.scenario, self.k, extra)
+
+    def write_logs(self, log_dir: str | Path, extra_meta: dict[str, Any] | None = None) -> Path:
+        """Write truth.csv and run_meta.json into ``log_dir`` (created if needed)."""
+        if self.recorder is None:
+            raise RuntimeError("this session does not record (record=False)")
+        out = Path(log_dir)
+        out.mkdir(parents=True, exist_ok=True)
+        self.recorder.write_csv(out / "truth.csv")
+        (out / "run_meta.json").write_text(json.dumps(self.meta(extra_meta), indent=2,
+                                                      sort_keys=True) + "\n")
+        return out
