@@ -15,10 +15,10 @@ housekeeping: HEARTBEAT 1 Hz, status 1 Hz, diagnosis keep-alive 1 Hz, link-loss 
 ``--exit-after-silence-s`` and ``--max-duration-s``.
 
 Published diagnosis state, first that applies: ``link-lost`` (no accepted measurement set for
-``link_timeout_s`` of wall time), ``sensor-invalid`` (a sensor has had no valid channel for
-``sensor_timeout_s`` of sensor time; ``sensor`` names the first such monitored sensor, else
-the first such sensor), then the fault decision's state (``nominal`` / ``detected`` /
-``isolated`` / ``ambiguous``).
+``link_timeout_s`` of wall time; decided here), ``sensor-invalid`` (a sensor has had no valid
+channel for ``sensor_timeout_s`` of sensor time: the assembler lists it, the decision is told
+with ``mark_sensor_invalid`` and ranks it above its residual verdict), then the fault
+decision's state (``nominal`` / ``detected`` / ``isolated`` / ``ambiguous``).
 
 The numerical core is reached only through :class:`Core` (a thin adapter over the API of
 ``notes/INTERFACES.md``), so the I/O shell can be tested with a stand-in core.
@@ -27,7 +27,6 @@ The numerical core is reached only through :class:`Core` (a thin adapter over th
 from __future__ import annotations
 
 import bisect
-import dataclasses
 import json
 import logging
 import math
@@ -124,42 +123,18 @@ class ScenarioInputs:
     control_rate_hz: float | None
 
 
-def _get(obj: Any, *names: str, default: Any = None) -> Any:
-    """First attribute or key of ``obj`` among ``names`` (scenario objects or dicts)."""
-    for n in names:
-        if isinstance(obj, dict) and n in obj:
-            return obj[n]
-        if hasattr(obj, n):
-            return getattr(obj, n)
-    return default
-
-
 def scenario_inputs(name_or_path: str) -> ScenarioInputs:
     """Load a scenario through ``plant_sim.scenario.load_scenario`` (pure parsing)."""
     from plant_sim.scenario import load_scenario
 
     scn = load_scenario(name_or_path)
-    initial = _get(scn, "initial")
-    est = _get(initial, "estimate") if initial is not None else _get(scn, "initial_estimate")
-    refs = []
-    for r in _get(scn, "reference", "references", default=()) or ():
-        refs.append((float(_get(r, "t_s")), float(_get(r, "x_m")), float(_get(r, "y_m")),
-                     float(_get(r, "z_m")), float(_get(r, "psi_rad"))))
-    rates = _get(scn, "rates")
-    control = _get(rates, "control") if rates is not None else None
-    sensors = _get(scn, "sensors", default=None)
-    field_g = (_get(scn, "earth_field_enu_g", "mag_field_enu_g", default=None)
-               or (_get(sensors, "earth_field_enu_g", default=None) if sensors else None)
-               or DEFAULT_EARTH_FIELD_ENU_G)
-    home = _get(scn, "home_alt_m", default=None)
-    if home is None and sensors is not None:
-        home = _get(sensors, "home_alt_m", default=None)
     return ScenarioInputs(
-        name=str(_get(scn, "name", default=name_or_path)),
-        initial_estimate=None if est is None else np.asarray(est, dtype=float),
-        reference=refs, home_alt_m=float(home) if home is not None else 0.0,
-        earth_field_enu_g=tuple(float(v) for v in field_g),  # type: ignore[arg-type]
-        control_rate_hz=float(control) if control is not None else None)
+        name=scn.name,
+        initial_estimate=np.asarray(scn.initial_estimate, dtype=float),
+        reference=[(r.t_s, r.x_m, r.y_m, r.z_m, r.psi_rad) for r in scn.reference],
+        home_alt_m=float(scn.home_alt_m),
+        earth_field_enu_g=tuple(float(v) for v in scn.earth_field_enu_gauss),  # type: ignore
+        control_rate_hz=float(scn.rates.control))
 
 
 # =========================================================================== core adapter
@@ -176,6 +151,7 @@ class StepResult:
     sensor: str | None
     onset_t_s: float | None
     signature: dict[str, bool]  # monitored sensor -> residual of no_<sensor> fired
+    candidates: tuple[str, ...]  # sensors whose signature contains the fired pattern
     source: str                 # observer feeding the tracker
     U: np.ndarray               # (4,) generalised input applied (N, N, N, N m)
     motors: np.ndarray          # (4,) normalised motor commands, MOTOR_NAMES order
@@ -190,73 +166,84 @@ class CoreLike(Protocol):
     monitored_sensors: tuple[str, ...]
 
     def reset(self, x0: np.ndarray | None) -> None: ...
+    def set_link_lost(self, lost: bool) -> None: ...
     def step(self, t_s: float, y: np.ndarray, valid: np.ndarray, reference: np.ndarray,
              invalid_sensors: Sequence[str]) -> StepResult: ...
     def propagate(self, du: np.ndarray) -> None: ...
 
 
 class Core:
-    """Adapter over companion.estimation / decision / control (INTERFACES.md API)."""
+    """Adapter over companion.estimation / decision / control (their APIs, INTERFACES.md).
 
-    def __init__(self, gains: Any, x0: np.ndarray | None, ftc: bool) -> None:
-        from companion.control import EstimateSelector, Tracker
-        from companion.decision import FaultDecision
+    ``step``: ``bank.correct`` -> invalid-sensor overrides -> ``decision.update`` ->
+    ``selector.update`` (FTC, bumpless) -> ``tracker.step``; ``propagate``:
+    ``bank.propagate(U_applied - u0)``.
+    """
+
+    def __init__(self, gains: Any, x0: np.ndarray | None, ftc: bool,
+                 decision: Any | None = None) -> None:
+        from companion.control import EstimateSelector, Tracker, airframe_of_gains
+        from companion.decision import decision_from_gains
         from companion.estimation import ObserverBank
-        from design.vehicle import Airframe, airframe_from_dict
 
         self.gains = gains
         self.ftc = ftc
-        self._x0 = None if x0 is None else np.asarray(x0, dtype=float)
-        self.bank = ObserverBank(gains, self._x0)
+        self.bank = ObserverBank(gains, None if x0 is None else np.asarray(x0, dtype=float))
         self.observer_names = tuple(self.bank.names)
         self.monitored_sensors = tuple(gains.monitored_sensors)
-        known = {f.name for f in dataclasses.fields(Airframe)}
-        self.airframe = airframe_from_dict({k: v for k, v in gains.airframe.items()
-                                            if k in known}, source=f"gains airframe")
-        self._decision_factory = lambda: FaultDecision(self.monitored_sensors, None)
-        self.decision = self._decision_factory()
-        self.tracker = Tracker(gains, self.airframe)
-        self.selector = EstimateSelector(gains) if ftc else None
+        t0 = time.perf_counter()
+        self.decision = decision if decision is not None else decision_from_gains(gains)
+        log.info("fault decision ready (thresholds %s, %.2f s)",
+                 dict(zip(self.monitored_sensors,
+                          (round(t, 3) for t in self.decision.thresholds))),
+                 time.perf_counter() - t0)
+        self.tracker = Tracker(gains, airframe_of_gains(gains))
+        self.selector = EstimateSelector(gains, ftc=ftc)
         self.u0 = np.asarray(gains.trim_input, dtype=float)
         self._gos = np.asarray(self.bank.gos_index)
         n = len(self.observer_names)
         self._stat = np.full(n, np.nan)
         self._thr = np.full(n, np.nan)
+        self._thr[self._gos] = self.decision.thresholds
+        self._fresh_tracker = True
 
     def reset(self, x0: np.ndarray | None) -> None:
+        """Re-initialise bank, decision and tracker (x0 None: from the next set)."""
         self.bank.reset(x0)
-        self.decision = self._decision_factory()
-        if hasattr(self.tracker, "reset"):
-            self.tracker.reset()
+        self.decision.reset()
+        self._fresh_tracker = True
+
+    def set_link_lost(self, lost: bool) -> None:
+        self.decision.set_link_lost(lost)
 
     def step(self, t_s: float, y: np.ndarray, valid: np.ndarray, reference: np.ndarray,
              invalid_sensors: Sequence[str]) -> StepResult:
-        bank = self.bank
+        bank, dec = self.bank, self.decision
         bank.correct(y, valid)
-        diag = self.decision.update(t_s, bank.gos_residual_norm)
-        if self.selector is not None:
-            source = self.selector.select(diag, bank)
-        else:
-            source = NOMINAL
-        j = bank.index(source)
-        cmd = self.tracker.step(bank.xhat[j], reference)
-        stat = getattr(diag, "statistics", None)
-        thr = getattr(diag, "thresholds", None)
-        if stat is not None:
-            self._stat[self._gos] = np.asarray(stat, dtype=float)
-        if thr is not None:
-            self._thr[self._gos] = np.asarray(thr, dtype=float)
-        fired = getattr(diag, "fired", None)
-        signature = ({s: bool(f) for s, f in zip(self.monitored_sensors, fired)}
-                     if fired is not None else {})
-        U = np.asarray(cmd.U, dtype=float)
+        marked = dec.invalid_sensors
+        if invalid_sensors or marked:
+            for s in invalid_sensors:
+                if s not in marked:
+                    dec.mark_sensor_invalid(s)
+            for s in marked:
+                if s not in invalid_sensors:
+                    dec.clear_sensor_invalid(s)
+        diag = dec.update(t_s, bank.gos_residual_norm)
+        x_feed = self.selector.update(diag, bank)
+        if self._fresh_tracker:
+            # Integrator where the feedback vanishes: the first command is the hover trim.
+            self.tracker.reset(x_feed)
+            self._fresh_tracker = False
+        cmd = self.tracker.step(x_feed, reference)
+        self._stat[self._gos] = diag.statistics
+        U = cmd.U
         return StepResult(
-            xhat_source=bank.xhat[j], xhat_nominal=bank.xhat[0],
+            xhat_source=x_feed, xhat_nominal=bank.xhat[0],
             residual_norm=bank.residual_norm, statistic=self._stat, threshold=self._thr,
-            state=str(diag.state), sensor=getattr(diag, "sensor", None),
-            onset_t_s=getattr(diag, "onset_t_s", None), signature=signature, source=source,
-            U=U, motors=np.asarray(cmd.motor_normalised, dtype=float),
-            saturated=bool(cmd.saturated), du=U - self.u0)
+            state=diag.state, sensor=diag.sensor, onset_t_s=diag.onset_s,
+            signature=dict(zip(self.monitored_sensors, diag.fired)),
+            candidates=diag.candidates, source=self.selector.source,
+            U=U, motors=cmd.motor_normalised, saturated=cmd.saturated, du=U - self.u0)
 
     def propagate(self, du: np.ndarray) -> None:
         self.bank.propagate(du)
@@ -275,7 +262,7 @@ class StepLog:
         cols += ["valid_mask"]
         for o in observer_names:
             cols += [f"res_{o}", f"stat_{o}", f"thr_{o}"]
-        cols += ["state", "sensor", "decision_state", "decision_sensor", "source"]
+        cols += ["state", "sensor", "fired", "invalid_sensors", "source"]
         cols += ["ref_x", "ref_y", "ref_z", "ref_psi"]
         cols += ["U1", "U2", "U3", "U4", "m1", "m2", "m3", "m4", "saturated", "compute_us"]
         self.columns = cols
@@ -295,7 +282,9 @@ class StepLog:
                 + ",".join(map(rp, ms.y.tolist())) + ","
                 + str(int(self._bits[ms.valid].sum())) + ","
                 + ",".join("" if v != v else rp(v) for v in obs) + ","  # NaN -> empty
-                + f"{state},{sensor or ''},{r.state},{r.sensor or ''},{r.source},"
+                + f"{state},{sensor or ''},"
+                + "".join("1" if f else "0" for f in r.signature.values())
+                + f",{';'.join(ms.invalid_sensors)},{r.source},"
                 + ",".join(map(rp, ref.tolist())) + ","
                 + ",".join(map(rp, r.U.tolist())) + ","
                 + ",".join(map(rp, r.motors.tolist()))
@@ -312,17 +301,6 @@ def _percentile_ms(samples_us: array, q: float) -> float | None:
     if not samples_us:
         return None
     return float(np.percentile(np.frombuffer(samples_us, dtype=np.float64), q)) / 1000.0
-
-
-def public_state(decision_state: str, decision_sensor: str | None, link_lost: bool,
-                 invalid_sensors: Sequence[str], monitored: Sequence[str]) -> tuple[str, str | None]:
-    """The published (state, sensor) by the precedence of the module docstring."""
-    if link_lost:
-        return "link-lost", None
-    if invalid_sensors:
-        mon = [s for s in invalid_sensors if s in monitored]
-        return "sensor-invalid", (mon[0] if mon else invalid_sensors[0])
-    return decision_state, decision_sensor
 
 
 STATUSTEXT_SEVERITY = {"isolated": "WARNING", "ambiguous": "CRITICAL",
@@ -364,7 +342,7 @@ class CompanionApp:
         self._t_start = time.monotonic()
         self._last_set_wall: float | None = None
         self._last_set_t_s: float | None = None
-        self._last_public: tuple[str, str | None, str] | None = None
+        self._last_public: tuple[str, str | None, str, tuple[str, ...]] | None = None
         self._last_result: StepResult | None = None
         self._last_invalid: tuple[str, ...] = ()
         self._seq = {"diagnosis": 0, "residuals": 0, "status": 0}
@@ -414,8 +392,8 @@ class CompanionApp:
         self.steps += 1
         self._last_result = r
         self._last_invalid = ms.invalid_sensors
-        state, sensor = public_state(r.state, r.sensor, False, ms.invalid_sensors,
-                                     self.core.monitored_sensors)
+        # The decision already ranks sensor-invalid above its residual verdict.
+        state, sensor = r.state, r.sensor
         if self.steplog is not None:
             self.steplog.write(ms, r, state, sensor, ref, compute_us)
         self._maybe_diagnosis(ms.t_s, state, sensor, r, now)
@@ -438,14 +416,16 @@ class CompanionApp:
         self.link_events.append({"event": "restored", "t_sim_s": ms.t_s,
                                  "t_wall_unix_s": time.time(), "gap_sim_s": gap_s,
                                  "reinitialised": reinit})
+        self.core.set_link_lost(False)
         if reinit:
             self.core.reset(None)  # None: start from this measurement set
         self.link.send_statustext("INFO", "quadfdi: link restored")
+        self._next_status = now
 
     def _maybe_diagnosis(self, t_s: float | None, state: str, sensor: str | None,
                          r: StepResult | None, now: float) -> None:
         source = r.source if r is not None else NOMINAL
-        key = (state, sensor, source)
+        key = (state, sensor, source, self._last_invalid)
         if key != self._last_public:
             prev = self._last_public
             self._last_public = key
@@ -495,7 +475,8 @@ class CompanionApp:
             residuals=self._names_map(r.residual_norm) if r is not None else {},
             thresholds=self._names_map(r.threshold) if r is not None else {},
             ftc_enabled=self.cfg.ftc, ftc_source=r.source if r is not None else NOMINAL,
-            invalid_sensors=list(self._last_invalid), reason=reason)
+            invalid_sensors=list(self._last_invalid),
+            candidates=list(r.candidates) if r is not None else [], reason=reason)
         self.pub.publish("diagnosis", p)
 
     def _publish_residuals(self, t_s: float, state: str, r: StepResult) -> None:
@@ -543,6 +524,8 @@ class CompanionApp:
                                      "t_wall_unix_s": time.time()})
             # Accept whatever stamps come next (a restarted plant starts at t = 0 again).
             self.asm.reset_time_base()
+            self.core.set_link_lost(True)
+            self._next_status = now  # tell subscribers now, not at the next 1 Hz tick
             self._maybe_diagnosis(self._last_set_t_s, "link-lost", None, self._last_result,
                                   now)
         elif self.link_state == "lost":
@@ -681,4 +664,4 @@ def build_app(cfg: AppConfig, core: CoreLike | None = None) -> CompanionApp:
 
 
 __all__ = ["AppConfig", "CompanionApp", "Core", "CoreLike", "ReferenceSchedule", "StepResult",
-           "build_app", "parse_setpoint_arg", "public_state", "scenario_inputs"]
+           "build_app", "parse_setpoint_arg", "scenario_inputs"]

@@ -125,13 +125,14 @@ def diagnosis_payload(*, vehicle: str, seq: int, t_sim_s: float | None, t_wall_u
                       signature: Mapping[str, bool], residuals: Mapping[str, float],
                       thresholds: Mapping[str, float], ftc_enabled: bool,
                       ftc_source: str, invalid_sensors: list[str] | tuple[str, ...] = (),
+                      candidates: list[str] | tuple[str, ...] = (),
                       reason: str = "change") -> dict[str, Any]:
     """The ``quadfdi.diagnosis`` payload (see the module docstring and the README)."""
     d = _header("diagnosis", vehicle, t_sim_s, t_wall_unix_s)
     d.update(seq=int(seq), reason=reason, state=state, sensor=sensor, onset_t_s=onset_t_s,
              signature=dict(signature), residuals=dict(residuals),
              thresholds=dict(thresholds), invalid_sensors=list(invalid_sensors),
-             ftc={"enabled": bool(ftc_enabled), "source": ftc_source})
+             candidates=list(candidates), ftc={"enabled": bool(ftc_enabled), "source": ftc_source})
     return d
 
 
@@ -223,9 +224,10 @@ def errors(payload: Any) -> list[str]:
                  "'signature' must be an object of sensor -> bool", errs)
         _check_num_map(payload, "residuals", errs)
         _check_num_map(payload, "thresholds", errs)
-        inv = payload.get("invalid_sensors")
-        _require(isinstance(inv, list) and all(isinstance(s, str) for s in inv),
-                 "'invalid_sensors' must be a list of strings", errs)
+        for k in ("invalid_sensors", "candidates"):
+            lst = payload.get(k)
+            _require(isinstance(lst, list) and all(isinstance(s, str) for s in lst),
+                     f"'{k}' must be a list of strings", errs)
         ftc = payload.get("ftc")
         _require(isinstance(ftc, dict) and isinstance(ftc.get("enabled"), bool)
                  and isinstance(ftc.get("source"), str),
