@@ -36,7 +36,9 @@ The discrete observer update, with ``mu`` the scheduling weights of the estimate
 
 Tracker record: ``formulation`` (``"heading-frame"`` or ``"paper-lpv"``), ``tracked_states``,
 ``vertices_rad``, ``sigma_rad``, ``K`` (vertex stack, 4 x 16, acting on
-``[x; xi]`` with ``xi' = w - C_t x``), ``gamma``, ``alpha``, ``certificate``.
+``[x; xi]`` with ``xi' = w - C_t x``), ``gamma``, ``alpha``, ``radius``, ``input_weight``,
+``X``, ``scaling`` (the design coordinates ``x~ = scaling x_c`` in which the LMIs were
+solved and are certified; a congruence, so it changes no eigenvalue sign), ``certificate``.
 ``heading-frame``: one gain ``K[0]`` on the state rotated into the yaw-aligned frame
 (see :func:`heading_transform`); ``paper-lpv``: ``u = u0 - sum_i mu_i K_i x_c``.
 """
@@ -96,7 +98,10 @@ class TrackerGains:
     K: np.ndarray                # (h, 4, 16)
     gamma: float
     alpha: float
-    X: np.ndarray                # Lyapunov matrix of Corollary 4.1 (16 x 16)
+    radius: float                # rad/s, pole disk of the design (0: none)
+    input_weight: float          # 1/N, weight of u in the performance output
+    X: np.ndarray                # Lyapunov matrix of Corollary 4.1 (16 x 16), SI coordinates
+    scaling: np.ndarray          # (16 x 16) design coordinates x~ = scaling x_c
     certificate: dict[str, Any] = field(default_factory=dict)
 
 
@@ -244,8 +249,10 @@ def from_dict(d: dict[str, Any], source: str = "<gains>") -> Gains:
             formulation=t["formulation"], tracked_states=tuple(t["tracked_states"]),
             vertices_rad=_arr(t, "vertices_rad", f"{source}: tracker"),
             sigma_rad=float(t["sigma_rad"]), K=_arr(t, "K", f"{source}: tracker"),
-            gamma=float(t["gamma"]), alpha=float(t["alpha"]),
-            X=_arr(t, "X", f"{source}: tracker"), certificate=t.get("certificate", {}))
+            gamma=float(t["gamma"]), alpha=float(t["alpha"]), radius=float(t["radius"]),
+            input_weight=float(t["input_weight"]),
+            X=_arr(t, "X", f"{source}: tracker"), scaling=_arr(t, "scaling", f"{source}: tracker"),
+            certificate=t.get("certificate", {}))
         g = Gains(
             created_utc=d["created_utc"], airframe=d["airframe"], model_sha256=d["model_sha256"],
             sample_time_s=float(d["sample_time_s"]), trim_input=_arr(d, "trim_input", source),

@@ -128,7 +128,7 @@ def airframe_from_dict(raw: dict, source: str = "<dict>") -> Airframe:
                 raise AirframeError(f"{source}: field '{f.name}' must be "
                                     f"{'positive' if f.name in _POSITIVE else 'non-negative'}, got {v}")
         elif f.name in _VEC3_FIELDS:
-            ok = isinstance(v, list) and len(v) == 3 and all(
+            ok = isinstance(v, (list, tuple)) and len(v) == 3 and all(
                 isinstance(c, (int, float)) and not isinstance(c, bool) and math.isfinite(c)
                 and c >= 0 for c in v)
             if not ok or (f.name == "inertia_kg_m2" and min(v) <= 0):

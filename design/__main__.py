@@ -1,0 +1,185 @@
+"""Command line of the design pipeline.
+
+``python -m design --airframe paper --out gains/paper.json [--json]``
+    run the LMI syntheses, certify, write the gains file; exit 1 when not certified.
+``python -m design verify GAINS [--json]``
+    re-run the certificate on an existing gains file; exit 1 when it fails.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import sys
+from pathlib import Path
+
+from design.errors import QuadfdiError
+
+log = logging.getLogger("design")
+
+
+def _design_parser() -> argparse.ArgumentParser:
+    from design.measurements import CHANNEL_NAMES, DEFAULT_MONITORED_SENSORS
+    from design.pipeline import DesignOptions
+    from design.vehicle import builtin_airframes
+
+    d = DesignOptions()
+    ap = argparse.ArgumentParser(
+        prog="python -m design",
+        description="LMI design of the LPV observer bank (GOS) and the integral tracker, with "
+                    "an independent certificate check.  Subcommand: `verify GAINS`.",
+        epilog="Exit status: 0 certified, 1 not certified, 2 bad input or infeasible LMI.")
+    ap.add_argument("--airframe", default=d.airframe,
+                    help=f"built-in airframe {builtin_airframes()} or a TOML file (default: "
+                         f"%(default)s)")
+    ap.add_argument("--out", type=Path, help="write the gains file here (JSON)")
+    ap.add_argument("--json", action="store_true", help="print one JSON object, not a table")
+    ap.add_argument("--vertices-deg", type=float, nargs="+", default=list(d.vertices_deg),
+                    help="yaw vertices of the LPV model, deg (default: %(default)s)")
+    ap.add_argument("--sigma-deg", type=float, default=None,
+                    help="width of the scheduling functions, deg (default: half the spacing)")
+    ap.add_argument("--sample-rate-hz", type=float, default=1.0 / d.sample_time_s,
+                    help="companion update rate the discrete matrices are made for "
+                         "(default: %(default)s)")
+    ap.add_argument("--sensors", default=",".join(DEFAULT_MONITORED_SENSORS),
+                    help="monitored sensors of the GOS bank, comma separated (default: "
+                         "%(default)s)")
+    ap.add_argument("--channels", default=",".join(CHANNEL_NAMES),
+                    help="measured channels the observers may use (default: all)")
+    ap.add_argument("--observer-alpha", type=float, default=d.observer_alpha,
+                    help="observer decay rate, 1/s (default: %(default)s)")
+    ap.add_argument("--observer-radius", type=float, default=d.observer_radius,
+                    help="observer pole disk radius, rad/s (default: %(default)s)")
+    ap.add_argument("--no-noise-channel", action="store_true",
+                    help="drop the measurement-noise input from the observer's H-inf LMI")
+    ap.add_argument("--tracker", choices=("heading-frame", "paper-lpv"),
+                    default=d.tracker_formulation,
+                    help="tracker formulation (default: %(default)s)")
+    ap.add_argument("--tracker-vertices-deg", type=float, nargs="+", default=None,
+                    help="yaw vertices of the paper-lpv tracker, deg (default: the model's)")
+    ap.add_argument("--tracker-alpha", type=float, default=d.tracker_alpha,
+                    help="tracker decay rate alpha, 1/s (default: %(default)s)")
+    ap.add_argument("--tracker-radius", type=float, default=d.tracker_radius,
+                    help="tracker pole disk radius, rad/s (default: %(default)s)")
+    ap.add_argument("--tracker-input-weight", type=float, default=d.tracker_input_weight,
+                    help="weight of u in the tracker's performance output, 1/N (default: "
+                         "%(default)s)")
+    ap.add_argument("--solver", default=d.solver, choices=("CLARABEL", "SCS"),
+                    help="conic solver (default: %(default)s)")
+    ap.add_argument("-v", "--verbose", action="store_true", help="debug logging")
+    return ap
+
+
+def _verify_parser() -> argparse.ArgumentParser:
+    ap = argparse.ArgumentParser(prog="python -m design verify",
+                                 description="Re-run the independent certificate check on a "
+                                             "gains file (LMI margins, pole regions at every "
+                                             "vertex and sampled headings, discrete update).")
+    ap.add_argument("gains", type=Path, help="gains file (JSON)")
+    ap.add_argument("--json", action="store_true", help="print one JSON object")
+    ap.add_argument("-v", "--verbose", action="store_true", help="debug logging")
+    return ap
+
+
+def _fmt(v: float) -> str:
+    return f"{v:.3g}" if abs(v) >= 1e-3 or v == 0 else f"{v:.2e}"
+
+
+def print_table(summary: dict, file=sys.stdout) -> None:
+    """Readable table of a design / verify summary."""
+    secs = summary.get("solve_seconds", {})
+    print(f"airframe: {summary.get('airframe')}", file=file)
+    hdr = f"{'observer':<10}{'gamma':>10}{'max LMI eig':>14}{'pole Re max':>13}" \
+          f"{'pole Re min':>13}{'max gain':>11}{'solve s':>9}  {'dead-reckoned':<14}{'ok':>4}"
+    print(hdr, file=file)
+    print("-" * len(hdr), file=file)
+    for o in summary["observers"]:
+        print(f"{o['name']:<10}{_fmt(o['gamma']):>10}{_fmt(o['max_lmi_eig']):>14}"
+              f"{_fmt(o['max_pole_real']):>13}{_fmt(o['min_pole_real']):>13}"
+              f"{_fmt(o['max_gain']):>11}{secs.get(o['name'], float('nan')):>9.2f}  "
+              f"{','.join(o['dead_reckoned_states']) or '-':<14}"
+              f"{'yes' if o['certified'] else 'NO':>4}", file=file)
+    t = summary["tracker"]
+    print(f"\ntracker ({t['formulation']}): gamma_c {_fmt(t['gamma'])}, alpha {t['alpha']}, "
+          f"max LMI eig {_fmt(t['max_lmi_eig'])}, poles Re in [{_fmt(t['min_pole_real'])}, "
+          f"{_fmt(t['max_pole_real'])}], max gain {_fmt(t['max_gain'])}, "
+          f"solve {secs.get('tracker', float('nan')):.2f} s, "
+          f"{'certified' if t['certified'] else 'NOT certified'}", file=file)
+    if "total_solve" in secs:
+        print(f"solve total {secs['total_solve']:.2f} s, design wall {secs['design_wall']:.2f} s,"
+              f" certificate {secs['certificate']:.2f} s", file=file)
+    for o in [*summary["observers"], t]:
+        for f in o.get("failures", []):
+            print(f"  FAIL {o.get('name', 'tracker')}: {f}", file=file)
+    print(f"\ncertified: {'yes' if summary['certified'] else 'NO'}", file=file)
+
+
+def verify_summary(path: Path) -> dict:
+    """Certificate summary of an existing gains file (same keys as the design summary)."""
+    from design import gains as gains_io
+    from design.certificate import certify
+
+    g = gains_io.load(path)
+    checks = certify(g)
+    obs = [{"name": o.name, "gamma": o.gamma, **{k: checks[o.name].figures[k] for k in (
+        "max_lmi_eig", "max_pole_real", "min_pole_real", "max_gain")},
+        "dead_reckoned_states": list(o.dead_reckoned_states),
+        "certified": checks[o.name].passed, "failures": checks[o.name].failures}
+        for o in g.observers]
+    tk = checks["tracker"]
+    return {"airframe": g.airframe.get("name"), "gains": str(path), "observers": obs,
+            "tracker": {"formulation": g.tracker.formulation, "gamma": g.tracker.gamma,
+                        "alpha": g.tracker.alpha, **{k: tk.figures[k] for k in (
+                            "max_lmi_eig", "max_pole_real", "min_pole_real", "max_gain")},
+                        "certified": tk.passed, "failures": tk.failures},
+            "certified": all(c.passed for c in checks.values())}
+
+
+def main(argv: list[str] | None = None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    verify = bool(argv) and argv[0] == "verify"
+    args = (_verify_parser() if verify else _design_parser()).parse_args(argv[1:] if verify else argv)
+    logging.basicConfig(level=logging.DEBUG if args.verbose else logging.INFO,
+                        format="%(levelname)s %(name)s: %(message)s", stream=sys.stderr)
+    logging.getLogger("cvxpy").setLevel(logging.WARNING)
+    try:
+        if verify:
+            summary = verify_summary(args.gains)
+        else:
+            import warnings
+
+            from design.pipeline import DesignOptions, run_design, write
+
+            opts = DesignOptions(
+                airframe=args.airframe, vertices_deg=tuple(args.vertices_deg),
+                sigma_deg=args.sigma_deg, sample_time_s=1.0 / args.sample_rate_hz,
+                monitored_sensors=tuple(s for s in args.sensors.split(",") if s),
+                channels=tuple(c for c in args.channels.split(",") if c),
+                observer_alpha=args.observer_alpha, observer_radius=args.observer_radius,
+                noise_channel=not args.no_noise_channel, tracker_formulation=args.tracker,
+                tracker_vertices_deg=None if args.tracker_vertices_deg is None
+                else tuple(args.tracker_vertices_deg),
+                tracker_alpha=args.tracker_alpha, tracker_radius=args.tracker_radius,
+                tracker_input_weight=args.tracker_input_weight, solver=args.solver)
+            with warnings.catch_warnings():
+                # cvxpy warns "solution may be inaccurate"; the certificate decides instead.
+                warnings.simplefilter("ignore", UserWarning)
+                report = run_design(opts)
+            summary = report.summary()
+            if args.out:
+                write(report, args.out)
+                summary["gains"] = str(args.out)
+                log.info("gains written to %s", args.out)
+    except (QuadfdiError, ValueError) as exc:
+        log.error("%s", exc)
+        return 2
+    if args.json:
+        print(json.dumps(summary))
+    else:
+        print_table(summary)
+    return 0 if summary["certified"] else 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,350 @@
+"""Independent certificate check of a gain set (numpy + scipy; never the solver).
+
+Run after every synthesis and on its own (``python -m design verify GAINS``).  Everything is
+recomputed from the matrices in the gains file, whatever status the solver reported:
+
+Observers, for each vertex i, on the feedback states S (the dead-reckoned ones excluded):
+
+1. structure: ``T1 + T2 C = I``; ``N = T1 A - K C``, ``L = K + N T2``, ``G = T1 B`` and the
+   discrete matrices equal the ZOH of (N, G, L) at the sample time;
+2. LMIs: with ``Phi_i = P K_i`` the H-infinity LMI (paper eq. 18 with the noise channel, in its
+   unreduced form), the decay-rate LMI and the disk LMI have largest eigenvalue below
+   ``-margin * scale``, ``scale`` being the norm of the matrix;
+3. poles of the blended error matrix ``sum mu_i(psi) N_i`` at the vertices and at
+   ``samples`` interior headings: ``Re <= -alpha`` and ``|lambda| <= radius`` (tolerance
+   ``pole_tol``);
+4. discrete: ``Phi_i^T P Phi_i - P < 0`` at every vertex, which by convexity proves every blend
+   ``sum mu_i Phi_i`` the companion runs is stable with the common P; and the spectral radius
+   of the blends at the sampled headings is below 1.
+
+Tracker:
+
+1. the input matrices ``B_ci`` are equal at every vertex (so the vertex conditions are
+   sufficient, no cross terms);
+2. Corollary 4.1 LMI (with the input weight) and the disk LMI, recomputed with
+   ``Xi_i = K_i X``;
+3. continuous closed-loop poles at sampled headings in the region (``heading-frame``: the full
+   turn, with the yaw-rotated model; ``paper-lpv``: the span of its vertices);
+4. discrete closed loop as the companion runs it (plant ZOH at dt, forward-Euler integrator):
+   spectral radius below 1 at every sampled heading.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+import scipy.linalg as sla
+
+from design.conventions import N_STATE, STATE_INDEX
+from design.gains import Gains, ObserverGains, TrackerGains, heading_transform
+from design.lpv import linearise, scheduling_weights
+from design.measurements import output_matrix
+from design.synthesis import decoupled_blocks  # numpy only: synthesis imports cvxpy lazily
+from design.vehicle import airframe_from_dict
+
+DEFAULT_MARGIN = 1.0e-9      # LMI strictness demanded, relative to the matrix norm
+DEFAULT_POLE_TOL = 1.0e-6    # relative tolerance on the pole region
+DEFAULT_SAMPLES = 72         # interior headings checked (every 5 deg of a full turn)
+DEFAULT_STRUCT_TOL = 1.0e-8
+
+
+@dataclass
+class Check:
+    """Result of certifying one observer or the tracker."""
+
+    name: str
+    passed: bool = True
+    failures: list[str] = field(default_factory=list)
+    figures: dict[str, float] = field(default_factory=dict)
+
+    def fail(self, msg: str) -> None:
+        self.passed = False
+        self.failures.append(msg)
+
+    def as_dict(self) -> dict[str, Any]:
+        return {"passed": self.passed, "failures": list(self.failures), **self.figures}
+
+
+def _lmax(M: np.ndarray) -> tuple[float, float]:
+    """(largest eigenvalue, its value relative to the norm of M) of the symmetric part."""
+    S = 0.5 * (M + M.T)
+    ev = np.linalg.eigvalsh(S)
+    scale = max(1.0, float(np.max(np.abs(ev))))
+    return float(ev[-1]), float(ev[-1]) / scale
+
+
+def _pinv_T(C: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    n = C.shape[1]
+    T = np.linalg.pinv(np.vstack([np.eye(n), C]))
+    return T[:, :n], T[:, n:]
+
+
+def _zoh(N: np.ndarray, G: np.ndarray, L: np.ndarray, dt: float):
+    n, m, p = N.shape[0], G.shape[1], L.shape[1]
+    M = np.zeros((n + m + p, n + m + p))
+    M[:n, :n], M[:n, n:n + m], M[:n, n + m:] = N, G, L
+    E = sla.expm(M * dt)
+    return E[:n, :n], E[:n, n:n + m], E[:n, n + m:]
+
+
+def _headings(vertices: np.ndarray, samples: int, span_only: bool) -> np.ndarray:
+    if span_only and len(vertices) > 1:
+        lo, hi = float(np.min(vertices)), float(np.max(vertices))
+        grid = np.linspace(lo, hi, samples + 1)
+    else:
+        grid = np.linspace(-math.pi, math.pi, samples, endpoint=False)
+    return np.unique(np.concatenate([grid, vertices]))
+
+
+def certify_observer(g: Gains, o: ObserverGains, *, margin: float = DEFAULT_MARGIN,
+                     pole_tol: float = DEFAULT_POLE_TOL, samples: int = DEFAULT_SAMPLES,
+                     noise_std: np.ndarray | None = None) -> Check:
+    """Certify one observer of a gain set (see the module docstring for what is checked)."""
+    ck = Check(o.name)
+    S = [STATE_INDEX[s] for s in o.lyapunov_states]
+    D = [STATE_INDEX[s] for s in o.dead_reckoned_states]
+    C = output_matrix(o.channels)
+    Cs = C[:, S]
+    p = Cs.shape[0]
+    h = len(g.vertices_rad)
+    dt = g.sample_time_s
+    T1, T2 = _pinv_T(Cs)
+    err = np.abs(T1 + T2 @ Cs - np.eye(len(S))).max()
+    ck.figures["t1_t2c_error"] = float(err)
+    if err > DEFAULT_STRUCT_TOL:
+        ck.fail(f"T1 + T2 C differs from I by {err:.2e}")
+    if np.abs(o.T2[S] - T2).max() > DEFAULT_STRUCT_TOL or (D and np.abs(o.T2[D]).max() > 0):
+        ck.fail("stored T2 is not pinv([I; C]) of the observer's channels")
+    P = 0.5 * (o.P + o.P.T)
+    if np.linalg.eigvalsh(P)[0] <= 0:
+        ck.fail("P is not positive definite")
+    if noise_std is None:
+        noise_std = np.array([c["noise_std"] for c in g.channels
+                              if c["name"] in o.channels])
+        order = [c["name"] for c in g.channels if c["name"] in o.channels]
+        noise_std = noise_std[[order.index(c) for c in o.channels]]
+    Sv = np.diag(noise_std)
+    IC = np.eye(p) - Cs @ T2
+    gam2 = o.gamma ** 2
+    worst = -np.inf
+    worst_rel = -np.inf
+    Ns_list, Phis = [], []
+    struct_err = 0.0
+    for i in range(h):
+        A, B, R = g.A[i], g.B[i], g.R[i]
+        As, Rs = A[np.ix_(S, S)], R[S]
+        Ks = o.K[i][S]
+        Ns = T1 @ As - Ks @ Cs
+        Ns_list.append(Ns)
+        # structure of the stored full-size matrices
+        N_ref = np.zeros((N_STATE, N_STATE))
+        N_ref[np.ix_(S, S)] = Ns
+        G_ref = np.zeros((N_STATE, B.shape[1]))
+        G_ref[S] = T1 @ B[S]
+        L_ref = np.zeros((N_STATE, p))
+        L_ref[S] = Ks + Ns @ T2
+        if D:
+            N_ref[np.ix_(D, S)] = A[np.ix_(D, S)]
+            G_ref[D] = B[D]
+            L_ref[D] = A[np.ix_(D, S)] @ T2
+        Phi, Gu, Gy = _zoh(N_ref, G_ref, L_ref, dt)
+        for name, mine, theirs in (("N", N_ref, o.N[i]), ("G", G_ref, o.G[i]),
+                                   ("L", L_ref, o.L[i]), ("Phi", Phi, o.Phi[i]),
+                                   ("Gamma_u", Gu, o.Gamma_u[i]), ("Gamma_y", Gy, o.Gamma_y[i])):
+            e = float(np.abs(mine - theirs).max() / max(1.0, np.abs(mine).max()))
+            struct_err = max(struct_err, e)
+            if e > 1e-7:
+                ck.fail(f"vertex {i}: stored {name} differs from its definition by {e:.2e}")
+        Phis.append(Phi[np.ix_(S, S)])
+        # LMIs with Phi_i = P K_i
+        PN = P @ Ns
+        He = PN + PN.T
+        PL = P @ (Ks @ IC + T1 @ As @ T2)
+        nd = Rs.shape[1]
+        nS = len(S)
+        Z = np.zeros
+        H = np.block([
+            [He, P @ T1 @ Rs, -PL @ Sv, Cs.T],
+            [(P @ T1 @ Rs).T, -gam2 * np.eye(nd), Z((nd, p)), Z((nd, p))],
+            [-(PL @ Sv).T, Z((p, nd)), -gam2 * np.eye(p), Z((p, p))],
+            [Cs, Z((p, nd)), Z((p, p)), -np.eye(p)],
+        ])
+        for label, M in (("hinf", H), ("decay", He + 2 * o.alpha * P),
+                         ("disk", np.block([[-o.radius * P, PN], [PN.T, -o.radius * P]]))):
+            lm, rel = _lmax(M)
+            worst, worst_rel = max(worst, lm), max(worst_rel, rel)
+            if rel > -margin:
+                ck.fail(f"vertex {i}: {label} LMI not negative definite "
+                        f"(largest eigenvalue {lm:.3e}, {rel:.3e} of its scale)")
+        # discrete common Lyapunov function
+        lm, rel = _lmax(Phis[-1].T @ P @ Phis[-1] - P)
+        worst_disc = lm
+        if rel > -margin:
+            ck.fail(f"vertex {i}: discrete Lyapunov condition Phi^T P Phi - P fails "
+                    f"(largest eigenvalue {lm:.3e})")
+        ck.figures.setdefault("max_discrete_lyapunov_eig", -np.inf)
+        ck.figures["max_discrete_lyapunov_eig"] = max(ck.figures["max_discrete_lyapunov_eig"],
+                                                      worst_disc)
+    ck.figures["structure_error"] = struct_err
+    ck.figures["max_lmi_eig"] = worst
+    ck.figures["max_lmi_eig_rel"] = worst_rel
+    # poles over the heading circle
+    psis = _headings(g.vertices_rad, samples, span_only=False)
+    re_max, re_min, abs_max, rho_max = -np.inf, np.inf, 0.0, 0.0
+    for psi in psis:
+        mu = scheduling_weights(float(psi), g.vertices_rad, g.sigma_rad)
+        ev = np.linalg.eigvals(np.tensordot(mu, np.stack(Ns_list), axes=1))
+        re_max, re_min = max(re_max, ev.real.max()), min(re_min, ev.real.min())
+        abs_max = max(abs_max, np.abs(ev).max())
+        rho = np.abs(np.linalg.eigvals(np.tensordot(mu, np.stack(Phis), axes=1))).max()
+        rho_max = max(rho_max, rho)
+    ck.figures.update(max_pole_real=float(re_max), min_pole_real=float(re_min),
+                      max_pole_abs=float(abs_max), discrete_spectral_radius=float(rho_max),
+                      headings_checked=int(len(psis)), max_gain=float(np.abs(o.K).max()))
+    if re_max > -o.alpha * (1 - pole_tol):
+        ck.fail(f"a pole has real part {re_max:.4g} > -alpha = {-o.alpha}")
+    if abs_max > o.radius * (1 + pole_tol):
+        ck.fail(f"a pole has magnitude {abs_max:.4g} > radius {o.radius}")
+    if rho_max >= 1.0:
+        ck.fail(f"discrete update unstable: spectral radius {rho_max:.6f}")
+    return ck
+
+
+def _tracker_models(g: Gains, t: TrackerGains, psis: np.ndarray):
+    """Closed-loop continuous matrices at each heading, as the companion applies the gains."""
+    af = airframe_from_dict({k: v for k, v in g.airframe.items() if k != "sha256"},
+                            source="gains airframe")
+    nt = len(t.tracked_states)
+    Ct = np.zeros((nt, N_STATE))
+    for k, s in enumerate(t.tracked_states):
+        Ct[k, STATE_INDEX[s]] = 1.0
+    out = []
+    for psi in psis:
+        A, B = linearise(af, float(psi))
+        Ac = np.block([[A, np.zeros((N_STATE, nt))], [-Ct, np.zeros((nt, nt))]])
+        Bc = np.vstack([B, np.zeros((nt, B.shape[1]))])
+        if t.formulation == "heading-frame":
+            K = t.K[0] @ heading_transform(float(psi))
+        else:
+            mu = scheduling_weights(float(psi), t.vertices_rad, t.sigma_rad)
+            K = np.tensordot(mu, t.K, axes=1)
+        out.append((A, B, Ac, Bc, Ct, K))
+    return out
+
+
+def certify_tracker(g: Gains, *, margin: float = DEFAULT_MARGIN,
+                    pole_tol: float = DEFAULT_POLE_TOL, samples: int = DEFAULT_SAMPLES) -> Check:
+    """Certify the tracker of a gain set (see the module docstring)."""
+    t = g.tracker
+    ck = Check("tracker")
+    af = airframe_from_dict({k: v for k, v in g.airframe.items() if k != "sha256"},
+                            source="gains airframe")
+    verts = np.asarray(t.vertices_rad)
+    nt = len(t.tracked_states)
+    # LMIs are checked in the design coordinates x~ = Sm x_c (a congruence: same signs, but
+    # the conditioning the solver saw rather than the SI one).
+    Sm = t.scaling
+    Smi = np.linalg.inv(Sm)
+    X = Sm @ (0.5 * (t.X + t.X.T)) @ Sm.T
+    if np.linalg.eigvalsh(X)[0] <= 0:
+        ck.fail("X is not positive definite")
+    rho_in, radius = t.input_weight, t.radius
+    worst, worst_rel = -np.inf, -np.inf
+    Bs = []
+    Ct = np.zeros((nt, N_STATE))
+    for k, s in enumerate(t.tracked_states):
+        Ct[k, STATE_INDEX[s]] = 1.0
+    stacks = []
+    for psi in verts:
+        A, B = linearise(af, float(psi))
+        Ac = np.block([[A, np.zeros((N_STATE, nt))], [-Ct, np.zeros((nt, nt))]])
+        Bc = np.vstack([B, np.zeros((nt, B.shape[1]))])
+        Rc = np.vstack([g.R[0], np.zeros((nt, g.R.shape[2]))])
+        stacks.append((Sm @ Ac @ Smi, Sm @ Bc, Sm @ Rc))
+        Bs.append(Bc)
+    Acs = np.stack([a for a, _, _ in stacks])
+    Bcs = np.stack([b for _, b, _ in stacks])
+    Rcs = np.stack([r for _, _, r in stacks])
+    # The design is block-diagonal over the decoupled blocks of the augmented model; recompute
+    # them here and check that X and K respect them before checking each block's LMIs.
+    raw = [(np.block([[linearise(af, float(psi))[0], np.zeros((N_STATE, nt))],
+                      [-Ct, np.zeros((nt, nt))]]), bc) for psi, bc in zip(verts, Bs)]
+    blocks = decoupled_blocks(np.stack([a for a, _ in raw]),
+                              np.transpose(np.stack(Bs), (0, 2, 1)),
+                              np.vstack([g.R[0], np.zeros((nt, g.R.shape[2]))]).T)
+    n = X.shape[0]
+    mask = np.zeros((n, n), dtype=bool)
+    for blk in blocks:
+        mask[np.ix_(blk, blk)] = True
+    off = float(np.abs(X[~mask]).max()) if np.any(~mask) else 0.0
+    if off > 1e-9 * max(1.0, float(np.abs(X).max())):
+        ck.fail(f"X couples decoupled blocks (largest off-block entry {off:.2e})")
+    for blk in blocks:
+        inputs = [k for k in range(Bcs.shape[2]) if np.any(Bcs[:, blk, k] != 0)]
+        Xb = X[np.ix_(blk, blk)]
+        Smi_b = Smi[np.ix_(blk, blk)]
+        disturbed = bool(np.any(np.abs(Rcs[:, blk]) > 0))
+        for i in range(len(verts)):
+            Ab = Acs[i][np.ix_(blk, blk)]
+            Bb = Bcs[i][np.ix_(blk, inputs)]
+            Rb = Rcs[i][blk]
+            Kt = (t.K[i] @ Smi)[np.ix_(inputs, blk)]
+            Xi = Kt @ Xb
+            AX = Ab @ Xb - Bb @ Xi
+            Zi = AX + AX.T
+            checks = [("decay", Zi + 2 * t.alpha * Xb)]
+            if disturbed:
+                Zo = np.vstack([Smi_b @ Xb, -rho_in * Xi]) if rho_in > 0 else Smi_b @ Xb
+                nz = Zo.shape[0]
+                checks.append(("corollary 4.1", np.block([
+                    [Zi + Rb @ Rb.T + 2 * t.alpha * Xb, Zo.T], [Zo, -t.gamma ** 2 * np.eye(nz)]])))
+            if radius > 0:
+                checks.append(("disk", np.block([[-radius * Xb, AX], [AX.T, -radius * Xb]])))
+            for label, Mx in checks:
+                lm, rel = _lmax(Mx)
+                worst, worst_rel = max(worst, lm), max(worst_rel, rel)
+                if rel > -margin:
+                    ck.fail(f"vertex {i}, block {blk}: {label} LMI not negative definite "
+                            f"(largest eigenvalue {lm:.3e}, {rel:.3e} of its scale)")
+    b_err = max(float(np.abs(b - Bs[0]).max()) for b in Bs)
+    ck.figures["input_matrix_spread"] = b_err
+    if b_err > 1e-12:
+        ck.fail(f"B_ci differ between vertices by {b_err:.2e}: vertex LMIs are not sufficient")
+    ck.figures.update(max_lmi_eig=worst, max_lmi_eig_rel=worst_rel)
+    span_only = t.formulation != "heading-frame"
+    psis = _headings(verts, samples, span_only=span_only)
+    dt = g.sample_time_s
+    re_max, re_min, abs_max, rho_max = -np.inf, np.inf, 0.0, 0.0
+    for A, B, Ac, Bc, Ct, K in _tracker_models(g, t, psis):
+        ev = np.linalg.eigvals(Ac - Bc @ K)
+        re_max, re_min = max(re_max, ev.real.max()), min(re_min, ev.real.min())
+        abs_max = max(abs_max, np.abs(ev).max())
+        # discrete loop the companion runs: ZOH plant, forward-Euler integrator
+        M = np.zeros((N_STATE + B.shape[1], N_STATE + B.shape[1]))
+        M[:N_STATE, :N_STATE], M[:N_STATE, N_STATE:] = A, B
+        E = sla.expm(M * dt)
+        Ad, Bd = E[:N_STATE, :N_STATE], E[:N_STATE, N_STATE:]
+        Acl = np.block([[Ad, np.zeros((N_STATE, nt))], [-dt * Ct, np.eye(nt)]])
+        Acl = Acl - np.vstack([Bd, np.zeros((nt, B.shape[1]))]) @ K
+        rho_max = max(rho_max, float(np.abs(np.linalg.eigvals(Acl)).max()))
+    ck.figures.update(max_pole_real=float(re_max), min_pole_real=float(re_min),
+                      max_pole_abs=float(abs_max), discrete_spectral_radius=rho_max,
+                      headings_checked=int(len(psis)), max_gain=float(np.abs(t.K).max()),
+                      heading_range_rad=[float(psis.min()), float(psis.max())])
+    if re_max > -t.alpha * (1 - pole_tol):
+        ck.fail(f"a closed-loop pole has real part {re_max:.4g} > -alpha = {-t.alpha}")
+    if radius > 0 and abs_max > radius * (1 + pole_tol):
+        ck.fail(f"a closed-loop pole has magnitude {abs_max:.4g} > radius {radius}")
+    if rho_max >= 1.0:
+        ck.fail(f"discrete closed loop unstable: spectral radius {rho_max:.6f}")
+    return ck
+
+
+def certify(g: Gains, **kw) -> dict[str, Check]:
+    """Certify every observer and the tracker; keys are observer names and ``tracker``."""
+    out = {o.name: certify_observer(g, o, **kw) for o in g.observers}
+    out["tracker"] = certify_tracker(g, **{k: v for k, v in kw.items() if k != "noise_std"})
+    return out

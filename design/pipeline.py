@@ -1,0 +1,186 @@
+"""The design pipeline as explicit stages: model -> LPV -> LMIs -> certificate -> gains file.
+
+Each stage is a function you can call and test alone; :func:`run_design` chains them.
+"""
+
+from __future__ import annotations
+
+import datetime as _dt
+import logging
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from design import gains as gains_io
+from design.certificate import Check, certify
+from design.conventions import INPUT_NAMES, STATE_NAMES, TRACKED_STATES
+from design.lpv import DEFAULT_VERTICES_RAD, LPVModel, build_lpv
+from design.measurements import (CHANNEL_NAMES, CHANNELS, DEFAULT_MONITORED_SENSORS,
+                                 channels_without)
+from design.synthesis import (DEFAULT_OBSERVER_ALPHA, DEFAULT_OBSERVER_RADIUS,
+                              DEFAULT_SAMPLE_TIME_S, DEFAULT_SOLVER, DEFAULT_TRACKER_ALPHA,
+                              DEFAULT_TRACKER_INPUT_WEIGHT, DEFAULT_TRACKER_RADIUS,
+                              observer_matrices, observer_structure, synthesize_observer,
+                              synthesize_tracker, zoh)
+from design.vehicle import Airframe, load_airframe
+
+log = logging.getLogger(__name__)
+
+
+@dataclass
+class DesignOptions:
+    """Every knob of the design, with the defaults of SPEC sections 5 and 6."""
+
+    airframe: str = "paper"
+    vertices_deg: tuple[float, ...] = tuple(float(np.degrees(v)) for v in DEFAULT_VERTICES_RAD)
+    sigma_deg: float | None = None
+    sample_time_s: float = DEFAULT_SAMPLE_TIME_S
+    monitored_sensors: tuple[str, ...] = DEFAULT_MONITORED_SENSORS
+    channels: tuple[str, ...] = CHANNEL_NAMES
+    observer_alpha: float = DEFAULT_OBSERVER_ALPHA
+    observer_radius: float = DEFAULT_OBSERVER_RADIUS
+    noise_channel: bool = True
+    tracker_formulation: str = "heading-frame"
+    tracker_vertices_deg: tuple[float, ...] | None = None
+    tracker_alpha: float = DEFAULT_TRACKER_ALPHA
+    tracker_radius: float = DEFAULT_TRACKER_RADIUS
+    tracker_input_weight: float = DEFAULT_TRACKER_INPUT_WEIGHT
+    solver: str = DEFAULT_SOLVER
+
+
+@dataclass
+class DesignReport:
+    """What a design run produced: the gains, the certificate, and the timings."""
+
+    gains: gains_io.Gains
+    checks: dict[str, Check]
+    solve_seconds: dict[str, float]
+    options: DesignOptions
+    extra: dict[str, Any] = field(default_factory=dict)
+
+    @property
+    def certified(self) -> bool:
+        return all(c.passed for c in self.checks.values())
+
+    def summary(self) -> dict[str, Any]:
+        """The ``--json`` object of ``python -m design``."""
+        obs = []
+        for o in self.gains.observers:
+            ck = self.checks[o.name]
+            obs.append({"name": o.name, "gamma": o.gamma,
+                        "max_lmi_eig": ck.figures["max_lmi_eig"],
+                        "max_pole_real": ck.figures["max_pole_real"],
+                        "min_pole_real": ck.figures["min_pole_real"],
+                        "max_gain": ck.figures["max_gain"],
+                        "dead_reckoned_states": list(o.dead_reckoned_states),
+                        "certified": ck.passed, "failures": ck.failures})
+        t = self.gains.tracker
+        tk = self.checks["tracker"]
+        return {
+            "airframe": self.gains.airframe["name"],
+            "observers": obs,
+            "tracker": {"formulation": t.formulation, "gamma": t.gamma, "alpha": t.alpha,
+                        "max_lmi_eig": tk.figures["max_lmi_eig"],
+                        "max_pole_real": tk.figures["max_pole_real"],
+                        "min_pole_real": tk.figures["min_pole_real"],
+                        "max_gain": tk.figures["max_gain"],
+                        "certified": tk.passed, "failures": tk.failures},
+            "solve_seconds": self.solve_seconds,
+            "certified": self.certified,
+        }
+
+
+def stage_model(opts: DesignOptions) -> tuple[Airframe, LPVModel]:
+    """Airframe file -> LPV vertices."""
+    af = load_airframe(opts.airframe)
+    model = build_lpv(af, np.radians(opts.vertices_deg),
+                      None if opts.sigma_deg is None else float(np.radians(opts.sigma_deg)))
+    return af, model
+
+
+def stage_observers(model: LPVModel, opts: DesignOptions
+                    ) -> tuple[list[gains_io.ObserverGains], dict[str, float]]:
+    """One observer with every channel, then one per monitored sensor (GOS, eq. 24-25)."""
+    out, secs = [], {}
+    for sensor in (None, *opts.monitored_sensors):
+        name = gains_io.observer_name(sensor)
+        chans = channels_without(sensor, opts.channels)
+        st = observer_structure(model, chans, sensor)
+        res = synthesize_observer(model, st, alpha=opts.observer_alpha,
+                                  radius=opts.observer_radius, noise_channel=opts.noise_channel,
+                                  solver=opts.solver)
+        secs[name] = res.solve_s
+        mats = observer_matrices(model, res)
+        Phi, Gu, Gy = zoh(mats["N"], mats["G"], mats["L"], opts.sample_time_s)
+        K_full = np.zeros((model.h, len(STATE_NAMES), len(chans)))
+        K_full[:, list(st.feedback_states)] = res.K
+        out.append(gains_io.ObserverGains(
+            name=name, excluded_sensor=sensor, channels=chans,
+            dead_reckoned_states=tuple(STATE_NAMES[j] for j in st.dead_reckoned),
+            lyapunov_states=tuple(STATE_NAMES[j] for j in st.feedback_states),
+            gamma=res.gamma, alpha=res.alpha, radius=res.radius, T2=mats["T2"], W=res.W,
+            N=mats["N"], G=mats["G"], L=mats["L"], K=K_full, Phi=Phi, Gamma_u=Gu, Gamma_y=Gy,
+            P=res.P, certificate={"solver": res.solver, "solver_status": res.status}))
+        log.info("observer %-8s gamma=%.4g  solve %.2f s  dead-reckoned %s", name, res.gamma,
+                 res.solve_s, [STATE_NAMES[j] for j in st.dead_reckoned] or "-")
+    return out, secs
+
+
+def stage_tracker(af: Airframe, model: LPVModel, opts: DesignOptions
+                  ) -> tuple[gains_io.TrackerGains, float]:
+    """Corollary 4.1 in the chosen formulation."""
+    verts = None if opts.tracker_vertices_deg is None else np.radians(opts.tracker_vertices_deg)
+    res = synthesize_tracker(af, model, formulation=opts.tracker_formulation,
+                             vertices_rad=verts, alpha=opts.tracker_alpha,
+                             radius=opts.tracker_radius, input_weight=opts.tracker_input_weight,
+                             solver=opts.solver)
+    log.info("tracker (%s) gamma_c=%.4g  solve %.2f s", res.formulation, res.gamma, res.solve_s)
+    return gains_io.TrackerGains(
+        formulation=res.formulation, tracked_states=TRACKED_STATES,
+        vertices_rad=res.vertices_rad, sigma_rad=res.sigma_rad, K=res.K, gamma=res.gamma,
+        alpha=res.alpha, radius=res.radius, input_weight=opts.tracker_input_weight, X=res.X,
+        scaling=res.scaling,
+        certificate={"solver": res.solver, "solver_status": res.status,
+                     "blocks": res.extra.get("blocks")}), res.solve_s
+
+
+def stage_certify(g: gains_io.Gains) -> dict[str, Check]:
+    """Independent certificate; the results are written into the gain set."""
+    checks = certify(g)
+    for o in g.observers:
+        o.certificate.update(checks[o.name].as_dict())
+    g.tracker.certificate.update(checks["tracker"].as_dict())
+    g.certified = all(c.passed for c in checks.values())
+    return checks
+
+
+def run_design(opts: DesignOptions | None = None) -> DesignReport:
+    """Run every stage; nothing is written (see :func:`design.gains.save`)."""
+    opts = opts or DesignOptions()
+    t0 = time.perf_counter()
+    af, model = stage_model(opts)
+    observers, secs = stage_observers(model, opts)
+    tracker, t_secs = stage_tracker(af, model, opts)
+    secs["tracker"] = t_secs
+    secs["total_solve"] = float(sum(secs.values()))
+    g = gains_io.Gains(
+        created_utc=_dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds"),
+        airframe={**asdict(af), "sha256": af.digest()}, model_sha256=model.digest(),
+        sample_time_s=opts.sample_time_s, trim_input=model.u0, vertices_rad=model.vertices_rad,
+        sigma_rad=model.sigma_rad, A=model.A, B=model.B, R=model.R,
+        channels=[asdict(c) for c in CHANNELS if c.name in opts.channels],
+        monitored_sensors=tuple(opts.monitored_sensors), observers=observers, tracker=tracker,
+        certified=False, solve_seconds=secs, state_names=STATE_NAMES, input_names=INPUT_NAMES)
+    secs["design_wall"] = time.perf_counter() - t0
+    checks = stage_certify(g)
+    secs["certificate"] = time.perf_counter() - t0 - secs["design_wall"]
+    secs["total_wall"] = time.perf_counter() - t0
+    return DesignReport(g, checks, secs, opts)
+
+
+def write(report: DesignReport, path: str | Path) -> Path:
+    """Write the gains file of a design report."""
+    return gains_io.save(report.gains, path)

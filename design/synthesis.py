@@ -1,0 +1,545 @@
+r"""LMI syntheses (cvxpy + clarabel): the robust LPV observer bank and the integral tracker.
+
+Observer (paper Theorem 3.1, extended as SPEC section 5 requires)
+----------------------------------------------------------------
+For an observer driven by channels ``C`` (p x n) the internal error
+:math:`\varepsilon = T_1 x - z` obeys, with measurement noise :math:`v = S_v \tilde v`,
+
+.. math::
+    \dot\varepsilon = \sum_i \mu_i \left[N_i \varepsilon + T_1 R_i d - L_i S_v \tilde v\right],
+    \qquad r = W C \varepsilon + W (I - C T_2) S_v \tilde v,
+
+    N_i = T_1 A_i - K_i C,\quad L_i = K_i (I - C T_2) + T_1 A_i T_2 .
+
+With :math:`\Phi_i = P K_i` (so :math:`P L_i = \Phi_i (I - C T_2) + P T_1 A_i T_2`) the
+conditions, for every vertex i, are all linear in :math:`(P, \Phi_i, \gamma^2)`:
+
+* H-infinity from ``(d, noise)`` to the residual (the paper's LMI 18 with the noise channel
+  added, which bounds the gains: a large K amplifies noise);
+* decay rate :math:`\alpha`: :math:`\mathrm{He}(P N_i) + 2 \alpha P < 0`;
+* disk :math:`|\lambda| < \rho` (Chilali-Gahinet):
+  :math:`[[-\rho P, P N_i], [N_i^T P, -\rho P]] < 0`; ``rho`` is chosen so that the ZOH update
+  at the companion's sample time is accurate (``rho * dt`` well below 1);
+* :math:`I \le P \le p_{max} I`.
+
+Strictness is a margin ``eps`` (``M <= -eps I``), and every block is expressed in scaled
+coordinates (states divided by their typical magnitude) so that the entries of the LMIs are of
+order one; the certificate (:mod:`design.certificate`) re-checks everything in SI units.
+
+States that no measurement reaches and that feed no other state (x when the x sensor is
+dropped, y for y) are not observable; the observer is designed on the observable subsystem
+and those states are dead-reckoned from the estimated velocity (rows of the model), see
+:func:`observer_structure`.  Why not a redundant source: a quadrotor has no second
+horizontal-position sensor in this rig; z keeps the barometer and psi the magnetometer.
+
+Tracker (Corollary 4.1)
+-----------------------
+:math:`X > 0`, :math:`\Xi_i` (``K_i = \Xi_i X^{-1}``):
+
+.. math::
+    \begin{bmatrix} Z_i + R_{ci} R_{ci}^T + 2\alpha X & X C_z^T \\ * & -\gamma_c^2 I\end{bmatrix} < 0,
+    \quad Z_i = X A_{ci}^T + A_{ci} X - B_{ci}\Xi_i - \Xi_i^T B_{ci}^T
+
+plus a disk ``|lambda| < rho_c`` keeping the gains inside what the sample rate supports.  The
+cross terms of the paper's "for all i, j" vanish here because ``B_ci`` is the same at every
+vertex (the hover input matrix does not depend on yaw): :math:`\sum_{ij}\mu_i\mu_j(A_i - B K_j)
+= \sum_i \mu_i (A_i - B K_i)`, so the vertex conditions are sufficient; the certificate checks
+that ``B_ci`` is indeed common.  Two formulations:
+
+* ``heading-frame`` (default): errors expressed in the yaw-aligned frame; the hover model is
+  then yaw-invariant (``T(psi) A_c(psi) T(psi)^-1 = A_c(0)``) and one gain is certified for
+  every heading of a full turn.
+* ``paper-lpv``: the paper's vertex gains blended by mu over the tracker's own vertices; a
+  common X is feasible for spans up to about a quarter turn (SPEC section 6).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import logging
+import math
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+import scipy.linalg as sla
+
+from design.conventions import N_INPUT, N_STATE, STATE_NAMES, TRACKED_INDEX, TRACKED_STATES
+from design.errors import InfeasibleLMIError
+from design.lpv import LPVModel, build_lpv, scheduling_weights
+from design.measurements import CHANNEL_INDEX, CHANNELS, output_matrix
+
+log = logging.getLogger(__name__)
+
+#: Defaults in one named place (SPEC sections 5 and 6).
+DEFAULT_SAMPLE_TIME_S = 1.0 / 250.0
+DEFAULT_OBSERVER_ALPHA = 2.0           # 1/s, decay rate of the estimation error
+DEFAULT_OBSERVER_RADIUS = 60.0         # rad/s, pole disk (rho * dt = 0.24 at 250 Hz)
+DEFAULT_TRACKER_ALPHA = 2.0            # 1/s, the paper's alpha
+DEFAULT_TRACKER_RADIUS = 10.0          # rad/s: keeps the gains (and the noise they pass) moderate
+DEFAULT_TRACKER_INPUT_WEIGHT = 0.1     # 1/N: weight of the input in the tracker's output
+DEFAULT_P_MAX = 1.0e4                  # bound on the Lyapunov matrix (scaled coordinates)
+DEFAULT_EPS = 1.0e-6                   # strictness margin of every LMI
+DEFAULT_SOLVER = "CLARABEL"
+
+#: Typical magnitudes used to scale states (m, rad, m/s, rad/s): all order one for a quadrotor
+#: that flies a few metres at a few m/s, so scaling is the identity unless an airframe needs it.
+STATE_SCALE = np.ones(N_STATE)
+
+#: Decoupled blocks are often the same problem in several observers (the vertical block of
+#: every observer that keeps z, say): each distinct block LMI is solved once per process.
+_BLOCK_CACHE: dict[str, tuple] = {}
+
+# Our status words for the solver's (one table, as cvxpy does for its solvers).
+_STATUS = {
+    "optimal": "optimal",
+    "optimal_inaccurate": "inaccurate",
+    "infeasible": "infeasible",
+    "infeasible_inaccurate": "infeasible",
+    "unbounded": "unbounded",
+    "unbounded_inaccurate": "unbounded",
+}
+
+
+@dataclass
+class ObserverStructure:
+    """Which states an observer estimates with feedback and which it dead-reckons."""
+
+    excluded_sensor: str | None
+    channels: tuple[str, ...]
+    C: np.ndarray                   # (p, 12)
+    feedback_states: tuple[int, ...]   # S: observable subsystem
+    dead_reckoned: tuple[int, ...]     # D: propagated open loop
+
+
+@dataclass
+class ObserverResult:
+    structure: ObserverStructure
+    gamma: float
+    alpha: float
+    radius: float
+    P: np.ndarray                   # (nS, nS), SI coordinates
+    K: np.ndarray                   # (h, nS, p)
+    T1: np.ndarray                  # (nS, nS)
+    T2: np.ndarray                  # (nS, p)
+    W: np.ndarray                   # (p, p)
+    noise_std: np.ndarray           # (p,)
+    status: str
+    solve_s: float
+    setup_s: float
+    solver: str
+
+
+@dataclass
+class TrackerResult:
+    formulation: str
+    vertices_rad: np.ndarray
+    sigma_rad: float
+    A: np.ndarray                   # (h, 16, 16) augmented
+    B: np.ndarray                   # (h, 16, 4)
+    R: np.ndarray                   # (h, 16, nd)
+    K: np.ndarray                   # (h, 4, 16)
+    X: np.ndarray                   # (16, 16), SI coordinates
+    scaling: np.ndarray             # (16, 16): design coordinates x~ = scaling @ x_c
+    gamma: float
+    alpha: float
+    radius: float
+    status: str
+    solve_s: float
+    setup_s: float
+    solver: str
+    extra: dict = field(default_factory=dict)
+
+
+# --------------------------------------------------------------------------- helpers
+def _sym(M):
+    """Symmetric part of a cvxpy expression (LMIs must be visibly symmetric for cvxpy)."""
+    return 0.5 * (M + M.T)
+
+
+def _solve(problem, which: str, solver: str, hint: str, **opts) -> tuple[str, float]:
+    import cvxpy as cp  # solver imports stay inside the functions that need them
+
+    t0 = time.perf_counter()
+    try:
+        problem.solve(solver=getattr(cp, solver), **opts)
+    except cp.error.SolverError as exc:
+        raise InfeasibleLMIError(which, f"solver error: {exc}", hint) from exc
+    dt = time.perf_counter() - t0
+    st = problem.solver_stats
+    log.debug("%s: %s in %.3f s (solver %.3f s, %s iterations)", which, problem.status, dt,
+              st.solve_time or float("nan"), st.num_iters)
+    status = _STATUS.get(problem.status, problem.status)
+    if status not in ("optimal", "inaccurate"):
+        raise InfeasibleLMIError(which, problem.status, hint)
+    return status, dt
+
+
+def pinv_T(C: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """[T1 T2] = pinv([I; C]) (eq. 12), so that T1 + T2 C = I."""
+    n = C.shape[1]
+    T = np.linalg.pinv(np.vstack([np.eye(n), C]))
+    return T[:, :n], T[:, n:]
+
+
+def observer_structure(model: LPVModel, channels: tuple[str, ...],
+                       excluded_sensor: str | None) -> ObserverStructure:
+    """Split states into the observable subsystem and the dead-reckoned states.
+
+    A state is dead-reckoned when no channel measures it and no other state depends on it
+    (its column of every A_i is zero): it is then unobservable, and propagating it from the
+    model rows (``x' = u``) is exact in the linear model.  Any other unobservable mode is an
+    error that names the observer and the states (PBH test at every vertex).
+    """
+    C = output_matrix(channels)
+    measured = np.any(C != 0, axis=0)
+    offdiag = np.abs(model.A) * (1.0 - np.eye(N_STATE))
+    feeds = np.any(offdiag > 0, axis=(0, 1))  # column j non-zero off the diagonal
+    dead = tuple(j for j in range(N_STATE) if not measured[j] and not feeds[j])
+    keep = tuple(j for j in range(N_STATE) if j not in dead)
+    Cs = C[:, keep]
+    for i, Ai in enumerate(model.A):
+        As = Ai[np.ix_(keep, keep)]
+        ev = np.linalg.eigvals(As)
+        for lam in ev:
+            M = np.vstack([As - lam * np.eye(len(keep)), Cs])
+            if np.linalg.matrix_rank(M, tol=1e-9) < len(keep):
+                _, _, vh = np.linalg.svd(M)
+                mode = np.abs(vh[-1])
+                names = [STATE_NAMES[keep[j]] for j in np.argsort(-mode)[:3] if mode[j] > 1e-6]
+                raise InfeasibleLMIError(
+                    f"observer {excluded_sensor or 'nominal'}", "unobservable",
+                    f"mode at eigenvalue {lam:.3g} (states {names}) is unobservable at vertex "
+                    f"{i} from channels {list(channels)}; add a channel that measures it "
+                    f"(e.g. z_baro for z, psi_mag for psi)")
+    return ObserverStructure(excluded_sensor, tuple(channels), C, keep, dead)
+
+
+# --------------------------------------------------------------------------- decoupling
+def decoupled_blocks(A: np.ndarray, *maps: np.ndarray) -> list[list[int]]:
+    """Partition state indices into blocks that no matrix couples.
+
+    ``A`` is a vertex stack (h, n, n); each of ``maps`` is an (r, n) or (h, r, n) matrix
+    (an output map, or a transposed input/disturbance map) whose rows tie together the states
+    they touch.  At hover the quadrotor splits into lateral, vertical and heading blocks (and
+    in the yaw-aligned frame the lateral block into two axes).  Solving the LMIs per block
+    with a block-diagonal Lyapunov matrix gives the same pole-region guarantee for the whole
+    system, and the H-infinity bound of a block-diagonal system is the largest block bound;
+    the block LMIs are far smaller, which is what keeps the design within seconds.
+    """
+    n = A.shape[-1]
+    parent = list(range(n))
+
+    def find(i: int) -> int:
+        while parent[i] != i:
+            parent[i] = parent[parent[i]]
+            i = parent[i]
+        return i
+
+    def union(i: int, j: int) -> None:
+        ri, rj = find(i), find(j)
+        if ri != rj:
+            parent[max(ri, rj)] = min(ri, rj)
+
+    coupled = np.any(np.abs(A) > 0, axis=0)
+    for i, j in zip(*np.nonzero(coupled | coupled.T)):
+        union(int(i), int(j))
+    for M in maps:
+        M2 = np.any(np.abs(M) > 0, axis=0) if M.ndim == 3 else np.abs(M) > 0
+        for row in M2:
+            idx = np.flatnonzero(row)
+            for j in idx[1:]:
+                union(int(idx[0]), int(j))
+    blocks: dict[int, list[int]] = {}
+    for i in range(n):
+        blocks.setdefault(find(i), []).append(i)
+    return sorted(blocks.values())
+
+
+# --------------------------------------------------------------------------- observer
+def _observer_block_lmis(A: np.ndarray, R: np.ndarray, C: np.ndarray, noise: np.ndarray, *,
+                         alpha: float, radius: float, noise_channel: bool, p_max: float,
+                         eps: float):
+    """cvxpy problem of Theorem 3.1 + region + noise channel for one decoupled block.
+
+    A: (h, nb, nb), R: (h, nb, nd), C: (pb, nb) (SI).  Returns (problem, P, [Phi_i], t, T1, T2).
+    """
+    import cvxpy as cp
+
+    h, nb, _ = A.shape
+    pb = C.shape[0]
+    T1, T2 = pinv_T(C)
+    IC = np.eye(pb) - C @ T2
+    Sv = np.diag(noise) if noise_channel else np.zeros((pb, pb))
+    P = cp.Variable((nb, nb), symmetric=True)
+    t = cp.Variable(nonneg=True)            # gamma^2
+    I_, Z = np.eye, np.zeros
+    cons = [P >> I_(nb), P << p_max * I_(nb)]
+    Phis = []
+    for i in range(h):
+        Ri = R[i]
+        nd = Ri.shape[1]
+        Phi = cp.Variable((nb, pb))
+        Phis.append(Phi)
+        PN = P @ (T1 @ A[i]) - Phi @ C
+        He = PN + PN.T
+        cons.append(_sym(He + 2 * alpha * P) << -eps * I_(nb))
+        cons.append(_sym(cp.bmat([[-radius * P, PN], [PN.T, -radius * P]])) << -eps * I_(2 * nb))
+        PL = Phi @ IC + P @ (T1 @ A[i] @ T2)
+        # Performance output C eps (the residual without its direct noise feedthrough, which
+        # no gain can change); its row [C, 0, 0, -I] of LMI 18 is Schur-complemented into the
+        # first block, giving an LMI of size nb + nd + pb instead of nb + nd + 2 pb.
+        H = cp.bmat([
+            [He + C.T @ C, P @ (T1 @ Ri), -PL @ Sv],
+            [(P @ (T1 @ Ri)).T, -t * I_(nd), Z((nd, pb))],
+            [-(PL @ Sv).T, Z((pb, nd)), -t * I_(pb)],
+        ])
+        cons.append(_sym(H) << -eps * I_(nb + nd + pb))
+    return cp.Problem(cp.Minimize(t), cons), P, Phis, t, T1, T2
+
+
+def synthesize_observer(model: LPVModel, structure: ObserverStructure, *,
+                        alpha: float = DEFAULT_OBSERVER_ALPHA,
+                        radius: float = DEFAULT_OBSERVER_RADIUS,
+                        noise_channel: bool = True,
+                        p_max: float = DEFAULT_P_MAX, eps: float = DEFAULT_EPS,
+                        solver: str = DEFAULT_SOLVER) -> ObserverResult:
+    """Solve Theorem 3.1 + pole region + noise channel for one observer (min gamma).
+
+    Solved per decoupled block (:func:`decoupled_blocks`); gamma is the largest block value.
+    """
+    t_setup = time.perf_counter()
+    S = list(structure.feedback_states)
+    chans = structure.channels
+    nS, p = len(S), len(chans)
+    A = model.A[:, S][:, :, S]
+    R = model.R[:, S]
+    C = structure.C[:, S]
+    noise = np.array([CHANNELS[CHANNEL_INDEX[c]].noise_std for c in chans])
+    blocks = decoupled_blocks(A, C, np.transpose(R, (0, 2, 1)))
+    P_full = np.zeros((nS, nS))
+    K = np.zeros((model.h, nS, p))
+    gamma2, solve_s, statuses = 0.0, 0.0, []
+    name = f"observer {structure.excluded_sensor or 'nominal'}"
+    setup_s = time.perf_counter() - t_setup
+    for blk in blocks:
+        rows = [k for k in range(p) if np.any(C[k, blk] != 0)]
+        if not rows:
+            raise InfeasibleLMIError(name, "unobservable",
+                                     f"states {[STATE_NAMES[S[j]] for j in blk]} have no channel")
+        args = (A[:, blk][:, :, blk], R[:, blk], C[np.ix_(rows, blk)], noise[rows])
+        settings = (alpha, radius, noise_channel, p_max, eps, solver)
+        key = hashlib.sha256(b"".join(np.ascontiguousarray(a).tobytes() for a in args)
+                             + repr([a.shape for a in args]).encode() + repr(settings).encode()
+                             ).hexdigest()
+        if key not in _BLOCK_CACHE:
+            t0 = time.perf_counter()
+            prob, P, Phis, t, _, _ = _observer_block_lmis(
+                *args, alpha=alpha, radius=radius, noise_channel=noise_channel, p_max=p_max,
+                eps=eps)
+            setup_s += time.perf_counter() - t0
+            status, dt = _solve(
+                prob, f"{name}, block {[STATE_NAMES[S[j]] for j in blk]}", solver,
+                f"relax the pole region (alpha={alpha} lower or radius={radius} higher), raise "
+                f"p_max={p_max}, or add channels (currently {list(chans)})")
+            Pv = np.asarray(P.value)
+            Pv = 0.5 * (Pv + Pv.T)
+            Kb = [np.linalg.solve(Pv, np.asarray(Ph.value)) for Ph in Phis]
+            _BLOCK_CACHE[key] = (status, dt, Pv, Kb, float(t.value))
+            solve_s += dt
+        else:
+            log.debug("%s, block %s: identical to a block solved before; reused", name,
+                      [STATE_NAMES[S[j]] for j in blk])
+        status, _, Pv, Kb, t_val = _BLOCK_CACHE[key]
+        statuses.append(status)
+        P_full[np.ix_(blk, blk)] = Pv
+        for i, Kbi in enumerate(Kb):
+            K[i][np.ix_(blk, rows)] = Kbi
+        gamma2 = max(gamma2, t_val)
+    T1, T2 = pinv_T(C)
+    W = np.diag(1.0 / noise)
+    status = "optimal" if all(s == "optimal" for s in statuses) else "inaccurate"
+    return ObserverResult(structure, math.sqrt(max(gamma2, 0.0)), alpha, radius, P_full, K,
+                          T1, T2, W, noise, status, solve_s, setup_s, solver)
+
+
+def observer_matrices(model: LPVModel, res: ObserverResult) -> dict[str, np.ndarray]:
+    """Full-size (12-state) continuous observer matrices N, G, L, T2 and the reduced K.
+
+    Rows of dead-reckoned states integrate the model rows from the estimate:
+    ``xhat_D' = A_DS xhat_S + B_D du`` with ``xhat_S = z_S + T2 y``.
+    """
+    S = list(res.structure.feedback_states)
+    D = list(res.structure.dead_reckoned)
+    Cs = res.structure.C[:, S]
+    p = Cs.shape[0]
+    h = model.h
+    N = np.zeros((h, N_STATE, N_STATE))
+    G = np.zeros((h, N_STATE, N_INPUT))
+    L = np.zeros((h, N_STATE, p))
+    T2 = np.zeros((N_STATE, p))
+    T2[S] = res.T2
+    for i in range(h):
+        A, B = model.A[i], model.B[i]
+        Ns = res.T1 @ A[np.ix_(S, S)] - res.K[i] @ Cs
+        N[i][np.ix_(S, S)] = Ns
+        G[i][S] = res.T1 @ B[S]
+        L[i][S] = res.K[i] + Ns @ res.T2
+        if D:
+            N[i][np.ix_(D, S)] = A[np.ix_(D, S)]
+            G[i][D] = B[D]
+            L[i][D] = A[np.ix_(D, S)] @ res.T2
+    return {"N": N, "G": G, "L": L, "T2": T2}
+
+
+def zoh(N: np.ndarray, G: np.ndarray, L: np.ndarray, dt: float) -> tuple[np.ndarray, ...]:
+    """Exact zero-order-hold discretisation of ``z' = N z + G u + L y`` (vertex stacks)."""
+    h, n, _ = N.shape
+    m, p = G.shape[2], L.shape[2]
+    Phi = np.zeros_like(N)
+    Gu = np.zeros_like(G)
+    Gy = np.zeros_like(L)
+    for i in range(h):
+        M = np.zeros((n + m + p, n + m + p))
+        M[:n, :n] = N[i]
+        M[:n, n:n + m] = G[i]
+        M[:n, n + m:] = L[i]
+        E = sla.expm(M * dt)
+        Phi[i], Gu[i], Gy[i] = E[:n, :n], E[:n, n:n + m], E[:n, n + m:]
+    return Phi, Gu, Gy
+
+
+# --------------------------------------------------------------------------- tracker
+def augmented_model(model: LPVModel) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(A_c, B_c, R_c) vertex stacks of the integral-comparator system (SPEC section 6)."""
+    h = model.h
+    nt = len(TRACKED_STATES)
+    Ct = np.zeros((nt, N_STATE))
+    for k, j in enumerate(TRACKED_INDEX):
+        Ct[k, j] = 1.0
+    n = N_STATE + nt
+    Ac = np.zeros((h, n, n))
+    Bc = np.zeros((h, n, N_INPUT))
+    Rc = np.zeros((h, n, model.R.shape[2]))
+    for i in range(h):
+        Ac[i][:N_STATE, :N_STATE] = model.A[i]
+        Ac[i][N_STATE:, :N_STATE] = -Ct
+        Bc[i][:N_STATE] = model.B[i]
+        Rc[i][:N_STATE] = model.R[i]
+    return Ac, Bc, Rc
+
+
+def _tracker_scaling(A: np.ndarray, B: np.ndarray, alpha: float) -> np.ndarray:
+    """Change of coordinates x~ = S x from the Cholesky factor of a shifted-LQR Riccati
+    solution: in those coordinates the closed loop is near-normal and the LMI entries are of
+    order one (unscaled, clarabel fails on feasible problems, SPEC section 6)."""
+    n = A.shape[0]
+    Pr = sla.solve_continuous_are(A + alpha * np.eye(n), B, np.eye(n), np.eye(B.shape[1]))
+    Lc = np.linalg.cholesky(0.5 * (Pr + Pr.T))
+    return Lc.T / np.sqrt(np.linalg.norm(Pr, 2))
+
+
+def _tracker_block_lmis(A: np.ndarray, B: np.ndarray, R: np.ndarray, *, alpha: float,
+                        radius: float, input_weight: float, x_max: float, eps: float):
+    """cvxpy problem of Corollary 4.1 + disk for one block, in Riccati-scaled coordinates.
+
+    A (h, nb, nb), B (h, nb, mb), R (h, nb, nd) in SI.  Returns (problem, X, [Xi], t, Sm).
+    """
+    import cvxpy as cp
+
+    h, nb, _ = A.shape
+    mb = B.shape[2]
+    Sm = _tracker_scaling(A[0], B[0], alpha)
+    Smi = np.linalg.inv(Sm)
+    X = cp.Variable((nb, nb), symmetric=True)
+    I_ = np.eye
+    # A block the disturbance does not reach has gamma_c = 0 for any stabilising gain, and
+    # its LMIs are homogeneous in (X, Xi): minimising gamma would drive X to zero.  There the
+    # design is instead the smallest gain bound ||Xi_i|| <= kappa with X >= I under the same
+    # pole region, which is well posed and gives the gentlest gain the region allows.
+    disturbed = bool(np.any(np.abs(R) > 0))
+    t = cp.Variable(nonneg=True) if disturbed else None
+    kappa = None if disturbed else cp.Variable(nonneg=True)
+    cons = [X >> (eps if disturbed else 1.0) * I_(nb), X << x_max * I_(nb)]
+    Xis = []
+    for i in range(h):
+        As, Bs, Rs = Sm @ A[i] @ Smi, Sm @ B[i], Sm @ R[i]
+        Xi = cp.Variable((mb, nb))
+        Xis.append(Xi)
+        AX = As @ X - Bs @ Xi
+        Zi = AX + AX.T
+        if disturbed:
+            # Performance output z = [x_c; rho u] = [Sm^-1 x~; -rho K x~]: the paper weighs
+            # the augmented state; the input term (rho > 0) keeps the gains, and so the
+            # noise the tracker passes to the motors, bounded.
+            Zo = cp.vstack([Smi @ X, -input_weight * Xi]) if input_weight > 0 else Smi @ X
+            nz = nb + (mb if input_weight > 0 else 0)
+            cons.append(_sym(cp.bmat([[Zi + Rs @ Rs.T + 2 * alpha * X, Zo.T],
+                                      [Zo, -t * I_(nz)]])) << -eps * I_(nb + nz))
+        else:
+            cons.append(_sym(Zi + 2 * alpha * X) << -eps * I_(nb))
+            cons.append(_sym(cp.bmat([[kappa * I_(mb), Xi], [Xi.T, I_(nb)]])) >> 0)
+        cons.append(_sym(cp.bmat([[-radius * X, AX], [AX.T, -radius * X]])) << -eps * I_(2 * nb))
+    return cp.Problem(cp.Minimize(t if disturbed else kappa), cons), X, Xis, t, Sm
+
+
+def synthesize_tracker(af, model: LPVModel, *, formulation: str = "heading-frame",
+                       vertices_rad: np.ndarray | None = None, sigma_rad: float | None = None,
+                       alpha: float = DEFAULT_TRACKER_ALPHA,
+                       radius: float = DEFAULT_TRACKER_RADIUS,
+                       input_weight: float = DEFAULT_TRACKER_INPUT_WEIGHT,
+                       x_max: float = 1.0e4, eps: float = DEFAULT_EPS,
+                       solver: str = DEFAULT_SOLVER) -> TrackerResult:
+    """Corollary 4.1 (min gamma_c with alpha-stability) plus a pole disk, per decoupled block.
+
+    ``heading-frame`` designs one gain on the yaw-aligned model (the hover model at psi = 0);
+    ``paper-lpv`` designs vertex gains over ``vertices_rad`` (default: the model's vertices).
+    """
+    t_setup = time.perf_counter()
+    if formulation == "heading-frame":
+        tmodel = build_lpv(af, (0.0,), math.pi, R=model.R[0])
+    elif formulation == "paper-lpv":
+        vert = model.vertices_rad if vertices_rad is None else np.asarray(vertices_rad, float)
+        tmodel = build_lpv(af, vert, sigma_rad, R=model.R[0])
+    else:
+        raise ValueError(f"unknown tracker formulation '{formulation}' "
+                         f"(choose 'heading-frame' or 'paper-lpv')")
+    Ac, Bc, Rc = augmented_model(tmodel)
+    h, n, m = Bc.shape
+    blocks = decoupled_blocks(Ac, np.transpose(Bc, (0, 2, 1)), np.transpose(Rc, (0, 2, 1)))
+    K = np.zeros((h, m, n))
+    X_full = np.zeros((n, n))
+    S_full = np.zeros((n, n))
+    gamma2, solve_s = 0.0, 0.0
+    statuses = []
+    names = list(STATE_NAMES) + [f"xi_{s}" for s in TRACKED_STATES]
+    setup_s = time.perf_counter() - t_setup
+    for blk in blocks:
+        inputs = [k for k in range(m) if np.any(Bc[:, blk, k] != 0)]
+        if not inputs:
+            raise InfeasibleLMIError(f"tracker ({formulation})", "uncontrollable",
+                                     f"states {[names[j] for j in blk]} have no input")
+        t0 = time.perf_counter()
+        prob, X, Xis, t, Sm = _tracker_block_lmis(
+            Ac[:, blk][:, :, blk], Bc[:, blk][:, :, inputs], Rc[:, blk], alpha=alpha,
+            radius=radius, input_weight=input_weight, x_max=x_max, eps=eps)
+        setup_s += time.perf_counter() - t0
+        status, dt = _solve(
+            prob, f"tracker ({formulation}), block {[names[j] for j in blk]}", solver,
+            f"lower alpha={alpha}, raise radius={radius}, or for 'paper-lpv' narrow the "
+            f"yaw span of the tracker vertices (a common X is feasible up to about 90 deg)")
+        solve_s += dt
+        statuses.append(status)
+        Xv = np.asarray(X.value)
+        Xv = 0.5 * (Xv + Xv.T)
+        Xinv = np.linalg.inv(Xv)
+        for i, Xi in enumerate(Xis):
+            K[i][np.ix_(inputs, blk)] = np.asarray(Xi.value) @ Xinv @ Sm
+        Smi = np.linalg.inv(Sm)
+        X_full[np.ix_(blk, blk)] = Smi @ Xv @ Smi.T
+        S_full[np.ix_(blk, blk)] = Sm
+        gamma2 = max(gamma2, float(t.value) if t is not None else 0.0)
+    status = "optimal" if all(s == "optimal" for s in statuses) else "inaccurate"
+    return TrackerResult(formulation, tmodel.vertices_rad, tmodel.sigma_rad, Ac, Bc, Rc, K,
+                         X_full, S_full, math.sqrt(max(gamma2, 0.0)), alpha, radius, status, solve_s,
+                         setup_s, solver, extra={"blocks": [[names[j] for j in b] for b in blocks]})
