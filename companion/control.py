@@ -127,6 +127,7 @@ class Tracker:
         pairs = [(IX, IY), (IU, IV)]
         if "x" in names and "y" in names:
             pairs.append((N_STATE + names.index("x"), N_STATE + names.index("y")))
+        self._pairs = tuple(pairs)
         self._rot_a = np.array([a for a, _ in pairs], dtype=np.intp)
         self._rot_b = np.array([b for _, b in pairs], dtype=np.intp)
         self.alloc = allocation_matrix(self.af)
@@ -153,17 +154,19 @@ class Tracker:
         K[:, b] = s * K0[:, a] + c * K0[:, b]
         return K
 
-    def _feedback(self, xc: np.ndarray, psi: float) -> np.ndarray:
-        """K(psi) @ xc without forming K(psi) for the heading-frame gain."""
+    def _feedback(self, xhat: np.ndarray, psi: float) -> np.ndarray:
+        """K(psi) @ [xhat; xi]; for the heading-frame gain K[0] @ (T(psi) [xhat; xi])."""
+        xc = self._xc
+        xc[:N_STATE] = xhat
+        xc[N_STATE:] = self.xi
         if self.formulation == "paper-lpv":
             return self.gain(psi) @ xc
         c, s = math.cos(psi), math.sin(psi)
-        a, b = self._rot_a, self._rot_b
-        xa, xb = xc[a], xc[b]
-        xr = xc.copy()
-        xr[a] = c * xa + s * xb
-        xr[b] = -s * xa + c * xb
-        return self.K[0] @ xr
+        v = xc.tolist()
+        for a, b in self._pairs:   # three 2-vectors rotated by Rz(psi)^T (scalar math: cheap)
+            va, vb = v[a], v[b]
+            v[a], v[b] = c * va + s * vb, c * vb - s * va
+        return self.K[0] @ np.array(v)
 
     # ------------------------------------------------------------------ run
     def reset(self, xhat: np.ndarray | None = None) -> None:
@@ -182,7 +185,7 @@ class Tracker:
         e = np.asarray(reference, dtype=float) - xhat[self.tracked]
         if self._psi_pos is not None:
             p = self._psi_pos
-            e[p] = (e[p] + math.pi) % (2.0 * math.pi) - math.pi
+            e[p] = (float(e[p]) + math.pi) % (2.0 * math.pi) - math.pi
         return e
 
     def step(self, xhat: np.ndarray, reference: np.ndarray) -> Command:
@@ -199,24 +202,23 @@ class Tracker:
         """
         xhat = np.asarray(xhat, dtype=float)
         ref = np.asarray(reference, dtype=float)
-        if not (np.isfinite(xhat).all() and np.isfinite(ref).all()):
+        if not math.isfinite(float(xhat.sum()) + float(ref.sum())):  # NaN/inf propagate
             log.warning("non-finite estimate or reference: holding the previous command")
             return self.last if self.last is not None else self._hover()
         psi = float(xhat[IPSI])
-        xc = self._xc
-        xc[:N_STATE] = xhat
-        xc[N_STATE:] = self.xi
-        U_dem = self.u0 - self._feedback(xc, psi)
+        U_dem = self.u0 - self._feedback(xhat, psi)
         F = self.alloc @ U_dem
+        saturated = False
         if self.clip:
+            Fl = F.tolist()
+            saturated = max(Fl) > self.f_max or min(Fl) < self.f_min
+        if saturated:
             hi = F > self.f_max
             lo = F < self.f_min
-            saturated = bool(hi.any() or lo.any())
-            F_app = np.clip(F, self.f_min, self.f_max) if saturated else F
+            F_app = np.clip(F, self.f_min, self.f_max)
+            U = self.mixer @ F_app
         else:
-            saturated = False
-            F_app = F
-        U = self.mixer @ F_app if saturated else U_dem
+            F_app, U = F, U_dem
 
         dxi = self.dt * self.tracking_error(xhat, ref)
         if saturated and self.anti_windup:

@@ -24,7 +24,8 @@ Threshold rule (one threshold per residual), :func:`calibrate_thresholds`:
 Decision, :class:`FaultDecision`:
     * convergence window: no residual can fire before ``t_conv_s`` (default 3 s) after the
       first update -- the paper's initial estimation error (0.2 m in y, 1.22 rad in psi) makes
-      every residual large at first; the state is ``nominal`` meanwhile;
+      every residual large at first; the state is ``nominal`` meanwhile, and at its end the
+      moving RMS restarts from the current sample so the transient does not leak past it;
     * persistence: residual k fires after ``persistence_samples`` (default 10, 40 ms at
       250 Hz) consecutive samples with ``s_k > threshold_k``;
     * hysteresis: a fired residual clears after ``s_k < clear_ratio threshold_k`` for
@@ -126,7 +127,7 @@ class DecisionConfig:
             raise ValueError(f"thresholds must be positive and finite, got {self.thresholds}")
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, slots=True)
 class Diagnosis:
     """One decision (what the Zenoh diagnosis payload carries).
 
@@ -201,22 +202,34 @@ class ResidualFilter:
     def reset(self) -> None:
         self._hist: list[deque[float]] = [deque(maxlen=self.window) for _ in range(self.n)]
         self._s2 = [0.0] * self.n
+        self._m = [0.0] * self.n
         self.statistic: list[float] = [0.0] * self.n
 
-    def update(self, values: Sequence[float]) -> list[float]:
+    def restart(self) -> None:
+        """Restart the moving RMS from the last (median-filtered) sample: forget the past."""
+        self._s2 = [m * m for m in self._m]
+        self.statistic = [abs(m) for m in self._m]
+
+    def update(self, values: Sequence[float] | np.ndarray) -> list[float]:
         """Feed one sample per residual (non-finite values count as 0); return the statistics."""
-        a, use_median = self.alpha, self.window > 1
+        vals = values.tolist() if isinstance(values, np.ndarray) else [float(v) for v in values]
+        a, use_median, isfinite, sqrt = self.alpha, self.window > 1, math.isfinite, math.sqrt
+        s2s, hist, stat = self._s2, self._hist, self.statistic
         for k in range(self.n):
-            v = float(values[k])
-            if not math.isfinite(v):
+            v = vals[k]
+            if not isfinite(v):
                 v = 0.0
-            h = self._hist[k]
-            h.append(v)
-            m = sorted(h)[len(h) // 2] if use_median else v
-            s2 = self._s2[k] + a * (m * m - self._s2[k])
-            self._s2[k] = s2
-            self.statistic[k] = math.sqrt(s2)
-        return self.statistic
+            if use_median:
+                h = hist[k]
+                h.append(v)
+                m = sorted(h)[len(h) // 2]
+            else:
+                m = v
+            self._m[k] = m
+            s2 = s2s[k] + a * (m * m - s2s[k])
+            s2s[k] = s2
+            stat[k] = sqrt(s2)
+        return stat
 
 
 # --------------------------------------------------------------------------- the decision
@@ -246,6 +259,7 @@ class FaultDecision:
                                      config.median_window)
         self._invalid: dict[str, None] = {}
         self._link_lost = False
+        self._candidates: dict[tuple[bool, ...], tuple[str, ...]] = {}
         self.reset()
 
     def reset(self) -> None:
@@ -253,6 +267,7 @@ class FaultDecision:
         n = len(self.sensors)
         self.filter.reset()
         self._t0: float | None = None
+        self._converged = False
         self._fired = [False] * n
         self._above = [0] * n
         self._below_since: list[float | None] = [None] * n
@@ -303,6 +318,12 @@ class FaultDecision:
             self._t0 = t_s
         stats = self.filter.update(residual_norm_gos)
         converged = t_s - self._t0 >= cfg.t_conv_s
+        if converged and not self._converged:
+            # The initial-error transient must not leak past the window through the EMA's
+            # memory: restart it from the current sample (a fault present now still shows).
+            self._converged = True
+            self.filter.restart()
+            stats = self.filter.statistic
         for k in range(len(self.sensors)):
             s, thr, low = stats[k], self.thresholds[k], self._low[k]
             if not converged:
@@ -377,7 +398,10 @@ class FaultDecision:
             state, sensor = SENSOR_INVALID, next(iter(self._invalid))
         prev = self._last
         changed = prev is None or prev.state != state or prev.sensor != sensor
-        cand = tuple(self.sensors[k] for k in consistent_sensors(self._pattern, self.incidence))
+        cand = self._candidates.get(self._pattern)
+        if cand is None:
+            cand = tuple(self.sensors[k] for k in consistent_sensors(self._pattern, self.incidence))
+            self._candidates[self._pattern] = cand
         d = Diagnosis(t_s=float(t_s), state=state, sensor=sensor, onset_s=onset,
                       fired=self._pattern, statistics=tuple(self.filter.statistic),
                       thresholds=self.thresholds, changed=changed, candidates=cand,

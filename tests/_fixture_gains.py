@@ -19,15 +19,13 @@ Nothing here is certified; ``certified`` is False.  The real gains come from
 from __future__ import annotations
 
 import dataclasses
-import math
-
 import numpy as np
 import scipy.linalg as sla
 
-from design.conventions import IX, IY, N_STATE, STATE_INDEX, STATE_NAMES, TRACKED_INDEX, TRACKED_STATES
+from design.conventions import N_STATE, STATE_NAMES, TRACKED_INDEX, TRACKED_STATES
 from design.gains import Gains, ObserverGains, TrackerGains, observer_name
 from design.lpv import build_lpv
-from design.measurements import (CHANNEL_INDEX, CHANNELS, CHANNEL_NAMES, DEFAULT_MONITORED_SENSORS,
+from design.measurements import (CHANNEL_INDEX, CHANNEL_NAMES, CHANNELS, DEFAULT_MONITORED_SENSORS,
                                  channels_without, output_matrix)
 from design.vehicle import Airframe, load_airframe
 
@@ -162,10 +160,64 @@ def continuous_poles(g: Gains) -> dict[str, tuple[float, float]]:
     return out
 
 
-if __name__ == "__main__":  # quick look at the scaffolding's poles
-    g = build_fixture_gains()
-    for k, v in continuous_poles(g).items():
-        print(k, v)
-    Ac, Bc = _augmented(g.A[0], g.B[0])
-    print("tracker", np.sort(np.linalg.eigvals(Ac - Bc @ g.tracker.K[0]).real)[-4:])
-    _ = (IX, IY, STATE_INDEX, math)
+
+
+# --------------------------------------------------------------------------- pytest fixtures
+# Imported by the test_companion_core* modules (fixtures are found in a module's namespace).
+import functools  # noqa: E402
+import os  # noqa: E402
+import subprocess  # noqa: E402
+import sys  # noqa: E402
+from pathlib import Path  # noqa: E402
+
+import pytest  # noqa: E402
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+@functools.lru_cache(maxsize=None)
+def cached_fixture_gains(airframe: str = "paper", formulation: str = "heading-frame") -> Gains:
+    """:func:`build_fixture_gains`, built once per process (tests must not mutate it)."""
+    return build_fixture_gains(airframe, formulation=formulation)
+
+
+@pytest.fixture(scope="session")
+def fixture_gains() -> Gains:
+    """Scaffolding gains (classical design, no solver): paper airframe, heading-frame."""
+    return cached_fixture_gains()
+
+
+@pytest.fixture(scope="session")
+def design_gains(request: pytest.FixtureRequest,
+                 tmp_path_factory: pytest.TempPathFactory) -> Gains:
+    """The real design on the paper airframe, made once per session.
+
+    Uses the shared session design of ``tests/conftest.py`` (``paper_gains_path``) when it
+    is there, else runs ``python -m design --airframe paper --out <tmp>/paper.json``; skips
+    (with the design's message) when the design cannot run in this checkout.
+    """
+    from design.gains import load
+
+    try:
+        return load(request.getfixturevalue("paper_gains_path"))
+    except pytest.FixtureLookupError:
+        pass
+    out = tmp_path_factory.mktemp("design") / "paper.json"
+    env = dict(os.environ, PYTHONPATH=str(REPO) + os.pathsep + os.environ.get("PYTHONPATH", ""))
+    try:
+        proc = subprocess.run([sys.executable, "-m", "design", "--airframe", "paper",
+                               "--out", str(out)], cwd=REPO, env=env, capture_output=True,
+                              text=True, timeout=600)
+    except subprocess.TimeoutExpired:
+        pytest.skip("python -m design timed out")
+    if proc.returncode != 0 or not out.exists():
+        pytest.skip(f"python -m design failed (rc {proc.returncode}): {proc.stderr[-600:]}")
+    return load(out)
+
+
+@pytest.fixture(scope="session", params=["fixture", "design"])
+def any_gains(request: pytest.FixtureRequest) -> Gains:
+    """Both gain sets: the scaffolding one and the real design (skipped if unavailable)."""
+    if request.param == "fixture":
+        return request.getfixturevalue("fixture_gains")
+    return request.getfixturevalue("design_gains")

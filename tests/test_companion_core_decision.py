@@ -1,0 +1,206 @@
+"""companion.decision: incidence matrix, persistence, hysteresis, isolation, overrides, thresholds.
+
+Residual streams here are synthetic (the decision only sees numbers); the bank-driven tests
+are in test_companion_core_estimation.py / test_companion_core_loop.py.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from _fixture_gains import fixture_gains  # noqa: F401  (pytest fixture)
+from companion.decision import (AMBIGUOUS, DETECTED, ISOLATED, LINK_LOST, NOMINAL,
+                                SENSOR_INVALID, STATES, DecisionConfig, FaultDecision,
+                                ResidualFilter, calibrate_thresholds, consistent_sensors,
+                                decision_from_gains, incidence_matrix, match_pattern)
+
+SENSORS = ("x", "y", "z", "psi")
+DT = 0.004
+THR = (1.0, 1.0, 1.0, 1.0)
+
+
+def run(dec: FaultDecision, values: np.ndarray, t0: float = 0.0):
+    """Feed rows of ``values`` at DT; return the list of diagnoses."""
+    return [dec.update(t0 + k * DT, row) for k, row in enumerate(values)]
+
+
+def stream(seconds: float, low: float = 0.3) -> np.ndarray:
+    return np.full((int(round(seconds / DT)), len(SENSORS)), low)
+
+
+def fault_rows(values: np.ndarray, t_from: float, t_to: float, sensor: str, level: float = 3.0):
+    """Raise every residual except the one ignoring ``sensor`` (its incidence column)."""
+    k = SENSORS.index(sensor)
+    a, b = int(round(t_from / DT)), int(round(t_to / DT))
+    for j in range(len(SENSORS)):
+        if j != k:
+            values[a:b, j] = level
+    return values
+
+
+@pytest.fixture()
+def dec() -> FaultDecision:
+    return FaultDecision(SENSORS, DecisionConfig(sample_time_s=DT, thresholds=THR))
+
+
+# --------------------------------------------------------------------------- pure helpers
+def test_incidence_matrix_is_table_ii():
+    inc = incidence_matrix(SENSORS)
+    assert inc.shape == (4, 4)
+    assert not inc.diagonal().any() and inc.sum() == 12
+
+
+@pytest.mark.parametrize("k", range(4))
+def test_each_incidence_column_maps_to_its_sensor(k):
+    inc = incidence_matrix(SENSORS)
+    assert match_pattern(inc[:, k], inc) == k
+    assert consistent_sensors(inc[:, k], inc) == (k,)
+
+
+def test_unmatched_patterns():
+    inc = incidence_matrix(SENSORS)
+    assert match_pattern([True] * 4, inc) is None
+    assert match_pattern([True, False, False, False], inc) is None
+    assert consistent_sensors([True, False, False, False], inc) == (1, 2, 3)
+    assert consistent_sensors([False] * 4, inc) == ()
+
+
+def test_states_are_the_schema_strings():
+    schema = pytest.importorskip("companion.schema")
+    assert set(STATES) == set(schema.STATES)
+
+
+def test_filter_median_removes_single_spike():
+    f = ResidualFilter(1, DT, 0.2, median_window=3)
+    out = [f.update([v])[0] for v in [0.5] * 50 + [1e6] + [0.5] * 50]
+    assert max(out) < 0.5 + 1e-12
+
+
+def test_filter_moving_rms_of_constant():
+    f = ResidualFilter(2, DT, 0.2, median_window=1)
+    for _ in range(2000):
+        s = f.update([2.0, float("nan")])
+    assert s[0] == pytest.approx(2.0, rel=1e-6) and s[1] == 0.0
+
+
+# --------------------------------------------------------------------------- the decision
+@pytest.mark.parametrize("sensor", SENSORS)
+def test_fault_on_each_sensor_is_isolated(dec, sensor):
+    v = fault_rows(stream(6.0), 4.0, 6.0, sensor)
+    out = run(dec, v)
+    assert out[int(3.9 / DT)].state == NOMINAL
+    last = out[-1]
+    assert (last.state, last.sensor) == (ISOLATED, sensor)
+    assert last.fired == tuple(j != SENSORS.index(sensor) for j in range(4))
+    states = [d.state for d in out]
+    first_alarm = next(i for i, s in enumerate(states) if s != NOMINAL)
+    assert states[first_alarm] == DETECTED  # pattern not yet stable
+    assert 4.0 <= last.onset_s <= out[first_alarm].t_s
+
+
+def test_unmatched_pattern_is_ambiguous(dec):
+    v = stream(6.0)
+    v[int(4.0 / DT):, :] = 3.0        # every residual: no single-sensor signature
+    last = run(dec, v)[-1]
+    assert last.state == AMBIGUOUS and last.sensor is None
+    assert last.candidates == ()
+
+
+def test_subset_pattern_is_ambiguous_with_candidates(dec):
+    v = stream(6.0)
+    v[int(4.0 / DT):, 0] = 3.0        # only residual 0
+    last = run(dec, v)[-1]
+    assert last.state == AMBIGUOUS
+    assert last.candidates == ("y", "z", "psi")
+
+
+def test_fault_that_ends_clears_after_hysteresis(dec):
+    cfg = dec.config
+    v = fault_rows(stream(12.0), 4.0, 6.0, "y")
+    out = run(dec, v)
+    at = {round(d.t_s, 3): d for d in out}
+    assert at[5.9].state == ISOLATED and at[5.9].sensor == "y"
+    # still held for clear_time_s after the residuals fell (plus the filter's decay)
+    assert at[round(6.0 + 0.9 * cfg.clear_time_s, 3)].state == ISOLATED
+    assert out[-1].state == NOMINAL and out[-1].onset_s is None
+    cleared = next(d.t_s for d in out if d.t_s > 6.0 and d.state == NOMINAL)
+    assert 6.0 + cfg.clear_time_s <= cleared <= 6.0 + cfg.clear_time_s + 1.0
+    # isolated stays isolated while the residuals clear one by one (subset of its column)
+    assert all(d.state == ISOLATED for d in out if 4.6 < d.t_s < cleared)
+
+
+def test_single_sample_spike_does_not_alarm(dec):
+    v = stream(6.0)
+    v[int(4.0 / DT), :] = 1e6
+    assert all(d.state == NOMINAL and not any(d.fired) for d in run(dec, v))
+
+
+def test_persistence_counts_samples():
+    cfg = DecisionConfig(sample_time_s=DT, thresholds=THR, tau_s=1e-6, median_window=1,
+                         persistence_samples=10, t_conv_s=0.0)
+    for n, fires in ((9, False), (10, True)):
+        d = FaultDecision(SENSORS, cfg)
+        v = stream(1.0)
+        v[100:100 + n, :3] = 2.0
+        assert any(x.fired[0] for x in run(d, v)) is fires
+
+
+def test_no_decision_in_convergence_window(dec):
+    v = stream(6.0)
+    v[: int(2.9 / DT), :] = 50.0          # the initial-error transient
+    out = run(dec, v)
+    assert all(d.state == NOMINAL for d in out)
+
+
+def test_latch_keeps_the_verdict():
+    d = FaultDecision(SENSORS, DecisionConfig(sample_time_s=DT, thresholds=THR, latch=True))
+    v = fault_rows(stream(10.0), 4.0, 5.0, "z")
+    last = run(d, v)[-1]
+    assert (last.state, last.sensor) == (ISOLATED, "z")
+
+
+def test_overrides_and_changed_flag(dec):
+    out = run(dec, stream(4.0))
+    assert out[0].changed and not any(d.changed for d in out[1:])
+    dec.mark_sensor_invalid("baro")
+    d = dec.update(4.0, [0.3] * 4)
+    assert (d.state, d.sensor, d.changed, d.invalid_sensors) == (SENSOR_INVALID, "baro", True, ("baro",))
+    dec.set_link_lost(True)
+    d = dec.refresh(4.1)
+    assert (d.state, d.sensor, d.changed) == (LINK_LOST, None, True)
+    dec.set_link_lost(False)
+    dec.clear_sensor_invalid("baro")
+    d = dec.update(4.2, [0.3] * 4)
+    assert (d.state, d.changed) == (NOMINAL, True)
+
+
+def test_config_validation():
+    with pytest.raises(ValueError):
+        FaultDecision(SENSORS, DecisionConfig())          # thresholds missing
+    with pytest.raises(ValueError):
+        FaultDecision(SENSORS, DecisionConfig(thresholds=(1.0, 1.0)))
+    with pytest.raises(ValueError):
+        DecisionConfig(median_window=2)
+
+
+# --------------------------------------------------------------------------- thresholds
+def test_calibration_is_deterministic_and_positive(fixture_gains):
+    a = calibrate_thresholds(fixture_gains, seconds=8.0, seed=4)
+    b = calibrate_thresholds(fixture_gains, seconds=8.0, seed=4)
+    assert a == b and len(a) == len(fixture_gains.monitored_sensors)
+    assert all(t > 0 and np.isfinite(t) for t in a)
+    # margin scales the rule linearly
+    c = calibrate_thresholds(fixture_gains, seconds=8.0, seed=4, config=DecisionConfig(margin=1.5))
+    assert np.allclose(np.array(a) / np.array(c), 2.0)
+
+
+def test_calibrated_thresholds_no_false_alarm_on_fresh_noise(fixture_gains):
+    """Fault-free linear run with another seed: nothing fires after the convergence window."""
+    from companion.decision import _fault_free_statistics
+
+    dec = decision_from_gains(fixture_gains, seconds=20.0, seed=1)
+    s = _fault_free_statistics(fixture_gains, 20.0, np.random.default_rng(99), dec.config,
+                               np.array([c["noise_std"] for c in fixture_gains.channels]),
+                               0.0, 0.3, "peak")
+    assert (s.max(axis=0) < 0.5 * np.array(dec.thresholds)).all()
