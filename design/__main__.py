@@ -53,6 +53,9 @@ def _design_parser() -> argparse.ArgumentParser:
                     help="observer pole disk radius, rad/s (default: %(default)s)")
     ap.add_argument("--no-noise-channel", action="store_true",
                     help="drop the measurement-noise input from the observer's H-inf LMI")
+    ap.add_argument("--noise-weight", type=float, default=d.noise_weight,
+                    help="weight of the measurement noise against the disturbance in the "
+                         "observer's H-inf LMI (default: %(default)s)")
     ap.add_argument("--tracker", choices=("heading-frame", "paper-lpv"),
                     default=d.tracker_formulation,
                     help="tracker formulation (default: %(default)s)")
@@ -157,7 +160,8 @@ def main(argv: list[str] | None = None) -> int:
                 monitored_sensors=tuple(s for s in args.sensors.split(",") if s),
                 channels=tuple(c for c in args.channels.split(",") if c),
                 observer_alpha=args.observer_alpha, observer_radius=args.observer_radius,
-                noise_channel=not args.no_noise_channel, tracker_formulation=args.tracker,
+                noise_channel=not args.no_noise_channel, noise_weight=args.noise_weight,
+                tracker_formulation=args.tracker,
                 tracker_vertices_deg=None if args.tracker_vertices_deg is None
                 else tuple(args.tracker_vertices_deg),
                 tracker_alpha=args.tracker_alpha, tracker_radius=args.tracker_radius,

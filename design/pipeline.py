@@ -20,7 +20,7 @@ from design.conventions import INPUT_NAMES, STATE_NAMES, TRACKED_STATES
 from design.lpv import DEFAULT_VERTICES_RAD, LPVModel, build_lpv
 from design.measurements import (CHANNEL_NAMES, CHANNELS, DEFAULT_MONITORED_SENSORS,
                                  channels_without)
-from design.synthesis import (DEFAULT_OBSERVER_ALPHA, DEFAULT_OBSERVER_RADIUS,
+from design.synthesis import (DEFAULT_NOISE_WEIGHT, DEFAULT_OBSERVER_ALPHA, DEFAULT_OBSERVER_RADIUS,
                               DEFAULT_SAMPLE_TIME_S, DEFAULT_SOLVER, DEFAULT_TRACKER_ALPHA,
                               DEFAULT_TRACKER_INPUT_WEIGHT, DEFAULT_TRACKER_RADIUS,
                               observer_matrices, observer_structure, synthesize_observer,
@@ -43,6 +43,7 @@ class DesignOptions:
     observer_alpha: float = DEFAULT_OBSERVER_ALPHA
     observer_radius: float = DEFAULT_OBSERVER_RADIUS
     noise_channel: bool = True
+    noise_weight: float = DEFAULT_NOISE_WEIGHT
     tracker_formulation: str = "heading-frame"
     tracker_vertices_deg: tuple[float, ...] | None = None
     tracker_alpha: float = DEFAULT_TRACKER_ALPHA
@@ -111,6 +112,7 @@ def stage_observers(model: LPVModel, opts: DesignOptions
         st = observer_structure(model, chans, sensor)
         res = synthesize_observer(model, st, alpha=opts.observer_alpha,
                                   radius=opts.observer_radius, noise_channel=opts.noise_channel,
+                                  noise_weight=opts.noise_weight,
                                   solver=opts.solver)
         secs[name] = res.solve_s
         mats = observer_matrices(model, res)

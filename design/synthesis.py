@@ -78,6 +78,8 @@ DEFAULT_OBSERVER_RADIUS = 60.0         # rad/s, pole disk (rho * dt = 0.24 at 25
 DEFAULT_TRACKER_ALPHA = 2.0            # 1/s, the paper's alpha
 DEFAULT_TRACKER_RADIUS = 10.0          # rad/s: keeps the gains (and the noise they pass) moderate
 DEFAULT_TRACKER_INPUT_WEIGHT = 0.1     # 1/N: weight of the input in the tracker's output
+DEFAULT_NOISE_WEIGHT = 10.0            # noise input = weight x channel std: lower gains keep
+#                                        the x and y channels sensitive to faults (see README)
 DEFAULT_P_MAX = 1.0e4                  # bound on the Lyapunov matrix (scaled coordinates)
 DEFAULT_EPS = 1.0e-6                   # strictness margin of every LMI
 DEFAULT_SOLVER = "CLARABEL"
@@ -258,8 +260,8 @@ def decoupled_blocks(A: np.ndarray, *maps: np.ndarray) -> list[list[int]]:
 
 # --------------------------------------------------------------------------- observer
 def _observer_block_lmis(A: np.ndarray, R: np.ndarray, C: np.ndarray, noise: np.ndarray, *,
-                         alpha: float, radius: float, noise_channel: bool, p_max: float,
-                         eps: float):
+                         alpha: float, radius: float, noise_channel: bool, noise_weight: float,
+                         p_max: float, eps: float):
     """cvxpy problem of Theorem 3.1 + region + noise channel for one decoupled block.
 
     A: (h, nb, nb), R: (h, nb, nd), C: (pb, nb) (SI).  Returns (problem, P, [Phi_i], t, T1, T2).
@@ -270,7 +272,7 @@ def _observer_block_lmis(A: np.ndarray, R: np.ndarray, C: np.ndarray, noise: np.
     pb = C.shape[0]
     T1, T2 = pinv_T(C)
     IC = np.eye(pb) - C @ T2
-    Sv = np.diag(noise) if noise_channel else np.zeros((pb, pb))
+    Sv = noise_weight * np.diag(noise) if noise_channel else np.zeros((pb, pb))
     P = cp.Variable((nb, nb), symmetric=True)
     t = cp.Variable(nonneg=True)            # gamma^2
     I_, Z = np.eye, np.zeros
@@ -302,6 +304,7 @@ def synthesize_observer(model: LPVModel, structure: ObserverStructure, *,
                         alpha: float = DEFAULT_OBSERVER_ALPHA,
                         radius: float = DEFAULT_OBSERVER_RADIUS,
                         noise_channel: bool = True,
+                        noise_weight: float = DEFAULT_NOISE_WEIGHT,
                         p_max: float = DEFAULT_P_MAX, eps: float = DEFAULT_EPS,
                         solver: str = DEFAULT_SOLVER) -> ObserverResult:
     """Solve Theorem 3.1 + pole region + noise channel for one observer (min gamma).
@@ -328,15 +331,15 @@ def synthesize_observer(model: LPVModel, structure: ObserverStructure, *,
             raise InfeasibleLMIError(name, "unobservable",
                                      f"states {[STATE_NAMES[S[j]] for j in blk]} have no channel")
         args = (A[:, blk][:, :, blk], R[:, blk], C[np.ix_(rows, blk)], noise[rows])
-        settings = (alpha, radius, noise_channel, p_max, eps, solver)
+        settings = (alpha, radius, noise_channel, noise_weight, p_max, eps, solver)
         key = hashlib.sha256(b"".join(np.ascontiguousarray(a).tobytes() for a in args)
                              + repr([a.shape for a in args]).encode() + repr(settings).encode()
                              ).hexdigest()
         if key not in _BLOCK_CACHE:
             t0 = time.perf_counter()
             prob, P, Phis, t, _, _ = _observer_block_lmis(
-                *args, alpha=alpha, radius=radius, noise_channel=noise_channel, p_max=p_max,
-                eps=eps)
+                *args, alpha=alpha, radius=radius, noise_channel=noise_channel,
+                noise_weight=noise_weight, p_max=p_max, eps=eps)
             setup_s += time.perf_counter() - t0
             status, dt = _solve(
                 prob, f"{name}, block {[STATE_NAMES[S[j]] for j in blk]}", solver,
