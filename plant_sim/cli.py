@@ -48,6 +48,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--mavlink", default=DEFAULT_MAVLINK,
                    help=f"pymavlink connection string of the main link (default {DEFAULT_MAVLINK})")
     p.add_argument("--gcs", help="second output for a ground station, e.g. udpout:127.0.0.1:14550")
+    p.add_argument("--gcs-rate-hz", type=float, default=50.0,
+                   help="sensor sets per simulated second forwarded to --gcs (default 50; "
+                        "HEARTBEAT always)")
     p.add_argument("--log-dir", help="directory for the run logs (default runs/<scenario>-<UTC time>)")
     p.add_argument("--no-logs", action="store_true", help="write no logs at all")
     p.add_argument("--signing-key", help="MAVLink 2 signing key file (32 raw bytes, 64 hex "
@@ -138,7 +141,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     # ---- sockets
     try:
         link = linkmod.MavlinkLink(args.mavlink, args.gcs, key, None,
-                                   sim_stamps=args.mode == "lockstep")
+                                   sim_stamps=args.mode == "lockstep",
+                                   gcs_rate_hz=args.gcs_rate_hz)
     except (OSError, ValueError) as exc:
         log.error("cannot open MAVLink %s: %s", args.mavlink, exc)
         return EXIT_INVALID

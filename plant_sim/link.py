@@ -1,11 +1,13 @@
 """MAVLink 2 over UDP: the thin I/O shell around :class:`plant_sim.session.PlantSession`.
 
 The plant is the vehicle (system 1, component 1, HEARTBEAT MAV_TYPE_QUADROTOR /
-MAV_AUTOPILOT_GENERIC).  It listens (``udpin:127.0.0.1:14560`` by default) and answers
+MAV_AUTOPILOT_GENERIC).  It listens (``udpin:127.0.0.1:14540`` by default) and answers
 whoever sends to it, so the companion, MAVProxy or any pymavlink client can connect.  Each
 tick it sends LOCAL_POSITION_NED, ATTITUDE, HIGHRES_IMU (those due), then SYSTEM_TIME
 (time_unix_usec = 0, time_boot_ms = t_k) as the end-of-set marker, and a HEARTBEAT at
-``rates.heartbeat`` (simulation time).  It takes HIL_ACTUATOR_CONTROLS (controls[0..3] =
+``rates.heartbeat`` (simulation time).  A tick's packets go out in one UDP datagram, as
+PX4 bundles them (a receiver must parse every packet of a datagram, e.g. pymavlink's
+``parse_buffer``; mavutil's ``recv_match`` does).  It takes HIL_ACTUATOR_CONTROLS (controls[0..3] =
 normalised motor thrust, MOTOR_NAMES order); bad ones are dropped and counted.  Anything
 else that arrives -- garbage bytes, bad CRC, unknown ids, unsigned packets when signing is
 on -- is counted, never fatal.
@@ -30,6 +32,7 @@ import hashlib
 import logging
 import os
 import select
+import struct
 import threading
 import time
 from dataclasses import asdict, dataclass
@@ -50,7 +53,7 @@ from plant_sim.session import (CMD_FAILSAFE_CUT, CMD_FAILSAFE_DESCEND,  # noqa: 
 
 log = logging.getLogger("plant_sim.link")
 
-DEFAULT_MAVLINK: str = "udpin:127.0.0.1:14560"
+DEFAULT_MAVLINK: str = "udpin:127.0.0.1:14540"   # the companion's default peer
 PLANT_SYSID, PLANT_COMPID = 1, 1
 FLAG_LOCKSTEP = 1  # HIL_ACTUATOR_CONTROLS.flags bit 0
 
@@ -108,10 +111,13 @@ class MavlinkLink:
     signing_key : 32-byte key, or None for no signing.
     tlog : where sent and received packets are logged, or None.
     sim_stamps : stamp the tlog with simulation time (lockstep) instead of wall time.
+    gcs_rate_hz : sensor sets forwarded to the GCS output per simulated second (a ground
+        station needs far less than the control rate); HEARTBEAT and STATUSTEXT always go.
     """
 
     def __init__(self, device: str, gcs: str | None = None, signing_key: bytes | None = None,
-                 tlog: TlogWriter | None = None, sim_stamps: bool = True) -> None:
+                 tlog: TlogWriter | None = None, sim_stamps: bool = True,
+                 gcs_rate_hz: float = 50.0) -> None:
         ensure_mavlink2()
         self.conn = mavutil.mavlink_connection(device, source_system=PLANT_SYSID,
                                                source_component=PLANT_COMPID)
@@ -132,7 +138,12 @@ class MavlinkLink:
         self.stats = LinkStats()
         self.peer: tuple[int, int] | None = None
         self.stamp_us = 0                 # tlog stamp of received packets (sim time)
+        self.gcs_rate_hz = gcs_rate_hz
         self._fd = self.conn.fd if self.conn.fd is not None else self.conn.port.fileno()
+
+    def gcs_every(self, control_hz: int) -> int:
+        """Ticks between two sensor sets forwarded to the GCS output."""
+        return max(1, int(round(control_hz / self.gcs_rate_hz))) if self.gcs_rate_hz > 0 else 1 << 62
 
     def close(self) -> None:
         for c in (self.conn, self.gcs):
@@ -145,46 +156,77 @@ class MavlinkLink:
     def _stamp(self, t_us: int) -> int:
         return t_us if self.sim_stamps else int(time.time() * 1e6)
 
-    def _send(self, msg: Any, t_us: int) -> None:
+    def _pack(self, msg: Any, t_us: int) -> bytes | None:
+        """Pack (and sign) one message with the next sequence number; log it in the tlog."""
+        mav = self.mav
         try:
-            self.mav.send(msg)
-        except (OverflowError, ValueError, TypeError) as exc:
+            buf = msg.pack(mav)
+        except (OverflowError, ValueError, TypeError, struct.error) as exc:
             # e.g. a scale fault pushed a float past float32: drop the message, keep running.
             self.stats.tx_errors += 1
             log.debug("cannot pack %s: %s", msg.get_type(), exc)
-            return
-        buf = msg.get_msgbuf()
+            return None
+        mav.seq = (mav.seq + 1) % 256
         self.stats.tx_packets += 1
-        if self.gcs is not None:
-            if self.signing:
-                self.gcs.mav.send(msg)    # its own sequence numbers and signature
-            else:
-                self.gcs.write(buf)
         if self.tlog is not None:
             self.tlog.write(self._stamp(t_us), buf)
+        return buf
 
-    def send_heartbeat(self, t_us: int, state: int = mavlink2.MAV_STATE_ACTIVE) -> None:
+    def _flush(self, packets: list[bytes | None], msgs: list[Any], to_gcs: bool) -> None:
+        """Send packed messages as one datagram (one syscall: far cheaper than one each)."""
+        data = b"".join(p for p in packets if p is not None)
+        if not data:
+            return
+        self.conn.write(data)
+        if to_gcs and self.gcs is not None:
+            if self.signing:
+                # The GCS link has its own sequence numbers and signature stream.
+                gm = self.gcs.mav
+                out = []
+                for m in msgs:
+                    try:
+                        out.append(m.pack(gm))
+                        gm.seq = (gm.seq + 1) % 256
+                    except (OverflowError, ValueError, TypeError, struct.error):
+                        pass
+                self.gcs.write(b"".join(out))
+            else:
+                self.gcs.write(data)
+
+    def send(self, msgs: list[Any], t_us: int, to_gcs: bool = True) -> None:
+        """Send messages (already encoded, not packed) in one datagram, stamped ``t_us``."""
+        self._flush([self._pack(m, t_us) for m in msgs], msgs, to_gcs)
+
+    def heartbeat_msg(self, state: int = mavlink2.MAV_STATE_ACTIVE) -> Any:
         """HEARTBEAT: quadrotor, generic autopilot, HIL enabled (armed while running)."""
         mode = mavlink2.MAV_MODE_FLAG_HIL_ENABLED
         if state in (mavlink2.MAV_STATE_ACTIVE, mavlink2.MAV_STATE_CRITICAL):
             mode |= mavlink2.MAV_MODE_FLAG_SAFETY_ARMED
-        self._send(self.mav.heartbeat_encode(mavlink2.MAV_TYPE_QUADROTOR,
-                                             mavlink2.MAV_AUTOPILOT_GENERIC, mode, 0, state), t_us)
+        return self.mav.heartbeat_encode(mavlink2.MAV_TYPE_QUADROTOR,
+                                         mavlink2.MAV_AUTOPILOT_GENERIC, mode, 0, state)
+
+    def send_heartbeat(self, t_us: int, state: int = mavlink2.MAV_STATE_ACTIVE) -> None:
+        self.send([self.heartbeat_msg(state)], t_us)
 
     def send_statustext(self, t_us: int, severity: int, text: str) -> None:
-        self._send(self.mav.statustext_encode(severity, text.encode()[:50]), t_us)
+        self.send([self.mav.statustext_encode(severity, text.encode()[:50])], t_us)
 
-    def send_set(self, sset: SensorSet) -> None:
-        """The due sensor messages of one tick, then the SYSTEM_TIME end-of-set marker."""
+    def send_set(self, sset: SensorSet, heartbeat_state: int | None = None,
+                 to_gcs: bool = True) -> None:
+        """One tick in one datagram: [HEARTBEAT], the due sensor messages, SYSTEM_TIME marker."""
         t_us = sset.t_us
         mav = self.mav
+        msgs = []
+        if heartbeat_state is not None:
+            msgs.append(self.heartbeat_msg(heartbeat_state))
         if sset.local_position_ned is not None:
-            self._send(mav.local_position_ned_encode(*sset.local_position_ned), t_us)
+            msgs.append(mav.local_position_ned_encode(*sset.local_position_ned))
         if sset.attitude is not None:
-            self._send(mav.attitude_encode(*sset.attitude), t_us)
+            msgs.append(mav.attitude_encode(*sset.attitude))
         if sset.highres_imu is not None:
-            self._send(mav.highres_imu_encode(*sset.highres_imu), t_us)
-        self._send(mav.system_time_encode(0, t_us // 1000), t_us)
+            msgs.append(mav.highres_imu_encode(*sset.highres_imu))
+        msgs.append(mav.system_time_encode(0, t_us // 1000))
+        self.send(msgs, t_us, to_gcs)
 
     def poll(self, timeout_s: float) -> list[Any]:
         """Wait up to ``timeout_s`` for input; return the valid decoded messages (all counted)."""
@@ -277,13 +319,13 @@ def run_lockstep(session: PlantSession, link: MavlinkLink, command_timeout_s: fl
     """
     link.wait_for_peer(peer_timeout_s, stop)
     hb_every = session.scenario.rates.period_ticks("heartbeat")
+    gcs_every = link.gcs_every(session.scenario.rates.control)
     stats = link.stats
     while not session.done and not stop.is_set():
         k, t_us = session.k, session.t_us
         link.stamp_us = t_us
-        if k % hb_every == 0:
-            link.send_heartbeat(t_us)
-        link.send_set(session.tick())
+        link.send_set(session.tick(), mavlink2.MAV_STATE_ACTIVE if k % hb_every == 0 else None,
+                      k % gcs_every == 0)
         deadline = time.monotonic() + command_timeout_s
         cmd = None
         while cmd is None:
@@ -336,6 +378,7 @@ def run_realtime(session: PlantSession, link: MavlinkLink, speed: float, peer_ti
     """Real-time loop (see module docstring): the wall clock (x ``speed``) paces the ticks."""
     link.wait_for_peer(peer_timeout_s, stop)
     hb_every = session.scenario.rates.period_ticks("heartbeat")
+    gcs_every = link.gcs_every(session.scenario.rates.control)
     period = session.tick_us * 1e-6 / speed
     hover = hover_command(session.scenario.airframe)
     stats = link.stats
@@ -346,10 +389,10 @@ def run_realtime(session: PlantSession, link: MavlinkLink, speed: float, peer_ti
     while not session.done and not stop.is_set():
         k, t_us = session.k, session.t_us
         link.stamp_us = t_us
+        hb = None
         if k % hb_every == 0:
-            link.send_heartbeat(t_us, mavlink2.MAV_STATE_CRITICAL if in_failsafe
-                                else mavlink2.MAV_STATE_ACTIVE)
-        link.send_set(session.tick())
+            hb = mavlink2.MAV_STATE_CRITICAL if in_failsafe else mavlink2.MAV_STATE_ACTIVE
+        link.send_set(session.tick(), hb, k % gcs_every == 0)
         deadline = t0 + (k + 1 - start_k) * period
         fresh: tuple[float, float, float, float] | None = None
         while True:

@@ -24,23 +24,31 @@ from plant_sim.errors import CommandError
 from plant_sim.scenario import DisturbanceSpec
 
 
-def rk4_step(f: Callable[[float, np.ndarray], np.ndarray], t: float, x: np.ndarray,
-             dt: float) -> np.ndarray:
+def rk4_step(f: Callable[[float, list[float]], Sequence[float]], t: float,
+             x: Sequence[float], dt: float) -> list[float]:
     """One classical Runge-Kutta step of ``x' = f(t, x)`` from ``t`` to ``t + dt``.
+
+    Works on plain sequences of floats (lists are much faster than 12-element numpy
+    arrays in CPython; the plant takes 16 derivative evaluations per control tick).
 
     Parameters
     ----------
-    f : right-hand side, ``f(t, x) -> x'`` (same shape as x).
+    f : right-hand side, ``f(t, x) -> x'`` (any sequence of the same length as x).
     t : time at the start of the step (s; whatever origin ``f`` expects).
     x : state at ``t``.
     dt : step (s).
+
+    Returns
+    -------
+    The state at ``t + dt`` as a list.
     """
     h = 0.5 * dt
     k1 = f(t, x)
-    k2 = f(t + h, x + h * k1)
-    k3 = f(t + h, x + h * k2)
-    k4 = f(t + dt, x + dt * k3)
-    return x + (dt / 6.0) * (k1 + 2.0 * (k2 + k3) + k4)
+    k2 = f(t + h, [a + h * b for a, b in zip(x, k1)])
+    k3 = f(t + h, [a + h * b for a, b in zip(x, k2)])
+    k4 = f(t + dt, [a + dt * b for a, b in zip(x, k3)])
+    c = dt / 6.0
+    return [a + c * (b1 + 2.0 * (b2 + b3) + b4) for a, b1, b2, b3, b4 in zip(x, k1, k2, k3, k4)]
 
 
 def validate_command(controls: Sequence[float], af: Airframe) -> tuple[float, float, float, float]:
@@ -77,7 +85,7 @@ class Plant:
 
     Attributes
     ----------
-    x : state (12,) at time :attr:`t_s`; psi is not wrapped (continuous).
+    x : state (12,) at time :attr:`t_s` (a copy, numpy); psi is not wrapped (continuous).
     thrust_N : actual motor thrusts (4,) at :attr:`t_s`, N, MOTOR_NAMES order.
     thrust_cmd_N : commanded (clipped) motor thrusts (4,), N.
     """
@@ -87,9 +95,10 @@ class Plant:
         self.af = af
         self.dt_s = float(dt_s)
         self.t_s = 0.0
-        self.x = np.array(x0, dtype=float)
-        if self.x.shape != (N_STATE,):
-            raise ValueError(f"x0 must have shape ({N_STATE},), got {self.x.shape}")
+        x0a = np.array(x0, dtype=float)
+        if x0a.shape != (N_STATE,):
+            raise ValueError(f"x0 must have shape ({N_STATE},), got {x0a.shape}")
+        self._x: list[float] = x0a.tolist()
         hover = np.full(4, af.hover_thrust_N / 4.0)
         self.thrust_N = hover.copy() if motor_thrust0_N is None else np.array(motor_thrust0_N, float)
         self.thrust_cmd_N = self.thrust_N.copy()
@@ -104,6 +113,15 @@ class Plant:
         self._Uc: list[float] = (self.M @ self.thrust_cmd_N).tolist()
         self._U0: list[float] = (self.M @ self.thrust_N).tolist()
         self._dist: np.ndarray | None = None
+
+    @property
+    def x(self) -> np.ndarray:
+        """State (12,) at :attr:`t_s`, STATE_NAMES order, SI, ENU/FLU."""
+        return np.array(self._x)
+
+    @x.setter
+    def x(self, value: Sequence[float]) -> None:
+        self._x = [float(v) for v in value]
 
     @property
     def U(self) -> np.ndarray:
@@ -121,13 +139,15 @@ class Plant:
         self._U0 = (self.M @ self.thrust_N).tolist()
         return self.thrust_cmd_N
 
-    def _rhs(self, tau: float, x: np.ndarray) -> np.ndarray:
+    def _rhs(self, tau: float, x: list[float]) -> list[float]:
+        if self._U0 is self._Uc:   # settled (or no lag): U constant over the step
+            return dynamics(x, self._Uc, self.af, self._dist).tolist()
         a = self._lag[tau]
         U0, Uc = self._U0, self._Uc
         # Lists, not arrays: dynamics() is several times faster on Python floats.
         u = [Uc[0] + (U0[0] - Uc[0]) * a, Uc[1] + (U0[1] - Uc[1]) * a,
              Uc[2] + (U0[2] - Uc[2]) * a, Uc[3] + (U0[3] - Uc[3]) * a]
-        return dynamics(x.tolist(), u, self.af, self._dist)
+        return dynamics(x, u, self.af, self._dist).tolist()
 
     def step(self, commands_normalised: Sequence[float] | None = None,
              disturbance: np.ndarray | None = None) -> np.ndarray:
@@ -140,12 +160,12 @@ class Plant:
 
         Returns
         -------
-        The new state (12,) (also :attr:`x`).
+        The new state (12,) as a list (also :attr:`x`).
         """
         if commands_normalised is not None:
             self.set_command(commands_normalised)
         self._dist = disturbance
-        self.x = rk4_step(self._rhs, 0.0, self.x, self.dt_s)
+        self._x = rk4_step(self._rhs, 0.0, self._x, self.dt_s)
         if self._tau > 0.0:
             a = self._lag[self.dt_s]
             self.thrust_N = self.thrust_cmd_N + (self.thrust_N - self.thrust_cmd_N) * a
@@ -153,11 +173,11 @@ class Plant:
             Uc, U0 = self._Uc, self._U0
             self._U0 = [Uc[0] + (U0[0] - Uc[0]) * a, Uc[1] + (U0[1] - Uc[1]) * a,
                         Uc[2] + (U0[2] - Uc[2]) * a, Uc[3] + (U0[3] - Uc[3]) * a]
-        else:
+        elif self._U0 is not self._Uc:
             self.thrust_N = self.thrust_cmd_N.copy()
             self._U0 = self._Uc
         self.t_s += self.dt_s
-        return self.x
+        return self._x
 
 
 class DisturbanceGenerator:

@@ -1,0 +1,148 @@
+"""Physics of the plant: RK4, hover, free fall, torque signs, motors, disturbance, frames."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from design.conventions import (DEFAULT_EARTH_FIELD_ENU_G, IP, IQ, IR, IU, IV, IW, IX, IY, IZ,
+                                attitude_enu_to_ned, attitude_ned_to_enu, enu_to_ned,
+                                flu_to_frd, frd_to_flu, ned_to_enu, rates_flu_to_frd,
+                                rates_frd_to_flu)
+from design.vehicle import load_airframe
+from plant_sim.physics import DisturbanceGenerator, Plant, hover_command, rk4_step, validate_command
+from plant_sim.errors import CommandError
+from plant_sim.scenario import DisturbanceSpec, parse_scenario
+from plant_sim.session import PlantSession
+from plant_sim.testing import scenario_text
+
+PAPER = load_airframe("paper")
+SMALL = load_airframe("small_quad")
+
+
+def test_rk4_is_fourth_order() -> None:
+    # x' = -x: the one-step error of RK4 is O(dt^5).
+    f = lambda t, x: [-v for v in x]  # noqa: E731
+    err = [abs(rk4_step(f, 0.0, [1.0], dt)[0] - math.exp(-dt)) for dt in (0.1, 0.05)]
+    assert 25 < err[0] / err[1] < 40   # ~2^5 = 32
+
+
+def test_frame_conversions_round_trip() -> None:
+    rng = np.random.default_rng(0)
+    for _ in range(50):
+        v = rng.normal(size=3)
+        assert np.allclose(ned_to_enu(enu_to_ned(v)), v)
+        assert np.allclose(frd_to_flu(flu_to_frd(v)), v)
+        assert np.allclose(rates_frd_to_flu(*rates_flu_to_frd(*v)), v)
+        psi, th, ph = rng.uniform(-3, 3), rng.uniform(-1.4, 1.4), rng.uniform(-3, 3)
+        back = attitude_ned_to_enu(*attitude_enu_to_ned(psi, th, ph))
+        assert math.isclose(math.remainder(back[0] - psi, 2 * math.pi), 0.0, abs_tol=1e-12)
+        assert back[1:] == pytest.approx((th, ph))
+    # east = x, north = y, down = -z
+    assert list(enu_to_ned(np.array([1.0, 2.0, 3.0]))) == [2.0, 1.0, -3.0]
+
+
+def test_hover_at_trim_thrust_holds_position() -> None:
+    x0 = [0.2, 0.5, 1.0, 1.2217, 0, 0, 0, 0, 0, 0, 0, 0]
+    for af in (PAPER, SMALL):
+        p = Plant(af, x0, 1e-3)
+        for _ in range(2000):       # 2 s
+            p.step(hover_command(af))
+        assert np.allclose(p.x, x0, atol=1e-9), af.name
+
+
+def test_free_fall_accelerates_at_g() -> None:
+    p = Plant(PAPER, np.zeros(12), 1e-3)
+    for _ in range(1000):           # 1 s, motors off (instantly: the paper has no lag)
+        p.step([0.0, 0.0, 0.0, 0.0])
+    g = PAPER.gravity_m_s2
+    assert p.x[IW] == pytest.approx(-g, rel=1e-9)
+    assert p.x[IZ] == pytest.approx(-0.5 * g, rel=1e-6)
+    assert p.x[IX] == p.x[IY] == 0.0
+
+
+def _torque_session(delta: tuple[float, float, float, float]) -> tuple[np.ndarray, object]:
+    sc = parse_scenario(scenario_text(noise=False, duration_s=0.2,
+                                      state="[0, 0, 1, 0, 0, 0, 0, 0, 0, 0, 0, 0]"))
+    s = PlantSession(sc)
+    h = np.array(hover_command(sc.airframe))
+    for _ in range(10):
+        s.tick()
+        s.apply(h + np.array(delta))
+    return s.plant.x, s.tick().attitude
+
+
+def test_roll_torque_sign_flu_and_frd() -> None:
+    # Motor 2 (left) up, motor 1 (right) down: U2 = F_left - F_right > 0 -> left side up.
+    x, att = _torque_session((-0.05, 0.05, 0.0, 0.0))
+    assert x[IP] > 0                       # FLU: positive p raises the left side
+    assert att.rollspeed > 0               # FRD: rolling right (left side up) is positive
+    assert att.roll > 0 and x[5] > 0
+    assert abs(x[IQ]) < 1e-12 and abs(x[IR]) < 1e-12
+
+
+def test_pitch_and_yaw_torque_signs() -> None:
+    # Back motor up, front down: U3 = F_back - F_front > 0 -> q > 0 (nose down in FLU).
+    x, att = _torque_session((0.0, 0.0, -0.05, 0.05))
+    assert x[IQ] > 0 and att.pitchspeed < 0 and att.pitch < 0   # FRD: nose down is negative
+    # CW motors (3, 4) up, CCW (1, 2) down: U4 > 0 -> r > 0 (yaw left, CCW from above).
+    x, att = _torque_session((-0.05, -0.05, 0.05, 0.05))
+    assert x[IR] > 0 and att.yawspeed < 0
+
+
+def test_motor_lag_and_saturation() -> None:
+    tau = SMALL.motor_time_constant_s
+    p = Plant(SMALL, np.zeros(12), 1e-3)
+    hover = SMALL.hover_thrust_N / 4
+    n = int(round(tau / 1e-3))
+    for _ in range(n):
+        p.step([1.0, 1.0, 1.0, 1.0])
+    expect = SMALL.thrust_max_per_motor_N + (hover - SMALL.thrust_max_per_motor_N) * math.exp(-1)
+    assert p.thrust_N == pytest.approx([expect] * 4, rel=1e-9)
+    # Limits: commands above 1 are refused for a saturating airframe, fine for the paper's.
+    with pytest.raises(CommandError):
+        validate_command([1.2, 0.5, 0.5, 0.5], SMALL)
+    with pytest.raises(CommandError):
+        validate_command([float("nan"), 0.5, 0.5, 0.5], PAPER)
+    with pytest.raises(CommandError):
+        validate_command([-0.1, 0.5, 0.5, 0.5], PAPER)
+    assert validate_command([1.5, 0.5, 0.5, 0.5], PAPER)[0] == 1.5
+    # The idle thrust floor of small_quad applies to a zero command.
+    p.set_command([0.0] * 4)
+    assert p.thrust_cmd_N == pytest.approx([SMALL.thrust_min_per_motor_N] * 4)
+
+
+def test_paper_disturbance_enters_x_only_and_is_bounded() -> None:
+    sc = parse_scenario(scenario_text(noise=False, duration_s=1.0, extra=(
+        '[disturbance]\nkind = "uniform"\namplitude = 0.5\nrate_hz = 1000\nmatrix = "paper"\n')))
+    s = PlantSession(sc)
+    h = hover_command(sc.airframe)
+    ds = []
+    for _ in range(sc.n_ticks):
+        s.tick()
+        s.apply(h)
+        ds.append(s.disturbance.d[0])
+    x = s.plant.x
+    assert x[IX] != pytest.approx(0.2)                  # x moved (x' = u + d)
+    assert x[IY] == 0.5 and x[IU] == 0.0 and x[IV] == 0.0 and x[IW] == 0.0
+    assert max(abs(d) for d in ds) <= 0.5 and np.std(ds) > 0.2
+
+
+def test_gauss_markov_disturbance_statistics() -> None:
+    spec = DisturbanceSpec(kind="gaussian", amplitude=0.3, rate_hz=100,
+                           matrix=(tuple([0.0] * 6 + [1.0] + [0.0] * 5),), matrix_name="custom",
+                           correlation_time_s=0.5)
+    g = DisturbanceGenerator(spec, 1000, np.random.default_rng(1))
+    d = []
+    for k in range(200_000):
+        rd = g.at_step(k)
+        if k % 10 == 0:
+            d.append(rd[IU])
+    d = np.array(d)
+    assert np.std(d) == pytest.approx(0.3, rel=0.15)
+    lag = int(0.5 * 100)  # one correlation time: autocorrelation ~ 1/e
+    rho = np.corrcoef(d[:-lag], d[lag:])[0, 1]
+    assert rho == pytest.approx(math.exp(-1), abs=0.12)
+    assert DEFAULT_EARTH_FIELD_ENU_G[1] > 0   # (sanity: the module constant is what we use)
