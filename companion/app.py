@@ -44,6 +44,7 @@ from companion.assembly import Assembler, AssemblyConfig, MeasurementSet, Reject
 from companion.link import DEFAULT_URL, MavlinkEndpoint, load_signing_key
 from companion.zenoh_io import LatestValue, NullPublisher, ZenohPublisher, ZenohSettings
 from design.conventions import DEFAULT_EARTH_FIELD_ENU_G, IZ, N_STATE, STATE_NAMES
+from design.vehicle import allocation_matrix, mixer_matrix
 from design.measurements import CHANNEL_INDEX, CHANNEL_NAMES
 
 log = logging.getLogger(__name__)
@@ -172,6 +173,39 @@ class CoreLike(Protocol):
     def propagate(self, du: np.ndarray) -> None: ...
 
 
+def _max_step(F0: np.ndarray, g: np.ndarray, f_max: float) -> float:
+    """Largest s in [0, 1] with 0 <= F0 + s g <= f_max (F0 feasible)."""
+    s = 1.0
+    for f, d in zip(F0.tolist(), g.tolist()):
+        if d > 0.0 and f + d > f_max:
+            s = min(s, (f_max - f) / d)
+        elif d < 0.0 and f + d < 0.0:
+            s = min(s, -f / d)
+    return max(s, 0.0)
+
+
+def desaturate(U: np.ndarray, alloc: np.ndarray, f_max: float) -> np.ndarray:
+    """Motor thrusts (N) in [0, f_max] closest in priority to the demand ``U`` (4,).
+
+    The wire-side safety net (the plant rejects a motor command outside its range): keep
+    total thrust, give up yaw torque first, then roll/pitch (the order PX4's mixer uses),
+    and only then clip total thrust to [0, 4 f_max].  ``alloc`` maps U to motor thrusts.
+    """
+    U = np.where(np.isfinite(U), U, 0.0)
+    F = alloc @ U
+    if F.min() >= 0.0 and F.max() <= f_max:
+        return F
+    u1 = float(np.clip(U[0], 0.0, 4.0 * f_max if math.isfinite(f_max) else U[0]))
+    base = alloc[:, 0] * u1
+    tilt = alloc[:, 1] * U[1] + alloc[:, 2] * U[2]
+    s_tilt = _max_step(base, tilt, f_max)
+    F0 = base + s_tilt * tilt
+    if s_tilt < 1.0:
+        return np.clip(F0, 0.0, f_max)
+    yaw = alloc[:, 3] * U[3]
+    return np.clip(F0 + _max_step(F0, yaw, f_max) * yaw, 0.0, f_max)
+
+
 class Core:
     """Adapter over companion.estimation / decision / control (their APIs, INTERFACES.md).
 
@@ -197,7 +231,15 @@ class Core:
                  dict(zip(self.monitored_sensors,
                           (round(t, 3) for t in self.decision.thresholds))),
                  time.perf_counter() - t0)
-        self.tracker = Tracker(gains, airframe_of_gains(gains))
+        af = airframe_of_gains(gains)
+        self.tracker = Tracker(gains, af)
+        # What the plant accepts on the wire (plant_sim.physics.validate_command): [0, 1], or
+        # [0, inf) when the airframe ignores saturation.  Never send anything else.
+        self._wire_max = math.inf if af.ignore_saturation else 1.0
+        self._f_max = float(af.thrust_max_per_motor_N)
+        self._mixer = mixer_matrix(af)
+        self._alloc = allocation_matrix(af)
+        self.wire_clamped = 0
         self.selector = EstimateSelector(gains, ftc=ftc)
         self.u0 = np.asarray(gains.trim_input, dtype=float)
         self._gos = np.asarray(self.bank.gos_index)
@@ -236,14 +278,27 @@ class Core:
             self._fresh_tracker = False
         cmd = self.tracker.step(x_feed, reference)
         self._stat[self._gos] = diag.statistics
-        U = cmd.U
+        U, motors, saturated = cmd.U, cmd.motor_normalised, cmd.saturated
+        if not (np.isfinite(motors).all() and motors.min() >= 0.0
+                and motors.max() <= self._wire_max):
+            # The plant would reject this command (and a lockstep plant would stop): send
+            # the nearest acceptable one and propagate the bank with what is applied.
+            F = desaturate(np.asarray(cmd.U_demand if hasattr(cmd, "U_demand") else U),
+                           self._alloc, self._wire_max * self._f_max)
+            motors = F / self._f_max
+            U = self._mixer @ F
+            saturated = True
+            self.wire_clamped += 1
+            if self.wire_clamped == 1 or self.wire_clamped % 1000 == 0:
+                log.warning("motor command outside what the plant accepts, clamped (%d so "
+                            "far): %s", self.wire_clamped, np.round(cmd.motor_normalised, 3))
         return StepResult(
             xhat_source=x_feed, xhat_nominal=bank.xhat[0],
             residual_norm=bank.residual_norm, statistic=self._stat, threshold=self._thr,
             state=diag.state, sensor=diag.sensor, onset_t_s=diag.onset_s,
             signature=dict(zip(self.monitored_sensors, diag.fired)),
             candidates=diag.candidates, source=self.selector.source,
-            U=U, motors=cmd.motor_normalised, saturated=cmd.saturated, du=U - self.u0)
+            U=U, motors=motors, saturated=saturated, du=U - self.u0)
 
     def propagate(self, du: np.ndarray) -> None:
         self.bank.propagate(du)
@@ -591,6 +646,7 @@ class CompanionApp:
             "baro_home_alt_m": self.asm.home_alt_m,
             "zenoh": self.pub.counters(),
             "plant_statustext": list(self.asm.plant_statustext),
+            "motor_commands_clamped": int(getattr(self.core, "wire_clamped", 0)),
         }
 
     def close(self) -> dict[str, Any]:

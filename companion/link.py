@@ -4,17 +4,17 @@
   pymavlink's robust parser turns garbage, bad CRCs and rejected signatures into BAD_DATA
   records (which :class:`companion.assembly.Assembler` counts by reason); anything else the
   parser raises is caught and counted as ``parse_error``, so hostile bytes are never fatal.
-* :class:`MavlinkEndpoint`: opens a pymavlink connection string (``udpout:127.0.0.1:14540``
+* :class:`MavlinkEndpoint`: opens a pymavlink connection string (``udpout:127.0.0.1:14560``
   by default: the plant listens with ``udpin``), forces MAVLink 2 (a v2.0 ``common``
   MAVLink object is installed whatever the ``MAVLINK20`` environment says), reads raw
   datagrams itself (``select`` on the connection's socket, non-blocking) and sends
   HEARTBEAT (1 Hz, MAV_TYPE_ONBOARD_CONTROLLER), HIL_ACTUATOR_CONTROLS and STATUSTEXT as
   system 1, component 191 (MAV_COMP_ID_ONBOARD_COMPUTER).
 
-Signing key file (shared with the plant): a text file whose first line that is neither
-empty nor a ``#`` comment is either 64 hexadecimal digits (the 32-byte secret key itself) or
-any other text, a passphrase whose SHA-256 digest is the key (what MAVProxy's ``signing
-setup <passphrase>`` does).  :func:`write_signing_key` writes the hex form (mode 0600).  With
+Signing key file (the rule of ``plant_sim.link.load_signing_key``, so both sides agree): a
+file of exactly 32 bytes is the raw key; otherwise its UTF-8 text, stripped, is either 64
+hexadecimal digits (the key) or a passphrase whose SHA-256 digest is the key (what MAVProxy's
+``signing setup <passphrase>`` does).  :func:`write_signing_key` writes the hex form (0600).  With
 a key, outgoing packets are signed and incoming unsigned or wrongly signed packets are
 dropped by the parser and counted (``unsigned`` / ``bad_signature``).
 """
@@ -40,7 +40,7 @@ log = logging.getLogger(__name__)
 
 COMPANION_SYSID: Final[int] = 1
 COMPANION_COMPID: Final[int] = mavlink2.MAV_COMP_ID_ONBOARD_COMPUTER  # 191
-DEFAULT_URL: Final[str] = "udpout:127.0.0.1:14540"
+DEFAULT_URL: Final[str] = "udpout:127.0.0.1:14560"  # plant_sim listens udpin:...:14560
 HEARTBEAT_PERIOD_S: Final[float] = 1.0
 #: HIL_ACTUATOR_CONTROLS.flags bit 0: the plant runs in lockstep (INTERFACES.md).
 HIL_FLAG_LOCKSTEP: Final[int] = 1
@@ -61,39 +61,46 @@ class SigningKeyError(ValueError):
 
 
 # --------------------------------------------------------------------------- key file
-def parse_signing_key(text: str) -> bytes:
-    """32-byte key from the text of a key file (64 hex digits, or a passphrase -> SHA-256)."""
-    for line in text.splitlines():
-        line = line.strip()
-        if not line or line.startswith("#"):
-            continue
-        if _HEX_KEY.match(line):
-            return bytes.fromhex(line)
-        return hashlib.sha256(line.encode("utf-8")).digest()
-    raise SigningKeyError("signing key file holds no key (only empty or # comment lines)")
+def parse_signing_key(data: bytes) -> bytes:
+    """32-byte key from the bytes of a key file (the rule shared with ``plant_sim.link``).
+
+    Exactly 32 bytes: the raw key.  Otherwise the UTF-8 text, stripped: 64 hex digits are the
+    key, anything else is a passphrase whose SHA-256 digest is the key.
+    """
+    if len(data) == 32:
+        return bytes(data)
+    try:
+        text = data.decode("utf-8").strip()
+    except UnicodeDecodeError as exc:
+        raise SigningKeyError("signing key file is neither 32 raw bytes nor UTF-8 text") from exc
+    if not text:
+        raise SigningKeyError("empty signing key file")
+    if _HEX_KEY.match(text):
+        return bytes.fromhex(text)
+    return hashlib.sha256(text.encode("utf-8")).digest()
 
 
 def load_signing_key(path: str | Path) -> bytes:
     """Read a signing key file (format in the module docstring)."""
     try:
-        return parse_signing_key(Path(path).read_text())
+        return parse_signing_key(Path(path).read_bytes())
     except FileNotFoundError as exc:
         raise SigningKeyError(f"{path}: signing key file not found") from exc
-    except (OSError, UnicodeDecodeError) as exc:
+    except OSError as exc:
         raise SigningKeyError(f"{path}: cannot read signing key file: {exc}") from exc
     except SigningKeyError as exc:
         raise SigningKeyError(f"{path}: {exc}") from exc
 
 
 def write_signing_key(path: str | Path, key: bytes | None = None) -> bytes:
-    """Write ``key`` (32 bytes; random if None) as a hex key file, mode 0600; return it."""
+    """Write ``key`` (32 bytes; random if None) as 64 hex digits, mode 0600; return it."""
     key = os.urandom(32) if key is None else bytes(key)
     if len(key) != 32:
         raise SigningKeyError("a MAVLink 2 signing key has 32 bytes")
     path = Path(path)
     fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600)
     with os.fdopen(fd, "w") as f:
-        f.write("# quadfdi MAVLink 2 signing key (32 bytes, hex)\n" + key.hex() + "\n")
+        f.write(key.hex() + "\n")
     return key
 
 
@@ -197,7 +204,7 @@ class MavlinkEndpoint:
 
     Parameters
     ----------
-    url : pymavlink connection string, e.g. ``udpout:127.0.0.1:14540``.
+    url : pymavlink connection string, e.g. ``udpout:127.0.0.1:14560``.
     counters : where rejected input is counted (shared with the assembler).
     signing_key : 32-byte key, or None for no signing.
     sysid, compid : our identity (1, 191).
@@ -207,8 +214,11 @@ class MavlinkEndpoint:
                  sysid: int = COMPANION_SYSID, compid: int = COMPANION_COMPID,
                  max_datagrams_per_poll: int = 512) -> None:
         self.url = url
-        self.conn = mavutil.mavlink_connection(url, source_system=sysid,
-                                               source_component=compid, input=False)
+        try:
+            self.conn = mavutil.mavlink_connection(url, source_system=sysid,
+                                                   source_component=compid, input=False)
+        except (ValueError, OSError) as exc:
+            raise ValueError(f"cannot open MAVLink connection {url!r}: {exc}") from exc
         # Force MAVLink 2 regardless of the MAVLINK20 environment variable and import order.
         self.conn.mav = new_mavlink(self.conn, sysid, compid, signing_key)
         self.conn.WIRE_PROTOCOL_VERSION = "2.0"

@@ -317,14 +317,26 @@ def test_signing_rejects_unsigned_and_wrongly_signed_packets(tmp_path):
     assert s.valid.all()
 
 
-def test_key_file_formats(tmp_path):
-    assert parse_signing_key("# comment\n\n" + "ab" * 32 + "\n") == bytes.fromhex("ab" * 32)
+def test_key_file_formats_match_the_plant(tmp_path):
     import hashlib
-    assert parse_signing_key("my passphrase\n") == hashlib.sha256(b"my passphrase").digest()
+    assert parse_signing_key(b"ab" * 32 + b"\n") == bytes.fromhex("ab" * 32)
+    assert parse_signing_key(b"  my passphrase\n") == hashlib.sha256(b"my passphrase").digest()
+    raw = bytes(range(32))
+    assert parse_signing_key(raw) == raw
     with pytest.raises(ValueError):
-        parse_signing_key("# only a comment\n")
+        parse_signing_key(b" \n")
     with pytest.raises(ValueError):
         load_signing_key(tmp_path / "missing.key")
+    try:
+        from plant_sim.link import load_signing_key as plant_load
+    except ImportError:
+        return
+    for k, content in enumerate((b"ab" * 32 + b"\n", b"pass phrase\n", raw, b"x" * 33)):
+        f = tmp_path / f"k{k}"
+        f.write_bytes(content)
+        assert load_signing_key(f) == plant_load(f), content
+    write_signing_key(tmp_path / "w.key")
+    assert load_signing_key(tmp_path / "w.key") == plant_load(tmp_path / "w.key")
 
 
 def test_companion_does_not_import_cvxpy():
