@@ -247,14 +247,15 @@ class EstimateSelector:
     gains : gains file (observer names, monitored sensors, dead-reckoned states, sample time).
     ftc : False -> always ``nominal``; True -> switch as in the module docstring.
     ramp_s : duration of the offset decay after a switch (s); 0 switches instantly.
-    drive_schedule : also make the bank schedule on the selected observer's psi.
+    drive_schedule : also make the bank schedule on the selected observer's psi (off by
+        default: the bank schedules every observer on its own estimate).
     anchor_guard_s : how far before the diagnosed onset the dead-reckoned states are
         re-anchored (s), see :meth:`update`.
     history_s : length of the estimate history kept for the re-anchoring (s).
     """
 
     def __init__(self, gains: Gains, ftc: bool = True, ramp_s: float = 0.5,
-                 drive_schedule: bool = True, anchor_guard_s: float = 0.5,
+                 drive_schedule: bool = False, anchor_guard_s: float = 0.5,
                  history_s: float = 6.0) -> None:
         self.ftc = bool(ftc)
         self.names = tuple(o.name for o in gains.observers)

@@ -30,13 +30,19 @@ Measurement hygiene (what ``correct`` does before the observers see ``y``):
   that is currently fed a held channel, for the I/O layer to report "sensor-invalid" and for
   the FTC selector to move away from it;
 * the yaw channels (``psi``, ``psi_mag``), which arrive wrapped to [-pi, pi), are unwrapped near
-  the current yaw estimate of the scheduling observer (:func:`unwrap_near`), so the linear
-  observer never sees a 2 pi jump; its psi estimate is therefore continuous and unbounded.
-  Every observer gets the same unwrapped y, so all of them stay on the same branch.
+  the current yaw estimate of a reference observer (:func:`unwrap_near`), so the linear
+  observer never sees a 2 pi jump; psi estimates are therefore continuous and unbounded.
+  Every observer gets the same unwrapped y, so all of them stay on the same branch.  The
+  reference is the GOS observer that ignores the monitored yaw sensor (``no_psi``), so that
+  observer's input does not depend on the psi sensor even through the branch choice (it
+  would only matter for yaw errors beyond pi); without one, the nominal observer.
 
-Scheduling: one set of weights ``mu`` for the whole bank, from the psi estimate of the
-observer named by :attr:`ObserverBank.schedule_source` (default ``nominal``; the FTC selector
-moves it to the observer it feeds the tracker from).
+Scheduling (``schedule_source``): ``"own"`` (default) -- every observer is scheduled on its own
+psi estimate, ``mu_j = mu(psihat_j)``, so a GOS observer depends on nothing of the sensor it
+ignores (the incidence matrix holds exactly, not only to first order); or the name of one
+observer whose psi estimate schedules the whole bank (e.g. ``"nominal"``, or the observer the
+FTC selector feeds the tracker from).  The weights are :func:`design.lpv.scheduling_weights`
+of the gains' vertices and sigma (same formula, vectorised here).
 """
 
 from __future__ import annotations
@@ -115,6 +121,20 @@ def _weights_function(vertices_rad: np.ndarray, sigma_rad: float):
     return weights
 
 
+def _weights_many_function(vertices_rad: np.ndarray, sigma_rad: float):
+    """Vectorised :func:`design.lpv.scheduling_weights` for several yaw angles at once."""
+    verts = np.asarray(vertices_rad, dtype=float)[None, :]
+    inv = 1.0 / float(sigma_rad)
+
+    def weights(psi: np.ndarray) -> np.ndarray:
+        d = (psi[:, None] - verts + _PI) % _TWO_PI - _PI
+        e = -0.5 * (d * inv) ** 2
+        w = np.exp(e - e.max(axis=1, keepdims=True))
+        return w / w.sum(axis=1, keepdims=True)
+
+    return weights
+
+
 class ObserverBank:
     """Discrete LPV observer bank (nominal + GOS), all observers advanced together.
 
@@ -125,7 +145,8 @@ class ObserverBank:
         ``initial.estimate``; every observer starts at it: at the first :meth:`correct`,
         ``z = x0 - T2 y0`` so that ``xhat = x0``.  ``None``: start from the first measurement
         (:func:`initial_estimate_from_y`).
-    schedule_source : name of the observer whose psi estimate schedules the bank.
+    schedule_source : ``"own"`` (each observer on its own psi estimate) or the name of the
+        observer whose psi estimate schedules the whole bank.
     residual_kind : ``"peak"`` (default) or ``"rms"``, see :data:`RESIDUAL_KINDS`.
 
     Attributes (read-only for callers; refreshed by :meth:`correct`)
@@ -141,10 +162,11 @@ class ObserverBank:
         decision evaluates and the Zenoh stream publishes).  With W normalising by the
         channel noise both are O(1) in fault-free steady state.
     affected : (n_obs,) True where the observer was fed at least one held (invalid) channel.
+    mu : (n_obs, h) scheduling weights used by the last :meth:`propagate`.
     """
 
     def __init__(self, gains: Gains, x0: np.ndarray | None = None,
-                 schedule_source: str = "nominal",
+                 schedule_source: str = "own",
                  residual_kind: str = DEFAULT_RESIDUAL_KIND) -> None:
         if residual_kind not in RESIDUAL_KINDS:
             raise ValueError(f"residual_kind must be one of {RESIDUAL_KINDS}, got {residual_kind!r}")
@@ -209,9 +231,14 @@ class ObserverBank:
         self._vertices = np.ascontiguousarray(gains.vertices_rad, dtype=float)
         self._sigma = float(gains.sigma_rad)
         self._weights = _weights_function(self._vertices, self._sigma)
+        self._weights_many = _weights_many_function(self._vertices, self._sigma)
         self._gos_index = np.array([self.names.index(observer_name(s))
                                     for s in self.monitored_sensors], dtype=np.intp)
-        self._sched = self.index(schedule_source)
+        yaw_sensors = [ch["sensor"] for ch in gains.channels if ch["state"] == "psi"]
+        ref = next((observer_name(s) for s in yaw_sensors
+                    if s in self.monitored_sensors and observer_name(s) in self.names), "nominal")
+        self._unwrap_default = self.index(ref if ref in self.names else self.names[0])
+        self.schedule_source = schedule_source
         self._peak = residual_kind == "peak"
         self.dead_reckoned_index: dict[str, np.ndarray] = {
             o.name: np.array([STATE_INDEX[s] for s in o.dead_reckoned_states], dtype=np.intp)
@@ -238,12 +265,13 @@ class ObserverBank:
 
     @property
     def schedule_source(self) -> str:
-        """Name of the observer whose psi estimate gives the scheduling weights."""
-        return self.names[self._sched]
+        """``"own"`` or the name of the observer whose psi estimate schedules the bank."""
+        return "own" if self._sched is None else self.names[self._sched]
 
     @schedule_source.setter
     def schedule_source(self, name: str) -> None:
-        self._sched = self.index(name)
+        self._sched = None if name == "own" else self.index(name)
+        self._unwrap_ref = self._unwrap_default if self._sched is None else self._sched
 
     @property
     def initialised(self) -> bool:
@@ -267,7 +295,8 @@ class ObserverBank:
         self.valid = np.zeros(self.n_y, dtype=bool)
         self._y = np.zeros(self.n_y) if x0 is None else self.C @ self._x0
         self._initialised = False
-        self.mu = self._weights(0.0 if x0 is None else float(self._x0[IPSI]))
+        self.mu = np.tile(self._weights(0.0 if x0 is None else float(self._x0[IPSI])),
+                          (self.n_obs, 1))
         self.nonfinite_samples = 0
 
     @property
@@ -333,7 +362,7 @@ class ObserverBank:
             yh = np.where(ok, y, self._y)
             self.affected = (self.uses_channel & ~ok).any(axis=1)
         if self._psi_list:
-            ref = float(self.xhat[self._sched, IPSI])
+            ref = float(self.xhat[self._unwrap_ref, IPSI])
             for k in self._psi_list:
                 yh[k] = ref + ((float(yh[k]) - ref + _PI) % _TWO_PI - _PI)
         self._y = yh
@@ -386,11 +415,17 @@ class ObserverBank:
         if not np.isfinite(du).all():
             log.warning("non-finite input deviation %s replaced by 0", du)
             du = np.where(np.isfinite(du), du, 0.0)
-        self.mu = self._weights(float(self.xhat[self._sched, IPSI]))
         v = self._v
         v[self._iu:self._iy] = du
-        per_vertex = (self._M @ v).reshape(self._h, self._nz)
-        v[:self._nz] = self.mu @ per_vertex
+        if self._sched is None:
+            mu = self._weights_many(self.xhat[:, IPSI])                  # (n_obs, h)
+            per_vertex = (self._M @ v).reshape(self._h, self.n_obs, N_STATE)
+            v[:self._nz] = np.einsum("jh,hjk->jk", mu, per_vertex).ravel()
+        else:
+            w = self._weights(float(self.xhat[self._sched, IPSI]))
+            mu = np.broadcast_to(w, (self.n_obs, self._h))
+            v[:self._nz] = w @ (self._M @ v).reshape(self._h, self._nz)
+        self.mu = mu
 
     def step(self, y: np.ndarray, valid: np.ndarray | None, du_previous: np.ndarray) -> None:
         """Convenience for simulations: ``propagate(du_previous)`` then ``correct(y, valid)``."""
