@@ -58,6 +58,9 @@ def test_plant_and_companion_processes_lockstep_3s(tmp_path, gains_file):
         with lock:
             got.append((key, data))
 
+    # The test listens and the companion connects: it finds us as soon as it opens Zenoh
+    # (a connect to a not-yet-listening peer would wait for Zenoh's retry back-off).
+    session, sub = subscribe(ZenohSettings(listen=[zep]), "quadfdi/quad1/**", on_sample)
     plant = subprocess.Popen(
         [sys.executable, "-m", "plant_sim", "--scenario", "paper-fault-free", "--lockstep",
          "--duration-s", "3", "--mavlink", f"udpin:127.0.0.1:{port}",
@@ -66,23 +69,18 @@ def test_plant_and_companion_processes_lockstep_3s(tmp_path, gains_file):
     comp = subprocess.Popen(
         [sys.executable, "-m", "companion", "--gains", str(gains_file),
          "--scenario", "paper-fault-free", "--mavlink", f"udpout:127.0.0.1:{port}",
-         "--zenoh-listen", zep, "--exit-after-silence-s", "1.0", "--max-duration-s", "120",
+         "--zenoh-connect", zep, "--exit-after-silence-s", "1.0", "--max-duration-s", "120",
          "--log-dir", str(tmp_path / "comp")],
         cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    session = sub = None
     try:
-        # The companion listens; connect as soon as it is up (the session retries).
-        session, sub = subscribe(ZenohSettings(connect=[zep]), "quadfdi/quad1/**", on_sample)
         p_out, p_err = plant.communicate(timeout=180)
         c_out, c_err = comp.communicate(timeout=60)
     finally:
         for p in (plant, comp):
             if p.poll() is None:
                 p.kill()
-        if sub is not None:
-            sub.undeclare()
-        if session is not None:
-            session.close()
+        sub.undeclare()
+        session.close()
     assert plant.returncode == 0, p_err[-2000:]
     assert comp.returncode == 0, c_err[-2000:]
 
