@@ -193,7 +193,9 @@ def main(argv: Sequence[str] | None = None) -> int:
         log.error("%s", exc)
         code = EXIT_NO_PEER
     finally:
-        wall = time.monotonic() - wall0
+        now = time.monotonic()
+        wall = now - wall0
+        loop = now - link.t_first_tick if link.t_first_tick is not None else 0.0
         ticks = session.k
         stats = linkmod.stats_dict(link)
         link.close()
@@ -203,12 +205,13 @@ def main(argv: Sequence[str] | None = None) -> int:
             session.write_logs(log_dir, {"mode": args.mode})
             (log_dir / "link_stats.json").write_text(json.dumps({
                 **stats, "ticks_done": ticks, "wall_time_s": round(wall, 3),
-                "ticks_per_s": round(ticks / wall, 1) if wall > 0 else None,
+                "loop_time_s": round(loop, 3),
+                "ticks_per_s": round(ticks / loop, 1) if loop > 0 else None,
                 "exit_code": code}, indent=2, sort_keys=True) + "\n")
-        log.info("%d/%d ticks in %.2f s wall (%.0f ticks/s, %.1fx real time); rx bad %d, "
+        log.info("%d/%d ticks in %.2f s from tick 0 (%.0f ticks/s, %.1fx real time); rx bad %d, "
                  "bad signature %d, unknown %d, invalid commands %d%s", ticks, scenario.n_ticks,
-                 wall, ticks / wall if wall > 0 else 0.0,
-                 ticks * scenario.rates.tick_us * 1e-6 / wall if wall > 0 else 0.0,
+                 loop, ticks / loop if loop > 0 else 0.0,
+                 ticks * scenario.rates.tick_us * 1e-6 / loop if loop > 0 else 0.0,
                  stats["rx_bad_data"], stats["rx_bad_signature"], stats["rx_unknown_id"],
                  stats["rx_commands_invalid"], f"; logs in {log_dir}" if log_dir else "")
     return code

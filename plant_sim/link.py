@@ -139,6 +139,8 @@ class MavlinkLink:
         self.peer: tuple[int, int] | None = None
         self.stamp_us = 0                 # tlog stamp of received packets (sim time)
         self.gcs_rate_hz = gcs_rate_hz
+        self._datagrams = device.startswith(("udp", "mcast"))
+        self.t_first_tick: float | None = None   # monotonic time of tick 0 (for ticks/s)
         self._fd = self.conn.fd if self.conn.fd is not None else self.conn.port.fileno()
 
     def gcs_every(self, control_hz: int) -> int:
@@ -253,12 +255,18 @@ class MavlinkLink:
                 return
             if out is None:
                 continue       # the GCS link is output only; its input is discarded
+            mav = conn.mav
             try:
-                msgs = conn.mav.parse_buffer(data) or []
+                msgs = mav.parse_buffer(data) or []
             except Exception:  # noqa: BLE001 - a corrupt packet must never stop the plant
                 stats.rx_bad_data += 1
-                conn.mav.buf, conn.mav.buf_index = bytearray(), 0
+                self._reset_parser(mav)
                 continue
+            if self._datagrams and len(mav.buf) - mav.buf_index > 0:
+                # A packet cut at the end of a UDP datagram cannot continue in the next one;
+                # keeping the bytes would swallow the next (good) datagram.
+                stats.rx_bad_data += 1
+                self._reset_parser(mav)
             for m in msgs:
                 mtype = m.get_type()
                 if mtype == "BAD_DATA":
@@ -284,6 +292,13 @@ class MavlinkLink:
                 if mtype != "HIL_ACTUATOR_CONTROLS":
                     stats.rx_other += 1
                 out.append(m)
+
+    @staticmethod
+    def _reset_parser(mav: Any) -> None:
+        mav.buf = bytearray()
+        mav.buf_index = 0
+        mav.expected_length = mavlink2.HEADER_LEN_V1 + 2
+        mav.have_prefix_error = False
 
     def wait_for_peer(self, timeout_s: float, stop: threading.Event) -> None:
         """Send HEARTBEAT at 1 Hz (wall clock) until a peer's HEARTBEAT arrives.
@@ -318,6 +333,7 @@ def run_lockstep(session: PlantSession, link: MavlinkLink, command_timeout_s: fl
     Returns normally at the end of the scenario or when ``stop`` is set.
     """
     link.wait_for_peer(peer_timeout_s, stop)
+    link.t_first_tick = time.monotonic()
     hb_every = session.scenario.rates.period_ticks("heartbeat")
     gcs_every = link.gcs_every(session.scenario.rates.control)
     stats = link.stats
@@ -382,7 +398,7 @@ def run_realtime(session: PlantSession, link: MavlinkLink, speed: float, peer_ti
     period = session.tick_us * 1e-6 / speed
     hover = hover_command(session.scenario.airframe)
     stats = link.stats
-    t0 = time.monotonic()
+    t0 = link.t_first_tick = time.monotonic()
     last_cmd_wall = t0          # the initial hover command counts as the first one
     in_failsafe = False
     start_k = session.k
