@@ -167,8 +167,31 @@ def _bad(value: float, limit: float) -> str | None:
     return None
 
 
-_S_CHANNELS = {s: np.array([i for i, c in enumerate(CHANNELS) if c.sensor == s])
+_S_CHANNELS = {s: tuple(i for i, c in enumerate(CHANNELS) if c.sensor == s)
                for s in sensors()}
+
+
+def _axis_map(convert: Any) -> tuple[tuple[int, float], ...]:
+    """(source index, sign) per output component of a 3-vector frame flip.
+
+    Derived once from the :mod:`design.conventions` function itself (applied to the unit
+    vectors), so conventions stays the only place that defines the flip while the hot loop
+    does three scalar multiplications instead of building numpy arrays.
+    """
+    cols = [np.asarray(convert(np.eye(3)[j]), dtype=float) for j in range(3)]
+    out = []
+    for i in range(3):
+        j = next(j for j in range(3) if abs(cols[j][i]) > 0.5)
+        if sum(abs(cols[k][i]) > 1e-12 for k in range(3)) != 1 or abs(abs(cols[j][i]) - 1) > 1e-12:
+            raise ValueError(f"{convert.__name__} is not a signed axis permutation")
+        out.append((j, float(cols[j][i])))
+    return tuple(out)
+
+
+#: ENU component i = sign * NED component j (from design.conventions.ned_to_enu).
+NED_TO_ENU_MAP: Final = _axis_map(ned_to_enu)
+#: FLU component i = sign * FRD component j (from design.conventions.frd_to_flu).
+FRD_TO_FLU_MAP: Final = _axis_map(frd_to_flu)
 _IX, _IY, _IZ = CHANNEL_INDEX["x"], CHANNEL_INDEX["y"], CHANNEL_INDEX["z"]
 _IPSI, _ITHETA, _IPHI = CHANNEL_INDEX["psi"], CHANNEL_INDEX["theta"], CHANNEL_INDEX["phi"]
 _IU, _IV, _IW = CHANNEL_INDEX["u"], CHANNEL_INDEX["v"], CHANNEL_INDEX["w"]
@@ -322,18 +345,17 @@ class Assembler:
     def _take_local_position(self, m: Any) -> None:
         lim = self.cfg.limits
         mt = "LOCAL_POSITION_NED"
+        y, valid = self._y, self._valid
         for names, vals, limit, chans in (
                 (("x", "y", "z"), (m.x, m.y, m.z), lim.position_m, (_IX, _IY, _IZ)),
                 (("vx", "vy", "vz"), (m.vx, m.vy, m.vz), lim.velocity_m_s, (_IU, _IV, _IW))):
-            ned = np.array([float(v) for v in vals])
-            ok = np.array([self._field_ok(mt, n, float(v), limit) for n, v in zip(names, vals)])
-            enu = ned_to_enu(np.where(ok, ned, 0.0))
-            # The same conversion maps each wire field's validity to its ENU component.
-            ok_enu = np.abs(ned_to_enu(ok.astype(float))) > 0.5
-            for k, ch in enumerate(chans):
-                if ok_enu[k]:
-                    self._y[ch] = enu[k]
-                    self._valid[ch] = True
+            # ENU component k comes from one NED field (conventions' flip, NED_TO_ENU_MAP):
+            # a bad field invalidates only the channel it feeds.
+            for (j, sign), ch in zip(NED_TO_ENU_MAP, chans):
+                v = float(vals[j])
+                if self._field_ok(mt, names[j], v, limit):
+                    y[ch] = sign * v
+                    valid[ch] = True
 
     def _take_attitude(self, m: Any, t_us: int) -> None:
         lim = self.cfg.limits
@@ -374,8 +396,8 @@ class Assembler:
             oks = [self._field_ok(mt, n, v, lim.mag_gauss)
                    for n, v in zip(("xmag", "ymag", "zmag"), mag)]
             if all(oks):
-                v = frd_to_flu(np.array(mag))
-                if float(np.linalg.norm(v)) < lim.mag_min_norm_gauss:
+                v = np.array([sign * mag[j] for j, sign in FRD_TO_FLU_MAP])
+                if math.sqrt(mag[0] ** 2 + mag[1] ** 2 + mag[2] ** 2) < lim.mag_min_norm_gauss:
                     self.counters.count("out_of_range", f"{mt}.mag_norm")
                 else:
                     self._pending_mag = v
@@ -414,12 +436,13 @@ class Assembler:
                                                   self.cfg.earth_field_enu_g)
                 self._valid[_IMAG] = True
         valid = self._valid.copy()
-        self._hold[valid] = self._y[valid]
+        np.copyto(self._hold, self._y, where=valid)
         if self._first_set_s is None:
             self._first_set_s = t_s
         invalid: list[str] = []
+        vl = valid.tolist()
         for s, chans in _S_CHANNELS.items():
-            if valid[chans].any():
+            if any(vl[c] for c in chans):
                 self._sensor_last_s[s] = t_s
             last = self._sensor_last_s[s]
             since = last if last is not None else self._first_set_s
