@@ -1,7 +1,7 @@
 """MAVLink 2 over UDP: the thin I/O shell around :class:`plant_sim.session.PlantSession`.
 
 The plant is the vehicle (system 1, component 1, HEARTBEAT MAV_TYPE_QUADROTOR /
-MAV_AUTOPILOT_GENERIC).  It listens (``udpin:127.0.0.1:14540`` by default) and answers
+MAV_AUTOPILOT_GENERIC).  It listens (``udpin:127.0.0.1:14560`` by default) and answers
 whoever sends to it, so the companion, MAVProxy or any pymavlink client can connect.  Each
 tick it sends LOCAL_POSITION_NED, ATTITUDE, HIGHRES_IMU (those due), then SYSTEM_TIME
 (time_unix_usec = 0, time_boot_ms = t_k) as the end-of-set marker, and a HEARTBEAT at
@@ -53,7 +53,7 @@ from plant_sim.session import (CMD_FAILSAFE_CUT, CMD_FAILSAFE_DESCEND,  # noqa: 
 
 log = logging.getLogger("plant_sim.link")
 
-DEFAULT_MAVLINK: str = "udpin:127.0.0.1:14540"   # the companion's default peer
+DEFAULT_MAVLINK: str = "udpin:127.0.0.1:14560"   # companion default: udpout:127.0.0.1:14560
 PLANT_SYSID, PLANT_COMPID = 1, 1
 FLAG_LOCKSTEP = 1  # HIL_ACTUATOR_CONTROLS.flags bit 0
 
