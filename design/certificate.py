@@ -164,7 +164,6 @@ def certify_observer(g: Gains, o: ObserverGains, *, margin: float = DEFAULT_MARG
         He = PN + PN.T
         PL = P @ (Ks @ IC + T1 @ As @ T2)
         nd = Rs.shape[1]
-        nS = len(S)
         Z = np.zeros
         H = np.block([
             [He, P @ T1 @ Rs, -PL @ Sv, Cs.T],

@@ -22,9 +22,13 @@ conditions, for every vertex i, are all linear in :math:`(P, \Phi_i, \gamma^2)`:
   at the companion's sample time is accurate (``rho * dt`` well below 1);
 * :math:`I \le P \le p_{max} I`.
 
-Strictness is a margin ``eps`` (``M <= -eps I``), and every block is expressed in scaled
-coordinates (states divided by their typical magnitude) so that the entries of the LMIs are of
-order one; the certificate (:mod:`design.certificate`) re-checks everything in SI units.
+Strictness is a margin ``eps`` (``M <= -eps I``).  The noise input is the channel noise
+standard deviations times ``noise_weight`` (default 10): the weight sets the trade-off
+between attenuating d and passing noise, and with it how much of a position fault the
+observer absorbs.  The LMIs are solved per decoupled block of the model
+(:func:`decoupled_blocks`), in SI units for the observer (its blocks are well scaled once
+split) and in Riccati-scaled coordinates for the tracker.  The certificate
+(:mod:`design.certificate`) re-checks everything.
 
 States that no measurement reaches and that feed no other state (x when the x sensor is
 dropped, y for y) are not observable; the observer is designed on the observable subsystem
@@ -66,7 +70,7 @@ import scipy.linalg as sla
 
 from design.conventions import N_INPUT, N_STATE, STATE_NAMES, TRACKED_INDEX, TRACKED_STATES
 from design.errors import InfeasibleLMIError
-from design.lpv import LPVModel, build_lpv, scheduling_weights
+from design.lpv import LPVModel, build_lpv
 from design.measurements import CHANNEL_INDEX, CHANNELS, output_matrix
 
 log = logging.getLogger(__name__)
@@ -80,13 +84,9 @@ DEFAULT_TRACKER_RADIUS = 10.0          # rad/s: keeps the gains (and the noise t
 DEFAULT_TRACKER_INPUT_WEIGHT = 0.1     # 1/N: weight of the input in the tracker's output
 DEFAULT_NOISE_WEIGHT = 10.0            # noise input = weight x channel std: lower gains keep
 #                                        the x and y channels sensitive to faults (see README)
-DEFAULT_P_MAX = 1.0e4                  # bound on the Lyapunov matrix (scaled coordinates)
+DEFAULT_P_MAX = 1.0e4                  # bound on the observer's Lyapunov matrix
 DEFAULT_EPS = 1.0e-6                   # strictness margin of every LMI
 DEFAULT_SOLVER = "CLARABEL"
-
-#: Typical magnitudes used to scale states (m, rad, m/s, rad/s): all order one for a quadrotor
-#: that flies a few metres at a few m/s, so scaling is the identity unless an airframe needs it.
-STATE_SCALE = np.ones(N_STATE)
 
 #: Decoupled blocks are often the same problem in several observers (the vertical block of
 #: every observer that keeps z, say): each distinct block LMI is solved once per process.
