@@ -406,6 +406,8 @@ class CompanionApp:
         self._next_residual_t = -math.inf
         self._residual_period = 1.0 / cfg.residual_rate_hz if cfg.residual_rate_hz > 0 else math.inf
         self._zenoh_sp_seen = 0
+        self._next_reject_log = 0.0
+        self._rejects_logged = 0
         self.steplog: StepLog | None = None
         if cfg.log_dir is not None:
             cfg.log_dir.mkdir(parents=True, exist_ok=True)
@@ -490,9 +492,12 @@ class CompanionApp:
                      "sensor": sensor, "source": source,
                      "onset_t_s": r.onset_t_s if r is not None else None}
             self.diagnoses.append(entry)
-            log.info("diagnosis %s%s (ftc source %s) at t=%s", state,
-                     f" sensor {sensor}" if sensor else "", source,
-                     "?" if t_s is None else f"{t_s:.3f} s")
+            # A change of the invalid-sensor set alone is published but logged at debug.
+            level = (logging.INFO if prev is None or prev[:3] != key[:3] else logging.DEBUG)
+            log.log(level, "diagnosis %s%s (ftc source %s) at t=%s%s", state,
+                    f" sensor {sensor}" if sensor else "", source,
+                    "?" if t_s is None else f"{t_s:.3f} s",
+                    f", invalid {list(self._last_invalid)}" if self._last_invalid else "")
             if prev is not None and (prev[0], prev[1]) != (state, sensor):
                 self._statustext(state, sensor, source, prev[0])
         elif now >= self._next_keepalive:
@@ -592,6 +597,13 @@ class CompanionApp:
         if now >= self._next_status:
             self._next_status = now + 1.0
             self._publish_status(now)
+        if now >= self._next_reject_log:
+            self._next_reject_log = now + 5.0
+            total = self.counters.total
+            if total != self._rejects_logged:
+                log.warning("rejected input: %d new in the last 5 s (%s)",
+                            total - self._rejects_logged, self.counters.as_dict())
+                self._rejects_logged = total
         silence_ref = self._last_set_wall if self._last_set_wall is not None else self._t_start
         if (self.cfg.exit_after_silence_s is not None
                 and now - silence_ref > self.cfg.exit_after_silence_s):

@@ -437,3 +437,26 @@ def test_cli_exits_after_silence_and_on_sigterm_with_a_summary(tmp_path):
     s = json.loads((tmp_path / "b" / "companion_summary.json").read_text())
     assert s["stop_reason"] == "SIGTERM"
 
+
+
+def test_reference_priority_zenoh_over_cli_over_hold(tmp_path):
+    from companion.app import ReferenceSchedule
+    from companion.assembly import MeasurementSet
+    from companion.zenoh_io import LatestValue
+
+    plant = MiniPlant()
+    app = make_app(tmp_path, plant, ScriptedCore())
+    y = np.zeros(14)
+    y[:4] = (1.0, 2.0, 3.0, 0.5)
+    ms = MeasurementSet(t_us=4000, t_s=0.004, key_ms=4, y=y, valid=np.ones(14, bool),
+                        messages=(), closed_by="marker")
+    assert app._reference(ms).tolist() == [1.0, 2.0, 3.0, 0.5]   # hold the first measured
+    app.reference = ReferenceSchedule([(0.0, 0, 0, 1, 0), (5.0, 1, 1, 2, 0.3)])
+    assert app._reference(ms).tolist() == [0, 0, 1, 0]
+    ms.t_s = 6.0
+    assert app._reference(ms).tolist() == [1, 1, 2, 0.3]
+    app.zenoh_setpoint = LatestValue()
+    app.zenoh_setpoint.set((4.0, 5.0, 6.0, 0.1))
+    assert app._reference(ms).tolist() == [4.0, 5.0, 6.0, 0.1]
+    app.close()
+    plant.close()
