@@ -206,6 +206,8 @@ def main(argv: Sequence[str] | None = None) -> int:
             (log_dir / "link_stats.json").write_text(json.dumps({
                 **stats, "ticks_done": ticks, "wall_time_s": round(wall, 3),
                 "loop_time_s": round(loop, 3),
+                "plant_busy_us_per_tick": round((loop - stats["wait_s"]) / ticks * 1e6, 1)
+                if ticks and args.mode == "lockstep" else None,
                 "ticks_per_s": round(ticks / loop, 1) if loop > 0 else None,
                 "exit_code": code}, indent=2, sort_keys=True) + "\n")
         log.info("%d/%d ticks in %.2f s from tick 0 (%.0f ticks/s, %.1fx real time); rx bad %d, "

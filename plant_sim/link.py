@@ -99,6 +99,7 @@ class LinkStats:
     rx_socket_errors: int = 0
     failsafe_ticks: int = 0
     overruns: int = 0
+    wait_s: float = 0.0          # wall time spent waiting for the peer's commands (lockstep)
 
 
 class MavlinkLink:
@@ -350,7 +351,10 @@ def run_lockstep(session: PlantSession, link: MavlinkLink, command_timeout_s: fl
                 raise LockstepTimeoutError(k, t_us, command_timeout_s)
             if stop.is_set():
                 return
-            for m in link.poll(min(remaining, 0.2)):
+            tw = time.monotonic()
+            msgs = link.poll(min(remaining, 0.2))
+            stats.wait_s += time.monotonic() - tw
+            for m in msgs:
                 if m.get_type() != "HIL_ACTUATOR_CONTROLS":
                     continue
                 if m.time_usec != t_us:

@@ -43,7 +43,10 @@ def _finish(proc: subprocess.Popen, timeout: float = 30.0) -> tuple[int, str]:
 
 
 def test_lockstep_loopback_sets_markers_and_sim_time(tmp_path: Path) -> None:
-    proc, port, logs = _plant(tmp_path, duration=1.0)
+    ensure_mavlink2()
+    gport = free_udp_port()
+    gcs = mavutil.mavlink_connection(f"udpin:127.0.0.1:{gport}", source_system=255)
+    proc, port, logs = _plant(tmp_path, "--gcs", f"udpout:127.0.0.1:{gport}", duration=1.0)
     types = ("LOCAL_POSITION_NED", "ATTITUDE", "HIGHRES_IMU", "SYSTEM_TIME")
     t0 = time.monotonic()
     res = run_client(f"udpout:127.0.0.1:{port}", HOVER, keep=types)
@@ -76,6 +79,13 @@ def test_lockstep_loopback_sets_markers_and_sim_time(tmp_path: Path) -> None:
     assert sum("SYSTEM_TIME" in line for line in dump.stdout.splitlines()) == 250
     truth = (logs / "truth.csv").read_text().splitlines()
     assert len(truth) == 251 and truth[0].startswith("tick,t_us,true_x_m")
+    # The ground station output got the heartbeat and the sets decimated to 50 Hz.
+    seen: dict[str, int] = {}
+    while (m := gcs.recv_match(blocking=False)) is not None:
+        seen[m.get_type()] = seen.get(m.get_type(), 0) + 1
+    gcs.close()
+    assert seen.get("HEARTBEAT", 0) >= 1 and seen.get("SYSTEM_TIME") == 50
+    assert seen.get("HIGHRES_IMU") == 50
 
 
 def test_same_scenario_and_seed_give_identical_truth(tmp_path: Path) -> None:
