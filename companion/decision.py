@@ -36,7 +36,10 @@ Decision, :class:`FaultDecision`:
       ``stable_samples`` (default 25, 0.1 s) -> ``detected``; a stable pattern equal to
       column k -> ``isolated`` (sensor k); any other stable pattern -> ``ambiguous``.
       Once isolated on k, a pattern that is a non-empty subset of column k (residuals
-      clearing one after the other as the fault ends) keeps ``isolated`` on k;
+      clearing one after the other as the fault ends) keeps ``isolated`` on k; more
+      generally, residuals clearing never change the verdict of an episode (an ``ambiguous``
+      episode stays ambiguous while it fades instead of passing through some column's
+      pattern), only newly fired residuals do;
     * onset estimate: back-tracking, the time of the first sample after which the statistic
       stayed above the lower threshold up to the alarm (the earliest over the residuals of
       the episode); it lags the true onset by the filter delay (a fraction of ``tau_s``);
@@ -275,6 +278,7 @@ class FaultDecision:
         self._onset_k: list[float | None] = [None] * n
         self._pattern: tuple[bool, ...] = (False,) * n
         self._stable = 0
+        self._shrinking = False
         self._fdi_state = NOMINAL
         self._fdi_sensor: str | None = None
         self._episode_onset: float | None = None
@@ -363,9 +367,15 @@ class FaultDecision:
         if pattern == self._pattern:
             self._stable += 1
         else:
+            # Alarms ending never change an episode's verdict; only new alarms do.
+            grew = any(p and not q for p, q in zip(pattern, self._pattern))
+            self._shrinking = not grew
             self._pattern, self._stable = pattern, 1
         if not any(pattern):
             self._fdi_state, self._fdi_sensor, self._episode_onset = NOMINAL, None, None
+            self._shrinking = False
+            return
+        if self._shrinking and self._fdi_state in (ISOLATED, AMBIGUOUS):
             return
         onsets = [o for o, f in zip(self._onset_k, pattern) if f and o is not None]
         if onsets:

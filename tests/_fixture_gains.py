@@ -176,9 +176,11 @@ REPO = Path(__file__).resolve().parents[1]
 
 
 @functools.lru_cache(maxsize=None)
-def cached_fixture_gains(airframe: str = "paper", formulation: str = "heading-frame") -> Gains:
+def cached_fixture_gains(airframe: str = "paper", formulation: str = "heading-frame",
+                         tracker_r_scale: float = 1.0) -> Gains:
     """:func:`build_fixture_gains`, built once per process (tests must not mutate it)."""
-    return build_fixture_gains(airframe, formulation=formulation)
+    return build_fixture_gains(airframe, formulation=formulation,
+                               tracker_r_scale=tracker_r_scale)
 
 
 @pytest.fixture(scope="session")

@@ -130,6 +130,18 @@ def test_fault_that_ends_clears_after_hysteresis(dec):
     assert all(d.state == ISOLATED for d in out if 4.6 < d.t_s < cleared)
 
 
+def test_fading_ambiguous_episode_is_not_reisolated(dec):
+    """All residuals fire (ambiguous); residual 1 clears first, so the fading pattern equals
+    column 'y' for a while: that must not turn into an isolation of y."""
+    v = stream(12.0)
+    v[int(4.0 / DT):int(6.0 / DT), :] = 3.0
+    v[int(6.0 / DT):int(7.5 / DT), [0, 2, 3]] = 3.0
+    out = run(dec, v)
+    assert any(d.state == AMBIGUOUS for d in out)
+    assert not any(d.state == ISOLATED for d in out)
+    assert out[-1].state == NOMINAL
+
+
 def test_single_sample_spike_does_not_alarm(dec):
     v = stream(6.0)
     v[int(4.0 / DT), :] = 1e6
