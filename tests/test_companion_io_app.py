@@ -460,3 +460,25 @@ def test_reference_priority_zenoh_over_cli_over_hold(tmp_path):
     assert app._reference(ms).tolist() == [4.0, 5.0, 6.0, 0.1]
     app.close()
     plant.close()
+
+
+def test_wire_side_desaturation_keeps_thrust_and_gives_up_yaw_first():
+    from companion.app import desaturate
+    from design.vehicle import allocation_matrix, load_airframe, mixer_matrix
+
+    af = load_airframe("paper")
+    A, M = allocation_matrix(af), mixer_matrix(af)
+    hover = af.hover_thrust_N
+    ok = np.array([hover, 0.1, -0.1, 0.01])
+    assert np.allclose(desaturate(ok, A, 4.0), A @ ok)          # feasible: untouched
+    for f_max in (4.0, float("inf")):
+        F = desaturate(np.array([hover, 0.99, 0.95, -0.7]), A, f_max)
+        assert F.min() >= 0.0 and F.max() <= f_max
+        U = M @ F
+        assert U[0] == pytest.approx(hover)                       # thrust kept
+        assert U[1:3] == pytest.approx([0.99, 0.95])              # roll/pitch kept
+        assert abs(U[3]) < 0.7                                    # yaw given up
+    F = desaturate(np.array([hover, 50.0, 0.0, 0.0]), A, 4.0)
+    assert F.min() >= 0.0 and (M @ F)[0] == pytest.approx(hover)
+    assert np.allclose(desaturate(np.array([-1.0, 0, 0, 0]), A, 4.0), 0.0)
+    assert np.isfinite(desaturate(np.array([np.nan, 0, 0, 0]), A, 4.0)).all()
