@@ -15,8 +15,8 @@ import signal
 import sys
 import threading
 import time
+from collections.abc import Sequence
 from pathlib import Path
-from typing import Sequence
 
 from plant_sim.channels import target_table
 from plant_sim.errors import LockstepTimeoutError, PeerTimeoutError, ScenarioError
@@ -122,7 +122,9 @@ def main(argv: Sequence[str] | None = None) -> int:
         if not v > 0:
             log.error("%s must be positive, got %s", name, v)
             return EXIT_INVALID
-    from plant_sim import link as linkmod  # pymavlink import after argument checks: fast --help
+    from plant_sim import (
+        link as linkmod,  # pymavlink import after argument checks: fast --help
+    )
     key = None
     if args.signing_key:
         try:

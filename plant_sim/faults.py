@@ -40,15 +40,31 @@ value.  On a message target, dropout/slow/intermittent suppress the message itse
 from __future__ import annotations
 
 import math
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
-from typing import Any, Callable, Final, Sequence
+from typing import Any, Final
 
 import numpy as np
 
-from design.conventions import (altitude_from_pressure, heading_from_mag, pressure_from_altitude,
-                                rot_x, rot_y, rot_z)
-from plant_sim.channels import (ALIAS, BARO_ALT, MAG_HEADING, MESSAGE, MSG_INDEX, RAW,
-                                RAW_CHANNELS, RMAG_X, TARGETS, Target)
+from design.conventions import (
+    altitude_from_pressure,
+    heading_from_mag,
+    pressure_from_altitude,
+    rot_x,
+    rot_y,
+    rot_z,
+)
+from plant_sim.channels import (
+    ALIAS,
+    BARO_ALT,
+    MAG_HEADING,
+    MESSAGE,
+    MSG_INDEX,
+    RAW,
+    RAW_CHANNELS,
+    TARGETS,
+    Target,
+)
 
 _REQ: Final[object] = object()
 
@@ -182,21 +198,21 @@ class _ActiveFault:
                  message_rates_hz: dict[str, int], rng: np.random.Generator) -> None:
         self.spec = spec
         self.target: Target = TARGETS[spec.sensor]
-        self.start_us = int(round(spec.start_s * 1e6))
-        self.end_us = end_us if spec.end_s is None else int(round(spec.end_s * 1e6))
+        self.start_us = round(spec.start_s * 1e6)
+        self.end_us = end_us if spec.end_s is None else round(spec.end_s * 1e6)
         self.rng = rng
         self.p = spec.params
         self.msg_index = MSG_INDEX[self.target.message] if self.target.kind == MESSAGE else None
         self.frozen: list[float] | None = None
         self.slow_period_ticks = 0
         if spec.kind == "slow":
-            self.slow_period_ticks = int(round(control_hz / float(spec.params["rate_hz"])))
+            self.slow_period_ticks = round(control_hz / float(spec.params["rate_hz"]))
         self.delay_ticks = 0
         if spec.kind == "delayed":
-            self.delay_ticks = int(round(float(spec.params["delay_s"]) * control_hz))
+            self.delay_ticks = round(float(spec.params["delay_s"]) * control_hz)
         if spec.kind == "intermittent":
-            self.period_us = int(round(float(spec.params["period_s"]) * 1e6))
-            self.off_us = int(round(float(spec.params["duty"]) * self.period_us))
+            self.period_us = round(float(spec.params["period_s"]) * 1e6)
+            self.off_us = round(float(spec.params["duty"]) * self.period_us)
         if spec.kind == "garbage":
             self.ranges = []
             for v in self.target.views:

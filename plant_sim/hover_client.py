@@ -13,8 +13,9 @@ from __future__ import annotations
 import argparse
 import logging
 import time
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
-from typing import Any, Callable, Sequence
+from typing import Any
 
 from plant_sim.link import ensure_mavlink2, load_signing_key, mavlink2, mavutil
 

@@ -41,15 +41,21 @@ from typing import Any
 
 os.environ.setdefault("MAVLINK20", "1")  # before mavutil is imported: MAVLink 2 framing
 
-from pymavlink import mavutil  # noqa: E402
-from pymavlink.dialects.v20 import common as mavlink2  # noqa: E402
+from pymavlink import mavutil
+from pymavlink.dialects.v20 import common as mavlink2
 
-from plant_sim.errors import CommandError, LockstepTimeoutError, PeerTimeoutError  # noqa: E402
-from plant_sim.logs import TlogWriter  # noqa: E402
-from plant_sim.physics import hover_command, validate_command  # noqa: E402
-from plant_sim.sensors import SensorSet  # noqa: E402
-from plant_sim.session import (CMD_FAILSAFE_CUT, CMD_FAILSAFE_DESCEND,  # noqa: E402
-                               CMD_FAILSAFE_HOLD, CMD_FRESH, CMD_HELD, PlantSession)
+from plant_sim.errors import CommandError, LockstepTimeoutError, PeerTimeoutError
+from plant_sim.logs import TlogWriter
+from plant_sim.physics import hover_command, validate_command
+from plant_sim.sensors import SensorSet
+from plant_sim.session import (
+    CMD_FAILSAFE_CUT,
+    CMD_FAILSAFE_DESCEND,
+    CMD_FAILSAFE_HOLD,
+    CMD_FRESH,
+    CMD_HELD,
+    PlantSession,
+)
 
 log = logging.getLogger("plant_sim.link")
 
@@ -146,7 +152,7 @@ class MavlinkLink:
 
     def gcs_every(self, control_hz: int) -> int:
         """Ticks between two sensor sets forwarded to the GCS output."""
-        return max(1, int(round(control_hz / self.gcs_rate_hz))) if self.gcs_rate_hz > 0 else 1 << 62
+        return max(1, round(control_hz / self.gcs_rate_hz)) if self.gcs_rate_hz > 0 else 1 << 62
 
     def close(self) -> None:
         for c in (self.conn, self.gcs):

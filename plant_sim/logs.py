@@ -22,8 +22,9 @@ wall clock, so the same scenario and seed in lockstep give byte-identical files.
 from __future__ import annotations
 
 import struct
+from collections.abc import Sequence
 from pathlib import Path
-from typing import Any, BinaryIO, Sequence
+from typing import Any, BinaryIO
 
 import numpy as np
 
@@ -160,7 +161,7 @@ class TlogWriter:
 
     def __init__(self, path: str | Path) -> None:
         self.path = Path(path)
-        self._fh: BinaryIO | None = open(self.path, "wb")
+        self._fh: BinaryIO | None = open(self.path, "wb")  # noqa: SIM115 - open for the run
         self.records = 0
 
     def write(self, t_us: int, packet: bytes | bytearray) -> None:

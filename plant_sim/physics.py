@@ -14,7 +14,7 @@ own times, so the motor lag costs no extra state.  Generalised inputs ``U = M F`
 from __future__ import annotations
 
 import math
-from typing import Callable, Sequence
+from collections.abc import Callable, Sequence
 
 import numpy as np
 

@@ -30,7 +30,12 @@ from design.lpv import paper_disturbance_matrix
 from design.vehicle import Airframe, airframe_path, load_airframe
 from plant_sim.channels import MESSAGES, RAW_NAMES, TARGETS
 from plant_sim.errors import Issue, ScenarioError
-from plant_sim.faults import AVAILABILITY_KINDS, COMMON_KEYS, FAULT_KINDS, FaultSpec, is_required
+from plant_sim.faults import (
+    COMMON_KEYS,
+    FAULT_KINDS,
+    FaultSpec,
+    is_required,
+)
 
 # --------------------------------------------------------------------------- defaults
 #: Defaults of the [rates] table (Hz).  mag and baro are sub-rates of highres_imu.
@@ -162,7 +167,7 @@ class Scenario:
     @property
     def n_ticks(self) -> int:
         """Number of control ticks (sensor sets) in the run."""
-        return int(round(self.duration_s * self.rates.control))
+        return round(self.duration_s * self.rates.control)
 
     @property
     def duration_us(self) -> int:
@@ -187,7 +192,7 @@ class Scenario:
         return current.as_array()
 
     def with_overrides(self, duration_s: float | None = None,
-                       seed: int | None = None) -> "Scenario":
+                       seed: int | None = None) -> Scenario:
         """A copy with another duration and/or seed (CLI ``--duration-s``, ``--seed``).
 
         A shorter duration keeps the faults; those starting after the end simply never act.
@@ -608,9 +613,8 @@ def _validate_faults(ck: _Checker, items: list[dict], duration: float | None,
         known = COMMON_KEYS + (tuple(FAULT_KINDS[kind]) if kind else ())
         if kind:
             ck.unknown("fault", k, item, known)
-        if start is not None:
-            if start < 0 or (duration is not None and start >= duration):
-                ck.error("fault", k, "start_s", f"{start} s lies outside the run [0, {duration}) s")
+        if start is not None and (start < 0 or (duration is not None and start >= duration)):
+            ck.error("fault", k, "start_s", f"{start} s lies outside the run [0, {duration}) s")
         if end is not None:
             if start is not None and end <= start:
                 ck.error("fault", k, "end_s", f"{end} s must be after start_s ({start} s)")
@@ -653,8 +657,6 @@ def _check_fault_params(ck: _Checker, k: int, kind: str, p: dict[str, Any], sens
     if rates is None or sensor not in TARGETS:
         return
     target = TARGETS[sensor]
-    if target.message is None and kind in AVAILABILITY_KINDS:
-        pass  # field-level availability: fine for any target
     nominal = _nominal_rate(target, rates)
     if kind == "slow" and present("rate_hz"):
         r = p["rate_hz"]
@@ -673,6 +675,16 @@ def _nominal_rate(target: Any, rates: Rates) -> int:
     return min(int(getattr(rates, RAW_CHANNELS[i].rate_key)) for i in target.channels)
 
 
-__all__ = ["Scenario", "ReferencePoint", "DisturbanceSpec", "Rates", "load_scenario",
-           "parse_scenario", "builtin_scenarios", "scenario_path", "DEFAULT_RATES_HZ",
-           "DEFAULT_NOISE", "MESSAGES"]
+__all__ = [
+    "DEFAULT_NOISE",
+    "DEFAULT_RATES_HZ",
+    "MESSAGES",
+    "DisturbanceSpec",
+    "Rates",
+    "ReferencePoint",
+    "Scenario",
+    "builtin_scenarios",
+    "load_scenario",
+    "parse_scenario",
+    "scenario_path",
+]

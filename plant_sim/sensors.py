@@ -19,15 +19,26 @@ Time stamps are simulation time: time_boot_ms = t_us // 1000, time_usec = t_us.
 from __future__ import annotations
 
 import math
-from typing import NamedTuple, Sequence
+from typing import NamedTuple
 
 import numpy as np
 
-from design.conventions import (PA_PER_HPA, altitude_from_pressure, pressure_from_altitude,
-                                rotation_world_body, temperature_at_altitude)
+from design.conventions import (
+    PA_PER_HPA,
+    altitude_from_pressure,
+    pressure_from_altitude,
+    rotation_world_body,
+    temperature_at_altitude,
+)
 from design.vehicle import specific_force_body
-from plant_sim.channels import (HIGHRES_IMU, MESSAGES, MSG_INDEX, N_RAW, RAW_CHANNELS,
-                                RPRESSURE)
+from plant_sim.channels import (
+    HIGHRES_IMU,
+    MESSAGES,
+    MSG_INDEX,
+    N_RAW,
+    RAW_CHANNELS,
+    RPRESSURE,
+)
 from plant_sim.faults import FaultInjector, SensorContext
 from plant_sim.scenario import Scenario
 

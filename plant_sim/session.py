@@ -16,14 +16,19 @@ faults, so that the same seed gives the same disturbance and noise with or witho
 from __future__ import annotations
 
 import json
-from dataclasses import asdict
+from collections.abc import Callable, Sequence
 from pathlib import Path
-from typing import Any, Callable, Sequence
+from typing import Any
 
 import numpy as np
 
 from plant_sim.logs import TruthRecorder, run_meta
-from plant_sim.physics import DisturbanceGenerator, Plant, hover_command, validate_command
+from plant_sim.physics import (
+    DisturbanceGenerator,
+    Plant,
+    hover_command,
+    validate_command,
+)
 from plant_sim.scenario import Scenario
 from plant_sim.sensors import SensorSet, SensorSuite
 
@@ -116,7 +121,7 @@ class PlantSession:
         self.k += 1
         self._awaiting = False
 
-    def run(self, controller: Callable[[SensorSet], Sequence[float] | None]) -> "PlantSession":
+    def run(self, controller: Callable[[SensorSet], Sequence[float] | None]) -> PlantSession:
         """Run to the end with ``controller(sensor_set) -> command`` answering every tick."""
         while not self.done:
             self.apply(controller(self.tick()))

@@ -62,7 +62,7 @@ def _diff(base: list, faulty: list) -> tuple[set[int], set[int], list[tuple[int,
 
 
 TICK = 0.004
-WINDOW = set(range(int(round(START / TICK)), int(round(END / TICK))))
+WINDOW = set(range(round(START / TICK), round(END / TICK)))
 
 CASES = [
     ("y", "bias", "magnitude = 0.5\n"),
@@ -147,9 +147,9 @@ def test_fault_magnitudes_and_frames() -> None:
     assert sent(f, "y") - sent(base, "y") == pytest.approx(0.5 * math.sin(2 * math.pi * tau))
     # stuck: the value at onset, for the whole window
     f = _run(_fault("z", "stuck", ""))
-    k0 = int(round(START / TICK))
+    k0 = round(START / TICK)
     assert all(f[j][0].sent[RAW_INDEX["z"]] == base[k0][0].sent[RAW_INDEX["z"]]
-               for j in range(k0, int(round(END / TICK))))
+               for j in range(k0, round(END / TICK)))
     # dropout in LOCAL_POSITION_NED: NaN; in HIGHRES_IMU: last value held, bits clear
     f = _run(_fault("x", "dropout", ""))
     assert math.isnan(f[k][0].local_position_ned.y)
@@ -198,7 +198,7 @@ def test_message_delayed_delays_payload_not_stamp() -> None:
 
 def test_fault_without_end_lasts_to_the_end_and_is_logged() -> None:
     faulty = _run(_fault("z", "bias", "magnitude = 0.5\n", end=False))
-    k0 = int(round(START / TICK))
+    k0 = round(START / TICK)
     assert [f.faults_active[0] for f, _ in faulty] == [0] * k0 + [1] * (len(faulty) - k0)
 
 

@@ -74,7 +74,7 @@ def test_lockstep_loopback_sets_markers_and_sim_time(tmp_path: Path) -> None:
     # The tlog reads back with pymavlink's mavlogdump.py
     dump = subprocess.run([sys.executable, "-m", "pymavlink.tools.mavlogdump", "--types",
                            "SYSTEM_TIME", str(logs / "plant.tlog")],
-                          capture_output=True, text=True, timeout=60)
+                          capture_output=True, text=True, timeout=60, check=False)
     assert dump.returncode == 0, dump.stderr
     assert sum("SYSTEM_TIME" in line for line in dump.stdout.splitlines()) == 250
     truth = (logs / "truth.csv").read_text().splitlines()
@@ -198,9 +198,11 @@ def test_sigterm_writes_logs_and_exits_zero(tmp_path: Path) -> None:
     proc.send_signal(signal.SIGTERM)
     code, err = _finish(proc)
     assert code == 0, err
+    # The signal may land just before or after the plant takes the 100th command.
+    done = json.loads((logs / "run_meta.json").read_text())["ticks"]["done"]
+    assert done in (99, 100)
     rows = (logs / "truth.csv").read_text().splitlines()
-    assert 1 + 100 <= len(rows) <= 1 + 101
-    assert json.loads((logs / "run_meta.json").read_text())["ticks"]["done"] == 100
+    assert done <= len(rows) - 1 <= done + 1      # + the tick sent but not yet answered
 
 
 def test_realtime_failsafe_after_command_loss(tmp_path: Path) -> None:
@@ -229,5 +231,5 @@ def test_help_runs() -> None:
     env = dict(os.environ, PYTHONPATH=str(REPO_ROOT))
     for mod in ("plant_sim", "plant_sim.hover_client"):
         out = subprocess.run([sys.executable, "-m", mod, "--help"], capture_output=True,
-                             text=True, cwd=REPO_ROOT, env=env, timeout=60)
+                             text=True, cwd=REPO_ROOT, env=env, timeout=60, check=False)
         assert out.returncode == 0 and "usage" in out.stdout

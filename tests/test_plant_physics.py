@@ -7,13 +7,35 @@ import math
 import numpy as np
 import pytest
 
-from design.conventions import (DEFAULT_EARTH_FIELD_ENU_G, IP, IQ, IR, IU, IV, IW, IX, IY, IZ,
-                                attitude_enu_to_ned, attitude_ned_to_enu, enu_to_ned,
-                                flu_to_frd, frd_to_flu, ned_to_enu, rates_flu_to_frd,
-                                rates_frd_to_flu)
+from design.conventions import (
+    DEFAULT_EARTH_FIELD_ENU_G,
+    IP,
+    IQ,
+    IR,
+    IU,
+    IV,
+    IW,
+    IX,
+    IY,
+    IZ,
+    attitude_enu_to_ned,
+    attitude_ned_to_enu,
+    enu_to_ned,
+    flu_to_frd,
+    frd_to_flu,
+    ned_to_enu,
+    rates_flu_to_frd,
+    rates_frd_to_flu,
+)
 from design.vehicle import load_airframe
-from plant_sim.physics import DisturbanceGenerator, Plant, hover_command, rk4_step, validate_command
 from plant_sim.errors import CommandError
+from plant_sim.physics import (
+    DisturbanceGenerator,
+    Plant,
+    hover_command,
+    rk4_step,
+    validate_command,
+)
 from plant_sim.scenario import DisturbanceSpec, parse_scenario
 from plant_sim.session import PlantSession
 from plant_sim.testing import scenario_text
@@ -24,7 +46,7 @@ SMALL = load_airframe("small_quad")
 
 def test_rk4_is_fourth_order() -> None:
     # x' = -x: the one-step error of RK4 is O(dt^5).
-    f = lambda t, x: [-v for v in x]  # noqa: E731
+    f = lambda t, x: [-v for v in x]
     err = [abs(rk4_step(f, 0.0, [1.0], dt)[0] - math.exp(-dt)) for dt in (0.1, 0.05)]
     assert 25 < err[0] / err[1] < 40   # ~2^5 = 32
 
@@ -96,7 +118,7 @@ def test_motor_lag_and_saturation() -> None:
     tau = SMALL.motor_time_constant_s
     p = Plant(SMALL, np.zeros(12), 1e-3)
     hover = SMALL.hover_thrust_N / 4
-    n = int(round(tau / 1e-3))
+    n = round(tau / 1e-3)
     for _ in range(n):
         p.step([1.0, 1.0, 1.0, 1.0])
     expect = SMALL.thrust_max_per_motor_N + (hover - SMALL.thrust_max_per_motor_N) * math.exp(-1)

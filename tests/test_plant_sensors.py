@@ -9,15 +9,20 @@ import numpy as np
 import pytest
 
 os.environ.setdefault("MAVLINK20", "1")
-from pymavlink.dialects.v20 import common as mavlink2  # noqa: E402
+from pymavlink.dialects.v20 import common as mavlink2
 
-from design.conventions import (GRAVITY_M_S2, altitude_from_pressure, heading_from_mag,  # noqa: E402
-                                pressure_from_altitude, rotation_world_body,
-                                temperature_at_altitude)
-from plant_sim.physics import hover_command  # noqa: E402
-from plant_sim.scenario import parse_scenario  # noqa: E402
-from plant_sim.session import PlantSession  # noqa: E402
-from plant_sim.testing import scenario_text  # noqa: E402
+from design.conventions import (
+    GRAVITY_M_S2,
+    altitude_from_pressure,
+    heading_from_mag,
+    pressure_from_altitude,
+    rotation_world_body,
+    temperature_at_altitude,
+)
+from plant_sim.physics import hover_command
+from plant_sim.scenario import parse_scenario
+from plant_sim.session import PlantSession
+from plant_sim.testing import scenario_text
 
 K = 5.0  # tolerance in sigmas
 
