@@ -1,0 +1,344 @@
+"""The closed loop in one process: :class:`plant_sim.session.PlantSession` + the companion core.
+
+No sockets, no clocks in the loop, deterministic for a scenario and seed.  Per control tick::
+
+    sset = session.tick()                                     # plant_sim: physics + sensors
+    bytes = pack(HEARTBEAT?, LOCAL_POSITION_NED, ATTITUDE,    # what plant_sim.link.send_set
+                 HIGHRES_IMU, SYSTEM_TIME)                    #   puts in one datagram
+    msgs = companion.link.Decoder.feed(bytes)                 # the companion's own decoder
+    ms = companion.assembly.Assembler.ingest(...)             # validation, NED/FRD -> ENU/FLU
+    r = companion.app.Core.step(t, y, valid, ref, invalid)    # bank + decision + FTC + tracker
+    cmd = HIL_ACTUATOR_CONTROLS packed and parsed back        # (wire mode)
+    session.apply(cmd)                                        # plant_sim validates, integrates
+    core.propagate(r.du)
+
+**Wire mode** (``wire=True``, the default) runs exactly the code paths of the two-process
+rig on the companion side (encode, parse, CRC, assembly) and the command's encode/parse
+on the way back, so a run here gives bit-for-bit the same measurement sets, diagnoses and
+commands as ``python -m plant_sim`` + ``python -m companion`` in lockstep with the same
+scenario and gains (``tests/test_bench_inprocess.py`` checks it against real processes).
+``wire=False`` hands the *packed* pymavlink message objects straight to the assembler and
+the command tuple straight to the plant: the byte parser (the decoder) is skipped, nothing
+else; validation, conversion and assembly are the companion's own.
+
+What is *not* here: Zenoh publishing, ``companion.csv`` logging, STATUSTEXT, wall-clock link
+supervision (no link can be lost in process).  The reference comes from the scenario's
+schedule (``companion.app.ReferenceSchedule``), the initial estimate from
+``initial.estimate`` and the barometer home from ``site.home_alt_m``, as
+``python -m companion --scenario`` does.
+
+``python -m tools.inprocess --gains GAINS --scenario paper`` runs one scenario and prints
+the diagnosis changes and the speed (simulated seconds per wall second).
+"""
+
+from __future__ import annotations
+
+import argparse
+import copy
+import json
+import logging
+import struct
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Sequence
+
+import numpy as np
+from pymavlink.dialects.v20 import common as mavlink2
+
+from companion.app import Core, ReferenceSchedule
+from companion.assembly import Assembler, AssemblyConfig, RejectCounters
+from companion.link import Decoder, new_mavlink
+from design.conventions import IZ
+from design.gains import Gains
+from design.gains import load as load_gains
+from design.measurements import output_matrix
+from plant_sim.scenario import Scenario, load_scenario
+from plant_sim.session import PlantSession
+
+log = logging.getLogger(__name__)
+
+#: HIL_ACTUATOR_CONTROLS.flags bit 0: lockstep (what the companion sets in lockstep).
+_FLAG_LOCKSTEP = 1
+_PLANT_SYSID, _PLANT_COMPID = 1, 1
+
+
+# --------------------------------------------------------------------------- results
+@dataclass
+class LoopResult:
+    """What one in-process run produced (one entry per answered tick; times sim time).
+
+    ``t_s`` (N,) s; ``state`` / ``sensor`` / ``source`` per step (the published diagnosis
+    state, its sensor or None, the observer feeding the tracker); ``position`` (N, 4) true
+    x, y, z (m, ENU) and psi (rad) at t_k; ``reference`` (N, 4) the same order;
+    ``compute_us`` (N,) wall time of ``Core.step`` + ``Core.propagate`` per step (us);
+    ``finite`` False if any estimate fed to the tracker was non-finite; ``wall_s`` wall time
+    of the loop (s); ``rejected`` the companion's rejection counters (non-zero reasons).
+    """
+
+    scenario: str
+    seed: int
+    t_s: np.ndarray
+    state: list[str]
+    sensor: list[str | None]
+    source: list[str]
+    position: np.ndarray
+    reference: np.ndarray
+    compute_us: np.ndarray
+    finite: bool
+    wall_s: float
+    ticks: int
+    tick_s: float
+    rejected: dict[str, int] = field(default_factory=dict)
+    clamped: int = 0
+
+    @property
+    def sim_s(self) -> float:
+        """Simulated time covered (s)."""
+        return self.ticks * self.tick_s
+
+    @property
+    def speed(self) -> float:
+        """Simulated seconds per wall second (multiple of real time)."""
+        return self.sim_s / self.wall_s if self.wall_s > 0 else float("inf")
+
+
+# --------------------------------------------------------------------------- core factory
+class CoreFactory:
+    """Builds a fresh :class:`companion.app.Core` per run, calibrating the decision once.
+
+    The companion calibrates its thresholds at start-up (about 1 s); a Monte Carlo worker
+    runs many scenarios with the same gains, so the calibrated, never-updated
+    :class:`companion.decision.FaultDecision` is kept and deep-copied for every run (the
+    thresholds are exactly those ``python -m companion`` computes for these gains).
+    """
+
+    def __init__(self, gains: Gains) -> None:
+        from companion.decision import decision_from_gains
+
+        self.gains = gains
+        t0 = time.perf_counter()
+        self._decision = decision_from_gains(gains)
+        self.calibration_s = time.perf_counter() - t0
+
+    def __call__(self, x0: np.ndarray | None, ftc: bool) -> Core:
+        dec = copy.deepcopy(self._decision)
+        dec.reset()
+        return Core(self.gains, x0, ftc, decision=dec)
+
+
+# --------------------------------------------------------------------------- the loop
+class InProcessLoop:
+    """One scenario through the plant session and the companion core (module docstring).
+
+    Parameters
+    ----------
+    scenario : validated scenario (``Scenario.with_overrides`` for duration/seed).
+    gains : loaded gains (``design.gains.load``).
+    core : a fresh core (``CoreFactory``); built (with calibration) when None.
+    ftc : fault-tolerant control on/off (when ``core`` is built here).
+    wire : True: encode to MAVLink bytes and parse them with the companion's decoder (and
+        the command back); False: packed messages handed over directly (no byte parser).
+    record : keep per-step records (diagnosis, true position, reference); False keeps only
+        the diagnosis change points' inputs (state/sensor per step are still kept).
+    """
+
+    def __init__(self, scenario: Scenario, gains: Gains, core: Core | None = None,
+                 ftc: bool = True, wire: bool = True, record: bool = True) -> None:
+        self.scenario = scenario
+        self.gains = gains
+        self.wire = wire
+        self.record = record
+        x0 = np.asarray(scenario.initial_estimate, dtype=float)
+        self.core = core if core is not None else Core(gains, x0, ftc)
+        self.counters = RejectCounters()
+        acfg = AssemblyConfig(plant_sysid=_PLANT_SYSID, plant_compid=_PLANT_COMPID,
+                              home_alt_m=float(scenario.home_alt_m), z_init_m=float(x0[IZ]),
+                              earth_field_enu_g=tuple(scenario.earth_field_enu_gauss))
+        self.assembler = Assembler(acfg, self.counters, output_matrix() @ x0)
+        self.reference = ReferenceSchedule([(r.t_s, r.x_m, r.y_m, r.z_m, r.psi_rad)
+                                            for r in scenario.reference])
+        self.session = PlantSession(scenario, record=False)
+        # The plant's encoder (system 1, component 1) and the companion's decoder.
+        self._penc = new_mavlink(None, _PLANT_SYSID, _PLANT_COMPID)
+        self._decoder = Decoder(new_mavlink(), self.counters)
+        # The companion's encoder (1, 191) and the plant's parser for the command.
+        self._cenc = new_mavlink()
+        self._pdec = new_mavlink(None, _PLANT_SYSID, _PLANT_COMPID)
+        self._hb_every = scenario.rates.period_ticks("heartbeat")
+        self._zeros12 = [0.0] * 12
+
+    # ---------------------------------------------------------------- plant -> companion
+    def _messages(self, sset: Any) -> list[Any]:
+        """The tick's messages in plant_sim.link.send_set order, encoded (not packed)."""
+        mav = self._penc
+        msgs = []
+        if sset.tick % self._hb_every == 0:
+            msgs.append(mav.heartbeat_encode(mavlink2.MAV_TYPE_QUADROTOR,
+                                             mavlink2.MAV_AUTOPILOT_GENERIC,
+                                             mavlink2.MAV_MODE_FLAG_HIL_ENABLED
+                                             | mavlink2.MAV_MODE_FLAG_SAFETY_ARMED, 0,
+                                             mavlink2.MAV_STATE_ACTIVE))
+        if sset.local_position_ned is not None:
+            msgs.append(mav.local_position_ned_encode(*sset.local_position_ned))
+        if sset.attitude is not None:
+            msgs.append(mav.attitude_encode(*sset.attitude))
+        if sset.highres_imu is not None:
+            msgs.append(mav.highres_imu_encode(*sset.highres_imu))
+        msgs.append(mav.system_time_encode(0, sset.t_us // 1000))
+        return msgs
+
+    def _deliver(self, sset: Any) -> list[Any]:
+        """Measurement sets the companion assembles from this tick (normally exactly one)."""
+        mav = self._penc
+        msgs = self._messages(sset)
+        packets = []
+        for m in msgs:
+            try:
+                packets.append(m.pack(mav))
+            except (OverflowError, ValueError, TypeError, struct.error):
+                # plant_sim.link drops a message it cannot pack (e.g. a float32 overflow).
+                continue
+            mav.seq = (mav.seq + 1) % 256
+        if self.wire:
+            decoded = self._decoder.feed(b"".join(packets))
+        else:
+            decoded = [m for m in msgs if getattr(m, "_msgbuf", None) is not None]
+        out = []
+        ingest = self.assembler.ingest
+        for m in decoded:
+            out.extend(ingest(m))
+        return out
+
+    # ---------------------------------------------------------------- companion -> plant
+    def _command(self, t_us: int, motors: np.ndarray) -> list[float] | None:
+        m = motors.tolist()
+        if not self.wire:
+            return m
+        controls = [m[0], m[1], m[2], m[3], *self._zeros12]
+        buf = self._cenc.hil_actuator_controls_encode(int(t_us), controls, 0,
+                                                      _FLAG_LOCKSTEP).pack(self._cenc)
+        self._cenc.seq = (self._cenc.seq + 1) % 256
+        for msg in self._pdec.parse_buffer(buf) or []:
+            if msg.get_type() == "HIL_ACTUATOR_CONTROLS" and msg.time_usec == t_us:
+                return list(msg.controls[:4])
+        return None
+
+    # ---------------------------------------------------------------- run
+    def run(self, max_ticks: int | None = None) -> LoopResult:
+        """Run to the end of the scenario (or ``max_ticks`` ticks); see :class:`LoopResult`."""
+        s, core, ref_at = self.session, self.core, self.reference.at
+        n = s.n_ticks if max_ticks is None else min(max_ticks, s.n_ticks)
+        t_s = np.empty(n)
+        comp = np.empty(n)
+        pos = np.empty((n, 4)) if self.record else np.empty((0, 4))
+        refs = np.empty((n, 4)) if self.record else np.empty((0, 4))
+        states: list[str] = []
+        sensors: list[str | None] = []
+        sources: list[str] = []
+        finite = True
+        perf = time.perf_counter
+        k = 0
+        t_wall0 = perf()
+        while k < n and not s.done:
+            sset = s.tick()
+            sets = self._deliver(sset)
+            cmd = None
+            if sets:
+                ms = sets[-1]
+                ref = ref_at(ms.t_s)
+                c0 = perf()
+                r = core.step(ms.t_s, ms.y, ms.valid, ref, ms.invalid_sensors)
+                core.propagate(r.du)
+                comp[k] = (perf() - c0) * 1e6
+                if finite and not np.isfinite(r.xhat_source).all():
+                    finite = False
+                cmd = self._command(ms.t_us, r.motors)
+                t_s[k] = ms.t_s
+                states.append(r.state)
+                sensors.append(r.sensor)
+                sources.append(r.source)
+                if self.record:
+                    x = s.plant.x
+                    pos[k] = (x[0], x[1], x[2], x[3])
+                    refs[k] = ref
+            else:  # cannot happen with a healthy plant; keep the arrays aligned
+                comp[k] = np.nan
+                t_s[k] = sset.t_us * 1e-6
+                states.append("nominal" if not states else states[-1])
+                sensors.append(sensors[-1] if sensors else None)
+                sources.append(sources[-1] if sources else "nominal")
+                if self.record:
+                    pos[k] = s.plant.x[:4]
+                    refs[k] = ref_at(t_s[k])
+            s.apply(cmd)
+            k += 1
+        wall = perf() - t_wall0
+        return LoopResult(
+            scenario=self.scenario.name, seed=self.scenario.seed, t_s=t_s[:k], state=states,
+            sensor=sensors, source=sources, position=pos[:k], reference=refs[:k],
+            compute_us=comp[:k], finite=finite, wall_s=wall, ticks=k,
+            tick_s=s.tick_us * 1e-6,
+            rejected=self.counters.as_dict(),
+            clamped=int(getattr(core, "wire_clamped", 0)))
+
+
+def run_scenario(scenario: Scenario, gains: Gains, core: Core | None = None, ftc: bool = True,
+                 wire: bool = True, record: bool = True,
+                 max_ticks: int | None = None) -> LoopResult:
+    """Convenience: build an :class:`InProcessLoop` and run it."""
+    return InProcessLoop(scenario, gains, core, ftc, wire, record).run(max_ticks)
+
+
+# --------------------------------------------------------------------------- CLI
+def build_parser() -> argparse.ArgumentParser:
+    ap = argparse.ArgumentParser(
+        prog="python -m tools.inprocess",
+        description="Run a scenario through the plant session and the companion core in one "
+                    "process (MAVLink bytes, no sockets); print diagnosis changes and speed.",
+        formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    ap.add_argument("--gains", type=Path, default=Path("gains/paper.json"),
+                    help="gains file of python -m design")
+    ap.add_argument("--scenario", default="paper", help="built-in name or TOML file")
+    ap.add_argument("--duration-s", type=float, default=None, help="override duration (s)")
+    ap.add_argument("--seed", type=int, default=None, help="override the seed")
+    ap.add_argument("--ftc", choices=("on", "off"), default="on", help="fault-tolerant control")
+    ap.add_argument("--direct", action="store_true",
+                    help="skip the byte parser (packed messages handed to the assembler)")
+    ap.add_argument("--json", action="store_true", help="print one JSON object")
+    ap.add_argument("--log-level", default="WARNING", help="logging level")
+    return ap
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    logging.basicConfig(level=args.log_level.upper(),
+                        format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    from tools import metrics
+
+    sc = load_scenario(args.scenario).with_overrides(duration_s=args.duration_s, seed=args.seed)
+    gains = load_gains(args.gains)
+    res = run_scenario(sc, gains, ftc=args.ftc == "on", wire=not args.direct)
+    changes = metrics.changes_from_samples(res.t_s, res.state, res.sensor)
+    out = {"scenario": sc.name, "seed": sc.seed, "ticks": res.ticks, "sim_s": res.sim_s,
+           "wall_s": round(res.wall_s, 3), "x_real_time": round(res.speed, 2),
+           "compute_median_us": float(np.nanmedian(res.compute_us)),
+           "compute_p99_us": float(np.nanpercentile(res.compute_us, 99)),
+           "estimates_finite": res.finite, "rejected": res.rejected,
+           "motor_commands_clamped": res.clamped,
+           "changes": [[round(c.t_s, 3), c.state, c.sensor] for c in changes]}
+    if args.json:
+        print(json.dumps(out))
+    else:
+        for c in changes:
+            print(f"{c.t_s:8.3f} s  {c.state:<15} {c.sensor or ''}")
+        print(f"{res.ticks} ticks, {res.sim_s:.2f} s simulated in {res.wall_s:.2f} s wall "
+              f"({res.speed:.1f}x real time); core step median {out['compute_median_us']:.0f} us,"
+              f" p99 {out['compute_p99_us']:.0f} us; rejected {res.rejected or 'none'}; "
+              f"clamped commands {res.clamped}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
