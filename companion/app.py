@@ -234,8 +234,9 @@ class Core:
         af = airframe_of_gains(gains)
         self.tracker = Tracker(gains, af)
         # What the plant accepts on the wire (plant_sim.physics.validate_command): [0, 1], or
-        # [0, inf) when the airframe ignores saturation.  Never send anything else.
+        # any finite value when the airframe ignores saturation.  Never send anything else.
         self._wire_max = math.inf if af.ignore_saturation else 1.0
+        self._wire_min = -math.inf if af.ignore_saturation else 0.0
         self._f_max = float(af.thrust_max_per_motor_N)
         self._mixer = mixer_matrix(af)
         self._alloc = allocation_matrix(af)
@@ -279,7 +280,7 @@ class Core:
         cmd = self.tracker.step(x_feed, reference)
         self._stat[self._gos] = diag.statistics
         U, motors, saturated = cmd.U, cmd.motor_normalised, cmd.saturated
-        if not (np.isfinite(motors).all() and motors.min() >= 0.0
+        if not (np.isfinite(motors).all() and motors.min() >= self._wire_min
                 and motors.max() <= self._wire_max):
             # The plant would reject this command (and a lockstep plant would stop): send
             # the nearest acceptable one and propagate the bank with what is applied.

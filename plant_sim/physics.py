@@ -54,16 +54,17 @@ def rk4_step(f: Callable[[float, list[float]], Sequence[float]], t: float,
 def validate_command(controls: Sequence[float], af: Airframe) -> tuple[float, float, float, float]:
     """Check a normalised motor command; return its first four entries as floats.
 
-    Valid: at least 4 finite values, each in [0, 1] -- or any finite value >= 0 when the
-    airframe ignores saturation (the paper airframe).  Raises :class:`CommandError`.
+    Valid: at least 4 finite values, each in [0, 1] -- or any finite value when the airframe
+    ignores saturation (the paper airframe: the paper's generalised inputs are unconstrained,
+    so a motor "thrust" may even be negative there).  Raises :class:`CommandError`.
     """
     if len(controls) < 4:
         raise CommandError(f"need 4 motor commands, got {len(controls)}")
     c = (float(controls[0]), float(controls[1]), float(controls[2]), float(controls[3]))
     for i, v in enumerate(c):
-        if not math.isfinite(v) or v < 0.0 or (v > 1.0 and not af.ignore_saturation):
+        if not math.isfinite(v) or (not af.ignore_saturation and not 0.0 <= v <= 1.0):
             raise CommandError(f"motor {i + 1} command {v!r} outside "
-                               f"{'[0, inf)' if af.ignore_saturation else '[0, 1]'}")
+                               f"{'(-inf, inf)' if af.ignore_saturation else '[0, 1]'}")
     return c
 
 
