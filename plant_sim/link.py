@@ -223,19 +223,10 @@ class MavlinkLink:
     def send_set(self, sset: SensorSet, heartbeat_state: int | None = None,
                  to_gcs: bool = True) -> None:
         """One tick in one datagram: [HEARTBEAT], the due sensor messages, SYSTEM_TIME marker."""
-        t_us = sset.t_us
-        mav = self.mav
-        msgs = []
+        msgs = encode_set(self.mav, sset)
         if heartbeat_state is not None:
-            msgs.append(self.heartbeat_msg(heartbeat_state))
-        if sset.local_position_ned is not None:
-            msgs.append(mav.local_position_ned_encode(*sset.local_position_ned))
-        if sset.attitude is not None:
-            msgs.append(mav.attitude_encode(*sset.attitude))
-        if sset.highres_imu is not None:
-            msgs.append(mav.highres_imu_encode(*sset.highres_imu))
-        msgs.append(mav.system_time_encode(0, t_us // 1000))
-        self.send(msgs, t_us, to_gcs)
+            msgs.insert(0, self.heartbeat_msg(heartbeat_state))
+        self.send(msgs, sset.t_us, to_gcs)
 
     def poll(self, timeout_s: float) -> list[Any]:
         """Wait up to ``timeout_s`` for input; return the valid decoded messages (all counted)."""
@@ -324,6 +315,22 @@ class MavlinkLink:
                 self.send_heartbeat(0, mavlink2.MAV_STATE_STANDBY)
                 next_hb += 1.0
             self.poll(min(0.1, max(0.0, next_hb - now)))
+
+
+def encode_set(mav: Any, sset: SensorSet) -> list[Any]:
+    """MAVLink messages of one sensor set, in wire order, ending with the SYSTEM_TIME marker.
+
+    Pure (no I/O): ``mav`` is any pymavlink ``MAVLink`` object (only its encoders are used).
+    """
+    msgs = []
+    if sset.local_position_ned is not None:
+        msgs.append(mav.local_position_ned_encode(*sset.local_position_ned))
+    if sset.attitude is not None:
+        msgs.append(mav.attitude_encode(*sset.attitude))
+    if sset.highres_imu is not None:
+        msgs.append(mav.highres_imu_encode(*sset.highres_imu))
+    msgs.append(mav.system_time_encode(0, sset.t_us // 1000))
+    return msgs
 
 
 def _valid_controls(m: Any, session: PlantSession) -> tuple[float, float, float, float] | None:

@@ -19,6 +19,7 @@ from design.conventions import (
     rotation_world_body,
     temperature_at_altitude,
 )
+from plant_sim.link import encode_set
 from plant_sim.physics import hover_command
 from plant_sim.scenario import parse_scenario
 from plant_sim.session import PlantSession
@@ -33,16 +34,13 @@ class _Sink:
 
 
 def _wire(sset) -> dict[str, object]:
-    """Encode a sensor set with pymavlink, decode it with a separate parser."""
+    """Encode a sensor set with the plant's encoder, decode it with a separate pymavlink parser."""
     tx = mavlink2.MAVLink(_Sink(), 1, 1)
     rx = mavlink2.MAVLink(_Sink(), 255, 0)
-    data = b"".join([
-        tx.local_position_ned_encode(*sset.local_position_ned).pack(tx),
-        tx.attitude_encode(*sset.attitude).pack(tx),
-        tx.highres_imu_encode(*sset.highres_imu).pack(tx),
-        tx.system_time_encode(0, sset.t_us // 1000).pack(tx),
-    ])
+    data = b"".join(m.pack(tx) for m in encode_set(tx, sset))
     msgs = rx.parse_buffer(data)
+    assert [m.get_type() for m in msgs] == ["LOCAL_POSITION_NED", "ATTITUDE", "HIGHRES_IMU",
+                                            "SYSTEM_TIME"]
     return {m.get_type(): m for m in msgs}
 
 
