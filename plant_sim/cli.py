@@ -122,9 +122,13 @@ def main(argv: Sequence[str] | None = None) -> int:
         if not v > 0:
             log.error("%s must be positive, got %s", name, v)
             return EXIT_INVALID
-    from plant_sim import (
-        link as linkmod,  # pymavlink import after argument checks: fast --help
-    )
+    # pymavlink is imported only now, after the cheap checks: --help and --list-* stay fast.
+    from plant_sim import link as linkmod
+    for name, dev in (("--mavlink", args.mavlink), ("--gcs", args.gcs)):
+        why = linkmod.check_device(dev) if dev else None
+        if why:
+            log.error("%s %s", name, why)
+            return EXIT_INVALID
     key = None
     if args.signing_key:
         try:

@@ -64,6 +64,22 @@ PLANT_SYSID, PLANT_COMPID = 1, 1
 FLAG_LOCKSTEP = 1  # HIL_ACTUATOR_CONTROLS.flags bit 0
 
 
+#: Connection-string schemes the plant accepts (pymavlink would take anything else for a
+#: serial device name).
+SCHEMES = ("udpin:", "udpout:", "udp:", "udpbcast:", "tcp:", "tcpin:")
+
+
+def check_device(device: str) -> str | None:
+    """Why ``device`` is not a usable connection string (None if it is): ``scheme:host:port``."""
+    if not device.startswith(SCHEMES):
+        return f"{device!r}: must start with one of {', '.join(SCHEMES)}"
+    rest = device.split(":", 1)[1]
+    host, _, port = rest.rpartition(":")
+    if not host or not port.isdigit() or not 0 < int(port) < 65536:
+        return f"{device!r}: expected scheme:host:port, e.g. udpin:127.0.0.1:14560"
+    return None
+
+
 def ensure_mavlink2() -> None:
     """Make mavutil use the MAVLink 2 ``common`` dialect even if imported earlier without it."""
     os.environ["MAVLINK20"] = "1"
@@ -126,12 +142,20 @@ class MavlinkLink:
                  tlog: TlogWriter | None = None, sim_stamps: bool = True,
                  gcs_rate_hz: float = 50.0) -> None:
         ensure_mavlink2()
+        for d in (device, gcs):
+            why = check_device(d) if d else None
+            if why:
+                raise ValueError(why)
         self.conn = mavutil.mavlink_connection(device, source_system=PLANT_SYSID,
                                                source_component=PLANT_COMPID)
         self.mav = self.conn.mav
         self.mav.robust_parsing = True
-        self.gcs = (mavutil.mavlink_connection(gcs, source_system=PLANT_SYSID,
-                                               source_component=PLANT_COMPID) if gcs else None)
+        try:
+            self.gcs = (mavutil.mavlink_connection(gcs, source_system=PLANT_SYSID,
+                                                   source_component=PLANT_COMPID) if gcs else None)
+        except (OSError, ValueError):
+            self.conn.close()
+            raise
         if signing_key is not None:
             # Reject every unsigned packet: the callback is asked and always says no.
             self.conn.setup_signing(signing_key, sign_outgoing=True,

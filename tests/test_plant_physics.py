@@ -129,8 +129,10 @@ def test_motor_lag_and_saturation() -> None:
     with pytest.raises(CommandError):
         validate_command([float("nan"), 0.5, 0.5, 0.5], PAPER)
     with pytest.raises(CommandError):
-        validate_command([-0.1, 0.5, 0.5, 0.5], PAPER)
-    assert validate_command([1.5, 0.5, 0.5, 0.5], PAPER)[0] == 1.5
+        validate_command([-0.1, 0.5, 0.5, 0.5], SMALL)
+    # The paper airframe ignores saturation: its inputs are unconstrained, so any finite
+    # command goes, even a negative "thrust" (agreed with the companion, commit 27a42d4).
+    assert validate_command([1.5, -0.1, 0.5, 0.5], PAPER)[:2] == (1.5, -0.1)
     # The idle thrust floor of small_quad applies to a zero command.
     p.set_command([0.0] * 4)
     assert p.thrust_cmd_N == pytest.approx([SMALL.thrust_min_per_motor_N] * 4)

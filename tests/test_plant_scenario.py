@@ -148,6 +148,9 @@ def test_invalid_scenario_is_not_half_run(tmp_path: Path, monkeypatch: pytest.Mo
     key.write_text("")
     assert cli.main(["--scenario", "paper", "--signing-key", str(key), "--log-dir", str(logs)]) == 2
     assert not logs.exists()
+    assert cli.main(["--scenario", "paper", "--mavlink", "ttyS0", "--log-dir", str(logs)]) == 2
+    assert cli.main(["--scenario", "paper", "--gcs", "udpout:nohost", "--log-dir", str(logs)]) == 2
+    assert not logs.exists()
     assert cli.main(["--scenario", "paper", "--check"]) == 0
 
 
