@@ -2,7 +2,8 @@
 
 Pure Python/numpy; called once per measurement set with the normalised residual norms of the
 GOS observers (:attr:`companion.estimation.ObserverBank.gos_residual_norm`, residual k is
-the observer that ignores monitored sensor k).
+the observer that ignores monitored sensor k; by default the infinity norm of the weighted
+residual ``W_j (y_j - C_j xhat_j)``, i.e. its largest component in channel-noise sigmas).
 
 Statistic (per residual k), :class:`ResidualFilter`:
     a running median over ``median_window`` samples (default 3: a single-sample spike,
@@ -328,35 +329,40 @@ class FaultDecision:
             self._converged = True
             self.filter.restart()
             stats = self.filter.statistic
-        for k in range(len(self.sensors)):
-            s, thr, low = stats[k], self.thresholds[k], self._low[k]
-            if not converged:
-                continue
-            if s <= low:
-                self._rise_t[k] = None
-            elif self._rise_t[k] is None:
-                self._rise_t[k] = t_s
-            if not self._fired[k]:
-                self._above[k] = self._above[k] + 1 if s > thr else 0
-                if self._above[k] >= cfg.persistence_samples:
-                    self._fired[k] = True
-                    self._below_since[k] = None
-                    self._onset_k[k] = self._rise_t[k] if self._rise_t[k] is not None else t_s
-                    log.debug("residual %s fired at %.3f s (onset %.3f s)", self.sensors[k],
-                              t_s, self._onset_k[k])
-            elif not cfg.latch:
-                if s < low:
-                    if self._below_since[k] is None:
-                        self._below_since[k] = t_s
-                    elif t_s - self._below_since[k] >= cfg.clear_time_s:
-                        self._fired[k] = False
-                        self._above[k] = 0
-                        self._onset_k[k] = None
-                else:
-                    self._below_since[k] = None
+        if converged:
+            self._step_residuals(t_s, stats)
         self._evaluate_pattern()
         self._t_last = t_s
         return self._emit(t_s)
+
+    def _step_residuals(self, t_s: float, stats: list[float]) -> None:
+        """Persistence, hysteresis and onset back-tracking of each residual (after t_conv)."""
+        cfg = self.config
+        rise, fired, above, below = self._rise_t, self._fired, self._above, self._below_since
+        n_fire, t_clear, latch = cfg.persistence_samples, cfg.clear_time_s, cfg.latch
+        for k, (s, thr, low) in enumerate(zip(stats, self.thresholds, self._low)):
+            if s <= low:
+                rise[k] = None
+            elif rise[k] is None:
+                rise[k] = t_s
+            if not fired[k]:
+                above[k] = above[k] + 1 if s > thr else 0
+                if above[k] >= n_fire:
+                    fired[k] = True
+                    below[k] = None
+                    self._onset_k[k] = rise[k] if rise[k] is not None else t_s
+                    log.debug("residual %s fired at %.3f s (onset %.3f s)", self.sensors[k],
+                              t_s, self._onset_k[k])
+            elif not latch:
+                if s < low:
+                    if below[k] is None:
+                        below[k] = t_s
+                    elif t_s - below[k] >= t_clear:
+                        fired[k] = False
+                        above[k] = 0
+                        self._onset_k[k] = None
+                else:
+                    below[k] = None
 
     def refresh(self, t_s: float) -> Diagnosis:
         """The current diagnosis with the overrides applied, without new residual data."""

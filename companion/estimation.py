@@ -37,6 +37,10 @@ Measurement hygiene (what ``correct`` does before the observers see ``y``):
   observer's input does not depend on the psi sensor even through the branch choice (it
   would only matter for yaw errors beyond pi); without one, the nominal observer.
 
+Residual scalar per observer (``residual_kind``): ``peak`` (default), the infinity norm of the
+weighted residual, or ``rms``, ``||r_j||_2 / sqrt(p_j)`` (the paper's norm, scaled); see
+:data:`RESIDUAL_KINDS` for why the peak is the default.
+
 Scheduling (``schedule_source``): ``"own"`` (default) -- every observer is scheduled on its own
 psi estimate, ``mu_j = mu(psihat_j)``, so a GOS observer depends on nothing of the sensor it
 ignores (the incidence matrix holds exactly, not only to first order); or the name of one
@@ -122,15 +126,24 @@ def _weights_function(vertices_rad: np.ndarray, sigma_rad: float):
 
 
 def _weights_many_function(vertices_rad: np.ndarray, sigma_rad: float):
-    """Vectorised :func:`design.lpv.scheduling_weights` for several yaw angles at once."""
-    verts = np.asarray(vertices_rad, dtype=float)[None, :]
-    inv = 1.0 / float(sigma_rad)
+    """:func:`design.lpv.scheduling_weights` for several yaw angles at once -> (n, h).
+
+    Same formula; the max-shift that protects the normalisation against underflow is only
+    applied (through the scalar closure) to a row whose weights all underflow, which needs a
+    yaw more than ~38 sigma from every vertex.
+    """
+    shifted = (np.asarray(vertices_rad, dtype=float) - _PI)[None, :]
+    c = -0.5 / float(sigma_rad) ** 2
+    one = _weights_function(vertices_rad, sigma_rad)
 
     def weights(psi: np.ndarray) -> np.ndarray:
-        d = (psi[:, None] - verts + _PI) % _TWO_PI - _PI
-        e = -0.5 * (d * inv) ** 2
-        w = np.exp(e - e.max(axis=1, keepdims=True))
-        return w / w.sum(axis=1, keepdims=True)
+        d = np.remainder(psi[:, None] - shifted, _TWO_PI)
+        d -= _PI                                   # wrapped psi - psi_i in [-pi, pi)
+        w = np.exp(c * d * d)
+        t = w.sum(axis=1, keepdims=True)
+        if t.min() < 1e-300:
+            return np.array([one(float(p)) for p in psi])
+        return w / t
 
     return weights
 
@@ -220,6 +233,9 @@ class ObserverBank:
             M[:, zs, self._iu:self._iy] = o.Gamma_u
             M[:, zs, self._iy + self.channel_index[j]] = o.Gamma_y
         self._M = np.ascontiguousarray(M.reshape(h * nz, nv))
+        # Observer-major copy for per-observer blending: rows (j, i, k) -> z_j+ of vertex i.
+        self._Mj = np.ascontiguousarray(
+            M.reshape(h, n_obs, N_STATE, nv).transpose(1, 0, 2, 3).reshape(n_obs * h * N_STATE, nv))
         self._h = h
         self._v = np.zeros(nv)
         self._p = uses.sum(axis=1).astype(float)
@@ -419,8 +435,8 @@ class ObserverBank:
         v[self._iu:self._iy] = du
         if self._sched is None:
             mu = self._weights_many(self.xhat[:, IPSI])                  # (n_obs, h)
-            per_vertex = (self._M @ v).reshape(self._h, self.n_obs, N_STATE)
-            v[:self._nz] = np.einsum("jh,hjk->jk", mu, per_vertex).ravel()
+            per_vertex = (self._Mj @ v).reshape(self.n_obs, self._h, N_STATE)
+            v[:self._nz] = np.matmul(mu[:, None, :], per_vertex).ravel()
         else:
             w = self._weights(float(self.xhat[self._sched, IPSI]))
             mu = np.broadcast_to(w, (self.n_obs, self._h))
