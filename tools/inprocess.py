@@ -104,6 +104,46 @@ class LoopResult:
         return self.sim_s / self.wall_s if self.wall_s > 0 else float("inf")
 
 
+# --------------------------------------------------------------------------- the plant's packets
+def tick_messages(mav: Any, sset: Any, heartbeat_every: int) -> list[Any]:
+    """A tick's messages in :meth:`plant_sim.link.MavlinkLink.send_set` order (encoded).
+
+    [HEARTBEAT every ``heartbeat_every`` ticks], LOCAL_POSITION_NED, ATTITUDE, HIGHRES_IMU
+    (those in the sensor set), SYSTEM_TIME (time_unix_usec 0, time_boot_ms = t_k) marker.
+    """
+    msgs = []
+    if sset.tick % heartbeat_every == 0:
+        msgs.append(mav.heartbeat_encode(mavlink2.MAV_TYPE_QUADROTOR,
+                                         mavlink2.MAV_AUTOPILOT_GENERIC,
+                                         mavlink2.MAV_MODE_FLAG_HIL_ENABLED
+                                         | mavlink2.MAV_MODE_FLAG_SAFETY_ARMED, 0,
+                                         mavlink2.MAV_STATE_ACTIVE))
+    if sset.local_position_ned is not None:
+        msgs.append(mav.local_position_ned_encode(*sset.local_position_ned))
+    if sset.attitude is not None:
+        msgs.append(mav.attitude_encode(*sset.attitude))
+    if sset.highres_imu is not None:
+        msgs.append(mav.highres_imu_encode(*sset.highres_imu))
+    msgs.append(mav.system_time_encode(0, sset.t_us // 1000))
+    return msgs
+
+
+def pack_messages(mav: Any, msgs: Sequence[Any]) -> list[bytes]:
+    """Pack (and sign, if ``mav`` signs) each message with the next sequence number.
+
+    A message that cannot be packed (e.g. a scale fault pushed a float past float32) is
+    dropped, as :mod:`plant_sim.link` does.
+    """
+    out = []
+    for m in msgs:
+        try:
+            out.append(m.pack(mav))
+        except (OverflowError, ValueError, TypeError, struct.error):
+            continue
+        mav.seq = (mav.seq + 1) % 256
+    return out
+
+
 # --------------------------------------------------------------------------- core factory
 class CoreFactory:
     """Builds a fresh :class:`companion.app.Core` per run, calibrating the decision once.
@@ -171,36 +211,12 @@ class InProcessLoop:
 
     # ---------------------------------------------------------------- plant -> companion
     def _messages(self, sset: Any) -> list[Any]:
-        """The tick's messages in plant_sim.link.send_set order, encoded (not packed)."""
-        mav = self._penc
-        msgs = []
-        if sset.tick % self._hb_every == 0:
-            msgs.append(mav.heartbeat_encode(mavlink2.MAV_TYPE_QUADROTOR,
-                                             mavlink2.MAV_AUTOPILOT_GENERIC,
-                                             mavlink2.MAV_MODE_FLAG_HIL_ENABLED
-                                             | mavlink2.MAV_MODE_FLAG_SAFETY_ARMED, 0,
-                                             mavlink2.MAV_STATE_ACTIVE))
-        if sset.local_position_ned is not None:
-            msgs.append(mav.local_position_ned_encode(*sset.local_position_ned))
-        if sset.attitude is not None:
-            msgs.append(mav.attitude_encode(*sset.attitude))
-        if sset.highres_imu is not None:
-            msgs.append(mav.highres_imu_encode(*sset.highres_imu))
-        msgs.append(mav.system_time_encode(0, sset.t_us // 1000))
-        return msgs
+        return tick_messages(self._penc, sset, self._hb_every)
 
     def _deliver(self, sset: Any) -> list[Any]:
         """Measurement sets the companion assembles from this tick (normally exactly one)."""
-        mav = self._penc
         msgs = self._messages(sset)
-        packets = []
-        for m in msgs:
-            try:
-                packets.append(m.pack(mav))
-            except (OverflowError, ValueError, TypeError, struct.error):
-                # plant_sim.link drops a message it cannot pack (e.g. a float32 overflow).
-                continue
-            mav.seq = (mav.seq + 1) % 256
+        packets = pack_messages(self._penc, msgs)
         if self.wire:
             decoded = self._decoder.feed(b"".join(packets))
         else:
