@@ -337,6 +337,20 @@ def tracking_rmse(t_s: np.ndarray, reference: np.ndarray, position: np.ndarray,
     return {ax: rmse(e[:, i]) for i, ax in enumerate(AXES)}
 
 
+def tracking_rmse_intervals(t_s: np.ndarray, reference: np.ndarray, position: np.ndarray,
+                            intervals: Sequence[tuple[float, float]]) -> dict[str, float | None]:
+    """RMSE per axis over the union of ``intervals`` (s), e.g. :func:`fault_free_intervals`.
+
+    Same units and arrays as :func:`tracking_rmse`.
+    """
+    t = np.asarray(t_s, dtype=float)
+    m = np.zeros(t.shape, dtype=bool)
+    for a, b in intervals:
+        m |= (t >= a) & (t <= b)
+    e = tracking_errors(reference, position)[m]
+    return {ax: rmse(e[:, i]) for i, ax in enumerate(AXES)}
+
+
 def faulty_axis_rmse(t_s: np.ndarray, reference: np.ndarray, position: np.ndarray,
                      fault: FaultWindow, ftc: str) -> dict[str, Any]:
     """RMSE of the axis a fault corrupts, over the fault window (all axes if none maps).
@@ -405,6 +419,11 @@ def summarize(rec: RunRecords, settings: MetricSettings = MetricSettings(),
                          false_alarms(rec.changes, faults, rec.t_end_s, settings)],
         "tracking_rmse": tracking_rmse(rec.t_s, rec.reference, rec.position, window),
         "tracking_window_s": list(window),
+        "tracking_rmse_fault_free": tracking_rmse_intervals(
+            rec.t_s, rec.reference, rec.position,
+            fault_free_intervals(faults, rec.t_end_s, settings)),
+        "tracking_fault_free_intervals_s": [list(iv) for iv in
+                                            fault_free_intervals(faults, rec.t_end_s, settings)],
         "tracking_rmse_faulty_axis": [faulty_axis_rmse(rec.t_s, rec.reference, rec.position,
                                                        f, rec.ftc) for f in faults],
         "loop": loop_stats(rec.compute_ms, rec.cmd_source, rec.ticks_planned),

@@ -593,6 +593,11 @@ def format_summary(s: dict[str, Any]) -> str:
     r = s["tracking_rmse"]
     lines += ["", f"tracking RMSE (reference - true) over [{w[0]:.1f}, {w[1]:.1f}] s: "
                   f"x {_f(r['x'])} m, y {_f(r['y'])} m, z {_f(r['z'])} m, psi {_f(r['psi'])} rad"]
+    rf = s.get("tracking_rmse_fault_free")
+    if rf and s["faults"]:
+        ivs = ", ".join(f"[{a:.1f}, {b:.1f}]" for a, b in s["tracking_fault_free_intervals_s"])
+        lines.append(f"  fault-free intervals {ivs} s: x {_f(rf['x'])} m, y {_f(rf['y'])} m, "
+                     f"z {_f(rf['z'])} m, psi {_f(rf['psi'])} rad")
     for t in s["tracking_rmse_faulty_axis"]:
         val = t["rmse"] if not isinstance(t["rmse"], dict) else ", ".join(
             f"{k} {_f(v)}" for k, v in t["rmse"].items())

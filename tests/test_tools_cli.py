@@ -1,0 +1,76 @@
+"""Entry points of tools: --help, bad input, teardown when a child dies, listener formatting."""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from tools import listen, sitl
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+@pytest.mark.parametrize("mod", ["tools.sitl", "tools.plot", "tools.listen"])
+def test_help(mod):
+    r = subprocess.run([sys.executable, "-m", mod, "--help"], cwd=ROOT, capture_output=True,
+                       text=True, timeout=60)
+    assert r.returncode == 0 and "usage:" in r.stdout
+
+
+def test_listen_without_endpoint_is_a_usage_error():
+    assert listen.main([]) == 2
+
+
+def test_listen_line_format():
+    p = {"schema": "quadfdi.diagnosis", "version": 1, "vehicle": "quad1", "t_sim_s": 20.348,
+         "t_wall_unix_s": 1.0, "seq": 42, "reason": "change", "state": "isolated",
+         "sensor": "y", "onset_t_s": 20.212,
+         "signature": {"x": True, "y": False, "z": True, "psi": True},
+         "residuals": {}, "thresholds": {}, "invalid_sensors": [], "candidates": ["y"],
+         "ftc": {"enabled": True, "source": "no_y"}}
+    line = listen.format_diagnosis(p)
+    for part in ("20.348", "ISOLATED", "sensor y", "onset 20.212 s", "fired x.zp", "ftc no_y",
+                 "[change]"):
+        assert part in line, (part, line)
+
+
+def test_bad_scenario_is_a_clear_error(tmp_path):
+    with pytest.raises(sitl.SitlError, match="scenario"):
+        sitl.SitlRun(sitl.SitlConfig(scenario="no-such-scenario", run_dir=tmp_path / "r"))
+
+
+def test_free_ports_are_distinct_and_bindable():
+    ports = {sitl.free_udp_port() for _ in range(5)}
+    assert len(ports) >= 4 and all(1024 < p < 65536 for p in ports)
+
+
+def _alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    # a zombie is gone for our purposes
+    try:
+        with open(f"/proc/{pid}/stat") as fh:
+            return fh.read().split()[2] != "Z"
+    except OSError:
+        return False
+
+
+@pytest.mark.integration
+def test_companion_dying_mid_run_fails_cleanly_without_orphans(tmp_path, paper_gains_path):
+    cfg = sitl.SitlConfig(scenario="paper", run_dir=tmp_path / "r", gains=paper_gains_path,
+                          progress=False, figures=False,
+                          companion_args=["--max-duration-s", "4"])
+    with pytest.raises(sitl.SitlError, match="companion exited"):
+        with sitl.SitlRun(cfg) as run:
+            try:
+                run.run()
+            finally:
+                pids = [c.pid for c in (run.plant, run.companion) if c is not None]
+    assert len(pids) == 2
+    assert not any(_alive(p) for p in pids)
