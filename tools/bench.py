@@ -216,6 +216,7 @@ def bench_inprocess(gains_path: Path, steps: int, scenario: str = "paper",
     step = dist(res.compute_us)
     speed = res.speed
     return {"step_compute_us": {**step, "scenario": sc.name, "steps": res.ticks},
+            "step_compute_cpu_us": {**dist(res.compute_cpu_us), "clock": "thread CPU time"},
             "inprocess_x_real_time": {"median": speed, "p99": None, "sim_s": res.sim_s,
                                       "wall_s": res.wall_s, "one_cpu": affinity is not None,
                                       "scenario": sc.name},
@@ -405,6 +406,7 @@ def table(res: dict[str, Any]) -> str:
         rows.append(("design certified (clarabel | SCS)", "", f"{_f(d['CLARABEL'].get('certified'))}"
                      f" | {_f(d.get('SCS', {}).get('certified'))}", "", "", ""))
     specs = [("step_compute_us", "us", "p99 <= 300", met.get("step_compute_us")),
+             ("step_compute_cpu_us", "us", "(CPU time)", None),
              ("loopback_latency_ms", "ms", "med <= 0.5, p99 <= 2",
               None if met.get("loopback_latency_ms") is None
               else bool(met["loopback_latency_ms"] and met.get("loopback_latency_ms.p99"))),

@@ -73,6 +73,9 @@ class LoopResult:
     state, its sensor or None, the observer feeding the tracker); ``position`` (N, 4) true
     x, y, z (m, ENU) and psi (rad) at t_k; ``reference`` (N, 4) the same order;
     ``compute_us`` (N,) wall time of ``Core.step`` + ``Core.propagate`` per step (us);
+    ``compute_cpu_us`` (N,) the same in thread CPU time (us; excludes preemption by other
+    processes, which on a loaded machine adds whole scheduler slices of ~4 ms to the wall
+    figure);
     ``finite`` False if any estimate fed to the tracker was non-finite; ``wall_s`` wall time
     of the loop (s); ``rejected`` the companion's rejection counters (non-zero reasons).
     """
@@ -86,6 +89,7 @@ class LoopResult:
     position: np.ndarray
     reference: np.ndarray
     compute_us: np.ndarray
+    compute_cpu_us: np.ndarray
     finite: bool
     wall_s: float
     ticks: int
@@ -248,6 +252,8 @@ class InProcessLoop:
         n = s.n_ticks if max_ticks is None else min(max_ticks, s.n_ticks)
         t_s = np.empty(n)
         comp = np.empty(n)
+        comp_cpu = np.empty(n)
+        cpu = time.thread_time_ns
         pos = np.empty((n, 4)) if self.record else np.empty((0, 4))
         refs = np.empty((n, 4)) if self.record else np.empty((0, 4))
         states: list[str] = []
@@ -264,10 +270,12 @@ class InProcessLoop:
             if sets:
                 ms = sets[-1]
                 ref = ref_at(ms.t_s)
+                u0 = cpu()
                 c0 = perf()
                 r = core.step(ms.t_s, ms.y, ms.valid, ref, ms.invalid_sensors)
                 core.propagate(r.du)
                 comp[k] = (perf() - c0) * 1e6
+                comp_cpu[k] = (cpu() - u0) * 1e-3
                 if finite and not np.isfinite(r.xhat_source).all():
                     finite = False
                 cmd = self._command(ms.t_us, r.motors)
@@ -280,7 +288,7 @@ class InProcessLoop:
                     pos[k] = (x[0], x[1], x[2], x[3])
                     refs[k] = ref
             else:  # cannot happen with a healthy plant; keep the arrays aligned
-                comp[k] = np.nan
+                comp[k] = comp_cpu[k] = np.nan
                 t_s[k] = sset.t_us * 1e-6
                 states.append("nominal" if not states else states[-1])
                 sensors.append(sensors[-1] if sensors else None)
@@ -294,7 +302,7 @@ class InProcessLoop:
         return LoopResult(
             scenario=self.scenario.name, seed=self.scenario.seed, t_s=t_s[:k], state=states,
             sensor=sensors, source=sources, position=pos[:k], reference=refs[:k],
-            compute_us=comp[:k], finite=finite, wall_s=wall, ticks=k,
+            compute_us=comp[:k], compute_cpu_us=comp_cpu[:k], finite=finite, wall_s=wall, ticks=k,
             tick_s=s.tick_us * 1e-6,
             rejected=self.counters.as_dict(),
             clamped=int(getattr(core, "wire_clamped", 0)))

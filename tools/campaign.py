@@ -1,0 +1,460 @@
+"""Monte Carlo campaign: seeds x fault kinds x sensors x magnitudes, in process, in parallel.
+
+``python -m tools.campaign [--quick] [--workers N | --scheduler ADDRESS] [--out DIR] [--json]``
+
+Each run is a short scenario derived from ``paper-fault-free`` (same airframe, noise,
+disturbance, reference): the TOML of that file with one ``[[fault]]`` table appended
+(``--fault-start-s`` to ``--fault-end-s`` on one monitored sensor, one kind and magnitude),
+validated by :func:`plant_sim.scenario.parse_scenario` and shortened / re-seeded with
+``Scenario.with_overrides(duration_s, seed)``.  Fault-free runs (the same file without a
+fault, one per seed and ``--fault-free-runs``) give the false-alarm rate.  Every run goes
+through :mod:`tools.inprocess` (the plant session and the companion's decoder, assembler and
+core, MAVLink bytes, no sockets) and is scored with :mod:`tools.metrics` (detection,
+isolation, false alarms; convergence window and grace period as defined there).
+
+Kinds and what "magnitude" means (target units: m for x, y, z; rad for psi):
+``bias`` magnitude; ``drift`` rate (unit/s); ``sinusoid`` amplitude at ``--sine-hz``;
+``noise`` sigma; ``spikes`` magnitude with probability 0.05 per sample; ``scale`` factor
+``1 + magnitude``; ``stuck`` and ``dropout`` have none (one run per seed, magnitude 0).
+
+Report (pure functions :func:`summarize`, :func:`table`):
+
+* detection delay per sensor x kind (all magnitudes pooled): median and p90 (s) of the
+  detected runs; detection rate;
+* isolation rate per sensor x kind: runs whose first isolation names the faulty sensor;
+* false alarms per hour of fault-free flight, from the fault-free runs only (the time after
+  the convergence window);
+* smallest detectable magnitude per sensor x kind: the lowest magnitude with detection rate
+  >= ``--detect-rate`` (0.9) over the seeds (None if none reaches it).
+
+A run whose alarm is already active at the fault onset has no genuine detection of that
+fault: it is counted as *masked* (not detected) and reported.
+
+Execution: a local process pool (``concurrent.futures.ProcessPoolExecutor``, ``--workers``,
+default the CPU count), or a Dask distributed cluster with ``--scheduler tcp://host:port``
+(the workers must be able to import this repository and read ``--gains``).  A tqdm bar shows
+progress on stderr.  Outputs with ``--out DIR``: ``campaign.json`` (rows + summary),
+``campaign.txt`` (the table), ``campaign.png`` (detection rate vs magnitude, delay per sensor
+x kind).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import math
+import os
+import sys
+import time
+from concurrent.futures import ProcessPoolExecutor, as_completed
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Any, Iterable, Sequence
+
+import numpy as np
+
+log = logging.getLogger(__name__)
+
+REPO_ROOT = Path(__file__).resolve().parent.parent
+BASE_SCENARIO = "paper-fault-free"
+MAGNITUDE_KINDS: tuple[str, ...] = ("bias", "drift", "sinusoid", "noise", "spikes", "scale")
+FIXED_KINDS: tuple[str, ...] = ("stuck", "dropout")
+DEFAULT_MAGNITUDES: dict[str, tuple[float, ...]] = {
+    "x": (0.05, 0.1, 0.2, 0.5, 1.0), "y": (0.05, 0.1, 0.2, 0.5, 1.0),
+    "z": (0.05, 0.1, 0.2, 0.5, 1.0), "psi": (0.02, 0.05, 0.1, 0.2, 0.5),
+}
+QUICK = {"seeds": 1, "kinds": ("bias", "sinusoid"), "sensors": ("y", "z"),
+         "magnitudes": {"y": (0.2, 1.0), "z": (0.2, 1.0)}, "fault_free_runs": 1}
+
+
+# =========================================================================== tasks
+@dataclass(frozen=True)
+class RunTask:
+    """One run of the campaign (times s, magnitude in target units; see module docstring)."""
+
+    seed: int
+    sensor: str | None        # None: fault-free run
+    kind: str | None
+    magnitude: float
+    duration_s: float
+    fault_start_s: float
+    fault_end_s: float
+    sine_hz: float = 1.0
+
+    @property
+    def fault_free(self) -> bool:
+        return self.sensor is None
+
+
+def fault_table(task: RunTask) -> str:
+    """The ``[[fault]]`` TOML table of a task ('' for a fault-free run)."""
+    if task.fault_free:
+        return ""
+    kind, m = task.kind, float(task.magnitude)
+    params = {"bias": f"magnitude = {m!r}", "drift": f"rate = {m!r}",
+              "sinusoid": f"amplitude = {m!r}\nfrequency_hz = {float(task.sine_hz)!r}",
+              "noise": f"sigma = {m!r}",
+              "spikes": f"probability = 0.05\nmagnitude = {m!r}",
+              "scale": f"factor = {1.0 + m!r}", "stuck": "", "dropout": ""}
+    if kind not in params:
+        raise ValueError(f"campaign kind {kind!r} not supported ({', '.join(params)})")
+    return (f'\n[[fault]]\nsensor = "{task.sensor}"\nkind = "{kind}"\n'
+            f"start_s = {float(task.fault_start_s)!r}\nend_s = {float(task.fault_end_s)!r}\n"
+            f'label = "campaign {kind} {m:g}"\n{params[kind]}\n')
+
+
+def make_scenario(task: RunTask, base: str = BASE_SCENARIO) -> Any:
+    """The validated scenario of a task: ``base`` TOML + the fault table, with overrides."""
+    from plant_sim.scenario import parse_scenario, scenario_path
+
+    path = scenario_path(base)
+    sc = parse_scenario(path.read_text() + fault_table(task), source=str(path))
+    return sc.with_overrides(duration_s=task.duration_s, seed=task.seed)
+
+
+def build_grid(seeds: Sequence[int], kinds: Sequence[str], sensors: Sequence[str],
+               magnitudes: dict[str, Sequence[float]], fault_free_runs: int,
+               duration_s: float, fault_start_s: float, fault_end_s: float,
+               sine_hz: float = 1.0) -> list[RunTask]:
+    """Every task: fault-free runs first (``fault_free_runs`` seeds), then the fault grid."""
+    tasks = [RunTask(seed=1000 + i, sensor=None, kind=None, magnitude=0.0,
+                     duration_s=duration_s, fault_start_s=fault_start_s,
+                     fault_end_s=fault_end_s) for i in range(fault_free_runs)]
+    for seed in seeds:
+        for kind in kinds:
+            for sensor in sensors:
+                mags = (0.0,) if kind in FIXED_KINDS else tuple(magnitudes[sensor])
+                for m in mags:
+                    tasks.append(RunTask(seed=seed, sensor=sensor, kind=kind, magnitude=m,
+                                         duration_s=duration_s, fault_start_s=fault_start_s,
+                                         fault_end_s=fault_end_s, sine_hz=sine_hz))
+    return tasks
+
+
+# =========================================================================== one run
+_CACHE: dict[str, Any] = {}
+
+
+def _factory(gains_path: str) -> tuple[Any, Any]:
+    """(gains, CoreFactory) per worker process, calibrated once."""
+    if gains_path not in _CACHE:
+        from design.gains import load as load_gains
+        from tools.inprocess import CoreFactory
+
+        logging.getLogger("companion").setLevel(logging.ERROR)
+        g = load_gains(gains_path)
+        _CACHE[gains_path] = (g, CoreFactory(g))
+    return _CACHE[gains_path]
+
+
+def evaluate(task: RunTask, t_s: np.ndarray, states: Sequence[str],
+             sensors: Sequence[str | None], t_end_s: float) -> dict[str, Any]:
+    """Score one run with :mod:`tools.metrics` (pure): detection, isolation, false alarms."""
+    from tools import metrics
+
+    changes = metrics.changes_from_samples(t_s, states, sensors)
+    faults = [] if task.fault_free else [metrics.FaultWindow(
+        sensor=task.sensor, kind=task.kind or "", onset_s=task.fault_start_s,
+        end_s=min(task.fault_end_s, t_end_s))]
+    settings = metrics.MetricSettings()
+    fa = metrics.false_alarms(changes, faults, t_end_s, settings)
+    ff_s = sum(b - a for a, b in metrics.fault_free_intervals(faults, t_end_s, settings))
+    row: dict[str, Any] = {**asdict(task), "fault_free": task.fault_free,
+                           "false_alarms": len(fa), "fault_free_s": ff_s,
+                           "changes": [[round(c.t_s, 3), c.state, c.sensor] for c in changes]}
+    if faults:
+        out = metrics.fault_outcome(changes, faults[0], t_end_s, settings)
+        eps = 1e-6
+        masked = metrics.first_alarm_in(changes, t_end_s, task.fault_start_s - eps,
+                                        task.fault_start_s - eps) is not None
+        row.update({"detected": out.detected_s is not None and not masked,
+                    "masked": masked,
+                    "delay_s": None if masked else out.detection_delay_s,
+                    "isolated_sensor": out.isolated_sensor, "correct": bool(out.correct),
+                    "cleared_s": out.cleared_s})
+    return row
+
+
+def run_one(task: RunTask, gains_path: str) -> dict[str, Any]:
+    """Run and score one task (worker entry point; loads gains once per process)."""
+    from tools.inprocess import InProcessLoop
+
+    gains, factory = _factory(gains_path)
+    sc = make_scenario(task)
+    core = factory(np.asarray(sc.initial_estimate, dtype=float), True)
+    t0 = time.perf_counter()
+    res = InProcessLoop(sc, gains, core, wire=True, record=False).run()
+    row = evaluate(task, res.t_s, res.state, res.sensor, sc.duration_s)
+    row.update({"wall_s": time.perf_counter() - t0, "sim_s": res.sim_s,
+                "estimates_finite": res.finite, "motor_commands_clamped": res.clamped,
+                "rejected": res.rejected})
+    return row
+
+
+# =========================================================================== execution
+def _progress(total: int, desc: str) -> Any:
+    from tqdm import tqdm
+
+    return tqdm(total=total, desc=desc, unit="run", file=sys.stderr, dynamic_ncols=True)
+
+
+def run_local(tasks: Sequence[RunTask], gains_path: str, workers: int) -> list[dict[str, Any]]:
+    """Run on a local process pool (``workers`` processes; 1 = in this process)."""
+    rows: list[dict[str, Any]] = []
+    bar = _progress(len(tasks), "campaign")
+    try:
+        if workers <= 1:
+            for t in tasks:
+                rows.append(run_one(t, gains_path))
+                bar.update(1)
+            return rows
+        import multiprocessing as mp
+
+        with ProcessPoolExecutor(max_workers=workers, mp_context=mp.get_context("spawn")) as ex:
+            futs = [ex.submit(run_one, t, gains_path) for t in tasks]
+            for f in as_completed(futs):
+                rows.append(f.result())
+                bar.update(1)
+    finally:
+        bar.close()
+    return rows
+
+
+def run_dask(tasks: Sequence[RunTask], gains_path: str, scheduler: str | Any
+             ) -> list[dict[str, Any]]:
+    """Run on a Dask distributed cluster (``scheduler`` address or an existing Client)."""
+    from dask.distributed import Client, as_completed as dask_completed
+
+    own = not isinstance(scheduler, Client)
+    client = Client(scheduler) if own else scheduler
+    rows: list[dict[str, Any]] = []
+    bar = _progress(len(tasks), "campaign (dask)")
+    try:
+        futs = client.map(run_one, list(tasks), gains_path=gains_path, pure=False)
+        for f in dask_completed(futs):
+            rows.append(f.result())
+            bar.update(1)
+    finally:
+        bar.close()
+        if own:
+            client.close()
+    return rows
+
+
+# =========================================================================== report (pure)
+def _q(values: Sequence[float], q: float) -> float | None:
+    v = [x for x in values if x is not None and math.isfinite(x)]
+    return float(np.percentile(v, q)) if v else None
+
+
+def summarize(rows: Iterable[dict[str, Any]], detect_rate: float = 0.9) -> dict[str, Any]:
+    """Campaign figures from the per-run rows (see the module docstring)."""
+    rows = list(rows)
+    ff = [r for r in rows if r["fault_free"]]
+    faulty = [r for r in rows if not r["fault_free"]]
+    ff_hours = sum(r["fault_free_s"] for r in ff) / 3600.0
+    n_fa = sum(r["false_alarms"] for r in ff)
+    groups: dict[tuple[str, str], list[dict[str, Any]]] = {}
+    for r in faulty:
+        groups.setdefault((r["sensor"], r["kind"]), []).append(r)
+    per: list[dict[str, Any]] = []
+    for (sensor, kind), rs in sorted(groups.items()):
+        delays = [r["delay_s"] for r in rs if r["detected"]]
+        by_mag: dict[float, list[dict[str, Any]]] = {}
+        for r in rs:
+            by_mag.setdefault(float(r["magnitude"]), []).append(r)
+        rate_by_mag = {m: sum(r["detected"] for r in v) / len(v)
+                       for m, v in sorted(by_mag.items())}
+        smallest = next((m for m, rate in rate_by_mag.items() if rate >= detect_rate), None)
+        per.append({
+            "sensor": sensor, "kind": kind, "runs": len(rs),
+            "detection_rate": sum(r["detected"] for r in rs) / len(rs),
+            "masked": sum(bool(r.get("masked")) for r in rs),
+            "delay_median_s": _q(delays, 50), "delay_p90_s": _q(delays, 90),
+            "isolation_rate": sum(r["correct"] for r in rs) / len(rs),
+            "detection_rate_by_magnitude": {f"{m:g}": v for m, v in rate_by_mag.items()},
+            "smallest_detectable_magnitude": smallest,
+        })
+    return {
+        "runs": len(rows), "fault_free_runs": len(ff), "faulty_runs": len(faulty),
+        "false_alarms": n_fa, "fault_free_hours": ff_hours,
+        "false_alarms_per_hour": (n_fa / ff_hours) if ff_hours > 0 else None,
+        "detect_rate_threshold": detect_rate, "per_sensor_kind": per,
+        "runs_with_non_finite_estimates": sum(not r.get("estimates_finite", True) for r in rows),
+        "runs_with_clamped_commands": sum(r.get("motor_commands_clamped", 0) > 0 for r in rows),
+        "sim_s": sum(r.get("sim_s", 0.0) for r in rows),
+        "run_wall_s": sum(r.get("wall_s", 0.0) for r in rows),
+    }
+
+
+def _fmt(v: Any, nd: int = 3) -> str:
+    if v is None:
+        return "-"
+    if isinstance(v, float):
+        return f"{v:.{nd}f}"
+    return str(v)
+
+
+def table(summary: dict[str, Any]) -> str:
+    """Text table of :func:`summarize` (one line per sensor x kind, then false alarms)."""
+    head = (f"{'sensor':<7}{'kind':<10}{'runs':>5}{'det.rate':>9}{'masked':>7}"
+            f"{'delay med s':>12}{'delay p90 s':>12}{'iso.rate':>9}{'min detect.':>12}")
+    lines = [head, "-" * len(head)]
+    for p in summary["per_sensor_kind"]:
+        lines.append(f"{p['sensor']:<7}{p['kind']:<10}{p['runs']:>5}"
+                     f"{p['detection_rate']:>9.2f}{p['masked']:>7}"
+                     f"{_fmt(p['delay_median_s']):>12}{_fmt(p['delay_p90_s']):>12}"
+                     f"{p['isolation_rate']:>9.2f}"
+                     f"{_fmt(p['smallest_detectable_magnitude'], 3):>12}")
+    fa = summary["false_alarms_per_hour"]
+    lines.append("")
+    lines.append(f"false alarms: {summary['false_alarms']} in {summary['fault_free_hours'] * 3600:.1f} s "
+                 f"of fault-free flight ({summary['fault_free_runs']} fault-free runs) = "
+                 f"{_fmt(fa, 1)} per hour")
+    lines.append(f"runs {summary['runs']}, simulated {summary['sim_s']:.0f} s; runs with "
+                 f"non-finite estimates {summary['runs_with_non_finite_estimates']}, with "
+                 f"clamped motor commands {summary['runs_with_clamped_commands']}")
+    return "\n".join(lines)
+
+
+def plot(summary: dict[str, Any], rows: Sequence[dict[str, Any]], path: Path) -> Path:
+    """PNG: detection rate vs magnitude per sensor x kind, and delay per sensor x kind."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, (a1, a2) = plt.subplots(1, 2, figsize=(12, 4.5))
+    for p in summary["per_sensor_kind"]:
+        d = p["detection_rate_by_magnitude"]
+        mags = [float(m) for m in d]
+        a1.plot(mags, list(d.values()), marker="o", label=f"{p['sensor']} {p['kind']}")
+    a1.axhline(summary["detect_rate_threshold"], color="k", ls="--", lw=0.8)
+    a1.set_xscale("log")
+    a1.set_xlabel("fault magnitude (m, or rad for psi)")
+    a1.set_ylabel("detection rate")
+    a1.set_ylim(-0.05, 1.05)
+    a1.legend(fontsize=7, ncol=2)
+    a1.set_title("detection rate vs magnitude")
+    labels, data = [], []
+    for p in summary["per_sensor_kind"]:
+        ds = [r["delay_s"] for r in rows if not r["fault_free"] and r["sensor"] == p["sensor"]
+              and r["kind"] == p["kind"] and r["detected"]]
+        labels.append(f"{p['sensor']}\n{p['kind']}")
+        data.append(ds if ds else [np.nan])
+    a2.boxplot(data, showfliers=True)
+    a2.set_xticks(range(1, len(labels) + 1), labels, fontsize=7)
+    a2.set_ylabel("detection delay (s)")
+    fa = summary["false_alarms_per_hour"]
+    a2.set_title(f"detection delay (detected runs); false alarms {_fmt(fa, 1)}/h")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
+# =========================================================================== CLI
+def _floats(text: str) -> tuple[float, ...]:
+    return tuple(float(v) for v in text.split(",") if v.strip())
+
+
+def build_parser() -> argparse.ArgumentParser:
+    ap = argparse.ArgumentParser(
+        prog="python -m tools.campaign",
+        description="Monte Carlo FDI campaign (seeds x kinds x sensors x magnitudes) in "
+                    "process, on a local process pool or a Dask cluster.",
+        formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    ap.add_argument("--gains", type=Path, default=REPO_ROOT / "gains" / "paper.json",
+                    help="gains file (python -m design)")
+    ap.add_argument("--seeds", type=int, default=5, help="seeds per grid point")
+    ap.add_argument("--kinds", default="bias,drift,sinusoid,noise",
+                    help=f"comma list of {', '.join(MAGNITUDE_KINDS + FIXED_KINDS)}")
+    ap.add_argument("--sensors", default="x,y,z,psi", help="monitored sensors to fault")
+    ap.add_argument("--magnitudes", default=None,
+                    help="comma list used for every sensor (default: per-sensor ladders "
+                         "0.05..1 m, 0.02..0.5 rad)")
+    ap.add_argument("--fault-free-runs", type=int, default=None,
+                    help="fault-free runs for the false-alarm rate (default: 4 x seeds)")
+    ap.add_argument("--duration-s", type=float, default=12.0, help="run length (s)")
+    ap.add_argument("--fault-start-s", type=float, default=6.0, help="fault onset (s)")
+    ap.add_argument("--fault-end-s", type=float, default=10.0, help="fault end (s)")
+    ap.add_argument("--sine-hz", type=float, default=1.0, help="sinusoid frequency (Hz)")
+    ap.add_argument("--detect-rate", type=float, default=0.9,
+                    help="detection rate defining the smallest detectable magnitude")
+    ap.add_argument("--quick", action="store_true",
+                    help="tiny grid (1 seed, bias+sinusoid, y+z, 2 magnitudes, 1 fault-free)")
+    ex = ap.add_mutually_exclusive_group()
+    ex.add_argument("--workers", type=int, default=os.cpu_count() or 1,
+                    help="local worker processes (1: in this process)")
+    ex.add_argument("--scheduler", default=None, metavar="ADDRESS",
+                    help="Dask distributed scheduler, e.g. tcp://127.0.0.1:8786")
+    ap.add_argument("--out", type=Path, default=None,
+                    help="write campaign.json, campaign.txt, campaign.png here")
+    ap.add_argument("--json", action="store_true", help="print the summary as one JSON object")
+    ap.add_argument("--log-level", default="WARNING", help="logging level")
+    return ap
+
+
+def tasks_from_args(a: argparse.Namespace) -> list[RunTask]:
+    """The task list the options describe."""
+    if a.quick:
+        return build_grid(list(range(1, QUICK["seeds"] + 1)), QUICK["kinds"], QUICK["sensors"],
+                          QUICK["magnitudes"], QUICK["fault_free_runs"], a.duration_s,
+                          a.fault_start_s, a.fault_end_s, a.sine_hz)
+    sensors = tuple(s.strip() for s in a.sensors.split(",") if s.strip())
+    kinds = tuple(k.strip() for k in a.kinds.split(",") if k.strip())
+    bad = [k for k in kinds if k not in MAGNITUDE_KINDS + FIXED_KINDS]
+    if bad:
+        raise ValueError(f"unknown kinds {bad}")
+    if a.magnitudes:
+        mags = {s: _floats(a.magnitudes) for s in sensors}
+    else:
+        mags = {s: DEFAULT_MAGNITUDES.get(s, DEFAULT_MAGNITUDES["x"]) for s in sensors}
+    ff = a.fault_free_runs if a.fault_free_runs is not None else 4 * a.seeds
+    if not 0 < a.fault_start_s < a.fault_end_s <= a.duration_s:
+        raise ValueError("need 0 < --fault-start-s < --fault-end-s <= --duration-s")
+    return build_grid(list(range(1, a.seeds + 1)), kinds, sensors, mags, ff, a.duration_s,
+                      a.fault_start_s, a.fault_end_s, a.sine_hz)
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    a = build_parser().parse_args(argv)
+    logging.basicConfig(level=a.log_level.upper(), stream=sys.stderr,
+                        format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    if not a.gains.exists():
+        log.error("%s not found (python -m design --airframe paper --out %s)", a.gains, a.gains)
+        return 2
+    try:
+        tasks = tasks_from_args(a)
+        make_scenario(tasks[-1])  # validate the fault table once, before any worker starts
+    except ValueError as exc:
+        log.error("%s", exc)
+        return 2
+    t0 = time.monotonic()
+    gp = str(a.gains.resolve())
+    rows = run_dask(tasks, gp, a.scheduler) if a.scheduler else run_local(tasks, gp, a.workers)
+    wall = time.monotonic() - t0
+    rows.sort(key=lambda r: (not r["fault_free"], r["sensor"] or "", r["kind"] or "",
+                             r["magnitude"], r["seed"]))
+    summary = summarize(rows, a.detect_rate)
+    summary["wall_s"] = wall
+    summary["executor"] = f"dask {a.scheduler}" if a.scheduler else f"processes x{a.workers}"
+    text = table(summary)
+    if a.out is not None:
+        a.out.mkdir(parents=True, exist_ok=True)
+        (a.out / "campaign.json").write_text(json.dumps({"summary": summary, "rows": rows},
+                                                        indent=1, default=float))
+        (a.out / "campaign.txt").write_text(text + "\n")
+        plot(summary, rows, a.out / "campaign.png")
+        log.info("campaign written to %s", a.out)
+    if a.json:
+        print(json.dumps(summary, default=float))
+    else:
+        print(text)
+        print(f"wall {wall:.1f} s ({summary['executor']})")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
