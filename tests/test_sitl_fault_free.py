@@ -9,12 +9,6 @@ from tools import metrics, runlog, sitl
 pytestmark = pytest.mark.integration
 
 DURATION_S = 20.0
-DIVERGES = ("measured 2026-12-13: the closed loop diverges by t = 3-4 s on the paper airframe "
-            "(see test_sitl_paper.DIVERGES); from 3 s every GOS residual fires (ambiguous), "
-            "then 'sensor-invalid mag' — so alarms persist from the end of the convergence "
-            "window to the end of the run")
-
-
 @pytest.fixture(scope="module")
 def fault_free_run(tmp_path_factory, paper_gains_path):
     out = tmp_path_factory.mktemp("sitl") / "fault-free"
@@ -30,7 +24,6 @@ def test_fault_free_run_completes(fault_free_run):
     assert s["loop"]["dropped"] == 0
 
 
-@pytest.mark.xfail(strict=True, reason=DIVERGES)
 def test_no_alarm_at_all_after_the_convergence_window(fault_free_run):
     out, s = fault_free_run
     assert s["false_alarms"] == []

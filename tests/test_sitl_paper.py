@@ -10,8 +10,13 @@ asserts one acceptance criterion on it.  Stated bounds (s, m, rad):
   ([5, 20] and [28, 45] s) <= HEALTHY_RMSE_MAX per axis (steps of 0.5-0.8 m / 0.32 rad at
   5, 20, 35 s are inside these windows: a first-order response with the tracker's decay
   alpha = 2 /s gives about 0.05 m, the bound leaves room for disturbance and noise);
-* FTC on: the faulty axis during each fault <= FTC_FAULTY_RMSE_MAX_M (the y sinusoid has
-  RMS 0.35 m, the z step 0.5 m: following the faulty sensor would exceed the bound).
+* FTC on, faulty axis: RMSE of reference - true over the whole fault window <=
+  FTC_FAULTY_RMSE_MAX (y: the reference steps by 0.5 m at the sinusoid's onset, 20 s, so
+  even the fault-free run has 0.20 m there; measured with FTC on 0.29 m, off 0.28 m; z:
+  measured on 0.04 m, off 0.33 m), and from isolation + metrics.FTC_SETTLE_S (1.5 s) to the
+  fault's end <= FTC_SETTLED_RMSE_MAX_M (measured on: y 0.026 m, z 0.010 m; FTC off: y
+  0.13 m, z 0.33 m).  The residual y transient in [20, 21.6] s (true y dips to 0.82 m) is
+  the 0.2-0.5 s between onset and isolation, while the nominal estimate follows the fault.
 """
 
 from __future__ import annotations
@@ -28,25 +33,16 @@ from typing import Any
 import pytest
 
 from companion import schema
-from tools import metrics, sitl
+from tools import metrics, runlog, sitl
 
 pytestmark = pytest.mark.integration
 
 ROOT = Path(__file__).resolve().parents[1]
 DETECT_DELAY_MAX_S = 1.0
 HEALTHY_RMSE_MAX = {"x": 0.25, "y": 0.25, "z": 0.25, "psi": 0.15}
-FTC_FAULTY_RMSE_MAX_M = 0.2
+FTC_FAULTY_RMSE_MAX = {"y": 0.35, "z": 0.10}       # m, whole fault window
+FTC_SETTLED_RMSE_MAX_M = 0.05                       # m, from isolation + FTC_SETTLE_S
 SUBSCRIBER_READY_TIMEOUT_S = 30.0
-
-#: Measured on the current tree (see the report in tools/README.md, "Known defects"):
-#: the closed loop diverges within 3-4 s of sim time, every later criterion fails with it.
-DIVERGES = ("measured 2026-12-13: closed loop diverges by t = 3-4 s (|x|, |y| > 1 m at 3 s, "
-            "> 100 m at 8 s) — the tracker demands |U2|, |U3| of 3-17 N from the first tick "
-            "(hover thrust 1.72 N per motor) and companion.app.Core clips motor thrusts to "
-            ">= 0 for the paper airframe (ignore_saturation) although plant_sim now accepts "
-            "any finite command; all four GOS residuals fire from 3 s on (ambiguous), then "
-            "sensor-invalid mag (out_of_range rejections)")
-
 
 @dataclass
 class PaperRun:
@@ -169,12 +165,19 @@ def test_tlog_reads_back_with_pymavlink(paper_run):
 def test_own_zenoh_subscriber_receives_diagnoses(paper_run):
     got = paper_run.test_payloads
     assert paper_run.test_rejected == 0
-    assert len(got) >= 40                           # 1 Hz keep-alive over 50 s sim + changes
     for p in got:
         schema.validate(p)
         assert p["vehicle"] == "quad1"
     times = [p["t_sim_s"] for p in got if p["t_sim_s"] is not None]
     assert max(times) > 45.0
+    # every change the companion logged reached this subscriber too (keep-alives are 1 Hz
+    # of wall time, so their number depends on the machine)
+    run = runlog.load_run(paper_run.run_dir)
+    run.diagnoses = got
+    check = runlog.zenoh_check(run)
+    assert check["changes_logged"] >= 5 and check["missing_count"] == 0, check
+    states = {(p["state"], p["sensor"]) for p in got}
+    assert ("isolated", "y") in states and ("isolated", "z") in states, states
     # the runner's own capture missed no change logged by the companion
     assert paper_run.summary["zenoh"]["missing_count"] == 0, paper_run.summary["zenoh"]
 
@@ -191,32 +194,27 @@ def _fault(s: dict[str, Any], sensor: str) -> dict[str, Any]:
     return next(f for f in s["faults"] if f["sensor"] == sensor)
 
 
-@pytest.mark.xfail(strict=True, reason=DIVERGES)
 def test_y_sinusoid_detected_and_isolated(paper_run):
     f = _fault(paper_run.summary, "y")
     assert f["detection_delay_s"] is not None and 0.0 < f["detection_delay_s"] <= DETECT_DELAY_MAX_S, f
     assert f["isolated_sensor"] == "y" and f["correct"], f
 
 
-@pytest.mark.xfail(strict=True, reason=DIVERGES)
 def test_y_diagnosis_clears_after_the_sinusoid(paper_run):
     f = _fault(paper_run.summary, "y")
     assert f["cleared_s"] is not None and f["cleared_s"] <= f["end_s"] + metrics.GRACE_S, f
 
 
-@pytest.mark.xfail(strict=True, reason=DIVERGES)
 def test_z_step_detected_and_isolated(paper_run):
     f = _fault(paper_run.summary, "z")
     assert f["detection_delay_s"] is not None and 0.0 < f["detection_delay_s"] <= DETECT_DELAY_MAX_S, f
     assert f["isolated_sensor"] == "z" and f["correct"], f
 
 
-@pytest.mark.xfail(strict=True, reason=DIVERGES)
 def test_no_false_alarm_after_convergence(paper_run):
     assert paper_run.summary["false_alarms"] == []
 
 
-@pytest.mark.xfail(strict=True, reason=DIVERGES)
 def test_healthy_axes_track_the_references(paper_run):
     r = paper_run.summary["tracking_rmse_fault_free"]
     assert paper_run.summary["tracking_fault_free_intervals_s"] == [[5.0, 20.0], [28.0, 45.0]]
@@ -224,10 +222,11 @@ def test_healthy_axes_track_the_references(paper_run):
         assert r[ax] is not None and r[ax] <= bound, (ax, r)
 
 
-@pytest.mark.xfail(strict=True, reason=DIVERGES)
 def test_ftc_keeps_the_faulty_axis_within_bound(paper_run):
     s = paper_run.summary
     assert s["ftc"] == "on"
+    assert [t["sensor"] for t in s["tracking_rmse_faulty_axis"]] == ["y", "z"]
     for t in s["tracking_rmse_faulty_axis"]:
         assert t["axis"] == t["sensor"] and t["ftc"] == "on"
-        assert t["rmse"] <= FTC_FAULTY_RMSE_MAX_M, t
+        assert t["rmse"] <= FTC_FAULTY_RMSE_MAX[t["axis"]], t
+        assert t["rmse_settled"] is not None and t["rmse_settled"] <= FTC_SETTLED_RMSE_MAX_M, t

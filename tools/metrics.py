@@ -44,6 +44,8 @@ ISOLATING_STATES: tuple[str, ...] = ("isolated", "sensor-invalid")
 CONVERGENCE_S: float = 5.0
 #: Grace period after a fault ends (s): late detection still counts, the alarm may clear.
 GRACE_S: float = 3.0
+#: Settling time allowed after isolation before the FTC'd faulty axis is judged (s).
+FTC_SETTLE_S: float = 1.5
 #: Tracked axes, in the order of the tracker (ENU m, m, m, rad).
 AXES: tuple[str, ...] = ("x", "y", "z", "psi")
 
@@ -352,19 +354,29 @@ def tracking_rmse_intervals(t_s: np.ndarray, reference: np.ndarray, position: np
 
 
 def faulty_axis_rmse(t_s: np.ndarray, reference: np.ndarray, position: np.ndarray,
-                     fault: FaultWindow, ftc: str) -> dict[str, Any]:
+                     fault: FaultWindow, ftc: str, isolated_s: float | None = None,
+                     settle_s: float = FTC_SETTLE_S) -> dict[str, Any]:
     """RMSE of the axis a fault corrupts, over the fault window (all axes if none maps).
 
-    Returns ``{sensor, kind, onset_s, end_s, axis, rmse, unit, ftc}`` (rmse in m or rad;
-    with ``axis`` None, ``rmse`` is the per-axis dict).
+    Returns ``{sensor, kind, onset_s, end_s, axis, rmse, unit, ftc, settled_window_s,
+    rmse_settled}``: ``rmse`` over [onset_s, end_s]; ``rmse_settled`` over
+    [isolated_s + settle_s, end_s] (what FTC achieves once it has switched; None without an
+    isolation or when that window is empty).  Values in m (x, y, z) or rad (psi); with
+    ``axis`` None they are per-axis dicts.
     """
     axis = tracked_axis(fault.sensor)
     per_axis = tracking_rmse(t_s, reference, position, (fault.onset_s, fault.end_s))
+    settled_w = None
+    settled: Any = None
+    if isolated_s is not None and isolated_s + settle_s < fault.end_s:
+        settled_w = [isolated_s + settle_s, fault.end_s]
+        pa = tracking_rmse(t_s, reference, position, (settled_w[0], settled_w[1]))
+        settled = pa[axis] if axis else pa
     return {"sensor": fault.sensor, "kind": fault.kind, "onset_s": fault.onset_s,
             "end_s": fault.end_s, "axis": axis,
             "rmse": per_axis[axis] if axis else per_axis,
             "unit": ("rad" if axis == "psi" else "m") if axis else "m|rad",
-            "ftc": ftc}
+            "ftc": ftc, "settled_window_s": settled_w, "rmse_settled": settled}
 
 
 # --------------------------------------------------------------------------- loop timing
@@ -412,9 +424,9 @@ def summarize(rec: RunRecords, settings: MetricSettings = MetricSettings(),
     """The SITL summary object (keys documented in tools/README.md)."""
     window = (settings.convergence_s, rec.t_end_s)
     faults = faults_in_run(rec.faults, rec.t_end_s)
+    outcomes = [fault_outcome(rec.changes, f, rec.t_end_s, settings) for f in faults]
     out: dict[str, Any] = {
-        "faults": [fault_outcome(rec.changes, f, rec.t_end_s, settings).to_dict()
-                   for f in faults],
+        "faults": [o.to_dict() for o in outcomes],
         "false_alarms": [fa.to_dict() for fa in
                          false_alarms(rec.changes, faults, rec.t_end_s, settings)],
         "tracking_rmse": tracking_rmse(rec.t_s, rec.reference, rec.position, window),
@@ -424,13 +436,16 @@ def summarize(rec: RunRecords, settings: MetricSettings = MetricSettings(),
             fault_free_intervals(faults, rec.t_end_s, settings)),
         "tracking_fault_free_intervals_s": [list(iv) for iv in
                                             fault_free_intervals(faults, rec.t_end_s, settings)],
-        "tracking_rmse_faulty_axis": [faulty_axis_rmse(rec.t_s, rec.reference, rec.position,
-                                                       f, rec.ftc) for f in faults],
+        "tracking_rmse_faulty_axis": [
+            faulty_axis_rmse(rec.t_s, rec.reference, rec.position, f, rec.ftc,
+                             o.isolated_s if o.correct else None)
+            for f, o in zip(faults, outcomes)],
         "loop": loop_stats(rec.compute_ms, rec.cmd_source, rec.ticks_planned),
         "wall_s": wall_s,
         "sim_s": rec.t_end_s,
         "ftc": rec.ftc,
-        "metric_settings": {**settings.to_dict(), "alarm_states": list(ALARM_STATES)},
+        "metric_settings": {**settings.to_dict(), "ftc_settle_s": FTC_SETTLE_S,
+                            "alarm_states": list(ALARM_STATES)},
     }
     out.update(rec.extra)
     return out

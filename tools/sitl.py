@@ -601,9 +601,14 @@ def format_summary(s: dict[str, Any]) -> str:
     for t in s["tracking_rmse_faulty_axis"]:
         val = t["rmse"] if not isinstance(t["rmse"], dict) else ", ".join(
             f"{k} {_f(v)}" for k, v in t["rmse"].items())
+        settled = ""
+        if t.get("settled_window_s") and not isinstance(t.get("rmse_settled"), dict):
+            a, b = t["settled_window_s"]
+            settled = f"; from isolation + {ms.get('ftc_settle_s', 0):.1f} s [{a:.1f}, {b:.1f}] s: " \
+                      f"{_f(t['rmse_settled'])} {t['unit']}"
         lines.append(f"  during the {t['sensor']} {t['kind']} fault [{t['onset_s']:.1f}, "
                      f"{t['end_s']:.1f}] s, axis {t['axis']}, FTC {t['ftc']}: "
-                     f"{_f(val) if not isinstance(val, str) else val} {t['unit']}")
+                     f"{_f(val) if not isinstance(val, str) else val} {t['unit']}{settled}")
     lp = s["loop"]
     lines += ["", f"loop: companion compute median {_f(lp['median_ms'])} ms, p99 "
                   f"{_f(lp['p99_ms'])} ms; plant ticks without a fresh command: "
@@ -635,6 +640,10 @@ def format_compare(off: dict[str, Any], on: dict[str, Any]) -> str:
         va = a["rmse"] if not isinstance(a["rmse"], dict) else None
         vb = b["rmse"] if not isinstance(b["rmse"], dict) else None
         lines.append(f"  {label:<40} {str(a['axis']):<5} {_f(va):>10} {_f(vb):>10}")
+        sa, sb = a.get("rmse_settled"), b.get("rmse_settled")
+        if not isinstance(sa, dict) and not isinstance(sb, dict) and (sa or sb) is not None:
+            lines.append(f"  {'  same, from isolation + settling':<40} {str(a['axis']):<5} "
+                         f"{_f(sa):>10} {_f(sb):>10}")
     return "\n".join(lines)
 
 
