@@ -43,13 +43,14 @@ DPI = 110
 
 
 def _shade(ax: Any, faults: Sequence[metrics.FaultWindow], label: bool = True,
-           convergence_s: float | None = metrics.CONVERGENCE_S) -> None:
+           convergence_s: float | None = metrics.CONVERGENCE_S, colour_index: int = 0) -> None:
     """Shade the fault windows (and the convergence window) on a time axis."""
     if convergence_s:
         ax.axvspan(0.0, convergence_s, color="0.85", alpha=0.5, lw=0,
                    label="convergence window" if label else None)
     for i, f in enumerate(faults):
-        ax.axvspan(f.onset_s, f.end_s, color=FAULT_COLOURS[i % len(FAULT_COLOURS)], alpha=0.15,
+        ax.axvspan(f.onset_s, f.end_s,
+                   color=FAULT_COLOURS[(i + colour_index) % len(FAULT_COLOURS)], alpha=0.15,
                    lw=0, label=(f.label or f"fault {f.sensor} {f.kind}") if label else None)
 
 
@@ -216,7 +217,7 @@ def fig_faulty_residuals(run: runlog.Run, out: Path) -> Path:
             v, unit = got
             ax.plot(run.truth_t_s, v, color=colour, lw=0.8)
             ax.set_ylabel(f"{f.sensor} fault ({unit})")
-        _shade(ax, [f], label=False, convergence_s=None)
+        _shade(ax, [f], label=False, convergence_s=None, colour_index=i)
         ax.set_title(f"induced fault: {f.label or f.sensor + ' ' + f.kind} "
                      "(measured - ideal, incl. noise)", fontsize=9)
         ax.grid(alpha=0.3)
@@ -235,6 +236,7 @@ def fig_ftc(runs: dict[str, runlog.Run], out: Path) -> Path | None:
     fig, axs = plt.subplots(len(faults), 1, figsize=(9, 3.2 * len(faults)))
     axs = np.atleast_1d(axs)
     styles = {"off": ("tab:red", "FTC off"), "on": ("tab:green", "FTC on")}
+    all_faults = any_run.faults
     for ax, f in zip(axs, faults):
         axis = metrics.tracked_axis(f.sensor)
         i = metrics.AXES.index(axis)
@@ -251,7 +253,7 @@ def fig_ftc(runs: dict[str, runlog.Run], out: Path) -> Path | None:
             ax.plot(t[m], pos[m, i], color=colour, lw=1.0, label=f"true {axis}, {label}")
             r = metrics.faulty_axis_rmse(t, ref, pos, f, ftc)["rmse"]
             texts.append(f"{label}: RMSE {r:.3f} {AXIS_UNITS[axis]}" if r is not None else label)
-        _shade(ax, [f], label=False, convergence_s=None)
+        _shade(ax, [f], label=False, convergence_s=None, colour_index=all_faults.index(f))
         ax.set_xlim(a, min(b, float(any_run.truth_t_s[-1])))
         ax.set_ylabel(f"{axis} ({AXIS_UNITS[axis]})")
         ax.set_xlabel("time (s)")
