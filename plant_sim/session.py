@@ -81,10 +81,10 @@ class PlantSession:
         if self.done:
             raise RuntimeError("the run is over (all ticks answered)")
         p = self.plant
-        U = p.U
-        sset = self.sensors.measure(self.k, self.t_us, p.x, U)
+        U, x = p.U, p.x
+        sset = self.sensors.measure(self.k, self.t_us, x, U)
         if self.recorder is not None:
-            self.recorder.record_tick(self.k, self.t_us, p.x, p.thrust_N, U, sset)
+            self.recorder.record_tick(self.k, self.t_us, x, p.thrust_N, U, sset)
         self._awaiting = True
         return sset
 
