@@ -558,8 +558,20 @@ def summarize_folder(run_dir: Path, wall_s: float | None = None) -> dict[str, An
     summary["run_dir"] = str(run_dir)
     summary["zenoh"] = runlog.zenoh_check(run)
     summary["zenoh"]["companion_dropped"] = (run.companion_summary.get("zenoh") or {}).get("dropped")
+    summary = rounded(summary)
     (run_dir / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
     return summary
+
+
+def rounded(obj: Any, digits: int = 4) -> Any:
+    """A copy with every float rounded to ``digits`` decimals (times to 0.1 ms, RMSE to 0.1 mm)."""
+    if isinstance(obj, float):
+        return round(obj, digits)
+    if isinstance(obj, dict):
+        return {k: rounded(v, digits) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [rounded(v, digits) for v in obj]
+    return obj
 
 
 def _f(v: Any, nd: int = 3) -> str:
