@@ -162,3 +162,12 @@ def test_cli_lists(capsys: pytest.CaptureFixture[str]) -> None:
     out = capsys.readouterr().out
     for t in ("z_baro", "psi_mag", "accel_x", "highres_imu", "intermittent"):
         assert t in out
+
+
+def test_readme_in_process_example_runs(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    readme = (Path(__file__).resolve().parent.parent / "plant_sim" / "README.md").read_text()
+    block = readme.split("## In-process API", 1)[1].split("```python", 1)[1].split("```", 1)[0]
+    monkeypatch.chdir(tmp_path)          # the example writes runs/mc-4
+    exec(compile(block, "plant_sim/README.md", "exec"), {})
+    rows = (tmp_path / "runs" / "mc-4" / "truth.csv").read_text().splitlines()
+    assert len(rows) == 1 + 2500
