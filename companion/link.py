@@ -11,7 +11,7 @@
   HEARTBEAT (1 Hz, MAV_TYPE_ONBOARD_CONTROLLER), HIL_ACTUATOR_CONTROLS and STATUSTEXT as
   system 1, component 191 (MAV_COMP_ID_ONBOARD_COMPUTER).
 
-Signing key file (the rule of ``plant_sim.link.load_signing_key``, so both sides agree): a
+Signing key file (the rule of :mod:`design.mavlink_signing`, shared with the plant): a
 file of exactly 32 bytes is the raw key; otherwise its UTF-8 text, stripped, is either 64
 hexadecimal digits (the key) or a passphrase whose SHA-256 digest is the key (what MAVProxy's
 ``signing setup <passphrase>`` does).  :func:`write_signing_key` writes the hex form (0600).  With
@@ -21,20 +21,19 @@ dropped by the parser and counted (``unsigned`` / ``bad_signature``).
 
 from __future__ import annotations
 
-import hashlib
 import logging
-import os
-import re
 import select
 import time
-import types
-from pathlib import Path
 from typing import Any, Final, Sequence
 
 from pymavlink import mavutil
 from pymavlink.dialects.v20 import common as mavlink2
 
 from companion.assembly import RejectCounters
+from design.errors import SigningKeyError  # noqa: F401  (re-exported: callers catch it here)
+from design.mavlink_signing import (check_signature_first, configure_signing,  # noqa: F401
+                                    load_signing_key, parse_signing_key,
+                                    signing_timestamp_now, write_signing_key)
 
 log = logging.getLogger(__name__)
 
@@ -53,102 +52,6 @@ SEVERITY: Final[dict[str, int]] = {
     "INFO": mavlink2.MAV_SEVERITY_INFO, "DEBUG": mavlink2.MAV_SEVERITY_DEBUG,
 }
 
-_HEX_KEY = re.compile(r"^[0-9a-fA-F]{64}$")
-
-
-class SigningKeyError(ValueError):
-    """A signing key file is missing, empty or unreadable."""
-
-
-# --------------------------------------------------------------------------- key file
-def parse_signing_key(data: bytes) -> bytes:
-    """32-byte key from the bytes of a key file (the rule shared with ``plant_sim.link``).
-
-    Exactly 32 bytes: the raw key.  Otherwise the UTF-8 text, stripped: 64 hex digits are the
-    key, anything else is a passphrase whose SHA-256 digest is the key.
-    """
-    if len(data) == 32:
-        return bytes(data)
-    try:
-        text = data.decode("utf-8").strip()
-    except UnicodeDecodeError as exc:
-        raise SigningKeyError("signing key file is neither 32 raw bytes nor UTF-8 text") from exc
-    if not text:
-        raise SigningKeyError("empty signing key file")
-    if _HEX_KEY.match(text):
-        return bytes.fromhex(text)
-    return hashlib.sha256(text.encode("utf-8")).digest()
-
-
-def load_signing_key(path: str | Path) -> bytes:
-    """Read a signing key file (format in the module docstring)."""
-    try:
-        return parse_signing_key(Path(path).read_bytes())
-    except FileNotFoundError as exc:
-        raise SigningKeyError(f"{path}: signing key file not found") from exc
-    except OSError as exc:
-        raise SigningKeyError(f"{path}: cannot read signing key file: {exc}") from exc
-    except SigningKeyError as exc:
-        raise SigningKeyError(f"{path}: {exc}") from exc
-
-
-def write_signing_key(path: str | Path, key: bytes | None = None) -> bytes:
-    """Write ``key`` (32 bytes; random if None) as 64 hex digits, mode 0600; return it."""
-    key = os.urandom(32) if key is None else bytes(key)
-    if len(key) != 32:
-        raise SigningKeyError("a MAVLink 2 signing key has 32 bytes")
-    path = Path(path)
-    fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600)
-    with os.fdopen(fd, "w") as f:
-        f.write(key.hex() + "\n")
-    return key
-
-
-def signing_timestamp_now() -> int:
-    """MAVLink signing timestamp: 10 us units since 2015-01-01 UTC (the pymavlink rule)."""
-    return int(max(time.time() - 1420070400, 0.0) * 100_000)
-
-
-def _check_signature_first(mav: Any, msgbuf: bytearray, src_system: int,
-                           src_component: int) -> bool:
-    """pymavlink's ``check_signature`` with the HMAC checked *before* the replay window.
-
-    pymavlink 2.4 records a stream's timestamp before comparing the signature, so a packet
-    signed with a wrong key and a future timestamp would make every genuine packet of that
-    stream look like a replay.  Here only a correctly signed packet moves the window.
-    """
-    s = mav.signing
-    h = hashlib.sha256()
-    h.update(s.secret_key)
-    h.update(msgbuf[:-6])
-    if h.digest()[:6] != bytes(msgbuf[-6:]):
-        return False
-    tlow, thigh = mav.mav_sign_unpacker.unpack(msgbuf[-12:-6])
-    timestamp = tlow + (thigh << 32)
-    stream_key = (msgbuf[-13], src_system, src_component)
-    last = s.stream_timestamps.get(stream_key)
-    if last is not None and timestamp <= last:
-        return False  # replayed or reordered
-    if last is None and timestamp + 6000 * 1000 < s.timestamp:
-        return False  # a new stream more than a minute behind us
-    s.stream_timestamps[stream_key] = timestamp
-    s.timestamp = max(s.timestamp, timestamp)
-    return True
-
-
-def configure_signing(mav: Any, key: bytes | None, link_id: int = 0) -> None:
-    """Sign outgoing and require signed incoming packets on ``mav`` (None: signing off)."""
-    if key is None:
-        mav.signing.secret_key = None
-        mav.signing.sign_outgoing = False
-        mav.signing.allow_unsigned_callback = None
-        return
-    mav.signing.secret_key = bytes(key)
-    mav.signing.sign_outgoing = True
-    mav.signing.allow_unsigned_callback = None  # no exception list: every packet signed
-    mav.signing.link_id = int(link_id)
-    mav.signing.timestamp = signing_timestamp_now()
-    mav.check_signature = types.MethodType(_check_signature_first, mav)
 
 
 def new_mavlink(file: Any = None, sysid: int = COMPANION_SYSID,

@@ -25,3 +25,7 @@ class GainsFileError(QuadfdiError, ValueError):
 
 class CertificateError(QuadfdiError, RuntimeError):
     """A gain set failed its independent certificate check."""
+
+
+class SigningKeyError(QuadfdiError, ValueError):
+    """A MAVLink signing key file is missing, empty or unreadable (message names the file)."""

@@ -28,7 +28,6 @@ wrongly signed incoming packets are rejected and counted.
 
 from __future__ import annotations
 
-import hashlib
 import logging
 import os
 import select
@@ -36,12 +35,13 @@ import struct
 import threading
 import time
 from dataclasses import asdict, dataclass
-from pathlib import Path
 from typing import Any
 
 os.environ.setdefault("MAVLINK20", "1")  # before mavutil is imported: MAVLink 2 framing
 
 from pymavlink import mavutil
+
+from design.mavlink_signing import configure_signing, load_signing_key  # noqa: F401
 from pymavlink.dialects.v20 import common as mavlink2
 
 from plant_sim.errors import CommandError, LockstepTimeoutError, PeerTimeoutError
@@ -85,22 +85,6 @@ def ensure_mavlink2() -> None:
     os.environ["MAVLINK20"] = "1"
     if mavutil.mavlink.WIRE_PROTOCOL_VERSION != "2.0" or mavutil.current_dialect != "common":
         mavutil.set_dialect("common")
-
-
-def load_signing_key(path: str | Path) -> bytes:
-    """32-byte signing key from a file: raw 32 bytes, 64 hex digits, or a passphrase (SHA-256).
-
-    Raises ValueError for an empty file.
-    """
-    data = Path(path).read_bytes()
-    if len(data) == 32:
-        return data
-    text = data.decode("utf-8", errors="strict").strip()
-    if not text:
-        raise ValueError(f"{path}: empty signing key file")
-    if len(text) == 64 and all(c in "0123456789abcdefABCDEF" for c in text):
-        return bytes.fromhex(text)
-    return hashlib.sha256(text.encode("utf-8")).digest()
 
 
 @dataclass
@@ -157,12 +141,11 @@ class MavlinkLink:
             self.conn.close()
             raise
         if signing_key is not None:
-            # Reject every unsigned packet: the callback is asked and always says no.
-            self.conn.setup_signing(signing_key, sign_outgoing=True,
-                                    allow_unsigned_callback=lambda _mav, _msgid: False)
+            # Reject every unsigned packet (counted by pymavlink's reject_count), and check
+            # the HMAC before the replay window (design.mavlink_signing says why).
+            configure_signing(self.conn.mav, signing_key, count_unsigned=True)
             if self.gcs is not None:
-                self.gcs.setup_signing(signing_key, sign_outgoing=True,
-                                       allow_unsigned_callback=lambda _mav, _msgid: False)
+                configure_signing(self.gcs.mav, signing_key, count_unsigned=True)
         self.signing = signing_key is not None
         self.tlog = tlog
         self.sim_stamps = sim_stamps

@@ -169,7 +169,7 @@ def test_garbage_and_bad_commands_are_counted_not_fatal(tmp_path: Path) -> None:
 def test_signing_rejects_unsigned_and_accepts_signed(tmp_path: Path) -> None:
     key_file = tmp_path / "key.txt"
     key_file.write_text("correct horse battery staple\n")
-    from plant_sim.link import load_signing_key
+    from design.mavlink_signing import load_signing_key
     key = load_signing_key(key_file)
     assert len(key) == 32
     # Unsigned peer: its HEARTBEATs are rejected, the plant never starts.
