@@ -52,13 +52,13 @@ class UdpProxy:
     The companion sends to ``listen_port`` (``udpout:127.0.0.1:listen_port``); datagrams
     go on to the plant's ``udpin`` port from a second socket, and the plant's answers come
     back to the companion's last address.  ``drop`` is the loss probability per datagram and
-    direction, ``delay_s`` + uniform ``jitter_s`` the added one-way delay (reordering can
+    direction (``drop_up``, if given, for companion -> plant), ``delay_s`` + uniform ``jitter_s`` the added one-way delay (reordering can
     follow from the jitter), ``mutate_down(data, k) -> list[bytes]`` may rewrite, drop,
     duplicate or hold back plant -> companion datagrams.
     """
 
     def __init__(self, plant_port: int, drop: float = 0.0, delay_s: float = 0.0,
-                 jitter_s: float = 0.0, seed: int = 1,
+                 jitter_s: float = 0.0, seed: int = 1, drop_up: float | None = None,
                  mutate_down: Callable[[bytes, int], list[bytes]] | None = None) -> None:
         self.plant_addr = ("127.0.0.1", plant_port)
         self.down = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)   # faces the companion
@@ -68,6 +68,7 @@ class UdpProxy:
         self.listen_port = int(self.down.getsockname()[1])
         self.companion_addr: tuple[str, int] | None = None
         self.drop, self.delay_s, self.jitter_s = drop, delay_s, jitter_s
+        self.drop_up = drop if drop_up is None else drop_up
         self.rng = random.Random(seed)
         self.mutate_down = mutate_down
         self.stats = ProxyStats()
@@ -143,7 +144,7 @@ class UdpProxy:
                     continue
                 if s is self.down:            # from the companion
                     self.companion_addr = addr
-                    if self.drop and self.rng.random() < self.drop:
+                    if self.drop_up and self.rng.random() < self.drop_up:
                         self.stats.up_drop += 1
                         continue
                     self._schedule(0, data)
