@@ -312,3 +312,33 @@ def test_incidence_matrix_emerges_from_the_designed_bank(paper_gains):
                 assert ratio < 1.3, (sensor, other, ratio)
             else:
                 assert ratio > 2.0, (sensor, other, ratio)
+
+
+# --------------------------------------------------------------------------- tracker
+def test_tracker_settles_as_alpha_says_on_the_nonlinear_model(paper_gains):
+    """Nonlinear model in-process (no UDP), nominal observer in the loop, steps in x, y, z
+    and psi at t = 1 s: every axis enters and stays in a 5 % band within 2 ln(20) / alpha
+    (3.0 s for alpha = 2: the ln(20)/alpha of a single mode at -alpha, doubled for the
+    several closed-loop poles that sit on the alpha boundary)."""
+    from _core_sim import simulate, step_reference
+
+    from design.conventions import TRACKED_INDEX
+    from design.vehicle import load_airframe
+
+    g = paper_gains
+    x0 = np.zeros(N_STATE)
+    x0[[IX, IY, IPSI]] = 0.2, 0.5, 1.2217
+    xhat0 = np.zeros(N_STATE)
+    xhat0[[IX, IY]] = 0.2, 0.3
+    trk = list(TRACKED_INDEX)
+    target = np.array([0.8, -0.4, 1.0, 1.2217 + 0.6])
+    ref = step_reference([(0.0, tuple(x0[trk])), (1.0, tuple(target))])
+    run = simulate(g, load_airframe("paper"), 10.0, x0, xhat0, ref, seed=3)
+    t = np.arange(len(run.x)) * g.sample_time_s
+    bound = 2 * math.log(20) / g.tracker.alpha
+    for j, name in enumerate(("x", "y", "z", "psi")):
+        err = np.abs(run.x[:, trk[j]] - target[j])
+        outside = np.flatnonzero(err > 0.05 * abs(target[j] - x0[trk[j]]))
+        settle = t[outside[-1]] - 1.0
+        assert settle <= bound, (name, settle, bound)
+        assert err[-250:].mean() < 0.01 * abs(target[j] - x0[trk[j]]) + 0.005, name
