@@ -332,15 +332,19 @@ def bench_loopback(gains_path: Path, ticks: int, scenario: str = "paper", zenoh:
 
 
 def bench_lockstep(gains_path: Path, scenario: str = "paper", zenoh: bool = True,
-                   timeout_s: float = 900.0) -> dict[str, Any]:
-    """The two-process lockstep run; throughput from the plant's link_stats.json."""
+                   timeout_s: float = 900.0, duration_s: float | None = None) -> dict[str, Any]:
+    """The two-process lockstep run; throughput from the plant's link_stats.json.
+
+    ``duration_s`` shortens the scenario (plant ``--duration-s``; tests).
+    """
     from plant_sim.scenario import load_scenario
 
     sc = load_scenario(scenario)
+    short = ["--duration-s", str(duration_s)] if duration_s else []
     port = free_udp_port()
     with tempfile.TemporaryDirectory(prefix="bench-ls-") as tmp, process_groups() as procs:
         d = Path(tmp)
-        plant = start_group(plant_command(scenario, port, "--lockstep", "--log-dir",
+        plant = start_group(plant_command(scenario, port, "--lockstep", *short, "--log-dir",
                                           str(d / "plant"), "--peer-timeout-s", "120",
                                           "--log-level", "WARNING"), d / "plant.log")
         procs.append(plant)

@@ -19,7 +19,9 @@ commands as ``python -m plant_sim`` + ``python -m companion`` in lockstep with t
 scenario and gains (``tests/test_bench_inprocess.py`` checks it against real processes).
 ``wire=False`` hands the *packed* pymavlink message objects straight to the assembler and
 the command tuple straight to the plant: the byte parser (the decoder) is skipped, nothing
-else; validation, conversion and assembly are the companion's own.
+else; validation, conversion and assembly are the companion's own.  The values then keep
+float64 precision instead of the wire's float32, so the two modes agree to about 1e-6,
+not bit for bit.
 
 What is *not* here: Zenoh publishing, ``companion.csv`` logging, STATUSTEXT, wall-clock link
 supervision (no link can be lost in process).  The reference comes from the scenario's

@@ -1,0 +1,126 @@
+"""tools.inprocess and tools.bench: the in-process loop is the two-process rig, the figures."""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from _reliability import read_csv, read_json
+from tools import bench
+from tools.inprocess import CoreFactory, InProcessLoop, run_scenario
+
+
+@pytest.fixture(scope="module")
+def gains(paper_gains_path):
+    from design.gains import load
+    return load(paper_gains_path)
+
+
+def _scenario(name: str, duration_s: float):
+    from plant_sim.scenario import load_scenario
+    return load_scenario(name).with_overrides(duration_s=duration_s)
+
+
+def test_wire_and_direct_modes_agree(gains) -> None:
+    sc = _scenario("paper", 1.0)
+    a = run_scenario(sc, gains, wire=True)
+    b = run_scenario(sc, gains, wire=False)
+    assert a.ticks == b.ticks == 250
+    assert a.state == b.state and a.source == b.source
+    # Direct mode skips the wire's float32 rounding of every field (sensors and command).
+    np.testing.assert_allclose(a.position, b.position, rtol=0, atol=1e-5)
+    assert a.finite and not a.rejected and a.clamped == 0
+
+
+def test_core_factory_gives_independent_cores(gains) -> None:
+    f = CoreFactory(gains)
+    sc = _scenario("paper", 1.0)
+    x0 = np.asarray(sc.initial_estimate, dtype=float)
+    r1 = InProcessLoop(sc, gains, f(x0, True)).run()
+    r2 = InProcessLoop(sc, gains, f(x0, True)).run()
+    r3 = run_scenario(sc, gains)             # calibrating its own decision
+    np.testing.assert_array_equal(r1.position, r2.position)
+    np.testing.assert_array_equal(r1.position, r3.position)
+    assert r1.state == r2.state == r3.state
+
+
+@pytest.mark.integration
+def test_inprocess_equals_two_process_lockstep(tmp_path: Path, paper_gains_path: Path,
+                                               gains) -> None:
+    """Same scenario and gains: the same true trajectory and diagnoses, tick for tick."""
+    duration = 2.0
+    port = bench.free_udp_port()
+    with bench.process_groups() as procs:
+        plant = bench.start_group(bench.plant_command(
+            "paper", port, "--lockstep", "--duration-s", str(duration), "--log-dir",
+            str(tmp_path / "plant"), "--peer-timeout-s", "60"), tmp_path / "plant.log")
+        procs.append(plant)
+        comp = bench.start_group(bench.companion_command(
+            paper_gains_path, "paper", port, "--no-zenoh", "--exit-after-silence-s", "2",
+            "--log-dir", str(tmp_path / "comp")), tmp_path / "comp.log")
+        procs.append(comp)
+        plant.wait(timeout=120)
+        comp.wait(timeout=60)
+    assert plant.returncode == 0, (tmp_path / "plant.log").read_text()[-2000:]
+    truth = read_csv(tmp_path / "plant" / "truth.csv")
+    crow = read_csv(tmp_path / "comp" / "companion.csv")
+    res = run_scenario(_scenario("paper", duration), gains)
+    assert len(truth) == len(crow) == res.ticks == 500
+    for i, ax in enumerate(("true_x_m", "true_y_m", "true_z_m", "true_psi_rad")):
+        got = np.array([float(r[ax]) for r in truth])
+        np.testing.assert_allclose(res.position[:, i], got, rtol=0, atol=1e-9, err_msg=ax)
+    assert [r["state"] for r in crow] == res.state
+    assert [r["source"] for r in crow] == res.source
+
+
+def test_bench_inprocess_figures(paper_gains_path: Path) -> None:
+    out = bench.bench_inprocess(paper_gains_path, steps=250)
+    s = out["step_compute_us"]
+    assert s["n"] == 250 and 0 < s["median"] <= s["p99"] <= s["max"]
+    assert out["step_compute_cpu_us"]["n"] == 250
+    x = out["inprocess_x_real_time"]
+    assert x["sim_s"] == pytest.approx(1.0) and x["median"] > 0
+
+
+def test_bench_targets_and_table() -> None:
+    figs = {"step_compute_us": {"median": 100.0, "p99": 250.0},
+            "loopback_latency_ms": {"median": 0.6, "p99": 1.0},
+            "lockstep_x_real_time": {"median": 12.0, "p99": None},
+            "inprocess_x_real_time": {"median": 5.0, "p99": None}}
+    met = bench.judge(figs)
+    assert met == {"step_compute_us": True, "loopback_latency_ms": False,
+                   "loopback_latency_ms.p99": True, "lockstep_x_real_time": True,
+                   "inprocess_x_real_time": False}
+    t = bench.table(figs)
+    assert "step_compute_us" in t and "NO" in t and "yes" in t
+    assert bench.dist([1.0, float("nan"), 3.0])["n"] == 2
+
+
+def test_bench_cli_json(paper_gains_path: Path, capsys) -> None:
+    assert bench.main(["--gains", str(paper_gains_path), "--skip-design", "--skip-processes",
+                       "--steps", "250", "--json"]) == 0
+    res = json.loads(capsys.readouterr().out)
+    assert {"step_compute_us", "inprocess_x_real_time", "targets_met"} <= set(res)
+
+
+@pytest.mark.integration
+def test_bench_process_figures_small(paper_gains_path: Path) -> None:
+    lat = bench.bench_loopback(paper_gains_path, ticks=100, warmup=50, zenoh=False)
+    f = lat["loopback_latency_ms"]
+    assert f["n"] == 100 and 0 < f["median"] <= f["p99"]
+    ls = bench.bench_lockstep(paper_gains_path, zenoh=False, duration_s=2.0)
+    x = ls["lockstep_x_real_time"]
+    assert x["ticks"] == 500 and x["median"] > 0 and math.isfinite(x["median"])
+
+
+def test_help() -> None:
+    import subprocess
+    import sys
+    for mod in ("tools.bench", "tools.inprocess", "tools.campaign"):
+        r = subprocess.run([sys.executable, "-m", mod, "--help"], cwd=bench.REPO_ROOT,
+                           capture_output=True, text=True, timeout=60)
+        assert r.returncode == 0 and "usage" in r.stdout, (mod, r.stderr)
