@@ -249,9 +249,16 @@ class Core:
         self._thr = np.full(n, np.nan)
         self._thr[self._gos] = self.decision.thresholds
         self._fresh_tracker = True
+        # Motor lag model for propagate: exp(-dt/tau) per tick and the tick-average factor.
+        tau, dt = float(af.motor_time_constant_s), float(gains.sample_time_s)
+        self._lag_a = math.exp(-dt / tau) if tau > 0 else None
+        self._lag_avg = tau / dt * (1.0 - math.exp(-dt / tau)) if tau > 0 else 0.0
+        self._F_hover = self._alloc @ self.u0
+        self._F_lag = self._F_hover.copy()
 
     def reset(self, x0: np.ndarray | None) -> None:
         """Re-initialise bank, decision and tracker (x0 None: from the next set)."""
+        self._F_lag = self._F_hover.copy()
         self.bank.reset(x0)
         self.decision.reset()
         self._fresh_tracker = True
@@ -302,7 +309,21 @@ class Core:
             U=U, motors=motors, saturated=saturated, du=U - self.u0)
 
     def propagate(self, du: np.ndarray) -> None:
-        self.bank.propagate(du)
+        """Advance the bank with the input the vehicle actually produces over the tick.
+
+        The motors follow their commands with a first-order lag (airframe
+        ``motor_time_constant_s``), which the LPV model leaves out; with a lag of a few ticks
+        and a small airframe's inertia the gap shows as large gyro residuals.  So the bank
+        is driven with the tick-average of the lagged motor thrusts, the same exact
+        first-order response the plant integrates, instead of the command itself.
+        """
+        if self._lag_a is None:
+            self.bank.propagate(du)
+            return
+        Fc = self._alloc @ (du + self.u0)
+        F0 = self._F_lag
+        self._F_lag = Fc + (F0 - Fc) * self._lag_a
+        self.bank.propagate(self._mixer @ (Fc + (F0 - Fc) * self._lag_avg) - self.u0)
 
 
 # =========================================================================== step log

@@ -34,6 +34,14 @@ def _design_parser() -> argparse.ArgumentParser:
                     help=f"built-in airframe {builtin_airframes()} or a TOML file (default: "
                          f"%(default)s)")
     ap.add_argument("--out", type=Path, help="write the gains file here (JSON)")
+    ap.add_argument("--scenario", default=None,
+                    help="take the airframe, the sensor noise levels and the disturbance matrix "
+                         "R from this scenario "
+                         "(built-in name or TOML file; see python -m plant_sim "
+                         "--list-scenarios)")
+    ap.add_argument("--noise-std", default="",
+                    help="channel noise overrides, e.g. x=0.15,y=0.15 (channel units, 1-sigma;"
+                         " applied after --scenario)")
     ap.add_argument("--json", action="store_true", help="print one JSON object, not a table")
     ap.add_argument("--vertices-deg", type=float, nargs="+", default=list(d.vertices_deg),
                     help="yaw vertices of the LPV model, deg (default: %(default)s)")
@@ -83,6 +91,27 @@ def _verify_parser() -> argparse.ArgumentParser:
     ap.add_argument("--json", action="store_true", help="print one JSON object")
     ap.add_argument("-v", "--verbose", action="store_true", help="debug logging")
     return ap
+
+
+def _parse_noise(text: str) -> dict[str, float]:
+    """``x=0.15,y=0.15`` -> {"x": 0.15, "y": 0.15}; names checked against the channels."""
+    from design.measurements import CHANNEL_NAMES
+
+    out: dict[str, float] = {}
+    for item in (t for t in text.split(",") if t.strip()):
+        name, _, val = item.partition("=")
+        name = name.strip()
+        if name not in CHANNEL_NAMES:
+            raise ValueError(f"--noise-std: unknown channel '{name}' (channels: "
+                             f"{', '.join(CHANNEL_NAMES)})")
+        try:
+            v = float(val)
+        except ValueError:
+            raise ValueError(f"--noise-std: '{item}' is not channel=number") from None
+        if not v > 0:
+            raise ValueError(f"--noise-std: {name} must be positive, got {v}")
+        out[name] = v
+    return out
 
 
 def _fmt(v: float) -> str:
@@ -154,8 +183,17 @@ def main(argv: list[str] | None = None) -> int:
 
             from design.pipeline import DesignOptions, run_design, write
 
+            airframe, noise, R = args.airframe, {}, None
+            if args.scenario:
+                # plant_sim knows how its sensor noise maps onto the measured channels
+                from plant_sim.scenario import load_scenario, measurement_noise_std
+
+                sc = load_scenario(args.scenario)
+                airframe, noise = sc.airframe_name, measurement_noise_std(sc)
+                R = sc.disturbance.matrix
+            noise.update(_parse_noise(args.noise_std))
             opts = DesignOptions(
-                airframe=args.airframe, vertices_deg=tuple(args.vertices_deg),
+                airframe=airframe, noise_std=noise, disturbance_matrix=R, vertices_deg=tuple(args.vertices_deg),
                 sigma_deg=args.sigma_deg, sample_time_s=1.0 / args.sample_rate_hz,
                 monitored_sensors=tuple(s for s in args.sensors.split(",") if s),
                 channels=tuple(c for c in args.channels.split(",") if c),

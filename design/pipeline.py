@@ -44,6 +44,8 @@ class DesignOptions:
     observer_radius: float = DEFAULT_OBSERVER_RADIUS
     noise_channel: bool = True
     noise_weight: float = DEFAULT_NOISE_WEIGHT
+    noise_std: dict[str, float] = field(default_factory=dict)   # channel -> 1-sigma override
+    disturbance_matrix: tuple[tuple[float, ...], ...] | None = None  # R as columns; None: e1
     tracker_formulation: str = "heading-frame"
     tracker_vertices_deg: tuple[float, ...] | None = None
     tracker_alpha: float = DEFAULT_TRACKER_ALPHA
@@ -97,8 +99,9 @@ class DesignReport:
 def stage_model(opts: DesignOptions) -> tuple[Airframe, LPVModel]:
     """Airframe file -> LPV vertices."""
     af = load_airframe(opts.airframe)
+    R = None if opts.disturbance_matrix is None else np.array(opts.disturbance_matrix).T
     model = build_lpv(af, np.radians(opts.vertices_deg),
-                      None if opts.sigma_deg is None else float(np.radians(opts.sigma_deg)))
+                      None if opts.sigma_deg is None else float(np.radians(opts.sigma_deg)), R=R)
     return af, model
 
 
@@ -112,7 +115,7 @@ def stage_observers(model: LPVModel, opts: DesignOptions
         st = observer_structure(model, chans, sensor)
         res = synthesize_observer(model, st, alpha=opts.observer_alpha,
                                   radius=opts.observer_radius, noise_channel=opts.noise_channel,
-                                  noise_weight=opts.noise_weight,
+                                  noise_weight=opts.noise_weight, noise_std=opts.noise_std,
                                   solver=opts.solver)
         secs[name] = res.solve_s
         mats = observer_matrices(model, res)
@@ -173,7 +176,8 @@ def run_design(opts: DesignOptions | None = None) -> DesignReport:
         airframe={**asdict(af), "sha256": af.digest()}, model_sha256=model.digest(),
         sample_time_s=opts.sample_time_s, trim_input=model.u0, vertices_rad=model.vertices_rad,
         sigma_rad=model.sigma_rad, A=model.A, B=model.B, R=model.R,
-        channels=[asdict(c) for c in CHANNELS if c.name in opts.channels],
+        channels=[{**asdict(c), "noise_std": float(opts.noise_std.get(c.name, c.noise_std))}
+                  for c in CHANNELS if c.name in opts.channels],
         monitored_sensors=tuple(opts.monitored_sensors), observers=observers, tracker=tracker,
         certified=False, solve_seconds=secs, state_names=STATE_NAMES, input_names=INPUT_NAMES)
     secs["design_wall"] = time.perf_counter() - t0

@@ -305,10 +305,12 @@ def synthesize_observer(model: LPVModel, structure: ObserverStructure, *,
                         radius: float = DEFAULT_OBSERVER_RADIUS,
                         noise_channel: bool = True,
                         noise_weight: float = DEFAULT_NOISE_WEIGHT,
+                        noise_std: dict[str, float] | None = None,
                         p_max: float = DEFAULT_P_MAX, eps: float = DEFAULT_EPS,
                         solver: str = DEFAULT_SOLVER) -> ObserverResult:
     """Solve Theorem 3.1 + pole region + noise channel for one observer (min gamma).
 
+    ``noise_std`` overrides the channels' default noise (channel name -> 1-sigma, its units).
     Solved per decoupled block (:func:`decoupled_blocks`); gamma is the largest block value.
     """
     t_setup = time.perf_counter()
@@ -318,7 +320,8 @@ def synthesize_observer(model: LPVModel, structure: ObserverStructure, *,
     A = model.A[:, S][:, :, S]
     R = model.R[:, S]
     C = structure.C[:, S]
-    noise = np.array([CHANNELS[CHANNEL_INDEX[c]].noise_std for c in chans])
+    noise = np.array([(noise_std or {}).get(c, CHANNELS[CHANNEL_INDEX[c]].noise_std)
+                      for c in chans])
     blocks = decoupled_blocks(A, C, np.transpose(R, (0, 2, 1)))
     P_full = np.zeros((nS, nS))
     K = np.zeros((model.h, nS, p))

@@ -688,3 +688,28 @@ __all__ = [
     "parse_scenario",
     "scenario_path",
 ]
+
+
+def measurement_noise_std(sc: Scenario) -> dict[str, float]:
+    """1-sigma noise of each :data:`design.measurements.CHANNEL_NAMES` channel (its units).
+
+    What the design should assume for the scenario's sensors: position, velocity, attitude
+    and gyro noise directly; the barometric altitude from the pressure noise through the
+    slope of the standard atmosphere at the home altitude; the magnetometer heading from the
+    field noise over the horizontal earth field.  Zero noise is floored at a tenth of the
+    design's default (a residual weight needs a positive scale).
+    """
+    from design.conventions import pressure_from_altitude
+    from design.measurements import CHANNELS
+
+    n = sc.noise
+    dp_dz = (pressure_from_altitude(sc.home_alt_m + 0.5)
+             - pressure_from_altitude(sc.home_alt_m - 0.5))          # Pa per m (negative)
+    b_h = math.hypot(sc.earth_field_enu_gauss[0], sc.earth_field_enu_gauss[1])
+    by_sensor = {
+        "x": n["position"], "y": n["position"], "z": n["position"],
+        "psi": n["attitude"], "attitude": n["attitude"], "velocity": n["velocity"],
+        "gyro": n["gyro"], "baro": n["baro_pressure"] / abs(dp_dz),
+        "mag": n["mag"] / b_h if b_h > 0 else math.pi,
+    }
+    return {c.name: max(float(by_sensor[c.sensor]), 0.1 * c.noise_std) for c in CHANNELS}

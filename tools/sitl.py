@@ -7,8 +7,9 @@ sides, the .tlog, the captured diagnoses, the figures and ``summary.json``.
 
 Order of work (each step awaited on an event, with a deadline and a clear error):
 
-1. gains: ``--gains FILE``, else ``python -m design --airframe <scenario's airframe>``
-   (cached in ``<out>/../.gains-cache`` keyed by the airframe digest and the design sources);
+1. gains: ``--gains FILE``, else ``python -m design --scenario <scenario>`` (airframe, sensor
+   noise and disturbance matrix of the scenario; cached in ``<out>/../.gains-cache`` keyed by
+   those and the design sources);
 2. companion (``--zenoh-listen tcp/127.0.0.1:<free>``, ``--mavlink udpout:127.0.0.1:<free>``);
 3. the runner's Zenoh session connects to that endpoint; the first ``status`` payload proves
    the path works (``before_plant`` hooks, e.g. a test's own subscriber, run here);
@@ -35,7 +36,7 @@ import subprocess
 import sys
 import threading
 import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import IO, Any, Callable, Sequence
 
@@ -167,14 +168,29 @@ def _design_sources_digest() -> str:
     return h.hexdigest()
 
 
-def ensure_gains(airframe: str, airframe_digest: str, run_dir: Path,
-                 gains: Path | None = None, cache_dir: Path | None = None) -> Path:
+def design_inputs(scenario) -> tuple[list[str], str]:
+    """(``python -m design`` arguments, cache key material) for a scenario's gains.
+
+    The design takes the airframe, the sensor noise and the disturbance matrix from the
+    scenario (``--scenario``); two scenarios that agree on those share the gains.
+    """
+    from plant_sim.scenario import measurement_noise_std
+
+    material = json.dumps([scenario.airframe.digest(), measurement_noise_std(scenario),
+                           [list(c) for c in scenario.disturbance.matrix]], sort_keys=True)
+    return ["--scenario", str(scenario.source)], material
+
+
+def ensure_gains(scenario, run_dir: Path, gains: Path | None = None,
+                 cache_dir: Path | None = None) -> Path:
     """Put a gains file at ``run_dir/gains.json`` and return its path.
 
-    ``gains`` given: copied.  Otherwise ``python -m design --airframe airframe`` is run,
+    ``gains`` given: copied.  Otherwise ``python -m design --scenario <scenario>`` is run,
     unless ``cache_dir`` (default ``run_dir/../.gains-cache``) already holds a file for the
-    same airframe digest and the same design sources.
+    same airframe, sensor noise, disturbance matrix and design sources.
     """
+    airframe = scenario.airframe_name
+    design_args, material = design_inputs(scenario)
     run_dir.mkdir(parents=True, exist_ok=True)
     dst = run_dir / "gains.json"
     if gains is not None:
@@ -183,14 +199,14 @@ def ensure_gains(airframe: str, airframe_digest: str, run_dir: Path,
         shutil.copyfile(gains, dst)
         return dst
     cache_dir = cache_dir or run_dir.parent / ".gains-cache"
-    key = hashlib.sha256((airframe_digest + _design_sources_digest()).encode()).hexdigest()[:16]
+    key = hashlib.sha256((material + _design_sources_digest()).encode()).hexdigest()[:16]
     cached = cache_dir / f"{Path(airframe).stem}-{key}.json"
     if cached.is_file():
         log.info("gains: cached %s (airframe %s, digest %s)", cached, airframe, key)
     else:
         cache_dir.mkdir(parents=True, exist_ok=True)
         tmp = cached.with_suffix(".tmp.json")
-        argv = [sys.executable, "-m", "design", "--airframe", airframe, "--out", str(tmp)]
+        argv = [sys.executable, "-m", "design", *design_args, "--out", str(tmp)]
         log.info("gains: designing for airframe %s (%s)", airframe, " ".join(argv[1:]))
         t0 = time.monotonic()
         try:
@@ -351,7 +367,7 @@ class SitlRun:
     # ------------------------------------------------------------------ steps
     def prepare_gains(self) -> Path:
         """Step 1 (see the module docstring)."""
-        self.gains_path = ensure_gains(self.scenario.airframe_name, self.scenario.airframe.digest(),
+        self.gains_path = ensure_gains(self.scenario,
                                        self.run_dir, self.cfg.gains)
         return self.gains_path
 
@@ -783,7 +799,7 @@ def _gains_for(out: Path, cfg: SitlConfig) -> Path:
     from plant_sim.scenario import load_scenario
 
     sc = load_scenario(cfg.scenario)
-    return ensure_gains(sc.airframe_name, sc.airframe.digest(), out, None,
+    return ensure_gains(sc, out, None,
                         cache_dir=out.parent / ".gains-cache")
 
 
