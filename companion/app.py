@@ -419,6 +419,12 @@ class CompanionApp:
         self._t_start = time.monotonic()
         self._last_set_wall: float | None = None
         self._last_set_t_s: float | None = None
+        # Longest gap bridged by propagating with the held command; beyond it, a link loss.
+        # (A core without gains, a test stand-in, gets no catch-up.)
+        gains = getattr(core, "gains", None)
+        self._dt = float(gains.sample_time_s) if gains is not None else 1.0
+        self._max_catch_up = (max(int(round(self.cfg.reinit_gap_s / self._dt)), 0)
+                              if gains is not None else 0)
         self._last_public: tuple[str, str | None, str, tuple[str, ...]] | None = None
         self._last_result: StepResult | None = None
         self._last_invalid: tuple[str, ...] = ()
@@ -459,6 +465,13 @@ class CompanionApp:
         now = time.monotonic()
         if self.link_state != "up":
             self._link_up(ms, now)
+        elif self._last_result is not None and self._last_set_t_s is not None:
+            # Sets lost on the way (real time, lossy link): the plant held the last command
+            # over the missing ticks, so the bank is advanced over them with it, keeping its
+            # time aligned with the sensors instead of falling behind by one tick per loss.
+            missed = round((ms.t_s - self._last_set_t_s) / self._dt) - 1
+            for _ in range(min(max(missed, 0), self._max_catch_up)):
+                self.core.propagate(self._last_result.du)
         self._last_set_wall = now
         self._last_set_t_s = ms.t_s
         ref = self._reference(ms)
@@ -486,6 +499,12 @@ class CompanionApp:
         self.link_state = "up"
         if previous == "waiting":
             log.info("first measurement set at t=%.3f s", ms.t_s)
+            if ms.t_s > self.cfg.reinit_gap_s:
+                # Joining a flight under way (a restarted companion): the scenario's initial
+                # estimate belongs to t = 0, so start from this measurement set instead.
+                log.warning("joining at t=%.3f s: observer bank initialised from this set",
+                            ms.t_s)
+                self.core.reset(None)
             return
         gap_s = None if self._last_set_t_s is None else ms.t_s - self._last_set_t_s
         reinit = gap_s is None or gap_s < 0 or gap_s > self.cfg.reinit_gap_s
