@@ -212,19 +212,31 @@ def certify_observer(g: Gains, o: ObserverGains, *, margin: float = DEFAULT_MARG
     return ck
 
 
+def _gains_airframe(g: Gains):
+    """The airframe a gain set was designed for (its parameters are in the file)."""
+    return airframe_from_dict({k: v for k, v in g.airframe.items() if k != "sha256"},
+                              source="gains airframe")
+
+
+def _augmented_at(af, psi: float, tracked: tuple[str, ...], R0: np.ndarray):
+    """Hover (A, B) at yaw ``psi`` and the integral-comparator (A_c, B_c, R_c, C_t)."""
+    nt = len(tracked)
+    Ct = np.zeros((nt, N_STATE))
+    for k, s in enumerate(tracked):
+        Ct[k, STATE_INDEX[s]] = 1.0
+    A, B = linearise(af, float(psi))
+    Ac = np.block([[A, np.zeros((N_STATE, nt))], [-Ct, np.zeros((nt, nt))]])
+    Bc = np.vstack([B, np.zeros((nt, B.shape[1]))])
+    Rc = np.vstack([R0, np.zeros((nt, R0.shape[1]))])
+    return A, B, Ac, Bc, Rc, Ct
+
+
 def _tracker_models(g: Gains, t: TrackerGains, psis: np.ndarray):
     """Closed-loop continuous matrices at each heading, as the companion applies the gains."""
-    af = airframe_from_dict({k: v for k, v in g.airframe.items() if k != "sha256"},
-                            source="gains airframe")
-    nt = len(t.tracked_states)
-    Ct = np.zeros((nt, N_STATE))
-    for k, s in enumerate(t.tracked_states):
-        Ct[k, STATE_INDEX[s]] = 1.0
+    af = _gains_airframe(g)
     out = []
     for psi in psis:
-        A, B = linearise(af, float(psi))
-        Ac = np.block([[A, np.zeros((N_STATE, nt))], [-Ct, np.zeros((nt, nt))]])
-        Bc = np.vstack([B, np.zeros((nt, B.shape[1]))])
+        A, B, Ac, Bc, _, Ct = _augmented_at(af, float(psi), t.tracked_states, g.R[0])
         if t.formulation == "heading-frame":
             K = t.K[0] @ heading_transform(float(psi))
         else:
@@ -239,10 +251,8 @@ def certify_tracker(g: Gains, *, margin: float = DEFAULT_MARGIN,
     """Certify the tracker of a gain set (see the module docstring)."""
     t = g.tracker
     ck = Check("tracker")
-    af = airframe_from_dict({k: v for k, v in g.airframe.items() if k != "sha256"},
-                            source="gains airframe")
+    af = _gains_airframe(g)
     verts = np.asarray(t.vertices_rad)
-    nt = len(t.tracked_states)
     # LMIs are checked in the design coordinates x~ = Sm x_c (a congruence: same signs, but
     # the conditioning the solver saw rather than the SI one).
     Sm = t.scaling
@@ -251,29 +261,17 @@ def certify_tracker(g: Gains, *, margin: float = DEFAULT_MARGIN,
     if np.linalg.eigvalsh(X)[0] <= 0:
         ck.fail("X is not positive definite")
     rho_in, radius = t.input_weight, t.radius
+    nt = len(t.tracked_states)
     worst, worst_rel = -np.inf, -np.inf
-    Bs = []
-    Ct = np.zeros((nt, N_STATE))
-    for k, s in enumerate(t.tracked_states):
-        Ct[k, STATE_INDEX[s]] = 1.0
-    stacks = []
-    for psi in verts:
-        A, B = linearise(af, float(psi))
-        Ac = np.block([[A, np.zeros((N_STATE, nt))], [-Ct, np.zeros((nt, nt))]])
-        Bc = np.vstack([B, np.zeros((nt, B.shape[1]))])
-        Rc = np.vstack([g.R[0], np.zeros((nt, g.R.shape[2]))])
-        stacks.append((Sm @ Ac @ Smi, Sm @ Bc, Sm @ Rc))
-        Bs.append(Bc)
-    Acs = np.stack([a for a, _, _ in stacks])
-    Bcs = np.stack([b for _, b, _ in stacks])
-    Rcs = np.stack([r for _, _, r in stacks])
+    raw = [_augmented_at(af, float(psi), t.tracked_states, g.R[0])[2:5] for psi in verts]
+    Bs = [bc for _, bc, _ in raw]
+    Acs = np.stack([Sm @ ac @ Smi for ac, _, _ in raw])
+    Bcs = np.stack([Sm @ bc for _, bc, _ in raw])
+    Rcs = np.stack([Sm @ rc for _, _, rc in raw])
     # The design is block-diagonal over the decoupled blocks of the augmented model; recompute
     # them here and check that X and K respect them before checking each block's LMIs.
-    raw = [(np.block([[linearise(af, float(psi))[0], np.zeros((N_STATE, nt))],
-                      [-Ct, np.zeros((nt, nt))]]), bc) for psi, bc in zip(verts, Bs)]
-    blocks = decoupled_blocks(np.stack([a for a, _ in raw]),
-                              np.transpose(np.stack(Bs), (0, 2, 1)),
-                              np.vstack([g.R[0], np.zeros((nt, g.R.shape[2]))]).T)
+    blocks = decoupled_blocks(np.stack([ac for ac, _, _ in raw]),
+                              np.transpose(np.stack(Bs), (0, 2, 1)), raw[0][2].T)
     n = X.shape[0]
     mask = np.zeros((n, n), dtype=bool)
     for blk in blocks:
