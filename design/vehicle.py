@@ -225,6 +225,57 @@ def dynamics(x: np.ndarray, u: np.ndarray, af: Airframe,
     return dx
 
 
+def dynamics_list_fn(af: Airframe):
+    """Fast scalar path of :func:`dynamics` for one airframe: ``f(x, u, dist) -> list``.
+
+    ``x`` (12,) and ``u`` (4,) are sequences of Python floats (lists), ``dist`` a list of
+    12 floats or None.  The airframe constants are bound once; every expression is the one
+    of :func:`dynamics` with the same evaluation order (``U1 / m * a`` is ``(U1 / m) * a``,
+    ``(Iy - Iz) / Ix * q * r`` is ``(((Iy - Iz) / Ix) * q) * r``), so the result is
+    bit-identical to ``dynamics(x, u, af, dist).tolist()`` -- without any numpy call, which
+    is what makes it ~5x faster on 12 states (the plant calls it 16 times per control tick).
+    """
+    m = af.mass_kg
+    Ix, Iy, Iz = af.inertia_kg_m2
+    d = af.arm_m
+    kx, ky, kz = af.linear_drag_N_s_m
+    kp, kq, kr = af.angular_drag_N_m_s_rad
+    g = af.gravity_m_s2
+    kxm, kym, kzm = kx / m, ky / m, kz / m
+    a_p, b_p, c_p = (Iy - Iz) / Ix, d / Ix, kp / Ix
+    a_q, b_q, c_q = (Iz - Ix) / Iy, d / Iy, kq / Iy
+    a_r, c_r = (Ix - Iy) / Iz, kr / Iz
+    cos, sin = math.cos, math.sin
+
+    def f(x, u, dist=None):
+        _, _, _, psi, th, ph, uu, vv, ww, p, q, r = x
+        U1, U2, U3, U4 = u
+        cps, sps = cos(psi), sin(psi)
+        cth, sth = cos(th), sin(th)
+        cph, sph = cos(ph), sin(ph)
+        a = q * sph + r * cph
+        U1m = U1 / m
+        if dist is None:
+            return [uu, vv, ww, a / cth, q * cph - r * sph, p + a * sth / cth,
+                    U1m * (cph * cps * sth + sph * sps) - kxm * uu,
+                    U1m * (cph * sth * sps - cps * sph) - kym * vv,
+                    U1m * cth * cph - g - kzm * ww,
+                    a_p * q * r + b_p * U2 - c_p * p,
+                    a_q * p * r + b_q * U3 - c_q * q,
+                    a_r * p * q + U4 / Iz - c_r * r]
+        d0, d1, d2, d3, d4, d5, d6, d7, d8, d9, d10, d11 = dist
+        return [uu + d0, vv + d1, ww + d2, a / cth + d3, q * cph - r * sph + d4,
+                p + a * sth / cth + d5,
+                U1m * (cph * cps * sth + sph * sps) - kxm * uu + d6,
+                U1m * (cph * sth * sps - cps * sph) - kym * vv + d7,
+                U1m * cth * cph - g - kzm * ww + d8,
+                a_p * q * r + b_p * U2 - c_p * p + d9,
+                a_q * p * r + b_q * U3 - c_q * q + d10,
+                a_r * p * q + U4 / Iz - c_r * r + d11]
+
+    return f
+
+
 def specific_force_body(x: np.ndarray, u: np.ndarray, af: Airframe) -> np.ndarray:
     """Specific force (m/s^2) in body FLU: what an ideal accelerometer reads.
 

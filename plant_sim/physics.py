@@ -19,7 +19,7 @@ from collections.abc import Callable, Sequence
 import numpy as np
 
 from design.conventions import N_STATE
-from design.vehicle import Airframe, dynamics, mixer_matrix, saturate_motors
+from design.vehicle import Airframe, dynamics_list_fn, mixer_matrix, saturate_motors
 from plant_sim.errors import CommandError
 from plant_sim.scenario import DisturbanceSpec
 
@@ -101,8 +101,12 @@ class Plant:
             raise ValueError(f"x0 must have shape ({N_STATE},), got {x0a.shape}")
         self._x: list[float] = x0a.tolist()
         hover = np.full(4, af.hover_thrust_N / 4.0)
-        self.thrust_N = hover.copy() if motor_thrust0_N is None else np.array(motor_thrust0_N, float)
-        self.thrust_cmd_N = self.thrust_N.copy()
+        # Motor thrusts are kept as lists of floats (the per-step lag update is 4 scalar
+        # operations, not 3 numpy calls); thrust_N / thrust_cmd_N are array views of them.
+        self._F: list[float] = (hover if motor_thrust0_N is None
+                                else np.array(motor_thrust0_N, float)).tolist()
+        self._Fc: list[float] = list(self._F)
+        self._Fc_arr: np.ndarray = np.array(self._Fc)
         self.M = mixer_matrix(af)
         self._tau = af.motor_time_constant_s
         # exp(-t/tau) at the RK4 stage offsets 0, dt/2, dt (tau = 0: the motor jumps).
@@ -111,9 +115,15 @@ class Plant:
                          dt_s: math.exp(-dt_s / self._tau)}
         else:
             self._lag = {0.0: 0.0, 0.5 * dt_s: 0.0, dt_s: 0.0}
-        self._Uc: list[float] = (self.M @ self.thrust_cmd_N).tolist()
-        self._U0: list[float] = (self.M @ self.thrust_N).tolist()
+        self._a0, self._ah, self._a1 = (self._lag[0.0], self._lag[0.5 * dt_s],
+                                        self._lag[dt_s])
+        self._Uc: list[float] = (self.M @ self._Fc_arr).tolist()
+        self._U0: list[float] = (self.M @ np.array(self._F)).tolist()
         self._dist: np.ndarray | None = None
+        self._dist_src: np.ndarray | None = None    # the array self._dist_l was taken from
+        self._dist_l: list[float] | None = None
+        # Scalar dynamics with the airframe constants bound (bit-identical to dynamics()).
+        self._f = dynamics_list_fn(af)
 
     @property
     def x(self) -> np.ndarray:
@@ -125,9 +135,23 @@ class Plant:
         self._x = [float(v) for v in value]
 
     @property
+    def thrust_N(self) -> np.ndarray:
+        """Actual motor thrusts (4,) at :attr:`t_s`, N, MOTOR_NAMES order (a copy)."""
+        return np.array(self._F)
+
+    @thrust_N.setter
+    def thrust_N(self, value: Sequence[float]) -> None:
+        self._F = [float(v) for v in value]
+
+    @property
+    def thrust_cmd_N(self) -> np.ndarray:
+        """Commanded (clipped) motor thrusts (4,), N."""
+        return self._Fc_arr.copy()
+
+    @property
     def U(self) -> np.ndarray:
         """Generalised input U = M F (4,) from the actual motor thrusts at :attr:`t_s`."""
-        return self.M @ self.thrust_N
+        return self.M @ np.array(self._F)
 
     def set_command(self, commands_normalised: Sequence[float]) -> np.ndarray:
         """Set the motor command (normalised, MOTOR_NAMES order); returns the clipped thrusts (N).
@@ -135,23 +159,33 @@ class Plant:
         Values are not validated here (see :func:`validate_command`).
         """
         cmd = np.asarray(commands_normalised, dtype=float)[:4] * self.af.thrust_max_per_motor_N
-        self.thrust_cmd_N = saturate_motors(cmd, self.af)
-        self._Uc = (self.M @ self.thrust_cmd_N).tolist()
-        self._U0 = (self.M @ self.thrust_N).tolist()
-        return self.thrust_cmd_N
+        Fc = saturate_motors(cmd, self.af)
+        self._Fc_arr = Fc
+        self._Fc = Fc.tolist()
+        self._Uc = (self.M @ Fc).tolist()
+        self._U0 = (self.M @ np.array(self._F)).tolist()
+        return Fc
 
     def _rhs(self, tau: float, x: list[float]) -> list[float]:
         if self._U0 is self._Uc:   # settled (or no lag): U constant over the step
-            return dynamics(x, self._Uc, self.af, self._dist).tolist()
+            return self._f(x, self._Uc, self._dist_list())
         a = self._lag[tau]
         U0, Uc = self._U0, self._Uc
-        # Lists, not arrays: dynamics() is several times faster on Python floats.
         u = [Uc[0] + (U0[0] - Uc[0]) * a, Uc[1] + (U0[1] - Uc[1]) * a,
              Uc[2] + (U0[2] - Uc[2]) * a, Uc[3] + (U0[3] - Uc[3]) * a]
-        return dynamics(x, u, self.af, self._dist).tolist()
+        return self._f(x, u, self._dist_list())
+
+    def _dist_list(self) -> list[float] | None:
+        d = self._dist
+        if d is None:
+            return None
+        if d is not self._dist_src:   # R d is held for several steps: convert it once
+            self._dist_src = d
+            self._dist_l = [float(v) for v in d]
+        return self._dist_l
 
     def step(self, commands_normalised: Sequence[float] | None = None,
-             disturbance: np.ndarray | None = None) -> np.ndarray:
+             disturbance: np.ndarray | None = None) -> list[float]:
         """Advance one physics step.
 
         Parameters
@@ -162,22 +196,49 @@ class Plant:
         Returns
         -------
         The new state (12,) as a list (also :attr:`x`).
+
+        The RK4 of :func:`rk4_step` written out with the stage inputs computed once per
+        step (same arithmetic, same order: bit-identical to ``rk4_step(self._rhs, ...)``).
         """
         if commands_normalised is not None:
             self.set_command(commands_normalised)
         self._dist = disturbance
-        self._x = rk4_step(self._rhs, 0.0, self._x, self.dt_s)
+        dist = self._dist_list()
+        f = self._f
+        U0, Uc = self._U0, self._Uc
+        if U0 is Uc:
+            u0 = uh = u1 = Uc
+        else:
+            c0, c1, c2, c3 = Uc
+            e0, e1, e2, e3 = U0[0] - c0, U0[1] - c1, U0[2] - c2, U0[3] - c3
+            a = self._a0
+            u0 = [c0 + e0 * a, c1 + e1 * a, c2 + e2 * a, c3 + e3 * a]
+            a = self._ah
+            uh = [c0 + e0 * a, c1 + e1 * a, c2 + e2 * a, c3 + e3 * a]
+            a = self._a1
+            u1 = [c0 + e0 * a, c1 + e1 * a, c2 + e2 * a, c3 + e3 * a]
+        x = self._x
+        dt = self.dt_s
+        h = 0.5 * dt
+        k1 = f(x, u0, dist)
+        k2 = f([a + h * b for a, b in zip(x, k1)], uh, dist)
+        k3 = f([a + h * b for a, b in zip(x, k2)], uh, dist)
+        k4 = f([a + dt * b for a, b in zip(x, k3)], u1, dist)
+        c = dt / 6.0
+        self._x = [a + c * (b1 + 2.0 * (b2 + b3) + b4)
+                   for a, b1, b2, b3, b4 in zip(x, k1, k2, k3, k4)]
         if self._tau > 0.0:
-            a = self._lag[self.dt_s]
-            self.thrust_N = self.thrust_cmd_N + (self.thrust_N - self.thrust_cmd_N) * a
+            a = self._a1
+            Fc, F = self._Fc, self._F
+            self._F = [Fc[0] + (F[0] - Fc[0]) * a, Fc[1] + (F[1] - Fc[1]) * a,
+                       Fc[2] + (F[2] - Fc[2]) * a, Fc[3] + (F[3] - Fc[3]) * a]
             # U is linear in F: advance it the same way instead of a matrix product per step.
-            Uc, U0 = self._Uc, self._U0
             self._U0 = [Uc[0] + (U0[0] - Uc[0]) * a, Uc[1] + (U0[1] - Uc[1]) * a,
                         Uc[2] + (U0[2] - Uc[2]) * a, Uc[3] + (U0[3] - Uc[3]) * a]
-        elif self._U0 is not self._Uc:
-            self.thrust_N = self.thrust_cmd_N.copy()
-            self._U0 = self._Uc
-        self.t_s += self.dt_s
+        elif U0 is not Uc:
+            self._F = list(self._Fc)
+            self._U0 = Uc
+        self.t_s += dt
         return self._x
 
 
