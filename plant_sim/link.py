@@ -188,6 +188,21 @@ class MavlinkLink:
             self.tlog.write(self._stamp(t_us), buf)
         return buf
 
+    def _pack_fixed(self, frame: "FixedFrame", values: tuple, t_us: int) -> bytes | None:
+        """:meth:`_pack` for an unsigned fixed-layout message given by its field values."""
+        mav = self.mav
+        try:
+            buf = frame.pack(mav.seq, mav.srcSystem, mav.srcComponent, values)
+        except (OverflowError, ValueError, TypeError, struct.error) as exc:
+            self.stats.tx_errors += 1
+            log.debug("cannot pack %s: %s", frame.name, exc)
+            return None
+        mav.seq = (mav.seq + 1) % 256
+        self.stats.tx_packets += 1
+        if self.tlog is not None:
+            self.tlog.write(self._stamp(t_us), buf)
+        return buf
+
     def _flush(self, packets: list[bytes | None], msgs: list[Any], to_gcs: bool) -> None:
         """Send packed messages as one datagram (one syscall: far cheaper than one each)."""
         data = b"".join(p for p in packets if p is not None)
@@ -229,7 +244,27 @@ class MavlinkLink:
 
     def send_set(self, sset: SensorSet, heartbeat_state: int | None = None,
                  to_gcs: bool = True) -> None:
-        """One tick in one datagram: [HEARTBEAT], the due sensor messages, SYSTEM_TIME marker."""
+        """One tick in one datagram: [HEARTBEAT], the due sensor messages, SYSTEM_TIME marker.
+
+        Unsigned, the sensor messages and the marker are packed by :class:`FixedFrame`
+        (byte-identical to pymavlink's ``pack``, without building message objects);
+        signed, pymavlink packs and signs them.
+        """
+        if not self.mav.signing.sign_outgoing:
+            t_us = sset.t_us
+            pf = self._pack_fixed
+            packets = []
+            if heartbeat_state is not None:
+                packets.append(self._pack(self.heartbeat_msg(heartbeat_state), t_us))
+            if sset.local_position_ned is not None:
+                packets.append(pf(FRAME_LOCAL_POSITION_NED, sset.local_position_ned, t_us))
+            if sset.attitude is not None:
+                packets.append(pf(FRAME_ATTITUDE, sset.attitude, t_us))
+            if sset.highres_imu is not None:
+                packets.append(pf(FRAME_HIGHRES_IMU, sset.highres_imu, t_us))
+            packets.append(pf(FRAME_SYSTEM_TIME, (0, t_us // 1000), t_us))
+            self._flush(packets, [], to_gcs)
+            return
         msgs = encode_set(self.mav, sset)
         if heartbeat_state is not None:
             msgs.insert(0, self.heartbeat_msg(heartbeat_state))
@@ -322,6 +357,48 @@ class MavlinkLink:
                 self.send_heartbeat(0, mavlink2.MAV_STATE_STANDBY)
                 next_hb += 1.0
             self.poll(min(0.1, max(0.0, next_hb - now)))
+
+
+class FixedFrame:
+    """Unsigned MAVLink 2 packer of one message type whose fields are all scalars.
+
+    ``pack(seq, sysid, compid, values)`` gives exactly the bytes of
+    ``mav.<name>_encode(*values).pack(mav)`` for an unsigned ``mav`` (same payload struct,
+    trailing zeros stripped, v2 header, CRC-16/MCRF4XX with the CRC extra by pymavlink's
+    own ``x25crc``), with ``values`` in ``*_encode`` argument order; omitted trailing
+    extension fields take their ``*_encode`` defaults.  Raises what ``struct`` raises for a
+    value that does not fit (e.g. a float past float32), as pymavlink's ``pack`` does.
+    """
+
+    _HEADER = struct.Struct("<BBBBBBBHB")
+    _CRC = struct.Struct("<H")
+
+    def __init__(self, cls: Any, defaults: tuple = ()) -> None:
+        if list(cls.fieldnames) != list(cls.ordered_fieldnames) or any(cls.array_lengths):
+            raise ValueError(f"{cls.msgname}: fields not in wire order, or arrays")
+        self.name = cls.msgname
+        self.msgid = cls.id
+        self.payload = cls.unpacker
+        self.extra = bytes((cls.crc_extra,))
+        self.defaults = tuple(defaults)
+        self.n_fields = len(cls.fieldnames)
+
+    def pack(self, seq: int, sysid: int, compid: int, values: tuple) -> bytes:
+        if len(values) < self.n_fields:
+            values = tuple(values) + self.defaults[len(values) - self.n_fields:]
+        payload = self.payload.pack(*values)
+        payload = payload.rstrip(b"\x00") or payload[:1]  # MAVLink 2 zero truncation
+        msgid = self.msgid
+        frame = self._HEADER.pack(253, len(payload), 0, 0, seq, sysid, compid,
+                                  msgid & 0xFFFF, msgid >> 16) + payload
+        crc = mavlink2.x25crc(frame[1:] + self.extra).crc
+        return frame + self._CRC.pack(crc)
+
+
+FRAME_LOCAL_POSITION_NED = FixedFrame(mavlink2.MAVLink_local_position_ned_message)
+FRAME_ATTITUDE = FixedFrame(mavlink2.MAVLink_attitude_message)
+FRAME_HIGHRES_IMU = FixedFrame(mavlink2.MAVLink_highres_imu_message, (0,))   # id = 0
+FRAME_SYSTEM_TIME = FixedFrame(mavlink2.MAVLink_system_time_message)
 
 
 def encode_set(mav: Any, sset: SensorSet) -> list[Any]:
