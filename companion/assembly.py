@@ -212,12 +212,15 @@ class Assembler:
         self.accepted: dict[str, int] = {}
         self.plant_statustext: list[str] = []
         self._home_alt_m = self.cfg.home_alt_m
-        self._hold = (np.zeros(N_CHANNEL) if y_init is None
-                      else np.asarray(y_init, dtype=float).copy())
-        if self._hold.shape != (N_CHANNEL,) or not np.all(np.isfinite(self._hold)):
+        hold = (np.zeros(N_CHANNEL) if y_init is None
+                else np.asarray(y_init, dtype=float).copy())
+        if hold.shape != (N_CHANNEL,) or not np.all(np.isfinite(hold)):
             raise ValueError("y_init must be a finite (14,) vector")
-        self._y = np.zeros(N_CHANNEL)
-        self._valid = np.zeros(N_CHANNEL, dtype=bool)
+        # Per-set working values as lists of Python floats/bools (element writes on numpy
+        # arrays cost ~100 ns each); arrays are built once per emitted set.
+        self._hold: list[float] = hold.tolist()
+        self._y: list[float] = [0.0] * N_CHANNEL
+        self._valid: list[bool] = [False] * N_CHANNEL
         self.reset_time_base()
 
     # ------------------------------------------------------------------ state
@@ -233,7 +236,7 @@ class Assembler:
         self._last_att: tuple[int, float, float] | None = None  # (t_us, theta, phi)
         self._sensor_last_s: dict[str, float | None] = {s: None for s in _S_CHANNELS}
         self._first_set_s: float | None = None
-        self._valid[:] = False
+        self._valid = [False] * N_CHANNEL
 
     @property
     def home_alt_m(self) -> float | None:
@@ -332,7 +335,7 @@ class Assembler:
         self._pending_msgs = []
         self._pending_mag = None
         self._pending_att_ok = False
-        self._valid[:] = False
+        self._valid = [False] * N_CHANNEL
 
     # ------------------------------------------------------------------ fields
     def _field_ok(self, mtype: str, name: str, value: float, limit: float) -> bool:
@@ -353,7 +356,8 @@ class Assembler:
             # a bad field invalidates only the channel it feeds.
             for (j, sign), ch in zip(NED_TO_ENU_MAP, chans):
                 v = float(vals[j])
-                if self._field_ok(mt, names[j], v, limit):
+                # v - v == 0 <=> finite; anything else takes _field_ok's counting path.
+                if (v - v == 0.0 and abs(v) <= limit) or self._field_ok(mt, names[j], v, limit):
                     y[ch] = sign * v
                     valid[ch] = True
 
@@ -361,9 +365,14 @@ class Assembler:
         lim = self.cfg.limits
         mt = "ATTITUDE"
         roll, pitch, yaw = float(m.roll), float(m.pitch), float(m.yaw)
-        ok_r = self._field_ok(mt, "roll", roll, lim.roll_rad)
-        ok_p = self._field_ok(mt, "pitch", pitch, lim.pitch_rad)
-        ok_y = self._field_ok(mt, "yaw", yaw, lim.yaw_rad)
+        # Fast accept (finite and in range), else _field_ok counts the reason.
+        lr, lp, ly = lim.roll_rad, lim.pitch_rad, lim.yaw_rad
+        ok_r = ((roll - roll == 0.0 and abs(roll) <= lr)
+                or self._field_ok(mt, "roll", roll, lr))
+        ok_p = ((pitch - pitch == 0.0 and abs(pitch) <= lp)
+                or self._field_ok(mt, "pitch", pitch, lp))
+        ok_y = ((yaw - yaw == 0.0 and abs(yaw) <= ly)
+                or self._field_ok(mt, "yaw", yaw, ly))
         psi, theta, phi = attitude_ned_to_enu(roll if ok_r else 0.0, pitch if ok_p else 0.0,
                                               yaw if ok_y else 0.0)
         # roll is phi, pitch is theta, yaw is psi (by name); conventions owns the signs.
@@ -382,7 +391,8 @@ class Assembler:
         # gyro -> p, q, r
         g = (float(m.xgyro), float(m.ygyro), float(m.zgyro))
         fresh = (bool(upd & _UPD_XGYRO), bool(upd & _UPD_YGYRO), bool(upd & _UPD_ZGYRO))
-        ok = [f and self._field_ok(mt, n, v, lim.gyro_rad_s)
+        lg = lim.gyro_rad_s
+        ok = [f and ((v - v == 0.0 and abs(v) <= lg) or self._field_ok(mt, n, v, lg))
               for f, n, v in zip(fresh, ("xgyro", "ygyro", "zgyro"), g)]
         self.stats["not_updated"] += 3 - sum(fresh)
         flu = rates_frd_to_flu(*(v if o else 0.0 for v, o in zip(g, ok)))
@@ -393,7 +403,8 @@ class Assembler:
         # magnetometer -> psi_mag (computed at emit, needs the attitude of the set)
         if (upd & _UPD_MAG) == _UPD_MAG:
             mag = (float(m.xmag), float(m.ymag), float(m.zmag))
-            oks = [self._field_ok(mt, n, v, lim.mag_gauss)
+            lm = lim.mag_gauss
+            oks = [(v - v == 0.0 and abs(v) <= lm) or self._field_ok(mt, n, v, lm)
                    for n, v in zip(("xmag", "ymag", "zmag"), mag)]
             if all(oks):
                 v = np.array([sign * mag[j] for j, sign in FRD_TO_FLU_MAP])
@@ -435,24 +446,30 @@ class Assembler:
                 self._y[_IMAG] = heading_from_mag(self._pending_mag, att[1], att[2],
                                                   self.cfg.earth_field_enu_g)
                 self._valid[_IMAG] = True
-        valid = self._valid.copy()
-        np.copyto(self._hold, self._y, where=valid)
+        vl = self._valid
+        hold, yl = self._hold, self._y
+        for i in range(N_CHANNEL):
+            if vl[i]:
+                hold[i] = yl[i]
         if self._first_set_s is None:
             self._first_set_s = t_s
         invalid: list[str] = []
-        vl = valid.tolist()
+        last_s = self._sensor_last_s
+        timeout = self.cfg.sensor_timeout_s
         for s, chans in _S_CHANNELS.items():
-            if any(vl[c] for c in chans):
-                self._sensor_last_s[s] = t_s
-            last = self._sensor_last_s[s]
+            for c in chans:
+                if vl[c]:
+                    last_s[s] = t_s
+                    break
+            last = last_s[s]
             since = last if last is not None else self._first_set_s
-            if t_s - since > self.cfg.sensor_timeout_s:
+            if t_s - since > timeout:
                 invalid.append(s)
-        ms = MeasurementSet(t_us=t_us, t_s=t_s, key_ms=self._pending_ms, y=self._hold.copy(),
-                            valid=valid, messages=tuple(self._pending_msgs),
+        ms = MeasurementSet(t_us=t_us, t_s=t_s, key_ms=self._pending_ms, y=np.array(hold),
+                            valid=np.array(vl, dtype=bool), messages=tuple(self._pending_msgs),
                             closed_by=closed_by, invalid_sensors=tuple(invalid))
         self.stats["sets"] += 1
-        if not valid.any():
+        if not any(vl):
             self.stats["empty_sets"] += 1
         self._last_emitted_ms = self._pending_ms
         self._pending_ms = None
@@ -460,5 +477,5 @@ class Assembler:
         self._pending_msgs = []
         self._pending_mag = None
         self._pending_att_ok = False
-        self._valid[:] = False
+        self._valid = [False] * N_CHANNEL
         return ms
