@@ -248,6 +248,8 @@ class Core:
         self._stat = np.full(n, np.nan)
         self._thr = np.full(n, np.nan)
         self._thr[self._gos] = self.decision.thresholds
+        # the moving-mean statistic needs the residual vectors, not only their norms
+        self._vectors = bool(getattr(self.decision, "uses_residual_vectors", False))
         self._fresh_tracker = True
         # Motor lag model for propagate: exp(-dt/tau) per tick and the tick-average factor.
         tau, dt = float(af.motor_time_constant_s), float(gains.sample_time_s)
@@ -278,7 +280,8 @@ class Core:
             for s in marked:
                 if s not in invalid_sensors:
                     dec.clear_sensor_invalid(s)
-        diag = dec.update(t_s, bank.gos_residual_norm)
+        diag = dec.update(t_s, bank.gos_residual_norm,
+                          bank.gos_residual if self._vectors else None)
         x_feed = self.selector.update(diag, bank)
         if self._fresh_tracker:
             # Integrator where the feedback vanishes: the first command is the hover trim.

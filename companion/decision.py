@@ -3,30 +3,66 @@
 Pure Python/numpy; called once per measurement set with the normalised residual norms of the
 GOS observers (:attr:`companion.estimation.ObserverBank.gos_residual_norm`, residual k is
 the observer that ignores monitored sensor k; by default the infinity norm of the weighted
-residual ``W_j (y_j - C_j xhat_j)``, i.e. its largest component in channel-noise sigmas).
+residual ``W_j (y_j - C_j xhat_j)``, i.e. its largest component in channel-noise sigmas)
+and, for the default statistic, the weighted residual vectors themselves
+(:attr:`companion.estimation.ObserverBank.gos_residual`).
 
-Statistic (per residual k), :class:`ResidualFilter`:
-    a running median over ``median_window`` samples (default 3: a single-sample spike,
-    however large, is removed), then an exponential moving RMS with time constant
-    ``tau_s`` (default 0.2 s): ``s2 += a (m^2 - s2)``, ``a = 1 - exp(-dt / tau)``,
-    statistic ``s = sqrt(s2)`` (dimensionless, like the residual norm).
+Statistic (per residual k), ``DecisionConfig.statistic``:
+    ``"rms"`` -- :class:`ResidualFilter` on the bank's residual norm: a running median over
+    ``median_window`` samples (default 3: a single-sample spike, however large, is removed),
+    then an exponential moving RMS with time constant ``tau_s`` (default 0.2 s):
+    ``s2 += a (m^2 - s2)``, ``a = 1 - exp(-dt / tau)``, statistic ``s = sqrt(s2)``.
 
-Threshold rule (one threshold per residual), :func:`calibrate_thresholds`:
+    ``"max"`` (default) -- the larger of two statistics, each relative to its own threshold,
+    reported on the scale of the first: ``s_k = max(s_rms_k, s_mean_k x T_k / Tm_k)``, fired
+    when ``s_k > T_k`` (i.e. when either part exceeds its threshold):
+
+    * ``s_rms_k``: as ``"rms"``, but of the peak ``max_c |r_k,c|`` over the channels that
+      measure the monitored states (``rms_states``, default x, y, z, psi: the position and
+      yaw sensors and their redundant sources, baro and magnetometer), so that oscillating
+      faults keep their sensitivity;
+    * ``s_mean_k`` (:class:`MeanFilter`): per channel c of the weighted residual vector
+      ``r_k = W_k (y - C xhat_k)`` a running median of 3, then an exponential moving *mean*
+      ``mbar += a_m (m - mbar)`` (``tau_mean_s``, default 0.2 s); ``s_mean_k = max_c
+      w_k,c |mbar_k,c|`` over the channels of ``mean_states`` (default x, y, z), with
+      ``w_k,c = 1 / P99.9(|mbar_k,c|)`` from the calibration run, so each channel counts in
+      units of its own noise floor.  An RMS does not average noise away (a bias of b sigma
+      in one channel moves the RMS from about 1 to sqrt(1 + b^2)); the mean does: with
+      tau = 0.2 s at 250 Hz it averages about 100 samples, so its noise floor is a fraction
+      of a sigma and a bias of one to two sigma stands out.
+
+    Channels left out, and why (measured on the ``realistic`` scenario, small_quad, wind):
+    the kinematic channels (attitude, velocity, rates) carry the model mismatch of the
+    hover model (wind gusts, tilts of 25-35 deg while a fault is being isolated) as slowly
+    varying biases the noise-only calibration does not know: their moving means reached
+    2-15 x their calibrated P99.9 fault-free (the velocities most, under the gusts), and
+    the gyro channels drove the peak of the non-faulty residual ``no_y`` over its
+    threshold after the y fault was isolated (one run in seven ended ``ambiguous``).  The yaw channels stay in the peak (a psi fault must
+    show) but not in the mean: their means carried the yaw-model mismatch of manoeuvres
+    (1.5 x threshold on ``no_y`` on ``paper`` after the y isolation, 0.97 x fault-free on
+    ``realistic``).  A psi *bias* is therefore seen by the peak's moving RMS only.
+
+Threshold rule (one threshold per statistic and residual), :func:`calibrate`:
     ``threshold_k = margin x P99.9(s_k)`` with ``margin = 3`` and ``P99.9`` the 99.9th
     percentile of the statistic of residual k in a fault-free, disturbance-free (by default)
     linear simulation of the bank itself: the plant held at hover (two headings: the first
     scheduling vertex and the midpoint to the next, half the time each), every channel
     corrupted by white Gaussian noise of the design's ``gains.channels[*]['noise_std']``
     at ``gains.sample_time_s``, the observers started at the true state, the first
-    ``5 tau + 1 s`` discarded.  The margin covers what the simulation leaves out (the
-    nonlinear model, the disturbance d, reference steps).  The lower (clear) threshold is
-    ``clear_ratio x threshold`` (default 0.5).
+    ``5 tau + 1 s`` discarded.  For ``"max"`` the same run gives both thresholds ``T`` (the
+    moving RMS of the restricted peak) and ``Tm`` (the weighted moving mean, computed after
+    the channel weights ``w``).  The margin covers what the simulation leaves out (the
+    nonlinear model, the disturbance d, reference steps, the 50 Hz baro/magnetometer held
+    between updates).  The lower (clear) threshold is ``clear_ratio x threshold``
+    (default 0.5).  Thresholds given in the config are used as given (the mean part only
+    if its weights and thresholds are given too; otherwise the decision is ``"rms"``).
 
 Decision, :class:`FaultDecision`:
     * convergence window: no residual can fire before ``t_conv_s`` (default 3 s) after the
       first update -- the paper's initial estimation error (0.2 m in y, 1.22 rad in psi) makes
       every residual large at first; the state is ``nominal`` meanwhile, and at its end the
-      moving RMS restarts from the current sample so the transient does not leak past it;
+      moving RMS restarts from the current sample and the moving mean from zero, so the
+      transient does not leak past it;
     * persistence: residual k fires after ``persistence_samples`` (default 10, 40 ms at
       250 Hz) consecutive samples with ``s_k > threshold_k``;
     * hysteresis: a fired residual clears after ``s_k < clear_ratio threshold_k`` for
@@ -70,8 +106,10 @@ from design.gains import Gains
 log = logging.getLogger(__name__)
 
 __all__ = ["NOMINAL", "DETECTED", "ISOLATED", "AMBIGUOUS", "SENSOR_INVALID", "LINK_LOST",
-           "STATES", "DecisionConfig", "Diagnosis", "ResidualFilter", "FaultDecision",
-           "incidence_matrix", "match_pattern", "consistent_sensors", "calibrate_thresholds", "decision_from_gains"]
+           "STATES", "STATISTICS", "DecisionConfig", "Diagnosis", "ResidualFilter", "MeanFilter",
+           "FaultDecision", "mean_channel_mask",
+           "incidence_matrix", "match_pattern", "consistent_sensors", "calibrate_thresholds", "calibrate", "Calibration",
+           "decision_from_gains"]
 
 NOMINAL: Final[str] = "nominal"
 DETECTED: Final[str] = "detected"
@@ -82,6 +120,8 @@ LINK_LOST: Final[str] = "link-lost"
 #: The diagnosis states (the strings of the Zenoh schema, :data:`companion.schema.STATES`).
 STATES: Final[tuple[str, ...]] = (NOMINAL, DETECTED, ISOLATED, AMBIGUOUS, SENSOR_INVALID,
                                   LINK_LOST)
+#: Decision statistics (:attr:`DecisionConfig.statistic`).
+STATISTICS: Final[tuple[str, ...]] = ("max", "rms")
 
 
 @dataclass(frozen=True)
@@ -102,6 +142,23 @@ class DecisionConfig:
     t_conv_s : convergence window after the first update, no decision before it (s).
     latch : keep residuals fired until :meth:`FaultDecision.reset` (off by default).
     margin, percentile : of the threshold rule (used by :func:`calibrate_thresholds`).
+    statistic : ``"max"`` (default: the larger of the moving-RMS and the moving-mean
+        statistics, each relative to its own threshold) or ``"rms"`` (moving RMS only).
+        With ``"max"`` the mean part runs only once calibrated (``mean_weights`` and
+        ``mean_thresholds`` set, :func:`decision_from_gains` does it); without them the
+        decision is the moving RMS alone.
+    tau_mean_s : time constant of the per-channel exponential moving mean (s).
+    mean_states : states whose channels enter the moving mean (default x, y, z: the
+        position channels; see the module docstring for why not psi).
+    mean_weights : per GOS residual, per channel (``gains.channel_names`` order) the
+        inverse of the calibrated P99.9 of that channel's |moving mean|; 0 where the
+        channel is not used (not an input of the observer or not in ``mean_states``).
+    mean_thresholds : per GOS residual, threshold of the weighted moving-mean statistic.
+    rms_states : with ``"max"``: states whose channels enter the peak that the moving RMS
+        evaluates (default x, y, z, psi: the monitored sensors' channels and their
+        redundant sources); None: the bank's residual norm over every channel.
+    rms_channels : per GOS residual, per channel, 1.0 where the channel enters that peak
+        (set with the mean part by :func:`decision_from_gains`); None: every channel.
     """
 
     sample_time_s: float = 0.004
@@ -116,8 +173,25 @@ class DecisionConfig:
     latch: bool = False
     margin: float = 3.0
     percentile: float = 99.9
+    statistic: str = "max"
+    tau_mean_s: float = 0.2
+    mean_states: tuple[str, ...] = ("x", "y", "z")
+    mean_weights: tuple[tuple[float, ...], ...] | None = None
+    mean_thresholds: tuple[float, ...] | None = None
+    rms_states: tuple[str, ...] | None = ("x", "y", "z", "psi")
+    rms_channels: tuple[tuple[float, ...], ...] | None = None
 
     def __post_init__(self) -> None:
+        if self.statistic not in STATISTICS:
+            raise ValueError(f"statistic must be one of {STATISTICS}, got {self.statistic!r}")
+        if not self.tau_mean_s > 0:
+            raise ValueError("tau_mean_s must be positive")
+        if (self.mean_weights is None) != (self.mean_thresholds is None):
+            raise ValueError("mean_weights and mean_thresholds go together (both or neither)")
+        if self.mean_thresholds is not None and not all(
+                math.isfinite(t) and t > 0 for t in self.mean_thresholds):
+            raise ValueError(f"mean_thresholds must be positive and finite, got "
+                             f"{self.mean_thresholds}")
         if not (self.sample_time_s > 0 and self.tau_s > 0):
             raise ValueError("sample_time_s and tau_s must be positive")
         if self.median_window < 1 or self.median_window % 2 == 0:
@@ -236,6 +310,111 @@ class ResidualFilter:
         return stat
 
 
+class MeanFilter:
+    """Per-channel running median of 3 then exponential moving mean of residual vectors.
+
+    Statistic of row k: ``max_c w[k, c] |m[k, c]|`` with ``m`` the moving mean of the
+    (median-filtered) weighted residual ``W_k (y - C xhat_k)`` and ``w`` the channel weights
+    (0 drops a channel).  Everything is preallocated; an update is a handful of in-place
+    numpy operations on (n, n_y) arrays.
+
+    Parameters
+    ----------
+    weights : (n, n_y) channel weights (row k: GOS residual k).
+    sample_time_s, tau_s : update period and EMA time constant (s).
+    median_window : 3 (per-channel median of the last three samples) or 1 (off).
+    """
+
+    def __init__(self, weights: np.ndarray | Sequence[Sequence[float]], sample_time_s: float,
+                 tau_s: float, median_window: int = 3) -> None:
+        self.weights = np.array(weights, dtype=float)
+        if self.weights.ndim != 2:
+            raise ValueError("weights must be (n_residuals, n_channels)")
+        if median_window not in (1, 3):
+            raise ValueError(f"MeanFilter supports a median window of 1 or 3, got {median_window}")
+        self.alpha = 1.0 - math.exp(-sample_time_s / tau_s)
+        self.window = median_window
+        shape = self.weights.shape
+        self._h = np.zeros((3,) + shape)      # ring buffer of the last three samples
+        self._lo = np.empty(shape)
+        self._hi = np.empty(shape)
+        self._med = np.zeros(shape)
+        self._mean = np.zeros(shape)
+        self._abs = np.empty(shape)
+        self.statistic = np.zeros(shape[0])
+        self.reset()
+
+    def reset(self) -> None:
+        self._h[:] = 0.0
+        self._n = 0
+        self._med[:] = 0.0
+        self._mean[:] = 0.0
+        self.statistic[:] = 0.0
+
+    def restart(self) -> None:
+        """Restart the moving mean from zero (no evidence yet): forget the past.
+
+        Not from the last sample, as the moving RMS does: one sample of noise is about one
+        sigma per channel, many times the noise floor of the mean.
+        """
+        self._mean[:] = 0.0
+        self._stat()
+
+    @property
+    def mean(self) -> np.ndarray:
+        """(n, n_y) current moving means (a copy)."""
+        return self._mean.copy()
+
+    def _stat(self) -> None:
+        np.abs(self._mean, out=self._abs)
+        self._abs *= self.weights
+        self._abs.max(axis=1, out=self.statistic)
+
+    def update(self, residuals: np.ndarray) -> np.ndarray:
+        """Feed one (n, n_y) residual sample (non-finite entries count as 0); the statistics."""
+        if self.window == 1:
+            np.copyto(self._med, residuals)
+        else:
+            # Before three samples the buffer holds zeros (as the scalar median's shorter
+            # window, it only shapes the first two samples, inside the convergence window).
+            h = self._h
+            slot = self._n % 3
+            np.copyto(h[slot], residuals)
+            if not math.isfinite(h[slot].sum()):
+                np.nan_to_num(h[slot], copy=False, nan=0.0, posinf=0.0, neginf=0.0)
+            self._n += 1
+            a, b, c = h[0], h[1], h[2]
+            np.minimum(a, b, out=self._lo)
+            np.maximum(a, b, out=self._hi)
+            np.minimum(self._hi, c, out=self._hi)
+            np.maximum(self._lo, self._hi, out=self._med)   # median of three
+        med = self._med
+        if self.window == 1 and not math.isfinite(med.sum()):
+            np.nan_to_num(med, copy=False, nan=0.0, posinf=0.0, neginf=0.0)
+        np.subtract(med, self._mean, out=self._lo)
+        self._lo *= self.alpha
+        self._mean += self._lo
+        self._stat()
+        return self.statistic
+
+
+def mean_channel_mask(gains: Gains, states: Sequence[str]) -> np.ndarray:
+    """(n_gos, n_y) bool: channel c enters residual k's moving mean.
+
+    True where GOS observer k uses channel c and the channel measures one of ``states``.
+    """
+    wanted = set(states)
+    by_state = np.array([c["state"] in wanted for c in gains.channels])
+    col = {n: j for j, n in enumerate(gains.channel_names)}
+    obs = {o.name: o for o in gains.observers}
+    from design.gains import observer_name  # local: keep the import list short
+    mask = np.zeros((len(gains.monitored_sensors), len(gains.channels)), dtype=bool)
+    for k, s in enumerate(gains.monitored_sensors):
+        for c in obs[observer_name(s)].channels:
+            mask[k, col[c]] = True
+    return mask & by_state[None, :]
+
+
 # --------------------------------------------------------------------------- the decision
 class FaultDecision:
     """GOS residual evaluation: persistence, hysteresis, isolation (see module docstring).
@@ -261,6 +440,24 @@ class FaultDecision:
         self.incidence = incidence_matrix(self.sensors)
         self.filter = ResidualFilter(len(self.sensors), config.sample_time_s, config.tau_s,
                                      config.median_window)
+        self.mean_filter: MeanFilter | None = None
+        self._mean_scale: list[float] = []
+        if config.statistic == "max" and config.mean_thresholds is not None:
+            if len(config.mean_thresholds) != len(self.sensors) or len(
+                    config.mean_weights or ()) != len(self.sensors):
+                raise ValueError("mean_weights / mean_thresholds need one row per monitored "
+                                 f"sensor {self.sensors}")
+            self.mean_filter = MeanFilter(config.mean_weights, config.sample_time_s,
+                                          config.tau_mean_s, min(config.median_window, 3))
+            # the moving-mean statistic expressed on the scale of the RMS threshold
+            self._mean_scale = [t / m for t, m in zip(self.thresholds, config.mean_thresholds)]
+        self._rms_w: np.ndarray | None = None
+        if self.mean_filter is not None and config.rms_channels is not None:
+            self._rms_w = np.array(config.rms_channels, dtype=float)
+            if self._rms_w.shape != self.mean_filter.weights.shape:
+                raise ValueError("rms_channels must have the shape of mean_weights")
+            self._abs_r = np.empty(self._rms_w.shape)
+            self._peak = np.empty(self._rms_w.shape[0])
         self._invalid: dict[str, None] = {}
         self._link_lost = False
         self._candidates: dict[tuple[bool, ...], tuple[str, ...]] = {}
@@ -270,6 +467,9 @@ class FaultDecision:
         """Back to the start (the convergence window starts again at the next update)."""
         n = len(self.sensors)
         self.filter.reset()
+        if self.mean_filter is not None:
+            self.mean_filter.reset()
+        self._stats: list[float] = [0.0] * n
         self._t0: float | None = None
         self._converged = False
         self._fired = [False] * n
@@ -309,7 +509,13 @@ class FaultDecision:
         return tuple(self._invalid)
 
     # ------------------------------------------------------------------ the update
-    def update(self, t_s: float, residual_norm_gos: Sequence[float]) -> Diagnosis:
+    @property
+    def uses_residual_vectors(self) -> bool:
+        """True when :meth:`update` needs the GOS residual vectors (moving-mean part on)."""
+        return self.mean_filter is not None
+
+    def update(self, t_s: float, residual_norm_gos: Sequence[float],
+               residual_gos: np.ndarray | None = None) -> Diagnosis:
         """One decision step.
 
         Parameters
@@ -317,23 +523,52 @@ class FaultDecision:
         t_s : simulation time of the measurement set (s).
         residual_norm_gos : (n_gos,) normalised residual norms of the GOS observers,
             monitored_sensors order (dimensionless).
+        residual_gos : (n_gos, n_y) weighted residual vectors of the GOS observers
+            (:attr:`companion.estimation.ObserverBank.gos_residual`); required when the
+            moving-mean part is on (:attr:`uses_residual_vectors`).
         """
         cfg = self.config
         if self._t0 is None:
             self._t0 = t_s
-        stats = self.filter.update(residual_norm_gos)
+        mf = self.mean_filter
+        if mf is not None and residual_gos is None:
+            raise ValueError("this decision evaluates the moving mean of the residual vectors:"
+                             " pass residual_gos (ObserverBank.gos_residual)")
+        if self._rms_w is not None:
+            # the peak over the fault-bearing channels (residual_gos is zero where unused)
+            np.abs(residual_gos, out=self._abs_r)
+            self._abs_r *= self._rms_w
+            self.filter.update(self._abs_r.max(axis=1, out=self._peak))
+        else:
+            self.filter.update(residual_norm_gos)
+        if mf is not None:
+            mf.update(residual_gos)
         converged = t_s - self._t0 >= cfg.t_conv_s
         if converged and not self._converged:
             # The initial-error transient must not leak past the window through the EMA's
             # memory: restart it from the current sample (a fault present now still shows).
             self._converged = True
             self.filter.restart()
-            stats = self.filter.statistic
+            if mf is not None:
+                mf.restart()
+        stats = self._combine()
         if converged:
             self._step_residuals(t_s, stats)
         self._evaluate_pattern()
         self._t_last = t_s
         return self._emit(t_s)
+
+    def _combine(self) -> list[float]:
+        """The decision statistic per residual (on the scale of :attr:`thresholds`)."""
+        rms = self.filter.statistic
+        mf = self.mean_filter
+        if mf is None:
+            self._stats = list(rms)
+        else:
+            ms = mf.statistic.tolist()
+            self._stats = [r if r >= m * c else m * c
+                           for r, m, c in zip(rms, ms, self._mean_scale)]
+        return self._stats
 
     def _step_residuals(self, t_s: float, stats: list[float]) -> None:
         """Persistence, hysteresis and onset back-tracking of each residual (after t_conv)."""
@@ -419,7 +654,7 @@ class FaultDecision:
             cand = tuple(self.sensors[k] for k in consistent_sensors(self._pattern, self.incidence))
             self._candidates[self._pattern] = cand
         d = Diagnosis(t_s=float(t_s), state=state, sensor=sensor, onset_s=onset,
-                      fired=self._pattern, statistics=tuple(self.filter.statistic),
+                      fired=self._pattern, statistics=tuple(self._stats),
                       thresholds=self.thresholds, changed=changed, candidates=cand,
                       invalid_sensors=tuple(self._invalid))
         self._last = d
@@ -427,11 +662,18 @@ class FaultDecision:
 
 
 # --------------------------------------------------------------------------- thresholds
-def _fault_free_statistics(gains: Gains, seconds: float, rng: np.random.Generator,
-                           config: DecisionConfig, noise_std: np.ndarray,
-                           disturbance_amplitude: float, psi_rad: float,
-                           residual_kind: str) -> np.ndarray:
-    """(steps, n_gos) statistic of the GOS residuals in one fault-free linear run."""
+def _fault_free_run(gains: Gains, seconds: float, rng: np.random.Generator,
+                    config: DecisionConfig, noise_std: np.ndarray,
+                    disturbance_amplitude: float, psi_rad: float,
+                    residual_kind: str, means: bool = False,
+                    rms_channels: np.ndarray | None = None
+                    ) -> tuple[np.ndarray, np.ndarray | None]:
+    """One fault-free linear run of the bank, warm-up discarded.
+
+    Returns the (steps, n_gos) moving-RMS statistic (of the bank's residual norm, or with
+    ``rms_channels`` (n_gos, n_y) of the peak over those channels) and, if ``means``, the
+    (steps, n_gos, n_y) absolute per-channel moving means of the GOS residuals (else None).
+    """
     from companion.estimation import ObserverBank  # local: estimation imports nothing of us
 
     dt = gains.sample_time_s
@@ -443,15 +685,20 @@ def _fault_free_statistics(gains: Gains, seconds: float, rng: np.random.Generato
     x[IPSI] = psi_rad
     x_dev = np.zeros(N_STATE)
     bank = ObserverBank(gains, x0=x.copy(), residual_kind=residual_kind)
-    filt = ResidualFilter(len(gains.monitored_sensors), dt, config.tau_s, config.median_window)
+    n_gos = len(gains.monitored_sensors)
+    filt = ResidualFilter(n_gos, dt, config.tau_s, config.median_window)
     C = bank.C
     du = np.zeros(4)
-    out = np.empty((steps, len(gains.monitored_sensors)))
+    out = np.empty((steps, n_gos))
+    vec = np.empty((steps, n_gos, bank.n_y)) if (means or rms_channels is not None) else None
     noise = rng.standard_normal((steps, len(noise_std))) * noise_std
     nd = R.shape[1]
     for k in range(steps):
         bank.correct(C @ (x + x_dev) + noise[k])
-        out[k] = filt.update(bank.gos_residual_norm)
+        if vec is None:
+            out[k] = filt.update(bank.gos_residual_norm)
+        else:
+            vec[k] = bank.gos_residual   # the filters run vectorised after the loop
         bank.propagate(du)
         if disturbance_amplitude > 0.0:
             d = rng.uniform(-disturbance_amplitude, disturbance_amplitude, nd)
@@ -460,8 +707,141 @@ def _fault_free_statistics(gains: Gains, seconds: float, rng: np.random.Generato
             k1 = f(x_dev); k2 = f(x_dev + 0.5 * dt * k1)
             k3 = f(x_dev + 0.5 * dt * k2); k4 = f(x_dev + dt * k3)
             x_dev = x_dev + dt / 6.0 * (k1 + 2 * k2 + 2 * k3 + k4)
-    warm = int(round((5.0 * config.tau_s + 1.0) / dt))
-    return out[min(warm, steps - 1):]
+    mout = None
+    if vec is not None:
+        # The same filters as ResidualFilter / MeanFilter, along the time axis at once; they
+        # differ from the step-by-step ones only by the start of the median window, a
+        # transient that decays as (1 - a)^k (below 1e-5 after 2 s, inside the warm-up).
+        a = 1.0 - math.exp(-dt / config.tau_s)
+        peak = np.abs(vec).max(axis=2) if rms_channels is None else \
+            (np.abs(vec) * rms_channels).max(axis=2)
+        out[:] = np.sqrt(_ema(_median3(peak) ** 2 if config.median_window == 3 else
+                              peak ** 2, a))
+        if means:
+            am = 1.0 - math.exp(-dt / config.tau_mean_s)
+            mout = np.abs(_ema(_median3(vec) if config.median_window >= 3 else vec, am))
+    warm = min(int(round((5.0 * max(config.tau_s, config.tau_mean_s) + 1.0) / dt)), steps - 1)
+    return out[warm:], (None if mout is None else mout[warm:])
+
+
+def _median3(x: np.ndarray) -> np.ndarray:
+    """Running median of the last three samples along axis 0 (the first two: as available)."""
+    b = np.concatenate((x[:1], x[:-1]))
+    c = np.concatenate((x[:1], x[:1], x[:-2]))
+    return np.maximum(np.minimum(x, b), np.minimum(np.maximum(x, b), c))
+
+
+def _ema(x: np.ndarray, alpha: float, block: int = 256) -> np.ndarray:
+    """``m[k] = m[k-1] + alpha (x[k] - m[k-1])`` along axis 0 from ``m[-1] = 0``.
+
+    Blockwise closed form (one small matrix product per block of ``block`` samples).
+    """
+    n = x.shape[0]
+    flat = x.reshape(n, -1)
+    out = np.empty_like(flat)
+    q = 1.0 - alpha
+    i = np.arange(block)
+    lag = i[:, None] - i[None, :]
+    T = np.where(lag >= 0, alpha * q ** np.maximum(lag, 0), 0.0)     # (block, block)
+    carry_w = q ** (i + 1.0)                                          # decay of the carry
+    carry = np.zeros(flat.shape[1])
+    for s0 in range(0, n, block):
+        xb = flat[s0:s0 + block]
+        m = xb.shape[0]
+        yb = T[:m, :m] @ xb + carry_w[:m, None] * carry[None, :]
+        out[s0:s0 + m] = yb
+        carry = yb[-1]
+    return out.reshape(x.shape)
+
+
+def _fault_free_statistics(gains: Gains, seconds: float, rng: np.random.Generator,
+                           config: DecisionConfig, noise_std: np.ndarray,
+                           disturbance_amplitude: float, psi_rad: float,
+                           residual_kind: str) -> np.ndarray:
+    """(steps, n_gos) moving-RMS statistic of the GOS residuals in one fault-free linear run."""
+    return _fault_free_run(gains, seconds, rng, config, noise_std, disturbance_amplitude,
+                           psi_rad, residual_kind)[0]
+
+
+@dataclass(frozen=True)
+class Calibration:
+    """What :func:`calibrate` returns (see the module docstring for the rule).
+
+    Attributes
+    ----------
+    thresholds : per GOS residual, threshold of the moving-RMS statistic.
+    rms_channels : per GOS residual, per channel, 1.0 where the channel enters the peak of
+        the moving RMS; None: every channel (the bank's residual norm).
+    mean_weights : per GOS residual, per channel, ``1 / P99.9(|moving mean|)`` (0: unused);
+        None when not calibrated.
+    mean_thresholds : per GOS residual, threshold of the weighted moving-mean statistic.
+    """
+
+    thresholds: tuple[float, ...]
+    mean_weights: tuple[tuple[float, ...], ...] | None = None
+    mean_thresholds: tuple[float, ...] | None = None
+    rms_channels: tuple[tuple[float, ...], ...] | None = None
+
+
+def calibrate(gains: Gains, seconds: float = 60.0, seed: int = 0,
+              config: DecisionConfig | None = None,
+              noise_std: Mapping[str, float] | None = None,
+              disturbance_amplitude: float = 0.0,
+              headings_rad: Sequence[float] | None = None,
+              residual_kind: str | None = None,
+              means: bool | None = None) -> Calibration:
+    """Thresholds (and moving-mean weights) from a fault-free linear simulation of the bank.
+
+    Parameters as :func:`calibrate_thresholds`; ``means`` (default: ``config.statistic ==
+    "max"``) also calibrates the moving-mean statistic from the same simulated run, and
+    then the moving RMS is that of the peak over the channels of ``config.rms_states``
+    (:attr:`DecisionConfig.rms_states`; all channels if None).
+    """
+    from companion.estimation import DEFAULT_RESIDUAL_KIND
+
+    cfg = config or DecisionConfig(sample_time_s=gains.sample_time_s)
+    kind = residual_kind or DEFAULT_RESIDUAL_KIND
+    with_means = (cfg.statistic == "max") if means is None else bool(means)
+    sigma = np.array([float((noise_std or {}).get(c["name"], c["noise_std"]))
+                      for c in gains.channels])
+    if headings_rad is None:
+        v = np.sort(np.asarray(gains.vertices_rad, dtype=float))
+        headings_rad = (float(v[0]),) if v.size == 1 else (float(v[0]), float(0.5 * (v[0] + v[1])))
+    rng = np.random.default_rng(seed)
+    per = seconds / len(headings_rad)
+    n_gos = len(gains.monitored_sensors)
+    rms_ch = None
+    if with_means and cfg.rms_states is not None:
+        rms_ch = mean_channel_mask(gains, cfg.rms_states).astype(float)
+        if not rms_ch.any(axis=1).all():
+            raise ValueError(f"rms_states {cfg.rms_states} leave a GOS residual without channel")
+    worst = np.zeros(n_gos)
+    runs = []
+    for psi in headings_rad:
+        s, m = _fault_free_run(gains, per, rng, cfg, sigma, disturbance_amplitude, psi, kind,
+                               means=with_means, rms_channels=rms_ch)
+        worst = np.maximum(worst, np.percentile(s, cfg.percentile, axis=0))
+        if m is not None:
+            runs.append(m)
+    thr = tuple(float(cfg.margin * w) for w in worst)
+    log.info("calibrated GOS thresholds %s", dict(zip(gains.monitored_sensors,
+                                                      (round(t, 3) for t in thr))))
+    if not with_means:
+        return Calibration(thr)
+    mask = mean_channel_mask(gains, cfg.mean_states)
+    if not mask.any(axis=1).all():
+        raise ValueError(f"mean_states {cfg.mean_states} leave a GOS residual without channel")
+    scale = np.max([np.percentile(m, cfg.percentile, axis=0) for m in runs], axis=0)
+    weights = np.where(mask & (scale > 0), 1.0 / np.where(scale > 0, scale, 1.0), 0.0)
+    mworst = np.max([np.percentile((m * weights).max(axis=2), cfg.percentile, axis=0)
+                     for m in runs], axis=0)
+    mthr = tuple(float(cfg.margin * w) for w in mworst)
+    log.info("calibrated GOS moving-mean thresholds %s (channels %s)",
+             dict(zip(gains.monitored_sensors, (round(t, 3) for t in mthr))),
+             [gains.channel_names[c] for c in np.flatnonzero(mask.any(axis=0))])
+    return Calibration(thr, tuple(tuple(float(w) for w in row) for row in weights), mthr,
+                       None if rms_ch is None else tuple(tuple(float(w) for w in row)
+                                                         for row in rms_ch))
 
 
 def calibrate_thresholds(gains: Gains, seconds: float = 60.0, seed: int = 0,
@@ -470,10 +850,11 @@ def calibrate_thresholds(gains: Gains, seconds: float = 60.0, seed: int = 0,
                          disturbance_amplitude: float = 0.0,
                          headings_rad: Sequence[float] | None = None,
                          residual_kind: str | None = None) -> tuple[float, ...]:
-    """Alarm thresholds per GOS residual from a fault-free linear simulation of the bank.
+    """Alarm thresholds of the moving-RMS statistic per GOS residual (fault-free simulation).
 
     ``threshold_k = config.margin x percentile(config.percentile) of the statistic of
-    residual k`` (module docstring), maximised over the headings.
+    residual k`` (module docstring), maximised over the headings.  :func:`calibrate` does
+    the same and, from the same run, the moving-mean statistic.
 
     Parameters
     ----------
@@ -494,35 +875,27 @@ def calibrate_thresholds(gains: Gains, seconds: float = 60.0, seed: int = 0,
     -------
     tuple of float, one per ``gains.monitored_sensors``.
     """
-    from companion.estimation import DEFAULT_RESIDUAL_KIND
-
-    cfg = config or DecisionConfig(sample_time_s=gains.sample_time_s)
-    kind = residual_kind or DEFAULT_RESIDUAL_KIND
-    sigma = np.array([float((noise_std or {}).get(c["name"], c["noise_std"]))
-                      for c in gains.channels])
-    if headings_rad is None:
-        v = np.sort(np.asarray(gains.vertices_rad, dtype=float))
-        headings_rad = (float(v[0]),) if v.size == 1 else (float(v[0]), float(0.5 * (v[0] + v[1])))
-    rng = np.random.default_rng(seed)
-    per = seconds / len(headings_rad)
-    worst = np.zeros(len(gains.monitored_sensors))
-    for psi in headings_rad:
-        s = _fault_free_statistics(gains, per, rng, cfg, sigma, disturbance_amplitude, psi, kind)
-        worst = np.maximum(worst, np.percentile(s, cfg.percentile, axis=0))
-    thr = tuple(float(cfg.margin * w) for w in worst)
-    log.info("calibrated GOS thresholds %s", dict(zip(gains.monitored_sensors,
-                                                      (round(t, 3) for t in thr))))
-    return thr
+    return calibrate(gains, seconds, seed, config, noise_std, disturbance_amplitude,
+                     headings_rad, residual_kind, means=False).thresholds
 
 
 def decision_from_gains(gains: Gains, config: DecisionConfig | None = None,
                         seconds: float = 60.0, seed: int = 0,
                         **calibration: object) -> FaultDecision:
-    """A :class:`FaultDecision` for ``gains``, calibrating thresholds if the config has none."""
+    """A :class:`FaultDecision` for ``gains``, calibrating what the config leaves unset.
+
+    Thresholds (and, for ``statistic="max"``, the moving-mean weights and thresholds) come
+    from one :func:`calibrate` run.
+    """
     cfg = config or DecisionConfig()
     cfg = replace(cfg, sample_time_s=gains.sample_time_s)
+    # Given thresholds are used as they are (with the mean part only if given as well).
+    need_mean = cfg.statistic == "max" and cfg.mean_thresholds is None
     if cfg.thresholds is None:
-        cfg = replace(cfg, thresholds=calibrate_thresholds(gains, seconds, seed, cfg,
-                                                           **calibration))  # type: ignore[arg-type]
+        cal = calibrate(gains, seconds, seed, cfg, means=need_mean,
+                        **calibration)  # type: ignore[arg-type]
+        cfg = replace(cfg, thresholds=cal.thresholds)
+        if need_mean:
+            cfg = replace(cfg, mean_weights=cal.mean_weights, mean_thresholds=cal.mean_thresholds,
+                          rms_channels=cal.rms_channels)
     return FaultDecision(gains.monitored_sensors, cfg)
-

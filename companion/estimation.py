@@ -280,6 +280,12 @@ class ObserverBank:
         return self.residual_norm[self._gos_index]
 
     @property
+    def gos_residual(self) -> np.ndarray:
+        """(n_gos, n_y) weighted residual vectors of the GOS observers (monitored_sensors
+        order, 14-channel layout, zero where the observer does not use a channel)."""
+        return self.residual[self._gos_index]
+
+    @property
     def schedule_source(self) -> str:
         """``"own"`` or the name of the observer whose psi estimate schedules the bank."""
         return "own" if self._sched is None else self.names[self._sched]

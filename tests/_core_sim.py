@@ -81,7 +81,10 @@ def simulate(gains: Gains, af: Airframe, seconds: float, x0: np.ndarray, xhat0: 
             y = fault(t, y)
         y[psi_ch] = wrap_pi(y[psi_ch])
         bank.correct(y)
-        diag = decision.update(t, bank.gos_residual_norm) if decision is not None else None
+        diag = decision.update(t, bank.gos_residual_norm,
+                               bank.gos_residual if getattr(decision, "uses_residual_vectors",
+                                                            False) else None) \
+            if decision is not None else None
         xs = sel.update(diag, bank)
         cmd = trk.step(xs, reference(t))
         bank.propagate(cmd.U - u0)

@@ -12,7 +12,8 @@ import pytest
 from _fixture_gains import fixture_gains  # noqa: F401  (pytest fixture)
 from companion.decision import (AMBIGUOUS, DETECTED, ISOLATED, LINK_LOST, NOMINAL,
                                 SENSOR_INVALID, STATES, DecisionConfig, FaultDecision,
-                                ResidualFilter, calibrate_thresholds, consistent_sensors,
+                                MeanFilter, ResidualFilter, calibrate_thresholds,
+                                consistent_sensors,
                                 decision_from_gains, incidence_matrix, match_pattern)
 
 SENSORS = ("x", "y", "z", "psi")
@@ -216,3 +217,140 @@ def test_calibrated_thresholds_no_false_alarm_on_fresh_noise(fixture_gains):
                                np.array([c["noise_std"] for c in fixture_gains.channels]),
                                0.0, 0.3, "peak")
     assert (s.max(axis=0) < 0.5 * np.array(dec.thresholds)).all()
+
+
+# --------------------------------------------------------------------------- moving mean
+def _white(seconds: float, seed: int, n_y: int = 6) -> np.ndarray:
+    """(steps, 4, n_y) unit white noise: the weighted residual vectors of a healthy bank."""
+    rng = np.random.default_rng(seed)
+    return rng.standard_normal((int(round(seconds / DT)), len(SENSORS), n_y))
+
+
+def _norms(vectors: np.ndarray) -> np.ndarray:
+    return np.abs(vectors).max(axis=2)                     # the bank's "peak" residual norm
+
+
+def _mean_decision(n_y: int = 6) -> FaultDecision:
+    """Statistic "max" on synthetic white residual vectors, thresholds by the module's rule
+    (3 x P99.9 of each statistic on a noise-only run), channel weights 1."""
+    cal = _white(40.0, seed=0, n_y=n_y)
+    warm = int(2.0 / DT)
+    rms = ResidualFilter(4, DT, 0.2)
+    mean = MeanFilter(np.ones((4, n_y)), DT, 0.2)
+    s_r = np.array([rms.update(v) for v in _norms(cal)])[warm:]
+    s_m = np.array([mean.update(v).copy() for v in cal])[warm:]
+    cfg = DecisionConfig(sample_time_s=DT,
+                         thresholds=tuple(3.0 * np.percentile(s_r, 99.9, axis=0)),
+                         mean_weights=tuple((1.0,) * n_y for _ in SENSORS),
+                         mean_thresholds=tuple(3.0 * np.percentile(s_m, 99.9, axis=0)))
+    return FaultDecision(SENSORS, cfg)
+
+
+def _run_vectors(dec: FaultDecision, vectors: np.ndarray):
+    norms = _norms(vectors)
+    return [dec.update(k * DT, norms[k], vectors[k]) for k in range(len(vectors))]
+
+
+def test_mean_filter_constant_median_and_nonfinite():
+    f = MeanFilter(np.array([[1.0, 1.0], [0.0, 2.0]]), DT, 0.2)
+    for _ in range(2000):
+        s = f.update(np.array([[-0.7, 0.2], [5.0, float("nan")]]))
+    np.testing.assert_allclose(f.mean, [[-0.7, 0.2], [5.0, 0.0]], atol=1e-6)
+    np.testing.assert_allclose(s, [0.7, 0.0], atol=1e-6)       # weight 0 drops channel 0
+    g = MeanFilter(np.ones((1, 1)), DT, 0.2)
+    out = [g.update(np.array([[v]]))[0] for v in [0.5] * 50 + [1e6] + [0.5] * 50]
+    assert max(out) < 0.5 + 1e-12                              # a single spike is removed
+    g.restart()
+    assert g.statistic[0] == 0.0
+
+
+@pytest.mark.parametrize("k_sigma", [2.0, 3.0])
+def test_mean_statistic_detects_a_small_bias_that_rms_misses(k_sigma):
+    """A bias of k sigma in one channel of every residual but the faulty sensor's: below the
+    moving RMS's threshold (about 5 sigma here: the noise, not the bias, sets it), isolated
+    by the moving mean (its threshold is about 1.2 sigma: tau = 0.2 s averages 100 samples)."""
+    dec = _mean_decision()
+    v = _white(8.0, seed=5)
+    k = SENSORS.index("z")
+    v[int(4.0 / DT):, [j for j in range(4) if j != k], 2] += k_sigma
+    out = _run_vectors(dec, v)
+    assert all(d.state == NOMINAL for d in out if d.t_s < 4.0)
+    last = out[-1]
+    assert (last.state, last.sensor) == (ISOLATED, "z")
+    first = next(d.t_s for d in out if d.state != NOMINAL)
+    assert first - 4.0 < (0.3 if k_sigma >= 3.0 else 0.6)
+    # the moving RMS alone stays below its threshold
+    rms = ResidualFilter(4, DT, 0.2)
+    s = np.array([rms.update(n) for n in _norms(v)])
+    assert (s[int(4.0 / DT):].max(axis=0) < np.array(dec.thresholds)).all()
+
+
+def test_mean_statistic_noise_alone_does_not_alarm():
+    dec = _mean_decision()
+    out = _run_vectors(dec, _white(30.0, seed=11))
+    assert all(d.state == NOMINAL and not any(d.fired) for d in out)
+    stats = np.array([d.statistics for d in out if d.t_s > 4.0])
+    assert (stats.max(axis=0) < 0.6 * np.array(dec.thresholds)).all()
+
+
+def test_mean_statistic_single_spike_does_not_alarm():
+    dec = _mean_decision()
+    v = _white(6.0, seed=2)
+    v[int(4.0 / DT)] = 1e6
+    v[int(5.0 / DT), :, 0] = -1e6
+    assert all(d.state == NOMINAL and not any(d.fired) for d in _run_vectors(dec, v))
+
+
+def test_mean_statistic_keeps_the_rms_sensitivity():
+    """An oscillating fault (zero mean) still fires through the RMS part of "max"."""
+    dec = _mean_decision()
+    v = _white(8.0, seed=6)
+    t = np.arange(len(v)) * DT
+    osc = 8.0 * np.sin(2 * np.pi * 5.0 * t)        # 5 Hz, averages out in the moving mean
+    for j in range(4):
+        if j != SENSORS.index("x"):
+            v[int(4.0 / DT):, j, 0] += osc[int(4.0 / DT):]
+    last = _run_vectors(dec, v)[-1]
+    assert (last.state, last.sensor) == (ISOLATED, "x")
+
+
+def test_mean_statistic_needs_the_vectors_and_both_settings():
+    dec = _mean_decision()
+    assert dec.uses_residual_vectors
+    with pytest.raises(ValueError):
+        dec.update(0.0, [0.3] * 4)
+    with pytest.raises(ValueError):
+        DecisionConfig(thresholds=THR, mean_thresholds=THR)              # weights missing
+    with pytest.raises(ValueError):
+        DecisionConfig(statistic="mean-ish")
+    rms_only = FaultDecision(SENSORS, DecisionConfig(sample_time_s=DT, thresholds=THR))
+    assert not rms_only.uses_residual_vectors                # not calibrated: moving RMS only
+
+
+def test_calibration_of_the_mean_statistic(fixture_gains):
+    from companion.decision import calibrate, mean_channel_mask
+
+    a = calibrate(fixture_gains, seconds=8.0, seed=4)
+    b = calibrate(fixture_gains, seconds=8.0, seed=4)
+    assert a == b
+    # without the mean part: the moving RMS of the bank's norm over every channel
+    assert calibrate(fixture_gains, seconds=8.0, seed=4, means=False).thresholds == \
+        calibrate_thresholds(fixture_gains, seconds=8.0, seed=4)
+    # with it: the moving RMS of the peak over the channels of x, y, z, psi
+    rms_ch = np.array(a.rms_channels)
+    assert ((rms_ch > 0) == mean_channel_mask(fixture_gains, ("x", "y", "z", "psi"))).all()
+    w = np.array(a.mean_weights)
+    mask = mean_channel_mask(fixture_gains, DecisionConfig().mean_states)
+    assert ((w > 0) == mask).all()
+    names = fixture_gains.channel_names
+    used = {names[c] for c in np.flatnonzero(mask.any(axis=0))}
+    assert used == {c["name"] for c in fixture_gains.channels if c["state"] in ("x", "y", "z")}
+    for k, s in enumerate(fixture_gains.monitored_sensors):   # observer no_s ignores s
+        assert not mask[k, names.index(s)]
+    c = calibrate(fixture_gains, seconds=8.0, seed=4, config=DecisionConfig(margin=1.5))
+    assert np.allclose(np.array(a.mean_thresholds) / np.array(c.mean_thresholds), 2.0)
+    dec = decision_from_gains(fixture_gains, seconds=8.0, seed=4)
+    assert dec.uses_residual_vectors and dec.config.mean_thresholds == a.mean_thresholds
+    assert dec.thresholds == a.thresholds and dec.config.rms_channels == a.rms_channels
+    assert not decision_from_gains(fixture_gains, DecisionConfig(statistic="rms"),
+                                   seconds=8.0, seed=4).uses_residual_vectors

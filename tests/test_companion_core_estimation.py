@@ -240,3 +240,59 @@ def test_incidence_matrix_numerically(any_gains, sensor):
             np.testing.assert_allclose(faulty[:, j], free[:, j], rtol=1e-9, atol=1e-9)
         else:
             assert faulty[after, j].max() > 2.0 * free[after, j].max(), (sensor, s_j)
+
+
+def test_gos_residual_is_the_gos_rows(fixture_gains):
+    bank = ObserverBank(fixture_gains, PAPER_X0)
+    bank.correct(bank.C @ PAPER_X0 + 0.05)
+    np.testing.assert_array_equal(bank.gos_residual, bank.residual[bank.gos_index])
+    np.testing.assert_allclose(np.abs(bank.gos_residual).max(axis=1), bank.gos_residual_norm)
+
+
+def _decided_hover(g, dec, bias_sigma: float, seed: int, seconds: float = 10.0,
+                   t_fault: float = 5.0, channel: str = "z"):
+    """Linear hover, channel noise, a bias of ``bias_sigma`` channel sigmas from t_fault."""
+    from design.conventions import N_STATE
+
+    rng = np.random.default_rng(seed)
+    bank = ObserverBank(g, np.zeros(N_STATE))
+    sig = noise_std(g)
+    ic = g.channel_names.index(channel)
+    out = []
+    for k in range(int(round(seconds / g.sample_time_s))):
+        t = k * g.sample_time_s
+        y = rng.standard_normal(len(sig)) * sig
+        if t >= t_fault:
+            y[ic] += bias_sigma * sig[ic]
+        bank.correct(y)
+        out.append(dec.update(t, bank.gos_residual_norm, bank.gos_residual))
+        bank.propagate(np.zeros(4))
+    return out
+
+
+def test_moving_mean_isolates_a_z_bias_the_rms_statistic_misses(fixture_gains):
+    """Bank-driven: a 6-sigma z bias, which the observers partly absorb (z has two sources),
+    is isolated by the default statistic ("max"); the moving-RMS statistic alone stays
+    below half its threshold."""
+    from companion.decision import DecisionConfig, decision_from_gains
+
+    g = fixture_gains
+    dec = decision_from_gains(g, seconds=20.0, seed=0)
+    assert dec.uses_residual_vectors
+    out = _decided_hover(g, dec, 6.0, seed=3)
+    assert all(d.state == "nominal" for d in out if d.t_s < 5.0)
+    assert (out[-1].state, out[-1].sensor) == ("isolated", "z")
+    rms = decision_from_gains(g, DecisionConfig(statistic="rms"), seconds=20.0, seed=0)
+    out_r = _decided_hover(g, rms, 6.0, seed=3)
+    assert all(d.state == "nominal" for d in out_r)
+    late = np.array([d.statistics for d in out_r if d.t_s > 5.0])
+    assert (late.max(axis=0) < 0.5 * np.array(rms.thresholds)).all()
+
+
+def test_moving_mean_no_false_alarm_on_fresh_noise(fixture_gains):
+    from companion.decision import decision_from_gains
+
+    g = fixture_gains
+    dec = decision_from_gains(g, seconds=20.0, seed=0)
+    out = _decided_hover(g, dec, 0.0, seed=17, seconds=20.0)
+    assert all(d.state == "nominal" and not any(d.fired) for d in out)
