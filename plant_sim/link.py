@@ -40,10 +40,9 @@ from typing import Any
 os.environ.setdefault("MAVLINK20", "1")  # before mavutil is imported: MAVLink 2 framing
 
 from pymavlink import mavutil
-
-from design.mavlink_signing import configure_signing, load_signing_key  # noqa: F401
 from pymavlink.dialects.v20 import common as mavlink2
 
+from design.mavlink_signing import configure_signing, load_signing_key  # noqa: F401
 from plant_sim.errors import CommandError, LockstepTimeoutError, PeerTimeoutError
 from plant_sim.logs import TlogWriter
 from plant_sim.physics import hover_command, validate_command
@@ -182,6 +181,11 @@ class MavlinkLink:
             self.stats.tx_errors += 1
             log.debug("cannot pack %s: %s", msg.get_type(), exc)
             return None
+        return self._sent(buf, t_us)
+
+    def _sent(self, buf: bytes, t_us: int) -> bytes:
+        """Book-keeping of a packed message: next sequence number, counter, tlog."""
+        mav = self.mav
         mav.seq = (mav.seq + 1) % 256
         self.stats.tx_packets += 1
         if self.tlog is not None:
@@ -197,11 +201,7 @@ class MavlinkLink:
             self.stats.tx_errors += 1
             log.debug("cannot pack %s: %s", frame.name, exc)
             return None
-        mav.seq = (mav.seq + 1) % 256
-        self.stats.tx_packets += 1
-        if self.tlog is not None:
-            self.tlog.write(self._stamp(t_us), buf)
-        return buf
+        return self._sent(buf, t_us)
 
     def _flush(self, packets: list[bytes | None], msgs: list[Any], to_gcs: bool) -> None:
         """Send packed messages as one datagram (one syscall: far cheaper than one each)."""

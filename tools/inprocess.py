@@ -56,6 +56,7 @@ from design.conventions import IZ
 from design.gains import Gains
 from design.gains import load as load_gains
 from design.measurements import output_matrix
+from plant_sim.link import encode_set
 from plant_sim.scenario import Scenario, load_scenario
 from plant_sim.session import PlantSession
 
@@ -117,20 +118,13 @@ def tick_messages(mav: Any, sset: Any, heartbeat_every: int) -> list[Any]:
     [HEARTBEAT every ``heartbeat_every`` ticks], LOCAL_POSITION_NED, ATTITUDE, HIGHRES_IMU
     (those in the sensor set), SYSTEM_TIME (time_unix_usec 0, time_boot_ms = t_k) marker.
     """
-    msgs = []
+    msgs = encode_set(mav, sset)
     if sset.tick % heartbeat_every == 0:
-        msgs.append(mav.heartbeat_encode(mavlink2.MAV_TYPE_QUADROTOR,
-                                         mavlink2.MAV_AUTOPILOT_GENERIC,
-                                         mavlink2.MAV_MODE_FLAG_HIL_ENABLED
-                                         | mavlink2.MAV_MODE_FLAG_SAFETY_ARMED, 0,
-                                         mavlink2.MAV_STATE_ACTIVE))
-    if sset.local_position_ned is not None:
-        msgs.append(mav.local_position_ned_encode(*sset.local_position_ned))
-    if sset.attitude is not None:
-        msgs.append(mav.attitude_encode(*sset.attitude))
-    if sset.highres_imu is not None:
-        msgs.append(mav.highres_imu_encode(*sset.highres_imu))
-    msgs.append(mav.system_time_encode(0, sset.t_us // 1000))
+        msgs.insert(0, mav.heartbeat_encode(mavlink2.MAV_TYPE_QUADROTOR,
+                                            mavlink2.MAV_AUTOPILOT_GENERIC,
+                                            mavlink2.MAV_MODE_FLAG_HIL_ENABLED
+                                            | mavlink2.MAV_MODE_FLAG_SAFETY_ARMED, 0,
+                                            mavlink2.MAV_STATE_ACTIVE))
     return msgs
 
 
