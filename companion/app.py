@@ -294,7 +294,7 @@ class Core:
                 and motors.max() <= self._wire_max):
             # The plant would reject this command (and a lockstep plant would stop): send
             # the nearest acceptable one and propagate the bank with what is applied.
-            F = desaturate(np.asarray(cmd.U_demand if hasattr(cmd, "U_demand") else U),
+            F = desaturate(np.asarray(cmd.U_demand),
                            self._alloc, self._wire_max * self._f_max)
             motors = F / self._f_max
             U = self._mixer @ F

@@ -424,6 +424,26 @@ def _valid_controls(m: Any, session: PlantSession) -> tuple[float, float, float,
         return None
 
 
+def _accept_command(m: Any, session: PlantSession, stats: Any,
+                    t_us: int | None = None) -> tuple[float, float, float, float] | None:
+    """The motor command of a received message, or None (counted: stale, invalid, ok).
+
+    ``t_us``: in lockstep, the tick the command must answer; None in real time (any fresh
+    command is taken, the last one held).
+    """
+    if m.get_type() != "HIL_ACTUATOR_CONTROLS":
+        return None
+    if t_us is not None and m.time_usec != t_us:
+        stats.rx_commands_stale += 1
+        return None
+    c = _valid_controls(m, session)
+    if c is None:
+        stats.rx_commands_invalid += 1
+        return None
+    stats.rx_commands_ok += 1
+    return c
+
+
 def run_lockstep(session: PlantSession, link: MavlinkLink, command_timeout_s: float,
                  peer_timeout_s: float, stop: threading.Event) -> None:
     """Lockstep loop (see module docstring).  Raises LockstepTimeoutError / PeerTimeoutError.
@@ -452,18 +472,10 @@ def run_lockstep(session: PlantSession, link: MavlinkLink, command_timeout_s: fl
             msgs = link.poll(min(remaining, 0.2))
             stats.wait_s += time.monotonic() - tw
             for m in msgs:
-                if m.get_type() != "HIL_ACTUATOR_CONTROLS":
-                    continue
-                if m.time_usec != t_us:
-                    stats.rx_commands_stale += 1
-                    continue
-                c = _valid_controls(m, session)
-                if c is None:
-                    stats.rx_commands_invalid += 1
-                    continue
-                stats.rx_commands_ok += 1
-                cmd = c
-                break
+                c = _accept_command(m, session, stats, t_us)
+                if c is not None:
+                    cmd = c
+                    break
         session.apply(cmd, CMD_FRESH)
 
 
@@ -517,14 +529,9 @@ def run_realtime(session: PlantSession, link: MavlinkLink, speed: float, peer_ti
             if now >= deadline:
                 break
             for m in link.poll(deadline - now):
-                if m.get_type() != "HIL_ACTUATOR_CONTROLS":
-                    continue
-                c = _valid_controls(m, session)
-                if c is None:
-                    stats.rx_commands_invalid += 1
-                    continue
-                stats.rx_commands_ok += 1
-                fresh, last_cmd_wall = c, time.monotonic()
+                c = _accept_command(m, session, stats)
+                if c is not None:
+                    fresh, last_cmd_wall = c, time.monotonic()
         if now - deadline > 0.1:
             # Far behind the wall clock (slow machine, debugger): re-anchor instead of
             # racing through ticks to catch up.

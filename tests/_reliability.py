@@ -23,7 +23,7 @@ import socket
 import sys
 import threading
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Callable
 
@@ -192,6 +192,24 @@ def _drop_late_references(text: str, duration_s: float) -> str:
                 continue
         keep.append(b)
     return "".join(keep)
+
+
+def start_realtime_pair(procs: list, scn: Path, plant_port: int, companion_port: int,
+                        gains: Path, tmp_path: Path) -> tuple[Any, Any]:
+    """Start plant (``plant_port``) and companion (to ``companion_port``, e.g. a proxy) in
+    real time, each in its own process group appended to ``procs``; logs in ``tmp_path``."""
+    from tools.bench import companion_command, plant_command, start_group
+
+    plant = start_group(plant_command(str(scn), plant_port, "--realtime", "--log-dir",
+                                      str(tmp_path / "plant"), "--peer-timeout-s", "60",
+                                      "--log-level", "WARNING"), tmp_path / "plant.log")
+    procs.append(plant)
+    comp = start_group(companion_command(gains, str(scn), companion_port, "--realtime",
+                                         "--no-zenoh", "--log-dir", str(tmp_path / "comp"),
+                                         "--max-duration-s", "120", "--log-level", "warning"),
+                       tmp_path / "comp.log")
+    procs.append(comp)
+    return plant, comp
 
 
 def read_csv(path: Path) -> list[dict[str, str]]:

@@ -28,9 +28,9 @@ import pytest
 from pymavlink.dialects.v20 import common as mavlink2
 from pymavlink.generator.mavcrc import x25crc
 
-from _reliability import UdpProxy, all_finite, read_csv, read_json, write_scenario
-from tools.bench import (companion_command, free_udp_port, plant_command, process_groups,
-                         start_group, stop_group, wait_for_file)
+from _reliability import (UdpProxy, all_finite, read_csv, read_json, start_realtime_pair,
+                          write_scenario)
+from tools.bench import free_udp_port, process_groups, stop_group
 
 pytestmark = [pytest.mark.integration, pytest.mark.timeout(240)]
 
@@ -134,15 +134,8 @@ def test_garbage_both_ports_while_flying(tmp_path: Path, paper_gains_path: Path)
     stop = threading.Event()
     injected: dict[str, int] = {}
     with process_groups() as procs:
-        plant = start_group(plant_command(str(scn), port, "--realtime", "--log-dir",
-                                          str(tmp_path / "plant"), "--peer-timeout-s", "60",
-                                          "--log-level", "WARNING"), tmp_path / "plant.log")
-        procs.append(plant)
-        comp = start_group(companion_command(paper_gains_path, str(scn), proxy.listen_port,
-                                             "--realtime", "--no-zenoh", "--log-dir",
-                                             str(tmp_path / "comp"), "--max-duration-s", "120",
-                                             "--log-level", "warning"), tmp_path / "comp.log")
-        procs.append(comp)
+        plant, comp = start_realtime_pair(procs, scn, port, proxy.listen_port,
+                                          paper_gains_path, tmp_path)
         # Inject once the vehicle flies (the companion's first datagram reached the proxy).
         t_end = time.monotonic() + 60
         while proxy.companion_addr is None and time.monotonic() < t_end:

@@ -32,10 +32,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from _reliability import UdpProxy, all_finite, read_csv, read_json, write_scenario
+from _reliability import (UdpProxy, all_finite, read_csv, read_json, start_realtime_pair,
+                          write_scenario)
 from tools import metrics
-from tools.bench import (companion_command, free_udp_port, plant_command, process_groups,
-                         start_group, stop_group)
+from tools.bench import free_udp_port, process_groups, stop_group
 
 pytestmark = [pytest.mark.integration, pytest.mark.timeout(240)]
 
@@ -67,15 +67,8 @@ def test_loss_and_delay_realtime(tmp_path: Path, paper_gains_path: Path) -> None
     proxy = UdpProxy(port, drop=drop_down, drop_up=drop_up, delay_s=0.002, jitter_s=0.002,
                      seed=3).start()
     with process_groups() as procs:
-        plant = start_group(plant_command(str(scn), port, "--realtime", "--log-dir",
-                                          str(tmp_path / "plant"), "--peer-timeout-s", "60",
-                                          "--log-level", "WARNING"), tmp_path / "plant.log")
-        procs.append(plant)
-        comp = start_group(companion_command(paper_gains_path, str(scn), proxy.listen_port,
-                                             "--realtime", "--no-zenoh", "--log-dir",
-                                             str(tmp_path / "comp"), "--max-duration-s", "120",
-                                             "--log-level", "warning"), tmp_path / "comp.log")
-        procs.append(comp)
+        plant, comp = start_realtime_pair(procs, scn, port, proxy.listen_port,
+                                          paper_gains_path, tmp_path)
         plant.wait(timeout=DURATION_S * 4 + 60)
         stop_group(comp)
         proxy.close()
