@@ -231,7 +231,7 @@ class Assembler:
         self._pending_ms: int | None = None
         self._pending_t_us: int | None = None
         self._pending_msgs: list[str] = []
-        self._pending_mag: np.ndarray | None = None
+        self._pending_mag: tuple[float, float, float] | None = None
         self._pending_att_ok = False
         self._last_att: tuple[int, float, float] | None = None  # (t_us, theta, phi)
         self._sensor_last_s: dict[str, float | None] = {s: None for s in _S_CHANNELS}
@@ -407,7 +407,7 @@ class Assembler:
             oks = [(v - v == 0.0 and abs(v) <= lm) or self._field_ok(mt, n, v, lm)
                    for n, v in zip(("xmag", "ymag", "zmag"), mag)]
             if all(oks):
-                v = np.array([sign * mag[j] for j, sign in FRD_TO_FLU_MAP])
+                v = tuple(sign * mag[j] for j, sign in FRD_TO_FLU_MAP)
                 if math.sqrt(mag[0] ** 2 + mag[1] ** 2 + mag[2] ** 2) < lim.mag_min_norm_gauss:
                     self.counters.count("out_of_range", f"{mt}.mag_norm")
                 else:

@@ -184,7 +184,12 @@ def heading_from_mag(mag_flu: np.ndarray, theta: float, phi: float,
     Levels the measured field with the (measured) pitch and roll, then compares its
     horizontal direction with the horizontal direction of ``earth_field_enu``.
     """
-    m = np.asarray(mag_flu, dtype=float)
-    level = rot_y(theta) @ (rot_x(phi) @ m)  # body vector expressed in the yaw-only frame
+    # level = Ry(theta) Rx(phi) m, the body vector expressed in the yaw-only frame, written
+    # out in scalars (only its horizontal components are needed; called once per tick).
+    m0, m1, m2 = float(mag_flu[0]), float(mag_flu[1]), float(mag_flu[2])
+    cph, sph = math.cos(phi), math.sin(phi)
+    cth, sth = math.cos(theta), math.sin(theta)
+    level_y = cph * m1 - sph * m2
+    level_x = cth * m0 + sth * (sph * m1 + cph * m2)
     beta = math.atan2(float(earth_field_enu[1]), float(earth_field_enu[0]))
-    return float(wrap_pi(beta - math.atan2(level[1], level[0])))
+    return (beta - math.atan2(level_y, level_x) + math.pi) % (2.0 * math.pi) - math.pi

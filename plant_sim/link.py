@@ -256,13 +256,7 @@ class MavlinkLink:
             packets = []
             if heartbeat_state is not None:
                 packets.append(self._pack(self.heartbeat_msg(heartbeat_state), t_us))
-            if sset.local_position_ned is not None:
-                packets.append(pf(FRAME_LOCAL_POSITION_NED, sset.local_position_ned, t_us))
-            if sset.attitude is not None:
-                packets.append(pf(FRAME_ATTITUDE, sset.attitude, t_us))
-            if sset.highres_imu is not None:
-                packets.append(pf(FRAME_HIGHRES_IMU, sset.highres_imu, t_us))
-            packets.append(pf(FRAME_SYSTEM_TIME, (0, t_us // 1000), t_us))
+            packets.extend(pf(frame, values, t_us) for frame, values in set_frames(sset))
             self._flush(packets, [], to_gcs)
             return
         msgs = encode_set(self.mav, sset)
@@ -399,6 +393,24 @@ FRAME_LOCAL_POSITION_NED = FixedFrame(mavlink2.MAVLink_local_position_ned_messag
 FRAME_ATTITUDE = FixedFrame(mavlink2.MAVLink_attitude_message)
 FRAME_HIGHRES_IMU = FixedFrame(mavlink2.MAVLink_highres_imu_message, (0,))   # id = 0
 FRAME_SYSTEM_TIME = FixedFrame(mavlink2.MAVLink_system_time_message)
+
+
+def set_frames(sset: SensorSet) -> list[tuple[FixedFrame, tuple]]:
+    """The unsigned wire form of one sensor set: (frame, field values) in wire order.
+
+    LOCAL_POSITION_NED, ATTITUDE, HIGHRES_IMU (those in the set), then the SYSTEM_TIME
+    marker (time_unix_usec 0, time_boot_ms = t_k): the same messages as :func:`encode_set`,
+    for :meth:`FixedFrame.pack` (``MavlinkLink.send_set`` and ``tools.inprocess``).
+    """
+    frames = []
+    if sset.local_position_ned is not None:
+        frames.append((FRAME_LOCAL_POSITION_NED, sset.local_position_ned))
+    if sset.attitude is not None:
+        frames.append((FRAME_ATTITUDE, sset.attitude))
+    if sset.highres_imu is not None:
+        frames.append((FRAME_HIGHRES_IMU, sset.highres_imu))
+    frames.append((FRAME_SYSTEM_TIME, (0, sset.t_us // 1000)))
+    return frames
 
 
 def encode_set(mav: Any, sset: SensorSet) -> list[Any]:

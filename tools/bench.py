@@ -251,9 +251,9 @@ class PlantHarness:
         self.sock.close()
 
     def _datagram(self, sset: Any) -> bytes:
-        from tools.inprocess import pack_messages, tick_messages
+        from tools.inprocess import tick_packets
 
-        return b"".join(pack_messages(self.enc, tick_messages(self.enc, sset, self.hb_every)))
+        return b"".join(tick_packets(self.enc, sset, self.hb_every))
 
     def wait_peer(self, timeout_s: float) -> bool:
         """Wait for the companion's first datagram (its HEARTBEAT); True if it came."""

@@ -56,7 +56,7 @@ from design.conventions import IZ
 from design.gains import Gains
 from design.gains import load as load_gains
 from design.measurements import output_matrix
-from plant_sim.link import encode_set
+from plant_sim.link import encode_set, set_frames
 from plant_sim.scenario import Scenario, load_scenario
 from plant_sim.session import PlantSession
 
@@ -112,6 +112,14 @@ class LoopResult:
 
 
 # --------------------------------------------------------------------------- the plant's packets
+def heartbeat_message(mav: Any) -> Any:
+    """The plant's HEARTBEAT while flying (quadrotor, HIL enabled, armed, active), encoded."""
+    return mav.heartbeat_encode(mavlink2.MAV_TYPE_QUADROTOR, mavlink2.MAV_AUTOPILOT_GENERIC,
+                                mavlink2.MAV_MODE_FLAG_HIL_ENABLED
+                                | mavlink2.MAV_MODE_FLAG_SAFETY_ARMED, 0,
+                                mavlink2.MAV_STATE_ACTIVE)
+
+
 def tick_messages(mav: Any, sset: Any, heartbeat_every: int) -> list[Any]:
     """A tick's messages in :meth:`plant_sim.link.MavlinkLink.send_set` order (encoded).
 
@@ -120,11 +128,7 @@ def tick_messages(mav: Any, sset: Any, heartbeat_every: int) -> list[Any]:
     """
     msgs = encode_set(mav, sset)
     if sset.tick % heartbeat_every == 0:
-        msgs.insert(0, mav.heartbeat_encode(mavlink2.MAV_TYPE_QUADROTOR,
-                                            mavlink2.MAV_AUTOPILOT_GENERIC,
-                                            mavlink2.MAV_MODE_FLAG_HIL_ENABLED
-                                            | mavlink2.MAV_MODE_FLAG_SAFETY_ARMED, 0,
-                                            mavlink2.MAV_STATE_ACTIVE))
+        msgs.insert(0, heartbeat_message(mav))
     return msgs
 
 
@@ -138,6 +142,27 @@ def pack_messages(mav: Any, msgs: Sequence[Any]) -> list[bytes]:
     for m in msgs:
         try:
             out.append(m.pack(mav))
+        except (OverflowError, ValueError, TypeError, struct.error):
+            continue
+        mav.seq = (mav.seq + 1) % 256
+    return out
+
+
+def tick_packets(mav: Any, sset: Any, heartbeat_every: int) -> list[bytes]:
+    """The bytes :meth:`plant_sim.link.MavlinkLink.send_set` sends for a tick (unsigned).
+
+    The sensor messages and the marker are packed by the plant's own
+    :class:`plant_sim.link.FixedFrame` path (:func:`plant_sim.link.set_frames`), the
+    HEARTBEAT by pymavlink, each with the next sequence number of ``mav``; a message that
+    cannot be packed is dropped without using a sequence number, as the plant does.
+    """
+    out = []
+    if sset.tick % heartbeat_every == 0:
+        out = pack_messages(mav, [heartbeat_message(mav)])
+    sysid, compid = mav.srcSystem, mav.srcComponent
+    for frame, values in set_frames(sset):
+        try:
+            out.append(frame.pack(mav.seq, sysid, compid, values))
         except (OverflowError, ValueError, TypeError, struct.error):
             continue
         mav.seq = (mav.seq + 1) % 256
@@ -215,11 +240,12 @@ class InProcessLoop:
 
     def _deliver(self, sset: Any) -> list[Any]:
         """Measurement sets the companion assembles from this tick (normally exactly one)."""
-        msgs = self._messages(sset)
-        packets = pack_messages(self._penc, msgs)
         if self.wire:
-            decoded = self._decoder.feed(b"".join(packets))
+            decoded = self._decoder.feed(b"".join(
+                tick_packets(self._penc, sset, self._hb_every)))
         else:
+            msgs = self._messages(sset)
+            pack_messages(self._penc, msgs)     # sets each message's _msgbuf (wire bytes)
             decoded = [m for m in msgs if getattr(m, "_msgbuf", None) is not None]
         out = []
         ingest = self.assembler.ingest
