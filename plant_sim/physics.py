@@ -9,6 +9,10 @@ saturation), and each motor follows it with a first-order lag ``tau`` =
 ``F(t) = F_cmd + (F_0 - F_cmd) exp(-t / tau)``, and the RK4 stages see the thrust at their
 own times, so the motor lag costs no extra state.  Generalised inputs ``U = M F`` with the
 "+" mixer :func:`design.vehicle.mixer_matrix`.
+
+The per-step arithmetic is compiled (:mod:`plant_sim.kernels`, numba): the dynamics there are
+a bit-identical transcription of :func:`design.vehicle.dynamics`, the single source of the
+model.  A control tick is one compiled call (:meth:`Plant.advance`).
 """
 
 from __future__ import annotations
@@ -19,7 +23,8 @@ from collections.abc import Callable, Sequence
 import numpy as np
 
 from design.conventions import N_STATE
-from design.vehicle import Airframe, dynamics_list_fn, mixer_matrix, saturate_motors
+from design.vehicle import Airframe, mixer_matrix
+from plant_sim import kernels
 from plant_sim.errors import CommandError
 from plant_sim.scenario import DisturbanceSpec
 
@@ -61,6 +66,15 @@ def validate_command(controls: Sequence[float], af: Airframe) -> tuple[float, fl
     if len(controls) < 4:
         raise CommandError(f"need 4 motor commands, got {len(controls)}")
     c = (float(controls[0]), float(controls[1]), float(controls[2]), float(controls[3]))
+    c0, c1, c2, c3 = c
+    # One combined test for the usual valid command (NaN fails every comparison, inf the
+    # range or isfinite); the loop below only names the culprit.
+    if af.ignore_saturation:
+        if (math.isfinite(c0) and math.isfinite(c1) and math.isfinite(c2)
+                and math.isfinite(c3)):
+            return c
+    elif 0.0 <= c0 <= 1.0 and 0.0 <= c1 <= 1.0 and 0.0 <= c2 <= 1.0 and 0.0 <= c3 <= 1.0:
+        return c
     for i, v in enumerate(c):
         if not math.isfinite(v) or (not af.ignore_saturation and not 0.0 <= v <= 1.0):
             raise CommandError(f"motor {i + 1} command {v!r} outside "
@@ -89,100 +103,112 @@ class Plant:
     x : state (12,) at time :attr:`t_s` (a copy, numpy); psi is not wrapped (continuous).
     thrust_N : actual motor thrusts (4,) at :attr:`t_s`, N, MOTOR_NAMES order.
     thrust_cmd_N : commanded (clipped) motor thrusts (4,), N.
+
+    The arithmetic runs in :mod:`plant_sim.kernels` (compiled) on one float64 vector
+    holding state, motors and inputs (layout ``kernels.S_*``); the mixer products
+    ``U = M F`` stay numpy calls (see the kernels' module docstring).  Results are
+    bit-identical to the former pure-Python RK4 (``tests/test_plant_kernels.py``).
     """
 
     def __init__(self, af: Airframe, x0: Sequence[float], dt_s: float,
                  motor_thrust0_N: Sequence[float] | None = None) -> None:
         self.af = af
         self.dt_s = float(dt_s)
-        self.t_s = 0.0
         x0a = np.array(x0, dtype=float)
         if x0a.shape != (N_STATE,):
             raise ValueError(f"x0 must have shape ({N_STATE},), got {x0a.shape}")
-        self._x: list[float] = x0a.tolist()
-        hover = np.full(4, af.hover_thrust_N / 4.0)
-        # Motor thrusts are kept as lists of floats (the per-step lag update is 4 scalar
-        # operations, not 3 numpy calls); thrust_N / thrust_cmd_N are array views of them.
-        self._F: list[float] = (hover if motor_thrust0_N is None
-                                else np.array(motor_thrust0_N, float)).tolist()
-        self._Fc: list[float] = list(self._F)
-        self._Fc_arr: np.ndarray = np.array(self._Fc)
+        st = np.zeros(kernels.N_PLANT_STATE)
+        self._st = st
+        # Views into the one state vector the kernels update in place.
+        self._xv = st[kernels.S_X:kernels.S_X + N_STATE]
+        self._Fv = st[kernels.S_F:kernels.S_F + 4]
+        self._Fcv = st[kernels.S_FC:kernels.S_FC + 4]
+        self._U0v = st[kernels.S_U0:kernels.S_U0 + 4]
+        self._Ucv = st[kernels.S_UC:kernels.S_UC + 4]
+        self._xv[:] = x0a
+        self._Fv[:] = (np.full(4, af.hover_thrust_N / 4.0) if motor_thrust0_N is None
+                       else np.array(motor_thrust0_N, float))
+        self._Fcv[:] = self._Fv
+        self._Unowv = st[kernels.S_UNOW:kernels.S_UNOW + 4]
         self.M = mixer_matrix(af)
         self._tau = af.motor_time_constant_s
-        # exp(-t/tau) at the RK4 stage offsets 0, dt/2, dt (tau = 0: the motor jumps).
-        if self._tau > 0.0:
-            self._lag = {0.0: 1.0, 0.5 * dt_s: math.exp(-0.5 * dt_s / self._tau),
-                         dt_s: math.exp(-dt_s / self._tau)}
-        else:
-            self._lag = {0.0: 0.0, 0.5 * dt_s: 0.0, dt_s: 0.0}
-        self._a0, self._ah, self._a1 = (self._lag[0.0], self._lag[0.5 * dt_s],
-                                        self._lag[dt_s])
-        self._Uc: list[float] = (self.M @ self._Fc_arr).tolist()
-        self._U0: list[float] = (self.M @ np.array(self._F)).tolist()
-        self._dist: np.ndarray | None = None
-        self._dist_src: np.ndarray | None = None    # the array self._dist_l was taken from
-        self._dist_l: list[float] | None = None
-        # Scalar dynamics with the airframe constants bound (bit-identical to dynamics()).
-        self._f = dynamics_list_fn(af)
+        self._prm = kernels.plant_params(af, self.dt_s, self.M)
+        # The whole tick in one compiled call needs the mixer product compiled too; only
+        # where that is bit-identical to numpy's (kernels.mix_into); else numpy does it.
+        self._fast_mix = kernels.mixer_matches_numpy(self.M)
+        self._ctl = np.zeros(kernels.N_CTL, dtype=np.int64)
+        self._mix(self._Fcv, self._Ucv)
+        self._mix(self._Fv, self._U0v)
+        # st[S_UNOW] holds M F of the current thrusts while this is True (U reads it, the
+        # next set_command reuses it as U0 instead of another product).
+        self._unow_ok = False
+        # A one-row disturbance buffer for step(); a dummy row when there is none.
+        self._rd1 = np.zeros((1, N_STATE))
+
+    def _mix(self, F: np.ndarray, out: np.ndarray) -> None:
+        # numpy (OpenBLAS dgemv) like the former code: its summation order is CPU-dependent,
+        # so a compiled sum could differ in the last bit (module docstring of kernels).
+        # np.dot with out= is the same BLAS call as ``M @ F``, with less call overhead.
+        np.dot(self.M, F, out=out)
+
+    @property
+    def t_s(self) -> float:
+        """Plant time (s): the sum of the steps taken (dt added step by step)."""
+        return float(self._st[kernels.S_T])
+
+    @t_s.setter
+    def t_s(self, value: float) -> None:
+        self._st[kernels.S_T] = value
 
     @property
     def x(self) -> np.ndarray:
-        """State (12,) at :attr:`t_s`, STATE_NAMES order, SI, ENU/FLU."""
-        return np.array(self._x)
+        """State (12,) at :attr:`t_s`, STATE_NAMES order, SI, ENU/FLU (a copy)."""
+        return self._xv.copy()
 
     @x.setter
     def x(self, value: Sequence[float]) -> None:
-        self._x = [float(v) for v in value]
+        self._xv[:] = [float(v) for v in value]
 
     @property
     def thrust_N(self) -> np.ndarray:
         """Actual motor thrusts (4,) at :attr:`t_s`, N, MOTOR_NAMES order (a copy)."""
-        return np.array(self._F)
+        return self._Fv.copy()
 
     @thrust_N.setter
     def thrust_N(self, value: Sequence[float]) -> None:
-        self._F = [float(v) for v in value]
+        # As before: the lag restarts from these thrusts at the next set_command().
+        self._Fv[:] = [float(v) for v in value]
+        self._unow_ok = False
 
     @property
     def thrust_cmd_N(self) -> np.ndarray:
         """Commanded (clipped) motor thrusts (4,), N."""
-        return self._Fc_arr.copy()
+        return self._Fcv.copy()
 
     @property
     def U(self) -> np.ndarray:
         """Generalised input U = M F (4,) from the actual motor thrusts at :attr:`t_s`."""
-        return self.M @ np.array(self._F)
+        if not self._unow_ok:
+            self._Unowv[:] = self.M.dot(self._Fv)   # the same BLAS product as M @ F
+            self._unow_ok = True
+        return self._Unowv.copy()
 
     def set_command(self, commands_normalised: Sequence[float]) -> np.ndarray:
         """Set the motor command (normalised, MOTOR_NAMES order); returns the clipped thrusts (N).
 
         Values are not validated here (see :func:`validate_command`).
         """
-        cmd = np.asarray(commands_normalised, dtype=float)[:4] * self.af.thrust_max_per_motor_N
-        Fc = saturate_motors(cmd, self.af)
-        self._Fc_arr = Fc
-        self._Fc = Fc.tolist()
-        self._Uc = (self.M @ Fc).tolist()
-        self._U0 = (self.M @ np.array(self._F)).tolist()
-        return Fc
-
-    def _rhs(self, tau: float, x: list[float]) -> list[float]:
-        if self._U0 is self._Uc:   # settled (or no lag): U constant over the step
-            return self._f(x, self._Uc, self._dist_list())
-        a = self._lag[tau]
-        U0, Uc = self._U0, self._Uc
-        u = [Uc[0] + (U0[0] - Uc[0]) * a, Uc[1] + (U0[1] - Uc[1]) * a,
-             Uc[2] + (U0[2] - Uc[2]) * a, Uc[3] + (U0[3] - Uc[3]) * a]
-        return self._f(x, u, self._dist_list())
-
-    def _dist_list(self) -> list[float] | None:
-        d = self._dist
-        if d is None:
-            return None
-        if d is not self._dist_src:   # R d is held for several steps: convert it once
-            self._dist_src = d
-            self._dist_l = [float(v) for v in d]
-        return self._dist_l
+        c = commands_normalised
+        kernels.set_command(self._st, self._prm, float(c[0]), float(c[1]), float(c[2]),
+                            float(c[3]))
+        self._mix(self._Fcv, self._Ucv)
+        if self._unow_ok:   # M F of these very thrusts was computed for this tick's sensors
+            self._U0v[:] = self._Unowv
+        else:
+            self._mix(self._Fv, self._U0v)
+        # The lag starts again from the actual thrusts: the stage inputs interpolate.
+        self._st[kernels.S_SETTLED] = 0.0
+        return self._Fcv.copy()
 
     def step(self, commands_normalised: Sequence[float] | None = None,
              disturbance: np.ndarray | None = None) -> list[float]:
@@ -197,49 +223,91 @@ class Plant:
         -------
         The new state (12,) as a list (also :attr:`x`).
 
-        The RK4 of :func:`rk4_step` written out with the stage inputs computed once per
-        step (same arithmetic, same order: bit-identical to ``rk4_step(self._rhs, ...)``).
+        Classical RK4 (:func:`rk4_step`'s arithmetic) with the motor thrust of each stage
+        taken from the exact lag solution at the stage's time (compiled:
+        :func:`plant_sim.kernels.plant_steps`).
         """
         if commands_normalised is not None:
             self.set_command(commands_normalised)
-        self._dist = disturbance
-        dist = self._dist_list()
-        f = self._f
-        U0, Uc = self._U0, self._Uc
-        if U0 is Uc:
-            u0 = uh = u1 = Uc
+        self._unow_ok = False
+        if disturbance is None:
+            kernels.plant_steps(self._st, self._prm, self._rd1, False, 1, 0, 0, 1)
         else:
-            c0, c1, c2, c3 = Uc
-            e0, e1, e2, e3 = U0[0] - c0, U0[1] - c1, U0[2] - c2, U0[3] - c3
-            a = self._a0
-            u0 = [c0 + e0 * a, c1 + e1 * a, c2 + e2 * a, c3 + e3 * a]
-            a = self._ah
-            uh = [c0 + e0 * a, c1 + e1 * a, c2 + e2 * a, c3 + e3 * a]
-            a = self._a1
-            u1 = [c0 + e0 * a, c1 + e1 * a, c2 + e2 * a, c3 + e3 * a]
-        x = self._x
-        dt = self.dt_s
-        h = 0.5 * dt
-        k1 = f(x, u0, dist)
-        k2 = f([a + h * b for a, b in zip(x, k1)], uh, dist)
-        k3 = f([a + h * b for a, b in zip(x, k2)], uh, dist)
-        k4 = f([a + dt * b for a, b in zip(x, k3)], u1, dist)
-        c = dt / 6.0
-        self._x = [a + c * (b1 + 2.0 * (b2 + b3) + b4)
-                   for a, b1, b2, b3, b4 in zip(x, k1, k2, k3, k4)]
-        if self._tau > 0.0:
-            a = self._a1
-            Fc, F = self._Fc, self._F
-            self._F = [Fc[0] + (F[0] - Fc[0]) * a, Fc[1] + (F[1] - Fc[1]) * a,
-                       Fc[2] + (F[2] - Fc[2]) * a, Fc[3] + (F[3] - Fc[3]) * a]
-            # U is linear in F: advance it the same way instead of a matrix product per step.
-            self._U0 = [Uc[0] + (U0[0] - Uc[0]) * a, Uc[1] + (U0[1] - Uc[1]) * a,
-                        Uc[2] + (U0[2] - Uc[2]) * a, Uc[3] + (U0[3] - Uc[3]) * a]
-        elif U0 is not Uc:
-            self._F = list(self._Fc)
-            self._U0 = Uc
-        self.t_s += dt
-        return self._x
+            self._rd1[0] = disturbance
+            kernels.plant_steps(self._st, self._prm, self._rd1, True, 1, 0, 0, 1)
+        return self._xv.tolist()
+
+    def advance(self, n_steps: int, disturbance: DisturbanceGenerator | None,
+                first_step: int) -> np.ndarray | None:
+        """Advance ``n_steps`` physics steps in one compiled call (a control tick).
+
+        Parameters
+        ----------
+        n_steps : physics steps.
+        disturbance : the generator of ``R d`` (its :meth:`DisturbanceGenerator.at_step` is
+            honoured step by step, indices ``first_step ...``), or None for none.
+        first_step : index of the first physics step (counts from 0 at the start of the run).
+
+        Returns
+        -------
+        The disturbance ``d`` (n_d,) in effect over the first step, or None (no
+        disturbance, or disabled).  Same result as ``n_steps`` calls of
+        ``step(None, disturbance.at_step(k))``.
+        """
+        st, prm = self._st, self._prm
+        self._unow_ok = False
+        if disturbance is None or not disturbance.enabled:
+            kernels.plant_steps(st, prm, self._rd1, False, 1, 0, 0, n_steps)
+            return None
+        plan = disturbance.plan(first_step, n_steps)
+        if plan is None:
+            # Rare paths (generator used from a step that holds nothing yet): step by step.
+            d_first = None
+            for j in range(n_steps):
+                rd = disturbance.at_step(first_step + j)
+                if j == 0:
+                    d_first = disturbance.d if rd is not None else None
+                self.step(None, rd)
+            return d_first
+        rows, every, step0, next_row, d_first = plan
+        disturbance.commit(kernels.plant_steps(st, prm, rows, True, every, step0, next_row,
+                                               n_steps))
+        return d_first
+
+    def apply_tick(self, command: tuple[float, float, float, float], n_steps: int,
+                   disturbance: DisturbanceGenerator | None,
+                   first_step: int) -> np.ndarray | None:
+        """``set_command(command)`` then ``advance(n_steps, disturbance, first_step)``.
+
+        One compiled call (:func:`plant_sim.kernels.plant_tick`) where the compiled mixer
+        is bit-identical to numpy's, else the two calls.  ``command``: 4 validated
+        normalised motor commands (MOTOR_NAMES order).  Returns the ``d`` of the first
+        step, as :meth:`advance`.
+        """
+        if not self._fast_mix:
+            self.set_command(command)
+            return self.advance(n_steps, disturbance, first_step)
+        ctl = self._ctl
+        d_first = None
+        has_dist = disturbance is not None and disturbance.enabled
+        if not has_dist:
+            rows = self._rd1
+            ctl[kernels.C_HAS_DIST] = 0
+        else:
+            plan = disturbance.plan(first_step, n_steps)
+            if plan is None:
+                self.set_command(command)
+                return self.advance(n_steps, disturbance, first_step)
+            rows, ctl[kernels.C_EVERY], ctl[kernels.C_STEP0], ctl[kernels.C_NEXT_ROW], \
+                d_first = plan
+            ctl[kernels.C_HAS_DIST] = 1
+        ctl[kernels.C_N_STEPS] = n_steps
+        nxt = kernels.plant_tick(self._st, self._prm, rows, ctl, command[0], command[1],
+                                 command[2], command[3])
+        self._unow_ok = True
+        if has_dist:
+            disturbance.commit(nxt)
+        return d_first
 
 
 class DisturbanceGenerator:
@@ -269,6 +337,8 @@ class DisturbanceGenerator:
         self._phi = (math.exp(-ts / spec.correlation_time_s)
                      if spec.kind == "gaussian" and spec.correlation_time_s > 0 else 0.0)
         self._first = True
+        self._buf: np.ndarray | None = None     # one row per step when not read in place
+        self._pending_buffer = False
 
     def _refill(self) -> None:
         a, nd = self.spec.amplitude, self.spec.n_d
@@ -280,6 +350,53 @@ class DisturbanceGenerator:
             # White samples: R d for the whole block at once (one product, not one per step).
             self._block_Rd = self._block @ self.R.T
         self._i = 0
+
+    def plan(self, first_step: int, n_steps: int
+             ) -> tuple[np.ndarray, int, int, int, np.ndarray | None] | None:
+        """Rows of ``R d`` for physics steps ``first_step .. first_step + n_steps - 1``.
+
+        For :func:`plant_sim.kernels.plant_steps`: returns ``(rows, every, step0, next_row,
+        d_first)`` -- ``rows`` (k, 12) from which step ``s`` takes row ``next_row, next_row
+        + 1, ...`` at each ``s % every == 0`` and holds the previous row otherwise --
+        and ``d`` (n_d,) of the first step; then call :meth:`commit` with the kernel's
+        returned row.  White samples are read straight from the drawn block (no copy);
+        otherwise (Gauss-Markov, or a block running out within the steps) the steps go
+        through :meth:`at_step` now into a buffer of one row per step.  Same numbers as
+        :meth:`at_step` step by step.  None when disabled, or when a step would see no
+        sample yet (the caller then steps one by one).
+        """
+        if not self.enabled:
+            return None
+        every = self.every
+        if not self._phi:
+            # Samples drawn in [first, last]: multiples of `every` (floor division).
+            n_new = (first_step + n_steps - 1) // every - (first_step - 1) // every
+            holds_first = first_step % every != 0
+            if self._i + n_new <= len(self._block) and (self._i > 0 or not holds_first):
+                i0 = self._i - 1 if holds_first else self._i
+                return self._block_Rd, every, first_step, self._i, self._block[i0]
+        buf = self._buf
+        if buf is None or len(buf) < n_steps:
+            buf = self._buf = np.empty((n_steps, 12))
+        d_first = None
+        for j in range(n_steps):
+            rd = self.at_step(first_step + j)
+            if rd is None:
+                return None
+            buf[j] = rd
+            if j == 0:
+                d_first = self.d
+        self._pending_buffer = True
+        return buf, 1, 0, 0, d_first
+
+    def commit(self, next_row: int) -> None:
+        """Record what :func:`plant_sim.kernels.plant_steps` used after a :meth:`plan`."""
+        if self._pending_buffer:   # the steps already went through at_step()
+            self._pending_buffer = False
+            return
+        self._i = next_row
+        self.d = self._block[next_row - 1]
+        self.Rd = self._block_Rd[next_row - 1]
 
     def at_step(self, step_index: int) -> np.ndarray | None:
         """``R d`` (12,) to hold over physics step ``step_index``, or None when disabled."""

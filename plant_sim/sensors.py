@@ -23,14 +23,8 @@ from typing import NamedTuple
 
 import numpy as np
 
-from design.conventions import (
-    PA_PER_HPA,
-    altitude_from_pressure,
-    pressure_from_altitude,
-    rotation_world_body,
-    temperature_at_altitude,
-)
-from design.vehicle import specific_force_body
+from design.conventions import PA_PER_HPA, altitude_from_pressure
+from plant_sim import kernels
 from plant_sim.channels import (
     HIGHRES_IMU,
     MESSAGES,
@@ -113,6 +107,19 @@ def wrap_pi(a: float) -> float:
     return (a + math.pi) % _TWO_PI - math.pi
 
 
+def _sensor_params(scenario: Scenario) -> np.ndarray:
+    return kernels.sensor_params(scenario.airframe, scenario.earth_field_enu_gauss,
+                                 scenario.home_alt_m)
+
+
+def _as_vector(v: np.ndarray | list[float], n: int, what: str) -> np.ndarray:
+    """``v`` as a C-contiguous float64 vector of at least ``n`` entries (kernels read n)."""
+    a = np.ascontiguousarray(v, dtype=np.float64)
+    if a.ndim != 1 or a.shape[0] < n:
+        raise ValueError(f"{what} must be a vector of {n} numbers, got shape {a.shape}")
+    return a
+
+
 def ideal_channels(x: np.ndarray, U: np.ndarray, scenario: Scenario) -> list[float]:
     """Noise-free raw channels (:data:`plant_sim.channels.RAW_NAMES` order) of a true state.
 
@@ -121,20 +128,17 @@ def ideal_channels(x: np.ndarray, U: np.ndarray, scenario: Scenario) -> list[flo
     x : true state (12,), ENU/FLU, SI.
     U : generalised input (4,) acting at this instant (N, N, N, N m).
     scenario : gives the airframe, the earth field (gauss ENU) and home altitude (m AMSL).
+
+    Position/velocity ENU (m, m/s); Euler angles ENU/FLU (rad); ATTITUDE rates FRD (rad/s);
+    specific force FRD (m/s^2, :func:`design.vehicle.specific_force_body` flipped); gyro FRD
+    (rad/s); earth field rotated into the body, FRD (gauss); ISA pressure (Pa) and
+    temperature (degC) at ``home_alt_m + z``.  Compiled: :func:`plant_sim.kernels.ideal_into`
+    (the same arithmetic as the former numpy version, bit for bit).
     """
-    xs = x.tolist()
-    rot = rotation_world_body(xs[3], xs[4], xs[5])
-    f = specific_force_body(x, U, scenario.airframe).tolist()
-    mag = (np.asarray(scenario.earth_field_enu_gauss) @ rot).tolist()   # R^T B
-    alt = scenario.home_alt_m + xs[2]
-    return [
-        xs[0], xs[1], xs[2], xs[6], xs[7], xs[8],
-        xs[3], xs[4], xs[5], xs[9], -xs[10], -xs[11],
-        f[0], -f[1], -f[2],                               # FLU -> FRD
-        xs[9], -xs[10], -xs[11],
-        mag[0], -mag[1], -mag[2],
-        pressure_from_altitude(alt), temperature_at_altitude(alt),
-    ]
+    out = np.empty(kernels.N_IDEAL)
+    kernels.ideal_into(_as_vector(x, 12, "x"), _as_vector(U, 1, "U"), _sensor_params(scenario),
+                       out)
+    return out.tolist()
 
 
 class SensorSuite:
@@ -154,8 +158,9 @@ class SensorSuite:
         self.scenario = scenario
         rates = scenario.rates
         self.rng = np.random.default_rng(noise_seed)
-        self.sigma = np.array([scenario.noise[c.noise_key] for c in RAW_CHANNELS])
-        self.bias = np.array([scenario.bias.get(c.name, 0.0) for c in RAW_CHANNELS])
+        self.sigma = np.array([scenario.noise[c.noise_key] for c in RAW_CHANNELS], dtype=float)
+        self.bias = np.array([scenario.bias.get(c.name, 0.0) for c in RAW_CHANNELS],
+                             dtype=float)
         self._noisy = bool(np.any(self.sigma > 0))
         self._noise = np.zeros((0, N_RAW))
         self._ni = 0
@@ -180,6 +185,12 @@ class SensorSuite:
         n_hist = self.faults.max_delay_ticks + 1
         self._hist = np.zeros((n_hist, N_RAW)) if n_hist > 1 else None
         self._active = [0] * len(self.faults)
+        # Compiled per-tick path (plant_sim.kernels): constants and work vectors.
+        self._q = _sensor_params(scenario)
+        self._ideal = np.empty(N_RAW)
+        self._vals = np.empty(N_RAW)
+        self._sent = np.empty(N_RAW)
+        self._zero_row = np.zeros(N_RAW)
 
     def _noise_row(self) -> np.ndarray:
         if self._ni >= len(self._noise):
@@ -190,20 +201,37 @@ class SensorSuite:
         return row
 
     def measure(self, tick: int, t_us: int, x: np.ndarray, U: np.ndarray) -> SensorSet:
-        """Sensor set of tick ``tick`` at sim time ``t_us`` (us) for true state ``x``, input ``U``."""
-        ideal = ideal_channels(x, U, self.scenario)
-        vals = np.add(ideal, self.bias)
-        if self._noisy:
-            vals += self.sigma * self._noise_row()
+        """Sensor set of tick ``tick`` at sim time ``t_us`` (us) for true state ``x``, input ``U``.
+
+        ``x`` (12,) true state ENU/FLU SI, ``U`` (4,) generalised input (N, N m) acting at
+        ``t_us``.  The numeric part runs compiled (:mod:`plant_sim.kernels`); faults, when a
+        window is open, stay in Python (:mod:`plant_sim.faults`).
+        """
+        if (type(x) is not np.ndarray or type(U) is not np.ndarray or x.shape != (12,)
+                or x.dtype != np.float64 or U.dtype != np.float64
+                or not (x.flags.c_contiguous and U.flags.c_contiguous) or U.shape[0] < 1):
+            x, U = _as_vector(x, 12, "x"), _as_vector(U, 1, "U")
+        noisy = self._noisy
+        noise = self._noise_row() if noisy else self._zero_row
+        ideal_a, vals, sent = self._ideal, self._vals, self._sent
+        msg_due, due_mask, fresh, bits = self._pattern[tick % self._cycle]
+        active = self._active
+        faulty = self.faults.any_active(t_us)
         hist = self._hist
+        if not faulty and hist is None:
+            # The usual tick: channels, bias, noise, hold and send in one compiled call.
+            kernels.sensor_tick(x, U, self._q, self.bias, self.sigma, noise, noisy, fresh,
+                                due_mask, self.held, ideal_a, vals, sent)
+            if active and any(active):
+                active[:] = [0] * len(active)
+            return self._records(tick, t_us, sent.tolist(), ideal_a.tolist(), msg_due, bits)
+        kernels.sensor_values(x, U, self._q, self.bias, self.sigma, noise, noisy, ideal_a, vals)
         if hist is not None:
             if tick == 0:
                 hist[:] = vals          # before t = 0 the first sample stands in
             hist[tick % len(hist)] = vals
-        msg_due, due_mask, fresh, bits = self._pattern[tick % self._cycle]
-        active = self._active
         dropped = None
-        if self.faults.any_active(t_us):
+        if faulty:
             self.ctx.theta_rad, self.ctx.phi_rad = float(x[4]), float(x[5])
             vl, fl, dl, msg_due = vals.tolist(), fresh.tolist(), [False] * N_RAW, list(msg_due)
 
@@ -219,13 +247,15 @@ class SensorSuite:
             bits = int(self.bits[fresh].sum())
         elif active and any(active):
             active[:] = [0] * len(active)
-        held = self.held
-        np.copyto(held, vals, where=fresh)
-        sent_arr = np.where(due_mask, held, NAN)
+        kernels.hold_and_send(vals, fresh, due_mask, self.held, sent)
         if dropped is not None:
             # No fields_updated bitmask outside HIGHRES_IMU: NaN says "no data" there.
-            sent_arr[dropped & ~self.is_imu] = NAN
-        s = sent_arr.tolist()
+            sent[dropped & ~self.is_imu] = NAN
+        return self._records(tick, t_us, sent.tolist(), ideal_a.tolist(), msg_due, bits)
+
+    def _records(self, tick: int, t_us: int, s: list[float], ideal: list[float],
+                 msg_due: list[bool], bits: int) -> SensorSet:
+        """The due messages' records (wire frames and units) from the sent raw values ``s``."""
         lpn = att = imu = None
         if msg_due[0]:
             lpn = LocalPositionNed(t_us // 1000, s[1], s[0], -s[2], s[4], s[3], -s[5])
@@ -237,4 +267,4 @@ class SensorSuite:
             alt = altitude_from_pressure(p) if p > 0.0 else NAN
             imu = HighresImu(t_us, s[12], s[13], s[14], s[15], s[16], s[17], s[18], s[19], s[20],
                              p / PA_PER_HPA, 0.0, alt, s[22], bits)
-        return SensorSet(tick, t_us, lpn, att, imu, s, ideal, list(active))
+        return SensorSet(tick, t_us, lpn, att, imu, s, ideal, list(self._active))

@@ -109,15 +109,12 @@ class PlantSession:
             cmd = validate_command(command, self.scenario.airframe)
         self.last_command = cmd
         p = self.plant
-        thrust_cmd = p.set_command(cmd)
-        dist = self.disturbance
-        for i in range(self.steps_per_tick):
-            p.step(None, dist.at_step(self._step))
-            self._step += 1
-            if i == 0 and self.recorder is not None:
-                # Log the d of the first physics step of the tick: the one in effect at t_k.
-                self.recorder.record_command(cmd, thrust_cmd, source,
-                                             dist.d if dist.enabled else None)
+        # Command and all physics steps of the tick in one compiled call (plant_sim.kernels).
+        d_first = p.apply_tick(cmd, self.steps_per_tick, self.disturbance, self._step)
+        self._step += self.steps_per_tick
+        if self.recorder is not None:
+            # Log the d of the first physics step of the tick: the one in effect at t_k.
+            self.recorder.record_command(cmd, p.thrust_cmd_N, source, d_first)
         self.k += 1
         self._awaiting = False
 
