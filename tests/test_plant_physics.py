@@ -170,3 +170,20 @@ def test_gauss_markov_disturbance_statistics() -> None:
     rho = np.corrcoef(d[:-lag], d[lag:])[0, 1]
     assert rho == pytest.approx(math.exp(-1), abs=0.12)
     assert DEFAULT_EARTH_FIELD_ENU_G[1] > 0   # (sanity: the module constant is what we use)
+
+
+def test_validate_command_edges() -> None:
+    # The combined fast check must accept and refuse exactly what the per-motor rule does.
+    inf, nan = float("inf"), float("nan")
+    assert validate_command([0.0, 1.0, 0.5, 1.0], SMALL) == (0.0, 1.0, 0.5, 1.0)
+    assert validate_command(np.array([0.1, 0.2, 0.3, 0.4, 9.0]), SMALL) == (0.1, 0.2, 0.3, 0.4)
+    for bad in ([1.0000001, 0.5, 0.5, 0.5], [0.5, 0.5, 0.5, nan], [0.5, inf, 0.5, 0.5],
+                [0.5, 0.5, -1e-300, 0.5]):
+        with pytest.raises(CommandError, match=f"motor {next(i for i, v in enumerate(bad) if not 0 <= v <= 1) + 1}"):
+            validate_command(bad, SMALL)
+    assert validate_command([-3.0, 7.0, 0.0, 1e6], PAPER) == (-3.0, 7.0, 0.0, 1e6)
+    for bad in ([0.5, -inf, 0.5, 0.5], [0.5, 0.5, 0.5, nan]):
+        with pytest.raises(CommandError):
+            validate_command(bad, PAPER)
+    with pytest.raises(CommandError, match="need 4"):
+        validate_command([0.5, 0.5, 0.5], PAPER)
