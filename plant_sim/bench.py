@@ -9,8 +9,11 @@ run; the peer's time and the UDP round trip come on top.
 from __future__ import annotations
 
 import argparse
+import statistics
 import time
 from collections.abc import Sequence
+
+from plant_sim import kernels  # first: its import (numba + compiled kernels) is timed there
 
 from plant_sim.link import _valid_controls, encode_set, mavlink2
 from plant_sim.physics import hover_command
@@ -30,19 +33,32 @@ def bench(scenario: str, duration_s: float | None, with_mavlink: bool, record: b
     h = hover_command(sc.airframe)
     plant_mav = mavlink2.MAVLink(_Sink(), 1, 1)
     peer_mav = mavlink2.MAVLink(_Sink(), 1, 191)
+    # Per-call stamps of tick() (sensors) and apply() (command + physics): ns each, median
+    # reported (the perf_counter_ns pair adds about 0.1 us to each).
+    ns = time.perf_counter_ns
+    t_tick, t_apply = [], []
     t0, c0 = time.perf_counter(), time.process_time()
     while not s.done:
+        a = ns()
         sset = s.tick()
+        b = ns()
+        t_tick.append(b - a)
         if with_mavlink:
             b"".join(m.pack(plant_mav) for m in encode_set(plant_mav, sset))
             pkt = peer_mav.hil_actuator_controls_encode(sset.t_us, list(h) + [0.0] * 12, 0, 1).pack(peer_mav)
-            s.apply(_valid_controls(plant_mav.parse_buffer(pkt)[0], s))
+            cmd = _valid_controls(plant_mav.parse_buffer(pkt)[0], s)
         else:
-            s.apply(h)
+            cmd = h
+        a = ns()
+        s.apply(cmd)
+        t_apply.append(ns() - a)
     dt, cpu = time.perf_counter() - t0, time.process_time() - c0
     return {"ticks": s.k, "seconds": dt, "ticks_per_s": s.k / dt,
             "real_time_factor": s.k * sc.rates.tick_us * 1e-6 / dt, "us_per_tick": dt / s.k * 1e6,
-            "cpu_us_per_tick": cpu / s.k * 1e6}
+            "cpu_us_per_tick": cpu / s.k * 1e6,
+            "tick_median_us": statistics.median(t_tick) * 1e-3,
+            "apply_median_us": statistics.median(t_apply) * 1e-3,
+            "kernels_load_s": kernels.load_time_s()}
 
 
 def main(argv: Sequence[str] | None = None) -> int:
@@ -58,6 +74,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     print(f"{a.scenario}: {r['ticks']} ticks in {r['seconds']:.2f} s: {r['us_per_tick']:.0f} us/tick "
           f"wall, {r['cpu_us_per_tick']:.0f} us/tick CPU, "
           f"{r['ticks_per_s']:.0f} ticks/s, {r['real_time_factor']:.1f}x real time")
+    print(f"  median per tick: PlantSession.tick (sensors) {r['tick_median_us']:.1f} us, "
+          f"PlantSession.apply (command + physics) {r['apply_median_us']:.1f} us; "
+          f"compiled kernels loaded in {r['kernels_load_s']:.2f} s")
     return 0
 
 
