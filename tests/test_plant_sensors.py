@@ -137,3 +137,28 @@ def test_fields_updated_is_honest_for_slower_mag_and_baro() -> None:
         assert (att is not None) == (k % 2 == 0)
     # Between refreshes the mag fields repeat the last value (bits clear).
     assert seen[1][0].xmag == seen[0][0].xmag and seen[5][0].xmag != seen[4][0].xmag
+
+
+def test_compiled_fault_free_and_fault_paths_agree() -> None:
+    # A scenario with a delayed fault takes the longer path (history kept every tick, faults
+    # in Python); outside its window, and on other channels inside it, everything sent must
+    # be bit-identical to the one-call fault-free path (noise streams do not depend on faults).
+    fault = ('[[fault]]\nsensor = "x"\nkind = "delayed"\nstart_s = 0.2\nend_s = 0.3\n'
+             'delay_s = 0.008\n')
+    runs = []
+    for extra in ("", fault):
+        sc = parse_scenario(scenario_text(duration_s=0.5, extra=extra))
+        s = PlantSession(sc)
+        h = hover_command(sc.airframe)
+        sets = []
+        while not s.done:
+            sets.append(s.tick())
+            s.apply(h)
+        runs.append(sets)
+    for a, b in zip(*runs):
+        assert a.ideal == b.ideal
+        inside = 200_000 <= a.t_us < 300_000
+        same = [i for i in range(len(a.sent)) if not (inside and i == 0)]
+        assert [a.sent[i] for i in same] == [b.sent[i] for i in same], a.tick
+        assert a.highres_imu == b.highres_imu and a.attitude == b.attitude
+    assert any(a.sent[0] != b.sent[0] for a, b in zip(*runs))
