@@ -1,8 +1,9 @@
 """Residual evaluation and the FDI decision (GOS incidence matrix, paper Table II).
 
-Pure Python/numpy; called once per measurement set with the normalised residual norms of the
-GOS observers (:attr:`companion.estimation.ObserverBank.gos_residual_norm`, residual k is
-the observer that ignores monitored sensor k; by default the infinity norm of the weighted
+Python/numpy, with the per-step filter numerics in numba kernels compiled (or loaded from
+numba's cache) at import; called once per measurement set with the normalised residual
+norms of the GOS observers (:attr:`companion.estimation.ObserverBank.gos_residual_norm`,
+residual k is the observer that ignores monitored sensor k; by default the infinity norm of the weighted
 residual ``W_j (y_j - C_j xhat_j)``, i.e. its largest component in channel-noise sigmas)
 and, for the default statistic, the weighted residual vectors themselves
 (:attr:`companion.estimation.ObserverBank.gos_residual`).
@@ -94,11 +95,11 @@ from __future__ import annotations
 
 import logging
 import math
-from collections import deque
 from dataclasses import dataclass, replace
 from typing import Final, Mapping, Sequence
 
 import numpy as np
+from numba import njit
 
 from design.conventions import IPSI, N_STATE
 from design.gains import Gains
@@ -260,54 +261,277 @@ def consistent_sensors(fired: Sequence[bool], incidence: np.ndarray) -> tuple[in
     return tuple(int(k) for k in np.flatnonzero((incidence | ~f[:, None]).all(axis=0)))
 
 
+# --------------------------------------------------------------------------- compiled kernels
+# The per-step numerics (peak over channels, median, moving RMS, moving mean, combine) run as
+# numba kernels on preallocated arrays: as Python lists and small numpy calls they cost tens
+# of microseconds per control step, nearly all of it interpreter and call overhead on a few
+# dozen numbers.  Explicit signatures compile them when this module is imported (or load them
+# from numba's on-disk cache), so no lazy JIT compile can fall on the first control step (a
+# lockstep plant waits at most 5 s for it).  No fastmath: the results must be those of plain
+# IEEE float64 arithmetic in the order of the Python reference
+# (tests/test_decision_kernels.py checks them against it).
+#
+# State lives in two C-contiguous float64 arrays, so that a decision step passes few
+# arguments (numba unboxes each array argument, about 0.1 us apiece):
+#   per residual, ``res`` (rows, n):  a ResidualFilter from row r0 = the ring of its last
+#       ``window`` samples, then s2 (moving mean square), m (last median), the statistic
+#       sqrt(s2), the sample count (in column 0; a float is exact up to 2^53 samples);
+#       a MeanFilter from row m0 = its statistic, its sample count (column 0);
+#   per channel, ``chan`` (rows, n, n_y): a MeanFilter from row c0 = the ring of its last
+#       three samples, the median, the moving mean, the channel weights.
+# A filter made alone owns its arrays; a FaultDecision puts both filters and its own rows
+# (_DV_*) into one pair.  The filters keep (array, row) references, never views: copy.deepcopy
+# and pickle (tools/inprocess.py copies a calibrated decision per run) keep references to
+# one array shared, but turn a stored view into an unrelated copy.
+
+_RF_S2, _RF_M, _RF_STAT, _RF_COUNT = 0, 1, 2, 3    # ResidualFilter rows after its ring
+_RF_ROWS = 4                                         # ... so window + 4 rows in all
+_MF_MED, _MF_MEAN, _MF_W = 3, 4, 5                   # MeanFilter per-channel rows (ring 0-2)
+_MF_CHAN_ROWS = 6
+_MF_STAT, _MF_COUNT = 0, 1                           # MeanFilter per-residual rows
+_MF_RES_ROWS = 2
+_USE_PEAK, _USE_MEAN, _RESTART = 1, 2, 4             # _decision_step flags
+
+
+@njit(cache=True)
+def _median3(a: float, b: float, c: float) -> float:
+    # the numpy formula of the reference, max(min(a, b), min(max(a, b), c)); for finite
+    # inputs it is one of the three values (the median), whatever their order
+    lo = a if a < b else b
+    hi = b if a < b else a
+    hi = hi if hi < c else c
+    return lo if lo > hi else hi
+
+
+@njit(cache=True)
+def _rf_feed(v: float, k: int, res: np.ndarray, r0: int, window: int, count: int,
+             alpha: float) -> None:
+    """Residual k's sample ``v`` into the ResidualFilter at row r0 (``count`` samples before)."""
+    if not math.isfinite(v):
+        v = 0.0
+    res[r0 + count % window, k] = v
+    filled = count + 1 if count < window else window   # the length of the reference's deque
+    if filled == 1:
+        m = v
+    elif window == 3:
+        m = _median3(res[r0, k], res[r0 + 1, k], res[r0 + 2, k]) if filled == 3 else \
+            max(res[r0, k], res[r0 + 1, k])              # sorted of two: the upper one
+    else:
+        tmp = np.empty(filled)                           # sorted(window)[len // 2]
+        for i in range(filled):
+            x = res[r0 + i, k]
+            j = i
+            while j > 0 and tmp[j - 1] > x:
+                tmp[j] = tmp[j - 1]
+                j -= 1
+            tmp[j] = x
+        m = tmp[filled // 2]
+    b = r0 + window
+    res[b + _RF_M, k] = m
+    s2 = res[b + _RF_S2, k]
+    s2 = s2 + alpha * (m * m - s2)
+    res[b + _RF_S2, k] = s2
+    res[b + _RF_STAT, k] = math.sqrt(s2)
+
+
+@njit(cache=True)
+def _rf_restart_rows(res: np.ndarray, r0: int, window: int) -> None:
+    """Moving RMS restarted from the last median: s2 = m^2, statistic |m|."""
+    b = r0 + window
+    for k in range(res.shape[1]):
+        m = res[b + _RF_M, k]
+        res[b + _RF_S2, k] = m * m
+        res[b + _RF_STAT, k] = abs(m)
+
+
+@njit("void(float64[:], float64[:, ::1], int64, int64, float64)", cache=True)
+def _rf_update(values: np.ndarray, res: np.ndarray, r0: int, window: int,
+               alpha: float) -> None:
+    """:meth:`ResidualFilter.update` on its rows."""
+    c = r0 + window + _RF_COUNT
+    count = int(res[c, 0])
+    for k in range(res.shape[1]):
+        _rf_feed(values[k], k, res, r0, window, count, alpha)
+    res[c, 0] = count + 1
+
+
+@njit("void(float64[:, ::1], int64, int64)", cache=True)
+def _rf_restart(res: np.ndarray, r0: int, window: int) -> None:
+    _rf_restart_rows(res, r0, window)
+
+
+@njit(cache=True)
+def _mf_stat(chan: np.ndarray, c0: int, res: np.ndarray, m0: int) -> None:
+    """stat_k = max_c w[k, c] |mean[k, c]|, NaN if any product is NaN (as numpy's max)."""
+    n, ny = chan.shape[1], chan.shape[2]
+    for k in range(n):
+        best = abs(chan[c0 + _MF_MEAN, k, 0]) * chan[c0 + _MF_W, k, 0]
+        for c in range(1, ny):
+            if math.isnan(best):
+                break
+            x = abs(chan[c0 + _MF_MEAN, k, c]) * chan[c0 + _MF_W, k, c]
+            if x > best or math.isnan(x):
+                best = x
+        res[m0 + _MF_STAT, k] = best
+
+
+@njit(cache=True)
+def _mf_feed(r: np.ndarray, chan: np.ndarray, c0: int, res: np.ndarray, m0: int,
+             alpha: float, window: int) -> None:
+    """One (n, n_y) sample into the MeanFilter at rows c0 / m0 (non-finite entries: 0)."""
+    n, ny = chan.shape[1], chan.shape[2]
+    count = int(res[m0 + _MF_COUNT, 0])
+    res[m0 + _MF_COUNT, 0] = count + 1
+    slot = c0 + count % 3
+    for k in range(n):
+        for c in range(ny):
+            v = r[k, c]
+            if not math.isfinite(v):
+                v = 0.0
+            if window == 3:
+                # before three samples the ring holds zeros (the reference does the same)
+                chan[slot, k, c] = v
+                v = _median3(chan[c0, k, c], chan[c0 + 1, k, c], chan[c0 + 2, k, c])
+            chan[c0 + _MF_MED, k, c] = v
+            mean = chan[c0 + _MF_MEAN, k, c]
+            chan[c0 + _MF_MEAN, k, c] = mean + alpha * (v - mean)
+    _mf_stat(chan, c0, res, m0)
+
+
+@njit(cache=True)
+def _mf_restart_rows(chan: np.ndarray, c0: int, res: np.ndarray, m0: int) -> None:
+    """Moving mean restarted from zero, statistic recomputed."""
+    chan[c0 + _MF_MEAN] = 0.0
+    _mf_stat(chan, c0, res, m0)
+
+
+@njit("void(float64[:, :], float64[:, :, ::1], int64, float64[:, ::1], int64, float64, int64)",
+      cache=True)
+def _mf_update(r: np.ndarray, chan: np.ndarray, c0: int, res: np.ndarray, m0: int,
+               alpha: float, window: int) -> None:
+    """:meth:`MeanFilter.update` on its rows."""
+    _mf_feed(r, chan, c0, res, m0, alpha, window)
+
+
+@njit("void(float64[:, :, ::1], int64, float64[:, ::1], int64)", cache=True)
+def _mf_restart(chan: np.ndarray, c0: int, res: np.ndarray, m0: int) -> None:
+    _mf_restart_rows(chan, c0, res, m0)
+
+
+#: FaultDecision rows of ``res`` after both filters' (offsets from _dv_row0(window)).
+_DV_SCALE, _DV_LOW, _DV_STAT = 0, 1, 2
+_DV_ROWS = 3
+#: FaultDecision row of ``chan`` after the MeanFilter's: the peak's channel weights.
+_PEAK_W = _MF_CHAN_ROWS
+
+
+def _dv_row0(window: int) -> int:
+    """First FaultDecision row of ``res``: after the ResidualFilter and MeanFilter rows."""
+    return window + _RF_ROWS + _MF_RES_ROWS
+
+
+@njit("int64(float64[:, :], float64[:], float64[:, ::1], float64[:, :, ::1], float64, "
+      "float64, int64, int64, int64)", cache=True)
+def _decision_step(r: np.ndarray, norms: np.ndarray, res: np.ndarray, chan: np.ndarray,
+                   alpha: float, alpha_mean: float, window: int, mean_window: int,
+                   flags: int) -> int:
+    """The numeric part of one :meth:`FaultDecision.update` on the decision's arrays.
+
+    Moving RMS (ResidualFilter at row 0 of ``res``) of the restricted peak
+    (``flags & _USE_PEAK``: ``max_c w[k, c] |r[k, c]|`` with the weights in
+    ``chan[_PEAK_W]``, NaN if a product is NaN, as numpy's max) or of ``norms``; moving mean
+    of ``r`` (``flags & _USE_MEAN``: MeanFilter at row 0 of ``chan`` and row window + 4 of
+    ``res``); ``flags & _RESTART``: both restarted after the update (the end of the
+    convergence window); then ``s_k = max(rms_k, mean_k x scale_k)`` into the _DV_STAT row.
+    Returns the bit mask of the statistics not below their lower threshold (bit k:
+    ``not s_k <= low_k``, so NaN counts as above).
+    """
+    n = res.shape[1]
+    m0 = window + _RF_ROWS
+    d0 = m0 + _MF_RES_ROWS
+    count = int(res[window + _RF_COUNT, 0])
+    for k in range(n):
+        if flags & _USE_PEAK:
+            v = abs(r[k, 0]) * chan[_PEAK_W, k, 0]
+            for c in range(1, chan.shape[2]):
+                if math.isnan(v):
+                    break
+                x = abs(r[k, c]) * chan[_PEAK_W, k, c]
+                if x > v or math.isnan(x):
+                    v = x
+        else:
+            v = norms[k]
+        _rf_feed(v, k, res, 0, window, count, alpha)
+    res[window + _RF_COUNT, 0] = count + 1
+    use_mean = (flags & _USE_MEAN) != 0
+    if use_mean:
+        _mf_feed(r, chan, 0, res, m0, alpha_mean, mean_window)
+    if flags & _RESTART:
+        _rf_restart_rows(res, 0, window)
+        if use_mean:
+            _mf_restart_rows(chan, 0, res, m0)
+    up = 0
+    for k in range(n):
+        s = res[window + _RF_STAT, k]
+        if use_mean:
+            sm = res[m0 + _MF_STAT, k] * res[d0 + _DV_SCALE, k]
+            if not s >= sm:
+                s = sm
+        res[d0 + _DV_STAT, k] = s
+        if not s <= res[d0 + _DV_LOW, k]:
+            up |= 1 << k
+    return up
+
+
+# --------------------------------------------------------------------------- filters
 class ResidualFilter:
     """Running median (spike rejection) then exponential moving RMS, per residual.
+
+    State in preallocated arrays, updated by a compiled kernel; :attr:`statistic` is a live
+    (n,) view of it (updated in place by every update, as the list it replaced was).
 
     Parameters
     ----------
     n : number of residuals.
     sample_time_s : update period (s).
     tau_s : EMA time constant (s).
-    median_window : odd window length (samples); 1 disables the median.
+    median_window : odd window length (samples); 1 disables the median.  Before the window
+        is full the median is over the samples so far (the upper middle of an even count).
+    _state : (res, row) to keep the state in rows row.. of a shared (rows, n) array (the
+        layout above the kernels); None: own array.
     """
 
-    def __init__(self, n: int, sample_time_s: float, tau_s: float, median_window: int = 3) -> None:
+    def __init__(self, n: int, sample_time_s: float, tau_s: float, median_window: int = 3,
+                 *, _state: tuple[np.ndarray, int] | None = None) -> None:
+        if median_window < 1 or median_window % 2 == 0:
+            raise ValueError(f"median_window must be odd and >= 1, got {median_window}")
         self.n = n
         self.alpha = 1.0 - math.exp(-sample_time_s / tau_s)
         self.window = median_window
+        self._res, self._r0 = _state if _state is not None else (
+            np.zeros((median_window + _RF_ROWS, n)), 0)
         self.reset()
 
+    @property
+    def statistic(self) -> np.ndarray:
+        """(n,) current statistics: a view of the state."""
+        return self._res[self._r0 + self.window + _RF_STAT]
+
     def reset(self) -> None:
-        self._hist: list[deque[float]] = [deque(maxlen=self.window) for _ in range(self.n)]
-        self._s2 = [0.0] * self.n
-        self._m = [0.0] * self.n
-        self.statistic: list[float] = [0.0] * self.n
+        self._res[self._r0:self._r0 + self.window + _RF_ROWS] = 0.0
 
     def restart(self) -> None:
         """Restart the moving RMS from the last (median-filtered) sample: forget the past."""
-        self._s2 = [m * m for m in self._m]
-        self.statistic = [abs(m) for m in self._m]
+        _rf_restart(self._res, self._r0, self.window)
 
-    def update(self, values: Sequence[float] | np.ndarray) -> list[float]:
-        """Feed one sample per residual (non-finite values count as 0); return the statistics."""
-        vals = values.tolist() if isinstance(values, np.ndarray) else [float(v) for v in values]
-        a, use_median, isfinite, sqrt = self.alpha, self.window > 1, math.isfinite, math.sqrt
-        s2s, hist, stat = self._s2, self._hist, self.statistic
-        for k in range(self.n):
-            v = vals[k]
-            if not isfinite(v):
-                v = 0.0
-            if use_median:
-                h = hist[k]
-                h.append(v)
-                m = sorted(h)[len(h) // 2]
-            else:
-                m = v
-            self._m[k] = m
-            s2 = s2s[k] + a * (m * m - s2s[k])
-            s2s[k] = s2
-            stat[k] = sqrt(s2)
-        return stat
+    def update(self, values: Sequence[float] | np.ndarray) -> np.ndarray:
+        """Feed one sample per residual (non-finite values count as 0); return the statistics
+        (:attr:`statistic`, updated in place)."""
+        v = np.asarray(values, dtype=np.float64)
+        if v.shape != (self.n,):
+            raise ValueError(f"expected {self.n} residual values, got shape {v.shape}")
+        _rf_update(v, self._res, self._r0, self.window, self.alpha)
+        return self.statistic
 
 
 class MeanFilter:
@@ -315,41 +539,53 @@ class MeanFilter:
 
     Statistic of row k: ``max_c w[k, c] |m[k, c]|`` with ``m`` the moving mean of the
     (median-filtered) weighted residual ``W_k (y - C xhat_k)`` and ``w`` the channel weights
-    (0 drops a channel).  Everything is preallocated; an update is a handful of in-place
-    numpy operations on (n, n_y) arrays.
+    (0 drops a channel).  Everything is preallocated; an update is one compiled kernel call
+    on (n, n_y) arrays.
 
     Parameters
     ----------
     weights : (n, n_y) channel weights (row k: GOS residual k).
     sample_time_s, tau_s : update period and EMA time constant (s).
     median_window : 3 (per-channel median of the last three samples) or 1 (off).
+    _state : (chan, c0, res, m0) to keep the state in shared arrays (the layout above the
+        kernels); None: own arrays.
     """
 
     def __init__(self, weights: np.ndarray | Sequence[Sequence[float]], sample_time_s: float,
-                 tau_s: float, median_window: int = 3) -> None:
-        self.weights = np.array(weights, dtype=float)
-        if self.weights.ndim != 2:
+                 tau_s: float, median_window: int = 3, *,
+                 _state: tuple[np.ndarray, int, np.ndarray, int] | None = None) -> None:
+        w = np.array(weights, dtype=float)
+        if w.ndim != 2:
             raise ValueError("weights must be (n_residuals, n_channels)")
         if median_window not in (1, 3):
             raise ValueError(f"MeanFilter supports a median window of 1 or 3, got {median_window}")
         self.alpha = 1.0 - math.exp(-sample_time_s / tau_s)
         self.window = median_window
-        shape = self.weights.shape
-        self._h = np.zeros((3,) + shape)      # ring buffer of the last three samples
-        self._lo = np.empty(shape)
-        self._hi = np.empty(shape)
-        self._med = np.zeros(shape)
-        self._mean = np.zeros(shape)
-        self._abs = np.empty(shape)
-        self.statistic = np.zeros(shape[0])
+        self._shape: tuple[int, int] = w.shape
+        if _state is None:
+            _state = (np.zeros((_MF_CHAN_ROWS,) + w.shape), 0,
+                      np.zeros((_MF_RES_ROWS, w.shape[0])), 0)
+        self._chan, self._c0, self._res, self._m0 = _state
+        self.weights = w
         self.reset()
 
+    @property
+    def weights(self) -> np.ndarray:
+        """(n, n_y) channel weights (a view of the state)."""
+        return self._chan[self._c0 + _MF_W]
+
+    @weights.setter
+    def weights(self, value: np.ndarray | Sequence[Sequence[float]]) -> None:
+        self._chan[self._c0 + _MF_W] = value
+
+    @property
+    def statistic(self) -> np.ndarray:
+        """(n,) current statistics: a view of the state (updated in place)."""
+        return self._res[self._m0 + _MF_STAT]
+
     def reset(self) -> None:
-        self._h[:] = 0.0
-        self._n = 0
-        self._med[:] = 0.0
-        self._mean[:] = 0.0
-        self.statistic[:] = 0.0
+        self._chan[self._c0:self._c0 + _MF_MEAN + 1] = 0.0     # ring, median, mean
+        self._res[self._m0:self._m0 + _MF_RES_ROWS] = 0.0
 
     def restart(self) -> None:
         """Restart the moving mean from zero (no evidence yet): forget the past.
@@ -357,44 +593,19 @@ class MeanFilter:
         Not from the last sample, as the moving RMS does: one sample of noise is about one
         sigma per channel, many times the noise floor of the mean.
         """
-        self._mean[:] = 0.0
-        self._stat()
+        _mf_restart(self._chan, self._c0, self._res, self._m0)
 
     @property
     def mean(self) -> np.ndarray:
         """(n, n_y) current moving means (a copy)."""
-        return self._mean.copy()
-
-    def _stat(self) -> None:
-        np.abs(self._mean, out=self._abs)
-        self._abs *= self.weights
-        self._abs.max(axis=1, out=self.statistic)
+        return self._chan[self._c0 + _MF_MEAN].copy()
 
     def update(self, residuals: np.ndarray) -> np.ndarray:
         """Feed one (n, n_y) residual sample (non-finite entries count as 0); the statistics."""
-        if self.window == 1:
-            np.copyto(self._med, residuals)
-        else:
-            # Before three samples the buffer holds zeros (as the scalar median's shorter
-            # window, it only shapes the first two samples, inside the convergence window).
-            h = self._h
-            slot = self._n % 3
-            np.copyto(h[slot], residuals)
-            if not math.isfinite(h[slot].sum()):
-                np.nan_to_num(h[slot], copy=False, nan=0.0, posinf=0.0, neginf=0.0)
-            self._n += 1
-            a, b, c = h[0], h[1], h[2]
-            np.minimum(a, b, out=self._lo)
-            np.maximum(a, b, out=self._hi)
-            np.minimum(self._hi, c, out=self._hi)
-            np.maximum(self._lo, self._hi, out=self._med)   # median of three
-        med = self._med
-        if self.window == 1 and not math.isfinite(med.sum()):
-            np.nan_to_num(med, copy=False, nan=0.0, posinf=0.0, neginf=0.0)
-        np.subtract(med, self._mean, out=self._lo)
-        self._lo *= self.alpha
-        self._mean += self._lo
-        self._stat()
+        r = np.asarray(residuals, dtype=np.float64)
+        if r.shape != self._shape:
+            raise ValueError(f"expected residuals of shape {self._shape}, got {r.shape}")
+        _mf_update(r, self._chan, self._c0, self._res, self._m0, self.alpha, self.window)
         return self.statistic
 
 
@@ -416,8 +627,42 @@ def mean_channel_mask(gains: Gains, states: Sequence[str]) -> np.ndarray:
 
 
 # --------------------------------------------------------------------------- the decision
+_object_new = object.__new__
+# Diagnosis is a frozen slots dataclass; its generated __init__ sets each field through
+# object.__setattr__ (about 3 us for the ten fields).  Setting the slots through their
+# descriptors builds the same object in about a third of that, once per control step.
+(_set_t, _set_state, _set_sensor, _set_onset, _set_fired, _set_stats, _set_thr, _set_changed,
+ _set_cand, _set_invalid) = (Diagnosis.__dict__[f].__set__ for f in Diagnosis.__slots__)
+
+
+def _new_diagnosis(t_s: float, state: str, sensor: str | None, onset_s: float | None,
+                   fired: tuple[bool, ...], statistics: tuple[float, ...],
+                   thresholds: tuple[float, ...], changed: bool, candidates: tuple[str, ...],
+                   invalid_sensors: tuple[str, ...]) -> Diagnosis:
+    """``Diagnosis(...)`` with the fields in declaration order, without the dataclass init."""
+    d = _object_new(Diagnosis)
+    _set_t(d, t_s)
+    _set_state(d, state)
+    _set_sensor(d, sensor)
+    _set_onset(d, onset_s)
+    _set_fired(d, fired)
+    _set_stats(d, statistics)
+    _set_thr(d, thresholds)
+    _set_changed(d, changed)
+    _set_cand(d, candidates)
+    _set_invalid(d, invalid_sensors)
+    return d
+
+
 class FaultDecision:
     """GOS residual evaluation: persistence, hysteresis, isolation (see module docstring).
+
+    The filters run in one compiled kernel (:func:`_decision_step`) on the state arrays of
+    :attr:`filter` and :attr:`mean_filter`; the state machine is Python, with a short path
+    for the steps where it has nothing to do: every residual on the same side of its lower
+    threshold as the step before and fired exactly when above it (in particular the
+    common step: nothing above, nothing fired), the same pattern and overrides, so that
+    only the statistics and the time of the diagnosis change.
 
     Parameters
     ----------
@@ -434,31 +679,53 @@ class FaultDecision:
         if len(config.thresholds) != len(self.sensors):
             raise ValueError(f"{len(config.thresholds)} thresholds for "
                              f"{len(self.sensors)} monitored sensors {self.sensors}")
+        n = len(self.sensors)
         self.config = config
         self.thresholds: tuple[float, ...] = tuple(float(t) for t in config.thresholds)
         self._low = [config.clear_ratio * t for t in self.thresholds]
         self.incidence = incidence_matrix(self.sensors)
-        self.filter = ResidualFilter(len(self.sensors), config.sample_time_s, config.tau_s,
-                                     config.median_window)
+        mean_on = config.statistic == "max" and config.mean_thresholds is not None
+        if mean_on and (len(config.mean_thresholds) != n or len(config.mean_weights or ()) != n):
+            raise ValueError("mean_weights / mean_thresholds need one row per monitored "
+                             f"sensor {self.sensors}")
+        self._rms_w: np.ndarray | None = None
+        if mean_on and config.rms_channels is not None:
+            self._rms_w = np.array(config.rms_channels, dtype=float)
+            if self._rms_w.shape != np.shape(config.mean_weights):
+                raise ValueError("rms_channels must have the shape of mean_weights")
+        # One pair of state arrays for both filters and the kernel's own rows (layout above
+        # the kernels): one decision step is then a single kernel call with four arrays.
+        window = config.median_window
+        self._res = np.zeros((_dv_row0(window) + _DV_ROWS, n))
+        self._chan = np.zeros((_MF_CHAN_ROWS + 1,) + (np.shape(config.mean_weights)
+                                                      if mean_on else (1, 1)))
+        self.filter = ResidualFilter(n, config.sample_time_s, config.tau_s, window,
+                                     _state=(self._res, 0))
         self.mean_filter: MeanFilter | None = None
         self._mean_scale: list[float] = []
-        if config.statistic == "max" and config.mean_thresholds is not None:
-            if len(config.mean_thresholds) != len(self.sensors) or len(
-                    config.mean_weights or ()) != len(self.sensors):
-                raise ValueError("mean_weights / mean_thresholds need one row per monitored "
-                                 f"sensor {self.sensors}")
+        d0 = _dv_row0(window)
+        self._res[d0 + _DV_LOW] = self._low
+        if mean_on:
             self.mean_filter = MeanFilter(config.mean_weights, config.sample_time_s,
-                                          config.tau_mean_s, min(config.median_window, 3))
+                                          config.tau_mean_s, min(window, 3),
+                                          _state=(self._chan, 0, self._res,
+                                                  window + _RF_ROWS))
             # the moving-mean statistic expressed on the scale of the RMS threshold
             self._mean_scale = [t / m for t, m in zip(self.thresholds, config.mean_thresholds)]
-        self._rms_w: np.ndarray | None = None
-        if self.mean_filter is not None and config.rms_channels is not None:
-            self._rms_w = np.array(config.rms_channels, dtype=float)
-            if self._rms_w.shape != self.mean_filter.weights.shape:
-                raise ValueError("rms_channels must have the shape of mean_weights")
-            self._abs_r = np.empty(self._rms_w.shape)
-            self._peak = np.empty(self._rms_w.shape[0])
+            self._res[d0 + _DV_SCALE] = self._mean_scale
+        if self._rms_w is not None:
+            self._chan[_PEAK_W] = self._rms_w
+        self._stat_row = d0 + _DV_STAT
+        self._vshape = None if self.mean_filter is None else self.mean_filter.weights.shape
+        self._flags = ((_USE_PEAK if self._rms_w is not None else 0)
+                       | (_USE_MEAN if mean_on else 0))
+        self._alpha_mean = 0.0 if self.mean_filter is None else self.mean_filter.alpha
+        self._mean_window = 1 if self.mean_filter is None else self.mean_filter.window
+        # placeholders for the inputs of the parts that are off (the kernel never reads them)
+        self._no_vec = np.zeros((1, 1))
+        self._no_norms = np.zeros(n)
         self._invalid: dict[str, None] = {}
+        self._invalid_t: tuple[str, ...] = ()
         self._link_lost = False
         self._candidates: dict[tuple[bool, ...], tuple[str, ...]] = {}
         self.reset()
@@ -469,6 +736,7 @@ class FaultDecision:
         self.filter.reset()
         if self.mean_filter is not None:
             self.mean_filter.reset()
+        self._res[self._stat_row] = 0.0
         self._stats: list[float] = [0.0] * n
         self._t0: float | None = None
         self._converged = False
@@ -485,13 +753,25 @@ class FaultDecision:
         self._episode_onset: float | None = None
         self._last: Diagnosis | None = None
         self._t_last = 0.0
+        # Short-path book-keeping (see update).  _fired_mask / _pattern_mask: bit k set when
+        # residual k is fired / in _pattern.  _settled: _step_residuals would change nothing
+        # for statistics whose above-lower-threshold mask equals _fired_mask (a fired
+        # residual above low has its rise time and no clear timer; a quiet one below low
+        # has neither rise time nor count).  _dirty: the next diagnosis may differ from
+        # _last in more than t_s and the statistics.
+        self._fired_mask = 0
+        self._pattern_mask = 0
+        self._settled = True
+        self._dirty = True
 
     # ------------------------------------------------------------------ overrides
     def mark_sensor_invalid(self, sensor: str) -> None:
         """Report that ``sensor`` (any failure unit, e.g. ``"baro"``) delivers no valid data."""
         if sensor not in self._invalid:
             log.info("sensor '%s' marked invalid", sensor)
-        self._invalid[sensor] = None
+            self._invalid[sensor] = None
+            self._invalid_t = tuple(self._invalid)
+            self._dirty = True
 
     def clear_sensor_invalid(self, sensor: str | None = None) -> None:
         """``sensor`` valid again (None: all of them)."""
@@ -499,14 +779,17 @@ class FaultDecision:
             self._invalid.clear()
         else:
             self._invalid.pop(sensor, None)
+        self._invalid_t = tuple(self._invalid)
+        self._dirty = True
 
     def set_link_lost(self, lost: bool) -> None:
         """The I/O layer's view of the MAVLink link (True: no measurement sets arrive)."""
         self._link_lost = bool(lost)
+        self._dirty = True
 
     @property
     def invalid_sensors(self) -> tuple[str, ...]:
-        return tuple(self._invalid)
+        return self._invalid_t
 
     # ------------------------------------------------------------------ the update
     @property
@@ -514,7 +797,13 @@ class FaultDecision:
         """True when :meth:`update` needs the GOS residual vectors (moving-mean part on)."""
         return self.mean_filter is not None
 
-    def update(self, t_s: float, residual_norm_gos: Sequence[float],
+    @property
+    def uses_residual_norms(self) -> bool:
+        """False when :meth:`update` ignores ``residual_norm_gos`` (the moving RMS is of the
+        restricted peak of the vectors): the caller may then pass None."""
+        return self._rms_w is None
+
+    def update(self, t_s: float, residual_norm_gos: Sequence[float] | np.ndarray | None,
                residual_gos: np.ndarray | None = None) -> Diagnosis:
         """One decision step.
 
@@ -522,48 +811,75 @@ class FaultDecision:
         ----------
         t_s : simulation time of the measurement set (s).
         residual_norm_gos : (n_gos,) normalised residual norms of the GOS observers,
-            monitored_sensors order (dimensionless).
+            monitored_sensors order (dimensionless); may be None when
+            :attr:`uses_residual_norms` is False.
         residual_gos : (n_gos, n_y) weighted residual vectors of the GOS observers
             (:attr:`companion.estimation.ObserverBank.gos_residual`); required when the
             moving-mean part is on (:attr:`uses_residual_vectors`).
         """
-        cfg = self.config
         if self._t0 is None:
             self._t0 = t_s
-        mf = self.mean_filter
-        if mf is not None and residual_gos is None:
-            raise ValueError("this decision evaluates the moving mean of the residual vectors:"
-                             " pass residual_gos (ObserverBank.gos_residual)")
-        if self._rms_w is not None:
-            # the peak over the fault-bearing channels (residual_gos is zero where unused)
-            np.abs(residual_gos, out=self._abs_r)
-            self._abs_r *= self._rms_w
-            self.filter.update(self._abs_r.max(axis=1, out=self._peak))
+        flags = self._flags
+        if flags & _USE_MEAN:
+            r = residual_gos
+            if type(r) is not np.ndarray or r.dtype != np.float64:
+                if r is None:
+                    raise ValueError("this decision evaluates the moving mean of the residual "
+                                     "vectors: pass residual_gos (ObserverBank.gos_residual)")
+                r = np.asarray(r, dtype=np.float64)
+            if r.shape != self._vshape:   # the kernel does not check bounds
+                raise ValueError(f"residual_gos must be {self._vshape}, got {r.shape}")
         else:
-            self.filter.update(residual_norm_gos)
-        if mf is not None:
-            mf.update(residual_gos)
-        converged = t_s - self._t0 >= cfg.t_conv_s
+            r = self._no_vec
+        if flags & _USE_PEAK:
+            norms = self._no_norms
+        else:
+            norms = residual_norm_gos
+            if type(norms) is not np.ndarray or norms.dtype != np.float64:
+                norms = np.asarray(norms, dtype=np.float64)
+            if norms.shape != self._no_norms.shape:
+                raise ValueError(f"residual_norm_gos must have {len(self.sensors)} values, "
+                                 f"got shape {norms.shape}")
+        converged = t_s - self._t0 >= self.config.t_conv_s
         if converged and not self._converged:
             # The initial-error transient must not leak past the window through the EMA's
-            # memory: restart it from the current sample (a fault present now still shows).
+            # memory: the kernel restarts the moving RMS from the current sample (a fault
+            # present now still shows) and the moving mean from zero, before combining.
             self._converged = True
-            self.filter.restart()
-            if mf is not None:
-                mf.restart()
-        stats = self._combine()
-        if converged:
+            flags |= _RESTART
+        up = _decision_step(r, norms, self._res, self._chan, self.filter.alpha,
+                            self._alpha_mean, self.filter.window, self._mean_window, flags)
+        stats = self._stats = self._res[self._stat_row].tolist()
+        if converged and (up != self._fired_mask or not self._settled):
             self._step_residuals(t_s, stats)
-        self._evaluate_pattern()
+            # Every residual that is above low is fired and vice versa: the lists are now at
+            # the values this step gave them, which a step with the same mask would repeat.
+            self._settled = up == self._fired_mask
+        fired = self._fired_mask
+        if fired == self._pattern_mask and (not fired or self._fdi_state in (ISOLATED,
+                                                                              AMBIGUOUS)):
+            # Unchanged pattern, nominal or a settled verdict: _evaluate_pattern would only
+            # count the step (an isolated/ambiguous verdict changes with the pattern only).
+            self._stable += 1
+        else:
+            self._evaluate_pattern()
         self._t_last = t_s
-        return self._emit(t_s)
+        if self._dirty or self._last is None:
+            return self._emit(t_s)
+        # Same state, sensor, onset, pattern and overrides as the last diagnosis.
+        last = self._last
+        d = self._last = _new_diagnosis(
+            float(t_s), last.state, last.sensor, last.onset_s, last.fired, tuple(stats),
+            self.thresholds, False, last.candidates, last.invalid_sensors)
+        return d
 
     def _combine(self) -> list[float]:
-        """The decision statistic per residual (on the scale of :attr:`thresholds`)."""
-        rms = self.filter.statistic
+        """The decision statistic per residual (on the scale of :attr:`thresholds`), from the
+        filters' current statistics (the kernel does the same in :meth:`update`)."""
+        rms = self.filter.statistic.tolist()
         mf = self.mean_filter
         if mf is None:
-            self._stats = list(rms)
+            self._stats = rms
         else:
             ms = mf.statistic.tolist()
             self._stats = [r if r >= m * c else m * c
@@ -584,6 +900,7 @@ class FaultDecision:
                 above[k] = above[k] + 1 if s > thr else 0
                 if above[k] >= n_fire:
                     fired[k] = True
+                    self._fired_mask |= 1 << k
                     below[k] = None
                     self._onset_k[k] = rise[k] if rise[k] is not None else t_s
                     log.debug("residual %s fired at %.3f s (onset %.3f s)", self.sensors[k],
@@ -594,6 +911,7 @@ class FaultDecision:
                         below[k] = t_s
                     elif t_s - below[k] >= t_clear:
                         fired[k] = False
+                        self._fired_mask &= ~(1 << k)
                         above[k] = 0
                         self._onset_k[k] = None
                 else:
@@ -604,6 +922,8 @@ class FaultDecision:
         return self._emit(t_s)
 
     def _evaluate_pattern(self) -> None:
+        # Whatever it decides, the emitted diagnosis is rebuilt in full (_emit).
+        self._dirty = True
         pattern = tuple(self._fired)
         if pattern == self._pattern:
             self._stable += 1
@@ -612,7 +932,8 @@ class FaultDecision:
             grew = any(p and not q for p, q in zip(pattern, self._pattern))
             self._shrinking = not grew
             self._pattern, self._stable = pattern, 1
-        if not any(pattern):
+            self._pattern_mask = sum(1 << k for k, f in enumerate(pattern) if f)
+        if not self._pattern_mask:
             self._fdi_state, self._fdi_sensor, self._episode_onset = NOMINAL, None, None
             self._shrinking = False
             return
@@ -653,11 +974,10 @@ class FaultDecision:
         if cand is None:
             cand = tuple(self.sensors[k] for k in consistent_sensors(self._pattern, self.incidence))
             self._candidates[self._pattern] = cand
-        d = Diagnosis(t_s=float(t_s), state=state, sensor=sensor, onset_s=onset,
-                      fired=self._pattern, statistics=tuple(self._stats),
-                      thresholds=self.thresholds, changed=changed, candidates=cand,
-                      invalid_sensors=tuple(self._invalid))
+        d = _new_diagnosis(float(t_s), state, sensor, onset, self._pattern, tuple(self._stats),
+                           self.thresholds, changed, cand, self._invalid_t)
         self._last = d
+        self._dirty = False
         return d
 
 
