@@ -1,7 +1,8 @@
 """The companion's LPV observer bank: nominal observer plus one GOS observer per monitored sensor.
 
-Pure numpy (no cvxpy, no design.synthesis).  Each observer ``j`` of the gains file runs the
-discrete update of :mod:`design.gains` at ``gains.sample_time_s``:
+numpy + the compiled kernels of :mod:`companion.kernels` (no cvxpy, no design.synthesis).
+Each observer ``j`` of the gains file runs the discrete update of :mod:`design.gains` at
+``gains.sample_time_s``:
 
 .. math::
 
@@ -15,11 +16,21 @@ with ``du = u_applied - u0`` (N, N, N, N m) and ``y`` the 14 measured channels i
 ``gains.channel_names`` order, internal frames (ENU world, FLU body, SI units).
 
 Layout (prepared once, in ``__init__``): every observer's matrices are scattered into the full
-14-channel y vector (zero columns for the channels it ignores), so the whole bank is
+14-channel y vector (zero columns for the channels it ignores) and the whole bank lives in one
+work vector ``[z_1 .. z_n; du; y_held]``.  The per-step math runs in two compiled kernels
+(:func:`companion.kernels.bank_correct`, :func:`companion.kernels.bank_propagate`: a few us
+instead of ~100 us of numpy call overhead on these tiny arrays); this class keeps the checks,
+the logging and the attributes.
 
-* correct: one ``matmul`` (n_obs, 12, 14) x (14,) for xhat, one for the residuals;
-* propagate: ``mu (h,) @ M (h, n_obs * 12 * (16 + 14))`` for the blend, then one batched
-  ``matmul`` (n_obs, 12, 30) x (n_obs, 30).
+* correct: ``xhat_j = z_j + T2_j y``, then ``r_j = W_j (y - C xhat_j)`` and its norms;
+* propagate: per observer and vertex ``[Phi_ji | Gamma_u_ji | Gamma_y_ji] [z_j; du; y]``,
+  blended with ``mu_j``.
+
+The arrays :meth:`ObserverBank.correct` and :meth:`ObserverBank.propagate` publish
+(``xhat``, ``residual``, ``residual_*``, ``mu``) are fresh every step, never reused buffers:
+``companion.app`` keeps the last step's result (with ``residual_norm`` and a row of
+``xhat``) across steps.  ``valid`` and ``affected`` are fresh whenever a channel is held;
+in the usual all-valid step they are shared read-only constants (all True / all False).
 
 Measurement hygiene (what ``correct`` does before the observers see ``y``):
 
@@ -56,6 +67,7 @@ import math
 
 import numpy as np
 
+from companion import kernels
 from design.conventions import IPSI, N_INPUT, N_STATE, STATE_INDEX, wrap_pi
 from design.gains import Gains, observer_name
 
@@ -125,29 +137,6 @@ def _weights_function(vertices_rad: np.ndarray, sigma_rad: float):
     return weights
 
 
-def _weights_many_function(vertices_rad: np.ndarray, sigma_rad: float):
-    """:func:`design.lpv.scheduling_weights` for several yaw angles at once -> (n, h).
-
-    Same formula; the max-shift that protects the normalisation against underflow is only
-    applied (through the scalar closure) to a row whose weights all underflow, which needs a
-    yaw more than ~38 sigma from every vertex.
-    """
-    shifted = (np.asarray(vertices_rad, dtype=float) - _PI)[None, :]
-    c = -0.5 / float(sigma_rad) ** 2
-    one = _weights_function(vertices_rad, sigma_rad)
-
-    def weights(psi: np.ndarray) -> np.ndarray:
-        d = np.remainder(psi[:, None] - shifted, _TWO_PI)
-        d -= _PI                                   # wrapped psi - psi_i in [-pi, pi)
-        w = np.exp(c * d * d)
-        t = w.sum(axis=1, keepdims=True)
-        if t.min() < 1e-300:
-            return np.array([one(float(p)) for p in psi])
-        return w / t
-
-    return weights
-
-
 class ObserverBank:
     """Discrete LPV observer bank (nominal + GOS), all observers advanced together.
 
@@ -208,46 +197,40 @@ class ObserverBank:
         self.T2_full: np.ndarray = T2    # (n_obs, 12, n_y), read-only
         self.W_full: np.ndarray = W      # (n_obs, n_y, n_y), read-only
 
-        # The whole bank lives in one work vector v = [z_1 .. z_nobs; du; y] (length nz+4+ny),
-        # so each half-step is one dense matvec.  correct: [xhat; r] = E v, with
-        #   xhat_j = z_j + T2_j y,   r_j = W_j (y - C xhat_j) = -W_j C z_j + W_j (I - C T2_j) y.
+        # The whole bank lives in one work vector v = [z_1 .. z_nobs; du; y] (length nz+4+ny);
+        # the kernels update it in place, the y part is the held (and unwrapped) measurement.
         nz = n_obs * N_STATE
         self._nz, self._iu, self._iy = nz, nz, nz + N_INPUT
         nv = nz + N_INPUT + ny
-        E = np.zeros((nz + n_obs * ny, nv))
-        I_y = np.eye(ny)
-        for j in range(n_obs):
-            zs = slice(j * N_STATE, (j + 1) * N_STATE)
-            rs = slice(nz + j * ny, nz + (j + 1) * ny)
-            E[zs, zs] = np.eye(N_STATE)
-            E[zs, self._iy:] = T2[j]
-            E[rs, zs] = -W[j] @ self.C
-            E[rs, self._iy:] = W[j] @ (I_y - self.C @ T2[j])
-        self._E = np.ascontiguousarray(E)
-        # propagate: per vertex i, z_i+ = [blockdiag(Phi_ji) | Gamma_u_ji | Gamma_y_ji] v;
-        # stacked (h * nz, nv) so one matvec gives every vertex's update, then mu blends.
-        M = np.zeros((h, nz, nv))
+        state_of_channel = np.array([STATE_INDEX[ch["state"]] for ch in gains.channels],
+                                    dtype=np.int64)
+        Gamma_y = []
         for j, o in enumerate(gains.observers):
-            zs = slice(j * N_STATE, (j + 1) * N_STATE)
-            M[:, zs, zs] = o.Phi
-            M[:, zs, self._iu:self._iy] = o.Gamma_u
-            M[:, zs, self._iy + self.channel_index[j]] = o.Gamma_y
-        self._M = np.ascontiguousarray(M.reshape(h * nz, nv))
-        # Observer-major copy for per-observer blending: rows (j, i, k) -> z_j+ of vertex i.
-        self._Mj = np.ascontiguousarray(
-            M.reshape(h, n_obs, N_STATE, nv).transpose(1, 0, 2, 3).reshape(n_obs * h * N_STATE, nv))
+            Gy = np.zeros((h, N_STATE, ny))
+            Gy[:, :, self.channel_index[j]] = o.Gamma_y
+            Gamma_y.append(Gy)
+        self._fmem, self._imem = kernels.bank_memory(
+            T2, W, uses, state_of_channel, [np.asarray(o.Phi, dtype=float) for o in gains.observers],
+            [np.asarray(o.Gamma_u, dtype=float) for o in gains.observers], Gamma_y,
+            gains.vertices_rad, float(gains.sigma_rad))
         self._h = h
-        self._v = np.zeros(nv)
-        self._p = uses.sum(axis=1).astype(float)
-        self._inv_p = 1.0 / self._p
-        self._ones_y = np.ones(ny)
+        im = self._imem
+        # Named views into the packed memory (kernels.bank_memory documents the layout).
+        self._v = self._fmem[:nv]              # [z; du; y_held]
+        self._y = self._v[self._iy:]           # the held measurement
+        self._xh = self._fmem[im[kernels.B_XH]:im[kernels.B_XH] + nz].reshape(n_obs, N_STATE)
+        self._mask = self._imem[im[kernels.B_MASK]:im[kernels.B_MASK] + ny + n_obs]
+        self._y_shape = (ny,)
+        # Shared read-only values of valid/affected for the usual all-valid step (no copy).
+        self._all_valid = np.ones(ny, dtype=bool)
+        self._all_valid.flags.writeable = False
+        self._none_affected = np.zeros(n_obs, dtype=bool)
+        self._none_affected.flags.writeable = False
         self._psi_channels = np.array([k for k, ch in enumerate(gains.channels)
                                        if ch["state"] == "psi"], dtype=np.intp)
-        self._psi_list = [int(k) for k in self._psi_channels]
-        self._vertices = np.ascontiguousarray(gains.vertices_rad, dtype=float)
+        self._vertices = np.ascontiguousarray(gains.vertices_rad, dtype=np.float64)
         self._sigma = float(gains.sigma_rad)
         self._weights = _weights_function(self._vertices, self._sigma)
-        self._weights_many = _weights_many_function(self._vertices, self._sigma)
         self._gos_index = np.array([self.names.index(observer_name(s))
                                     for s in self.monitored_sensors], dtype=np.intp)
         yaw_sensors = [ch["sensor"] for ch in gains.channels if ch["state"] == "psi"]
@@ -294,6 +277,8 @@ class ObserverBank:
     def schedule_source(self, name: str) -> None:
         self._sched = None if name == "own" else self.index(name)
         self._unwrap_ref = self._unwrap_default if self._sched is None else self._sched
+        self._imem[kernels.B_SCHED] = -1 if self._sched is None else self._sched  # -1 = own
+        self._imem[kernels.B_UNWRAP] = self._unwrap_ref
 
     @property
     def initialised(self) -> bool:
@@ -309,13 +294,15 @@ class ObserverBank:
         self._x0 = None if x0 is None else np.asarray(x0, dtype=float).copy()
         self._v[:] = 0.0
         self.xhat = np.zeros((self.n_obs, N_STATE)) if x0 is None else np.tile(self._x0, (self.n_obs, 1))
+        self._xh[:] = self.xhat                # the kernels' copy (unwrap reference, schedule)
         self.residual = np.zeros((self.n_obs, self.n_y))
-        self.residual_norm = np.zeros(self.n_obs)
         self.residual_rms = np.zeros(self.n_obs)
         self.residual_peak = np.zeros(self.n_obs)
+        self.residual_norm = self.residual_peak if self._peak else self.residual_rms
         self.affected = np.zeros(self.n_obs, dtype=bool)
         self.valid = np.zeros(self.n_y, dtype=bool)
-        self._y = np.zeros(self.n_y) if x0 is None else self.C @ self._x0
+        if x0 is not None:
+            self._y[:] = self.C @ self._x0
         self._initialised = False
         self.mu = np.tile(self._weights(0.0 if x0 is None else float(self._x0[IPSI])),
                           (self.n_obs, 1))
@@ -342,6 +329,7 @@ class ObserverBank:
         d = np.asarray(delta, dtype=float)
         self._v[j * N_STATE:(j + 1) * N_STATE] += d
         self.xhat[j] = self.xhat[j] + d
+        self._xh[j] = self.xhat[j]
 
     def set_estimate(self, name: str, xhat: np.ndarray) -> None:
         """Move observer ``name`` so that its estimate is ``xhat`` with the current y.
@@ -352,6 +340,7 @@ class ObserverBank:
         x = np.asarray(xhat, dtype=float)
         self._v[j * N_STATE:(j + 1) * N_STATE] = x - self.T2_full[j] @ self._y
         self.xhat[j] = x
+        self._xh[j] = x
 
     # ------------------------------------------------------------------ the update
     def correct(self, y: np.ndarray, valid: np.ndarray | None = None) -> None:
@@ -364,42 +353,41 @@ class ObserverBank:
         valid : (n_y,) bool, False for channels not received this step (default all True).
             Non-finite entries are invalid whatever ``valid`` says.
         """
-        y = np.asarray(y, dtype=float)
-        finite = np.isfinite(y)
-        ok = finite if valid is None else np.logical_and(finite, valid)
-        n = self.n_y
-        if np.count_nonzero(finite) != n:
+        y = np.ascontiguousarray(y, dtype=np.float64)
+        if y.shape != self._y_shape:      # the kernel does no bounds checking
+            raise ValueError(f"y must have shape {self._y_shape}, got {y.shape}")
+        if valid is None:
+            valid = self._all_valid
+        else:
+            valid = np.ascontiguousarray(valid, dtype=np.bool_)
+            if valid.shape != self._y_shape:
+                raise ValueError(f"valid must have shape {self._y_shape}, got {valid.shape}")
+        if not self._initialised:
+            self._initialise(y, np.logical_and(np.isfinite(y), valid))
+        n_obs, ny = self.n_obs, self.n_y
+        # Fresh outputs every step (callers keep last step's arrays, see the module docstring).
+        xhat = np.empty((n_obs, N_STATE))
+        r = np.empty((n_obs, ny))
+        rms = np.empty(n_obs)
+        peak = np.empty(n_obs)
+        status = kernels.bank_correct(y, valid, self._fmem, self._imem, xhat, r, rms, peak)
+        if status & kernels.NONFINITE:
             self.nonfinite_samples += 1
             if self.nonfinite_samples == 1 or self.nonfinite_samples % 1000 == 0:
                 log.warning("non-finite measurement(s) on %s treated as invalid (%d sets so far)",
-                            [self.channel_names[k] for k in np.flatnonzero(~finite)],
+                            [self.channel_names[k] for k in np.flatnonzero(~np.isfinite(y))],
                             self.nonfinite_samples)
-        if not self._initialised:
-            self._initialise(y, ok)
-        if np.count_nonzero(ok) == n:           # the usual case: skip the masking work
-            yh = y.copy()
-            self.affected = np.zeros(self.n_obs, dtype=bool)
+        if status & kernels.HELD:
+            self.valid = self._mask[:ny] != 0
+            self.affected = self._mask[ny:] != 0
         else:
-            # Hold invalid channels at their last valid value (where() never reads a NaN).
-            yh = np.where(ok, y, self._y)
-            self.affected = (self.uses_channel & ~ok).any(axis=1)
-        if self._psi_list:
-            ref = float(self.xhat[self._unwrap_ref, IPSI])
-            for k in self._psi_list:
-                yh[k] = ref + ((float(yh[k]) - ref + _PI) % _TWO_PI - _PI)
-        self._y = yh
-        self.valid = ok
-
-        v = self._v
-        v[self._iy:] = yh
-        out = self._E @ v
-        nz = self._nz
-        self.xhat = out[:nz].reshape(self.n_obs, N_STATE)
-        r = out[nz:].reshape(self.n_obs, n)
+            self.valid = self._all_valid
+            self.affected = self._none_affected
+        self.xhat = xhat
         self.residual = r
-        self.residual_rms = np.sqrt(((r * r) @ self._ones_y) * self._inv_p)
-        self.residual_peak = np.abs(r).max(axis=1)
-        self.residual_norm = self.residual_peak if self._peak else self.residual_rms
+        self.residual_rms = rms
+        self.residual_peak = peak
+        self.residual_norm = peak if self._peak else rms
 
     def _initialise(self, y: np.ndarray, ok: np.ndarray) -> None:
         """First measurement set: z = x0 - T2 y0 for every observer (so xhat = x0)."""
@@ -415,8 +403,9 @@ class ObserverBank:
         y0 = np.where(ok, y, self.C @ x0)
         if psi.size:
             y0[psi] = unwrap_near(y0[psi], float(x0[IPSI]))
-        self._y = y0
+        self._y[:] = y0                   # the hold lives in the work vector (kernel input)
         self.xhat = np.tile(x0, (self.n_obs, 1))
+        self._xh[:] = self.xhat
         self._v[:self._nz] = (x0[None, :] - self.T2_full @ y0).ravel()
         self._initialised = True
         log.debug("observer bank initialised at xhat = %s", np.array2string(x0, precision=3))
@@ -433,20 +422,12 @@ class ObserverBank:
         if not self._initialised:
             log.debug("propagate before the first correct: ignored")
             return
-        du = np.asarray(du, dtype=float)
-        if not np.isfinite(du).all():
+        du = np.ascontiguousarray(du, dtype=np.float64)
+        if du.shape != (N_INPUT,):        # the kernel does no bounds checking
+            raise ValueError(f"du must have shape ({N_INPUT},), got {du.shape}")
+        mu = np.empty((self.n_obs, self._h))        # fresh, as the other published arrays
+        if kernels.bank_propagate(du, self._fmem, self._imem, mu):
             log.warning("non-finite input deviation %s replaced by 0", du)
-            du = np.where(np.isfinite(du), du, 0.0)
-        v = self._v
-        v[self._iu:self._iy] = du
-        if self._sched is None:
-            mu = self._weights_many(self.xhat[:, IPSI])                  # (n_obs, h)
-            per_vertex = (self._Mj @ v).reshape(self.n_obs, self._h, N_STATE)
-            v[:self._nz] = np.matmul(mu[:, None, :], per_vertex).ravel()
-        else:
-            w = self._weights(float(self.xhat[self._sched, IPSI]))
-            mu = np.broadcast_to(w, (self.n_obs, self._h))
-            v[:self._nz] = w @ (self._M @ v).reshape(self._h, self._nz)
         self.mu = mu
 
     def step(self, y: np.ndarray, valid: np.ndarray | None, du_previous: np.ndarray) -> None:

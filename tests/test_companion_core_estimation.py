@@ -9,8 +9,8 @@ import pytest
 
 from _core_sim import PAPER_X0, PAPER_XHAT0, simulate
 from _fixture_gains import any_gains, design_gains, fixture_gains  # noqa: F401  (fixtures)
-from companion.estimation import (ObserverBank, _weights_function, _weights_many_function,
-                                  initial_estimate_from_y, unwrap_near)
+from companion import kernels
+from companion.estimation import ObserverBank, _weights_function, initial_estimate_from_y, unwrap_near
 from design.conventions import IPSI, STATE_INDEX, wrap_pi
 from design.lpv import scheduling_weights
 from design.vehicle import load_airframe
@@ -37,11 +37,14 @@ def test_unwrap_near(angle, ref, expect):
 def test_fast_weights_equal_design_scheduling_weights(fixture_gains):
     g = fixture_gains
     fast = _weights_function(g.vertices_rad, g.sigma_rad)
-    many = _weights_many_function(g.vertices_rad, g.sigma_rad)
     psis = np.linspace(-20.0, 20.0, 401)
     ref = np.array([scheduling_weights(p, g.vertices_rad, g.sigma_rad) for p in psis])
     np.testing.assert_allclose(np.array([fast(p) for p in psis]), ref, atol=1e-15)
-    np.testing.assert_allclose(many(psis), ref, atol=1e-15)
+    compiled = np.empty((len(psis), len(g.vertices_rad)))
+    verts = np.ascontiguousarray(g.vertices_rad, dtype=float)
+    for k, p in enumerate(psis):                  # the bank's and the tracker's kernel
+        kernels.weights(float(p), verts, 1.0 / g.sigma_rad, compiled[k])
+    np.testing.assert_allclose(compiled, ref, atol=1e-15)
 
 
 def test_initial_estimate_from_y_averages_channels(fixture_gains):

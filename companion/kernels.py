@@ -1,0 +1,507 @@
+"""Compiled per-step kernels of the observer bank and the tracker (numba, no fastmath).
+
+The per-step math of :class:`companion.estimation.ObserverBank` (``correct``, ``propagate``)
+and :class:`companion.control.Tracker` (``step``, ``gain``).  Those classes keep the public
+API, the input checks, the logging and the fresh output arrays; the kernels only compute,
+writing into arrays the caller passes in.  Why compiled: with 5 observers x 12 states and 14
+channels every array is tiny, so the numpy version spent most of its ~150 us per step in call
+overhead; the kernels cost a few us, most of it numba's argument unboxing.
+
+Packed memory: each class keeps its constants *and* its persistent state in one float64 and
+one int64 array (:func:`bank_memory`, :func:`tracker_memory`; layouts in their docstrings),
+because every array argument costs about 0.3 us per call in a cache-cold control loop
+(measured: a no-op kernel with 1 array argument 2.2 us, with 11 arguments 5.2 us).  The
+classes hold named numpy views into them for their Python side.
+
+Determinism: ``@njit(cache=True)`` without ``fastmath``, so floating-point operations are
+not reordered by the compiler; the results equal the numpy formulation up to the summation
+order of the matrix-vector products (about 1e-15 relative, tested to 1e-12 in
+``tests/test_companion_kernels.py``).  Skipping exact zeros (sparse T2, W) changes no sum.
+
+Compilation: every kernel has an explicit signature, so it is compiled (or loaded from the
+on-disk cache in ``companion/__pycache__``) when this module is imported, never lazily in a
+control step -- a lockstep plant waits at most 5 s for its first command.  The signatures are
+exact: C-contiguous float64 / bool / int64 arrays (inputs read-only, which also accepts
+writable arrays); the callers convert and check shapes, since there is no bounds checking.
+
+Frames and units are the callers' (ENU world, FLU body, SI, rad); see the docstrings.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from numba import njit, types
+
+from design.conventions import IPSI, N_INPUT, N_STATE
+
+__all__ = ["bank_memory", "bank_correct", "bank_propagate", "tracker_memory", "tracker_step",
+           "tracker_gain", "weights", "NONFINITE", "HELD", "HEADING_FRAME", "PAPER_LPV"]
+
+# The kernels use these literals, not the design.conventions names: numba freezes globals
+# into the cached machine code and invalidates the cache only when *this* file changes, so a
+# constant imported from elsewhere could go stale.  The assert ties them to the conventions.
+_NS = 12          # N_STATE
+_NU = 4           # N_INPUT
+_IPSI = 3         # IPSI
+assert (_NS, _NU, _IPSI) == (N_STATE, N_INPUT, IPSI), "kernels.py constants out of date"
+
+_PI = math.pi
+_TWO_PI = 2.0 * math.pi
+
+#: bank_correct status bits.
+NONFINITE = 1     # some y entry was non-finite (treated as invalid)
+HELD = 2          # some channel was invalid (or non-finite) and held at its last valid value
+
+#: Tracker formulations.
+HEADING_FRAME = 0
+PAPER_LPV = 1
+
+_f8 = types.float64
+_i8 = types.int64
+_b1 = types.boolean
+# Outputs / in-place state: writable C arrays.  Inputs: read-only C arrays, which also
+# accept writable ones (so a caller may pass a read-only array, e.g. ObserverBank.valid).
+_F1, _F2 = _f8[::1], _f8[:, ::1]
+_I1 = _i8[::1]
+
+
+def _ro(dtype: types.Type, ndim: int) -> types.Array:
+    return types.Array(dtype, ndim, "C", readonly=True)
+
+
+_R1 = _ro(_f8, 1)
+_RB1 = _ro(_b1, 1)
+
+
+# =========================================================================== weights
+@njit(types.void(_f8, _R1, _f8, _F1), cache=True)
+def weights(psi: float, vertices: np.ndarray, inv_sigma: float, out: np.ndarray) -> None:
+    """Scheduling weights mu(psi) (h,) into ``out``: :func:`design.lpv.scheduling_weights`.
+
+    psi (rad, any branch), vertices (h,) rad, inv_sigma = 1 / sigma (1/rad).  Gaussian of
+    the wrapped difference psi - vertex, shifted by its maximum before ``exp`` (no
+    underflow of the normalisation far from every vertex), normalised to sum 1.  The same
+    operations in the same order as ``companion.estimation._weights_function``.
+    """
+    h = vertices.shape[0]
+    m = -math.inf
+    for i in range(h):
+        d = ((psi - vertices[i] + _PI) % _TWO_PI - _PI) * inv_sigma
+        e = -0.5 * (d * d)
+        out[i] = e
+        if e > m:
+            m = e
+    s = 0.0
+    for i in range(h):
+        w = math.exp(out[i] - m)
+        out[i] = w
+        s += w
+    s = 1.0 / s
+    for i in range(h):
+        out[i] = out[i] * s
+
+
+# =========================================================================== bank
+# imem header slots of the bank (offsets are into fmem unless noted).
+B_NOBS, B_NY, B_H = 0, 1, 2
+B_SCHED = 3       # -1: every observer on its own psi; else the row whose psi schedules all
+B_UNWRAP = 4      # row whose psi estimate the yaw channels are unwrapped near
+B_XH = 5          # kernel's copy of xhat (n_obs, 12): unwrap reference and schedule
+B_INVSIG = 6      # 1 / sigma (1/rad)
+B_VERT = 7        # vertices (h,) rad
+B_CVAL = 8        # nonzero values of T2_j then W_j per observer (row-major)
+B_MT = 9          # propagation matrices (n_obs, nv, h * 12)
+B_MASK = 10       # imem offset: used-valid per channel (n_y), then affected per observer
+B_USES = 11       # imem offset: uses (n_obs, n_y) 0/1
+B_STATE = 12      # imem offset: state index measured by each channel (n_y)
+B_PTR = 13        # imem offset: T2_j entries [ptr[2j], ptr[2j+1]), W_j [ptr[2j+1], ptr[2j+2])
+B_PAIR = 14       # imem offset: (row, channel) of each cval entry
+_B_HEADER = 16
+
+
+def bank_memory(T2_full: np.ndarray, W_full: np.ndarray, uses: np.ndarray,
+                state_of_channel: np.ndarray, Phi: list[np.ndarray], Gamma_u: list[np.ndarray],
+                Gamma_y_full: list[np.ndarray], vertices_rad: np.ndarray,
+                sigma_rad: float) -> tuple[np.ndarray, np.ndarray]:
+    """The bank's packed memory ``(fmem, imem)`` for :func:`bank_correct` / :func:`bank_propagate`.
+
+    Parameters (n_obs observers, n_y channels, h vertices)
+    ----------
+    T2_full : (n_obs, 12, n_y) ``xhat_j = z_j + T2_j y`` (zero columns: unused channels).
+    W_full : (n_obs, n_y, n_y) residual weights ``r_j = W_j (y - C xhat_j)``, scattered.
+    uses : (n_obs, n_y) bool, observer j uses channel c.
+    state_of_channel : (n_y,) index of the state channel c measures (rows of C).
+    Phi, Gamma_u, Gamma_y_full : per observer (h, 12, 12), (h, 12, 4), (h, 12, n_y)
+        (Gamma_y scattered into the 14 channels, zero columns where unused).
+    vertices_rad, sigma_rad : scheduling vertices and width (rad).
+
+    Layout
+    ------
+    fmem (float64): ``[0, nv)`` the work vector ``v = [z_1 .. z_n; du; y_held]``
+    (nv = 12 n_obs + 4 + n_y), then at the ``imem[B_*]`` offsets: the xhat copy, 1/sigma,
+    the vertices, the sparse ``correct`` values (T2 and W are >90 % zeros: a selection
+    pseudo-inverse and a noise normalisation) and ``Mt[j, k, i*12 + s] =
+    [Phi_ji | Gamma_u_ji | Gamma_y_ji][s, k]`` acting on ``v_j = [z_j; du; y]`` -- dense
+    although about half zero: a sparse row format measured slower than this layout, whose
+    inner loop covers every vertex's 12 rows at once (48 contiguous values, vectorised).
+    imem (int64): the header (``B_*`` slots, sizes, schedule rows, offsets), then mask, uses,
+    state_of_channel, pointers, pairs.  The schedule rows are written by the bank.
+    """
+    n_obs, _, ny = T2_full.shape
+    h = Phi[0].shape[0]
+    nz = n_obs * _NS
+    nv = nz + _NU + ny
+    vals: list[float] = []
+    pairs: list[int] = []
+    ptr = [0]
+    for j in range(n_obs):
+        for Mj in (T2_full[j], W_full[j]):
+            rows, cols = np.nonzero(Mj)           # row-major order
+            vals.extend(Mj[rows, cols].tolist())
+            pairs.extend(np.column_stack([rows, cols]).ravel().tolist())
+            ptr.append(len(vals))
+    Mt = np.zeros((n_obs, nv - nz + _NS, h * _NS))
+    for j in range(n_obs):
+        blk = np.concatenate([Phi[j], Gamma_u[j], Gamma_y_full[j]], axis=2)  # (h, 12, 16+ny)
+        Mt[j] = blk.transpose(2, 0, 1).reshape(blk.shape[2], h * _NS)
+    f_parts = [np.zeros(nv), np.zeros(nz), [1.0 / float(sigma_rad)],
+               np.asarray(vertices_rad, dtype=float).ravel(), np.asarray(vals, dtype=float),
+               Mt.ravel()]
+    f_off = np.cumsum([0] + [len(p) for p in f_parts])
+    i_parts = [np.zeros(_B_HEADER, dtype=np.int64), np.zeros(ny + n_obs, dtype=np.int64),
+               np.asarray(uses, dtype=np.int64).ravel(),
+               np.asarray(state_of_channel, dtype=np.int64).ravel(),
+               np.asarray(ptr, dtype=np.int64), np.asarray(pairs, dtype=np.int64)]
+    i_off = np.cumsum([0] + [len(p) for p in i_parts])
+    fmem = np.ascontiguousarray(np.concatenate(f_parts), dtype=np.float64)
+    imem = np.ascontiguousarray(np.concatenate(i_parts), dtype=np.int64)
+    imem[B_NOBS], imem[B_NY], imem[B_H] = n_obs, ny, h
+    imem[B_SCHED], imem[B_UNWRAP] = -1, 0
+    imem[B_XH], imem[B_INVSIG], imem[B_VERT], imem[B_CVAL], imem[B_MT] = f_off[1:6]
+    imem[B_MASK], imem[B_USES], imem[B_STATE], imem[B_PTR], imem[B_PAIR] = i_off[1:6]
+    return fmem, imem
+
+
+@njit(_i8(_R1, _RB1, _F1, _I1, _F2, _F2, _F1, _F1), cache=True)
+def bank_correct(y: np.ndarray, valid: np.ndarray, fmem: np.ndarray, imem: np.ndarray,
+                 xhat: np.ndarray, residual: np.ndarray, rms: np.ndarray,
+                 peak: np.ndarray) -> int:
+    """Measurement update of every observer (``ObserverBank.correct`` after its checks).
+
+    Parameters
+    ----------
+    y : (n_y,) measurements, SI, ENU/FLU (yaw channels any branch; non-finite allowed).
+    valid : (n_y,) channel received this step.
+    fmem, imem : :func:`bank_memory`.  The held y in the work vector is updated: valid
+        finite channels take y, the others keep their held value (a NaN is never read),
+        then the yaw channels (state psi) are unwrapped near the psi estimate of row
+        ``imem[B_UNWRAP]`` of the xhat copy (rad).  The mask and the xhat copy are written.
+    xhat : (n_obs, 12) out: ``z_j + T2_j y``.
+    residual : (n_obs, n_y) out: ``W_j (y - C xhat_j)``, dimensionless, zero where unused.
+    rms, peak : (n_obs,) out: ``||r_j||_2 / sqrt(p_j)`` and ``||r_j||_inf``.
+
+    Returns
+    -------
+    status bits: :data:`NONFINITE`, :data:`HELD`.
+    """
+    n_obs, ny = imem[B_NOBS], imem[B_NY]
+    iy = n_obs * _NS + _NU
+    o_xh, o_val = imem[B_XH], imem[B_CVAL]
+    o_mask, o_uses, o_state = imem[B_MASK], imem[B_USES], imem[B_STATE]
+    o_ptr, o_pair = imem[B_PTR], imem[B_PAIR]
+    psi_ref = fmem[o_xh + imem[B_UNWRAP] * _NS + _IPSI]
+    status = 0
+    for c in range(ny):
+        v = y[c]
+        finite = math.isfinite(v)
+        if not finite:
+            status |= NONFINITE
+        ok = finite and valid[c]
+        imem[o_mask + c] = 1 if ok else 0
+        if ok:
+            fmem[iy + c] = v
+        else:
+            status |= HELD
+        if imem[o_state + c] == _IPSI:
+            a = fmem[iy + c]
+            fmem[iy + c] = psi_ref + ((a - psi_ref + _PI) % _TWO_PI - _PI)
+    for j in range(n_obs):
+        fed_held = 0
+        p = 0
+        for c in range(ny):
+            if imem[o_uses + j * ny + c] != 0:
+                p += 1
+                if imem[o_mask + c] == 0:
+                    fed_held = 1
+        imem[o_mask + ny + j] = fed_held
+        z0 = j * _NS
+        for s in range(_NS):
+            xhat[j, s] = fmem[z0 + s]
+        for t in range(imem[o_ptr + 2 * j], imem[o_ptr + 2 * j + 1]):
+            s, c = imem[o_pair + 2 * t], imem[o_pair + 2 * t + 1]
+            xhat[j, s] += fmem[o_val + t] * fmem[iy + c]
+        for r in range(ny):
+            residual[j, r] = 0.0
+        for t in range(imem[o_ptr + 2 * j + 1], imem[o_ptr + 2 * j + 2]):
+            r, c = imem[o_pair + 2 * t], imem[o_pair + 2 * t + 1]
+            # W's nonzero columns are channels j uses: the innovation y_c - xhat_j[state(c)]
+            residual[j, r] += fmem[o_val + t] * (fmem[iy + c] - xhat[j, imem[o_state + c]])
+        ss = 0.0
+        mx = 0.0
+        for r in range(ny):
+            a = residual[j, r]
+            ss += a * a
+            if abs(a) > mx:
+                mx = abs(a)
+        rms[j] = math.sqrt(ss * (1.0 / p)) if p > 0 else 0.0
+        peak[j] = mx
+        for s in range(_NS):
+            fmem[o_xh + z0 + s] = xhat[j, s]
+    return status
+
+
+@njit(_i8(_R1, _F1, _I1, _F2), cache=True)
+def bank_propagate(du: np.ndarray, fmem: np.ndarray, imem: np.ndarray, mu: np.ndarray) -> int:
+    """Time update ``z_j <- sum_i mu_ji (Phi_ji z_j + Gamma_u_ji du + Gamma_y_ji y)``.
+
+    Parameters
+    ----------
+    du : (4,) ``u_applied - u0`` (N, N, N, N m); non-finite entries enter as 0.
+    fmem, imem : :func:`bank_memory`; z and du of the work vector are updated.  The weights
+        come from the psi (rad) of the xhat copy: each observer's own (``imem[B_SCHED]`` =
+        -1) or that of row ``imem[B_SCHED]`` for all.
+    mu : (n_obs, h) out: the weights used.
+
+    Returns
+    -------
+    1 if a du entry was non-finite (replaced by 0), else 0.
+    """
+    n_obs, ny, h = imem[B_NOBS], imem[B_NY], imem[B_H]
+    nz = n_obs * _NS
+    nv = _NS + _NU + ny
+    hs = h * _NS
+    o_xh = imem[B_XH]
+    inv_sigma = fmem[imem[B_INVSIG]]
+    vertices = fmem[imem[B_VERT]:imem[B_VERT] + h]
+    Mt = fmem[imem[B_MT]:imem[B_MT] + n_obs * nv * hs].reshape((n_obs, nv, hs))
+    sched = imem[B_SCHED]
+    status = 0
+    for k in range(_NU):
+        d = du[k]
+        if not math.isfinite(d):
+            d = 0.0
+            status = 1
+        fmem[nz + k] = d
+    if sched < 0:
+        for j in range(n_obs):
+            weights(fmem[o_xh + j * _NS + _IPSI], vertices, inv_sigma, mu[j])
+    else:
+        weights(fmem[o_xh + sched * _NS + _IPSI], vertices, inv_sigma, mu[0])
+        for j in range(1, n_obs):
+            for i in range(h):
+                mu[j, i] = mu[0, i]
+    acc = np.empty(hs)           # every vertex's z_j+ side by side (vertex-major)
+    for j in range(n_obs):
+        z0 = j * _NS
+        for q in range(hs):
+            acc[q] = 0.0
+        for k in range(nv):
+            # v_j = [z_j; du; y]: z_j from this observer's slot, du and y shared
+            vk = fmem[z0 + k] if k < _NS else fmem[nz + k - _NS]
+            if vk != 0.0:        # du = 0 at hover trim: skip the zero columns' work
+                for q in range(hs):
+                    acc[q] += Mt[j, k, q] * vk
+        for s in range(_NS):      # observer j's update reads only z_j: safe to write back now
+            zs = 0.0
+            for i in range(h):
+                zs += mu[j, i] * acc[i * _NS + s]
+            fmem[z0 + s] = zs
+    return status
+
+
+# =========================================================================== tracker
+# imem slots of the tracker (offsets into fmem unless noted).
+T_FORM, T_CLIP, T_AW, T_PSI, T_NT, T_NPAIR, T_H, T_NA = 0, 1, 2, 3, 4, 5, 6, 7
+T_K, T_ALLOC, T_MIXER, T_DT, T_FMIN, T_FMAX, T_INVSIG, T_U0, T_VERT, T_XI = range(8, 18)
+T_TRACKED = 18    # imem offset: tracked state indices (nt)
+T_PAIRS = 19      # imem offset: (a, b) augmented-state index pairs rotated by Rz(psi)^T
+_T_HEADER = 20
+
+
+def tracker_memory(formulation: int, clip: bool, anti_windup: bool, psi_pos: int | None,
+                   tracked: np.ndarray, pairs: tuple[tuple[int, int], ...], K: np.ndarray,
+                   alloc: np.ndarray, mixer: np.ndarray, dt: float, f_min: float,
+                   f_max: float, sigma_rad: float, u0: np.ndarray,
+                   vertices_rad: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The tracker's packed memory ``(fmem, imem)`` for :func:`tracker_step` / :func:`tracker_gain`.
+
+    fmem (float64): K (h, 4, 12 + nt), allocation ``M^-1`` (U -> motor thrusts N) and mixer
+    ``M`` (4, 4) each, dt (s), f_min, f_max (N), 1/sigma (1/rad), u0 (N, N, N, N m), the
+    gain vertices (rad), then the integrator xi (nt; m s, rad s), at the offsets of imem's
+    header (``T_*`` slots: formulation, clip, anti_windup, position of psi among the tracked
+    states or -1, nt, n_pairs, h, 12 + nt, offsets), followed by the tracked state indices
+    and the rotated index pairs.
+    """
+    K = np.asarray(K, dtype=float)
+    h, nu, na = K.shape
+    tracked = np.asarray(tracked, dtype=np.int64).ravel()
+    nt = tracked.size
+    f_parts = [K.ravel(), np.asarray(alloc, dtype=float).ravel(),
+               np.asarray(mixer, dtype=float).ravel(), [dt], [f_min], [f_max],
+               [1.0 / float(sigma_rad)], np.asarray(u0, dtype=float).reshape(_NU),
+               np.asarray(vertices_rad, dtype=float).ravel(), np.zeros(nt)]
+    f_off = np.cumsum([0] + [len(p) for p in f_parts])
+    i_parts = [np.zeros(_T_HEADER, dtype=np.int64), tracked,
+               np.asarray(pairs, dtype=np.int64).reshape(-1)]
+    i_off = np.cumsum([0] + [len(p) for p in i_parts])
+    fmem = np.ascontiguousarray(np.concatenate(f_parts), dtype=np.float64)
+    imem = np.ascontiguousarray(np.concatenate(i_parts), dtype=np.int64)
+    imem[:T_K] = [formulation, int(clip), int(anti_windup), -1 if psi_pos is None else psi_pos,
+                  nt, len(pairs), h, na]
+    imem[T_K:T_TRACKED] = f_off[:10]
+    imem[T_TRACKED], imem[T_PAIRS] = i_off[1], i_off[2]
+    return fmem, imem
+
+
+@njit(types.void(_f8, _R1, _i8[::1], _F2), cache=True)
+def _gain(psi: float, fmem: np.ndarray, imem: np.ndarray, out: np.ndarray) -> None:
+    h, na = imem[T_H], imem[T_NA]
+    K = fmem[imem[T_K]:imem[T_K] + h * _NU * na].reshape((h, _NU, na))
+    if imem[T_FORM] == PAPER_LPV:
+        w = np.empty(h)
+        weights(psi, fmem[imem[T_VERT]:imem[T_VERT] + h], fmem[imem[T_INVSIG]], w)
+        for r in range(_NU):
+            for k in range(na):
+                out[r, k] = 0.0
+        for i in range(h):
+            wi = w[i]
+            for r in range(_NU):
+                for k in range(na):
+                    out[r, k] += wi * K[i, r, k]
+        return
+    c, s = math.cos(psi), math.sin(psi)
+    for r in range(_NU):
+        for k in range(na):
+            out[r, k] = K[0, r, k]
+    o_pairs = imem[T_PAIRS]
+    for q in range(imem[T_NPAIR]):
+        a, b = imem[o_pairs + 2 * q], imem[o_pairs + 2 * q + 1]
+        for r in range(_NU):
+            ka, kb = K[0, r, a], K[0, r, b]
+            out[r, a] = c * ka - s * kb
+            out[r, b] = s * ka + c * kb
+
+
+@njit(types.void(_f8, _R1, _i8[::1], _F2), cache=True)
+def tracker_gain(psi: float, fmem: np.ndarray, imem: np.ndarray, out: np.ndarray) -> None:
+    """K(psi) (4, 12 + nt) acting on ``[x; xi]`` into ``out`` (psi in rad, any branch).
+
+    heading-frame: ``K[0] @ heading_transform(psi)``, i.e. the (a, b) column pairs of K[0]
+    rotated: ``K[:, a] = c K0[:, a] - s K0[:, b]``, ``K[:, b] = s K0[:, a] + c K0[:, b]``;
+    paper-lpv: ``sum_i mu_i(psi) K_i`` with the tracker's own vertices and sigma.
+    """
+    _gain(psi, fmem, imem, out)
+
+
+@njit(_i8(_R1, _R1, _F1, _I1, _F1, _F1, _F1, _F1, _F1), cache=True)
+def tracker_step(xhat: np.ndarray, ref: np.ndarray, fmem: np.ndarray, imem: np.ndarray,
+                 U: np.ndarray, motors: np.ndarray, U_demand: np.ndarray, thrust: np.ndarray,
+                 xi_next: np.ndarray) -> int:
+    """One tracker step (``Tracker.step`` after its checks); see companion/control.py.
+
+    ``U_demand = u0 - K(psi) [xhat; xi]``; motor thrusts ``F = alloc U_demand`` clipped to
+    [f_min, f_max] when clipping is on (then ``U = mixer F_clipped``); integrator
+    ``xi += dt (ref - C_t xhat)`` (psi error wrapped to [-pi, pi)), an increment frozen
+    when, saturated with anti-windup on, its motor-thrust effect ``alloc (-K_xi) dxi``
+    would push a clipped motor further past its limit.
+
+    Parameters
+    ----------
+    xhat : (12,) estimate (SI, ENU/FLU, psi unwrapped).  ref : (nt,) reference (m, rad).
+    fmem, imem : :func:`tracker_memory`; the integrator in fmem is advanced.
+    U, motors, U_demand, thrust : (4,) out: applied U (N, N, N, N m), thrust / f_max,
+        demanded U, applied motor thrusts (N, MOTOR_NAMES order).
+    xi_next : (nt,) out: the integrator after this step (a copy of fmem's).
+
+    Returns
+    -------
+    -1 if xhat or ref is non-finite (nothing written, nothing advanced: the caller holds
+    its previous command), 1 if a motor was clipped, else 0.
+    """
+    total = 0.0
+    for k in range(xhat.shape[0]):
+        total += xhat[k]
+    for k in range(ref.shape[0]):
+        total += ref[k]
+    if not math.isfinite(total):       # NaN/inf propagate through the sum (the old guard)
+        return -1
+    nt, na = imem[T_NT], imem[T_NA]
+    o_alloc, o_mixer, o_u0, o_xi = imem[T_ALLOC], imem[T_MIXER], imem[T_U0], imem[T_XI]
+    o_tr = imem[T_TRACKED]
+    Kp = np.empty((_NU, na))
+    _gain(xhat[_IPSI], fmem, imem, Kp)
+    for r in range(_NU):
+        U_demand[r] = 0.0
+    for k in range(na):
+        xk = xhat[k] if k < _NS else fmem[o_xi + k - _NS]
+        for r in range(_NU):
+            U_demand[r] += Kp[r, k] * xk
+    for r in range(_NU):
+        U_demand[r] = fmem[o_u0 + r] - U_demand[r]
+    for m in range(_NU):
+        thrust[m] = 0.0
+    for r in range(_NU):
+        ur = U_demand[r]
+        for m in range(_NU):
+            thrust[m] += fmem[o_alloc + m * _NU + r] * ur
+    f_min, f_max = fmem[imem[T_FMIN]], fmem[imem[T_FMAX]]
+    saturated = False
+    if imem[T_CLIP] != 0:
+        for m in range(_NU):
+            if thrust[m] > f_max or thrust[m] < f_min:
+                saturated = True
+    hi = np.zeros(_NU, dtype=np.bool_)
+    lo = np.zeros(_NU, dtype=np.bool_)
+    if saturated:
+        for m in range(_NU):
+            hi[m] = thrust[m] > f_max
+            lo[m] = thrust[m] < f_min
+            thrust[m] = min(max(thrust[m], f_min), f_max)
+        for r in range(_NU):
+            U[r] = 0.0
+        for m in range(_NU):
+            fm = thrust[m]
+            for r in range(_NU):
+                U[r] += fmem[o_mixer + r * _NU + m] * fm
+    else:
+        for r in range(_NU):
+            U[r] = U_demand[r]
+    for m in range(_NU):
+        motors[m] = thrust[m] / f_max
+    dt = fmem[imem[T_DT]]
+    psi_pos = imem[T_PSI]
+    for q in range(nt):
+        e = ref[q] - xhat[imem[o_tr + q]]
+        if q == psi_pos:
+            e = (e + _PI) % _TWO_PI - _PI
+        xi_next[q] = dt * e                   # the increment, for now
+    if saturated and imem[T_AW] != 0:
+        for q in range(nt):
+            d = xi_next[q]
+            deepen = False
+            for m in range(_NU):
+                g = 0.0
+                for r in range(_NU):
+                    g += fmem[o_alloc + m * _NU + r] * (-Kp[r, _NS + q])
+                contrib = g * d
+                if (contrib > 0.0 and hi[m]) or (contrib < 0.0 and lo[m]):
+                    deepen = True
+            if deepen:
+                xi_next[q] = 0.0
+    for q in range(nt):
+        x = fmem[o_xi + q] + xi_next[q]
+        xi_next[q] = x
+        fmem[o_xi + q] = x
+    return 1 if saturated else 0
