@@ -1,6 +1,8 @@
 """Integral-comparator tracker (SPEC section 6, paper eq. 8-9) and the FTC estimate selector.
 
-Pure numpy.  The tracker regulates deviations about hover, fed by the observer estimate:
+numpy + the compiled kernel :func:`companion.kernels.tracker_step` (the per-step math: a few
+us instead of ~45 us of numpy call overhead on 4-vectors).  The tracker regulates deviations
+about hover, fed by the observer estimate:
 
 .. math::
 
@@ -49,6 +51,7 @@ from typing import Any, Mapping
 
 import numpy as np
 
+from companion import kernels
 from design.conventions import IPSI, IU, IV, IX, IY, N_STATE, STATE_INDEX, STATE_NAMES, wrap_pi
 from design.gains import Gains, observer_name
 from design.vehicle import Airframe, airframe_from_dict, allocation_matrix, mixer_matrix
@@ -88,10 +91,25 @@ def airframe_of_gains(gains: Gains) -> Airframe:
     return airframe_from_dict(d, source="gains.airframe")
 
 
-def _weights_function(vertices_rad: np.ndarray, sigma_rad: float):
-    # The same closure as the bank's (shared formula of design.lpv.scheduling_weights).
-    from companion.estimation import _weights_function as wf
-    return wf(vertices_rad, sigma_rad)
+_new_object = object.__new__
+
+
+def _command(U: np.ndarray, motor_normalised: np.ndarray, saturated: bool,
+             U_demand: np.ndarray, thrust_N: np.ndarray) -> Command:
+    """``Command(...)`` without the frozen dataclass ``__init__``.
+
+    A frozen dataclass initialises each field through ``object.__setattr__`` (about 1.8 us
+    for five fields on the dev VM, as much as the whole tracker kernel); filling the
+    instance ``__dict__`` directly gives the identical object in about 0.8 us.
+    """
+    c = _new_object(Command)
+    d = c.__dict__
+    d["U"] = U
+    d["motor_normalised"] = motor_normalised
+    d["saturated"] = saturated
+    d["U_demand"] = U_demand
+    d["thrust_N"] = thrust_N
+    return c
 
 
 class Tracker:
@@ -120,53 +138,49 @@ class Tracker:
         names = list(tr.tracked_states)
         self._psi_pos = names.index("psi") if "psi" in names else None
         self.K = np.ascontiguousarray(tr.K, dtype=float)          # (h, 4, 12 + nt)
-        self._Kflat = np.ascontiguousarray(self.K.reshape(len(self.K), -1))
-        self._weights = _weights_function(np.asarray(tr.vertices_rad, dtype=float),
-                                          float(tr.sigma_rad))
         # heading-frame: pairs of augmented-state indices rotated by Rz(psi)^T.
         pairs = [(IX, IY), (IU, IV)]
         if "x" in names and "y" in names:
             pairs.append((N_STATE + names.index("x"), N_STATE + names.index("y")))
         self._pairs = tuple(pairs)
-        self._rot_a = np.array([a for a, _ in pairs], dtype=np.intp)
-        self._rot_b = np.array([b for _, b in pairs], dtype=np.intp)
         self.alloc = allocation_matrix(self.af)
         self.mixer = mixer_matrix(self.af)
         self.f_max = float(self.af.thrust_max_per_motor_N)
         self.f_min = float(self.af.thrust_min_per_motor_N)
         self.clip = not self.af.ignore_saturation
         self.anti_windup = anti_windup
+        # Constants and the integrator in one packed memory (kernels.tracker_memory).
+        self._fmem, self._imem = kernels.tracker_memory(
+            kernels.PAPER_LPV if self.formulation == "paper-lpv" else kernels.HEADING_FRAME,
+            self.clip, anti_windup, self._psi_pos, self.tracked, self._pairs, self.K,
+            self.alloc, self.mixer, self.dt, self.f_min, self.f_max, float(tr.sigma_rad),
+            self.u0, np.asarray(tr.vertices_rad, dtype=float))
+        o = int(self._imem[kernels.T_XI])
+        self._xi_mem = self._fmem[o:o + self.nt]    # the kernel's integrator
+        self._nu = self.K.shape[1]
+        self._n_aug = self.K.shape[2]
+        self._x_shape = (N_STATE,)
+        self._r_shape = (self.nt,)
         self.xi = np.zeros(self.nt)
-        self._xc = np.zeros(N_STATE + self.nt)
         self.last: Command | None = None
+
+    @property
+    def xi(self) -> np.ndarray:
+        """(nt,) integrator of ``w - C_t xhat`` (m s, rad s); a fresh array after each step."""
+        return self._xi
+
+    @xi.setter
+    def xi(self, value: np.ndarray) -> None:
+        x = np.array(value, dtype=np.float64).reshape(self.nt)    # a copy, never the caller's
+        self._xi_mem[:] = x
+        self._xi = x
 
     # ------------------------------------------------------------------ gains
     def gain(self, psi: float) -> np.ndarray:
         """K(psi) (4 x (12 + nt)) acting on ``[x; xi]`` (see the module docstring)."""
-        if self.formulation == "paper-lpv":
-            return (self._weights(psi) @ self._Kflat).reshape(self.K.shape[1:])
-        c, s = math.cos(psi), math.sin(psi)
-        K0 = self.K[0]
-        K = K0.copy()
-        a, b = self._rot_a, self._rot_b
-        # (K0 T)[:, (a, b)] = K0[:, (a, b)] Rz(psi)^T, T block diagonal (heading_transform).
-        K[:, a] = c * K0[:, a] - s * K0[:, b]
-        K[:, b] = s * K0[:, a] + c * K0[:, b]
+        K = np.empty((self._nu, self._n_aug))
+        kernels.tracker_gain(float(psi), self._fmem, self._imem, K)
         return K
-
-    def _feedback(self, xhat: np.ndarray, psi: float) -> np.ndarray:
-        """K(psi) @ [xhat; xi]; for the heading-frame gain K[0] @ (T(psi) [xhat; xi])."""
-        xc = self._xc
-        xc[:N_STATE] = xhat
-        xc[N_STATE:] = self.xi
-        if self.formulation == "paper-lpv":
-            return self.gain(psi) @ xc
-        c, s = math.cos(psi), math.sin(psi)
-        v = xc.tolist()
-        for a, b in self._pairs:   # three 2-vectors rotated by Rz(psi)^T (scalar math: cheap)
-            va, vb = v[a], v[b]
-            v[a], v[b] = c * va + s * vb, c * vb - s * va
-        return self.K[0] @ np.array(v)
 
     # ------------------------------------------------------------------ run
     def reset(self, xhat: np.ndarray | None = None) -> None:
@@ -198,38 +212,23 @@ class Tracker:
 
         Returns
         -------
-        :class:`Command`; the integrator advances by one step after the command is formed.
+        :class:`Command` (fresh arrays); the integrator advances by one step after the
+        command is formed.  A non-finite estimate or reference returns the previous command
+        (hover trim before the first) and leaves the integrator untouched.
         """
-        xhat = np.asarray(xhat, dtype=float)
-        ref = np.asarray(reference, dtype=float)
-        if not math.isfinite(float(xhat.sum()) + float(ref.sum())):  # NaN/inf propagate
+        xhat = np.ascontiguousarray(xhat, dtype=np.float64)
+        ref = np.ascontiguousarray(reference, dtype=np.float64)
+        if xhat.shape != self._x_shape or ref.shape != self._r_shape:   # no bounds checks
+            raise ValueError(f"xhat must have shape {self._x_shape} and reference "
+                             f"{self._r_shape}, got {xhat.shape} and {ref.shape}")
+        e = np.empty
+        U, motors, U_dem, F, xi = e(4), e(4), e(4), e(4), e(self.nt)
+        status = kernels.tracker_step(xhat, ref, self._fmem, self._imem, U, motors, U_dem, F, xi)
+        if status < 0:                    # NaN/inf in the estimate or reference
             log.warning("non-finite estimate or reference: holding the previous command")
             return self.last if self.last is not None else self._hover()
-        psi = float(xhat[IPSI])
-        U_dem = self.u0 - self._feedback(xhat, psi)
-        F = self.alloc @ U_dem
-        saturated = False
-        if self.clip:
-            Fl = F.tolist()
-            saturated = max(Fl) > self.f_max or min(Fl) < self.f_min
-        if saturated:
-            hi = F > self.f_max
-            lo = F < self.f_min
-            F_app = np.clip(F, self.f_min, self.f_max)
-            U = self.mixer @ F_app
-        else:
-            F_app, U = F, U_dem
-
-        dxi = self.dt * self.tracking_error(xhat, ref)
-        if saturated and self.anti_windup:
-            # Motor-thrust effect of each integrator increment: dF = alloc (-K_xi) dxi.
-            G = self.alloc @ (-self.gain(psi)[:, N_STATE:])       # (4 motors, nt)
-            contrib = G * dxi[None, :]
-            deepen = ((contrib > 0.0) & hi[:, None]) | ((contrib < 0.0) & lo[:, None])
-            dxi[deepen.any(axis=0)] = 0.0
-        self.xi = self.xi + dxi
-        cmd = Command(U=U, motor_normalised=F_app / self.f_max, saturated=saturated,
-                      U_demand=U_dem, thrust_N=F_app)
+        self._xi = xi
+        cmd = _command(U, motors, status == 1, U_dem, F)
         self.last = cmd
         return cmd
 

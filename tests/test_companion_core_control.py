@@ -37,8 +37,11 @@ def test_feedback_path_equals_gain(fixture_gains):
     rng = np.random.default_rng(2)
     trk.xi = rng.standard_normal(4)
     x = rng.standard_normal(12)
-    np.testing.assert_allclose(trk._feedback(x, 0.9), trk.gain(0.9) @ np.concatenate([x, trk.xi]),
-                               atol=1e-10)
+    x[IPSI] = 0.9
+    xi = trk.xi.copy()
+    fb = trk.u0 - trk.step(x, x[TRK]).U_demand          # the kernel's K(psi) [x; xi]
+    np.testing.assert_allclose(fb, trk.gain(0.9) @ np.concatenate([x, xi]), atol=1e-10)
+    np.testing.assert_array_equal(trk.xi, xi)            # reference = C_t x: no increment
 
 
 def test_paper_lpv_gain_is_the_blend():
