@@ -19,14 +19,28 @@ from __future__ import annotations
 
 import math
 from collections.abc import Callable, Sequence
+from typing import Any
 
 import numpy as np
 
 from design.conventions import N_STATE
 from design.vehicle import Airframe, mixer_matrix
-from plant_sim import kernels
 from plant_sim.errors import CommandError
 from plant_sim.scenario import DisturbanceSpec
+
+# plant_sim.kernels (numba and the compiled functions: about 1 s to load, 5-6 s to compile on
+# a cold cache) is imported at the first Plant / SensorSuite construction, not with this
+# module: the plant process then opens its socket first (a peer that starts sending at once
+# is buffered, not lost; a test waits only 1.5 s for that), and --help / --check stay fast.
+# The compilation itself is eager (explicit signatures): nothing compiles inside the loop.
+kernels: Any = None
+
+
+def _load_kernels() -> None:
+    global kernels
+    if kernels is None:
+        from plant_sim import kernels as k
+        kernels = k
 
 
 def rk4_step(f: Callable[[float, list[float]], Sequence[float]], t: float,
@@ -112,6 +126,7 @@ class Plant:
 
     def __init__(self, af: Airframe, x0: Sequence[float], dt_s: float,
                  motor_thrust0_N: Sequence[float] | None = None) -> None:
+        _load_kernels()
         self.af = af
         self.dt_s = float(dt_s)
         x0a = np.array(x0, dtype=float)

@@ -19,12 +19,11 @@ Time stamps are simulation time: time_boot_ms = t_us // 1000, time_usec = t_us.
 from __future__ import annotations
 
 import math
-from typing import NamedTuple
+from typing import Any, NamedTuple
 
 import numpy as np
 
 from design.conventions import PA_PER_HPA, altitude_from_pressure
-from plant_sim import kernels
 from plant_sim.channels import (
     HIGHRES_IMU,
     MESSAGES,
@@ -35,6 +34,20 @@ from plant_sim.channels import (
 )
 from plant_sim.faults import FaultInjector, SensorContext
 from plant_sim.scenario import Scenario
+
+# plant_sim.kernels (numba and the compiled functions: about 1 s to load, 5-6 s to compile on
+# a cold cache) is imported at the first Plant / SensorSuite construction, not with this
+# module: the plant process then opens its socket first (a peer that starts sending at once
+# is buffered, not lost; a test waits only 1.5 s for that), and --help / --check stay fast.
+# The compilation itself is eager (explicit signatures): nothing compiles inside the loop.
+kernels: Any = None
+
+
+def _load_kernels() -> None:
+    global kernels
+    if kernels is None:
+        from plant_sim import kernels as k
+        kernels = k
 
 NAN = float("nan")
 _TWO_PI = 2.0 * math.pi
@@ -108,6 +121,7 @@ def wrap_pi(a: float) -> float:
 
 
 def _sensor_params(scenario: Scenario) -> np.ndarray:
+    _load_kernels()
     return kernels.sensor_params(scenario.airframe, scenario.earth_field_enu_gauss,
                                  scenario.home_alt_m)
 
@@ -135,9 +149,9 @@ def ideal_channels(x: np.ndarray, U: np.ndarray, scenario: Scenario) -> list[flo
     temperature (degC) at ``home_alt_m + z``.  Compiled: :func:`plant_sim.kernels.ideal_into`
     (the same arithmetic as the former numpy version, bit for bit).
     """
+    q = _sensor_params(scenario)
     out = np.empty(kernels.N_IDEAL)
-    kernels.ideal_into(_as_vector(x, 12, "x"), _as_vector(U, 1, "U"), _sensor_params(scenario),
-                       out)
+    kernels.ideal_into(_as_vector(x, 12, "x"), _as_vector(U, 1, "U"), q, out)
     return out.tolist()
 
 
@@ -155,6 +169,7 @@ class SensorSuite:
 
     def __init__(self, scenario: Scenario, noise_seed: np.random.SeedSequence,
                  fault_seed: np.random.SeedSequence) -> None:
+        _load_kernels()
         self.scenario = scenario
         rates = scenario.rates
         self.rng = np.random.default_rng(noise_seed)
