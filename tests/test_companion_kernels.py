@@ -1,0 +1,378 @@
+"""companion.kernels: the compiled bank and tracker against a plain numpy reference.
+
+The references below are the numpy formulation the kernels replaced, kept minimal: the bank
+as one dense ``[xhat; r] = E v`` for the correction and a per-vertex ``M_i v`` blended with
+``mu`` for the propagation (v = [z; du; y]); the tracker as ``U = u0 - K(psi) [x; xi]``,
+allocation, clipping and conditional integration.  Both are driven with the same few
+thousand random steps (invalid and non-finite channels, yaw crossing +-pi and unwrapped
+branches, schedule on one observer, estimate shifts, saturation with and without
+anti-windup, an airframe that ignores saturation) and must agree to 1e-12 (summation order
+differs; nothing else may).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import numpy as np
+import pytest
+
+from _fixture_gains import any_gains, cached_fixture_gains, design_gains, fixture_gains  # noqa: F401
+from companion import kernels
+from companion.control import Command, Tracker
+from companion.estimation import ObserverBank, output_matrix_from_gains
+from design.conventions import IPSI, N_INPUT, N_STATE, STATE_INDEX, wrap_pi
+from design.gains import heading_transform, observer_name
+from design.lpv import scheduling_weights
+from design.vehicle import allocation_matrix, load_airframe, mixer_matrix
+
+PAPER = load_airframe("paper")
+TOL = dict(rtol=1e-12, atol=1e-12)
+
+
+# =========================================================================== references
+class RefBank:
+    """The bank's math in numpy (dense E and per-vertex M), with the same measurement hygiene."""
+
+    def __init__(self, g, x0: np.ndarray, schedule_source: str = "own") -> None:
+        self.g = g
+        self.names = [o.name for o in g.observers]
+        n, ny, h = len(g.observers), len(g.channels), len(g.vertices_rad)
+        self.n, self.ny, self.h, self.nz = n, ny, h, n * N_STATE
+        col = {c: k for k, c in enumerate(g.channel_names)}
+        self.C = output_matrix_from_gains(g)
+        self.uses = np.zeros((n, ny), bool)
+        T2 = np.zeros((n, N_STATE, ny))
+        W = np.zeros((n, ny, ny))
+        iy = self.nz + N_INPUT
+        self.E = np.zeros((self.nz + n * ny, iy + ny))
+        self.M = np.zeros((h, self.nz, iy + ny))
+        for j, o in enumerate(g.observers):
+            idx = [col[c] for c in o.channels]
+            self.uses[j, idx] = True
+            T2[j][:, idx] = o.T2
+            W[j][np.ix_(idx, idx)] = o.W
+            zs = slice(j * N_STATE, (j + 1) * N_STATE)
+            rs = slice(self.nz + j * ny, self.nz + (j + 1) * ny)
+            self.E[zs, zs] = np.eye(N_STATE)
+            self.E[zs, iy:] = T2[j]
+            self.E[rs, zs] = -W[j] @ self.C
+            self.E[rs, iy:] = W[j] @ (np.eye(ny) - self.C @ T2[j])
+            self.M[:, zs, zs] = o.Phi
+            self.M[:, zs, self.nz:iy] = o.Gamma_u
+            self.M[:, zs, iy + np.array(idx)] = o.Gamma_y
+        self.T2 = T2
+        self.p = self.uses.sum(axis=1)
+        self.psi_ch = [k for k, c in enumerate(g.channels) if c["state"] == "psi"]
+        yaw_sensors = [c["sensor"] for c in g.channels if c["state"] == "psi"]
+        ref = next((observer_name(s) for s in yaw_sensors if s in g.monitored_sensors
+                    and observer_name(s) in self.names), "nominal")
+        self.unwrap_default = self.names.index(ref)
+        self.set_schedule(schedule_source)
+        self.v = np.zeros(iy + ny)
+        x0 = np.asarray(x0, float)
+        self.xhat = np.tile(x0, (n, 1))
+        self.y = self.C @ x0
+        self.x0 = x0
+        self.started = False
+
+    def set_schedule(self, name: str) -> None:
+        self.sched = None if name == "own" else self.names.index(name)
+        self.unwrap = self.unwrap_default if self.sched is None else self.sched
+
+    def correct(self, y: np.ndarray, valid: np.ndarray) -> None:
+        ok = np.isfinite(y) & valid
+        if not self.started:
+            y0 = np.where(ok, y, self.C @ self.x0)
+            y0[self.psi_ch] = self.x0[IPSI] + wrap_pi(y0[self.psi_ch] - self.x0[IPSI])
+            self.y = y0
+            self.v[:self.nz] = (self.x0[None, :] - self.T2 @ y0).ravel()
+            self.started = True
+        yh = np.where(ok, y, self.y)
+        ref = self.xhat[self.unwrap, IPSI]
+        for k in self.psi_ch:
+            yh[k] = ref + ((yh[k] - ref + math.pi) % (2 * math.pi) - math.pi)
+        self.y, self.valid = yh, ok
+        self.affected = (self.uses & ~ok).any(axis=1)
+        self.v[self.nz + N_INPUT:] = yh
+        out = self.E @ self.v
+        self.xhat = out[:self.nz].reshape(self.n, N_STATE)
+        r = out[self.nz:].reshape(self.n, self.ny)
+        self.residual = r
+        self.rms = np.sqrt((r * r).sum(axis=1) / self.p)
+        self.peak = np.abs(r).max(axis=1)
+
+    def propagate(self, du: np.ndarray) -> None:
+        du = np.where(np.isfinite(du), du, 0.0)
+        self.v[self.nz:self.nz + N_INPUT] = du
+        psis = self.xhat[:, IPSI] if self.sched is None else \
+            np.full(self.n, self.xhat[self.sched, IPSI])
+        self.mu = np.array([scheduling_weights(p, self.g.vertices_rad, self.g.sigma_rad)
+                            for p in psis])
+        per_vertex = (self.M @ self.v).reshape(self.h, self.n, N_STATE)   # M_i v
+        self.v[:self.nz] = np.einsum("ji,ijs->js", self.mu, per_vertex).ravel()
+
+    def shift(self, j: int, d: np.ndarray) -> None:
+        self.v[j * N_STATE:(j + 1) * N_STATE] += d
+        self.xhat[j] = self.xhat[j] + d
+
+
+class RefTracker:
+    """U = u0 - K(psi)[x; xi], allocation, clipping, conditional integration (numpy)."""
+
+    def __init__(self, g, af, anti_windup: bool = True) -> None:
+        tr = g.tracker
+        self.g, self.tr, self.af, self.aw = g, tr, af, anti_windup
+        self.u0 = np.asarray(g.trim_input, float)
+        self.tracked = [STATE_INDEX[s] for s in tr.tracked_states]
+        self.psi_pos = list(tr.tracked_states).index("psi")
+        self.alloc, self.mixer = allocation_matrix(af), mixer_matrix(af)
+        self.xi = np.zeros(len(self.tracked))
+        self.frozen = 0
+
+    def gain(self, psi: float) -> np.ndarray:
+        if self.tr.formulation == "paper-lpv":
+            mu = scheduling_weights(psi, self.tr.vertices_rad, self.tr.sigma_rad)
+            return np.tensordot(mu, self.tr.K, axes=1)
+        return self.tr.K[0] @ heading_transform(psi)
+
+    def step(self, x: np.ndarray, ref: np.ndarray):
+        if not (np.isfinite(x).all() and np.isfinite(ref).all()):
+            return None
+        K = self.gain(x[IPSI])
+        U_dem = self.u0 - K @ np.concatenate([x, self.xi])
+        F = self.alloc @ U_dem
+        af = self.af
+        sat = (not af.ignore_saturation) and bool(
+            (F > af.thrust_max_per_motor_N).any() or (F < af.thrust_min_per_motor_N).any())
+        Fa = np.clip(F, af.thrust_min_per_motor_N, af.thrust_max_per_motor_N) if sat else F
+        U = self.mixer @ Fa if sat else U_dem
+        e = ref - x[self.tracked]
+        e[self.psi_pos] = wrap_pi(e[self.psi_pos])
+        dxi = self.g.sample_time_s * e
+        if sat and self.aw:
+            contrib = (self.alloc @ -K[:, N_STATE:]) * dxi[None, :]
+            hi = (F > af.thrust_max_per_motor_N)[:, None]
+            lo = (F < af.thrust_min_per_motor_N)[:, None]
+            freeze = (((contrib > 0) & hi) | ((contrib < 0) & lo)).any(axis=0)
+            self.frozen += int(freeze.sum())
+            dxi[freeze] = 0.0
+        self.xi = self.xi + dxi
+        return U, Fa / af.thrust_max_per_motor_N, sat, U_dem, Fa
+
+
+# =========================================================================== the bank
+def _noise(g) -> np.ndarray:
+    return np.array([c["noise_std"] for c in g.channels])
+
+
+@pytest.mark.parametrize("schedule", ["own", "nominal", "no_psi"])
+def test_bank_matches_numpy_reference(any_gains, schedule):
+    g = any_gains
+    rng = np.random.default_rng(11)
+    x0 = np.array([0.2, 0.5, 0.0, 2.9, 0, 0, 0, 0, 0, 0, 0, 0], float)
+    bank = ObserverBank(g, x0, schedule_source=schedule)
+    ref = RefBank(g, x0, schedule)
+    C, noise = ref.C, _noise(g)
+    w_max = max(np.abs(o.W).max() for o in g.observers)
+    n_steps = 3000
+    # yaw sweeps through +-pi several times (and the estimate's branch with it)
+    psi_true = 2.9 + np.cumsum(rng.normal(0.004, 0.01, n_steps))
+    nonfinite = held = 0
+    for k in range(n_steps):
+        x = x0.copy()
+        x[IPSI] = psi_true[k]
+        x[:3] += 0.3 * np.sin(0.01 * k + np.arange(3))
+        y = C @ x + noise * rng.standard_normal(len(noise))
+        y[ref.psi_ch] = wrap_pi(y[ref.psi_ch])
+        valid = rng.random(len(y)) > 0.05
+        if rng.random() < 0.02:
+            y[rng.integers(len(y))] = rng.choice([np.nan, np.inf, -np.inf])
+            nonfinite += 1
+        held += int(not valid.all())
+        if k == 1500 and schedule != "own":
+            bank.schedule_source = "own"
+            ref.set_schedule("own")
+        bank.correct(y, valid)
+        ref.correct(y, valid)
+        np.testing.assert_allclose(bank.xhat, ref.xhat, **TOL)
+        # The reference's r = -W C z + W (I - C T2) y cancels terms of size |W| |y| (the
+        # unwrapped yaw grows to ~15 rad here); the kernel forms the innovation first.  So
+        # the residuals agree to rounding on that scale, not on |r|'s.
+        r_tol = 100 * np.finfo(float).eps * w_max * max(1.0, np.abs(ref.y).max())
+        np.testing.assert_allclose(bank.residual, ref.residual, rtol=1e-12, atol=r_tol)
+        np.testing.assert_allclose(bank.residual_rms, ref.rms, rtol=1e-12, atol=r_tol)
+        np.testing.assert_allclose(bank.residual_peak, ref.peak, rtol=1e-12, atol=r_tol)
+        assert bank.residual_norm is bank.residual_peak
+        np.testing.assert_array_equal(bank.valid, ref.valid)
+        np.testing.assert_array_equal(bank.affected, ref.affected)
+        np.testing.assert_allclose(bank.y_used, ref.y, **TOL)
+        if k % 700 == 350:              # a re-anchoring shift between correct and propagate
+            d = np.zeros(N_STATE)
+            d[:2] = rng.normal(0.0, 0.1, 2)
+            bank.shift_estimate("no_x", d)
+            ref.shift(bank.index("no_x"), d)
+        du = rng.normal(0.0, 0.5, N_INPUT)
+        if rng.random() < 0.01:
+            du[rng.integers(N_INPUT)] = np.nan
+        bank.propagate(du)
+        ref.propagate(du)
+        np.testing.assert_allclose(bank.mu, ref.mu, rtol=0, atol=1e-14)
+        z = bank.z
+        assert np.isfinite(z).all()
+        np.testing.assert_allclose(z, ref.v[:ref.nz].reshape(ref.n, N_STATE), **TOL)
+    assert nonfinite > 20 and held > 1000
+    assert abs(psi_true[-1] - psi_true[0]) > 2 * math.pi          # crossed +-pi both ways
+    assert np.ptp(bank.xhat[:, IPSI]) < 0.5                        # one branch for all
+
+
+def test_bank_rms_kind_and_reset_match(fixture_gains):
+    g = fixture_gains
+    bank = ObserverBank(g, None, residual_kind="rms")
+    x = np.array([0.0, 0.0, 1.0, -3.1, 0, 0, 0, 0, 0, 0, 0, 0])
+    rng = np.random.default_rng(3)
+    for _ in range(2):
+        y = output_matrix_from_gains(g) @ x + _noise(g) * rng.standard_normal(14)
+        bank.correct(y)
+        ref = RefBank(g, bank.xhat[0].copy())
+        ref.correct(y, np.ones(14, bool))
+        np.testing.assert_allclose(bank.xhat, ref.xhat, **TOL)
+        assert bank.residual_norm is bank.residual_rms
+        np.testing.assert_allclose(bank.residual_norm, ref.rms, **TOL)
+        bank.reset(None)
+
+
+def test_bank_published_arrays_are_fresh(fixture_gains):
+    """Callers keep last step's arrays (companion.app's StepResult): never overwritten."""
+    g = fixture_gains
+    bank = ObserverBank(g, np.zeros(12))
+    y = output_matrix_from_gains(g) @ np.zeros(12)
+    bank.correct(y)
+    bank.propagate(np.zeros(4))
+    kept = {a: getattr(bank, a) for a in ("xhat", "residual", "residual_norm", "residual_rms",
+                                          "residual_peak", "mu")}
+    copies = {a: v.copy() for a, v in kept.items()}
+    valid = np.ones(14, bool)
+    valid[0] = False
+    bank.correct(y + 0.3, valid)
+    bank.propagate(np.ones(4))
+    for a, v in kept.items():
+        assert getattr(bank, a) is not v
+        np.testing.assert_array_equal(v, copies[a])
+    assert bank.affected[0] and not bank.valid[0]
+    bank.correct(y)
+    assert bank.valid.all() and not bank.affected.any()
+    with pytest.raises(ValueError):           # shared all-valid constant: read-only
+        bank.valid[0] = False
+
+
+def test_bank_rejects_wrong_shapes(fixture_gains):
+    bank = ObserverBank(fixture_gains, np.zeros(12))
+    with pytest.raises(ValueError):
+        bank.correct(np.zeros(13))
+    with pytest.raises(ValueError):
+        bank.correct(np.zeros(14), np.ones(3, bool))
+    bank.correct(np.zeros(14))
+    with pytest.raises(ValueError):
+        bank.propagate(np.zeros(5))
+    bank.correct(np.zeros(14, dtype=np.float32), [True] * 14)    # converted, not rejected
+
+
+# =========================================================================== the tracker
+def _tracker_cases():
+    small = dataclasses.replace(load_airframe("small_quad"), thrust_max_per_motor_N=2.1)
+    return [
+        pytest.param("paper", "heading-frame", None, True, id="paper-ignores-saturation"),
+        pytest.param("paper", "paper-lpv", None, True, id="paper-lpv"),
+        pytest.param("small_quad", "heading-frame", small, True, id="small-quad-anti-windup"),
+        pytest.param("small_quad", "heading-frame", small, False, id="small-quad-no-anti-windup"),
+    ]
+
+
+@pytest.mark.parametrize("airframe, formulation, af, aw", _tracker_cases())
+def test_tracker_matches_numpy_reference(airframe, formulation, af, aw):
+    g = cached_fixture_gains(airframe, formulation, 10.0 if airframe == "small_quad" else 1.0)
+    af = af if af is not None else load_airframe(airframe)
+    trk = Tracker(g, af, anti_windup=aw)
+    ref = RefTracker(g, af, anti_windup=aw)
+    rng = np.random.default_rng(5)
+    x0 = np.zeros(12)
+    trk.reset(x0)
+    ref.xi = trk.xi.copy()
+    n_sat = n_bad = 0
+    prev = None
+    for k in range(3000):
+        x = x0 + rng.normal(0.0, 0.3, 12)
+        x[IPSI] = rng.uniform(-math.pi - 0.2, math.pi + 0.2) + 2 * math.pi * rng.integers(-2, 3)
+        r = np.array([rng.normal(0, 1), rng.normal(0, 1), rng.normal(0, 2),
+                      rng.uniform(-math.pi, math.pi) + 2 * math.pi * rng.integers(-1, 2)])
+        if rng.random() < 0.01:
+            (x if rng.random() < 0.5 else r)[rng.integers(4)] = rng.choice([np.nan, np.inf])
+        xi_before = trk.xi.copy()
+        cmd = trk.step(x, r)
+        want = ref.step(x, r)
+        if want is None:                            # non-finite: hold, integrator untouched
+            n_bad += 1
+            assert cmd is (prev if prev is not None else cmd)
+            np.testing.assert_array_equal(trk.xi, xi_before)
+            continue
+        U, m, sat, U_dem, F = want
+        assert isinstance(cmd, Command) and cmd.saturated is sat
+        np.testing.assert_allclose(cmd.U_demand, U_dem, **TOL)
+        np.testing.assert_allclose(cmd.U, U, **TOL)
+        np.testing.assert_allclose(cmd.thrust_N, F, **TOL)
+        np.testing.assert_allclose(cmd.motor_normalised, m, **TOL)
+        np.testing.assert_allclose(trk.xi, ref.xi, **TOL)
+        assert np.isfinite(trk.xi).all()
+        n_sat += sat
+        prev = cmd
+    assert n_bad > 10
+    if af.ignore_saturation:
+        assert n_sat == 0
+    else:
+        assert n_sat > 300
+        assert (ref.frozen > 50) if aw else (ref.frozen == 0)
+
+
+@pytest.mark.parametrize("formulation", ["heading-frame", "paper-lpv"])
+def test_tracker_gain_matches_reference(formulation):
+    g = cached_fixture_gains("paper", formulation)
+    trk = Tracker(g, PAPER)
+    ref = RefTracker(g, PAPER)
+    for psi in np.linspace(-12.0, 12.0, 97):
+        np.testing.assert_allclose(trk.gain(psi), ref.gain(psi), **TOL)
+
+
+def test_tracker_command_arrays_fresh_and_xi_assignable(fixture_gains):
+    trk = Tracker(fixture_gains, PAPER)
+    trk.reset(np.zeros(12))
+    a = trk.step(np.zeros(12), np.array([1.0, 0.0, 0.0, 0.0]))
+    kept = [a.U.copy(), a.motor_normalised.copy(), a.thrust_N.copy(), a.U_demand.copy()]
+    xi_a = trk.xi
+    xi_a_copy = xi_a.copy()
+    b = trk.step(np.zeros(12), np.array([2.0, 0.0, 0.0, 0.0]))
+    for old, arr in zip(kept, (a.U, a.motor_normalised, a.thrust_N, a.U_demand)):
+        np.testing.assert_array_equal(arr, old)
+    assert b.U is not a.U and trk.xi is not xi_a
+    np.testing.assert_array_equal(xi_a, xi_a_copy)
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        b.U = np.zeros(4)
+    assert a == a and repr(b).startswith("Command(")
+    trk.xi = [0.0, 0.0, 5.0, 0.0]                  # an assigned integrator is used
+    ref = RefTracker(fixture_gains, PAPER)
+    ref.xi = np.array([0.0, 0.0, 5.0, 0.0])
+    c = trk.step(np.zeros(12), np.zeros(4))
+    np.testing.assert_allclose(c.U_demand, ref.step(np.zeros(12), np.zeros(4))[3], **TOL)
+    with pytest.raises(ValueError):
+        trk.step(np.zeros(11), np.zeros(4))
+
+
+# =========================================================================== compilation
+def test_kernels_compiled_at_import_never_lazily():
+    """Explicit signatures: compiled (or loaded from cache) at import, no JIT in a step."""
+    for f in (kernels.bank_correct, kernels.bank_propagate, kernels.tracker_step,
+              kernels.tracker_gain, kernels.weights):
+        assert len(f.signatures) == 1 and len(f.overloads) == 1
+        assert not f._can_compile                 # a new type raises instead of compiling
+        assert not f.targetoptions.get("fastmath", False)
