@@ -31,6 +31,7 @@ import json
 import logging
 import math
 import os
+import sys
 import time
 from array import array
 from dataclasses import dataclass, field
@@ -38,6 +39,7 @@ from pathlib import Path
 from typing import Any, Protocol, Sequence
 
 import numpy as np
+from numba import njit
 
 from companion import schema
 from companion.assembly import Assembler, AssemblyConfig, MeasurementSet, RejectCounters
@@ -139,9 +141,12 @@ def scenario_inputs(name_or_path: str) -> ScenarioInputs:
 
 
 # =========================================================================== core adapter
-@dataclass
+@dataclass(slots=True)
 class StepResult:
-    """What one control step produced (the loop logs and publishes it)."""
+    """What one control step produced (the loop logs and publishes it).
+
+    Slots: one is built per control step, and without an instance dict that is cheaper.
+    """
 
     xhat_source: np.ndarray     # (12,) estimate fed to the tracker
     xhat_nominal: np.ndarray    # (12,)
@@ -171,6 +176,24 @@ class CoreLike(Protocol):
     def step(self, t_s: float, y: np.ndarray, valid: np.ndarray, reference: np.ndarray,
              invalid_sensors: Sequence[str]) -> StepResult: ...
     def propagate(self, du: np.ndarray) -> None: ...
+
+
+@njit("float64[::1](float64[:], float64[::1], float64[:, ::1], float64[:, ::1], float64[::1], "
+      "float64, float64)", cache=True)
+def _lagged_input(du: np.ndarray, u0: np.ndarray, alloc: np.ndarray, mixer: np.ndarray,
+                  F_lag: np.ndarray, lag_a: float, lag_avg: float) -> np.ndarray:
+    """The input deviation the bank propagates with over one tick of a first-order motor lag.
+
+    ``Fc = alloc (du + u0)``; returns ``mixer (Fc + (F_lag - Fc) lag_avg) - u0`` (the
+    tick-average thrusts) and sets ``F_lag = Fc + (F_lag - Fc) lag_a`` (at the tick's end),
+    in the operation order of the numpy formula it replaces (:meth:`Core.propagate`).
+    Compiled at import (explicit signature, cached on disk), no fastmath.
+    """
+    Fc = np.dot(alloc, du + u0)
+    d = F_lag - Fc
+    out = np.dot(mixer, Fc + d * lag_avg) - u0
+    F_lag[:] = Fc + d * lag_a
+    return out
 
 
 def _max_step(F0: np.ndarray, g: np.ndarray, f_max: float) -> float:
@@ -237,24 +260,40 @@ class Core:
         # any finite value when the airframe ignores saturation.  Never send anything else.
         self._wire_max = math.inf if af.ignore_saturation else 1.0
         self._wire_min = -math.inf if af.ignore_saturation else 0.0
+        # The same range clipped to the finite floats: one chained comparison per motor then
+        # also rejects inf and NaN (what the plant checks, in Python floats, is cheaper than
+        # four numpy reductions on four numbers).
+        self._wire_lo = max(self._wire_min, -sys.float_info.max)
+        self._wire_hi = min(self._wire_max, sys.float_info.max)
         self._f_max = float(af.thrust_max_per_motor_N)
         self._mixer = mixer_matrix(af)
         self._alloc = allocation_matrix(af)
         self.wire_clamped = 0
         self.selector = EstimateSelector(gains, ftc=ftc)
-        self.u0 = np.asarray(gains.trim_input, dtype=float)
+        self.u0 = np.ascontiguousarray(gains.trim_input, dtype=float)
         self._gos = np.asarray(self.bank.gos_index)
+        # The GOS rows are normally consecutive (1..n after the nominal observer): a slice
+        # then takes them as a view, where the bank's gos_* properties fancy-index a copy
+        # (a few microseconds per step).  Same values either way.
+        g = self._gos.tolist()
+        self._gos_rows: slice | np.ndarray = (
+            slice(g[0], g[-1] + 1) if g and g == list(range(g[0], g[0] + len(g))) else self._gos)
         n = len(self.observer_names)
         self._stat = np.full(n, np.nan)
         self._thr = np.full(n, np.nan)
         self._thr[self._gos] = self.decision.thresholds
-        # the moving-mean statistic needs the residual vectors, not only their norms
+        # the moving-mean statistic needs the residual vectors, not only their norms; the
+        # moving RMS of their restricted peak does not need the norms at all
         self._vectors = bool(getattr(self.decision, "uses_residual_vectors", False))
+        self._norms = bool(getattr(self.decision, "uses_residual_norms", True))
+        self._signatures: dict[tuple[bool, ...], dict[str, bool]] = {}
         self._fresh_tracker = True
         # Motor lag model for propagate: exp(-dt/tau) per tick and the tick-average factor.
         tau, dt = float(af.motor_time_constant_s), float(gains.sample_time_s)
         self._lag_a = math.exp(-dt / tau) if tau > 0 else None
         self._lag_avg = tau / dt * (1.0 - math.exp(-dt / tau)) if tau > 0 else 0.0
+        self._alloc = np.ascontiguousarray(self._alloc, dtype=float)
+        self._mixer = np.ascontiguousarray(self._mixer, dtype=float)
         self._F_hover = self._alloc @ self.u0
         self._F_lag = self._F_hover.copy()
 
@@ -280,18 +319,24 @@ class Core:
             for s in marked:
                 if s not in invalid_sensors:
                     dec.clear_sensor_invalid(s)
-        diag = dec.update(t_s, bank.gos_residual_norm,
-                          bank.gos_residual if self._vectors else None)
+        rows = self._gos_rows
+        diag = dec.update(t_s, bank.residual_norm[rows] if self._norms else None,
+                          bank.residual[rows] if self._vectors else None)
         x_feed = self.selector.update(diag, bank)
         if self._fresh_tracker:
             # Integrator where the feedback vanishes: the first command is the hover trim.
             self.tracker.reset(x_feed)
             self._fresh_tracker = False
         cmd = self.tracker.step(x_feed, reference)
-        self._stat[self._gos] = diag.statistics
+        self._stat[rows] = diag.statistics
         U, motors, saturated = cmd.U, cmd.motor_normalised, cmd.saturated
-        if not (np.isfinite(motors).all() and motors.min() >= self._wire_min
-                and motors.max() <= self._wire_max):
+        lo, hi = self._wire_lo, self._wire_hi
+        accepted = True
+        for m in motors.tolist():
+            if not lo <= m <= hi:
+                accepted = False
+                break
+        if not accepted:
             # The plant would reject this command (and a lockstep plant would stop): send
             # the nearest acceptable one and propagate the bank with what is applied.
             F = desaturate(np.asarray(cmd.U_demand),
@@ -303,13 +348,18 @@ class Core:
             if self.wire_clamped == 1 or self.wire_clamped % 1000 == 0:
                 log.warning("motor command outside what the plant accepts, clamped (%d so "
                             "far): %s", self.wire_clamped, np.round(cmd.motor_normalised, 3))
+        # {sensor: fired}: a fresh dict per step, copied from one cached per pattern (a
+        # fifth of the cost of building it)
+        sig = self._signatures.get(diag.fired)
+        if sig is None:
+            sig = self._signatures[diag.fired] = dict(zip(self.monitored_sensors, diag.fired))
+        # Positional, in field order (keywords cost another microsecond per step):
+        # xhat_source, xhat_nominal, residual_norm, statistic, threshold, state, sensor,
+        # onset_t_s, signature, candidates, source, U, motors, saturated, du.
         return StepResult(
-            xhat_source=x_feed, xhat_nominal=bank.xhat[0],
-            residual_norm=bank.residual_norm, statistic=self._stat, threshold=self._thr,
-            state=diag.state, sensor=diag.sensor, onset_t_s=diag.onset_s,
-            signature=dict(zip(self.monitored_sensors, diag.fired)),
-            candidates=diag.candidates, source=self.selector.source,
-            U=U, motors=motors, saturated=saturated, du=U - self.u0)
+            x_feed, bank.xhat[0], bank.residual_norm, self._stat, self._thr,
+            diag.state, diag.sensor, diag.onset_s, sig.copy(), diag.candidates,
+            self.selector.source, U, motors, saturated, U - self.u0)
 
     def propagate(self, du: np.ndarray) -> None:
         """Advance the bank with the input the vehicle actually produces over the tick.
@@ -323,10 +373,11 @@ class Core:
         if self._lag_a is None:
             self.bank.propagate(du)
             return
-        Fc = self._alloc @ (du + self.u0)
-        F0 = self._F_lag
-        self._F_lag = Fc + (F0 - Fc) * self._lag_a
-        self.bank.propagate(self._mixer @ (Fc + (F0 - Fc) * self._lag_avg) - self.u0)
+        # One compiled call instead of ten small numpy operations (same formula, and the
+        # products through BLAS as numpy's @); updates _F_lag in place.
+        self.bank.propagate(_lagged_input(np.asarray(du, dtype=np.float64), self.u0,
+                                          self._alloc, self._mixer, self._F_lag,
+                                          self._lag_a, self._lag_avg))
 
 
 # =========================================================================== step log

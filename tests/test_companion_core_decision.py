@@ -354,3 +354,122 @@ def test_calibration_of_the_mean_statistic(fixture_gains):
     assert dec.thresholds == a.thresholds and dec.config.rms_channels == a.rms_channels
     assert not decision_from_gains(fixture_gains, DecisionConfig(statistic="rms"),
                                    seconds=8.0, seed=4).uses_residual_vectors
+
+
+# --------------------------------------------------------------------------- the Core adapter
+def _reference_core_class():
+    """companion.app.Core with the adapter as it was before the fast path (numpy checks,
+    fancy-indexed GOS rows, keyword StepResult, the lag propagate in numpy operations)."""
+    from companion.app import Core, StepResult, desaturate
+
+    class RefCore(Core):
+        def step(self, t_s, y, valid, reference, invalid_sensors):
+            bank, dec = self.bank, self.decision
+            bank.correct(y, valid)
+            marked = dec.invalid_sensors
+            if invalid_sensors or marked:
+                for s in invalid_sensors:
+                    if s not in marked:
+                        dec.mark_sensor_invalid(s)
+                for s in marked:
+                    if s not in invalid_sensors:
+                        dec.clear_sensor_invalid(s)
+            diag = dec.update(t_s, bank.gos_residual_norm,
+                              bank.gos_residual if self._vectors else None)
+            x_feed = self.selector.update(diag, bank)
+            if self._fresh_tracker:
+                self.tracker.reset(x_feed)
+                self._fresh_tracker = False
+            cmd = self.tracker.step(x_feed, reference)
+            self._stat[self._gos] = diag.statistics
+            U, motors, saturated = cmd.U, cmd.motor_normalised, cmd.saturated
+            if not (np.isfinite(motors).all() and motors.min() >= self._wire_min
+                    and motors.max() <= self._wire_max):
+                F = desaturate(np.asarray(cmd.U_demand), self._alloc,
+                               self._wire_max * self._f_max)
+                motors = F / self._f_max
+                U = self._mixer @ F
+                saturated = True
+                self.wire_clamped += 1
+            return StepResult(
+                xhat_source=x_feed, xhat_nominal=bank.xhat[0],
+                residual_norm=bank.residual_norm, statistic=self._stat, threshold=self._thr,
+                state=diag.state, sensor=diag.sensor, onset_t_s=diag.onset_s,
+                signature=dict(zip(self.monitored_sensors, diag.fired)),
+                candidates=diag.candidates, source=self.selector.source,
+                U=U, motors=motors, saturated=saturated, du=U - self.u0)
+
+        def propagate(self, du):
+            if self._lag_a is None:
+                self.bank.propagate(du)
+                return
+            Fc = self._alloc @ (du + self.u0)
+            F0 = self._F_lag
+            self._F_lag = Fc + (F0 - Fc) * self._lag_a
+            self.bank.propagate(self._mixer @ (Fc + (F0 - Fc) * self._lag_avg) - self.u0)
+
+    return RefCore
+
+
+@pytest.mark.parametrize("lag,wire_max", [(False, None), (True, None), (False, 0.24)])
+def test_core_adapter_matches_the_reference(fixture_gains, lag, wire_max):
+    """Core.step / propagate give what the former adapter gave, step by step (a z fault,
+    an invalid sensor, NaN measurements; optionally a motor lag and a narrow wire range)."""
+    import copy
+    import math
+
+    from companion.app import Core
+    from companion.estimation import output_matrix_from_gains
+
+    g = fixture_gains
+    dec = decision_from_gains(g, seconds=8.0, seed=4)
+    x0 = np.zeros(12)
+    cores = [Core(g, x0, True, decision=copy.deepcopy(dec)),
+             _reference_core_class()(g, x0, True, decision=copy.deepcopy(dec))]
+    for c in cores:
+        if lag:      # small_quad's 20 ms motor lag (the paper airframe has none)
+            tau, dt = 0.02, g.sample_time_s
+            c._lag_a = math.exp(-dt / tau)
+            c._lag_avg = tau / dt * (1.0 - math.exp(-dt / tau))
+        if wire_max is not None:
+            c._wire_min, c._wire_max = 0.0, wire_max
+            c._wire_lo, c._wire_hi = 0.0, wire_max
+    C = output_matrix_from_gains(g)
+    sigma = np.array([ch["noise_std"] for ch in g.channels])
+    iz = [k for k, ch in enumerate(g.channels) if ch["state"] == "z"][0]
+    rng = np.random.default_rng(3)
+    ref = np.array([0.1, -0.1, 0.2, 0.0])
+    states = set()
+
+    def a_fired(r):
+        return tuple(r.signature.values())
+
+    for k in range(int(7.0 / DT)):
+        t = k * DT
+        y = C @ x0 + sigma * rng.standard_normal(len(sigma))
+        if t >= 4.0:
+            y[iz] += 1.0                                    # a z bias
+        valid = np.ones(len(y), bool)
+        if k % 211 == 0:
+            y[3] = np.nan
+            valid[3] = False
+        invalid = ("baro",) if 2.0 <= t < 2.5 else ()
+        a, b = (c.step(t, y, valid, ref, invalid) for c in cores)
+        for f in ("xhat_source", "xhat_nominal", "residual_norm", "statistic", "threshold",
+                  "U", "motors", "du"):
+            np.testing.assert_allclose(getattr(a, f), getattr(b, f), rtol=1e-12, atol=1e-12,
+                                       err_msg=f"{f} at step {k}")
+        for f in ("state", "sensor", "onset_t_s", "signature", "candidates", "source",
+                  "saturated"):
+            assert getattr(a, f) == getattr(b, f), (f, k, getattr(a, f), getattr(b, f))
+        assert a.signature is not cores[0]._signatures.get(a_fired(a))   # fresh every step
+        states.add(a.state)
+        for c, r in zip(cores, (a, b)):
+            c.propagate(r.du)
+    assert {"nominal", "sensor-invalid"} <= states and len(states) >= 3
+    np.testing.assert_allclose(cores[0].bank.xhat, cores[1].bank.xhat, rtol=1e-12, atol=1e-12)
+    assert cores[0].wire_clamped == cores[1].wire_clamped
+    if wire_max is not None:
+        assert cores[0].wire_clamped > 0
+    if lag:
+        np.testing.assert_allclose(cores[0]._F_lag, cores[1]._F_lag, rtol=1e-12, atol=1e-12)
