@@ -628,6 +628,7 @@ def mean_channel_mask(gains: Gains, states: Sequence[str]) -> np.ndarray:
 
 # --------------------------------------------------------------------------- the decision
 _object_new = object.__new__
+_F64 = np.dtype(np.float64)     # the canonical instance: an identity test is enough
 # Diagnosis is a frozen slots dataclass; its generated __init__ sets each field through
 # object.__setattr__ (about 3 us for the ten fields).  Setting the slots through their
 # descriptors builds the same object in about a third of that, once per control step.
@@ -719,7 +720,10 @@ class FaultDecision:
         self._vshape = None if self.mean_filter is None else self.mean_filter.weights.shape
         self._flags = ((_USE_PEAK if self._rms_w is not None else 0)
                        | (_USE_MEAN if mean_on else 0))
+        # kernel scalars, read once per step (attribute chains cost as much as the maths)
+        self._alpha, self._window = self.filter.alpha, self.filter.window
         self._alpha_mean = 0.0 if self.mean_filter is None else self.mean_filter.alpha
+        self._t_conv = config.t_conv_s
         self._mean_window = 1 if self.mean_filter is None else self.mean_filter.window
         # placeholders for the inputs of the parts that are off (the kernel never reads them)
         self._no_vec = np.zeros((1, 1))
@@ -822,7 +826,7 @@ class FaultDecision:
         flags = self._flags
         if flags & _USE_MEAN:
             r = residual_gos
-            if type(r) is not np.ndarray or r.dtype != np.float64:
+            if type(r) is not np.ndarray or r.dtype is not _F64:
                 if r is None:
                     raise ValueError("this decision evaluates the moving mean of the residual "
                                      "vectors: pass residual_gos (ObserverBank.gos_residual)")
@@ -835,20 +839,20 @@ class FaultDecision:
             norms = self._no_norms
         else:
             norms = residual_norm_gos
-            if type(norms) is not np.ndarray or norms.dtype != np.float64:
+            if type(norms) is not np.ndarray or norms.dtype is not _F64:
                 norms = np.asarray(norms, dtype=np.float64)
             if norms.shape != self._no_norms.shape:
                 raise ValueError(f"residual_norm_gos must have {len(self.sensors)} values, "
                                  f"got shape {norms.shape}")
-        converged = t_s - self._t0 >= self.config.t_conv_s
+        converged = t_s - self._t0 >= self._t_conv
         if converged and not self._converged:
             # The initial-error transient must not leak past the window through the EMA's
             # memory: the kernel restarts the moving RMS from the current sample (a fault
             # present now still shows) and the moving mean from zero, before combining.
             self._converged = True
             flags |= _RESTART
-        up = _decision_step(r, norms, self._res, self._chan, self.filter.alpha,
-                            self._alpha_mean, self.filter.window, self._mean_window, flags)
+        up = _decision_step(r, norms, self._res, self._chan, self._alpha, self._alpha_mean,
+                            self._window, self._mean_window, flags)
         stats = self._stats = self._res[self._stat_row].tolist()
         if converged and (up != self._fired_mask or not self._settled):
             self._step_residuals(t_s, stats)
