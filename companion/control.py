@@ -92,6 +92,11 @@ def airframe_of_gains(gains: Gains) -> Airframe:
 
 
 _new_object = object.__new__
+# The kernel without the dispatcher's type resolution: step checks the class, dtype and
+# shape of xhat and the reference; the other arrays are the tracker's own.
+_tracker_step = kernels.entry_point(kernels.tracker_step)
+_ndarray = np.ndarray
+_F8 = np.dtype(np.float64)
 
 
 def _command(U: np.ndarray, motor_normalised: np.ndarray, saturated: bool,
@@ -160,6 +165,8 @@ class Tracker:
         self._nu = self.K.shape[1]
         self._n_aug = self.K.shape[2]
         self._x_shape = (N_STATE,)
+        self._out_shapes = ((4,), (4,), (4,), (4,), (self.nt,))   # U, motors, U_dem, F, xi
+        self._fresh: list[tuple[np.ndarray, ...]] = []
         self._r_shape = (self.nt,)
         self.xi = np.zeros(self.nt)
         self.last: Command | None = None
@@ -216,14 +223,21 @@ class Tracker:
         command is formed.  A non-finite estimate or reference returns the previous command
         (hover trim before the first) and leaves the integrator untouched.
         """
-        xhat = np.ascontiguousarray(xhat, dtype=np.float64)
-        ref = np.ascontiguousarray(reference, dtype=np.float64)
-        if xhat.shape != self._x_shape or ref.shape != self._r_shape:   # no bounds checks
+        # Type/dtype identity checks instead of np.asarray (~1 us less per call in a
+        # cache-cold loop); shapes checked because the kernel does no bounds checking.
+        if xhat.__class__ is not _ndarray or xhat.dtype is not _F8:
+            xhat = np.asarray(xhat, dtype=np.float64)
+        ref = reference
+        if ref.__class__ is not _ndarray or ref.dtype is not _F8:
+            ref = np.asarray(ref, dtype=np.float64)
+        if xhat.shape != self._x_shape or ref.shape != self._r_shape:
             raise ValueError(f"xhat must have shape {self._x_shape} and reference "
                              f"{self._r_shape}, got {xhat.shape} and {ref.shape}")
-        e = np.empty
-        U, motors, U_dem, F, xi = e(4), e(4), e(4), e(4), e(self.nt)
-        status = kernels.tracker_step(xhat, ref, self._fmem, self._imem, U, motors, U_dem, F, xi)
+        fresh = self._fresh          # fresh Command arrays, made in blocks (kernels.fresh_outputs)
+        if not fresh:
+            fresh.extend(kernels.fresh_outputs(self._out_shapes))
+        out, U, motors, U_dem, F, xi = fresh.pop()
+        status = _tracker_step(xhat, ref, self._fmem, self._imem, out)
         if status < 0:                    # NaN/inf in the estimate or reference
             log.warning("non-finite estimate or reference: holding the previous command")
             return self.last if self.last is not None else self._hover()

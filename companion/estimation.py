@@ -81,8 +81,14 @@ log = logging.getLogger(__name__)
 RESIDUAL_KINDS: tuple[str, ...] = ("peak", "rms")
 DEFAULT_RESIDUAL_KIND: str = "peak"
 
-_PI = math.pi
-_TWO_PI = 2.0 * math.pi
+# The kernels without the dispatcher's type resolution: correct/propagate check the class,
+# dtype and shape of the caller's arrays, the others are the bank's own.
+_bank_correct = kernels.entry_point(kernels.bank_correct)
+_bank_propagate = kernels.entry_point(kernels.bank_propagate)
+_ndarray = np.ndarray
+_F8 = np.dtype(np.float64)
+_BOOL = np.dtype(np.bool_)
+_DU_SHAPE = (N_INPUT,)
 
 __all__ = ["ObserverBank", "unwrap_near", "output_matrix_from_gains", "initial_estimate_from_y",
            "RESIDUAL_KINDS", "DEFAULT_RESIDUAL_KIND"]
@@ -221,6 +227,10 @@ class ObserverBank:
         self._xh = self._fmem[im[kernels.B_XH]:im[kernels.B_XH] + nz].reshape(n_obs, N_STATE)
         self._mask = self._imem[im[kernels.B_MASK]:im[kernels.B_MASK] + ny + n_obs]
         self._y_shape = (ny,)
+        self._out_shapes = ((n_obs, N_STATE), (n_obs, ny), (n_obs,), (n_obs,))  # xhat r rms peak
+        self._mu_shape = (n_obs, h)
+        self._fresh: list[tuple[np.ndarray, ...]] = []
+        self._fresh_mu: list[tuple[np.ndarray, ...]] = []
         # Shared read-only values of valid/affected for the usual all-valid step (no copy).
         self._all_valid = np.ones(ny, dtype=bool)
         self._all_valid.flags.writeable = False
@@ -353,24 +363,29 @@ class ObserverBank:
         valid : (n_y,) bool, False for channels not received this step (default all True).
             Non-finite entries are invalid whatever ``valid`` says.
         """
-        y = np.ascontiguousarray(y, dtype=np.float64)
-        if y.shape != self._y_shape:      # the kernel does no bounds checking
+        # Type/dtype identity checks instead of np.asarray: ~1 us less per call in a
+        # cache-cold loop; anything else is converted.  Shapes are checked because the
+        # kernel does no bounds checking.
+        if y.__class__ is not _ndarray or y.dtype is not _F8:
+            y = np.asarray(y, dtype=np.float64)
+        if y.shape != self._y_shape:
             raise ValueError(f"y must have shape {self._y_shape}, got {y.shape}")
         if valid is None:
             valid = self._all_valid
         else:
-            valid = np.ascontiguousarray(valid, dtype=np.bool_)
+            if valid.__class__ is not _ndarray or valid.dtype is not _BOOL:
+                valid = np.asarray(valid, dtype=np.bool_)
             if valid.shape != self._y_shape:
                 raise ValueError(f"valid must have shape {self._y_shape}, got {valid.shape}")
         if not self._initialised:
             self._initialise(y, np.logical_and(np.isfinite(y), valid))
-        n_obs, ny = self.n_obs, self.n_y
-        # Fresh outputs every step (callers keep last step's arrays, see the module docstring).
-        xhat = np.empty((n_obs, N_STATE))
-        r = np.empty((n_obs, ny))
-        rms = np.empty(n_obs)
-        peak = np.empty(n_obs)
-        status = kernels.bank_correct(y, valid, self._fmem, self._imem, xhat, r, rms, peak)
+        # Fresh outputs every step (callers keep last step's arrays, see the module docstring),
+        # from blocks made ahead (kernels.fresh_outputs; topped up in propagate).
+        fresh = self._fresh
+        if not fresh:
+            fresh.extend(kernels.fresh_outputs(self._out_shapes))
+        out, xhat, r, rms, peak = fresh.pop()
+        status = _bank_correct(y, valid, self._fmem, self._imem, out)
         if status & kernels.NONFINITE:
             self.nonfinite_samples += 1
             if self.nonfinite_samples == 1 or self.nonfinite_samples % 1000 == 0:
@@ -378,8 +393,8 @@ class ObserverBank:
                             [self.channel_names[k] for k in np.flatnonzero(~np.isfinite(y))],
                             self.nonfinite_samples)
         if status & kernels.HELD:
-            self.valid = self._mask[:ny] != 0
-            self.affected = self._mask[ny:] != 0
+            self.valid = self._mask[:self.n_y] != 0
+            self.affected = self._mask[self.n_y:] != 0
         else:
             self.valid = self._all_valid
             self.affected = self._none_affected
@@ -422,13 +437,19 @@ class ObserverBank:
         if not self._initialised:
             log.debug("propagate before the first correct: ignored")
             return
-        du = np.ascontiguousarray(du, dtype=np.float64)
-        if du.shape != (N_INPUT,):        # the kernel does no bounds checking
-            raise ValueError(f"du must have shape ({N_INPUT},), got {du.shape}")
-        mu = np.empty((self.n_obs, self._h))        # fresh, as the other published arrays
-        if kernels.bank_propagate(du, self._fmem, self._imem, mu):
+        if du.__class__ is not _ndarray or du.dtype is not _F8:     # as in correct
+            du = np.asarray(du, dtype=np.float64)
+        if du.shape != _DU_SHAPE:
+            raise ValueError(f"du must have shape {_DU_SHAPE}, got {du.shape}")
+        fresh = self._fresh_mu                 # fresh, as the other published arrays
+        if not fresh:
+            fresh.extend(kernels.fresh_outputs((self._mu_shape,)))
+        mu = fresh.pop()[1]
+        if _bank_propagate(du, self._fmem, self._imem, mu):
             log.warning("non-finite input deviation %s replaced by 0", du)
         self.mu = mu
+        if len(self._fresh) < 2:               # top up after the command went out, not in correct
+            self._fresh.extend(kernels.fresh_outputs(self._out_shapes))
 
     def step(self, y: np.ndarray, valid: np.ndarray | None, du_previous: np.ndarray) -> None:
         """Convenience for simulations: ``propagate(du_previous)`` then ``correct(y, valid)``."""

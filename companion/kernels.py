@@ -21,8 +21,9 @@ order of the matrix-vector products (about 1e-15 relative, tested to 1e-12 in
 Compilation: every kernel has an explicit signature, so it is compiled (or loaded from the
 on-disk cache in ``companion/__pycache__``) when this module is imported, never lazily in a
 control step -- a lockstep plant waits at most 5 s for its first command.  The signatures are
-exact: C-contiguous float64 / bool / int64 arrays (inputs read-only, which also accepts
-writable arrays); the callers convert and check shapes, since there is no bounds checking.
+exact: float64 / bool / int64 arrays, C-contiguous except the per-step inputs (inputs typed
+read-only, which also accepts writable arrays); the callers convert and check shapes, since
+there is no bounds checking.
 
 Frames and units are the callers' (ENU world, FLU body, SI, rad); see the docstrings.
 """
@@ -37,7 +38,8 @@ from numba import njit, types
 from design.conventions import IPSI, N_INPUT, N_STATE
 
 __all__ = ["bank_memory", "bank_correct", "bank_propagate", "tracker_memory", "tracker_step",
-           "tracker_gain", "weights", "NONFINITE", "HELD", "HEADING_FRAME", "PAPER_LPV"]
+           "tracker_gain", "weights", "entry_point", "fresh_outputs", "NONFINITE", "HELD", "HEADING_FRAME",
+           "PAPER_LPV"]
 
 # The kernels use these literals, not the design.conventions names: numba freezes globals
 # into the cached machine code and invalidates the cache only when *this* file changes, so a
@@ -72,7 +74,10 @@ def _ro(dtype: types.Type, ndim: int) -> types.Array:
 
 
 _R1 = _ro(_f8, 1)
-_RB1 = _ro(_b1, 1)
+# Per-step inputs from callers (y, valid, du, xhat, reference): any layout, so a strided
+# view needs no copy and the callers only check the type, dtype and shape (cheap).
+_A1 = types.Array(_f8, 1, "A", readonly=True)
+_AB1 = types.Array(_b1, 1, "A", readonly=True)
 
 
 # =========================================================================== weights
@@ -184,10 +189,9 @@ def bank_memory(T2_full: np.ndarray, W_full: np.ndarray, uses: np.ndarray,
     return fmem, imem
 
 
-@njit(_i8(_R1, _RB1, _F1, _I1, _F2, _F2, _F1, _F1), cache=True)
+@njit(_i8(_A1, _AB1, _F1, _I1, _F1), cache=True)
 def bank_correct(y: np.ndarray, valid: np.ndarray, fmem: np.ndarray, imem: np.ndarray,
-                 xhat: np.ndarray, residual: np.ndarray, rms: np.ndarray,
-                 peak: np.ndarray) -> int:
+                 out: np.ndarray) -> int:
     """Measurement update of every observer (``ObserverBank.correct`` after its checks).
 
     Parameters
@@ -198,9 +202,9 @@ def bank_correct(y: np.ndarray, valid: np.ndarray, fmem: np.ndarray, imem: np.nd
         finite channels take y, the others keep their held value (a NaN is never read),
         then the yaw channels (state psi) are unwrapped near the psi estimate of row
         ``imem[B_UNWRAP]`` of the xhat copy (rad).  The mask and the xhat copy are written.
-    xhat : (n_obs, 12) out: ``z_j + T2_j y``.
-    residual : (n_obs, n_y) out: ``W_j (y - C xhat_j)``, dimensionless, zero where unused.
-    rms, peak : (n_obs,) out: ``||r_j||_2 / sqrt(p_j)`` and ``||r_j||_inf``.
+    out : (n_obs * (12 + n_y + 2),) written, in this order: xhat (n_obs, 12)
+        ``z_j + T2_j y``; residual (n_obs, n_y) ``W_j (y - C xhat_j)`` (dimensionless, zero
+        where unused); rms (n_obs,) ``||r_j||_2 / sqrt(p_j)``; peak (n_obs,) ``||r_j||_inf``.
 
     Returns
     -------
@@ -212,6 +216,11 @@ def bank_correct(y: np.ndarray, valid: np.ndarray, fmem: np.ndarray, imem: np.nd
     o_mask, o_uses, o_state = imem[B_MASK], imem[B_USES], imem[B_STATE]
     o_ptr, o_pair = imem[B_PTR], imem[B_PAIR]
     psi_ref = fmem[o_xh + imem[B_UNWRAP] * _NS + _IPSI]
+    nz = n_obs * _NS
+    xhat = out[:nz].reshape((n_obs, _NS))
+    residual = out[nz:nz + n_obs * ny].reshape((n_obs, ny))
+    rms = out[nz + n_obs * ny:nz + n_obs * ny + n_obs]
+    peak = out[nz + n_obs * ny + n_obs:nz + n_obs * ny + 2 * n_obs]
     status = 0
     for c in range(ny):
         v = y[c]
@@ -262,7 +271,7 @@ def bank_correct(y: np.ndarray, valid: np.ndarray, fmem: np.ndarray, imem: np.nd
     return status
 
 
-@njit(_i8(_R1, _F1, _I1, _F2), cache=True)
+@njit(_i8(_A1, _F1, _I1, _F2), cache=True)
 def bank_propagate(du: np.ndarray, fmem: np.ndarray, imem: np.ndarray, mu: np.ndarray) -> int:
     """Time update ``z_j <- sum_i mu_ji (Phi_ji z_j + Gamma_u_ji du + Gamma_y_ji y)``.
 
@@ -303,16 +312,28 @@ def bank_propagate(du: np.ndarray, fmem: np.ndarray, imem: np.ndarray, mu: np.nd
             for i in range(h):
                 mu[j, i] = mu[0, i]
     acc = np.empty(hs)           # every vertex's z_j+ side by side (vertex-major)
+    v = np.empty(nv)
     for j in range(n_obs):
         z0 = j * _NS
+        for k in range(nv):      # v_j = [z_j; du; y]: z_j from this observer's slot
+            v[k] = fmem[z0 + k] if k < _NS else fmem[nz + k - _NS]
         for q in range(hs):
             acc[q] = 0.0
-        for k in range(nv):
-            # v_j = [z_j; du; y]: z_j from this observer's slot, du and y shared
-            vk = fmem[z0 + k] if k < _NS else fmem[nz + k - _NS]
-            if vk != 0.0:        # du = 0 at hover trim: skip the zero columns' work
-                for q in range(hs):
-                    acc[q] += Mt[j, k, q] * vk
+        # acc += Mt[j, k] v[k], four columns per pass: a quarter of the acc loads/stores
+        # (measured 0.6 us less per call); the additions keep the column order, so the
+        # sums are bit-identical to one column at a time.
+        k = 0
+        while k + 4 <= nv:
+            v0, v1, v2, v3 = v[k], v[k + 1], v[k + 2], v[k + 3]
+            for q in range(hs):
+                acc[q] = (((acc[q] + Mt[j, k, q] * v0) + Mt[j, k + 1, q] * v1)
+                          + Mt[j, k + 2, q] * v2) + Mt[j, k + 3, q] * v3
+            k += 4
+        while k < nv:
+            vk = v[k]
+            for q in range(hs):
+                acc[q] += Mt[j, k, q] * vk
+            k += 1
         for s in range(_NS):      # observer j's update reads only z_j: safe to write back now
             zs = 0.0
             for i in range(h):
@@ -405,10 +426,9 @@ def tracker_gain(psi: float, fmem: np.ndarray, imem: np.ndarray, out: np.ndarray
     _gain(psi, fmem, imem, out)
 
 
-@njit(_i8(_R1, _R1, _F1, _I1, _F1, _F1, _F1, _F1, _F1), cache=True)
+@njit(_i8(_A1, _A1, _F1, _I1, _F1), cache=True)
 def tracker_step(xhat: np.ndarray, ref: np.ndarray, fmem: np.ndarray, imem: np.ndarray,
-                 U: np.ndarray, motors: np.ndarray, U_demand: np.ndarray, thrust: np.ndarray,
-                 xi_next: np.ndarray) -> int:
+                 out: np.ndarray) -> int:
     """One tracker step (``Tracker.step`` after its checks); see companion/control.py.
 
     ``U_demand = u0 - K(psi) [xhat; xi]``; motor thrusts ``F = alloc U_demand`` clipped to
@@ -421,9 +441,9 @@ def tracker_step(xhat: np.ndarray, ref: np.ndarray, fmem: np.ndarray, imem: np.n
     ----------
     xhat : (12,) estimate (SI, ENU/FLU, psi unwrapped).  ref : (nt,) reference (m, rad).
     fmem, imem : :func:`tracker_memory`; the integrator in fmem is advanced.
-    U, motors, U_demand, thrust : (4,) out: applied U (N, N, N, N m), thrust / f_max,
-        demanded U, applied motor thrusts (N, MOTOR_NAMES order).
-    xi_next : (nt,) out: the integrator after this step (a copy of fmem's).
+    out : (16 + nt,) written, in this order (4 each): applied U (N, N, N, N m), motor
+        thrust / f_max, demanded U, applied motor thrusts (N, MOTOR_NAMES order); then the
+        integrator after this step (nt,; a copy of fmem's).
 
     Returns
     -------
@@ -438,6 +458,9 @@ def tracker_step(xhat: np.ndarray, ref: np.ndarray, fmem: np.ndarray, imem: np.n
     if not math.isfinite(total):       # NaN/inf propagate through the sum (the old guard)
         return -1
     nt, na = imem[T_NT], imem[T_NA]
+    U, motors = out[0:_NU], out[_NU:2 * _NU]
+    U_demand, thrust = out[2 * _NU:3 * _NU], out[3 * _NU:4 * _NU]
+    xi_next = out[4 * _NU:4 * _NU + nt]
     o_alloc, o_mixer, o_u0, o_xi = imem[T_ALLOC], imem[T_MIXER], imem[T_U0], imem[T_XI]
     o_tr = imem[T_TRACKED]
     Kp = np.empty((_NU, na))
@@ -505,3 +528,54 @@ def tracker_step(xhat: np.ndarray, ref: np.ndarray, fmem: np.ndarray, imem: np.n
         xi_next[q] = x
         fmem[o_xi + q] = x
     return 1 if saturated else 0
+
+
+# =========================================================================== calling
+def entry_point(kernel):
+    """The compiled CPython entry point of a single-signature kernel, without type checks.
+
+    Calling the numba dispatcher resolves the argument types first (about 0.7 us per call
+    here, a quarter of a whole ``bank_correct``); the per-step callers in estimation.py and
+    control.py check the class, dtype and shape of every argument themselves (the rest are
+    their own arrays), so they call the entry point.  It must only ever receive exactly the
+    signature's types: a wrong dtype or rank is not detected and reads wrong memory.  Falls
+    back to the (checking) dispatcher if numba's internals do not offer it.
+    """
+    try:
+        (sig,) = kernel.signatures
+        ep = kernel.overloads[sig].entry_point
+    except (AttributeError, KeyError, ValueError):
+        return kernel
+    return ep if callable(ep) else kernel
+
+
+def fresh_outputs(shapes: tuple[tuple[int, ...], ...],
+                  n: int = 1024) -> list[tuple[np.ndarray, ...]]:
+    """``n`` tuples ``(row, part_1, .., part_m)`` of new float64 memory, made in one block.
+
+    ``row`` (sum of the parts' sizes,) is what a kernel writes; ``part_k`` is a C-contiguous
+    view of shape ``shapes[k]`` into it, at consecutive offsets -- the arrays a per-step
+    method publishes.  Why: the methods publish fresh arrays (callers keep earlier steps'
+    results), ``np.empty`` costs about 0.7 us per array in a cache-cold control loop and
+    every array argument of a kernel about 0.3 us; views made here in bulk cost about
+    0.1 us each and the kernel gets one argument.  Every row is distinct memory that is
+    never handed out again, so a kept array is never overwritten (a kept view keeps its
+    block alive: about 1 MB for the bank's outputs).  A block serves n steps (4 s at
+    250 Hz); making one costs about 0.1 us per array, paid once per block (the bank tops
+    up in ``propagate``, after the command went out), so the p99 does not see it.
+    """
+    sizes = [int(np.prod(sh, dtype=np.int64)) for sh in shapes]
+    total = sum(sizes)
+    block = np.empty((n, total))
+    parts = []
+    off = 0
+    for sh, m in zip(shapes, sizes):
+        sh = tuple(int(d) for d in sh)
+        inner = [8] * len(sh)                     # C strides of one part, bytes
+        for d in range(len(sh) - 2, -1, -1):
+            inner[d] = inner[d + 1] * sh[d + 1]
+        # explicit strides: guaranteed views into block (a reshape might copy)
+        parts.append(np.ndarray((n,) + sh, dtype=np.float64, buffer=block, offset=8 * off,
+                                strides=(8 * total,) + tuple(inner)))
+        off += m
+    return list(zip(block, *parts))

@@ -279,6 +279,51 @@ def test_bank_rejects_wrong_shapes(fixture_gains):
     bank.correct(np.zeros(14, dtype=np.float32), [True] * 14)    # converted, not rejected
 
 
+def test_bank_and_tracker_accept_any_array_form(fixture_gains):
+    """The kernels are called without the dispatcher's type checks: the wrappers must
+    convert lists, other dtypes and accept strided views with the same result."""
+    g = fixture_gains
+    rng = np.random.default_rng(4)
+    y = output_matrix_from_gains(g) @ np.zeros(12) + _noise(g) * rng.standard_normal(14)
+    valid = np.ones(14, bool)
+    valid[5] = False
+    a, b = ObserverBank(g, np.zeros(12)), ObserverBank(g, np.zeros(12))
+    strided = np.zeros(28)
+    strided[::2] = y
+    for _ in range(3):
+        a.correct(y, valid)
+        b.correct(strided[::2], valid.astype(np.int8))          # strided view, int mask
+        np.testing.assert_array_equal(a.xhat, b.xhat)
+        np.testing.assert_array_equal(a.residual, b.residual)
+        a.propagate(np.ones(4))
+        b.propagate([1, 1, 1, 1])                                # list of ints
+        np.testing.assert_array_equal(a.z, b.z)
+    t1, t2 = Tracker(g, PAPER), Tracker(g, PAPER)
+    x = rng.normal(0.0, 0.2, 12).astype(np.float32).astype(float)   # exact in float32
+    c1 = t1.step(x, np.array([0.5, 0.0, 1.0, 0.2]))
+    c2 = t2.step(x.astype(np.float32), [0.5, 0.0, 1.0, 0.2])       # float32, list
+    np.testing.assert_array_equal(c1.U, c2.U)
+    xs = np.zeros(24)
+    xs[::2] = x
+    c3 = Tracker(g, PAPER).step(xs[::2], (0.5, 0.0, 1.0, 0.2))   # strided, tuple
+    np.testing.assert_array_equal(c1.U, c3.U)
+
+
+def test_fresh_outputs_are_distinct_views_of_one_row():
+    rows = kernels.fresh_outputs(((2, 3), (4,), (1,)), n=5)
+    assert len(rows) == 5
+    seen = []
+    for row, a, b, c in rows:
+        assert row.shape == (11,) and a.shape == (2, 3) and b.shape == (4,) and c.shape == (1,)
+        assert all(v.flags.c_contiguous for v in (row, a, b, c))
+        row[:] = np.arange(11.0)
+        np.testing.assert_array_equal(a.ravel(), np.arange(6.0))
+        np.testing.assert_array_equal(b, np.arange(6.0, 10.0))
+        assert c[0] == 10.0
+        assert not any(np.shares_memory(row, r) for r in seen)
+        seen.append(row)
+
+
 # =========================================================================== the tracker
 def _tracker_cases():
     small = dataclasses.replace(load_airframe("small_quad"), thrust_max_per_motor_N=2.1)
