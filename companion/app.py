@@ -40,6 +40,7 @@ from typing import Any, Protocol, Sequence
 
 import numpy as np
 from numba import njit
+from numba import types as nbtypes
 
 from companion import schema
 from companion.assembly import Assembler, AssemblyConfig, MeasurementSet, RejectCounters
@@ -178,8 +179,10 @@ class CoreLike(Protocol):
     def propagate(self, du: np.ndarray) -> None: ...
 
 
-@njit("float64[::1](float64[:], float64[::1], float64[:, ::1], float64[:, ::1], float64[::1], "
-      "float64, float64)", cache=True)
+@njit(nbtypes.float64[::1](nbtypes.Array(nbtypes.float64, 1, "A", readonly=True),
+                           nbtypes.float64[::1], nbtypes.float64[:, ::1],
+                           nbtypes.float64[:, ::1], nbtypes.float64[::1], nbtypes.float64,
+                           nbtypes.float64), cache=True)
 def _lagged_input(du: np.ndarray, u0: np.ndarray, alloc: np.ndarray, mixer: np.ndarray,
                   F_lag: np.ndarray, lag_a: float, lag_avg: float) -> np.ndarray:
     """The input deviation the bank propagates with over one tick of a first-order motor lag.
@@ -189,10 +192,22 @@ def _lagged_input(du: np.ndarray, u0: np.ndarray, alloc: np.ndarray, mixer: np.n
     in the operation order of the numpy formula it replaces (:meth:`Core.propagate`).
     Compiled at import (explicit signature, cached on disk), no fastmath.
     """
-    Fc = np.dot(alloc, du + u0)
-    d = F_lag - Fc
-    out = np.dot(mixer, Fc + d * lag_avg) - u0
-    F_lag[:] = Fc + d * lag_a
+    # element-wise steps as loops (numba's array expressions take seconds to compile); the
+    # products through np.dot, i.e. BLAS gemv, as numpy's @ does
+    n = u0.shape[0]
+    u = np.empty(n)
+    for i in range(n):
+        u[i] = du[i] + u0[i]
+    Fc = np.dot(alloc, u)
+    m = Fc.shape[0]
+    Favg = np.empty(m)
+    for i in range(m):
+        d = F_lag[i] - Fc[i]
+        Favg[i] = Fc[i] + d * lag_avg
+        F_lag[i] = Fc[i] + d * lag_a
+    out = np.dot(mixer, Favg)
+    for i in range(n):
+        out[i] -= u0[i]
     return out
 
 

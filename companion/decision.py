@@ -100,6 +100,7 @@ from typing import Final, Mapping, Sequence
 
 import numpy as np
 from numba import njit
+from numba import types as nbtypes
 
 from design.conventions import IPSI, N_STATE
 from design.gains import Gains
@@ -294,7 +295,7 @@ _USE_PEAK, _USE_MEAN, _RESTART = 1, 2, 4             # _decision_step flags
 
 
 @njit(cache=True)
-def _median3(a: float, b: float, c: float) -> float:
+def _med3(a: float, b: float, c: float) -> float:
     # the numpy formula of the reference, max(min(a, b), min(max(a, b), c)); for finite
     # inputs it is one of the three values (the median), whatever their order
     lo = a if a < b else b
@@ -314,7 +315,7 @@ def _rf_feed(v: float, k: int, res: np.ndarray, r0: int, window: int, count: int
     if filled == 1:
         m = v
     elif window == 3:
-        m = _median3(res[r0, k], res[r0 + 1, k], res[r0 + 2, k]) if filled == 3 else \
+        m = _med3(res[r0, k], res[r0 + 1, k], res[r0 + 2, k]) if filled == 3 else \
             max(res[r0, k], res[r0 + 1, k])              # sorted of two: the upper one
     else:
         tmp = np.empty(filled)                           # sorted(window)[len // 2]
@@ -344,7 +345,7 @@ def _rf_restart_rows(res: np.ndarray, r0: int, window: int) -> None:
         res[b + _RF_STAT, k] = abs(m)
 
 
-@njit("void(float64[:], float64[:, ::1], int64, int64, float64)", cache=True)
+@njit(cache=True)
 def _rf_update(values: np.ndarray, res: np.ndarray, r0: int, window: int,
                alpha: float) -> None:
     """:meth:`ResidualFilter.update` on its rows."""
@@ -355,7 +356,7 @@ def _rf_update(values: np.ndarray, res: np.ndarray, r0: int, window: int,
     res[c, 0] = count + 1
 
 
-@njit("void(float64[:, ::1], int64, int64)", cache=True)
+@njit(cache=True)
 def _rf_restart(res: np.ndarray, r0: int, window: int) -> None:
     _rf_restart_rows(res, r0, window)
 
@@ -391,7 +392,7 @@ def _mf_feed(r: np.ndarray, chan: np.ndarray, c0: int, res: np.ndarray, m0: int,
             if window == 3:
                 # before three samples the ring holds zeros (the reference does the same)
                 chan[slot, k, c] = v
-                v = _median3(chan[c0, k, c], chan[c0 + 1, k, c], chan[c0 + 2, k, c])
+                v = _med3(chan[c0, k, c], chan[c0 + 1, k, c], chan[c0 + 2, k, c])
             chan[c0 + _MF_MED, k, c] = v
             mean = chan[c0 + _MF_MEAN, k, c]
             chan[c0 + _MF_MEAN, k, c] = mean + alpha * (v - mean)
@@ -405,15 +406,14 @@ def _mf_restart_rows(chan: np.ndarray, c0: int, res: np.ndarray, m0: int) -> Non
     _mf_stat(chan, c0, res, m0)
 
 
-@njit("void(float64[:, :], float64[:, :, ::1], int64, float64[:, ::1], int64, float64, int64)",
-      cache=True)
+@njit(cache=True)
 def _mf_update(r: np.ndarray, chan: np.ndarray, c0: int, res: np.ndarray, m0: int,
                alpha: float, window: int) -> None:
     """:meth:`MeanFilter.update` on its rows."""
     _mf_feed(r, chan, c0, res, m0, alpha, window)
 
 
-@njit("void(float64[:, :, ::1], int64, float64[:, ::1], int64)", cache=True)
+@njit(cache=True)
 def _mf_restart(chan: np.ndarray, c0: int, res: np.ndarray, m0: int) -> None:
     _mf_restart_rows(chan, c0, res, m0)
 
@@ -430,8 +430,16 @@ def _dv_row0(window: int) -> int:
     return window + _RF_ROWS + _MF_RES_ROWS
 
 
-@njit("int64(float64[:, :], float64[:], float64[:, ::1], float64[:, :, ::1], float64, "
-      "float64, int64, int64, int64)", cache=True)
+# Inputs typed read-only ('A' layout): a writable or read-only, contiguous or strided array
+# then matches the one compiled signature (with explicit signatures numba compiles nothing
+# more; a call that matched none would fail).
+_IN2 = nbtypes.Array(nbtypes.float64, 2, "A", readonly=True)
+_IN1 = nbtypes.Array(nbtypes.float64, 1, "A", readonly=True)
+
+
+@njit(nbtypes.int64(_IN2, _IN1, nbtypes.float64[:, ::1], nbtypes.float64[:, :, ::1],
+                    nbtypes.float64, nbtypes.float64, nbtypes.int64, nbtypes.int64,
+                    nbtypes.int64), cache=True)
 def _decision_step(r: np.ndarray, norms: np.ndarray, res: np.ndarray, chan: np.ndarray,
                    alpha: float, alpha_mean: float, window: int, mean_window: int,
                    flags: int) -> int:

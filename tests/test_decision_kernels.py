@@ -334,12 +334,23 @@ def test_norms_may_be_omitted_with_the_restricted_peak():
 
 
 def test_kernels_are_compiled_at_import():
-    """No lazy compile in the control loop: every kernel has its one signature already."""
+    """No lazy compile in the control loop: the decision's kernel (and the Core's motor-lag
+    kernel) have their one signature at import, and the inputs the loop passes match it."""
+    import companion.app as app
     import companion.decision as d
 
-    for k in (d._decision_step, d._rf_update, d._rf_restart, d._mf_update, d._mf_restart):
+    for k in (d._decision_step, app._lagged_input):
         assert len(k.signatures) == 1, k
     dec = FaultDecision(SENSORS, _config(np.random.default_rng(10), "max"))
-    dec.update(0.0, None, np.zeros((4, N_Y)))
-    dec.update(0.004, None, np.zeros((4, N_Y))[:, ::1])
+    r = np.zeros((5, N_Y))
+    dec.update(0.0, None, r[1:])                          # a view of the bank's rows
+    r.setflags(write=False)
+    dec.update(0.004, None, r[1:])                        # read-only
+    dec.update(0.008, None, np.zeros((4, 2 * N_Y))[:, ::2])   # strided
+    rms = FaultDecision(SENSORS, _config(np.random.default_rng(10), "rms"))
+    rms.update(0.0, np.zeros(5)[1:])
+    rms.update(0.004, [0.5] * 4)
     assert len(d._decision_step.signatures) == 1
+    out = app._lagged_input(np.zeros(4), np.ones(4), np.eye(4), np.eye(4), np.ones(4), 0.5, 0.5)
+    np.testing.assert_array_equal(out, np.zeros(4))
+    assert len(app._lagged_input.signatures) == 1
