@@ -27,10 +27,13 @@ the logging and the attributes.
   blended with ``mu_j``.
 
 The arrays :meth:`ObserverBank.correct` and :meth:`ObserverBank.propagate` publish
-(``xhat``, ``residual``, ``residual_*``, ``mu``) are fresh every step, never reused buffers:
+(``xhat``, ``residual``, ``residual_*``, ``mu``) are new every step, never reused buffers:
 ``companion.app`` keeps the last step's result (with ``residual_norm`` and a row of
-``xhat``) across steps.  ``valid`` and ``affected`` are fresh whenever a channel is held;
-in the usual all-valid step they are shared read-only constants (all True / all False).
+``xhat``) across steps.  They are views into memory made ahead in blocks
+(:func:`companion.kernels.fresh_outputs`, cheaper than ``np.empty`` per array) that is
+never handed out twice, so a kept array keeps its values.  ``valid`` and ``affected`` are
+new whenever a channel is held; in the usual all-valid step they are shared read-only
+constants (all True / all False).
 
 Measurement hygiene (what ``correct`` does before the observers see ``y``):
 
