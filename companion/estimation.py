@@ -92,6 +92,7 @@ _ndarray = np.ndarray
 _F8 = np.dtype(np.float64)
 _BOOL = np.dtype(np.bool_)
 _DU_SHAPE = (N_INPUT,)
+_NONFINITE, _HELD = kernels.NONFINITE, kernels.HELD
 
 __all__ = ["ObserverBank", "unwrap_near", "output_matrix_from_gains", "initial_estimate_from_y",
            "RESIDUAL_KINDS", "DEFAULT_RESIDUAL_KIND"]
@@ -231,9 +232,10 @@ class ObserverBank:
         self._mask = self._imem[im[kernels.B_MASK]:im[kernels.B_MASK] + ny + n_obs]
         self._y_shape = (ny,)
         self._out_shapes = ((n_obs, N_STATE), (n_obs, ny), (n_obs,), (n_obs,))  # xhat r rms peak
-        self._mu_shape = (n_obs, h)
         self._fresh: list[tuple[np.ndarray, ...]] = []
-        self._fresh_mu: list[tuple[np.ndarray, ...]] = []
+        o = int(im[kernels.B_MU])
+        self._mu_mem = self._fmem[o:o + n_obs * h].reshape(n_obs, h)   # written by propagate
+        self._mu: np.ndarray | None = None
         # Shared read-only values of valid/affected for the usual all-valid step (no copy).
         self._all_valid = np.ones(ny, dtype=bool)
         self._all_valid.flags.writeable = False
@@ -314,12 +316,21 @@ class ObserverBank:
         self.residual_norm = self.residual_peak if self._peak else self.residual_rms
         self.affected = np.zeros(self.n_obs, dtype=bool)
         self.valid = np.zeros(self.n_y, dtype=bool)
+        self._shared_masks = False             # valid/affected are not the shared constants
         if x0 is not None:
             self._y[:] = self.C @ self._x0
         self._initialised = False
-        self.mu = np.tile(self._weights(0.0 if x0 is None else float(self._x0[IPSI])),
-                          (self.n_obs, 1))
+        self._mu_mem[:] = self._weights(0.0 if x0 is None else float(self._x0[IPSI]))
+        self._mu = None
         self.nonfinite_samples = 0
+
+    @property
+    def mu(self) -> np.ndarray:
+        """(n_obs, h) scheduling weights used by the last :meth:`propagate` (a new array per
+        propagate, made on first read)."""
+        if self._mu is None:
+            self._mu = self._mu_mem.copy()
+        return self._mu
 
     @property
     def z(self) -> np.ndarray:
@@ -389,23 +400,32 @@ class ObserverBank:
             fresh.extend(kernels.fresh_outputs(self._out_shapes))
         out, xhat, r, rms, peak = fresh.pop()
         status = _bank_correct(y, valid, self._fmem, self._imem, out)
-        if status & kernels.NONFINITE:
-            self.nonfinite_samples += 1
-            if self.nonfinite_samples == 1 or self.nonfinite_samples % 1000 == 0:
-                log.warning("non-finite measurement(s) on %s treated as invalid (%d sets so far)",
-                            [self.channel_names[k] for k in np.flatnonzero(~np.isfinite(y))],
-                            self.nonfinite_samples)
-        if status & kernels.HELD:
-            self.valid = self._mask[:self.n_y] != 0
-            self.affected = self._mask[self.n_y:] != 0
-        else:
-            self.valid = self._all_valid
-            self.affected = self._none_affected
+        if status:                             # a held or non-finite channel (rare)
+            self._held(status, y)
+        elif not self._shared_masks:           # back to all valid (else: already shared)
+            self.valid, self.affected = self._all_valid, self._none_affected
+            self._shared_masks = True
         self.xhat = xhat
         self.residual = r
         self.residual_rms = rms
         self.residual_peak = peak
         self.residual_norm = peak if self._peak else rms
+
+    def _held(self, status: int, y: np.ndarray) -> None:
+        """After a correct that held channels: the masks, and the non-finite warning."""
+        if status & _NONFINITE:
+            self.nonfinite_samples += 1
+            if self.nonfinite_samples == 1 or self.nonfinite_samples % 1000 == 0:
+                log.warning("non-finite measurement(s) on %s treated as invalid (%d sets so far)",
+                            [self.channel_names[k] for k in np.flatnonzero(~np.isfinite(y))],
+                            self.nonfinite_samples)
+        if status & _HELD:
+            self.valid = self._mask[:self.n_y] != 0
+            self.affected = self._mask[self.n_y:] != 0
+            self._shared_masks = False
+        elif not self._shared_masks:
+            self.valid, self.affected = self._all_valid, self._none_affected
+            self._shared_masks = True
 
     def _initialise(self, y: np.ndarray, ok: np.ndarray) -> None:
         """First measurement set: z = x0 - T2 y0 for every observer (so xhat = x0)."""
@@ -444,13 +464,9 @@ class ObserverBank:
             du = np.asarray(du, dtype=np.float64)
         if du.shape != _DU_SHAPE:
             raise ValueError(f"du must have shape {_DU_SHAPE}, got {du.shape}")
-        fresh = self._fresh_mu                 # fresh, as the other published arrays
-        if not fresh:
-            fresh.extend(kernels.fresh_outputs((self._mu_shape,)))
-        mu = fresh.pop()[1]
-        if _bank_propagate(du, self._fmem, self._imem, mu):
+        if _bank_propagate(du, self._fmem, self._imem):
             log.warning("non-finite input deviation %s replaced by 0", du)
-        self.mu = mu
+        self._mu = None                        # mu is copied out when read (only tests do)
         if len(self._fresh) < 2:               # top up after the command went out, not in correct
             self._fresh.extend(kernels.fresh_outputs(self._out_shapes))
 

@@ -123,6 +123,7 @@ B_USES = 11       # imem offset: uses (n_obs, n_y) 0/1
 B_STATE = 12      # imem offset: state index measured by each channel (n_y)
 B_PTR = 13        # imem offset: T2_j entries [ptr[2j], ptr[2j+1]), W_j [ptr[2j+1], ptr[2j+2])
 B_PAIR = 14       # imem offset: (row, channel) of each cval entry
+B_MU = 15         # weights of the last propagate (n_obs, h)
 _B_HEADER = 16
 
 
@@ -147,10 +148,11 @@ def bank_memory(T2_full: np.ndarray, W_full: np.ndarray, uses: np.ndarray,
     fmem (float64): ``[0, nv)`` the work vector ``v = [z_1 .. z_n; du; y_held]``
     (nv = 12 n_obs + 4 + n_y), then at the ``imem[B_*]`` offsets: the xhat copy, 1/sigma,
     the vertices, the sparse ``correct`` values (T2 and W are >90 % zeros: a selection
-    pseudo-inverse and a noise normalisation) and ``Mt[j, k, i*12 + s] =
+    pseudo-inverse and a noise normalisation), ``Mt[j, k, i*12 + s] =
     [Phi_ji | Gamma_u_ji | Gamma_y_ji][s, k]`` acting on ``v_j = [z_j; du; y]`` -- dense
     although about half zero: a sparse row format measured slower than this layout, whose
-    inner loop covers every vertex's 12 rows at once (48 contiguous values, vectorised).
+    inner loop covers every vertex's 12 rows at once (48 contiguous values, vectorised) --
+    and the weights mu (n_obs, h) of the last propagate.
     imem (int64): the header (``B_*`` slots, sizes, schedule rows, offsets), then mask, uses,
     state_of_channel, pointers, pairs.  The schedule rows are written by the bank.
     """
@@ -173,7 +175,7 @@ def bank_memory(T2_full: np.ndarray, W_full: np.ndarray, uses: np.ndarray,
         Mt[j] = blk.transpose(2, 0, 1).reshape(blk.shape[2], h * _NS)
     f_parts = [np.zeros(nv), np.zeros(nz), [1.0 / float(sigma_rad)],
                np.asarray(vertices_rad, dtype=float).ravel(), np.asarray(vals, dtype=float),
-               Mt.ravel()]
+               Mt.ravel(), np.zeros(n_obs * h)]
     f_off = np.cumsum([0] + [len(p) for p in f_parts])
     i_parts = [np.zeros(_B_HEADER, dtype=np.int64), np.zeros(ny + n_obs, dtype=np.int64),
                np.asarray(uses, dtype=np.int64).ravel(),
@@ -184,7 +186,7 @@ def bank_memory(T2_full: np.ndarray, W_full: np.ndarray, uses: np.ndarray,
     imem = np.ascontiguousarray(np.concatenate(i_parts), dtype=np.int64)
     imem[B_NOBS], imem[B_NY], imem[B_H] = n_obs, ny, h
     imem[B_SCHED], imem[B_UNWRAP] = -1, 0
-    imem[B_XH], imem[B_INVSIG], imem[B_VERT], imem[B_CVAL], imem[B_MT] = f_off[1:6]
+    imem[B_XH], imem[B_INVSIG], imem[B_VERT], imem[B_CVAL], imem[B_MT], imem[B_MU] = f_off[1:7]
     imem[B_MASK], imem[B_USES], imem[B_STATE], imem[B_PTR], imem[B_PAIR] = i_off[1:6]
     return fmem, imem
 
@@ -271,17 +273,16 @@ def bank_correct(y: np.ndarray, valid: np.ndarray, fmem: np.ndarray, imem: np.nd
     return status
 
 
-@njit(_i8(_A1, _F1, _I1, _F2), cache=True)
-def bank_propagate(du: np.ndarray, fmem: np.ndarray, imem: np.ndarray, mu: np.ndarray) -> int:
+@njit(_i8(_A1, _F1, _I1), cache=True)
+def bank_propagate(du: np.ndarray, fmem: np.ndarray, imem: np.ndarray) -> int:
     """Time update ``z_j <- sum_i mu_ji (Phi_ji z_j + Gamma_u_ji du + Gamma_y_ji y)``.
 
     Parameters
     ----------
     du : (4,) ``u_applied - u0`` (N, N, N, N m); non-finite entries enter as 0.
-    fmem, imem : :func:`bank_memory`; z and du of the work vector are updated.  The weights
-        come from the psi (rad) of the xhat copy: each observer's own (``imem[B_SCHED]`` =
-        -1) or that of row ``imem[B_SCHED]`` for all.
-    mu : (n_obs, h) out: the weights used.
+    fmem, imem : :func:`bank_memory`; z and du of the work vector are updated, and the
+        weights mu (n_obs, h) used, from the psi (rad) of the xhat copy: each observer's
+        own (``imem[B_SCHED]`` = -1) or that of row ``imem[B_SCHED]`` for all.
 
     Returns
     -------
@@ -295,6 +296,7 @@ def bank_propagate(du: np.ndarray, fmem: np.ndarray, imem: np.ndarray, mu: np.nd
     inv_sigma = fmem[imem[B_INVSIG]]
     vertices = fmem[imem[B_VERT]:imem[B_VERT] + h]
     Mt = fmem[imem[B_MT]:imem[B_MT] + n_obs * nv * hs].reshape((n_obs, nv, hs))
+    mu = fmem[imem[B_MU]:imem[B_MU] + n_obs * h].reshape((n_obs, h))
     sched = imem[B_SCHED]
     status = 0
     for k in range(_NU):
