@@ -126,6 +126,11 @@ class Tracker:
     airframe : the airframe the motors belong to (thrust limits, mixer); default: the one
         recorded in the gains file.
     anti_windup : conditional integration while saturated (on by default).
+
+    The gains, trim, sample time, mixer and thrust limits are copied into the kernel's packed
+    memory at construction (attributes ``K``, ``u0``, ``dt``, ``alloc``, ``mixer``,
+    ``f_min``, ``f_max`` are for reading; build a new Tracker to change them); ``clip``,
+    ``anti_windup`` and ``xi`` may be assigned at any time.
     """
 
     def __init__(self, gains: Gains, airframe: Airframe | None = None,
@@ -152,12 +157,10 @@ class Tracker:
         self.mixer = mixer_matrix(self.af)
         self.f_max = float(self.af.thrust_max_per_motor_N)
         self.f_min = float(self.af.thrust_min_per_motor_N)
-        self.clip = not self.af.ignore_saturation
-        self.anti_windup = anti_windup
         # Constants and the integrator in one packed memory (kernels.tracker_memory).
         self._fmem, self._imem = kernels.tracker_memory(
             kernels.PAPER_LPV if self.formulation == "paper-lpv" else kernels.HEADING_FRAME,
-            self.clip, anti_windup, self._psi_pos, self.tracked, self._pairs, self.K,
+            not self.af.ignore_saturation, anti_windup, self._psi_pos, self.tracked, self._pairs, self.K,
             self.alloc, self.mixer, self.dt, self.f_min, self.f_max, float(tr.sigma_rad),
             self.u0, np.asarray(tr.vertices_rad, dtype=float))
         o = int(self._imem[kernels.T_XI])
@@ -170,6 +173,24 @@ class Tracker:
         self._r_shape = (self.nt,)
         self.xi = np.zeros(self.nt)
         self.last: Command | None = None
+
+    @property
+    def clip(self) -> bool:
+        """Clip motor thrusts to [f_min, f_max] (default: unless the airframe ignores saturation)."""
+        return bool(self._imem[kernels.T_CLIP])
+
+    @clip.setter
+    def clip(self, on: bool) -> None:
+        self._imem[kernels.T_CLIP] = int(bool(on))
+
+    @property
+    def anti_windup(self) -> bool:
+        """Conditional integration while saturated."""
+        return bool(self._imem[kernels.T_AW])
+
+    @anti_windup.setter
+    def anti_windup(self, on: bool) -> None:
+        self._imem[kernels.T_AW] = int(bool(on))
 
     @property
     def xi(self) -> np.ndarray:

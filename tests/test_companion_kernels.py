@@ -413,6 +413,27 @@ def test_tracker_command_arrays_fresh_and_xi_assignable(fixture_gains):
         trk.step(np.zeros(11), np.zeros(4))
 
 
+def test_tracker_flags_assignable_after_construction():
+    g = cached_fixture_gains("small_quad", "heading-frame", 10.0)
+    af = dataclasses.replace(load_airframe("small_quad"), thrust_max_per_motor_N=2.1)
+    trk = Tracker(g, af)
+    assert trk.clip and trk.anti_windup
+    x = np.zeros(12)
+    r = np.array([0.0, 0.0, 4.0, 0.0])                    # a climb the motors cannot give
+    trk.anti_windup = False
+    ref = RefTracker(g, af, anti_windup=False)
+    for _ in range(20):
+        cmd = trk.step(x, r)
+        ref.step(x, r)
+        np.testing.assert_allclose(trk.xi, ref.xi, **TOL)
+    assert cmd.saturated and ref.frozen == 0
+    trk.clip = False                                      # demand passed through unclipped
+    cmd = trk.step(x, r)
+    assert not cmd.saturated and not trk.clip
+    np.testing.assert_array_equal(cmd.U, cmd.U_demand)
+    assert cmd.thrust_N.max() > af.thrust_max_per_motor_N
+
+
 # =========================================================================== compilation
 def test_kernels_compiled_at_import_never_lazily():
     """Explicit signatures: compiled (or loaded from cache) at import, no JIT in a step."""
