@@ -45,8 +45,9 @@ from numba import types as nbtypes
 from companion import schema
 from companion.assembly import Assembler, AssemblyConfig, MeasurementSet, RejectCounters
 from companion.link import DEFAULT_URL, MavlinkEndpoint, load_signing_key
+from companion.steplog import StepLog
 from companion.zenoh_io import LatestValue, NullPublisher, ZenohPublisher, ZenohSettings
-from design.conventions import DEFAULT_EARTH_FIELD_ENU_G, IZ, N_STATE, STATE_NAMES
+from design.conventions import DEFAULT_EARTH_FIELD_ENU_G, IZ, N_STATE
 from design.vehicle import allocation_matrix, mixer_matrix
 from design.measurements import CHANNEL_INDEX, CHANNEL_NAMES
 
@@ -395,53 +396,6 @@ class Core:
                                           self._lag_a, self._lag_avg))
 
 
-# =========================================================================== step log
-class StepLog:
-    """``companion.csv``: one row per measurement set (columns in companion/README.md)."""
-
-    def __init__(self, path: Path, observer_names: Sequence[str]) -> None:
-        self.path = path
-        cols = ["t_s", "t_us"]
-        cols += [f"xhat_{s}" for s in STATE_NAMES]
-        cols += [f"xnom_{s}" for s in STATE_NAMES]
-        cols += [f"y_{c}" for c in CHANNEL_NAMES]
-        cols += ["valid_mask"]
-        for o in observer_names:
-            cols += [f"res_{o}", f"stat_{o}", f"thr_{o}"]
-        cols += ["state", "sensor", "fired", "invalid_sensors", "source"]
-        cols += ["ref_x", "ref_y", "ref_z", "ref_psi"]
-        cols += ["U1", "U2", "U3", "U4", "m1", "m2", "m3", "m4", "saturated", "compute_us"]
-        self.columns = cols
-        self._f = open(path, "w", buffering=1 << 16)
-        self._f.write(",".join(cols) + "\n")
-        self._bits = (1 << np.arange(len(CHANNEL_NAMES))).astype(np.int64)
-        self.rows = 0
-
-    def write(self, ms: MeasurementSet, r: StepResult, state: str, sensor: str | None,
-              ref: np.ndarray, compute_us: float) -> None:
-        """Append one row (buffered; flushed at close)."""
-        rp = repr
-        obs = np.column_stack((r.residual_norm, r.statistic, r.threshold)).ravel().tolist()
-        line = (f"{ms.t_s!r},{ms.t_us},"
-                + ",".join(map(rp, r.xhat_source.tolist())) + ","
-                + ",".join(map(rp, r.xhat_nominal.tolist())) + ","
-                + ",".join(map(rp, ms.y.tolist())) + ","
-                + str(int(self._bits[ms.valid].sum())) + ","
-                + ",".join("" if v != v else rp(v) for v in obs) + ","  # NaN -> empty
-                + f"{state},{sensor or ''},"
-                + "".join("1" if f else "0" for f in r.signature.values())
-                + f",{';'.join(ms.invalid_sensors)},{r.source},"
-                + ",".join(map(rp, ref.tolist())) + ","
-                + ",".join(map(rp, r.U.tolist())) + ","
-                + ",".join(map(rp, r.motors.tolist()))
-                + f",{int(r.saturated)},{compute_us:.1f}\n")
-        self._f.write(line)
-        self.rows += 1
-
-    def close(self) -> None:
-        self._f.close()
-
-
 # =========================================================================== the loop
 def _percentile_ms(samples_us: array, q: float) -> float | None:
     if not samples_us:
@@ -728,9 +682,19 @@ class CompanionApp:
                  "on" if self.cfg.ftc else "off")
         self.housekeeping(time.monotonic())  # HEARTBEAT first: announces us to the plant
         next_hk = time.monotonic() + 0.05
+        steplog = self.steplog
         while self.stop_reason is None:
             timeout = max(0.0, min(0.05, next_hk - time.monotonic()))
-            for msg in self.link.poll(timeout):
+            if steplog is not None and steplog.pending:
+                # Idle work: format one queued log row when no input is waiting (in
+                # lockstep, while the plant integrates), never ahead of a sensor set.
+                msgs = self.link.poll(0.0)
+                if not msgs:
+                    steplog.drain(1)
+                    msgs = self.link.poll(0.0) if steplog.pending else self.link.poll(timeout)
+            else:
+                msgs = self.link.poll(timeout)
+            for msg in msgs:
                 for ms in self.asm.ingest(msg):
                     self.on_set(ms)
             now = time.monotonic()

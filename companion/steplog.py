@@ -1,0 +1,120 @@
+"""``companion.csv``: one row per measurement set (columns in companion/README.md).
+
+Formatting a row costs far more than the control step it records (about 75 floats through
+``repr``, 40-80 us, against a ~60 us step), so :meth:`StepLog.write` only snapshots the
+row's values (one ``numpy.concatenate``, a few us: the step's arrays may be reused by
+the next step) and queues them; :meth:`StepLog.drain` formats and writes queued rows.  The loop
+calls ``drain`` when no input is waiting (in lockstep the companion is idle while the plant
+integrates, in real time for most of every tick), so the formatting stays off the path from
+a sensor set to its command.  The queue is bounded (:attr:`StepLog.max_pending` rows): past
+that, :meth:`write` formats the oldest rows itself, so a machine too slow to keep up loses
+throughput, never rows.  :meth:`close` writes everything left; rows still queued when the
+process is killed (SIGKILL) are lost, as the old write buffer's were (up to
+``max_pending`` rows, about 4 s at 250 Hz).
+"""
+
+from __future__ import annotations
+
+from collections import deque
+from pathlib import Path
+from typing import Any, Sequence
+
+import numpy as np
+
+from design.conventions import STATE_NAMES
+from design.measurements import CHANNEL_NAMES
+
+__all__ = ["StepLog", "columns"]
+
+
+def columns(observer_names: Sequence[str]) -> list[str]:
+    """The CSV header of a bank with these observers (companion/README.md)."""
+    cols = ["t_s", "t_us"]
+    cols += [f"xhat_{s}" for s in STATE_NAMES]
+    cols += [f"xnom_{s}" for s in STATE_NAMES]
+    cols += [f"y_{c}" for c in CHANNEL_NAMES]
+    cols += ["valid_mask"]
+    for o in observer_names:
+        cols += [f"res_{o}", f"stat_{o}", f"thr_{o}"]
+    cols += ["state", "sensor", "fired", "invalid_sensors", "source"]
+    cols += ["ref_x", "ref_y", "ref_z", "ref_psi"]
+    cols += ["U1", "U2", "U3", "U4", "m1", "m2", "m3", "m4", "saturated", "compute_us"]
+    return cols
+
+
+class StepLog:
+    """Queued writer of ``companion.csv`` rows (see the module docstring).
+
+    Parameters
+    ----------
+    path : the CSV file (created, truncated).
+    observer_names : the bank's observers, gains order (one res/stat/thr triple each).
+    max_pending : rows queued before :meth:`write` formats them itself.
+    """
+
+    def __init__(self, path: Path, observer_names: Sequence[str],
+                 max_pending: int = 1000) -> None:
+        self.path = path
+        self.columns = columns(observer_names)
+        self.max_pending = int(max_pending)
+        self._n_obs = len(observer_names)
+        n_state, n_y = len(STATE_NAMES), len(CHANNEL_NAMES)
+        # Offsets inside a snapshot row (floats only): [xhat_source, xhat_nominal, y |
+        # residual norms, statistics, thresholds | reference, U, motors].
+        self._b = 2 * n_state + n_y
+        self._c = self._b + 3 * self._n_obs
+        self._f = open(path, "w", buffering=1 << 16)
+        self._f.write(",".join(self.columns) + "\n")
+        self._bits = (1 << np.arange(n_y)).astype(np.int64)
+        self._queue: deque[tuple[np.ndarray, tuple[Any, ...]]] = deque()
+        self.rows = 0
+
+    @property
+    def pending(self) -> int:
+        """Rows queued, not yet formatted."""
+        return len(self._queue)
+
+    def write(self, ms: Any, r: Any, state: str, sensor: str | None,
+              ref: np.ndarray, compute_us: float) -> None:
+        """Queue one row: measurement set ``ms``, step result ``r`` (values copied now)."""
+        # One copy of every float (the step's arrays may be reused); the rest is formatted
+        # at drain: ms.valid is the set's own array (a new one per set).
+        floats = np.concatenate((r.xhat_source, r.xhat_nominal, ms.y, r.residual_norm,
+                                 r.statistic, r.threshold, ref, r.U, r.motors))
+        meta = (ms.t_s, ms.t_us, ms.valid, state, sensor or "", tuple(r.signature.values()),
+                ms.invalid_sensors, r.source, r.saturated, compute_us)
+        self._queue.append((floats, meta))
+        if len(self._queue) > self.max_pending:
+            self.drain(len(self._queue) - self.max_pending)
+
+    def drain(self, max_rows: int | None = None) -> int:
+        """Format and write up to ``max_rows`` queued rows (None: all); returns how many."""
+        q = self._queue
+        n = len(q) if max_rows is None else min(max_rows, len(q))
+        rp = repr
+        b, c = self._b, self._c
+        lines = []
+        n_obs = self._n_obs
+        bits_of = self._bits
+        for _ in range(n):
+            floats, (t_s, t_us, valid, state, sensor, fired, invalid, source, sat,
+                     compute_us) = q.popleft()
+            v = floats.tolist()
+            res, stat, thr = v[b:b + n_obs], v[b + n_obs:b + 2 * n_obs], v[b + 2 * n_obs:c]
+            obs = [x for triple in zip(res, stat, thr) for x in triple]
+            lines.append(
+                f"{t_s!r},{t_us},"
+                + ",".join(map(rp, v[:b])) + f",{int(bits_of[valid].sum())},"
+                + ",".join("" if x != x else rp(x) for x in obs)  # NaN -> empty
+                + f",{state},{sensor},{''.join('1' if f else '0' for f in fired)},"
+                + f"{';'.join(invalid)},{source},"
+                + ",".join(map(rp, v[c:])) + f",{int(sat)},{compute_us:.1f}\n")
+        if lines:
+            self._f.write("".join(lines))
+            self.rows += n
+        return n
+
+    def close(self) -> None:
+        """Write every queued row and close the file."""
+        self.drain()
+        self._f.close()
