@@ -522,6 +522,9 @@ class CompanionApp:
         self.link_state = "up"
         if previous == "waiting":
             log.info("first measurement set at t=%.3f s", ms.t_s)
+            # Tell status subscribers at the next housekeeping, not at the next 1 Hz tick
+            # (a short lockstep run can end before it).
+            self._next_status = now
             if ms.t_s > self.cfg.reinit_gap_s:
                 # Joining a flight under way (a restarted companion): the scenario's initial
                 # estimate belongs to t = 0, so start from this measurement set instead.
