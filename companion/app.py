@@ -439,6 +439,7 @@ class CompanionApp:
         self.diagnoses: list[dict[str, Any]] = []
         self.link_events: list[dict[str, Any]] = []
         self.link_state = "waiting"
+        self._run_ended = False     # the plant announced the end of its run (POWEROFF)
         self._t_start = time.monotonic()
         self._last_set_wall: float | None = None
         self._last_set_t_s: float | None = None
@@ -522,6 +523,12 @@ class CompanionApp:
         self.link_state = "up"
         if previous == "waiting":
             log.info("first measurement set at t=%.3f s", ms.t_s)
+            if self._run_ended:
+                # A new run after a completed one: nothing of the old one carries over.
+                self._run_ended = False
+                self.core.reset(self.x0 if ms.t_s <= self.cfg.reinit_gap_s else None)
+                self._last_result = None
+                self._last_set_t_s = None
             # Tell status subscribers at the next housekeeping, not at the next 1 Hz tick
             # (a short lockstep run can end before it).
             self._next_status = now
@@ -643,6 +650,19 @@ class CompanionApp:
         """Heartbeat, link loss, keep-alives, status and exit conditions (wall clock)."""
         self.link.heartbeat(now)
         if (self.link_state == "up" and self._last_set_wall is not None
+                and now - self._last_set_wall > self.cfg.link_timeout_s
+                and self.asm.plant_finished):
+            # The plant said its run is complete (HEARTBEAT POWEROFF): no link-lost alarm;
+            # wait for a new run, which starts the observers again.
+            log.info("plant finished its run (last set at t=%.3f s): waiting for a new run",
+                     self._last_set_t_s or float("nan"))
+            self.link_state = "waiting"
+            self._run_ended = True
+            self.link_events.append({"event": "ended", "t_sim_s": self._last_set_t_s,
+                                     "t_wall_unix_s": time.time()})
+            self.asm.reset_time_base()
+            self._next_status = now
+        elif (self.link_state == "up" and self._last_set_wall is not None
                 and now - self._last_set_wall > self.cfg.link_timeout_s):
             self.link_state = "lost"
             log.warning("link lost: no measurement set for %.2f s (last at t=%.3f s)",

@@ -68,6 +68,7 @@ _UPD_XGYRO, _UPD_YGYRO, _UPD_ZGYRO = 0x08, 0x10, 0x20
 _UPD_MAG = 0x40 | 0x80 | 0x100
 _UPD_PRESSURE_ALT = 0x800
 
+_MAV_STATE_POWEROFF: Final[int] = 7   # MAVLink MAV_STATE_POWEROFF
 _MAVLINK1_MAGIC: Final[int] = 0xFE
 _MAVLINK2_MAGIC: Final[int] = 0xFD
 _IFLAG_SIGNED: Final[int] = 0x01
@@ -211,6 +212,8 @@ class Assembler:
                                       "statustext": 0, "not_updated": 0}
         self.accepted: dict[str, int] = {}
         self.plant_statustext: list[str] = []
+        #: True after a plant HEARTBEAT with MAV_STATE_POWEROFF, until its next set.
+        self.plant_finished = False
         self._home_alt_m = self.cfg.home_alt_m
         hold = (np.zeros(N_CHANNEL) if y_init is None
                 else np.asarray(y_init, dtype=float).copy())
@@ -269,6 +272,9 @@ class Assembler:
             return []
         if mtype == "HEARTBEAT":
             self.stats["heartbeats"] += 1
+            # MAV_STATE_POWEROFF: the plant's "run complete" (plant_sim/cli.py) -- its
+            # silence from now on is the end of a run, not a lost link.
+            self.plant_finished = int(getattr(msg, "system_status", -1)) == _MAV_STATE_POWEROFF
             return []
         if mtype == "STATUSTEXT":
             self.stats["statustext"] += 1
@@ -469,6 +475,7 @@ class Assembler:
                             valid=np.array(vl, dtype=bool), messages=tuple(self._pending_msgs),
                             closed_by=closed_by, invalid_sensors=tuple(invalid))
         self.stats["sets"] += 1
+        self.plant_finished = False
         if not any(vl):
             self.stats["empty_sets"] += 1
         self._last_emitted_ms = self._pending_ms

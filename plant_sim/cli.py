@@ -191,7 +191,10 @@ def main(argv: Sequence[str] | None = None) -> int:
         if session.done:
             link.send_statustext(session.t_us, linkmod.mavlink2.MAV_SEVERITY_INFO,
                                  "plant_sim: run complete")
-            link.send_heartbeat(session.t_us, linkmod.mavlink2.MAV_STATE_POWEROFF)
+            # "Run complete" for the peer (the companion then expects silence, not a lost
+            # link); three copies, so that a lossy link still delivers one.
+            for _ in range(3):
+                link.send_heartbeat(session.t_us, linkmod.mavlink2.MAV_STATE_POWEROFF)
     except LockstepTimeoutError as exc:
         log.error("%s", exc)
         code = EXIT_LOCKSTEP_TIMEOUT

@@ -261,6 +261,37 @@ def test_link_loss_then_resume_reinitialises_after_a_long_gap(tmp_path):
     assert any(s["link"]["state"] == "lost" for s in status)
 
 
+def test_run_complete_heartbeat_ends_the_run_without_link_lost(tmp_path):
+    """HEARTBEAT MAV_STATE_POWEROFF (the plant's "run complete") then silence: no link-lost
+    alarm; a new run from t = 0 starts the observers again from the initial estimate."""
+    from pymavlink.dialects.v20 import common as mavlink2
+
+    plant = MiniPlant()
+    core = ScriptedCore()
+    app = make_app(tmp_path, plant, core, link_timeout_s=0.3, reinit_gap_s=0.5)
+    th = start(app)
+    try:
+        assert plant.recv(3.0, want="HEARTBEAT") is not None
+        for k in range(1, 11):
+            assert plant.tick(4 * k) is not None
+        m = plant.packer.mav
+        plant.send([plant.packer.pack(m.heartbeat_encode(
+            mavlink2.MAV_TYPE_QUADROTOR, mavlink2.MAV_AUTOPILOT_GENERIC, 0, 0,
+            mavlink2.MAV_STATE_POWEROFF))])
+        time.sleep(0.8)                      # silent after "run complete": not a lost link
+        assert app.link_state == "waiting"
+        assert not [d for d in app.pub.of("diagnosis") if d["state"] == "link-lost"]
+        assert core.link_lost_calls == []
+        assert plant.tick(4) is not None     # the next run, stamps from 0 again
+        assert app.link_state == "up" and core.resets == [None]   # x0 None in make_app
+        time.sleep(0.8)                      # silent without "run complete": lost
+        assert app.link_state == "lost"
+    finally:
+        summary = stop(app, th)
+        plant.close()
+    assert [e["event"] for e in summary["link_events"]] == ["ended", "lost"]
+
+
 def test_stopped_attitude_gives_sensor_invalid(tmp_path):
     plant = MiniPlant()
     app = make_app(tmp_path, plant, ScriptedCore(), sensor_timeout_s=0.05)

@@ -74,7 +74,10 @@ def test_companion_killed_and_restarted(tmp_path: Path, paper_gains_path: Path) 
             time.sleep(0.1)
         time.sleep(3.0)  # sensor time = wall time here: let it fly (not an assertion)
         stop_group(first, sig=signal.SIGKILL)
-        time.sleep(2.0)  # command loss: failsafe hover hold starts after 0.5 s
+        # Command loss: the failsafe hover hold starts after LOSS_TIMEOUT_S.  The new companion
+        # itself needs 2-4 s to come up (imports, compiled kernels from the cache, threshold
+        # calibration), all of it open-loop flight, so it is started 0.5 s after the kill.
+        time.sleep(0.5)
         second = companion("comp2", restart=True)
         plant.wait(timeout=DURATION_S * 4 + 60)
         stop_group(second)
