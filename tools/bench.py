@@ -208,6 +208,11 @@ def bench_inprocess(gains_path: Path, steps: int, scenario: str = "paper",
         logging.getLogger("companion").setLevel(logging.ERROR)  # the clamp warnings
         try:
             res = InProcessLoop(sc, gains, core, wire=True, record=False).run()
+            # The same run without the MAVLink byte layer (tools.inprocess wire=False): how
+            # much of a tick the encode/parse of the datagrams costs.
+            direct = InProcessLoop(sc, gains, factory(np.asarray(sc.initial_estimate,
+                                                                 dtype=float), True),
+                                   wire=False, record=False).run()
         finally:
             logging.getLogger("companion").setLevel(prev)
     finally:
@@ -220,6 +225,10 @@ def bench_inprocess(gains_path: Path, steps: int, scenario: str = "paper",
             "inprocess_x_real_time": {"median": speed, "p99": None, "sim_s": res.sim_s,
                                       "wall_s": res.wall_s, "one_cpu": affinity is not None,
                                       "scenario": sc.name},
+            "inprocess_direct_x_real_time": {"median": direct.speed, "p99": None,
+                                             "sim_s": direct.sim_s, "wall_s": direct.wall_s,
+                                             "one_cpu": affinity is not None,
+                                             "scenario": sc.name},
             "_inprocess_notes": {"clamped_commands": res.clamped, "rejected": res.rejected,
                                  "estimates_finite": res.finite}}
 
@@ -415,7 +424,8 @@ def table(res: dict[str, Any]) -> str:
               None if met.get("loopback_latency_ms") is None
               else bool(met["loopback_latency_ms"] and met.get("loopback_latency_ms.p99"))),
              ("lockstep_x_real_time", "x", ">= 10", met.get("lockstep_x_real_time")),
-             ("inprocess_x_real_time", "x", ">= 200", met.get("inprocess_x_real_time"))]
+             ("inprocess_x_real_time", "x", ">= 200", met.get("inprocess_x_real_time")),
+             ("inprocess_direct_x_real_time", "x", "(no byte layer)", None)]
     for name, unit, target, ok in specs:
         f = res.get(name)
         if not f:
