@@ -42,6 +42,7 @@ os.environ.setdefault("MAVLINK20", "1")  # before mavutil is imported: MAVLink 2
 from pymavlink import mavutil
 from pymavlink.dialects.v20 import common as mavlink2
 
+from design import mavlink_wire as _wire
 from design.mavlink_signing import configure_signing, load_signing_key  # noqa: F401
 from plant_sim.errors import CommandError, LockstepTimeoutError, PeerTimeoutError
 from plant_sim.logs import TlogWriter
@@ -290,12 +291,18 @@ class MavlinkLink:
             if out is None:
                 continue       # the GCS link is output only; its input is discarded
             mav = conn.mav
-            try:
-                msgs = mav.parse_buffer(data) or []
-            except Exception:  # noqa: BLE001 - a corrupt packet must never stop the plant
-                stats.rx_bad_data += 1
-                self._reset_parser(mav)
-                continue
+            # Unsigned, a datagram of well-formed packets (the companion's command) is
+            # decoded by the fast path into the very messages parse_buffer would give, with
+            # the parser left as parse_buffer leaves it; anything else (None) goes to
+            # pymavlink, which classifies it as before.
+            msgs = None if self.signing else _wire.fast_parse(mav, data)
+            if msgs is None:
+                try:
+                    msgs = mav.parse_buffer(data) or []
+                except Exception:  # noqa: BLE001 - a corrupt packet must never stop the plant
+                    stats.rx_bad_data += 1
+                    self._reset_parser(mav)
+                    continue
             if self._datagrams and len(mav.buf) - mav.buf_index > 0:
                 # A packet cut at the end of a UDP datagram cannot continue in the next one;
                 # keeping the bytes would swallow the next (good) datagram.
@@ -353,46 +360,13 @@ class MavlinkLink:
             self.poll(min(0.1, max(0.0, next_hb - now)))
 
 
-class FixedFrame:
-    """Unsigned MAVLink 2 packer of one message type whose fields are all scalars.
-
-    ``pack(seq, sysid, compid, values)`` gives exactly the bytes of
-    ``mav.<name>_encode(*values).pack(mav)`` for an unsigned ``mav`` (same payload struct,
-    trailing zeros stripped, v2 header, CRC-16/MCRF4XX with the CRC extra by pymavlink's
-    own ``x25crc``), with ``values`` in ``*_encode`` argument order; omitted trailing
-    extension fields take their ``*_encode`` defaults.  Raises what ``struct`` raises for a
-    value that does not fit (e.g. a float past float32), as pymavlink's ``pack`` does.
-    """
-
-    _HEADER = struct.Struct("<BBBBBBBHB")
-    _CRC = struct.Struct("<H")
-
-    def __init__(self, cls: Any, defaults: tuple = ()) -> None:
-        if list(cls.fieldnames) != list(cls.ordered_fieldnames) or any(cls.array_lengths):
-            raise ValueError(f"{cls.msgname}: fields not in wire order, or arrays")
-        self.name = cls.msgname
-        self.msgid = cls.id
-        self.payload = cls.unpacker
-        self.extra = bytes((cls.crc_extra,))
-        self.defaults = tuple(defaults)
-        self.n_fields = len(cls.fieldnames)
-
-    def pack(self, seq: int, sysid: int, compid: int, values: tuple) -> bytes:
-        if len(values) < self.n_fields:
-            values = tuple(values) + self.defaults[len(values) - self.n_fields:]
-        payload = self.payload.pack(*values)
-        payload = payload.rstrip(b"\x00") or payload[:1]  # MAVLink 2 zero truncation
-        msgid = self.msgid
-        frame = self._HEADER.pack(253, len(payload), 0, 0, seq, sysid, compid,
-                                  msgid & 0xFFFF, msgid >> 16) + payload
-        crc = mavlink2.x25crc(frame[1:] + self.extra).crc
-        return frame + self._CRC.pack(crc)
-
-
-FRAME_LOCAL_POSITION_NED = FixedFrame(mavlink2.MAVLink_local_position_ned_message)
-FRAME_ATTITUDE = FixedFrame(mavlink2.MAVLink_attitude_message)
-FRAME_HIGHRES_IMU = FixedFrame(mavlink2.MAVLink_highres_imu_message, (0,))   # id = 0
-FRAME_SYSTEM_TIME = FixedFrame(mavlink2.MAVLink_system_time_message)
+# The unsigned packer and the sensor frames live in design.mavlink_wire (shared with the
+# companion); re-exported here because tools and tests import them from plant_sim.link.
+FixedFrame = _wire.FixedFrame
+FRAME_LOCAL_POSITION_NED = _wire.FRAME_LOCAL_POSITION_NED
+FRAME_ATTITUDE = _wire.FRAME_ATTITUDE
+FRAME_HIGHRES_IMU = _wire.FRAME_HIGHRES_IMU
+FRAME_SYSTEM_TIME = _wire.FRAME_SYSTEM_TIME
 
 
 def set_frames(sset: SensorSet) -> list[tuple[FixedFrame, tuple]]:
