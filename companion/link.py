@@ -23,7 +23,6 @@ from __future__ import annotations
 
 import logging
 import select
-import struct
 import time
 from typing import Any, Final, Sequence
 
@@ -31,6 +30,7 @@ from pymavlink import mavutil
 from pymavlink.dialects.v20 import common as mavlink2
 
 from companion.assembly import RejectCounters
+from design import mavlink_wire as _wire
 from design.errors import SigningKeyError  # noqa: F401  (re-exported: callers catch it here)
 from design.mavlink_signing import (check_signature_first, configure_signing,  # noqa: F401
                                     load_signing_key, parse_signing_key,
@@ -65,93 +65,10 @@ def new_mavlink(file: Any = None, sysid: int = COMPANION_SYSID,
 
 
 # --------------------------------------------------------------------------- decoder
-_V2_HEADER = struct.Struct("<BBBBBBBHB")
-_CRC16 = struct.Struct("<H")
-#: Messages the fast path decodes (all scalar fields; anything else goes to pymavlink).
-FAST_DECODE: Final[tuple[str, ...]] = ("HEARTBEAT", "LOCAL_POSITION_NED", "ATTITUDE",
-                                       "HIGHRES_IMU", "SYSTEM_TIME")
-
-
-def _fast_types() -> dict[int, tuple[Any, Any, bytes, tuple[int, ...] | None]]:
-    out = {}
-    for msgid, cls in mavlink2.mavlink_map.items():
-        if cls.msgname not in FAST_DECODE:
-            continue
-        if any(cls.array_lengths) or "s" in cls.unpacker.format or "c" in cls.unpacker.format:
-            raise ValueError(f"{cls.msgname}: arrays or strings, not for the fast decoder")
-        order = tuple(cls.orders)
-        out[msgid] = (cls, cls.unpacker, bytes((cls.crc_extra,)),
-                      None if order == tuple(range(len(order))) else order)
-    return out
-
-
-_FAST_TYPES = _fast_types()
-
-
-def fast_parse(mav: Any, data: bytes) -> list[Any] | None:
-    """Decode a datagram of well-formed, unsigned MAVLink 2 packets of :data:`FAST_DECODE`.
-
-    Returns the message objects exactly as ``mav.parse_buffer(data)`` would (same classes,
-    fields, ``_msgbuf``/``_payload``/``_crc``/``_header``, same parser counters), or None --
-    without touching ``mav`` -- as soon as anything is not the plain case (a signing key,
-    leftover parser bytes, a callback, a bad prefix, incompat flags, a length that does not
-    fit, an id outside :data:`FAST_DECODE`, a payload longer than the message, a bad CRC):
-    the caller then hands the datagram to pymavlink, which classifies it as it always did.
-    """
-    if (mav.signing.secret_key is not None or mav.callback is not None
-            or len(mav.buf) != mav.buf_index):
-        return None
-    n = len(data)
-    i = 0
-    found = []
-    types = _FAST_TYPES
-    x25crc = mavlink2.x25crc
-    while i < n:
-        if n - i < 12 or data[i] != 253 or data[i + 2] != 0:
-            return None
-        mlen = data[i + 1]
-        end = i + 12 + mlen
-        if end > n:
-            return None
-        msgid = data[i + 7] | (data[i + 8] << 8) | (data[i + 9] << 16)
-        t = types.get(msgid)
-        if t is None:
-            return None
-        cls, unpacker, extra, order = t
-        csize = unpacker.size
-        if mlen > csize:
-            return None
-        crc = data[end - 2] | (data[end - 1] << 8)
-        if x25crc(data[i + 1:end - 2] + extra).crc != crc:
-            return None
-        found.append((i, end, mlen, msgid, crc))
-        i = end
-    out = []
-    for i, end, mlen, msgid, crc in found:
-        cls, unpacker, extra, order = types[msgid]
-        payload = data[i + 10:end - 2]
-        csize = unpacker.size
-        if mlen < csize:
-            payload += bytes(csize - mlen)
-        v = unpacker.unpack(payload)
-        m = cls(*v) if order is None else cls(*[v[j] for j in order])
-        msgbuf = bytearray(data[i:end])
-        m._signed = False
-        m._msgbuf = msgbuf
-        m._payload = msgbuf[6:-2]
-        m._crc = crc
-        m._header = mavlink2.MAVLink_header(msgid, 0, data[i + 3], mlen, data[i + 4],
-                                            data[i + 5], data[i + 6])
-        out.append(m)
-    # What parse_buffer leaves behind after a datagram of whole v2 packets.
-    mav.total_bytes_received += n
-    mav.total_packets_received += len(out)
-    mav.buf = bytearray()
-    mav.buf_index = 0
-    if out:
-        mav.expected_length = mavlink2.HEADER_LEN_V2 + 2
-    mav.have_prefix_error = False
-    return out
+# The unsigned fast paths live in design.mavlink_wire (shared with the plant); re-exported
+# here because tests and tools import them from companion.link.
+FAST_DECODE: Final[tuple[str, ...]] = _wire.FAST_DECODE
+fast_parse = _wire.fast_parse
 
 
 class Decoder:
@@ -196,6 +113,9 @@ class Decoder:
 
 
 # --------------------------------------------------------------------------- endpoint
+_ZERO_CONTROLS: Final[tuple[float, ...]] = (0.0,) * 12   # HIL_ACTUATOR_CONTROLS controls[4..15]
+
+
 class MavlinkEndpoint:
     """UDP (or any pymavlink connection string) endpoint of the companion; never blocks long.
 
@@ -274,10 +194,23 @@ class MavlinkEndpoint:
         ``motors``: normalised motor thrusts (thrust / thrust_max_per_motor, [0, 1]) in
         :data:`design.vehicle.MOTOR_NAMES` order; the other 12 controls are 0.
         """
-        controls = [float(motors[0]), float(motors[1]), float(motors[2]), float(motors[3]),
-                    0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0]
-        self.mav.hil_actuator_controls_send(int(t_us), controls, 0,
-                                            HIL_FLAG_LOCKSTEP if lockstep else 0)
+        mav = self.mav
+        flags = HIL_FLAG_LOCKSTEP if lockstep else 0
+        if mav.signing.sign_outgoing or mav.send_callback is not None:
+            controls = [float(motors[0]), float(motors[1]), float(motors[2]), float(motors[3]),
+                        0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0]
+            mav.hil_actuator_controls_send(int(t_us), controls, 0, flags)
+        else:
+            # Unsigned: the same bytes as the pymavlink call above (tests/test_mavlink_wire
+            # checks it), without building a message object; then what MAVLink.send does.
+            controls = (float(motors[0]), float(motors[1]), float(motors[2]),
+                        float(motors[3])) + _ZERO_CONTROLS
+            buf = _wire.FRAME_HIL_ACTUATOR_CONTROLS.pack(
+                mav.seq, mav.srcSystem, mav.srcComponent, (int(t_us), controls, 0, flags))
+            mav.file.write(buf)
+            mav.seq = (mav.seq + 1) % 256
+            mav.total_packets_sent += 1
+            mav.total_bytes_sent += len(buf)
         self.sent["HIL_ACTUATOR_CONTROLS"] += 1
 
     def send_statustext(self, severity: str, text: str) -> None:
