@@ -56,6 +56,7 @@ from design.conventions import IZ
 from design.gains import Gains
 from design.gains import load as load_gains
 from design.measurements import output_matrix
+from design.mavlink_wire import FRAME_HIL_ACTUATOR_CONTROLS, fast_parse
 from plant_sim.link import encode_set, set_frames
 from plant_sim.scenario import Scenario, load_scenario
 from plant_sim.session import PlantSession
@@ -258,11 +259,17 @@ class InProcessLoop:
         m = motors.tolist()
         if not self.wire:
             return m
-        controls = [m[0], m[1], m[2], m[3], *self._zeros12]
-        buf = self._cenc.hil_actuator_controls_encode(int(t_us), controls, 0,
-                                                      _FLAG_LOCKSTEP).pack(self._cenc)
-        self._cenc.seq = (self._cenc.seq + 1) % 256
-        for msg in self._pdec.parse_buffer(buf) or []:
+        # The bytes companion.link.MavlinkEndpoint.send_actuator_controls sends (unsigned),
+        # decoded the way plant_sim.link.MavlinkLink._drain decodes them.
+        enc = self._cenc
+        buf = FRAME_HIL_ACTUATOR_CONTROLS.pack(
+            enc.seq, enc.srcSystem, enc.srcComponent,
+            (int(t_us), (m[0], m[1], m[2], m[3], *self._zeros12), 0, _FLAG_LOCKSTEP))
+        enc.seq = (enc.seq + 1) % 256
+        msgs = fast_parse(self._pdec, buf)
+        if msgs is None:
+            msgs = self._pdec.parse_buffer(buf) or []
+        for msg in msgs:
             if msg.get_type() == "HIL_ACTUATOR_CONTROLS" and msg.time_usec == t_us:
                 return list(msg.controls[:4])
         return None
