@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import logging
 import select
+import socket
 import time
 from typing import Any, Final, Sequence
 
@@ -37,6 +38,8 @@ from design.mavlink_signing import (check_signature_first, configure_signing,  #
                                     signing_timestamp_now, write_signing_key)
 
 log = logging.getLogger(__name__)
+
+_UDP_MAX: Final[int] = 65535  # largest UDP payload: a datagram is never cut on read
 
 COMPANION_SYSID: Final[int] = 1
 COMPANION_COMPID: Final[int] = mavlink2.MAV_COMP_ID_ONBOARD_COMPUTER  # 191
@@ -147,6 +150,12 @@ class MavlinkEndpoint:
         self._next_heartbeat = 0.0
         self.sent = {"HEARTBEAT": 0, "HIL_ACTUATOR_CONTROLS": 0, "STATUSTEXT": 0}
         self._fd = self.conn.fd
+        # A plain udpout socket (the rig's case): read it directly; pymavlink's recv only
+        # adds an errno check per call there.  Other link kinds keep pymavlink's recv.
+        port = getattr(self.conn, "port", None)
+        self._sock = (port if isinstance(self.conn, mavutil.mavudp)
+                      and not self.conn.udp_server and not self.conn.broadcast
+                      and isinstance(port, socket.socket) else None)
         log.info("MAVLink endpoint %s (sysid %d, compid %d, MAVLink 2, signing %s)",
                  url, sysid, compid, "on" if self.signing else "off")
 
@@ -162,6 +171,20 @@ class MavlinkEndpoint:
             return out
         if not ready:
             return out
+        sock, feed = self._sock, self.decoder.feed
+        if sock is not None:
+            for _ in range(self.max_datagrams):
+                try:
+                    data = sock.recv(_UDP_MAX)
+                except BlockingIOError:      # nothing more waiting
+                    break
+                except OSError as exc:       # e.g. ECONNREFUSED after an ICMP error
+                    log.debug("recv failed: %s", exc)
+                    break
+                if not data:
+                    break
+                out.extend(feed(data))
+            return out
         for _ in range(self.max_datagrams):
             try:
                 data = self.conn.recv()  # one datagram; "" when none is waiting
@@ -170,8 +193,8 @@ class MavlinkEndpoint:
                 break
             if not data:
                 break
-            out.extend(self.decoder.feed(bytes(data) if isinstance(data, (bytes, bytearray))
-                                         else data.encode("latin-1")))
+            out.extend(feed(bytes(data) if isinstance(data, (bytes, bytearray))
+                            else data.encode("latin-1")))
         return out
 
     # ------------------------------------------------------------------ send

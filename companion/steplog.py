@@ -1,7 +1,8 @@
 """``companion.csv``: one row per measurement set (columns in companion/README.md).
 
-Formatting a row costs far more than the control step it records (about 75 floats through
-``repr``, 40-80 us, against a ~60 us step), so :meth:`StepLog.write` only snapshots the
+Floats are written with ``%.12g`` (12 significant digits; ``t_s`` keeps ``repr``): a third
+of the cost of ``repr`` on this machine (about 30 against 80 us for a row's 75 floats).
+Even so a row costs as much as the control step it records (~60 us), so :meth:`StepLog.write` only snapshots the
 row's values (one ``numpy.concatenate``, a few us: the step's arrays may be reused by
 the next step) and queues them; :meth:`StepLog.drain` formats and writes queued rows.  The loop
 calls ``drain`` when no input is waiting (in lockstep the companion is idle while the plant
@@ -24,7 +25,10 @@ import numpy as np
 from design.conventions import STATE_NAMES
 from design.measurements import CHANNEL_NAMES
 
-__all__ = ["StepLog", "columns"]
+__all__ = ["StepLog", "columns", "FLOAT_FORMAT"]
+
+#: printf format of every float column except ``t_s`` (repr) and ``compute_us`` (0.1 us).
+FLOAT_FORMAT = ".12g"
 
 
 def columns(observer_names: Sequence[str]) -> list[str]:
@@ -65,7 +69,12 @@ class StepLog:
         self._c = self._b + 3 * self._n_obs
         self._f = open(path, "w", buffering=1 << 16)
         self._f.write(",".join(self.columns) + "\n")
-        self._bits = (1 << np.arange(n_y)).astype(np.int64)
+        self._bit_list = [1 << k for k in range(n_y)]
+        # %.12g, not repr: a third of the cost (one % over a whole group of floats) and a
+        # relative resolution of 1e-12, far below any sensor's or estimate's noise.
+        self._fmt = "%" + FLOAT_FORMAT
+        self._head_fmt = ("%" + FLOAT_FORMAT + ",") * self._b
+        self._tail_fmt = ",".join(["%" + FLOAT_FORMAT] * (4 + 4 + 4))  # reference, U, motors
         self._queue: deque[tuple[np.ndarray, tuple[Any, ...]]] = deque()
         self.rows = 0
 
@@ -91,24 +100,22 @@ class StepLog:
         """Format and write up to ``max_rows`` queued rows (None: all); returns how many."""
         q = self._queue
         n = len(q) if max_rows is None else min(max_rows, len(q))
-        rp = repr
-        b, c = self._b, self._c
+        b, c, n_obs = self._b, self._c, self._n_obs
+        head, tail, g, bit_list = self._head_fmt, self._tail_fmt, self._fmt, self._bit_list
         lines = []
-        n_obs = self._n_obs
-        bits_of = self._bits
         for _ in range(n):
             floats, (t_s, t_us, valid, state, sensor, fired, invalid, source, sat,
                      compute_us) = q.popleft()
             v = floats.tolist()
             res, stat, thr = v[b:b + n_obs], v[b + n_obs:b + 2 * n_obs], v[b + 2 * n_obs:c]
-            obs = [x for triple in zip(res, stat, thr) for x in triple]
+            bits = sum(w for w, ok in zip(bit_list, valid.tolist()) if ok)
             lines.append(
-                f"{t_s!r},{t_us},"
-                + ",".join(map(rp, v[:b])) + f",{int(bits_of[valid].sum())},"
-                + ",".join("" if x != x else rp(x) for x in obs)  # NaN -> empty
+                f"{t_s!r},{t_us}," + head % tuple(v[:b]) + f"{bits},"
+                + ",".join("" if x != x else g % x                     # NaN -> empty
+                           for triple in zip(res, stat, thr) for x in triple)
                 + f",{state},{sensor},{''.join('1' if f else '0' for f in fired)},"
-                + f"{';'.join(invalid)},{source},"
-                + ",".join(map(rp, v[c:])) + f",{int(sat)},{compute_us:.1f}\n")
+                + f"{';'.join(invalid)},{source}," + tail % tuple(v[c:])
+                + f",{int(sat)},{compute_us:.1f}\n")
         if lines:
             self._f.write("".join(lines))
             self.rows += n

@@ -148,6 +148,7 @@ class MavlinkLink:
                 configure_signing(self.gcs.mav, signing_key, count_unsigned=True)
         self.signing = signing_key is not None
         self.tlog = tlog
+        self._tlog_pending: list[tuple[int, bytes]] = []   # (stamp us, packet) to log
         self.sim_stamps = sim_stamps
         self.stats = LinkStats()
         self.peer: tuple[int, int] | None = None
@@ -185,12 +186,13 @@ class MavlinkLink:
         return self._sent(buf, t_us)
 
     def _sent(self, buf: bytes, t_us: int) -> bytes:
-        """Book-keeping of a packed message: next sequence number, counter, tlog."""
+        """Book-keeping of a packed message: next sequence number, counter, tlog (queued:
+        :meth:`_flush` writes it after the datagram is out, off the lockstep round trip)."""
         mav = self.mav
         mav.seq = (mav.seq + 1) % 256
         self.stats.tx_packets += 1
         if self.tlog is not None:
-            self.tlog.write(self._stamp(t_us), buf)
+            self._tlog_pending.append((self._stamp(t_us), buf))
         return buf
 
     def _pack_fixed(self, frame: "FixedFrame", values: tuple, t_us: int) -> bytes | None:
@@ -207,9 +209,14 @@ class MavlinkLink:
     def _flush(self, packets: list[bytes | None], msgs: list[Any], to_gcs: bool) -> None:
         """Send packed messages as one datagram (one syscall: far cheaper than one each)."""
         data = b"".join(p for p in packets if p is not None)
+        if data:
+            self.conn.write(data)
+        if self._tlog_pending:
+            for stamp, buf in self._tlog_pending:
+                self.tlog.write(stamp, buf)
+            self._tlog_pending.clear()
         if not data:
             return
-        self.conn.write(data)
         if to_gcs and self.gcs is not None:
             if self.signing:
                 # The GCS link has its own sequence numbers and signature stream.

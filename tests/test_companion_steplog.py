@@ -13,8 +13,10 @@ NAMES = ("nominal", "no_x", "no_y", "no_z", "no_psi")
 
 
 def _reference_line(ms, r, state, sensor, ref, compute_us) -> str:
-    """The row format of the writer this module replaced (kept here as the reference)."""
-    rp = repr
+    """The row format of the writer this module replaced (kept here as the reference),
+    with its repr of floats replaced by the documented %.12g."""
+    def rp(v: float) -> str:
+        return "%.12g" % v
     bits = (1 << np.arange(14)).astype(np.int64)
     obs = np.column_stack((r.residual_norm, r.statistic, r.threshold)).ravel().tolist()
     return (f"{ms.t_s!r},{ms.t_us},"
