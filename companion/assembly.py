@@ -61,6 +61,7 @@ REJECT_REASONS: Final[tuple[str, ...]] = (
 #: Messages the assembler consumes (others known to the dialect are ``unexpected_message``).
 SENSOR_MESSAGES: Final[tuple[str, ...]] = ("HIGHRES_IMU", "LOCAL_POSITION_NED", "ATTITUDE")
 MARKER_MESSAGE: Final[str] = "SYSTEM_TIME"
+_SET_MESSAGES: Final[frozenset[str]] = frozenset(SENSOR_MESSAGES + (MARKER_MESSAGE,))
 INFO_MESSAGES: Final[tuple[str, ...]] = ("HEARTBEAT", "STATUSTEXT")
 
 # HIGHRES_IMU.fields_updated bits (MAVLink HIGHRES_IMU_UPDATED_FLAGS).
@@ -250,6 +251,18 @@ class Assembler:
     def ingest(self, msg: Any) -> list[MeasurementSet]:
         """Take one decoded message; return the measurement sets it completes (0, 1 or 2)."""
         mtype = msg.get_type()
+        if mtype in _SET_MESSAGES:
+            # The per-tick case (a sensor message or the marker, MAVLink 2, from the plant)
+            # without the chain of checks below; anything else takes the full path.
+            header = getattr(msg, "_header", None)
+            buf = getattr(msg, "_msgbuf", None)
+            if (header is not None and (not buf or buf[0] != _MAVLINK1_MAGIC)
+                    and header.srcSystem == self.cfg.plant_sysid
+                    and header.srcComponent == self.cfg.plant_compid):
+                return self._ingest_set_message(msg, mtype)
+        return self._ingest_other(msg, mtype)
+
+    def _ingest_other(self, msg: Any, mtype: str) -> list[MeasurementSet]:
         if mtype == "BAD_DATA":
             self.counters.count(classify_bad_data(str(getattr(msg, "reason", "")),
                                                   bytes(getattr(msg, "data", b""))))
@@ -283,6 +296,10 @@ class Assembler:
             self.plant_statustext.append(text[:50])
             del self.plant_statustext[:-20]  # keep the last few only
             return []
+        return self._ingest_set_message(msg, mtype)
+
+    def _ingest_set_message(self, msg: Any, mtype: str) -> list[MeasurementSet]:
+        """A sensor message or the marker from the plant (source and framing checked)."""
         t_us = int(msg.time_usec) if mtype == "HIGHRES_IMU" else int(msg.time_boot_ms) * 1000
         if not self._check_time(mtype, t_us):
             return []
@@ -401,7 +418,8 @@ class Assembler:
         ok = [f and ((v - v == 0.0 and abs(v) <= lg) or self._field_ok(mt, n, v, lg))
               for f, n, v in zip(fresh, ("xgyro", "ygyro", "zgyro"), g)]
         self.stats["not_updated"] += 3 - sum(fresh)
-        flu = rates_frd_to_flu(*(v if o else 0.0 for v, o in zip(g, ok)))
+        flu = rates_frd_to_flu(g[0] if ok[0] else 0.0, g[1] if ok[1] else 0.0,
+                               g[2] if ok[2] else 0.0)
         for o, ch, v in zip(ok, (_IP, _IQ, _IR), flu):
             if o:
                 self._y[ch] = v
