@@ -31,7 +31,6 @@ import json
 import logging
 import math
 import os
-import sys
 import time
 from array import array
 from dataclasses import dataclass, field
@@ -52,6 +51,8 @@ from design.vehicle import allocation_matrix, mixer_matrix
 from design.measurements import CHANNEL_INDEX, CHANNEL_NAMES
 
 log = logging.getLogger(__name__)
+
+_FLOAT32_MAX: float = float(np.finfo(np.float32).max)
 
 NOMINAL = "nominal"
 
@@ -279,8 +280,10 @@ class Core:
         # The same range clipped to the finite floats: one chained comparison per motor then
         # also rejects inf and NaN (what the plant checks, in Python floats, is cheaper than
         # four numpy reductions on four numbers).
-        self._wire_lo = max(self._wire_min, -sys.float_info.max)
-        self._wire_hi = min(self._wire_max, sys.float_info.max)
+        # HIL_ACTUATOR_CONTROLS carries float32: a finite double beyond its range cannot be
+        # packed (the send would raise), so that is the widest range ever sent.
+        self._wire_lo = max(self._wire_min, -_FLOAT32_MAX)
+        self._wire_hi = min(self._wire_max, _FLOAT32_MAX)
         self._f_max = float(af.thrust_max_per_motor_N)
         self._mixer = mixer_matrix(af)
         self._alloc = allocation_matrix(af)
@@ -318,6 +321,7 @@ class Core:
         self._F_lag = self._F_hover.copy()
         self.bank.reset(x0)
         self.decision.reset()
+        self.selector.reset(self.bank)
         self._fresh_tracker = True
 
     def set_link_lost(self, lost: bool) -> None:
@@ -356,7 +360,7 @@ class Core:
             # The plant would reject this command (and a lockstep plant would stop): send
             # the nearest acceptable one and propagate the bank with what is applied.
             F = desaturate(np.asarray(cmd.U_demand),
-                           self._alloc, self._wire_max * self._f_max)
+                           self._alloc, self._wire_hi * self._f_max)
             motors = F / self._f_max
             U = self._mixer @ F
             saturated = True
@@ -389,9 +393,12 @@ class Core:
         if self._lag_a is None:
             self.bank.propagate(du)
             return
+        du = np.asarray(du, dtype=np.float64)
+        if du.shape != (4,):     # the compiled kernel reads four values without bounds checks
+            raise ValueError(f"du must have shape (4,), got {du.shape}")
         # One compiled call instead of ten small numpy operations (same formula, and the
         # products through BLAS as numpy's @); updates _F_lag in place.
-        self.bank.propagate(_lagged_input(np.asarray(du, dtype=np.float64), self.u0,
+        self.bank.propagate(_lagged_input(du, self.u0,
                                           self._alloc, self._mixer, self._F_lag,
                                           self._lag_a, self._lag_avg))
 
@@ -440,6 +447,7 @@ class CompanionApp:
         self.link_events: list[dict[str, Any]] = []
         self.link_state = "waiting"
         self._run_ended = False     # the plant announced the end of its run (POWEROFF)
+        self._reference_from_first_set = False
         self._t_start = time.monotonic()
         self._last_set_wall: float | None = None
         self._last_set_t_s: float | None = None
@@ -478,6 +486,7 @@ class CompanionApp:
             self.reference = ReferenceSchedule.constant(
                 float(y[CHANNEL_INDEX["x"]]), float(y[CHANNEL_INDEX["y"]]),
                 float(y[CHANNEL_INDEX["z"]]), float(y[CHANNEL_INDEX["psi"]]))
+            self._reference_from_first_set = True
             log.info("no reference given: holding the first measured position %s",
                      self.reference.values[0].round(3).tolist())
         return self.reference.at(ms.t_s)
@@ -529,6 +538,9 @@ class CompanionApp:
                 self.core.reset(self.x0 if ms.t_s <= self.cfg.reinit_gap_s else None)
                 self._last_result = None
                 self._last_set_t_s = None
+                self._next_residual_t = -math.inf     # sensor time starts again
+                if self._reference_from_first_set:
+                    self.reference = None            # hold where this run starts
             # Tell status subscribers at the next housekeeping, not at the next 1 Hz tick
             # (a short lockstep run can end before it).
             self._next_status = now

@@ -310,6 +310,19 @@ class EstimateSelector:
         self._left = 0
         self.switches = 0
 
+    def reset(self, bank: Any | None = None) -> None:
+        """Back to ``nominal`` with no history, no ramp and no previous output (a new run or
+        a re-initialised bank: nothing of the old estimates may leak into the new ones).
+        ``bank``: also give it back its own scheduling when ``drive_schedule`` moved it."""
+        self._hist_t.fill(-np.inf)
+        self._pos = 0
+        self.source = "nominal"
+        self.output = None
+        self._offset = np.zeros(N_STATE)
+        self._left = 0
+        if bank is not None and self.drive_schedule:
+            bank.schedule_source = "own"
+
     def target(self, state: str | None, sensor: str | None) -> str:
         """The observer that should feed the tracker for a diagnosis (state, sensor)."""
         if not self.ftc:

@@ -9,9 +9,11 @@ calls ``drain`` when no input is waiting (in lockstep the companion is idle whil
 integrates, in real time for most of every tick), so the formatting stays off the path from
 a sensor set to its command.  The queue is bounded (:attr:`StepLog.max_pending` rows): past
 that, :meth:`write` formats the oldest rows itself, so a machine too slow to keep up loses
-throughput, never rows.  :meth:`close` writes everything left; rows still queued when the
-process is killed (SIGKILL) are lost, as the old write buffer's were (up to
-``max_pending`` rows, about 4 s at 250 Hz).
+throughput, never rows.  :meth:`close` writes everything left (SIGTERM and SIGINT end the
+loop and close).  A process killed with SIGKILL loses what is still queued and what sits
+in the 64 KiB file buffer: normally the queue is near empty (drained at every idle
+moment) and the buffer holds about 40 rows; at worst ``max_pending`` rows more (4 s at
+250 Hz), where the unqueued writer lost only the buffer.
 """
 
 from __future__ import annotations

@@ -302,14 +302,14 @@ class MavlinkLink:
             # decoded by the fast path into the very messages parse_buffer would give, with
             # the parser left as parse_buffer leaves it; anything else (None) goes to
             # pymavlink, which classifies it as before.
-            msgs = None if self.signing else _wire.fast_parse(mav, data)
-            if msgs is None:
-                try:
+            try:
+                msgs = None if self.signing else _wire.fast_parse(mav, data)
+                if msgs is None:
                     msgs = mav.parse_buffer(data) or []
-                except Exception:  # noqa: BLE001 - a corrupt packet must never stop the plant
-                    stats.rx_bad_data += 1
-                    self._reset_parser(mav)
-                    continue
+            except Exception:  # noqa: BLE001 - a corrupt packet must never stop the plant
+                stats.rx_bad_data += 1
+                self._reset_parser(mav)
+                continue
             if self._datagrams and len(mav.buf) - mav.buf_index > 0:
                 # A packet cut at the end of a UDP datagram cannot continue in the next one;
                 # keeping the bytes would swallow the next (good) datagram.

@@ -190,6 +190,26 @@ def test_selector_switches_without_bump_and_reanchors(fixture_gains):
     assert sel.switches == 2
 
 
+def test_selector_reset_forgets_source_ramp_and_history(fixture_gains):
+    """After reset (a new run) the next step feeds the nominal estimate itself: no ramp from
+    the old output, no switch back from an old source, no history to re-anchor from."""
+    g = fixture_gains
+    bank = ObserverBank(g, PAPER_X0)
+    sel = EstimateSelector(g, ftc=True, ramp_s=0.5)
+    for k in range(50):
+        bank.correct(bank.C @ PAPER_X0)
+        sel.update(fake("isolated", "y", k * g.sample_time_s, onset=0.0), bank)
+    assert sel.source == "no_y" and sel.output is not None
+    sel.reset(bank)
+    assert sel.source == "nominal" and sel.output is None
+    assert not np.isfinite(sel._hist_t).any()
+    bank.reset(PAPER_XHAT0)                       # the new run starts elsewhere
+    bank.correct(bank.C @ PAPER_XHAT0)
+    x = sel.update(fake("nominal", None, 0.0), bank)
+    np.testing.assert_array_equal(x, bank.xhat[bank.index("nominal")])
+    assert sel.switches == 1                      # the reset is not a switch
+
+
 @pytest.mark.parametrize("ftc", [True, False])
 def test_paper_like_faults_isolated_and_ftc_keeps_tracking(any_gains, ftc):
     """Shortened paper scenario: y sinusoid 6-9 s, z bias from 14 s (0.5 m), d on x."""

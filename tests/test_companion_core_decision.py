@@ -473,3 +473,19 @@ def test_core_adapter_matches_the_reference(fixture_gains, lag, wire_max):
         assert cores[0].wire_clamped > 0
     if lag:
         np.testing.assert_allclose(cores[0]._F_lag, cores[1]._F_lag, rtol=1e-12, atol=1e-12)
+
+
+def test_core_propagate_rejects_a_wrong_input_length(fixture_gains):
+    """The motor-lag propagate is a compiled kernel without bounds checks: a du that is not
+    four numbers is refused before it (not read past its end)."""
+    import math
+
+    from companion.app import Core
+
+    g = fixture_gains
+    core = Core(g, np.zeros(12), True, decision=decision_from_gains(g, seconds=8.0, seed=4))
+    core._lag_a = math.exp(-g.sample_time_s / 0.02)          # small_quad's 20 ms lag
+    core._lag_avg = 0.02 / g.sample_time_s * (1.0 - core._lag_a)
+    with pytest.raises(ValueError, match="shape"):
+        core.propagate(np.arange(100.0)[:2])
+    core.propagate(np.zeros(4))                              # the right shape still works

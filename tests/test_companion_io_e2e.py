@@ -114,5 +114,8 @@ def test_plant_and_companion_processes_lockstep_3s(tmp_path, gains_file):
     assert kinds.get("diagnosis"), f"no diagnosis over Zenoh; got {sorted(kinds)}"
     assert kinds.get("status") and kinds.get("residuals")
     states = [d["state"] for d in kinds["diagnosis"]]
-    assert "nominal" in states and states[-1] == "link-lost"
+    # The plant ends with its "run complete" HEARTBEAT: the silence after it is the end of
+    # the run, not a lost link (companion/README.md, link loss).
+    assert "nominal" in states and "link-lost" not in states
+    assert [e["event"] for e in summary["link_events"]] == ["ended"]
     assert any(s["link"]["state"] == "up" for s in kinds["status"])
