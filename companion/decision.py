@@ -357,23 +357,23 @@ def _rf_update(values: np.ndarray, res: np.ndarray, r0: int, window: int,
 
 
 @njit(cache=True)
-def _rf_restart(res: np.ndarray, r0: int, window: int) -> None:
-    _rf_restart_rows(res, r0, window)
+def _weighted_abs_max(x: np.ndarray, w: np.ndarray) -> float:
+    """max_c w[c] |x[c]| of two rows, NaN if any product is NaN (as numpy's max)."""
+    best = abs(x[0]) * w[0]
+    for c in range(1, x.shape[0]):
+        if math.isnan(best):
+            break
+        v = abs(x[c]) * w[c]
+        if v > best or math.isnan(v):
+            best = v
+    return best
 
 
 @njit(cache=True)
 def _mf_stat(chan: np.ndarray, c0: int, res: np.ndarray, m0: int) -> None:
     """stat_k = max_c w[k, c] |mean[k, c]|, NaN if any product is NaN (as numpy's max)."""
-    n, ny = chan.shape[1], chan.shape[2]
-    for k in range(n):
-        best = abs(chan[c0 + _MF_MEAN, k, 0]) * chan[c0 + _MF_W, k, 0]
-        for c in range(1, ny):
-            if math.isnan(best):
-                break
-            x = abs(chan[c0 + _MF_MEAN, k, c]) * chan[c0 + _MF_W, k, c]
-            if x > best or math.isnan(x):
-                best = x
-        res[m0 + _MF_STAT, k] = best
+    for k in range(chan.shape[1]):
+        res[m0 + _MF_STAT, k] = _weighted_abs_max(chan[c0 + _MF_MEAN, k], chan[c0 + _MF_W, k])
 
 
 @njit(cache=True)
@@ -404,18 +404,6 @@ def _mf_restart_rows(chan: np.ndarray, c0: int, res: np.ndarray, m0: int) -> Non
     """Moving mean restarted from zero, statistic recomputed."""
     chan[c0 + _MF_MEAN] = 0.0
     _mf_stat(chan, c0, res, m0)
-
-
-@njit(cache=True)
-def _mf_update(r: np.ndarray, chan: np.ndarray, c0: int, res: np.ndarray, m0: int,
-               alpha: float, window: int) -> None:
-    """:meth:`MeanFilter.update` on its rows."""
-    _mf_feed(r, chan, c0, res, m0, alpha, window)
-
-
-@njit(cache=True)
-def _mf_restart(chan: np.ndarray, c0: int, res: np.ndarray, m0: int) -> None:
-    _mf_restart_rows(chan, c0, res, m0)
 
 
 #: FaultDecision rows of ``res`` after both filters' (offsets from _dv_row0(window)).
@@ -460,13 +448,7 @@ def _decision_step(r: np.ndarray, norms: np.ndarray, res: np.ndarray, chan: np.n
     count = int(res[window + _RF_COUNT, 0])
     for k in range(n):
         if flags & _USE_PEAK:
-            v = abs(r[k, 0]) * chan[_PEAK_W, k, 0]
-            for c in range(1, chan.shape[2]):
-                if math.isnan(v):
-                    break
-                x = abs(r[k, c]) * chan[_PEAK_W, k, c]
-                if x > v or math.isnan(x):
-                    v = x
+            v = _weighted_abs_max(r[k], chan[_PEAK_W, k])
         else:
             v = norms[k]
         _rf_feed(v, k, res, 0, window, count, alpha)
@@ -530,7 +512,7 @@ class ResidualFilter:
 
     def restart(self) -> None:
         """Restart the moving RMS from the last (median-filtered) sample: forget the past."""
-        _rf_restart(self._res, self._r0, self.window)
+        _rf_restart_rows(self._res, self._r0, self.window)
 
     def update(self, values: Sequence[float] | np.ndarray) -> np.ndarray:
         """Feed one sample per residual (non-finite values count as 0); return the statistics
@@ -601,7 +583,7 @@ class MeanFilter:
         Not from the last sample, as the moving RMS does: one sample of noise is about one
         sigma per channel, many times the noise floor of the mean.
         """
-        _mf_restart(self._chan, self._c0, self._res, self._m0)
+        _mf_restart_rows(self._chan, self._c0, self._res, self._m0)
 
     @property
     def mean(self) -> np.ndarray:
@@ -613,7 +595,7 @@ class MeanFilter:
         r = np.asarray(residuals, dtype=np.float64)
         if r.shape != self._shape:
             raise ValueError(f"expected residuals of shape {self._shape}, got {r.shape}")
-        _mf_update(r, self._chan, self._c0, self._res, self._m0, self.alpha, self.window)
+        _mf_feed(r, self._chan, self._c0, self._res, self._m0, self.alpha, self.window)
         return self.statistic
 
 
