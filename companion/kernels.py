@@ -388,6 +388,17 @@ def tracker_memory(formulation: int, clip: bool, anti_windup: bool, psi_pos: int
     return fmem, imem
 
 
+@njit(cache=True)
+def _matvec4(fmem: np.ndarray, off: int, v: np.ndarray, out: np.ndarray) -> None:
+    """out = M v for the row-major 4x4 matrix M at fmem[off:off + 16] (sums in column
+    order from 0.0: the allocation F = alloc U and the mixer U = M F of the tracker)."""
+    for i in range(_NU):
+        acc = 0.0
+        for j in range(_NU):
+            acc += fmem[off + i * _NU + j] * v[j]
+        out[i] = acc
+
+
 @njit(types.void(_f8, _R1, _i8[::1], _F2), cache=True)
 def _gain(psi: float, fmem: np.ndarray, imem: np.ndarray, out: np.ndarray) -> None:
     h, na = imem[T_H], imem[T_NA]
@@ -475,12 +486,7 @@ def tracker_step(xhat: np.ndarray, ref: np.ndarray, fmem: np.ndarray, imem: np.n
             U_demand[r] += Kp[r, k] * xk
     for r in range(_NU):
         U_demand[r] = fmem[o_u0 + r] - U_demand[r]
-    for m in range(_NU):
-        thrust[m] = 0.0
-    for r in range(_NU):
-        ur = U_demand[r]
-        for m in range(_NU):
-            thrust[m] += fmem[o_alloc + m * _NU + r] * ur
+    _matvec4(fmem, o_alloc, U_demand, thrust)
     f_min, f_max = fmem[imem[T_FMIN]], fmem[imem[T_FMAX]]
     saturated = False
     if imem[T_CLIP] != 0:
@@ -494,12 +500,7 @@ def tracker_step(xhat: np.ndarray, ref: np.ndarray, fmem: np.ndarray, imem: np.n
             hi[m] = thrust[m] > f_max
             lo[m] = thrust[m] < f_min
             thrust[m] = min(max(thrust[m], f_min), f_max)
-        for r in range(_NU):
-            U[r] = 0.0
-        for m in range(_NU):
-            fm = thrust[m]
-            for r in range(_NU):
-                U[r] += fmem[o_mixer + r * _NU + m] * fm
+        _matvec4(fmem, o_mixer, thrust, U)
     else:
         for r in range(_NU):
             U[r] = U_demand[r]
