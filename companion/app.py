@@ -38,12 +38,11 @@ from pathlib import Path
 from typing import Any, Protocol, Sequence
 
 import numpy as np
-from numba import njit
-from numba import types as nbtypes
 
 from companion import schema
 from companion.assembly import Assembler, AssemblyConfig, MeasurementSet, RejectCounters
 from companion.link import DEFAULT_URL, MavlinkEndpoint, load_signing_key
+from companion.kernels import lagged_input as _lagged_input
 from companion.steplog import StepLog
 from companion.zenoh_io import LatestValue, NullPublisher, ZenohPublisher, ZenohSettings
 from design.conventions import DEFAULT_EARTH_FIELD_ENU_G, IZ, N_STATE
@@ -179,38 +178,6 @@ class CoreLike(Protocol):
     def step(self, t_s: float, y: np.ndarray, valid: np.ndarray, reference: np.ndarray,
              invalid_sensors: Sequence[str]) -> StepResult: ...
     def propagate(self, du: np.ndarray) -> None: ...
-
-
-@njit(nbtypes.float64[::1](nbtypes.Array(nbtypes.float64, 1, "A", readonly=True),
-                           nbtypes.float64[::1], nbtypes.float64[:, ::1],
-                           nbtypes.float64[:, ::1], nbtypes.float64[::1], nbtypes.float64,
-                           nbtypes.float64), cache=True)
-def _lagged_input(du: np.ndarray, u0: np.ndarray, alloc: np.ndarray, mixer: np.ndarray,
-                  F_lag: np.ndarray, lag_a: float, lag_avg: float) -> np.ndarray:
-    """The input deviation the bank propagates with over one tick of a first-order motor lag.
-
-    ``Fc = alloc (du + u0)``; returns ``mixer (Fc + (F_lag - Fc) lag_avg) - u0`` (the
-    tick-average thrusts) and sets ``F_lag = Fc + (F_lag - Fc) lag_a`` (at the tick's end),
-    in the operation order of the numpy formula it replaces (:meth:`Core.propagate`).
-    Compiled at import (explicit signature, cached on disk), no fastmath.
-    """
-    # element-wise steps as loops (numba's array expressions take seconds to compile); the
-    # products through np.dot, i.e. BLAS gemv, as numpy's @ does
-    n = u0.shape[0]
-    u = np.empty(n)
-    for i in range(n):
-        u[i] = du[i] + u0[i]
-    Fc = np.dot(alloc, u)
-    m = Fc.shape[0]
-    Favg = np.empty(m)
-    for i in range(m):
-        d = F_lag[i] - Fc[i]
-        Favg[i] = Fc[i] + d * lag_avg
-        F_lag[i] = Fc[i] + d * lag_a
-    out = np.dot(mixer, Favg)
-    for i in range(n):
-        out[i] -= u0[i]
-    return out
 
 
 def _max_step(F0: np.ndarray, g: np.ndarray, f_max: float) -> float:

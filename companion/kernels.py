@@ -1,7 +1,8 @@
 """Compiled per-step kernels of the observer bank and the tracker (numba, no fastmath).
 
-The per-step math of :class:`companion.estimation.ObserverBank` (``correct``, ``propagate``)
-and :class:`companion.control.Tracker` (``step``, ``gain``).  Those classes keep the public
+The per-step math of :class:`companion.estimation.ObserverBank` (``correct``, ``propagate``),
+:class:`companion.control.Tracker` (``step``, ``gain``) and the motor-lag input of
+:meth:`companion.app.Core.propagate` (:func:`lagged_input`).  Those classes keep the public
 API, the input checks, the logging and the fresh output arrays; the kernels only compute,
 writing into arrays the caller passes in.  Why compiled: with 5 observers x 12 states and 14
 channels every array is tiny, so the numpy version spent most of its ~150 us per step in call
@@ -38,7 +39,7 @@ from numba import njit, types
 from design.conventions import IPSI, N_INPUT, N_STATE
 
 __all__ = ["bank_memory", "bank_correct", "bank_propagate", "tracker_memory", "tracker_step",
-           "tracker_gain", "weights", "entry_point", "fresh_outputs", "NONFINITE", "HELD", "HEADING_FRAME",
+           "tracker_gain", "lagged_input", "weights", "entry_point", "fresh_outputs", "NONFINITE", "HELD", "HEADING_FRAME",
            "PAPER_LPV"]
 
 # The kernels use these literals, not the design.conventions names: numba freezes globals
@@ -531,6 +532,36 @@ def tracker_step(xhat: np.ndarray, ref: np.ndarray, fmem: np.ndarray, imem: np.n
         xi_next[q] = x
         fmem[o_xi + q] = x
     return 1 if saturated else 0
+
+
+# =========================================================================== motor lag
+@njit(_F1(_A1, _F1, _F2, _F2, _F1, _f8, _f8), cache=True)
+def lagged_input(du: np.ndarray, u0: np.ndarray, alloc: np.ndarray, mixer: np.ndarray,
+                  F_lag: np.ndarray, lag_a: float, lag_avg: float) -> np.ndarray:
+    """The input deviation the bank propagates with over one tick of a first-order motor lag.
+
+    ``Fc = alloc (du + u0)``; returns ``mixer (Fc + (F_lag - Fc) lag_avg) - u0`` (the
+    tick-average thrusts) and sets ``F_lag = Fc + (F_lag - Fc) lag_a`` (at the tick's end),
+    in the operation order of the numpy formula it replaces (:meth:`companion.app.Core.propagate`).
+    Compiled at import (explicit signature, cached on disk), no fastmath.
+    """
+    # element-wise steps as loops (numba's array expressions take seconds to compile); the
+    # products through np.dot, i.e. BLAS gemv, as numpy's @ does
+    n = u0.shape[0]
+    u = np.empty(n)
+    for i in range(n):
+        u[i] = du[i] + u0[i]
+    Fc = np.dot(alloc, u)
+    m = Fc.shape[0]
+    Favg = np.empty(m)
+    for i in range(m):
+        d = F_lag[i] - Fc[i]
+        Favg[i] = Fc[i] + d * lag_avg
+        F_lag[i] = Fc[i] + d * lag_a
+    out = np.dot(mixer, Favg)
+    for i in range(n):
+        out[i] -= u0[i]
+    return out
 
 
 # =========================================================================== calling
