@@ -161,6 +161,13 @@ def stop(app: CompanionApp, th: threading.Thread) -> dict:
     return app.close()
 
 
+def fly_ten_ticks(plant: MiniPlant) -> None:
+    """The companion announced itself, then answered ticks at 4 .. 40 ms."""
+    assert plant.recv(3.0, want="HEARTBEAT") is not None
+    for k in range(1, 11):
+        assert plant.tick(4 * k) is not None
+
+
 # --------------------------------------------------------------------------- I/O behaviour
 def test_heartbeat_first_then_every_tick_answered_in_lockstep(tmp_path):
     plant = MiniPlant()
@@ -236,9 +243,7 @@ def test_link_loss_then_resume_reinitialises_after_a_long_gap(tmp_path):
     app = make_app(tmp_path, plant, core, link_timeout_s=0.3, reinit_gap_s=0.5)
     th = start(app)
     try:
-        assert plant.recv(3.0, want="HEARTBEAT") is not None
-        for k in range(1, 11):
-            assert plant.tick(4 * k) is not None
+        fly_ten_ticks(plant)
         time.sleep(0.8)                      # plant silent: link lost
         assert app.link_state == "lost"
         lost = [d for d in app.pub.of("diagnosis") if d["state"] == "link-lost"]
@@ -271,9 +276,7 @@ def test_run_complete_heartbeat_ends_the_run_without_link_lost(tmp_path):
     app = make_app(tmp_path, plant, core, link_timeout_s=0.3, reinit_gap_s=0.5)
     th = start(app)
     try:
-        assert plant.recv(3.0, want="HEARTBEAT") is not None
-        for k in range(1, 11):
-            assert plant.tick(4 * k) is not None
+        fly_ten_ticks(plant)
         m = plant.packer.mav
         plant.send([plant.packer.pack(m.heartbeat_encode(
             mavlink2.MAV_TYPE_QUADROTOR, mavlink2.MAV_AUTOPILOT_GENERIC, 0, 0,
