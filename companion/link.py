@@ -21,6 +21,7 @@ dropped by the parser and counted (``unsigned`` / ``bad_signature``).
 
 from __future__ import annotations
 
+import functools
 import logging
 import select
 import socket
@@ -153,9 +154,9 @@ class MavlinkEndpoint:
         # A plain udpout socket (the rig's case): read it directly; pymavlink's recv only
         # adds an errno check per call there.  Other link kinds keep pymavlink's recv.
         port = getattr(self.conn, "port", None)
-        self._sock = (port if isinstance(self.conn, mavutil.mavudp)
-                      and not self.conn.udp_server and not self.conn.broadcast
-                      and isinstance(port, socket.socket) else None)
+        direct = (isinstance(self.conn, mavutil.mavudp) and not self.conn.udp_server
+                  and not self.conn.broadcast and isinstance(port, socket.socket))
+        self._recv = functools.partial(port.recv, _UDP_MAX) if direct else self.conn.recv
         log.info("MAVLink endpoint %s (sysid %d, compid %d, MAVLink 2, signing %s)",
                  url, sysid, compid, "on" if self.signing else "off")
 
@@ -171,30 +172,21 @@ class MavlinkEndpoint:
             return out
         if not ready:
             return out
-        sock, feed = self._sock, self.decoder.feed
-        if sock is not None:
-            for _ in range(self.max_datagrams):
-                try:
-                    data = sock.recv(_UDP_MAX)
-                except BlockingIOError:      # nothing more waiting
-                    break
-                except OSError as exc:       # e.g. ECONNREFUSED after an ICMP error
-                    log.debug("recv failed: %s", exc)
-                    break
-                if not data:
-                    break
-                out.extend(feed(data))
-            return out
+        recv, feed = self._recv, self.decoder.feed
         for _ in range(self.max_datagrams):
             try:
-                data = self.conn.recv()  # one datagram; "" when none is waiting
-            except OSError as exc:
+                data = recv()            # one datagram; empty when none is waiting
+            except BlockingIOError:      # (the direct socket read says so by raising)
+                break
+            except OSError as exc:       # e.g. ECONNREFUSED after an ICMP error
                 log.debug("recv failed: %s", exc)
                 break
             if not data:
                 break
-            out.extend(feed(bytes(data) if isinstance(data, (bytes, bytearray))
-                            else data.encode("latin-1")))
+            if type(data) is not bytes:  # pymavlink's recv may hand a bytearray or str
+                data = (bytes(data) if isinstance(data, bytearray)
+                        else data.encode("latin-1"))
+            out.extend(feed(data))
         return out
 
     # ------------------------------------------------------------------ send
