@@ -97,6 +97,16 @@ class HighresImu(NamedTuple):
     fields_updated: int
 
 
+#: Packed record layout of the compiled engines (plant_sim.sensor_kernels writes it,
+#: companion.assembly_kernels reads it): one float64 vector per tick holding the float
+#: fields of the three records in their NamedTuple order (the time fields follow from
+#: ``t_us``; HIGHRES_IMU.fields_updated and the per-message "sent" flags travel apart).
+REC_LPN: int = 0                               # LocalPositionNed.x .. vz (6)
+REC_ATT: int = REC_LPN + 6                     # Attitude.roll .. yawspeed (6)
+REC_IMU: int = REC_ATT + 6                     # HighresImu.xacc .. temperature (13)
+N_REC: int = REC_IMU + 13
+
+
 class SensorSet(NamedTuple):
     """What the plant sends at one tick (a message is None when not sent this tick).
 
