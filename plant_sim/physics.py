@@ -166,6 +166,18 @@ class Plant:
         # np.dot with out= is the same BLAS call as ``M @ F``, with less call overhead.
         np.dot(self.M, F, out=out)
 
+    def kernel_memory(self) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
+        """``(st, prm, ctl)`` of :func:`plant_sim.kernels.plant_tick`, for a compiled loop.
+
+        The arrays themselves (a loop that advances them advances this plant).  None when
+        the compiled mixer is not bit-identical to numpy's on this CPU (then only
+        :meth:`apply_tick` gives this plant's exact numbers).  ``st[S_UNOW:]`` holds
+        ``U = M F`` once :attr:`U` has been read.
+        """
+        if not self._fast_mix:
+            return None
+        return self._st, self._prm, self._ctl
+
     @property
     def t_s(self) -> float:
         """Plant time (s): the sum of the steps taken (dt added step by step)."""
@@ -365,6 +377,28 @@ class DisturbanceGenerator:
             # White samples: R d for the whole block at once (one product, not one per step).
             self._block_Rd = self._block @ self.R.T
         self._i = 0
+
+    def draw_rows(self, n_steps: int) -> np.ndarray:
+        """``R d`` (k, 12) of every sample of physics steps ``0 .. n_steps - 1``, drawn now.
+
+        Sample ``i`` is held over steps ``i * every .. (i + 1) * every - 1`` (for
+        :func:`plant_sim.kernels.plant_steps` with ``every``, ``next_row`` counting from 0):
+        the same numbers :meth:`at_step` gives step by step on a fresh generator, drawn
+        block by block as :meth:`_refill` draws them (or sample by sample for Gauss-Markov).
+        A one-row dummy when disabled.  Call it on a fresh generator only.
+        """
+        if not self.enabled:
+            return np.zeros((1, 12))
+        n = max(-(-n_steps // self.every), 1)
+        if self._phi:
+            return np.array([self.at_step(i * self.every) for i in range(n)])
+        blocks = []
+        have = 0
+        while have < n:
+            self._refill()
+            blocks.append(self._block_Rd)
+            have += len(self._block_Rd)
+        return np.ascontiguousarray(np.concatenate(blocks)[:n])
 
     def plan(self, first_step: int, n_steps: int
              ) -> tuple[np.ndarray, int, int, int, np.ndarray | None] | None:

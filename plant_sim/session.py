@@ -37,6 +37,18 @@ CMD_FRESH, CMD_HELD, CMD_FAILSAFE_HOLD, CMD_FAILSAFE_DESCEND, CMD_FAILSAFE_CUT, 
 CMD_SOURCE_NAMES = ("fresh", "held", "failsafe_hold", "failsafe_descend", "failsafe_cut", "initial")
 
 
+def seed_streams(seed: int) -> tuple[np.random.SeedSequence, np.random.SeedSequence,
+                                     np.random.SeedSequence]:
+    """The (disturbance, sensor noise, faults) seed sequences of a scenario seed.
+
+    Every run of a scenario (this session, the compiled engine of :mod:`tools.fastloop`)
+    takes its random numbers from these three streams, so the same seed gives the same
+    disturbance and noise with or without faults.
+    """
+    dist_seed, noise_seed, fault_seed = np.random.SeedSequence(seed).spawn(3)
+    return dist_seed, noise_seed, fault_seed
+
+
 class PlantSession:
     """One run of a scenario, tick by tick (see the module docstring).
 
@@ -52,8 +64,7 @@ class PlantSession:
         self.tick_us = r.tick_us
         self.n_ticks = scenario.n_ticks
         self.steps_per_tick = r.physics_steps_per_tick
-        ss = np.random.SeedSequence(scenario.seed)
-        dist_seed, noise_seed, fault_seed = ss.spawn(3)
+        dist_seed, noise_seed, fault_seed = seed_streams(scenario.seed)
         self.plant = Plant(scenario.airframe, scenario.x0(), 1.0 / r.physics)
         self.disturbance = DisturbanceGenerator(scenario.disturbance, r.physics,
                                                 np.random.default_rng(dist_seed))
