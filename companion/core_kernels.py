@@ -1,0 +1,790 @@
+"""The companion core (:class:`companion.app.Core`) as compiled code, callable from numba.
+
+:func:`core_step` is ``Core.step`` and :func:`core_propagate` is ``Core.propagate(r.du)``
+with the ``du`` of the last step, on one packed :class:`CoreMemory` copied from a freshly
+built (or reset) Python :class:`~companion.app.Core` by :func:`core_memory`.  Both are
+``@njit(cache=True)`` so that a whole in-process simulation loop written in numba
+(:mod:`tools.fastloop`) can call them per control tick.  Per step, as the Python core::
+
+    bank.correct(y, valid)                 # first set: the bank's initialisation, then
+                                           #   companion.kernels.bank_correct
+    invalid-sensor overrides               # mark / clear, first-marked order kept
+    decision.update(t, r_gos)              # companion.decision._decision_step (filters) +
+                                           #   the FaultDecision state machine below
+    selector.update(diagnosis, bank)       # FTC target, re-anchoring, bumpless ramp
+    tracker.reset(x_feed) on the first step, companion.kernels.tracker_step
+    wire clamp (companion.app.desaturate) when a motor is outside [lo, hi]
+
+and :func:`core_propagate`: ``companion.kernels.lagged_input`` (motor lag) then
+``companion.kernels.bank_propagate``.  The compiled kernels of those modules are called,
+not copied; the state machines of ``companion.decision.FaultDecision`` and
+``companion.control.EstimateSelector`` and the bank's first-set initialisation, which are
+Python there, are rewritten here, statement for statement (same comparisons, same
+operation order), so that the results are bit-identical (``tests/test_core_kernels.py``
+checks state, sensor, source, motors and the fed estimate against the Python core on
+recorded runs).  Matrix-vector products the Python code does with numpy's ``@`` go through
+``np.dot`` here, i.e. the same BLAS gemv (tested bit-identical on this machine).
+
+Codes (what ``codes`` returns): the state is the index in :data:`STATE_CODES`, the sensor the
+index in :data:`SENSOR_CODES` (-1: None), the source the index in :func:`source_names`.
+The invalid sensors come as a bit mask over :data:`SENSOR_CODES`; sensors that become
+invalid in the same step are marked in code order (the order in which
+:class:`companion.assembly.Assembler` lists them).
+
+Frames and units are those of the Python core: y (14,) in ``design.measurements`` channel
+order, SI, ENU world / FLU body, yaw channels any branch; reference (4,) x, y, z (m, ENU),
+psi (rad); estimates (12,) in ``design.conventions.STATE_NAMES`` order; motors normalised
+thrusts, MOTOR_NAMES order; du (4,) N, N, N, N m.  Times are sensor time (s) and must be
+finite (a NaN time would read as "no time" below).
+
+Not supported (``core_memory`` refuses): an FTC selector with ``drive_schedule`` on (the
+Core never sets it).
+"""
+
+from __future__ import annotations
+
+import math
+from typing import NamedTuple
+
+import numpy as np
+from numba import njit
+
+from companion import decision as _decision_mod
+from companion.decision import STATES, _decision_step
+from companion.kernels import (B_NOBS, B_NY, B_STATE, B_XH, T_XI, T_NT, T_NA, bank_correct,
+                               bank_propagate, lagged_input, tracker_gain, tracker_step)
+from design.conventions import IPSI, N_INPUT, N_STATE
+from design.gains import observer_name
+from design.measurements import sensors as _sensors
+
+__all__ = ["STATE_CODES", "SENSOR_CODES", "CoreMemory", "core_memory", "source_names",
+           "core_step", "core_propagate", "step", "I_LINK_LOST", "I_WIRE_CLAMPED"]
+
+#: State code = index in this tuple (companion.decision.STATES).
+STATE_CODES: tuple[str, ...] = STATES
+#: Sensor code = index in this tuple (design.measurements.sensors()); -1 = None.
+SENSOR_CODES: tuple[str, ...] = _sensors()
+
+# State codes as literals: numba freezes globals into the cached machine code and
+# invalidates the cache only when *this* file changes; the assert ties them to STATES.
+_NOMINAL, _DETECTED, _ISOLATED, _AMBIGUOUS, _SENSOR_INVALID, _LINK_LOST = 0, 1, 2, 3, 4, 5
+assert STATES[:6] == ("nominal", "detected", "isolated", "ambiguous", "sensor-invalid",
+                      "link-lost"), "core_kernels state codes out of date"
+_NS, _NU, _IPSI = 12, 4, 3
+assert (_NS, _NU, _IPSI) == (N_STATE, N_INPUT, IPSI), "core_kernels constants out of date"
+_PI = math.pi
+_TWO_PI = 2.0 * math.pi
+
+# ``CoreMemory.ints`` slots (int64 scalars).  Owner-module constants that the compiled code
+# needs (decision flags, rows, kernels' header slots) are copied in here by core_memory,
+# not read as globals, for the cache reason above.
+(I_BANK_INIT, I_HAS_X0, I_PEAK, I_CONVERGED, I_FIRED_MASK, I_PATTERN_MASK, I_STABLE,
+ I_SHRINKING, I_FDI_STATE, I_FDI_SENSOR, I_SETTLED, I_N_INVALID, I_LINK_LOST, I_DEC_FLAGS,
+ I_RESTART, I_WINDOW, I_MEAN_WINDOW, I_STAT_ROW, I_PERSIST, I_STABLE_SAMPLES, I_LATCH, I_FTC,
+ I_RAMP_STEPS, I_SOURCE, I_HAS_OUTPUT, I_LEFT, I_SWITCHES, I_HIST_POS, I_FRESH_TRACKER,
+ I_HAS_LAST, I_LAST_SAT, I_WIRE_CLAMPED, I_LAG, I_NOMINAL, I_B_NOBS, I_B_NY, I_B_STATE,
+ I_B_XH, I_T_XI, I_T_NT, I_T_NA, I_SATURATED) = range(42)
+_N_INTS = 42
+# ``CoreMemory.fs`` slots (float64 scalars; NaN stands for None in the time slots).
+(F_T0, F_EPISODE_ONSET, F_ALPHA, F_ALPHA_MEAN, F_T_CONV, F_CLEAR_TIME, F_ANCHOR_GUARD,
+ F_WIRE_LO, F_WIRE_HI, F_FMAX, F_LAG_A, F_LAG_AVG, F_RCOND) = range(13)
+_N_FS = 13
+# Rows of ``CoreMemory.dec_kf`` (per GOS residual, time or NaN = None) and ``dec_ki``.
+_K_RISE, _K_ONSET, _K_BELOW = 0, 1, 2
+_K_FIRED, _K_ABOVE = 0, 1
+# Rows of ``CoreMemory.sel_x`` (12,) each.
+_X_OUTPUT, _X_OFFSET, _X_FEED, _X_DELTA = 0, 1, 2, 3
+# Rows of ``CoreMemory.cmd`` (4,) each: the tracker's last good command, the hover command,
+# the applied command of this step, scratch of the wire clamp.
+(_C_U, _C_MOTORS, _C_UDEM, _C_HOVER_U, _C_HOVER_MOTORS, _C_APPLIED_U, _C_APPLIED_MOTORS,
+ _C_F, _C_TILT, _C_YAW, _C_DU) = range(11)
+_N_CMD = 11
+
+
+class CoreMemory(NamedTuple):
+    """Everything :func:`core_step` / :func:`core_propagate` read and write (numpy arrays).
+
+    Built by :func:`core_memory`; C-contiguous float64 / int64 / bool.  One argument in
+    numba (a heterogeneous tuple).  Scalars live in ``ints`` / ``fs`` at the ``I_*`` /
+    ``F_*`` slots of this module (e.g. ``mem.ints[I_LINK_LOST] = 1`` is
+    ``Core.set_link_lost(True)``, ``mem.ints[I_WIRE_CLAMPED]`` is ``Core.wire_clamped``).
+    """
+
+    bank_f: np.ndarray      # ObserverBank._fmem (companion.kernels.bank_memory layout)
+    bank_i: np.ndarray      # ObserverBank._imem
+    bank_out: np.ndarray    # bank_correct output: xhat, residual, rms, peak
+    T2: np.ndarray          # (n_obs, 12, n_y) ObserverBank.T2_full (first-set initialisation)
+    x0: np.ndarray          # (12,) initial estimate (valid when ints[I_HAS_X0])
+    psi_ch: np.ndarray      # (k,) int64 channels that measure psi
+    y0: np.ndarray          # (n_y,) scratch of the initialisation
+    cnt: np.ndarray         # (12,) scratch of the initialisation (channel counts)
+    gos: np.ndarray         # (n_gos,) int64 bank rows of the GOS observers
+    gos_r: np.ndarray       # (n_gos, n_y) GOS residual vectors of this step
+    gos_norm: np.ndarray    # (n_gos,) GOS residual norms of this step
+    dec_res: np.ndarray     # FaultDecision._res (companion.decision kernel layout)
+    dec_chan: np.ndarray    # FaultDecision._chan
+    dec_thr: np.ndarray     # (n_gos,) alarm thresholds
+    dec_low: np.ndarray     # (n_gos,) lower (clear) thresholds
+    dec_col: np.ndarray     # (n_gos,) int64 incidence column k as a bit mask over residuals
+    dec_kf: np.ndarray      # (3, n_gos) rise time, onset, below-since (s; NaN = None)
+    dec_ki: np.ndarray      # (2, n_gos) int64 fired (0/1), samples above threshold
+    mon_code: np.ndarray    # (n_gos,) int64 SENSOR_CODES index of monitored sensor k
+    inv_order: np.ndarray   # (n_sensors,) int64 invalid sensor codes, marking order
+    inv_scratch: np.ndarray  # (n_sensors,) int64
+    sens_target: np.ndarray  # (n_sensors,) int64 FTC observer row per sensor code (-1 none)
+    obs_sensor: np.ndarray  # (n_obs,) int64 sensor code each observer ignores (-1 nominal)
+    dr_idx: np.ndarray      # (n_obs, 12) int64 dead-reckoned state indices per observer
+    dr_n: np.ndarray        # (n_obs,) int64 their count
+    hist_t: np.ndarray      # (n_hist,) EstimateSelector history times (s)
+    hist_x: np.ndarray      # (n_hist, n_obs, 12) history of every observer's estimate
+    sel_x: np.ndarray       # (4, 12) selector output, ramp offset, fed estimate, scratch
+    trk_f: np.ndarray       # Tracker._fmem (companion.kernels.tracker_memory layout)
+    trk_i: np.ndarray       # Tracker._imem
+    trk_out: np.ndarray     # tracker_step output: U, motors, U_demand, thrust, xi
+    trk_K: np.ndarray       # (4, 12 + nt) gain scratch of the tracker reset
+    trk_Kx: np.ndarray      # (4, 12) scratch, contiguous K_x for the reset's product
+    trk_Kxi: np.ndarray     # (4, nt) scratch, contiguous K_xi for the reset's lstsq
+    alloc: np.ndarray       # (4, 4) Core._alloc (U -> motor thrusts)
+    mixer: np.ndarray       # (4, 4) Core._mixer
+    u0: np.ndarray          # (4,) trim input
+    F_lag: np.ndarray       # (4,) lagged motor thrusts (N) of Core.propagate
+    cmd: np.ndarray         # (_N_CMD, 4) command rows (see the _C_* slots)
+    ints: np.ndarray        # int64 scalars (I_* slots)
+    fs: np.ndarray          # float64 scalars (F_* slots)
+
+
+def source_names(core) -> tuple[str, ...]:
+    """Observer names; source code = index (``Core.observer_names``)."""
+    return tuple(core.observer_names)
+
+
+def _c(a, dtype=np.float64) -> np.ndarray:
+    """A C-contiguous copy (never a view of the Core's memory)."""
+    return np.array(a, dtype=dtype, order="C", copy=True)
+
+
+def core_memory(core) -> CoreMemory:
+    """The compiled core's memory from a freshly built (or reset) :class:`companion.app.Core`.
+
+    Copies the Core's packed memories (bank, tracker, decision filters) and its configuration;
+    the Core itself is left untouched.  Raises ValueError if the Core has already stepped
+    (its Python-side state would not be copied) or uses what is not supported here.
+    """
+    bank, dec, sel, trk = core.bank, core.decision, core.selector, core.tracker
+    if bank.initialised or dec._t0 is not None or not core._fresh_tracker \
+            or sel.output is not None:
+        raise ValueError("core_memory needs a freshly built or reset Core (it has stepped)")
+    if sel.drive_schedule:
+        raise ValueError("core_memory: EstimateSelector.drive_schedule is not supported")
+    names = tuple(core.observer_names)
+    n_obs, ny = bank.n_obs, bank.n_y
+    monitored = tuple(dec.sensors)
+    if monitored != tuple(core.monitored_sensors) or monitored != tuple(sel.monitored):
+        raise ValueError("decision, selector and core disagree on the monitored sensors")
+    for s in monitored:
+        if s not in SENSOR_CODES:
+            raise ValueError(f"monitored sensor {s!r} is not in SENSOR_CODES {SENSOR_CODES}")
+    n = len(monitored)
+    # observer j ignores sensor obs_sensor[j] (-1: nominal); step() names sources by it
+    obs_sensor = []
+    for name in names:
+        code = next((i for i, s in enumerate(SENSOR_CODES) if observer_name(s) == name), None)
+        if code is None and name != observer_name(None):
+            raise ValueError(f"observer {name!r} is not named after a sensor")
+        obs_sensor.append(-1 if code is None else code)
+    sens_target = [names.index(observer_name(s))
+                   if s in monitored and observer_name(s) in names else -1
+                   for s in SENSOR_CODES]
+    dr_idx = np.zeros((n_obs, N_STATE), dtype=np.int64)
+    dr_n = np.zeros(n_obs, dtype=np.int64)
+    for name, idx in sel.dead_reckoned.items():
+        j = names.index(name)
+        dr_n[j] = len(idx)
+        dr_idx[j, :len(idx)] = idx
+    inc = np.asarray(dec.incidence, dtype=bool)
+    dec_col = [sum(1 << j for j in range(n) if inc[j, k]) for k in range(n)]
+    ints = np.zeros(_N_INTS, dtype=np.int64)
+    fs = np.zeros(_N_FS)
+    x0 = np.zeros(N_STATE)
+    if bank._x0 is not None:
+        x0[:] = bank._x0
+        ints[I_HAS_X0] = 1
+    ints[I_PEAK] = int(bank._peak)
+    ints[I_SETTLED] = int(dec._settled)
+    ints[I_FDI_STATE] = STATES.index(dec._fdi_state)
+    ints[I_FDI_SENSOR] = -1
+    ints[I_LINK_LOST] = int(dec._link_lost)
+    ints[I_DEC_FLAGS] = dec._flags
+    ints[I_RESTART] = _decision_mod._RESTART
+    ints[I_WINDOW], ints[I_MEAN_WINDOW] = dec._window, dec._mean_window
+    ints[I_STAT_ROW] = dec._stat_row
+    ints[I_PERSIST] = dec.config.persistence_samples
+    ints[I_STABLE_SAMPLES] = dec.config.stable_samples
+    ints[I_LATCH] = int(dec.config.latch)
+    ints[I_FTC] = int(sel.ftc)
+    ints[I_RAMP_STEPS] = sel.ramp_steps
+    ints[I_SOURCE] = names.index(sel.source)
+    ints[I_FRESH_TRACKER] = 1
+    ints[I_LAG] = int(core._lag_a is not None)
+    ints[I_NOMINAL] = names.index(observer_name(None))
+    from companion import kernels as K      # header slots, copied for the cache reason
+    ints[I_B_NOBS], ints[I_B_NY] = K.B_NOBS, K.B_NY
+    ints[I_B_STATE], ints[I_B_XH] = K.B_STATE, K.B_XH
+    ints[I_T_XI], ints[I_T_NT], ints[I_T_NA] = K.T_XI, K.T_NT, K.T_NA
+    fs[F_T0] = fs[F_EPISODE_ONSET] = np.nan
+    fs[F_ALPHA], fs[F_ALPHA_MEAN] = dec._alpha, dec._alpha_mean
+    fs[F_T_CONV], fs[F_CLEAR_TIME] = dec._t_conv, dec.config.clear_time_s
+    fs[F_ANCHOR_GUARD] = sel.anchor_guard_s
+    fs[F_WIRE_LO], fs[F_WIRE_HI], fs[F_FMAX] = core._wire_lo, core._wire_hi, core._f_max
+    fs[F_LAG_A] = core._lag_a if core._lag_a is not None else np.nan
+    fs[F_LAG_AVG] = core._lag_avg
+    nt, na = trk.nt, trk.K.shape[2]
+    # numpy's lstsq with rcond=None: eps * max(M, N) (numba's default would be LAPACK's)
+    fs[F_RCOND] = np.finfo(np.float64).eps * max(trk.K.shape[1], nt)
+    cmd = np.zeros((_N_CMD, N_INPUT))
+    hover_F = trk.alloc @ trk.u0              # Tracker._hover, the same expression
+    cmd[_C_HOVER_U] = trk.u0
+    cmd[_C_HOVER_MOTORS] = hover_F / trk.f_max
+    n_sens = len(SENSOR_CODES)
+    return CoreMemory(
+        bank_f=_c(bank._fmem), bank_i=_c(bank._imem, np.int64),
+        bank_out=np.zeros(n_obs * (N_STATE + ny + 2)), T2=_c(bank.T2_full), x0=x0,
+        psi_ch=_c(bank._psi_channels, np.int64), y0=np.zeros(ny), cnt=np.zeros(N_STATE),
+        gos=_c(bank.gos_index, np.int64), gos_r=np.zeros((n, ny)), gos_norm=np.zeros(n),
+        dec_res=_c(dec._res), dec_chan=_c(dec._chan), dec_thr=_c(dec.thresholds),
+        dec_low=_c(dec._low), dec_col=_c(dec_col, np.int64),
+        dec_kf=np.full((3, n), np.nan), dec_ki=np.zeros((2, n), dtype=np.int64),
+        mon_code=_c([SENSOR_CODES.index(s) for s in monitored], np.int64),
+        inv_order=np.full(n_sens, -1, dtype=np.int64),
+        inv_scratch=np.zeros(n_sens, dtype=np.int64),
+        sens_target=_c(sens_target, np.int64), obs_sensor=_c(obs_sensor, np.int64),
+        dr_idx=dr_idx, dr_n=dr_n, hist_t=_c(sel._hist_t), hist_x=_c(sel._hist_x),
+        sel_x=np.zeros((4, N_STATE)), trk_f=_c(trk._fmem), trk_i=_c(trk._imem, np.int64),
+        trk_out=np.zeros(4 * N_INPUT + nt), trk_K=np.zeros((N_INPUT, na)),
+        trk_Kx=np.zeros((N_INPUT, N_STATE)), trk_Kxi=np.zeros((N_INPUT, na - N_STATE)),
+        alloc=_c(core._alloc), mixer=_c(core._mixer), u0=_c(core.u0), F_lag=_c(core._F_lag),
+        cmd=cmd, ints=ints, fs=fs)
+
+
+# =========================================================================== bank
+@njit(cache=True)
+def _wrap(a: float) -> float:
+    """design.conventions.wrap_pi: a (rad) into [-pi, pi) (Python float modulo)."""
+    return (a + _PI) % _TWO_PI - _PI
+
+
+@njit(cache=True)
+def _bank_initialise(y: np.ndarray, valid: np.ndarray, mem: CoreMemory) -> None:
+    """ObserverBank._initialise: z_j = x0 - T2_j y0 so that xhat_j = x0 (first set).
+
+    Without an initial estimate, x0 is the mean of the valid channels of each state (the
+    yaw channels unwrapped near the first valid one); channels not valid are held at
+    ``C x0``; the yaw channels of y0 are unwrapped near x0's psi.
+    """
+    bf, bi, ints = mem.bank_f, mem.bank_i, mem.ints
+    n_obs, ny = bi[ints[I_B_NOBS]], bi[ints[I_B_NY]]
+    o_state, o_xh = bi[ints[I_B_STATE]], bi[ints[I_B_XH]]
+    iy = n_obs * _NS + _NU
+    x0, y0, cnt, psi = mem.x0, mem.y0, mem.cnt, mem.psi_ch
+    if ints[I_HAS_X0] == 0:
+        # initial_estimate_from_y: C is a 0/1 selection and at most two channels measure a
+        # state, so the channel-order sum below equals numpy's gemv whatever its order
+        for c in range(ny):
+            y0[c] = y[c] if (math.isfinite(y[c]) and valid[c]) else 0.0
+        first = -1
+        for i in range(psi.shape[0]):
+            p = psi[i]
+            if first < 0 and math.isfinite(y[p]) and valid[p]:
+                first = p
+        if first >= 0:
+            ref = y0[first]
+            for i in range(psi.shape[0]):
+                p = psi[i]
+                if math.isfinite(y[p]) and valid[p]:
+                    y0[p] = ref + _wrap(y0[p] - ref)
+        for s in range(_NS):
+            x0[s] = 0.0
+            cnt[s] = 0.0
+        for c in range(ny):
+            if math.isfinite(y[c]) and valid[c]:
+                s = bi[o_state + c]
+                x0[s] += y0[c]
+                cnt[s] += 1.0
+        for s in range(_NS):
+            # where(counts > 0, sums / maximum(counts, 1), 0)
+            x0[s] = x0[s] / cnt[s] if cnt[s] > 0.0 else 0.0
+        ints[I_HAS_X0] = 1
+    for c in range(ny):
+        # C @ x0 for a held channel: 0.0 + x0[state] is what the gemv sums (sign of zero too)
+        y0[c] = y[c] if (math.isfinite(y[c]) and valid[c]) else 0.0 + x0[bi[o_state + c]]
+    for i in range(psi.shape[0]):
+        p = psi[i]
+        y0[p] = x0[_IPSI] + _wrap(y0[p] - x0[_IPSI])
+    for c in range(ny):
+        bf[iy + c] = y0[c]
+    for j in range(n_obs):
+        t2y = np.dot(mem.T2[j], y0)           # the gemv of numpy's T2_full @ y0
+        for s in range(_NS):
+            bf[o_xh + j * _NS + s] = x0[s]
+            bf[j * _NS + s] = x0[s] - t2y[s]
+    ints[I_BANK_INIT] = 1
+
+
+# =========================================================================== decision
+@njit(cache=True)
+def _set_invalid(mask: int, mem: CoreMemory) -> None:
+    """Core.step's mark/clear of the invalid sensors (``mask``: bit i <=> SENSOR_CODES[i]).
+
+    The marked ones keep their marking order (what FaultDecision._invalid, a dict, keeps);
+    newly invalid ones are appended in code order.
+    """
+    ints, order, scratch = mem.ints, mem.inv_order, mem.inv_scratch
+    n_old = ints[I_N_INVALID]
+    n = 0
+    seen = 0
+    for i in range(n_old):                    # cleared: dropped, the others keep their order
+        s = order[i]
+        if (mask >> s) & 1:
+            scratch[n] = s
+            n += 1
+            seen |= 1 << s
+    for s in range(order.shape[0]):           # newly marked: appended
+        if (mask >> s) & 1 and not (seen >> s) & 1:
+            scratch[n] = s
+            n += 1
+    for i in range(n):
+        order[i] = scratch[i]
+    for i in range(n, order.shape[0]):
+        order[i] = -1
+    ints[I_N_INVALID] = n
+
+
+@njit(cache=True)
+def _step_residuals(t_s: float, mem: CoreMemory) -> None:
+    """FaultDecision._step_residuals: persistence, hysteresis, onset back-tracking."""
+    ints, fs, kf, ki = mem.ints, mem.fs, mem.dec_kf, mem.dec_ki
+    stats = mem.dec_res[ints[I_STAT_ROW]]
+    n_fire, t_clear, latch = ints[I_PERSIST], fs[F_CLEAR_TIME], ints[I_LATCH] != 0
+    for k in range(stats.shape[0]):
+        s, thr, low = stats[k], mem.dec_thr[k], mem.dec_low[k]
+        if s <= low:
+            kf[_K_RISE, k] = np.nan
+        elif math.isnan(kf[_K_RISE, k]):
+            kf[_K_RISE, k] = t_s
+        if ki[_K_FIRED, k] == 0:
+            ki[_K_ABOVE, k] = ki[_K_ABOVE, k] + 1 if s > thr else 0
+            if ki[_K_ABOVE, k] >= n_fire:
+                ki[_K_FIRED, k] = 1
+                ints[I_FIRED_MASK] |= 1 << k
+                kf[_K_BELOW, k] = np.nan
+                rise = kf[_K_RISE, k]
+                kf[_K_ONSET, k] = rise if not math.isnan(rise) else t_s
+        elif not latch:
+            if s < low:
+                if math.isnan(kf[_K_BELOW, k]):
+                    kf[_K_BELOW, k] = t_s
+                elif t_s - kf[_K_BELOW, k] >= t_clear:
+                    ki[_K_FIRED, k] = 0
+                    ints[I_FIRED_MASK] &= ~(1 << k)
+                    ki[_K_ABOVE, k] = 0
+                    kf[_K_ONSET, k] = np.nan
+            else:
+                kf[_K_BELOW, k] = np.nan
+
+
+@njit(cache=True)
+def _evaluate_pattern(mem: CoreMemory) -> None:
+    """FaultDecision._evaluate_pattern (patterns as bit masks over the GOS residuals)."""
+    ints, fs, kf = mem.ints, mem.fs, mem.dec_kf
+    fired, old = ints[I_FIRED_MASK], ints[I_PATTERN_MASK]
+    if fired == old:
+        ints[I_STABLE] += 1
+    else:
+        # alarms ending never change an episode's verdict; only new alarms do
+        ints[I_SHRINKING] = 0 if (fired & ~old) != 0 else 1
+        ints[I_PATTERN_MASK] = fired
+        ints[I_STABLE] = 1
+    pattern = ints[I_PATTERN_MASK]
+    if pattern == 0:
+        ints[I_FDI_STATE], ints[I_FDI_SENSOR] = _NOMINAL, -1
+        fs[F_EPISODE_ONSET] = np.nan
+        ints[I_SHRINKING] = 0
+        return
+    state = ints[I_FDI_STATE]
+    if ints[I_SHRINKING] != 0 and (state == _ISOLATED or state == _AMBIGUOUS):
+        return
+    first = np.nan                            # min() of the fired residuals' onsets
+    for k in range(mem.dec_col.shape[0]):
+        o = kf[_K_ONSET, k]
+        if (pattern >> k) & 1 and not math.isnan(o):
+            if math.isnan(first) or o < first:
+                first = o
+    if not math.isnan(first):
+        ep = fs[F_EPISODE_ONSET]
+        fs[F_EPISODE_ONSET] = first if math.isnan(ep) else (first if first < ep else ep)
+    k_iso = ints[I_FDI_SENSOR]
+    if state == _ISOLATED and k_iso >= 0 and (pattern & ~mem.dec_col[k_iso]) == 0:
+        return                                # a fault fading (or re-growing) in its signature
+    if ints[I_STABLE] < ints[I_STABLE_SAMPLES]:
+        ints[I_FDI_STATE], ints[I_FDI_SENSOR] = _DETECTED, -1
+        return
+    hit, n_hit = -1, 0                        # match_pattern: the unique equal column
+    for k in range(mem.dec_col.shape[0]):
+        if mem.dec_col[k] == pattern:
+            hit = k
+            n_hit += 1
+    if n_hit == 1:
+        ints[I_FDI_STATE], ints[I_FDI_SENSOR] = _ISOLATED, hit
+    else:
+        ints[I_FDI_STATE], ints[I_FDI_SENSOR] = _AMBIGUOUS, -1
+
+
+@njit(cache=True)
+def _decision_update(t_s: float, mem: CoreMemory) -> None:
+    """FaultDecision.update on this step's GOS residuals (mem.gos_r, mem.gos_norm)."""
+    ints, fs = mem.ints, mem.fs
+    if math.isnan(fs[F_T0]):
+        fs[F_T0] = t_s
+    flags = ints[I_DEC_FLAGS]
+    converged = t_s - fs[F_T0] >= fs[F_T_CONV]
+    if converged and ints[I_CONVERGED] == 0:
+        # the end of the convergence window: the kernel restarts both filters
+        ints[I_CONVERGED] = 1
+        flags |= ints[I_RESTART]
+    up = _decision_step(mem.gos_r, mem.gos_norm, mem.dec_res, mem.dec_chan, fs[F_ALPHA],
+                        fs[F_ALPHA_MEAN], ints[I_WINDOW], ints[I_MEAN_WINDOW], flags)
+    if converged and (up != ints[I_FIRED_MASK] or ints[I_SETTLED] == 0):
+        _step_residuals(t_s, mem)
+        ints[I_SETTLED] = 1 if up == ints[I_FIRED_MASK] else 0
+    fired = ints[I_FIRED_MASK]
+    state = ints[I_FDI_STATE]
+    if fired == ints[I_PATTERN_MASK] and (fired == 0 or state == _ISOLATED
+                                          or state == _AMBIGUOUS):
+        ints[I_STABLE] += 1                   # FaultDecision.update's short path
+    else:
+        _evaluate_pattern(mem)
+
+
+# =========================================================================== selector
+@njit(cache=True)
+def _reanchor(j: int, t_anchor: float, mem: CoreMemory) -> None:
+    """EstimateSelector._reanchor + ObserverBank.shift_estimate of observer row j."""
+    ht, hx = mem.hist_t, mem.hist_x
+    size = ht.shape[0]
+    any_finite = False
+    for i in range(size):
+        if math.isfinite(ht[i]):
+            any_finite = True
+    if not any_finite:
+        return
+    row = -1                                  # the first latest sample at or before t_anchor
+    for i in range(size):                     # (unfilled -inf slots count, as in numpy)
+        if ht[i] <= t_anchor and (row < 0 or ht[i] > ht[row]):
+            row = i
+    if row < 0:                               # older than the history: the oldest kept
+        best = math.inf
+        for i in range(size):
+            v = ht[i] if math.isfinite(ht[i]) else math.inf
+            if row < 0 or v < best:
+                row, best = i, v
+    nom = mem.ints[I_NOMINAL]
+    delta = mem.sel_x[_X_DELTA]
+    for s in range(_NS):
+        delta[s] = 0.0
+    for q in range(mem.dr_n[j]):
+        s = mem.dr_idx[j, q]
+        delta[s] = hx[row, nom, s] - hx[row, j, s]
+    bf, bi = mem.bank_f, mem.bank_i
+    o_xh = bi[mem.ints[I_B_XH]]
+    for s in range(_NS):
+        bf[j * _NS + s] += delta[s]
+        x = mem.bank_out[j * _NS + s] + delta[s]
+        mem.bank_out[j * _NS + s] = x
+        bf[o_xh + j * _NS + s] = x
+
+
+@njit(cache=True)
+def _select(t_s: float, state: int, sensor: int, mem: CoreMemory) -> None:
+    """EstimateSelector.update: the estimate fed to the tracker into mem.sel_x[_X_FEED]."""
+    ints, fs = mem.ints, mem.fs
+    source = ints[I_SOURCE]
+    if ints[I_FTC] == 0:
+        new = ints[I_NOMINAL]
+    elif (state == _ISOLATED or state == _SENSOR_INVALID) and sensor >= 0 \
+            and mem.sens_target[sensor] >= 0:
+        new = mem.sens_target[sensor]
+    elif state == _NOMINAL:
+        new = ints[I_NOMINAL]
+    else:
+        new = source                          # detected / ambiguous / link-lost: hold
+    xhat = mem.bank_out
+    out, off = mem.sel_x[_X_OUTPUT], mem.sel_x[_X_OFFSET]
+    if new != source:
+        if mem.dr_n[new] > 0:
+            # Diagnosis.onset_s: the episode onset unless the residual verdict is nominal
+            onset = fs[F_EPISODE_ONSET] if ints[I_FDI_STATE] != _NOMINAL else np.nan
+            _reanchor(new, (t_s if math.isnan(onset) else onset) - fs[F_ANCHOR_GUARD], mem)
+        if ints[I_HAS_OUTPUT] != 0 and ints[I_RAMP_STEPS] > 0:
+            for s in range(_NS):
+                off[s] = out[s] - xhat[new * _NS + s]
+            off[_IPSI] = _wrap(off[_IPSI])
+            ints[I_LEFT] = ints[I_RAMP_STEPS]
+        ints[I_SOURCE] = source = new
+        ints[I_SWITCHES] += 1
+    size = mem.hist_t.shape[0]
+    if size > 0:
+        pos = ints[I_HIST_POS]
+        mem.hist_t[pos] = t_s
+        n_obs = mem.hist_x.shape[1]
+        for j in range(n_obs):
+            for s in range(_NS):
+                mem.hist_x[pos, j, s] = xhat[j * _NS + s]
+        ints[I_HIST_POS] = (pos + 1) % size
+    for s in range(_NS):
+        out[s] = xhat[source * _NS + s]
+    left = ints[I_LEFT]
+    if left > 0:
+        c = left / ints[I_RAMP_STEPS]
+        for s in range(_NS):
+            out[s] += c * off[s]
+        ints[I_LEFT] = left - 1
+    ints[I_HAS_OUTPUT] = 1
+    feed = mem.sel_x[_X_FEED]
+    for s in range(_NS):
+        feed[s] = out[s]
+
+
+# =========================================================================== tracker, wire
+@njit(cache=True)
+def _tracker_reset(x: np.ndarray, mem: CoreMemory) -> None:
+    """Tracker.reset(x): xi = lstsq(K_xi, -K_x x) at K(psi of x), no previous command."""
+    K, Kx, Kxi = mem.trk_K, mem.trk_Kx, mem.trk_Kxi
+    tracker_gain(x[_IPSI], mem.trk_f, mem.trk_i, K)
+    for r in range(_NU):
+        for k in range(_NS):
+            Kx[r, k] = K[r, k]
+        for k in range(Kxi.shape[1]):
+            Kxi[r, k] = K[r, _NS + k]
+    b = np.dot(Kx, x)                         # numpy's Kx @ x (gemv)
+    for r in range(_NU):
+        b[r] = -b[r]
+    xi = np.linalg.lstsq(Kxi, b, mem.fs[F_RCOND])[0]
+    o = mem.trk_i[mem.ints[I_T_XI]]
+    for q in range(xi.shape[0]):
+        mem.trk_f[o + q] = xi[q]
+    mem.ints[I_HAS_LAST] = 0
+
+
+@njit(cache=True)
+def _max_step(F0: np.ndarray, g: np.ndarray, f_max: float) -> float:
+    """companion.app._max_step: largest s in [0, 1] with 0 <= F0 + s g <= f_max."""
+    s = 1.0
+    for i in range(F0.shape[0]):
+        f, d = F0[i], g[i]
+        if d > 0.0 and f + d > f_max:
+            v = (f_max - f) / d
+            if v < s:                         # Python's min(s, v)
+                s = v
+        elif d < 0.0 and f + d < 0.0:
+            v = -f / d
+            if v < s:
+                s = v
+    return 0.0 if 0.0 > s else s             # max(s, 0.0)
+
+
+@njit(cache=True)
+def _clip(v: float, lo: float, hi: float) -> float:
+    """np.clip of one value (NaN stays NaN)."""
+    if v < lo:
+        v = lo
+    if v > hi:
+        v = hi
+    return v
+
+
+@njit(cache=True)
+def _desaturate(U_demand: np.ndarray, f_max: float, mem: CoreMemory) -> None:
+    """companion.app.desaturate(U_demand, alloc, f_max): motor thrusts (N) into cmd[_C_F].
+
+    Keep total thrust, give up yaw torque first, then roll/pitch, then clip the total.
+    """
+    cmd, alloc = mem.cmd, mem.alloc
+    U = cmd[_C_DU]                            # scratch (du is written after the clamp)
+    for i in range(_NU):
+        U[i] = U_demand[i] if math.isfinite(U_demand[i]) else 0.0
+    F = cmd[_C_F]
+    Fd = np.dot(alloc, U)                     # numpy's alloc @ U (gemv)
+    inside = True                             # F.min() >= 0 and F.max() <= f_max
+    for m in range(_NU):
+        F[m] = Fd[m]
+        if not (F[m] >= 0.0 and F[m] <= f_max):   # (a NaN fails both, as numpy's min/max)
+            inside = False
+    if inside:
+        return
+    u1 = _clip(U[0], 0.0, 4.0 * f_max if math.isfinite(f_max) else U[0])
+    tilt, yaw = cmd[_C_TILT], cmd[_C_YAW]
+    for m in range(_NU):
+        F[m] = alloc[m, 0] * u1               # base
+        tilt[m] = alloc[m, 1] * U[1] + alloc[m, 2] * U[2]
+    s_tilt = _max_step(F, tilt, f_max)
+    for m in range(_NU):
+        F[m] = F[m] + s_tilt * tilt[m]        # F0
+    if s_tilt < 1.0:
+        for m in range(_NU):
+            F[m] = _clip(F[m], 0.0, f_max)
+        return
+    for m in range(_NU):
+        yaw[m] = alloc[m, 3] * U[3]
+    s_yaw = _max_step(F, yaw, f_max)
+    for m in range(_NU):
+        F[m] = _clip(F[m] + s_yaw * yaw[m], 0.0, f_max)
+
+
+# =========================================================================== the step
+@njit(cache=True)
+def core_step(t_s: float, y: np.ndarray, valid: np.ndarray, reference: np.ndarray,
+              invalid_mask: int, mem: CoreMemory, motors: np.ndarray,
+              xhat_source: np.ndarray, codes: np.ndarray) -> None:
+    """``Core.step(t_s, y, valid, reference, invalid_sensors)`` on ``mem``.
+
+    Parameters
+    ----------
+    t_s : sensor time of the measurement set (s, finite).
+    y : (14,) measurements, channel order, SI, ENU/FLU (yaw any branch; non-finite allowed).
+    valid : (14,) bool, channel received this step.
+    reference : (4,) x, y, z (m, ENU), psi (rad).
+    invalid_mask : bit i set <=> SENSOR_CODES[i] in MeasurementSet.invalid_sensors.
+    mem : :func:`core_memory`; updated in place.
+    motors : (4,) written: StepResult.motors (normalised thrusts, MOTOR_NAMES order).
+    xhat_source : (12,) written: StepResult.xhat_source (the estimate fed to the tracker).
+    codes : (4,) int64 written: state code, sensor code (-1 None), source code, 1 if the
+        wire clamp (desaturate) acted this step.
+    """
+    ints, fs, cmd = mem.ints, mem.fs, mem.cmd
+    # ---- bank.correct
+    if ints[I_BANK_INIT] == 0:
+        _bank_initialise(y, valid, mem)
+    bank_correct(y, valid, mem.bank_f, mem.bank_i, mem.bank_out)
+    n_obs, ny = mem.bank_i[ints[I_B_NOBS]], mem.bank_i[ints[I_B_NY]]
+    o_r = n_obs * _NS                         # bank_out: xhat, residual, rms, peak
+    o_norm = o_r + n_obs * ny + (n_obs if ints[I_PEAK] != 0 else 0)
+    for k in range(mem.gos.shape[0]):
+        row = mem.gos[k]
+        for c in range(ny):
+            mem.gos_r[k, c] = mem.bank_out[o_r + row * ny + c]
+        mem.gos_norm[k] = mem.bank_out[o_norm + row]
+    # ---- overrides, decision.update, _emit
+    _set_invalid(invalid_mask, mem)
+    _decision_update(t_s, mem)
+    if ints[I_LINK_LOST] != 0:
+        state, sensor = _LINK_LOST, -1
+    elif ints[I_N_INVALID] > 0:
+        state, sensor = _SENSOR_INVALID, mem.inv_order[0]
+    else:
+        state = ints[I_FDI_STATE]
+        k = ints[I_FDI_SENSOR]
+        sensor = mem.mon_code[k] if k >= 0 else -1
+    # ---- selector.update, tracker
+    _select(t_s, state, sensor, mem)
+    x_feed = mem.sel_x[_X_FEED]
+    if ints[I_FRESH_TRACKER] != 0:
+        # integrator where the feedback vanishes: the first command is the hover trim
+        _tracker_reset(x_feed, mem)
+        ints[I_FRESH_TRACKER] = 0
+    status = tracker_step(x_feed, reference, mem.trk_f, mem.trk_i, mem.trk_out)
+    if status >= 0:
+        for i in range(_NU):
+            cmd[_C_U, i] = mem.trk_out[i]
+            cmd[_C_MOTORS, i] = mem.trk_out[_NU + i]
+            cmd[_C_UDEM, i] = mem.trk_out[2 * _NU + i]
+        ints[I_HAS_LAST] = 1
+        ints[I_LAST_SAT] = 1 if status == 1 else 0
+    # non-finite estimate or reference: the previous command (hover before the first)
+    src = 0 if ints[I_HAS_LAST] != 0 else 3   # rows U, motors, U_demand (hover: u0)
+    U_row, m_row = (_C_U, _C_MOTORS) if src == 0 else (_C_HOVER_U, _C_HOVER_MOTORS)
+    ud_row = _C_UDEM if src == 0 else _C_HOVER_U
+    saturated = ints[I_LAST_SAT] if src == 0 else 0
+    lo, hi = fs[F_WIRE_LO], fs[F_WIRE_HI]
+    accepted = True
+    for i in range(_NU):
+        m = cmd[m_row, i]
+        if not (lo <= m and m <= hi):
+            accepted = False
+    Ua, ma = cmd[_C_APPLIED_U], cmd[_C_APPLIED_MOTORS]
+    if accepted:
+        for i in range(_NU):
+            Ua[i] = cmd[U_row, i]
+            ma[i] = cmd[m_row, i]
+        codes[3] = 0
+    else:
+        # the plant would reject this command: send the nearest acceptable one and
+        # propagate the bank with what is applied
+        f_max = fs[F_FMAX]
+        _desaturate(cmd[ud_row], hi * f_max, mem)
+        F = cmd[_C_F]
+        for i in range(_NU):
+            ma[i] = F[i] / f_max
+        Um = np.dot(mem.mixer, F)             # numpy's mixer @ F (gemv)
+        for i in range(_NU):
+            Ua[i] = Um[i]
+        saturated = 1
+        ints[I_WIRE_CLAMPED] += 1
+        codes[3] = 1
+    ints[I_SATURATED] = saturated
+    du = cmd[_C_DU]
+    for i in range(_NU):
+        du[i] = Ua[i] - mem.u0[i]
+        motors[i] = ma[i]
+    for s in range(_NS):
+        xhat_source[s] = x_feed[s]
+    codes[0], codes[1], codes[2] = state, sensor, ints[I_SOURCE]
+
+
+@njit(cache=True)
+def core_propagate(mem: CoreMemory) -> None:
+    """``Core.propagate(r.du)`` with the du of the last :func:`core_step` (N, N, N, N m).
+
+    With a motor lag the bank is driven by the tick-average of the lagged thrusts
+    (companion.kernels.lagged_input, which also advances mem.F_lag); before the first
+    set the bank ignores it, as ObserverBank.propagate does.
+    """
+    du = mem.cmd[_C_DU]
+    ints = mem.ints
+    if ints[I_LAG] != 0:
+        d = lagged_input(du, mem.u0, mem.alloc, mem.mixer, mem.F_lag, mem.fs[F_LAG_A],
+                         mem.fs[F_LAG_AVG])
+        if ints[I_BANK_INIT] != 0:
+            bank_propagate(d, mem.bank_f, mem.bank_i)
+    elif ints[I_BANK_INIT] != 0:
+        bank_propagate(du, mem.bank_f, mem.bank_i)
+
+
+# =========================================================================== Python side
+def _invalid_mask(invalid_sensors) -> int:
+    """Bit mask over SENSOR_CODES of the named sensors."""
+    mask = 0
+    for s in invalid_sensors:
+        mask |= 1 << SENSOR_CODES.index(s)
+    return mask
+
+
+def step(mem: CoreMemory, t_s: float, y: np.ndarray, valid: np.ndarray,
+         reference: np.ndarray, invalid_sensors: tuple[str, ...]
+         ) -> tuple[str, str | None, str, np.ndarray, np.ndarray, bool]:
+    """Python convenience (tests): :func:`core_step` then :func:`core_propagate`.
+
+    Returns (state, sensor or None, source observer name, motors (4,), xhat_source (12,),
+    clamped) of the step, as StepResult's fields of the same names.
+    """
+    motors = np.empty(N_INPUT)
+    xs = np.empty(N_STATE)
+    codes = np.zeros(4, dtype=np.int64)
+    core_step(float(t_s), np.ascontiguousarray(y, dtype=np.float64),
+              np.ascontiguousarray(valid, dtype=np.bool_),
+              np.ascontiguousarray(reference, dtype=np.float64),
+              _invalid_mask(invalid_sensors), mem, motors, xs, codes)
+    core_propagate(mem)
+    obs = int(mem.obs_sensor[codes[2]])
+    return (STATE_CODES[codes[0]], None if codes[1] < 0 else SENSOR_CODES[codes[1]],
+            observer_name(None if obs < 0 else SENSOR_CODES[obs]), motors, xs,
+            bool(codes[3]))
