@@ -67,21 +67,24 @@ _MSG_RECORDS = (LocalPositionNed, Attitude, HighresImu)
 _MSG_REC_START = (REC_LPN, REC_ATT, REC_IMU)
 _MSG_NAMES = tuple(c.msgname for c in _MSG_CLASSES)
 
-# Rows of the field table (fld_*): one per validated wire field.
+# Rows of the field tables (itab, ftab): one per validated wire field.
 _ROW_LPN = 0        # x, y, z, vx, vy, vz (in ENU-output order, see assembly_memory)
 _ROW_ATT = 6        # roll, pitch, yaw
 _ROW_GYRO = 9       # xgyro, ygyro, zgyro (FRD order)
 _ROW_MAG = 12       # xmag, ymag, zmag (FRD order)
 _ROW_BARO = 15      # pressure_alt
 _N_ROW = 16
+# Columns of itab (int64) and ftab (float64).
+_T_REC, _T_CH, _T_SRC, _T_BIT = 0, 1, 2, 3
+_T_LIM, _T_SIGN = 0, 1
 
 # icfg: int64 configuration.
 (_CI_US_PER_MS, _CI_MS_MAX, _CI_UPD_MAX, _CI_UPD_ALL, _CI_RESPECT_UPD, _CI_UPD_MAG,
  _CI_CH_PSI, _CI_CH_MAG, _CI_N_SENSOR,
  _CI_R_NON_FINITE, _CI_R_OUT_OF_RANGE, _CI_R_BACKWARDS, _CI_R_DUPLICATE, _CI_R_STALE,
- _CI_REC_START, _CI_REC_LEN, _CI_DUE_SLOT) = (
-    0, 1, 2, 3, 4, 5, 6, 7, 8, 9, 10, 11, 12, 13, 14, 17, 20)   # last three: 3 entries each
-_N_CI = 23
+ _CI_REC_START, _CI_REC_LEN, _CI_DUE_SLOT, _CI_ROW0, _CI_NROW) = (
+    0, 1, 2, 3, 4, 5, 6, 7, 8, 9, 10, 11, 12, 13, 14, 17, 20, 23, 26)  # last five: 3 each
+_N_CI = 29
 
 # fcfg: float64 configuration.
 (_CF_US_PER_S, _CF_Z_INIT, _CF_BETA, _CF_ATT_MAX_AGE_US, _CF_TIMEOUT_S, _CF_JUMP_MS,
@@ -110,12 +113,12 @@ class AssemblyMemory(NamedTuple):
 
     icfg: np.ndarray          # int64 (_N_CI,): indices, bits, integer ranges
     fcfg: np.ndarray          # float64 (_N_CF,): tunables (s, us, m, gauss, rad)
-    fld_rec: np.ndarray       # int64 (_N_ROW,): index into rec of each validated field
-    fld_lim: np.ndarray       # float64 (_N_ROW,): |value| limit (wire units; baro unused)
-    fld_ch: np.ndarray        # int64 (_N_ROW,): channel the row's output goes to (-1: none)
-    fld_src: np.ndarray       # int64 (_N_ROW,): row whose wire value feeds this row's output
-    fld_sign: np.ndarray      # float64 (_N_ROW,): output = sign * wire value of fld_src
-    fld_bit: np.ndarray       # int64 (_N_ROW,): fields_updated bits needed (0: always fresh)
+    # Field table, one row per validated wire field (_ROW_*).  itab (_N_ROW, 4) int64:
+    # index into rec, output channel (-1: none), row whose wire value feeds this row's
+    # output, fields_updated bits needed (0: always fresh).  ftab (_N_ROW, 2) float64:
+    # |value| limit (wire units; unused for the baro row), sign (output = sign * value).
+    itab: np.ndarray
+    ftab: np.ndarray
     chan_sensor: np.ndarray   # int64 (N_CHANNEL,): index into SENSORS of each channel
     state: np.ndarray         # int64 (_N_S,): time base, flags (see _S_*)
     fstate: np.ndarray        # float64 (_N_F,): last attitude, pending mag, home, first set
@@ -190,6 +193,12 @@ def assembly_memory(config: AssemblyConfig, y_init: np.ndarray) -> AssemblyMemor
         icfg[_CI_REC_START + kind] = _MSG_REC_START[kind]
         icfg[_CI_REC_LEN + kind] = _n_float(_MSG_CLASSES[kind])
         icfg[_CI_DUE_SLOT + kind] = MESSAGES.index(_MSG_NAMES[kind].lower())
+    # Rows of the plain "validate, then sign * value" path per message (none for ATTITUDE).
+    # In arrays rather than as literals at the call sites: numba would compile one copy of
+    # the kernel per literal value.
+    for kind, row0, n in ((_M_LPN, _ROW_LPN, 6), (_M_ATT, _ROW_ATT, 0), (_M_IMU, _ROW_GYRO, 3)):
+        icfg[_CI_ROW0 + kind] = row0
+        icfg[_CI_NROW + kind] = n
 
     fcfg = np.zeros(_N_CF, dtype=np.float64)
     fcfg[_CF_US_PER_S] = float(US_PER_S)
@@ -202,12 +211,13 @@ def assembly_memory(config: AssemblyConfig, y_init: np.ndarray) -> AssemblyMemor
     fcfg[_CF_MAG_MIN_NORM] = lim.mag_min_norm_gauss
     fcfg[_CF_ALT_LO], fcfg[_CF_ALT_HI] = (float(v) for v in lim.pressure_alt_m)
 
-    fld_rec = np.zeros(_N_ROW, dtype=np.int64)
-    fld_lim = np.zeros(_N_ROW)
-    fld_ch = np.full(_N_ROW, -1, dtype=np.int64)
-    fld_src = np.arange(_N_ROW, dtype=np.int64)
-    fld_sign = np.ones(_N_ROW)
-    fld_bit = np.zeros(_N_ROW, dtype=np.int64)
+    itab = np.zeros((_N_ROW, 4), dtype=np.int64)
+    ftab = np.zeros((_N_ROW, 2))
+    itab[:, _T_CH] = -1
+    itab[:, _T_SRC] = np.arange(_N_ROW)
+    ftab[:, _T_SIGN] = 1.0
+    fld_rec, fld_ch, fld_src, fld_bit = (itab[:, c] for c in (_T_REC, _T_CH, _T_SRC, _T_BIT))
+    fld_lim, fld_sign = ftab[:, _T_LIM], ftab[:, _T_SIGN]     # (views: written through)
     # LOCAL_POSITION_NED: row = ENU output component (x, y, z, then u, v, w), its wire
     # field from conventions' flip (NED_TO_ENU_MAP), as Assembler._take_local_position.
     for base, names, outs, limit in ((_ROW_LPN, ("x", "y", "z"), ("x", "y", "z"), lim.position_m),
@@ -262,8 +272,7 @@ def assembly_memory(config: AssemblyConfig, y_init: np.ndarray) -> AssemblyMemor
         fstate[_F_HOME] = float(config.home_alt_m)
     n_s = len(SENSORS)
     return AssemblyMemory(
-        icfg=icfg, fcfg=fcfg, fld_rec=fld_rec, fld_lim=fld_lim, fld_ch=fld_ch, fld_src=fld_src,
-        fld_sign=fld_sign, fld_bit=fld_bit,
+        icfg=icfg, fcfg=fcfg, itab=itab, ftab=ftab,
         chan_sensor=np.array([SENSORS.index(c.sensor) for c in CHANNELS], dtype=np.int64),
         state=state, fstate=fstate, hold=hold, y_work=np.zeros(N_CHANNEL),
         valid_work=np.zeros(N_CHANNEL, dtype=np.bool_), ok_work=np.zeros(_N_ROW, dtype=np.bool_),
@@ -298,14 +307,17 @@ def _heading(m0: float, m1: float, m2: float, theta: float, phi: float, beta: fl
 
 
 @njit(cache=True)
-def _field_ok(mem: AssemblyMemory, row: int, rejected: np.ndarray) -> bool:
-    """Assembler._field_ok on the wire value of ``row``: count non_finite / out_of_range."""
-    v = mem.wire[mem.fld_rec[row]]
+def _field_ok(v: float, limit: float, ic: np.ndarray, rejected: np.ndarray) -> bool:
+    """Assembler._field_ok: finite and |v| <= limit, else count non_finite / out_of_range.
+
+    (Helpers take the arrays they need rather than the memory: every function with the
+    whole AssemblyMemory in its signature costs numba noticeably more to compile.)
+    """
     if not math.isfinite(v):
-        rejected[mem.icfg[_CI_R_NON_FINITE]] += 1
+        rejected[ic[_CI_R_NON_FINITE]] += 1
         return False
-    if abs(v) > mem.fld_lim[row]:
-        rejected[mem.icfg[_CI_R_OUT_OF_RANGE]] += 1
+    if abs(v) > limit:
+        rejected[ic[_CI_R_OUT_OF_RANGE]] += 1
         return False
     return True
 
@@ -323,9 +335,9 @@ def _packs(rec: np.ndarray, start: int, n: int, wire: np.ndarray) -> bool:
 
 
 @njit(cache=True)
-def _time_ok(mem: AssemblyMemory, kind: int, t_us: int, rejected: np.ndarray) -> bool:
+def _time_ok(st: np.ndarray, ic: np.ndarray, fc: np.ndarray, kind: int, t_us: int,
+             rejected: np.ndarray) -> bool:
     """Assembler._check_time: duplicate / backwards / stale / out_of_range, else accept."""
-    st, ic = mem.state, mem.icfg
     last = st[_S_LAST_T_US + kind]
     key = t_us // ic[_CI_US_PER_MS]
     pend, lem = st[_S_PENDING_MS], st[_S_LAST_EMITTED_MS]
@@ -338,7 +350,7 @@ def _time_ok(mem: AssemblyMemory, kind: int, t_us: int, rejected: np.ndarray) ->
         reason = ic[_CI_R_STALE]
     else:
         ref = pend if pend >= 0 else lem
-        if ref >= 0 and (key - ref) > mem.fcfg[_CF_JUMP_MS]:
+        if ref >= 0 and (key - ref) > fc[_CF_JUMP_MS]:
             reason = ic[_CI_R_OUT_OF_RANGE]
     if reason >= 0:
         rejected[reason] += 1
@@ -348,14 +360,14 @@ def _time_ok(mem: AssemblyMemory, kind: int, t_us: int, rejected: np.ndarray) ->
 
 
 @njit(cache=True)
-def _open(mem: AssemblyMemory, key_ms: int, t_us: int) -> None:
-    """Assembler._open: start the pending set."""
-    st = mem.state
+def _open(st: np.ndarray, vw: np.ndarray, key_ms: int, t_us: int) -> None:
+    """Assembler._open: start the pending set (state, valid_work)."""
     st[_S_PENDING_MS] = key_ms
     st[_S_PENDING_T_US] = t_us
     st[_S_HAS_MAG] = 0
     st[_S_ATT_OK] = 0
-    mem.valid_work[:] = False
+    for i in range(vw.shape[0]):
+        vw[i] = False
 
 
 @njit(cache=True)
@@ -390,53 +402,55 @@ def _emit(mem: AssemblyMemory, y: np.ndarray, valid: np.ndarray) -> int:
         since = last_s[s] if seen[s] else fs[_F_FIRST_S]
         if t_s - since > fc[_CF_TIMEOUT_S]:
             mask |= 1 << s
-    y[:] = hold
-    valid[:] = vw
+    for i in range(yw.shape[0]):
+        y[i] = hold[i]
+        valid[i] = vw[i]
+        vw[i] = False
     mem.set_t_us[0] = t_us
     st[_S_LAST_EMITTED_MS] = st[_S_PENDING_MS]
     st[_S_PENDING_MS] = -1
     st[_S_PENDING_T_US] = -1
     st[_S_HAS_MAG] = 0
     st[_S_ATT_OK] = 0
-    vw[:] = False
     return mask
 
 
 @njit(cache=True)
 def _take_simple(mem: AssemblyMemory, row0: int, n: int, upd: int,
                  rejected: np.ndarray) -> None:
-    """Rows row0..row0+n: validate each fresh field, then output channel fld_ch[r] (valid
-    iff row r is) = sign * wire value of row fld_src[r] (0 if that one is invalid): the
-    LOCAL_POSITION_NED and gyro paths of Assembler."""
-    ok = mem.ok_work
+    """Rows row0..row0+n: validate each fresh field, then output channel ``_T_CH`` of row r
+    (valid iff row r is) = sign * wire value of row ``_T_SRC`` (0 if that one is invalid):
+    the LOCAL_POSITION_NED and gyro paths of Assembler."""
+    ok, it, ft, w, ic = mem.ok_work, mem.itab, mem.ftab, mem.wire, mem.icfg
     for r in range(row0, row0 + n):
-        bit = mem.fld_bit[r]
-        ok[r] = ((bit == 0 or (upd & bit) == bit)) and _field_ok(mem, r, rejected)
+        bit = it[r, _T_BIT]
+        ok[r] = ((bit == 0 or (upd & bit) == bit)
+                 and _field_ok(w[it[r, _T_REC]], ft[r, _T_LIM], ic, rejected))
     for r in range(row0, row0 + n):
         if ok[r]:
-            src = mem.fld_src[r]
-            v = mem.wire[mem.fld_rec[src]] if ok[src] else 0.0
-            c = mem.fld_ch[r]
-            mem.y_work[c] = mem.fld_sign[r] * v
+            src = it[r, _T_SRC]
+            v = w[it[src, _T_REC]] if ok[src] else 0.0
+            c = it[r, _T_CH]
+            mem.y_work[c] = ft[r, _T_SIGN] * v
             mem.valid_work[c] = True
 
 
 @njit(cache=True)
 def _take_attitude(mem: AssemblyMemory, t_us: int, rejected: np.ndarray) -> None:
     """Assembler._take_attitude: roll -> phi, pitch -> theta, yaw -> psi; last attitude."""
-    ok = mem.ok_work
+    ok, it, ft, w, ic = mem.ok_work, mem.itab, mem.ftab, mem.wire, mem.icfg
     for r in range(_ROW_ATT, _ROW_ATT + 3):
-        ok[r] = _field_ok(mem, r, rejected)
-    w, rec = mem.wire, mem.fld_rec
-    roll = w[rec[_ROW_ATT]] if ok[_ROW_ATT] else 0.0
-    pitch = w[rec[_ROW_ATT + 1]] if ok[_ROW_ATT + 1] else 0.0
-    yaw = w[rec[_ROW_ATT + 2]] if ok[_ROW_ATT + 2] else 0.0
-    phi = mem.fld_sign[_ROW_ATT] * roll
-    theta = mem.fld_sign[_ROW_ATT + 1] * pitch
+        ok[r] = _field_ok(w[it[r, _T_REC]], ft[r, _T_LIM], ic, rejected)
+    # roll, pitch, yaw; an invalid one enters the conversion as 0 (its output is unused).
+    roll = w[it[_ROW_ATT, _T_REC]] if ok[_ROW_ATT] else 0.0
+    pitch = w[it[_ROW_ATT + 1, _T_REC]] if ok[_ROW_ATT + 1] else 0.0
+    yaw = w[it[_ROW_ATT + 2, _T_REC]] if ok[_ROW_ATT + 2] else 0.0
+    phi = ft[_ROW_ATT, _T_SIGN] * roll
+    theta = ft[_ROW_ATT + 1, _T_SIGN] * pitch
     vals = (phi, theta, _psi_from_yaw(yaw))
     for k in range(3):
         if ok[_ROW_ATT + k]:
-            c = mem.fld_ch[_ROW_ATT + k]
+            c = it[_ROW_ATT + k, _T_CH]
             mem.y_work[c] = vals[k]
             mem.valid_work[c] = True
     if ok[_ROW_ATT] and ok[_ROW_ATT + 1]:
@@ -447,29 +461,28 @@ def _take_attitude(mem: AssemblyMemory, t_us: int, rejected: np.ndarray) -> None
 
 
 @njit(cache=True)
-def _take_imu(mem: AssemblyMemory, fields_updated: int, rejected: np.ndarray) -> None:
-    """Assembler._take_imu: gyro -> p, q, r; mag (kept for emit); pressure_alt -> z_baro."""
-    ic, fc, w = mem.icfg, mem.fcfg, mem.wire
-    upd = fields_updated if ic[_CI_RESPECT_UPD] != 0 else ic[_CI_UPD_ALL]
-    _take_simple(mem, _ROW_GYRO, 3, upd, rejected)
+def _take_mag_baro(mem: AssemblyMemory, upd: int, rejected: np.ndarray) -> None:
+    """The rest of Assembler._take_imu (after the gyro): mag (kept for the emit, where the
+    set's attitude is known) and pressure_alt -> z_baro; ``upd``: fields_updated in use."""
+    it, ft, w, ic, fc = mem.itab, mem.ftab, mem.wire, mem.icfg, mem.fcfg
     if (upd & ic[_CI_UPD_MAG]) == ic[_CI_UPD_MAG]:
         all_ok = True
-        for r in range(_ROW_MAG, _ROW_MAG + 3):
-            if not _field_ok(mem, r, rejected):      # every field counted, no short cut
+        for r in range(_ROW_MAG, _ROW_MAG + 3):      # every field counted, no short cut
+            if not _field_ok(w[it[r, _T_REC]], ft[r, _T_LIM], ic, rejected):
                 all_ok = False
         if all_ok:
-            m0 = w[mem.fld_rec[_ROW_MAG]]
-            m1 = w[mem.fld_rec[_ROW_MAG + 1]]
-            m2 = w[mem.fld_rec[_ROW_MAG + 2]]
+            m0 = w[it[_ROW_MAG, _T_REC]]
+            m1 = w[it[_ROW_MAG + 1, _T_REC]]
+            m2 = w[it[_ROW_MAG + 2, _T_REC]]
             if math.sqrt(m0 * m0 + m1 * m1 + m2 * m2) < fc[_CF_MAG_MIN_NORM]:
                 rejected[ic[_CI_R_OUT_OF_RANGE]] += 1
             else:
-                for k in range(3):
+                for k in range(3):                   # FLU vector (FRD_TO_FLU_MAP)
                     r = _ROW_MAG + k
-                    mem.fstate[_F_MAG + k] = mem.fld_sign[r] * w[mem.fld_rec[mem.fld_src[r]]]
+                    mem.fstate[_F_MAG + k] = ft[r, _T_SIGN] * w[it[it[r, _T_SRC], _T_REC]]
                 mem.state[_S_HAS_MAG] = 1
-    if upd & mem.fld_bit[_ROW_BARO]:
-        alt = w[mem.fld_rec[_ROW_BARO]]
+    if upd & it[_ROW_BARO, _T_BIT]:
+        alt = w[it[_ROW_BARO, _T_REC]]
         if not math.isfinite(alt):
             rejected[ic[_CI_R_NON_FINITE]] += 1
         elif not (fc[_CF_ALT_LO] <= alt <= fc[_CF_ALT_HI]):
@@ -478,7 +491,7 @@ def _take_imu(mem: AssemblyMemory, fields_updated: int, rejected: np.ndarray) ->
             if mem.state[_S_HOME_SET] == 0:          # zero-at-start: first valid altitude
                 mem.state[_S_HOME_SET] = 1
                 mem.fstate[_F_HOME] = alt - fc[_CF_Z_INIT]
-            c = mem.fld_ch[_ROW_BARO]
+            c = it[_ROW_BARO, _T_CH]
             mem.y_work[c] = alt - mem.fstate[_F_HOME]
             mem.valid_work[c] = True
 
@@ -488,7 +501,7 @@ def _ingest(mem: AssemblyMemory, kind: int, t_us: int, fields_updated: int,
             y: np.ndarray, valid: np.ndarray, rejected: np.ndarray) -> int:
     """Assembler._ingest_set_message for one decoded message; returns the mask of the last
     set it emitted (0, 1 or 2 sets), -1 if none."""
-    if not _time_ok(mem, kind, t_us, rejected):
+    if not _time_ok(mem.state, mem.icfg, mem.fcfg, kind, t_us, rejected):
         return -1
     st = mem.state
     key = t_us // mem.icfg[_CI_US_PER_MS]
@@ -496,15 +509,17 @@ def _ingest(mem: AssemblyMemory, kind: int, t_us: int, fields_updated: int,
     if st[_S_PENDING_MS] >= 0 and key > st[_S_PENDING_MS]:
         mask = _emit(mem, y, valid)                  # closed by a later stamp
     if st[_S_PENDING_MS] < 0:
-        _open(mem, key, t_us)
+        _open(st, mem.valid_work, key, t_us)
     if kind == _M_MARKER:
         return _emit(mem, y, valid)
+    ic = mem.icfg
+    upd = fields_updated if ic[_CI_RESPECT_UPD] != 0 else ic[_CI_UPD_ALL]
     if kind == _M_IMU:
         st[_S_PENDING_T_US] = t_us                   # the finest stamp of the tick
-        _take_imu(mem, fields_updated, rejected)
-    elif kind == _M_LPN:
-        _take_simple(mem, _ROW_LPN, 6, 0, rejected)
-    else:
+    _take_simple(mem, ic[_CI_ROW0 + kind], ic[_CI_NROW + kind], upd, rejected)
+    if kind == _M_IMU:
+        _take_mag_baro(mem, upd, rejected)
+    elif kind == _M_ATT:
         _take_attitude(mem, t_us, rejected)
     return mask
 
@@ -538,24 +553,26 @@ def assemble_step(t_us: int, rec: np.ndarray, due: np.ndarray, fields_updated: i
     ms = t_us // ic[_CI_US_PER_MS]
     ms_ok = 0 <= ms <= ic[_CI_MS_MAX]               # uint32 time_boot_ms
     mask = -1
-    for kind in range(3):                            # wire order of plant_sim.link.set_frames
-        if not due[ic[_CI_DUE_SLOT + kind]]:
-            continue
-        if kind == _M_IMU:
-            if t_us < 0 or not 0 <= fields_updated <= ic[_CI_UPD_MAX]:
-                continue                             # struct.error: message dropped
-            t_msg = t_us
-        else:
-            if not ms_ok:
-                continue
+    # Wire order of plant_sim.link.set_frames; the marker (kind _M_MARKER) is always sent.
+    for kind in range(_N_MSG):
+        if kind == _M_MARKER:
             t_msg = ms * ic[_CI_US_PER_MS]
-        if not _packs(rec, ic[_CI_REC_START + kind], ic[_CI_REC_LEN + kind], mem.wire):
-            continue                                 # OverflowError: message dropped
+            if not ms_ok:
+                continue                             # struct.error: marker dropped
+        else:
+            if not due[ic[_CI_DUE_SLOT + kind]]:
+                continue
+            if kind == _M_IMU:
+                t_msg = t_us
+                if t_us < 0 or not 0 <= fields_updated <= ic[_CI_UPD_MAX]:
+                    continue                         # struct.error: message dropped
+            else:
+                t_msg = ms * ic[_CI_US_PER_MS]
+                if not ms_ok:
+                    continue
+            if not _packs(rec, ic[_CI_REC_START + kind], ic[_CI_REC_LEN + kind], mem.wire):
+                continue                             # OverflowError: message dropped
         m = _ingest(mem, kind, t_msg, fields_updated, y, valid, rejected)
-        if m >= 0:
-            mask = m
-    if ms_ok:                                        # the SYSTEM_TIME marker
-        m = _ingest(mem, _M_MARKER, ms * ic[_CI_US_PER_MS], 0, y, valid, rejected)
         if m >= 0:
             mask = m
     return mask
