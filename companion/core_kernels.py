@@ -227,10 +227,9 @@ def core_memory(core) -> CoreMemory:
     ints[I_FRESH_TRACKER] = 1
     ints[I_LAG] = int(core._lag_a is not None)
     ints[I_NOMINAL] = names.index(observer_name(None))
-    from companion import kernels as K      # header slots, copied for the cache reason
-    ints[I_B_NOBS], ints[I_B_NY] = K.B_NOBS, K.B_NY
-    ints[I_B_STATE], ints[I_B_XH] = K.B_STATE, K.B_XH
-    ints[I_T_XI], ints[I_T_NT], ints[I_T_NA] = K.T_XI, K.T_NT, K.T_NA
+    # the kernels' header slots, copied for the cache reason above
+    ints[I_B_NOBS], ints[I_B_NY], ints[I_B_STATE], ints[I_B_XH] = B_NOBS, B_NY, B_STATE, B_XH
+    ints[I_T_XI], ints[I_T_NT], ints[I_T_NA] = T_XI, T_NT, T_NA
     fs[F_T0] = fs[F_EPISODE_ONSET] = np.nan
     fs[F_ALPHA], fs[F_ALPHA_MEAN] = dec._alpha, dec._alpha_mean
     fs[F_T_CONV], fs[F_CLEAR_TIME] = dec._t_conv, dec.config.clear_time_s
@@ -699,11 +698,11 @@ def core_step(t_s: float, y: np.ndarray, valid: np.ndarray, reference: np.ndarra
             cmd[_C_UDEM, i] = mem.trk_out[2 * _NU + i]
         ints[I_HAS_LAST] = 1
         ints[I_LAST_SAT] = 1 if status == 1 else 0
-    # non-finite estimate or reference: the previous command (hover before the first)
-    src = 0 if ints[I_HAS_LAST] != 0 else 3   # rows U, motors, U_demand (hover: u0)
-    U_row, m_row = (_C_U, _C_MOTORS) if src == 0 else (_C_HOVER_U, _C_HOVER_MOTORS)
-    ud_row = _C_UDEM if src == 0 else _C_HOVER_U
-    saturated = ints[I_LAST_SAT] if src == 0 else 0
+    # (a non-finite estimate or reference: the tracker's previous command, hover before it)
+    if ints[I_HAS_LAST] != 0:
+        U_row, m_row, ud_row, saturated = _C_U, _C_MOTORS, _C_UDEM, ints[I_LAST_SAT]
+    else:
+        U_row, m_row, ud_row, saturated = _C_HOVER_U, _C_HOVER_MOTORS, _C_HOVER_U, 0
     lo, hi = fs[F_WIRE_LO], fs[F_WIRE_HI]
     accepted = True
     for i in range(_NU):

@@ -71,11 +71,19 @@ def _short_scenario(name: str, duration_s: float, faults: str):
 
 
 # --------------------------------------------------------------------------- replay
-def _replay(core: Core, inputs: list[tuple]) -> dict[str, list]:
-    """Feed ``inputs`` to ``core`` and to a compiled memory of it; assert they agree."""
+def _replay(core: Core, inputs: list[tuple], link_lost: range = range(0)) -> dict[str, list]:
+    """Feed ``inputs`` to ``core`` and to a compiled memory of it; assert they agree.
+
+    ``link_lost``: the steps before which the link is declared lost (and after which it
+    is up again), ``Core.set_link_lost`` and the memory's flag alike.
+    """
     mem = ck.core_memory(core)
     seen: dict[str, list] = {"state": [], "sensor": [], "source": [], "clamped": 0}
     for k, (t, y, valid, ref, inv) in enumerate(inputs):
+        if link_lost and k in (link_lost.start, link_lost.stop):
+            lost = k == link_lost.start
+            core.set_link_lost(lost)
+            mem.ints[ck.I_LINK_LOST] = int(lost)
         clamped_before = core.wire_clamped
         r = core.step(t, y, valid, ref, inv)
         core.propagate(r.du)
@@ -196,7 +204,10 @@ def test_ambiguous_and_clear(factory, ambiguous_inputs):
 
 
 def test_sensor_invalid_order(factory, dropout_inputs):
-    seen = _replay(_fresh(factory), dropout_inputs)
+    # the link declared lost for a while after the dropouts: it wins over everything
+    seen = _replay(_fresh(factory), dropout_inputs, link_lost=range(1500, 1600))
+    assert set(seen["state"][1500:1600]) == {"link-lost"}
+    assert "link-lost" not in (seen["state"][1499], seen["state"][1600])
     invalid = _changes([s for st, s in zip(seen["state"], seen["sensor"])
                         if st == "sensor-invalid"])
     assert invalid[:2] == ["x", "psi"]
