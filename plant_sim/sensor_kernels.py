@@ -301,30 +301,82 @@ def view_set(kind: int, i: int, sign: float, vals: np.ndarray, q: np.ndarray, th
 
 
 # --------------------------------------------------------------------------- faults
+# The helpers take arrays, not the memory tuple: every function typed with the whole
+# SensorMemory costs about half a second more to compile.
 @njit(cache=True)
-def _take(mem: SensorMemory, k: int, n: int) -> int:  # pragma: no cover (compiled)
-    """Index of the next ``n`` draws of fault ``k`` (advances its position)."""
-    p = mem.draw_pos[k]
-    if p + n > mem.f_int[k, FI_N_DRAWS]:
+def _take(draw_pos: np.ndarray, k: int, n: int,
+          n_draws: int) -> int:  # pragma: no cover (compiled)
+    """Index of the next ``n`` of the ``n_draws`` draws of fault ``k`` (advances it)."""
+    p = draw_pos[k]
+    if p + n > n_draws:
         raise IndexError("sensor_step: a fault's random draws are used up (more ticks than "
                          "the scenario has, or t_us off the tick grid)")
-    mem.draw_pos[k] = p + n
+    draw_pos[k] = p + n
     return p
 
 
 @njit(cache=True)
-def _drop(mem: SensorMemory, k: int, fi: np.ndarray) -> None:  # pragma: no cover (compiled)
-    """Dropout of fault ``k``: the message not sent, or the target's fields dropped."""
+def _drop(fi: np.ndarray, chan: np.ndarray, msg_due: np.ndarray, fresh: np.ndarray,
+          dropped: np.ndarray) -> None:  # pragma: no cover (compiled)
+    """Dropout (fault row ``fi``): the message not sent, or the target's fields dropped."""
     if fi[FI_MSG] >= 0:
-        mem.msg_due[fi[FI_MSG]] = False
+        msg_due[fi[FI_MSG]] = False
         return
     for c in range(fi[FI_N_CHAN]):
-        i = mem.chan[k, c]
-        mem.fresh[i] = False
-        mem.dropped[i] = True
+        fresh[chan[c]] = False
+        dropped[chan[c]] = True
 
 
 @njit(cache=True)
+def _value_fault(fi: np.ndarray, fp: np.ndarray, vk: np.ndarray, vi: np.ndarray,
+                 vs: np.ndarray, draws: np.ndarray, draw_pos: np.ndarray, k: int,
+                 vals: np.ndarray, q: np.ndarray, t_us: int, theta: float,
+                 phi: float) -> None:  # pragma: no cover (compiled)
+    """Value fault ``k`` (bias, drift, sinusoid, stuck at a value, noise, scale, spikes,
+    garbage) on each scalar view of its target, in view order, as the reference handlers.
+
+    ``fi``, ``fp``, ``vk``, ``vi``, ``vs``, ``draws``: the fault's rows of SensorMemory.
+    One :func:`view_get` / :func:`view_set` call site for all kinds: each is compiled with
+    the magnetometer branch, and repeating them per kind multiplies the compile time.
+    """
+    kind, nv = fi[FI_KIND], fi[FI_N_VIEWS]
+    add = 0.0
+    tau = (t_us - fi[FI_START_US]) * 1e-6
+    if kind == K_BIAS:
+        add = fp[FP_A]
+    elif kind == K_DRIFT:
+        add = fp[FP_A] * tau
+    elif kind == K_SINUSOID:
+        add = fp[FP_A] * math.sin(2.0 * math.pi * fp[FP_B] * tau + fp[FP_C])
+    p = 0
+    if kind == K_NOISE or kind == K_GARBAGE:
+        p = _take(draw_pos, k, nv, fi[FI_N_DRAWS])
+    elif kind == K_SPIKES:
+        # Both numbers every sample, as the reference (the stream ignores the outcome).
+        p = _take(draw_pos, k, 2 * nv, fi[FI_N_DRAWS])
+    for j in range(nv):
+        if kind == K_STUCK:
+            new = fp[FP_A]
+        elif kind == K_GARBAGE:
+            new = draws[p + j]
+        else:
+            cur = view_get(vk[j], vi[j], vs[j], vals, q, theta, phi)
+            if kind == K_NOISE:
+                new = cur + fp[FP_A] * draws[p + j]
+            elif kind == K_SCALE:
+                new = cur * fp[FP_A]
+            elif kind == K_SPIKES:
+                if not draws[p + 2 * j] < fp[FP_A]:
+                    continue
+                new = cur + (fp[FP_B] if draws[p + 2 * j + 1] < 0.5 else -fp[FP_B])
+            else:
+                new = cur + add
+        view_set(vk[j], vi[j], vs[j], vals, q, theta, phi, new)
+
+
+# Inlined into sensor_step (numba IR): a second function typed with the whole memory
+# tuple would cost seconds of compile time.
+@njit(cache=True, inline="always")
 def _apply_fault(mem: SensorMemory, k: int, tick: int, t_us: int, theta: float,
                  phi: float) -> None:  # pragma: no cover (compiled)
     """Fault ``k`` (active at ``t_us``) on ``mem.vals/fresh/dropped/msg_due``.
@@ -332,58 +384,20 @@ def _apply_fault(mem: SensorMemory, k: int, tick: int, t_us: int, theta: float,
     The handlers of :class:`plant_sim.faults.FaultInjector`, one branch per kind.
     """
     fi = mem.f_int[k]
-    fp = mem.f_par[k]
     kind = fi[FI_KIND]
-    vals, q = mem.vals, mem.q
-    vk, vi, vs = mem.view_kind[k], mem.view_idx[k], mem.view_sign[k]
-    nv = fi[FI_N_VIEWS]
-    if kind == K_BIAS or kind == K_DRIFT or kind == K_SINUSOID:
-        tau = (t_us - fi[FI_START_US]) * 1e-6
-        if kind == K_BIAS:
-            add = fp[FP_A]
-        elif kind == K_DRIFT:
-            add = fp[FP_A] * tau
-        else:
-            add = fp[FP_A] * math.sin(2.0 * math.pi * fp[FP_B] * tau + fp[FP_C])
-        for j in range(nv):
-            view_set(vk[j], vi[j], vs[j], vals, q, theta, phi,
-                     view_get(vk[j], vi[j], vs[j], vals, q, theta, phi) + add)
-    elif kind == K_STUCK:
-        if fi[FI_HAS_VALUE] != 0:
-            for j in range(nv):
-                view_set(vk[j], vi[j], vs[j], vals, q, theta, phi, fp[FP_A])
-            return
+    vals = mem.vals
+    if kind == K_STUCK and fi[FI_HAS_VALUE] == 0:
         if not mem.frozen_set[k]:
             for c in range(fi[FI_N_CHAN]):
                 mem.frozen[k, c] = vals[mem.chan[k, c]]
             mem.frozen_set[k] = True
         for c in range(fi[FI_N_CHAN]):
             vals[mem.chan[k, c]] = mem.frozen[k, c]
-    elif kind == K_NOISE:
-        p = _take(mem, k, nv)
-        for j in range(nv):
-            view_set(vk[j], vi[j], vs[j], vals, q, theta, phi,
-                     view_get(vk[j], vi[j], vs[j], vals, q, theta, phi)
-                     + fp[FP_A] * mem.draws[k, p + j])
-    elif kind == K_SCALE:
-        for j in range(nv):
-            view_set(vk[j], vi[j], vs[j], vals, q, theta, phi,
-                     view_get(vk[j], vi[j], vs[j], vals, q, theta, phi) * fp[FP_A])
-    elif kind == K_SPIKES:
-        p = _take(mem, k, 2 * nv)
-        prob, mag = fp[FP_A], fp[FP_B]
-        for j in range(nv):
-            hit, sign = mem.draws[k, p + 2 * j], mem.draws[k, p + 2 * j + 1]
-            if hit < prob:
-                view_set(vk[j], vi[j], vs[j], vals, q, theta, phi,
-                         view_get(vk[j], vi[j], vs[j], vals, q, theta, phi)
-                         + (mag if sign < 0.5 else -mag))
-    elif kind == K_GARBAGE:
-        p = _take(mem, k, nv)
-        for j in range(nv):
-            view_set(vk[j], vi[j], vs[j], vals, q, theta, phi, mem.draws[k, p + j])
+    elif kind <= K_GARBAGE:
+        _value_fault(fi, mem.f_par[k], mem.view_kind[k], mem.view_idx[k], mem.view_sign[k],
+                     mem.draws[k], mem.draw_pos, k, vals, mem.q, t_us, theta, phi)
     elif kind == K_DROPOUT:
-        _drop(mem, k, fi)
+        _drop(fi, mem.chan[k], mem.msg_due, mem.fresh, mem.dropped)
     elif kind == K_SLOW:
         if tick % fi[FI_SLOW_TICKS] == 0:
             return
@@ -400,7 +414,7 @@ def _apply_fault(mem: SensorMemory, k: int, tick: int, t_us: int, theta: float,
             vals[i] = mem.hist[row, i]
     else:  # K_INTERMITTENT
         if (t_us - fi[FI_START_US]) % fi[FI_PERIOD_US] < fi[FI_OFF_US]:
-            _drop(mem, k, fi)
+            _drop(fi, mem.chan[k], mem.msg_due, mem.fresh, mem.dropped)
 
 
 # --------------------------------------------------------------------------- the tick
@@ -450,15 +464,18 @@ def sensor_step(tick: int, t_us: int, x: np.ndarray, U: np.ndarray, mem: SensorM
     kernels.sensor_values(x, U, mem.q, mem.bias, mem.sigma, noise, noisy, mem.ideal, vals)
     n_hist = cfg[C_N_HIST]
     if n_hist > 1:
-        if tick == 0:
-            for h in range(n_hist):     # before t = 0 the first sample stands in
-                mem.hist[h, :] = vals
-        mem.hist[tick % n_hist, :] = vals
+        # Element loops, not slice assignments: numba's generic setitem compiles slowly.
+        h0 = tick % n_hist
+        for h in range(n_hist):
+            if tick == 0 or h == h0:    # before t = 0 the first sample stands in
+                for i in range(N_RAW):
+                    mem.hist[h, i] = vals[i]
     for k in range(active.shape[0]):
         active[k] = 0
     if faulty:
         theta, phi = x[4], x[5]
-        mem.dropped[:] = False
+        for i in range(N_RAW):
+            mem.dropped[i] = False
         for k in range(n_faults):
             if mem.f_int[k, FI_START_US] <= t_us < mem.f_int[k, FI_END_US]:
                 active[k] = 1
@@ -478,7 +495,8 @@ def sensor_step(tick: int, t_us: int, x: np.ndarray, U: np.ndarray, mem: SensorM
                 sent[i] = _NAN
     for m in range(3):
         due[m] = msg_due[m]
-    rec[:] = _NAN
+    for j in range(N_REC):
+        rec[j] = _NAN
     s = sent
     if msg_due[0]:
         o = REC_LPN
