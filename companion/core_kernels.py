@@ -37,6 +37,11 @@ psi (rad); estimates (12,) in ``design.conventions.STATE_NAMES`` order; motors n
 thrusts, MOTOR_NAMES order; du (4,) N, N, N, N m.  Times are sensor time (s) and must be
 finite (a NaN time would read as "no time" below).
 
+Compilation: lazily at the first call (about 35 s cold on the dev VM), then from numba's
+on-disk cache.  numba keys that cache on *this* file only, and the compiled kernels of
+companion/kernels.py and companion/decision.py that core_step calls are linked into its
+cached code: after editing those, delete ``companion/__pycache__/core_kernels.*``.
+
 Not supported (``core_memory`` refuses): an FTC selector with ``drive_schedule`` on (the
 Core never sets it).
 """
