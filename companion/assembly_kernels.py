@@ -27,7 +27,8 @@ Everything configurable or owned elsewhere (channel indices, frame flips, field 
 record layout, fields_updated bits, reason order) is read into the :class:`AssemblyMemory`
 arrays by :func:`assembly_memory` at build time, so the compiled code freezes no constant
 of another module (numba's cache would not notice if one changed).  The positions inside
-those arrays are this module's own layout (the ``_C*``, ``_K*``, ``_S*``, ``_R*`` names).
+those arrays are this module's own layout (the ``_CI_*``, ``_CF_*``, ``_S_*``, ``_F_*``,
+``_ROW_*`` and ``_T_*`` names).
 
 Known limit: the magnetometer norm test computes ``x*x + y*y + z*z`` where the reference
 uses ``x ** 2`` (libm ``pow``); both round the square to nearest except in rare
@@ -44,14 +45,30 @@ import numpy as np
 from numba import njit
 from pymavlink.dialects.v20 import common as mavlink2
 
-from companion.assembly import (_UPD_MAG, _UPD_PRESSURE_ALT, _UPD_XGYRO, _UPD_YGYRO,
-                                _UPD_ZGYRO, FRD_TO_FLU_MAP, NED_TO_ENU_MAP, REJECT_REASONS,
-                                AssemblyConfig, _axis_map)
+from companion.assembly import (
+    _UPD_MAG,
+    _UPD_PRESSURE_ALT,
+    _UPD_XGYRO,
+    _UPD_YGYRO,
+    _UPD_ZGYRO,
+    FRD_TO_FLU_MAP,
+    NED_TO_ENU_MAP,
+    REJECT_REASONS,
+    AssemblyConfig,
+    _axis_map,
+)
 from design.conventions import MS_PER_S, US_PER_S, attitude_ned_to_enu, rates_frd_to_flu
 from design.measurements import CHANNEL_INDEX, CHANNELS, N_CHANNEL, sensors
 from plant_sim.channels import MESSAGES
-from plant_sim.sensors import (N_REC, REC_ATT, REC_IMU, REC_LPN, Attitude, HighresImu,
-                               LocalPositionNed)
+from plant_sim.sensors import (
+    N_REC,
+    REC_ATT,
+    REC_IMU,
+    REC_LPN,
+    Attitude,
+    HighresImu,
+    LocalPositionNed,
+)
 
 #: Sensors of the invalid-sensor bit mask: bit i <=> ``SENSORS[i]`` is invalid.
 SENSORS: tuple[str, ...] = sensors()
@@ -80,11 +97,12 @@ _T_LIM, _T_SIGN = 0, 1
 
 # icfg: int64 configuration.
 (_CI_US_PER_MS, _CI_MS_MAX, _CI_UPD_MAX, _CI_UPD_ALL, _CI_RESPECT_UPD, _CI_UPD_MAG,
- _CI_CH_PSI, _CI_CH_MAG, _CI_N_SENSOR,
- _CI_R_NON_FINITE, _CI_R_OUT_OF_RANGE, _CI_R_BACKWARDS, _CI_R_DUPLICATE, _CI_R_STALE,
- _CI_REC_START, _CI_REC_LEN, _CI_DUE_SLOT, _CI_ROW0, _CI_NROW) = (
-    0, 1, 2, 3, 4, 5, 6, 7, 8, 9, 10, 11, 12, 13, 14, 17, 20, 23, 26)  # last five: 3 each
-_N_CI = 29
+ _CI_CH_MAG, _CI_N_SENSOR,
+ _CI_R_NON_FINITE, _CI_R_OUT_OF_RANGE, _CI_R_BACKWARDS, _CI_R_DUPLICATE, _CI_R_STALE) = range(13)
+# ... then per message kind (LPN, ATT, IMU; 3 entries each): start and length of its slice
+# of rec, its slot in ``due``, first row and number of rows of its plain fields.
+_CI_REC_START, _CI_REC_LEN, _CI_DUE_SLOT, _CI_ROW0, _CI_NROW = range(13, 28, 3)
+_N_CI = 28
 
 # fcfg: float64 configuration.
 (_CF_US_PER_S, _CF_Z_INIT, _CF_BETA, _CF_ATT_MAX_AGE_US, _CF_TIMEOUT_S, _CF_JUMP_MS,
@@ -182,14 +200,13 @@ def assembly_memory(config: AssemblyConfig, y_init: np.ndarray) -> AssemblyMemor
     icfg[_CI_UPD_ALL] = 0xFFFF                   # what respect_fields_updated=False uses
     icfg[_CI_RESPECT_UPD] = int(config.respect_fields_updated)
     icfg[_CI_UPD_MAG] = _UPD_MAG
-    icfg[_CI_CH_PSI] = ch["psi"]
     icfg[_CI_CH_MAG] = ch["psi_mag"]
     icfg[_CI_N_SENSOR] = len(SENSORS)
     for slot, reason in ((_CI_R_NON_FINITE, "non_finite"), (_CI_R_OUT_OF_RANGE, "out_of_range"),
                          (_CI_R_BACKWARDS, "backwards"), (_CI_R_DUPLICATE, "duplicate"),
                          (_CI_R_STALE, "stale")):
         icfg[slot] = REJECT_REASONS.index(reason)
-    for kind, rec_t in enumerate(_MSG_RECORDS):
+    for kind in range(len(_MSG_RECORDS)):
         icfg[_CI_REC_START + kind] = _MSG_REC_START[kind]
         icfg[_CI_REC_LEN + kind] = _n_float(_MSG_CLASSES[kind])
         icfg[_CI_DUE_SLOT + kind] = MESSAGES.index(_MSG_NAMES[kind].lower())

@@ -13,22 +13,38 @@ from __future__ import annotations
 import dataclasses
 import math
 from collections import Counter
-from typing import Any, Callable
+from collections.abc import Callable
+from typing import Any
 
 import numpy as np
 import pytest
 
 from companion.assembly import REJECT_REASONS, Assembler, AssemblyConfig, RejectCounters
-from companion.assembly_kernels import (SENSORS, _heading, _psi_from_yaw, assemble,
-                                        assemble_step, assembly_memory, invalid_sensor_names)
+from companion.assembly_kernels import (
+    SENSORS,
+    _heading,
+    _psi_from_yaw,
+    assemble,
+    assemble_step,
+    assembly_memory,
+    invalid_sensor_names,
+)
 from companion.link import Decoder, new_mavlink
 from design.conventions import IZ, attitude_ned_to_enu, heading_from_mag
 from design.measurements import CHANNEL_NAMES, N_CHANNEL, output_matrix
 from plant_sim.channels import MESSAGES
 from plant_sim.physics import hover_command
 from plant_sim.scenario import Scenario, load_scenario, parse_scenario
-from plant_sim.sensors import (N_REC, REC_ATT, REC_IMU, REC_LPN, Attitude, HighresImu,
-                               LocalPositionNed, SensorSet)
+from plant_sim.sensors import (
+    N_REC,
+    REC_ATT,
+    REC_IMU,
+    REC_LPN,
+    Attitude,
+    HighresImu,
+    LocalPositionNed,
+    SensorSet,
+)
 from plant_sim.session import PlantSession
 from plant_sim.testing import scenario_text
 from tools.inprocess import tick_packets
@@ -211,9 +227,11 @@ CASES: list[tuple[str, str, dict, Callable[[Counter], bool]]] = [
     ("ignore-fields-updated", rates(mag=25, baro=10), {"respect_fields_updated": False},
      lambda seen: seen["not_valid:z_baro"] == 0 and seen["sets"] > 0),
     ("home-zero-at-start", "[site]\nhome_alt_m = 480.0\n", {"home_alt_m": None, "z_init_m": 2.0},
-     has("sets")),
-    ("home-from-site", "[site]\nhome_alt_m = 480.0\n", {}, has("sets")),
-    ("attitude-slower-than-imu", rates(attitude=50), {}, has("missing:attitude")),
+     lambda seen: seen["not_valid:z_baro"] == 0),
+    ("home-from-site", "[site]\nhome_alt_m = 480.0\n", {},
+     lambda seen: seen["not_valid:z_baro"] == 0),
+    ("attitude-slower-than-imu", rates(attitude=50), {},   # age <= 16 ms: psi_mag kept
+     lambda seen: seen["missing:attitude"] > 0 and seen["not_valid:psi_mag"] == 0),
     ("attitude-too-old-for-mag", rates(attitude=10), {},
      has("missing:attitude", "not_valid:psi_mag")),
     ("intermittent-delayed-spikes", fault("attitude", "intermittent", "period_s = 0.08\n")
@@ -313,12 +331,19 @@ def test_hostile_time_stamps() -> None:
     due = np.ones(len(MESSAGES), dtype=np.bool_)
     only_imu = np.array([n == "highres_imu" for n in MESSAGES])
     no_imu = ~only_imu
-    plan = [(4000, due, upd), (8000, due, upd), (8000, due, upd), (8500, due, upd),
-            (6000, due, upd), (12000, only_imu, upd), (12000, no_imu, upd),
-            (16000, due, 70000), (16000, due, -1), (20000, due, upd), (20000 + 11_000_000, due, upd),
-            (24000, due, upd), (-4000, due, upd), (2 ** 32 * 1000 + 8000, due, upd),
-            (28000, no_imu, upd), (28500, only_imu, upd), (32000, due, upd), (36999, due, upd),
-            (37000, due, upd), (40000, only_imu, upd), (44000, due, upd)]
+    plan = [(4000, due, upd), (8000, due, upd),
+            (8000, due, upd),                      # repeated tick: duplicate
+            (8500, due, upd),                      # same ms key: stale
+            (6000, due, upd),                      # step back: backwards
+            (12000, only_imu, upd), (12000, no_imu, upd),
+            (16000, due, 70000), (16000, due, -1),  # fields_updated not uint16: IMU dropped
+            (20000, due, upd),
+            (20000 + 11_000_000, due, upd),        # past max_forward_jump_s: out_of_range
+            (24000, due, upd),
+            (-4000, due, upd),                     # cannot be packed: nothing sent
+            (2 ** 32 * 1000 + 8000, due, upd),     # time_boot_ms past uint32: IMU only
+            (28000, no_imu, upd), (28500, only_imu, upd), (32000, due, upd),
+            (36999, due, upd), (37000, due, upd), (40000, only_imu, upd), (44000, due, upd)]
     for k, (t_us, d, u) in enumerate(plan):
         twin.tick(sensor_set(k + 1, t_us, base, d, u))
     for reason in ("duplicate", "backwards", "stale", "out_of_range"):
