@@ -30,17 +30,24 @@ Outputs (``plant_sim.sensors`` layout):
 
 Bit identity with the Python reference (``tests/test_sensor_kernels.py``): every output,
 for every fault kind and view kind, on this machine.  The arithmetic is a transcription in
-source order (no ``fastmath``: no reassociation, no FMA contraction), the scalar helpers of
+source order (no ``fastmath``: no reassociation, no FMA contraction; the only FMAs are the
+explicit ones that reproduce OpenBLAS below), the scalar helpers of
 :mod:`design.conventions` and :func:`plant_sim.sensors.wrap_pi` are compiled from their own
 source, and the ideal channels, bias, noise and hold are :mod:`plant_sim.kernels` itself.
 The one place where the Python reference is not plain Python arithmetic is the
 ``psi_mag`` (MAG_HEADING) write-back of :func:`plant_sim.faults.view_set`: three numpy
 3x3 products, which numpy hands to OpenBLAS.  :func:`_matvec_c` / :func:`_matvec_t`
 reproduce what OpenBLAS 0.3.31's Haswell ``dgemv`` kernels compute for a 3x3 matrix (found by
-probing, checked bit for bit by the tests, and :func:`mag_products_match_numpy` checks it at
-run time on random probes).  Another BLAS build or CPU kernel may sum in another order; then
-the ``psi_mag`` write-back differs from numpy in the last bit or so (relative 1e-16) and
-nothing else changes.
+probing; checked bit for bit by the tests; :func:`mag_products_match_numpy` checks it on
+random probes and :func:`sensor_memory` logs a warning if it fails).  Another BLAS build or
+CPU kernel may sum in another order; then only the magnetometer channels written back by a
+``psi_mag`` value fault differ from numpy, in the last bit or so (the tests then allow
+1e-15 relative there, and only there).
+
+Outside the reference's own domain the two part ways: a pressure <= 0 Pa read through the
+``z_baro`` view (``(p / p0) ** (1 / 5.26)`` of a negative number) is a complex number in
+Python and NaN here; no scenario value reaches it (garbage ranges and ISA pressures are
+positive).
 
 Random streams: :func:`sensor_memory` spawns from *copies* of the given seed sequences
 (same entropy, spawn key and spawn count), so it does not consume them: the streams are
@@ -51,6 +58,7 @@ calling :func:`sensor_step` more often than that raises ``IndexError``.
 
 from __future__ import annotations
 
+import logging
 import math
 from typing import TYPE_CHECKING, NamedTuple
 
@@ -70,7 +78,16 @@ from design.conventions import (
     rot_z,
 )
 from plant_sim import kernels
-from plant_sim.channels import ALIAS, BARO_ALT, MAG_HEADING, MESSAGES, N_RAW, RAW, RPRESSURE
+from plant_sim.channels import (
+    ALIAS,
+    BARO_ALT,
+    MAG_HEADING,
+    MESSAGES,
+    N_RAW,
+    RAW,
+    RPRESSURE,
+    TARGETS,
+)
 from plant_sim.faults import FAULT_KINDS
 from plant_sim.kernels import Q_BX, Q_BY, Q_BZ, Q_HOME
 from plant_sim.scenario import Scenario
@@ -79,6 +96,7 @@ from plant_sim.sensors import N_REC, REC_ATT, REC_IMU, REC_LPN, SensorSuite, wra
 if TYPE_CHECKING:
     from plant_sim.faults import _ActiveFault
 
+log = logging.getLogger(__name__)
 _NAN = math.nan
 
 # --------------------------------------------------------------------------- codes
@@ -244,16 +262,24 @@ def mag_products_match_numpy(n_probe: int = 256) -> bool:
     """True if :func:`_mag_rotate` is bit-identical to numpy's products on random probes.
 
     Like :func:`plant_sim.kernels.mixer_matches_numpy`: a wrong summation order differs on
-    a large share of random inputs, so a few hundred probes (fixed seed) settle it for this
-    CPU and BLAS build.
+    a large share of random inputs, so a few hundred probes (fixed seed, a few ms) settle
+    it for this CPU and BLAS build.  The answer is kept for the process.
     """
-    rng = np.random.default_rng(2024)
-    for th, ph, d, m0, m1, m2 in rng.uniform(-1.5, 1.5, (n_probe, 6)):
-        level = rot_y(th) @ rot_x(ph)
-        ref = level.T @ (rot_z(-d) @ (level @ np.array([m0, m1, m2])))
-        if tuple(ref.tolist()) != _mag_rotate(m0, m1, m2, th, ph, d):
-            return False
-    return True
+    hit = _MAG_OK.get(n_probe)
+    if hit is None:
+        rng = np.random.default_rng(2024)
+        hit = True
+        for th, ph, d, m0, m1, m2 in rng.uniform(-1.5, 1.5, (n_probe, 6)):
+            level = rot_y(th) @ rot_x(ph)
+            ref = level.T @ (rot_z(-d) @ (level @ np.array([m0, m1, m2])))
+            if tuple(ref.tolist()) != _mag_rotate(m0, m1, m2, th, ph, d):
+                hit = False
+                break
+        _MAG_OK[n_probe] = hit
+    return hit
+
+
+_MAG_OK: dict[int, bool] = {}
 
 
 # --------------------------------------------------------------------------- scalar views
@@ -556,6 +582,10 @@ def sensor_memory(scenario: Scenario, noise_seed: np.random.SeedSequence,
     ``start_us <= tick * tick_us < end_us``, ``tick < n_ticks``).
     """
     suite = SensorSuite(scenario, _copy_seed(noise_seed), _copy_seed(fault_seed))
+    if any(TARGETS[f.sensor].kind == MAG_HEADING for f in scenario.faults) \
+            and not mag_products_match_numpy():
+        log.warning("psi_mag faults: numpy's 3x3 products sum in another order on this "
+                    "CPU/BLAS; the compiled magnetometer write-back may differ in the last bit")
     n_ticks, tick_us = scenario.n_ticks, scenario.rates.tick_us
     faults = suite.faults.faults
     n_faults = len(faults)
