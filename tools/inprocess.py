@@ -170,6 +170,17 @@ def tick_packets(mav: Any, sset: Any, heartbeat_every: int) -> list[bytes]:
     return out
 
 
+# --------------------------------------------------------------------------- companion set-up
+def assembly_config(scenario: Scenario) -> AssemblyConfig:
+    """The companion's assembly settings for a scenario, as ``python -m companion
+    --scenario`` sets them: the plant's ids, the barometer home ``site.home_alt_m``, the
+    initial height of ``initial.estimate`` and the scenario's earth field."""
+    return AssemblyConfig(plant_sysid=_PLANT_SYSID, plant_compid=_PLANT_COMPID,
+                          home_alt_m=float(scenario.home_alt_m),
+                          z_init_m=float(scenario.initial_estimate[IZ]),
+                          earth_field_enu_g=tuple(scenario.earth_field_enu_gauss))
+
+
 # --------------------------------------------------------------------------- core factory
 class CoreFactory:
     """Builds a fresh :class:`companion.app.Core` per run, calibrating the decision once.
@@ -219,10 +230,8 @@ class InProcessLoop:
         x0 = np.asarray(scenario.initial_estimate, dtype=float)
         self.core = core if core is not None else Core(gains, x0, ftc)
         self.counters = RejectCounters()
-        acfg = AssemblyConfig(plant_sysid=_PLANT_SYSID, plant_compid=_PLANT_COMPID,
-                              home_alt_m=float(scenario.home_alt_m), z_init_m=float(x0[IZ]),
-                              earth_field_enu_g=tuple(scenario.earth_field_enu_gauss))
-        self.assembler = Assembler(acfg, self.counters, output_matrix() @ x0)
+        self.assembler = Assembler(assembly_config(scenario), self.counters,
+                                   output_matrix() @ x0)
         self.reference = ReferenceSchedule([(r.t_s, r.x_m, r.y_m, r.z_m, r.psi_rad)
                                             for r in scenario.reference])
         self.session = PlantSession(scenario, record=False)
