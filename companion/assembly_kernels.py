@@ -304,6 +304,7 @@ def assembly_memory(config: AssemblyConfig, y_init: np.ndarray) -> AssemblyMemor
 #: single body compiles no slower.
 _inline = njit(inline="always")
 
+
 @njit(cache=True)
 def _wrap_pi(a: float) -> float:
     """design.conventions.wrap_pi (scalar): [-pi, pi), Python float % semantics."""
