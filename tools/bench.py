@@ -23,9 +23,14 @@ Figures (median and p99 where a distribution exists; targets of issue 6):
   ``python -m companion``, lockstep, the ``paper`` scenario): the plant's
   ``link_stats.json`` ``ticks_per_s`` (from tick 0 to the end) times the tick period.
   Target >= 10x.
-* ``inprocess_x_real_time`` — the ``paper`` scenario through :mod:`tools.inprocess` (MAVLink
-  bytes, no sockets) pinned to one CPU (``os.sched_setaffinity``): simulated seconds per
-  wall second.  Target >= 200x.
+* ``inprocess_x_real_time`` — the ``paper`` scenario through the compiled in-process engine
+  :mod:`tools.fastloop` (plant, sensors, faults, float32 wire, assembly and companion core
+  in one compiled loop; the same numbers as :mod:`tools.inprocess` bit for bit), pinned to
+  one CPU (``os.sched_setaffinity``): simulated seconds per wall second, best of
+  ``--inprocess-repeat`` runs after a warm-up, the per-run set-up (random draws, memories)
+  included.  Target >= 200x.  ``inprocess_python_x_real_time`` /
+  ``inprocess_direct_x_real_time``: the Python loop of :mod:`tools.inprocess` with and
+  without the MAVLink byte layer, for comparison (no target).
 
 The companion process runs as the SITL runner runs it (Zenoh on, loopback defaults, logs
 written) unless ``--no-zenoh``.  Process helpers (:func:`start_group`, :func:`stop_group`,
@@ -186,10 +191,17 @@ def judge(figures: dict[str, Any]) -> dict[str, bool | None]:
 
 # =========================================================================== in process
 def bench_inprocess(gains_path: Path, steps: int, scenario: str = "paper",
-                    pin_cpu: bool = True) -> dict[str, Any]:
-    """Step compute (us per step) and in-process throughput (x real time) on one CPU."""
+                    pin_cpu: bool = True, repeat: int = 3) -> dict[str, Any]:
+    """Step compute (us per step) and in-process throughput (x real time) on one CPU.
+
+    The throughput figure is the compiled engine (:mod:`tools.fastloop`, best of
+    ``repeat`` runs after one warm-up that loads or compiles it); the Python loop
+    (:mod:`tools.inprocess`, wire and direct modes) gives the per-step compute times and
+    its own throughput figures for comparison.
+    """
     from design.gains import load as load_gains
     from plant_sim.scenario import load_scenario
+    from tools.fastloop import FastLoop
     from tools.inprocess import CoreFactory, InProcessLoop
 
     gains = load_gains(gains_path)
@@ -197,38 +209,51 @@ def bench_inprocess(gains_path: Path, steps: int, scenario: str = "paper",
     # The scenario's own duration, or longer/shorter to give ``steps`` steps (the faults and
     # the reference schedule keep their times).
     sc = base.with_overrides(duration_s=round(steps * base.rates.tick_us * 1e-6, 6))
+    x0 = np.asarray(sc.initial_estimate, dtype=float)
     affinity = None
     if pin_cpu and hasattr(os, "sched_setaffinity"):
         affinity = os.sched_getaffinity(0)
         os.sched_setaffinity(0, {min(affinity)})
     try:
         factory = CoreFactory(gains)
-        core = factory(np.asarray(sc.initial_estimate, dtype=float), True)
         prev = logging.getLogger("companion").level
         logging.getLogger("companion").setLevel(logging.ERROR)  # the clamp warnings
         try:
-            res = InProcessLoop(sc, gains, core, wire=True, record=False).run()
+            res = InProcessLoop(sc, gains, factory(x0, True), wire=True, record=False).run()
             # The same run without the MAVLink byte layer (tools.inprocess wire=False): how
             # much of a tick the encode/parse of the datagrams costs.
-            direct = InProcessLoop(sc, gains, factory(np.asarray(sc.initial_estimate,
-                                                                 dtype=float), True),
-                                   wire=False, record=False).run()
+            direct = InProcessLoop(sc, gains, factory(x0, True), wire=False,
+                                   record=False).run()
+            t0 = time.perf_counter()
+            FastLoop(sc, gains, factory(x0, True)).run(max_ticks=10)   # load / compile
+            load_s = time.perf_counter() - t0
+            fast = [FastLoop(sc, gains, factory(x0, True)).run() for _ in range(max(repeat, 1))]
         finally:
             logging.getLogger("companion").setLevel(prev)
     finally:
         if affinity is not None:
             os.sched_setaffinity(0, affinity)
+    same = all(f.state == res.state and f.source == res.source
+               and np.array_equal(f.position, fast[0].position) for f in fast)
+    best = min(fast, key=lambda f: f.wall_s)
+    one_cpu = affinity is not None
     step = dist(res.compute_us)
-    speed = res.speed
     return {"step_compute_us": {**step, "scenario": sc.name, "steps": res.ticks},
             "step_compute_cpu_us": {**dist(res.compute_cpu_us), "clock": "thread CPU time"},
-            "inprocess_x_real_time": {"median": speed, "p99": None, "sim_s": res.sim_s,
-                                      "wall_s": res.wall_s, "one_cpu": affinity is not None,
-                                      "scenario": sc.name},
+            "inprocess_x_real_time": {"median": best.speed, "p99": None, "sim_s": best.sim_s,
+                                      "wall_s": best.wall_s, "one_cpu": one_cpu,
+                                      "scenario": sc.name, "engine": "tools.fastloop",
+                                      "runs_s": [round(f.wall_s, 4) for f in fast],
+                                      "load_s": round(load_s, 2),
+                                      "same_diagnoses_as_python_loop": same},
+            "inprocess_python_x_real_time": {"median": res.speed, "p99": None,
+                                             "sim_s": res.sim_s, "wall_s": res.wall_s,
+                                             "one_cpu": one_cpu, "scenario": sc.name,
+                                             "engine": "tools.inprocess (wire)"},
             "inprocess_direct_x_real_time": {"median": direct.speed, "p99": None,
                                              "sim_s": direct.sim_s, "wall_s": direct.wall_s,
-                                             "one_cpu": affinity is not None,
-                                             "scenario": sc.name},
+                                             "one_cpu": one_cpu, "scenario": sc.name,
+                                             "engine": "tools.inprocess (direct)"},
             "_inprocess_notes": {"clamped_commands": res.clamped, "rejected": res.rejected,
                                  "estimates_finite": res.finite}}
 
@@ -425,7 +450,8 @@ def table(res: dict[str, Any]) -> str:
               else bool(met["loopback_latency_ms"] and met.get("loopback_latency_ms.p99"))),
              ("lockstep_x_real_time", "x", ">= 10", met.get("lockstep_x_real_time")),
              ("inprocess_x_real_time", "x", ">= 200", met.get("inprocess_x_real_time")),
-             ("inprocess_direct_x_real_time", "x", "(no byte layer)", None)]
+             ("inprocess_python_x_real_time", "x", "(Python loop)", None),
+             ("inprocess_direct_x_real_time", "x", "(Python, no bytes)", None)]
     for name, unit, target, ok in specs:
         f = res.get(name)
         if not f:
@@ -463,6 +489,8 @@ def build_parser() -> argparse.ArgumentParser:
                     help="no process benchmarks (loopback latency, lockstep)")
     ap.add_argument("--no-zenoh", action="store_true", help="companion processes without Zenoh")
     ap.add_argument("--no-pin", action="store_true", help="do not pin the in-process run to one CPU")
+    ap.add_argument("--inprocess-repeat", type=int, default=3,
+                    help="runs of the compiled in-process engine (the best counts)")
     ap.add_argument("--json", action="store_true", help="one JSON object keyed by figure name")
     ap.add_argument("--log-level", default="WARNING", help="logging level")
     return ap
@@ -475,7 +503,8 @@ def run_all(args: argparse.Namespace) -> dict[str, Any]:
         log.info("design benchmark (clarabel and SCS, %d run(s) each)", args.design_repeat)
         res.update(bench_design(args.airframe, args.design_repeat))
     log.info("in-process: %d steps of %s", args.steps, args.scenario)
-    res.update(bench_inprocess(args.gains, args.steps, args.scenario, not args.no_pin))
+    res.update(bench_inprocess(args.gains, args.steps, args.scenario, not args.no_pin,
+                               args.inprocess_repeat))
     if not args.skip_processes:
         log.info("loopback latency: %d ticks against a companion process", args.latency_ticks)
         res.update(bench_loopback(args.gains, args.latency_ticks, args.scenario,
