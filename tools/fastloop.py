@@ -237,21 +237,23 @@ class FastLoop:
             from plant_sim.errors import CommandError
             raise CommandError(f"tick {int(flags[2])}: the compiled core sent a command the "
                                "plant rejects (the Python core clamps the same command)")
-        names = source_names(core)
-        states: list[str] = []
-        sensors: list[str | None] = []
-        sources: list[str] = []
-        t_s = np.empty(n)
-        prev = ("nominal", None, "nominal")
-        for k, (tu, c0, c1, c2, no_set) in enumerate(zip(t_us.tolist(), *codes.T.tolist())):
-            if no_set:   # tools.inprocess: the previous step's diagnosis, t_us * 1e-6
-                t_s[k] = tu * 1e-6
-            else:
-                t_s[k] = tu / 1e6
-                prev = (STATE_CODES[c0], None if c1 < 0 else SENSOR_CODES[c1], names[c2])
-            states.append(prev[0])
-            sensors.append(prev[1])
-            sources.append(prev[2])
+        # Codes -> names by table look-up (a Python loop over the ticks would cost several
+        # per cent of a run); a tick without a set repeats the previous diagnosis.
+        no_set = codes[:, 3] != 0
+        t_s = t_us / 1e6                                  # MeasurementSet.t_s
+        if no_set.any():
+            t_s[no_set] = t_us[no_set] * 1e-6             # tools.inprocess's time of such a tick
+            # The row of the last tick with a set (-1 before the first: nominal, nominal).
+            last = np.maximum.accumulate(np.where(no_set, -1, np.arange(n)))
+            have = last >= 0
+            codes[have, :3] = codes[last[have], :3]
+            codes[~have, :3] = (STATE_CODES.index("nominal"), -1, 0)
+        state_of = np.array(STATE_CODES, dtype=object)
+        sensor_of = np.array(SENSOR_CODES + (None,), dtype=object)   # code -1 -> None
+        source_of = np.array(source_names(core), dtype=object)
+        states = state_of[codes[:, 0]].tolist()
+        sensors = sensor_of[codes[:, 1]].tolist()
+        sources = source_of[codes[:, 2]].tolist()
         wall = time.perf_counter() - t0
         return LoopResult(
             scenario=sc.name, seed=sc.seed, t_s=t_s, state=states, sensor=sensors,
