@@ -1,0 +1,107 @@
+"""The compiled closed loop of :mod:`tools.fastloop` (numba; imported on first use).
+
+A module of its own, with the kernels it calls imported at module level: numba caches a
+module-level function in ``__pycache__`` (a closure built at run time would be compiled
+again in every process).
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+from numba import njit
+
+from companion.assembly_kernels import assemble_step
+from companion.core_kernels import core_propagate, core_step
+from plant_sim import kernels as pk
+from plant_sim.sensor_kernels import sensor_step
+from plant_sim.sensors import N_REC
+
+S_X, S_UNOW = pk.S_X, pk.S_UNOW
+C_HAS_DIST, C_EVERY, C_STEP0, C_NEXT_ROW, C_N_STEPS = (
+    pk.C_HAS_DIST, pk.C_EVERY, pk.C_STEP0, pk.C_NEXT_ROW, pk.C_N_STEPS)
+plant_tick = pk.plant_tick
+
+
+#: Return codes of :func:`run` (0: ran to the end).
+OK, BAD_COMMAND = 0, 1
+
+
+@njit(cache=True)
+def run(n: int, tick_us: int, steps_per_tick: int, has_dist: bool, every: int,
+        st: np.ndarray, prm: np.ndarray, rows: np.ndarray, ctl: np.ndarray,
+        sens: Any, asm: Any, core: Any, ref_t: np.ndarray, ref_v: np.ndarray,
+        n_faults: int, lo: float, hi: float, c_init: np.ndarray,
+        out_t_us: np.ndarray, out_codes: np.ndarray, out_pos: np.ndarray,
+        out_ref: np.ndarray, rejected: np.ndarray,
+        flags: np.ndarray) -> int:  # pragma: no cover (compiled)
+    """Run ``n`` ticks, writing the per-tick outputs; 0, or 1 for a rejected command.
+
+    ``out_codes[k]``: state, sensor, source codes and 1 if tick k assembled no set
+    (the command is then held, as the Python loop's ``apply(None)``).  ``flags``: [0] 1
+    if an estimate fed to the tracker was non-finite, [1] commands clamped by the core's
+    wire guard, [2] the tick of a rejected command.  ``c_init``: the plant's initial
+    (hover) command, held if the first tick has no set.
+    """
+    x = np.empty(12)
+    U = np.empty(4)
+    rec = np.empty(N_REC)
+    due = np.zeros(3, dtype=np.bool_)
+    active = np.zeros(max(n_faults, 1), dtype=np.int64)
+    y = np.empty(14)
+    valid = np.zeros(14, dtype=np.bool_)
+    motors = np.empty(4)
+    xsrc = np.empty(12)
+    codes = np.zeros(4, dtype=np.int64)
+    c = c_init.copy()
+    ctl[C_HAS_DIST] = 1 if has_dist else 0
+    ctl[C_EVERY] = every
+    ctl[C_N_STEPS] = steps_per_tick
+    next_row = 0
+    for k in range(n):
+        t_us = k * tick_us
+        for i in range(12):
+            x[i] = st[S_X + i]
+        for i in range(4):
+            U[i] = st[S_UNOW + i]
+        for i in range(4):
+            out_pos[k, i] = x[i]
+        bits = sensor_step(k, t_us, x, U, sens, rec, due, active)
+        inv = assemble_step(t_us, rec, due, bits, asm, y, valid, rejected)
+        if inv < 0:
+            # No measurement set this tick: no core step, the command is held.
+            out_t_us[k] = t_us
+            out_codes[k, 3] = 1
+            t_s = t_us * 1e-6                 # tools.inprocess's time of such a tick
+        else:
+            set_t_us = asm.set_t_us[0]
+            out_t_us[k] = set_t_us
+            t_s = set_t_us / 1e6              # MeasurementSet.t_s
+        # ReferenceSchedule.at: the entry in force at t_s (the first before the start).
+        j = max(np.searchsorted(ref_t, t_s, side="right") - 1, 0)
+        for i in range(4):
+            out_ref[k, i] = ref_v[j, i]
+        if inv >= 0:
+            core_step(t_s, y, valid, out_ref[k], inv, core, motors, xsrc, codes)
+            core_propagate(core)
+            for i in range(12):
+                if not np.isfinite(xsrc[i]):
+                    flags[0] = 1
+            flags[1] += codes[3]
+            out_codes[k, 0] = codes[0]
+            out_codes[k, 1] = codes[1]
+            out_codes[k, 2] = codes[2]
+            # HIL_ACTUATOR_CONTROLS carries float32; the plant validates what it decodes
+            # (plant_sim.physics.validate_command: finite, and in [0, 1] unless the
+            # airframe ignores saturation: lo, hi = -inf, inf).
+            for i in range(4):
+                c[i] = np.float64(np.float32(motors[i]))
+                if not (np.isfinite(c[i]) and lo <= c[i] <= hi):
+                    flags[2] = k
+                    return BAD_COMMAND
+        ctl[C_STEP0] = k * steps_per_tick
+        ctl[C_NEXT_ROW] = next_row
+        next_row = plant_tick(st, prm, rows, ctl, c[0], c[1], c[2], c[3])
+    return OK
+
