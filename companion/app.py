@@ -685,26 +685,39 @@ class CompanionApp:
         self.housekeeping(time.monotonic())  # HEARTBEAT first: announces us to the plant
         next_hk = time.monotonic() + 0.05
         steplog = self.steplog
+        poll = self._poll_sets
         while self.stop_reason is None:
             timeout = max(0.0, min(0.05, next_hk - time.monotonic()))
             if steplog is not None and steplog.pending:
                 # Idle work: format one queued log row when no input is waiting (in
                 # lockstep, while the plant integrates), never ahead of a sensor set.
-                msgs = self.link.poll(0.0)
-                if not msgs:
+                sets = poll(0.0)
+                if not sets:
                     steplog.drain(1)
-                    msgs = self.link.poll(0.0) if steplog.pending else self.link.poll(timeout)
+                    sets = poll(0.0) if steplog.pending else poll(timeout)
             else:
-                msgs = self.link.poll(timeout)
-            for msg in msgs:
-                for ms in self.asm.ingest(msg):
-                    self.on_set(ms)
+                sets = poll(timeout)
+            for ms in sets:
+                self.on_set(ms)
             now = time.monotonic()
             if now >= next_hk:
                 next_hk = now + 0.05
                 self.housekeeping(now)
         log.info("stopping: %s", self.stop_reason)
         return self.stop_reason
+
+    def _poll_sets(self, timeout_s: float) -> list[MeasurementSet]:
+        """Wait up to ``timeout_s`` for input; the measurement sets it completes, in order.
+
+        A link with ``poll_sets`` (:class:`companion.link.MavlinkEndpoint`) assembles each
+        datagram itself (the plant's usual datagram without message objects); any other
+        link's messages go through the assembler one by one -- the same sets either way.
+        """
+        poll_sets = getattr(self.link, "poll_sets", None)
+        if poll_sets is not None:
+            return poll_sets(timeout_s, self.asm)
+        ingest = self.asm.ingest
+        return [ms for msg in self.link.poll(timeout_s) for ms in ingest(msg)]
 
     def request_stop(self, reason: str) -> None:
         """Ask :meth:`run` to return (safe from a signal handler)."""

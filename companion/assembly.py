@@ -40,14 +40,18 @@ Rules (the contract with the plant is ``notes/INTERFACES.md``):
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass, field
+from operator import itemgetter
 from typing import Any, Final
 
 import numpy as np
+from pymavlink.dialects.v20 import common as _dialect
 
 from design.conventions import (DEFAULT_EARTH_FIELD_ENU_G, MS_PER_S, US_PER_S,
                                 attitude_ned_to_enu, frd_to_flu, heading_from_mag, ned_to_enu,
                                 rates_frd_to_flu)
+from design.mavlink_wire import Frame, wire_index
 from design.measurements import CHANNEL_INDEX, CHANNELS, N_CHANNEL, sensors
 
 # --------------------------------------------------------------------------- reasons
@@ -171,6 +175,10 @@ def _bad(value: float, limit: float) -> str | None:
 
 _S_CHANNELS = {s: tuple(i for i, c in enumerate(CHANNELS) if c.sensor == s)
                for s in sensors()}
+#: (sensor, getter of its channels' valid flags as a tuple): True in it <=> the sensor has a
+#: valid channel (a one-channel sensor's getter repeats the channel to give a tuple too).
+_S_FRESH: Final = tuple((s, itemgetter(*chans) if len(chans) > 1 else itemgetter(chans[0], chans[0]))
+                        for s, chans in _S_CHANNELS.items())
 
 
 def _axis_map(convert: Any) -> tuple[tuple[int, float], ...]:
@@ -199,6 +207,44 @@ _IPSI, _ITHETA, _IPHI = CHANNEL_INDEX["psi"], CHANNEL_INDEX["theta"], CHANNEL_IN
 _IU, _IV, _IW = CHANNEL_INDEX["u"], CHANNEL_INDEX["v"], CHANNEL_INDEX["w"]
 _IP, _IQ, _IR = CHANNEL_INDEX["p"], CHANNEL_INDEX["q"], CHANNEL_INDEX["r"]
 _IBARO, _IMAG = CHANNEL_INDEX["z_baro"], CHANNEL_INDEX["psi_mag"]
+_ATT_CHANNELS: Final = (_IPSI, _ITHETA, _IPHI)     # from yaw, pitch, roll
+_GYRO_CHANNELS: Final = (_IP, _IQ, _IR)            # from the FLU rates
+#: LOCAL_POSITION_NED steps: (index into (x, y, z, vx, vy, vz), sign, channel, field name,
+#: velocity?) -- positions then velocities, each in ENU component order.
+_LPN_STEPS: Final = tuple(
+    (j + 3 * block, sign, ch, names[j], block == 1)
+    for block, (names, chans) in enumerate(((("x", "y", "z"), (_IX, _IY, _IZ)),
+                                            (("vx", "vy", "vz"), (_IU, _IV, _IW))))
+    for (j, sign), ch in zip(NED_TO_ENU_MAP, chans))
+
+# --------------------------------------------------------------------------- plain datagrams
+# Positions of the fields in the payload tuples of design.mavlink_wire.scan (pymavlink's
+# wire layout, through wire_index), for Assembler.ingest_plain.
+_CLS_HB = _dialect.MAVLink_heartbeat_message
+_CLS_LPN = _dialect.MAVLink_local_position_ned_message
+_CLS_ATT = _dialect.MAVLink_attitude_message
+_CLS_IMU = _dialect.MAVLink_highres_imu_message
+_CLS_MARKER = _dialect.MAVLink_system_time_message
+_W_HB, _W_LPN, _W_ATT, _W_IMU, _W_MARKER = (
+    wire_index(c) for c in (_CLS_HB, _CLS_LPN, _CLS_ATT, _CLS_IMU, _CLS_MARKER))
+_ID_HB, _ID_LPN, _ID_ATT, _ID_IMU, _ID_MARKER = (
+    c.id for c in (_CLS_HB, _CLS_LPN, _CLS_ATT, _CLS_IMU, _CLS_MARKER))
+#: sensor message id -> (type name, position of its stamp: time_usec for HIGHRES_IMU (us),
+#: else time_boot_ms (ms)).
+_PLAIN_SENSORS: Final[dict[int, tuple[str, int]]] = {
+    _ID_LPN: (_CLS_LPN.msgname, _W_LPN["time_boot_ms"]),
+    _ID_ATT: (_CLS_ATT.msgname, _W_ATT["time_boot_ms"]),
+    _ID_IMU: (_CLS_IMU.msgname, _W_IMU["time_usec"]),
+}
+assert tuple(n for n, _ in _PLAIN_SENSORS.values()) == (
+    "LOCAL_POSITION_NED", "ATTITUDE", "HIGHRES_IMU") and _CLS_MARKER.msgname == MARKER_MESSAGE
+_HB_STATUS: Final = _W_HB["system_status"]
+_MARKER_MS: Final = _W_MARKER["time_boot_ms"]
+_GET_LPN: Final = itemgetter(*(_W_LPN[n] for n in ("x", "y", "z", "vx", "vy", "vz")))
+_GET_ATT: Final = itemgetter(*(_W_ATT[n] for n in ("roll", "pitch", "yaw")))
+_GET_GYRO: Final = itemgetter(*(_W_IMU[n] for n in ("xgyro", "ygyro", "zgyro")))
+_GET_MAG: Final = itemgetter(*(_W_IMU[n] for n in ("xmag", "ymag", "zmag")))
+_IMU_UPD, _IMU_ALT = _W_IMU["fields_updated"], _W_IMU["pressure_alt"]
 
 
 class Assembler:
@@ -225,6 +271,8 @@ class Assembler:
         self._hold: list[float] = hold.tolist()
         self._y: list[float] = [0.0] * N_CHANNEL
         self._valid: list[bool] = [False] * N_CHANNEL
+        self._plant_src = (self.cfg.plant_sysid, self.cfg.plant_compid)
+        self._jump_ms = self.cfg.max_forward_jump_s * MS_PER_S
         self.reset_time_base()
 
     # ------------------------------------------------------------------ state
@@ -317,11 +365,14 @@ class Assembler:
             self._open(key, t_us)
         if mtype == "HIGHRES_IMU":
             self._pending_t_us = t_us  # the finest stamp of the tick: answer with it
-            self._take_imu(msg)
+            m = msg
+            self._take_imu(m.fields_updated, (m.xgyro, m.ygyro, m.zgyro),
+                           (m.xmag, m.ymag, m.zmag), m.pressure_alt)
         elif mtype == "LOCAL_POSITION_NED":
-            self._take_local_position(msg)
+            m = msg
+            self._take_local_position((m.x, m.y, m.z, m.vx, m.vy, m.vz))
         else:
-            self._take_attitude(msg, t_us)
+            self._take_attitude(msg.roll, msg.pitch, msg.yaw, t_us)
         self._pending_msgs.append(mtype)
         self.accepted[mtype] = self.accepted.get(mtype, 0) + 1
         return out
@@ -329,6 +380,88 @@ class Assembler:
     def flush(self) -> MeasurementSet | None:
         """Close the pending set without a marker (e.g. at shutdown); None if there is none."""
         return self._emit("flush") if self._pending_ms is not None else None
+
+    def ingest_plain(self, frames: Sequence[Frame]) -> list[MeasurementSet] | None:
+        """Take one datagram's packets (:func:`design.mavlink_wire.scan`) when it is one set.
+
+        The usual lockstep datagram -- [HEARTBEAT], then LOCAL_POSITION_NED, ATTITUDE,
+        HIGHRES_IMU (each at most once, any order), then the SYSTEM_TIME marker, all from
+        the plant, all with the marker's stamp key, no pending set, every stamp newer than
+        the last of its type and within ``max_forward_jump_s`` -- is taken straight from the
+        payload tuples: the same field validation, conversion, holds and counters as
+        :meth:`ingest` of each decoded message in turn (the per-message ``_take_*`` and
+        :meth:`_emit` are shared), without building message objects or re-checking each
+        stamp.  Returns the one set it closes.  Anything else returns None *without
+        changing any state*: the caller then decodes the datagram and calls :meth:`ingest`
+        per message, which classifies it as always.  Packet framing, CRC, signing and
+        MAVLink 1 are the caller's to have checked (``scan`` accepts only unsigned v2).
+        """
+        n = len(frames)
+        if (n == 0 or self._pending_ms is not None or self._jump_ms < 0.0
+                or frames[-1][0] != _ID_MARKER):
+            return None
+        src = self._plant_src
+        marker = frames[-1]
+        if (marker[1], marker[2]) != src:
+            return None
+        key = int(marker[3][_MARKER_MS])
+        t_marker = key * 1000
+        last_t = self._last_t_us
+        last_em = self._last_emitted_ms
+        # _check_time's rules for every message of the set at once: with no set pending
+        # and one key, "stale" and "out_of_range" depend on the key only; "duplicate" and
+        # "backwards" on each type's last stamp.  Any of them: the per-message path.
+        if last_em is not None and (key <= last_em or (key - last_em) > self._jump_ms):
+            return None
+        lt = last_t.get(MARKER_MESSAGE)
+        if lt is not None and t_marker <= lt:
+            return None
+        first = 0
+        heartbeat = None
+        if frames[0][0] == _ID_HB and n > 1:
+            heartbeat = frames[0]
+            if (heartbeat[1], heartbeat[2]) != src:
+                return None
+            first = 1
+        taken: list[tuple[str, int, tuple]] = []
+        seen = set()
+        for k in range(first, n - 1):
+            f = frames[k]
+            kind = _PLAIN_SENSORS.get(f[0])
+            if kind is None or f[0] in seen or (f[1], f[2]) != src:
+                return None
+            seen.add(f[0])
+            mtype, stamp = kind
+            t_us = int(f[3][stamp])
+            if f[0] != _ID_IMU:
+                t_us *= 1000
+            if t_us // 1000 != key:
+                return None
+            lt = last_t.get(mtype)
+            if lt is not None and t_us <= lt:
+                return None
+            taken.append((mtype, t_us, f[3]))
+        # From here on the outcome is that of ingest() per message: no more fall-backs.
+        if heartbeat is not None:
+            self.stats["heartbeats"] += 1
+            self.plant_finished = int(heartbeat[3][_HB_STATUS]) == _MAV_STATE_POWEROFF
+        self._open(key, taken[0][1] if taken else t_marker)
+        accepted = self.accepted
+        for mtype, t_us, v in taken:
+            last_t[mtype] = t_us
+            if mtype == "HIGHRES_IMU":
+                self._pending_t_us = t_us  # the finest stamp of the tick: answer with it
+                self._take_imu(v[_IMU_UPD], _GET_GYRO(v), _GET_MAG(v), v[_IMU_ALT])
+            elif mtype == "LOCAL_POSITION_NED":
+                self._take_local_position(_GET_LPN(v))
+            else:
+                roll, pitch, yaw = _GET_ATT(v)
+                self._take_attitude(roll, pitch, yaw, t_us)
+            self._pending_msgs.append(mtype)
+            accepted[mtype] = accepted.get(mtype, 0) + 1
+        last_t[MARKER_MESSAGE] = t_marker
+        accepted[MARKER_MESSAGE] = accepted.get(MARKER_MESSAGE, 0) + 1
+        return [self._emit("marker")]
 
     # ------------------------------------------------------------------ time stamps
     def _check_time(self, mtype: str, t_us: int) -> bool:
@@ -368,26 +501,43 @@ class Assembler:
         self.counters.count(reason, f"{mtype}.{name}")
         return False
 
-    def _take_local_position(self, m: Any) -> None:
+    def _store3(self, ok0: bool, ok1: bool, ok2: bool, chans: tuple[int, int, int],
+                v0: float, v1: float, v2: float) -> None:
+        """Channels ``chans`` of the set take v0, v1, v2 (and turn valid) where ok."""
+        y, valid = self._y, self._valid
+        c0, c1, c2 = chans
+        if ok0:
+            y[c0] = v0
+            valid[c0] = True
+        if ok1:
+            y[c1] = v1
+            valid[c1] = True
+        if ok2:
+            y[c2] = v2
+            valid[c2] = True
+
+    def _take_local_position(self, vals: Sequence[Any]) -> None:
+        """LOCAL_POSITION_NED ``vals`` = (x, y, z, vx, vy, vz): NED, m and m/s."""
         lim = self.cfg.limits
         mt = "LOCAL_POSITION_NED"
-        y, valid = self._y, self._valid
-        for names, vals, limit, chans in (
-                (("x", "y", "z"), (m.x, m.y, m.z), lim.position_m, (_IX, _IY, _IZ)),
-                (("vx", "vy", "vz"), (m.vx, m.vy, m.vz), lim.velocity_m_s, (_IU, _IV, _IW))):
-            # ENU component k comes from one NED field (conventions' flip, NED_TO_ENU_MAP):
-            # a bad field invalidates only the channel it feeds.
-            for (j, sign), ch in zip(NED_TO_ENU_MAP, chans):
-                v = float(vals[j])
-                # v - v == 0 <=> finite; anything else takes _field_ok's counting path.
-                if (v - v == 0.0 and abs(v) <= limit) or self._field_ok(mt, names[j], v, limit):
-                    y[ch] = sign * v
-                    valid[ch] = True
+        y, valid, field_ok = self._y, self._valid, self._field_ok
+        lp, lv = lim.position_m, lim.velocity_m_s
+        # ENU component k comes from one NED field (conventions' flip, NED_TO_ENU_MAP): a
+        # bad field invalidates only the channel it feeds.  Positions first, each triple in
+        # ENU order (the order rejections are counted in).
+        for j, sign, ch, name, is_vel in _LPN_STEPS:
+            v = float(vals[j])
+            limit = lv if is_vel else lp
+            # v - v == 0 <=> finite; anything else takes _field_ok's counting path.
+            if (v - v == 0.0 and abs(v) <= limit) or field_ok(mt, name, v, limit):
+                y[ch] = sign * v
+                valid[ch] = True
 
-    def _take_attitude(self, m: Any, t_us: int) -> None:
+    def _take_attitude(self, roll: float, pitch: float, yaw: float, t_us: int) -> None:
+        """ATTITUDE roll, pitch, yaw (rad, NED/FRD Euler angles) of stamp ``t_us`` (us)."""
         lim = self.cfg.limits
         mt = "ATTITUDE"
-        roll, pitch, yaw = float(m.roll), float(m.pitch), float(m.yaw)
+        roll, pitch, yaw = float(roll), float(pitch), float(yaw)
         # Fast accept (finite and in range), else _field_ok counts the reason.
         lr, lp, ly = lim.roll_rad, lim.pitch_rad, lim.yaw_rad
         ok_r = ((roll - roll == 0.0 and abs(roll) <= lr)
@@ -399,48 +549,49 @@ class Assembler:
         psi, theta, phi = attitude_ned_to_enu(roll if ok_r else 0.0, pitch if ok_p else 0.0,
                                               yaw if ok_y else 0.0)
         # roll is phi, pitch is theta, yaw is psi (by name); conventions owns the signs.
-        for ok, ch, v in ((ok_y, _IPSI, psi), (ok_p, _ITHETA, theta), (ok_r, _IPHI, phi)):
-            if ok:
-                self._y[ch] = v
-                self._valid[ch] = True
+        self._store3(ok_y, ok_p, ok_r, _ATT_CHANNELS, psi, theta, phi)
         if ok_r and ok_p:
             self._pending_att_ok = True
             self._last_att = (t_us, theta, phi)
 
-    def _take_imu(self, m: Any) -> None:
+    def _take_imu(self, fields_updated: int, gyro: Sequence[Any], mag: Sequence[Any],
+                  pressure_alt: Any) -> None:
+        """HIGHRES_IMU: ``gyro`` (x, y, z) rad/s FRD, ``mag`` (x, y, z) gauss FRD,
+        ``pressure_alt`` m AMSL; ``fields_updated`` says which are fresh."""
         lim = self.cfg.limits
         mt = "HIGHRES_IMU"
-        upd = int(m.fields_updated) if self.cfg.respect_fields_updated else 0xFFFF
+        field_ok, y, valid = self._field_ok, self._y, self._valid
+        upd = int(fields_updated) if self.cfg.respect_fields_updated else 0xFFFF
         # gyro -> p, q, r
-        g = (float(m.xgyro), float(m.ygyro), float(m.zgyro))
-        fresh = (bool(upd & _UPD_XGYRO), bool(upd & _UPD_YGYRO), bool(upd & _UPD_ZGYRO))
+        gx, gy, gz = float(gyro[0]), float(gyro[1]), float(gyro[2])
+        fx, fy, fz = bool(upd & _UPD_XGYRO), bool(upd & _UPD_YGYRO), bool(upd & _UPD_ZGYRO)
         lg = lim.gyro_rad_s
-        ok = [f and ((v - v == 0.0 and abs(v) <= lg) or self._field_ok(mt, n, v, lg))
-              for f, n, v in zip(fresh, ("xgyro", "ygyro", "zgyro"), g)]
-        self.stats["not_updated"] += 3 - sum(fresh)
-        flu = rates_frd_to_flu(g[0] if ok[0] else 0.0, g[1] if ok[1] else 0.0,
-                               g[2] if ok[2] else 0.0)
-        for o, ch, v in zip(ok, (_IP, _IQ, _IR), flu):
-            if o:
-                self._y[ch] = v
-                self._valid[ch] = True
+        ok_x = fx and ((gx - gx == 0.0 and abs(gx) <= lg) or field_ok(mt, "xgyro", gx, lg))
+        ok_y = fy and ((gy - gy == 0.0 and abs(gy) <= lg) or field_ok(mt, "ygyro", gy, lg))
+        ok_z = fz and ((gz - gz == 0.0 and abs(gz) <= lg) or field_ok(mt, "zgyro", gz, lg))
+        self.stats["not_updated"] += 3 - (fx + fy + fz)
+        self._store3(ok_x, ok_y, ok_z, _GYRO_CHANNELS,
+                     *rates_frd_to_flu(gx if ok_x else 0.0, gy if ok_y else 0.0,
+                                       gz if ok_z else 0.0))
         # magnetometer -> psi_mag (computed at emit, needs the attitude of the set)
         if (upd & _UPD_MAG) == _UPD_MAG:
-            mag = (float(m.xmag), float(m.ymag), float(m.zmag))
+            m = (float(mag[0]), float(mag[1]), float(mag[2]))
             lm = lim.mag_gauss
-            oks = [(v - v == 0.0 and abs(v) <= lm) or self._field_ok(mt, n, v, lm)
-                   for n, v in zip(("xmag", "ymag", "zmag"), mag)]
-            if all(oks):
-                v = tuple(sign * mag[j] for j, sign in FRD_TO_FLU_MAP)
-                if math.sqrt(mag[0] ** 2 + mag[1] ** 2 + mag[2] ** 2) < lim.mag_min_norm_gauss:
+            # every axis is checked (and counted), not only up to the first bad one
+            ok0 = (m[0] - m[0] == 0.0 and abs(m[0]) <= lm) or field_ok(mt, "xmag", m[0], lm)
+            ok1 = (m[1] - m[1] == 0.0 and abs(m[1]) <= lm) or field_ok(mt, "ymag", m[1], lm)
+            ok2 = (m[2] - m[2] == 0.0 and abs(m[2]) <= lm) or field_ok(mt, "zmag", m[2], lm)
+            if ok0 and ok1 and ok2:
+                (j0, s0), (j1, s1), (j2, s2) = FRD_TO_FLU_MAP
+                if math.sqrt(m[0] ** 2 + m[1] ** 2 + m[2] ** 2) < lim.mag_min_norm_gauss:
                     self.counters.count("out_of_range", f"{mt}.mag_norm")
                 else:
-                    self._pending_mag = v
+                    self._pending_mag = (s0 * m[j0], s1 * m[j1], s2 * m[j2])
         else:
             self.stats["not_updated"] += 1
         # barometer -> z_baro
         if upd & _UPD_PRESSURE_ALT:
-            alt = float(m.pressure_alt)
+            alt = float(pressure_alt)
             lo, hi = lim.pressure_alt_m
             if not math.isfinite(alt):
                 self.counters.count("non_finite", f"{mt}.pressure_alt")
@@ -449,8 +600,8 @@ class Assembler:
             else:
                 if self._home_alt_m is None:
                     self._home_alt_m = alt - self.cfg.z_init_m
-                self._y[_IBARO] = alt - self._home_alt_m
-                self._valid[_IBARO] = True
+                y[_IBARO] = alt - self._home_alt_m
+                valid[_IBARO] = True
         else:
             self.stats["not_updated"] += 1
 
@@ -471,27 +622,24 @@ class Assembler:
                                                   self.cfg.earth_field_enu_g)
                 self._valid[_IMAG] = True
         vl = self._valid
-        hold, yl = self._hold, self._y
-        for i in range(N_CHANNEL):
-            if vl[i]:
-                hold[i] = yl[i]
+        hold = self._hold = [y if v else h for y, v, h in zip(self._y, vl, self._hold)]
         if self._first_set_s is None:
             self._first_set_s = t_s
+        first = self._first_set_s
         invalid: list[str] = []
         last_s = self._sensor_last_s
         timeout = self.cfg.sensor_timeout_s
-        for s, chans in _S_CHANNELS.items():
-            for c in chans:
-                if vl[c]:
-                    last_s[s] = t_s
-                    break
+        for s, fresh in _S_FRESH:
+            if True in fresh(vl):
+                last_s[s] = t_s
             last = last_s[s]
-            since = last if last is not None else self._first_set_s
-            if t_s - since > timeout:
+            if t_s - (last if last is not None else first) > timeout:
                 invalid.append(s)
-        ms = MeasurementSet(t_us=t_us, t_s=t_s, key_ms=self._pending_ms, y=np.array(hold),
-                            valid=np.array(vl, dtype=bool), messages=tuple(self._pending_msgs),
-                            closed_by=closed_by, invalid_sensors=tuple(invalid))
+        # positional, in field order: t_us, t_s, key_ms, y, valid, messages, closed_by,
+        # invalid_sensors (keywords cost about a microsecond per set)
+        ms = MeasurementSet(t_us, t_s, self._pending_ms, np.array(hold),
+                            np.array(vl, dtype=bool), tuple(self._pending_msgs), closed_by,
+                            tuple(invalid))
         self.stats["sets"] += 1
         self.plant_finished = False
         if not any(vl):

@@ -31,7 +31,7 @@ from typing import Any, Final, Sequence
 from pymavlink import mavutil
 from pymavlink.dialects.v20 import common as mavlink2
 
-from companion.assembly import RejectCounters
+from companion.assembly import Assembler, MeasurementSet, RejectCounters
 from design import mavlink_wire as _wire
 from design.errors import SigningKeyError  # noqa: F401  (re-exported: callers catch it here)
 from design.mavlink_signing import (check_signature_first, configure_signing,  # noqa: F401
@@ -97,6 +97,40 @@ class Decoder:
             fast = fast_parse(self.mav, bytes(data))
             if fast is not None:
                 return fast
+        return self._parse(data, datagram)
+
+    def feed_sets(self, data: bytes, assembler: Assembler) -> list[MeasurementSet]:
+        """One UDP datagram -> the measurement sets ``assembler`` completes with it.
+
+        The same as ``assembler.ingest`` of every message :meth:`feed` returns (same sets,
+        counters, parser state), but the usual datagram -- one plant tick, unsigned,
+        well-formed -- goes from the payload bytes to the set without message objects
+        (:meth:`companion.assembly.Assembler.ingest_plain`); anything else takes
+        :meth:`feed` and :meth:`Assembler.ingest`.
+        """
+        if type(data) is not bytes:
+            data = bytes(data)
+        self.datagrams += 1
+        self.bytes += len(data)
+        mav = self.mav
+        frames = _wire.scan(data) if _wire.plain_ready(mav) else None
+        if frames is not None:
+            sets = assembler.ingest_plain(frames)
+            # The parser ends as fast_parse leaves it whichever path takes the packets.
+            msgs = _wire.messages(data, frames) if sets is None else None
+            _wire.commit(mav, len(data), len(frames))
+            if sets is not None:
+                return sets
+        else:
+            msgs = self._parse(data, True)
+        out: list[MeasurementSet] = []
+        ingest = assembler.ingest
+        for m in msgs:
+            out.extend(ingest(m))
+        return out
+
+    def _parse(self, data: bytes | bytearray, datagram: bool) -> list[Any]:
+        """pymavlink's parser on ``data`` (whatever the fast paths declined)."""
         try:
             msgs = self.mav.parse_buffer(data) or []
         except Exception as exc:  # hostile bytes must never end the process
@@ -164,6 +198,26 @@ class MavlinkEndpoint:
     def poll(self, timeout_s: float) -> list[Any]:
         """Wait up to ``timeout_s`` for data, then read every waiting datagram; decode them."""
         out: list[Any] = []
+        feed = self.decoder.feed
+        for data in self._receive(timeout_s):
+            out.extend(feed(data))
+        return out
+
+    def poll_sets(self, timeout_s: float, assembler: Assembler) -> list[MeasurementSet]:
+        """:meth:`poll`, each message through ``assembler.ingest``: the sets completed.
+
+        The same sets and counters as ingesting what :meth:`poll` returns, faster for the
+        plant's usual datagram (:meth:`Decoder.feed_sets`).
+        """
+        out: list[MeasurementSet] = []
+        feed_sets = self.decoder.feed_sets
+        for data in self._receive(timeout_s):
+            out.extend(feed_sets(data, assembler))
+        return out
+
+    def _receive(self, timeout_s: float) -> list[bytes]:
+        """Wait up to ``timeout_s`` for data, then read every waiting datagram (bytes each)."""
+        out: list[bytes] = []
         try:
             ready, _, _ = select.select([self._fd], [], [], max(timeout_s, 0.0))
         except (OSError, ValueError) as exc:
@@ -172,7 +226,7 @@ class MavlinkEndpoint:
             return out
         if not ready:
             return out
-        recv, feed = self._recv, self.decoder.feed
+        recv = self._recv
         for _ in range(self.max_datagrams):
             try:
                 data = recv()            # one datagram; empty when none is waiting
@@ -186,7 +240,7 @@ class MavlinkEndpoint:
             if type(data) is not bytes:  # pymavlink's recv may hand a bytearray or str
                 data = (bytes(data) if isinstance(data, bytearray)
                         else data.encode("latin-1"))
-            out.extend(feed(data))
+            out.append(data)
         return out
 
     # ------------------------------------------------------------------ send

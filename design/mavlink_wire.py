@@ -16,7 +16,11 @@ processes use for the plain case, as :mod:`design.mavlink_signing` owns signing:
   :data:`FAST_DECODE` types into exactly the message objects ``mav.parse_buffer`` would
   return, leaving ``mav`` in the state ``parse_buffer`` leaves it; for anything else it
   returns None without touching ``mav`` and the caller hands the datagram to pymavlink,
-  which classifies bad input (BAD_DATA reasons, counters) as it always did.
+  which classifies bad input (BAD_DATA reasons, counters) as it always did.  It is
+  :func:`scan` (framing and CRC checked, payloads unpacked, no objects), then
+  :func:`messages` (the objects) and :func:`commit` (the parser state); a consumer that
+  needs only the field values (the companion's assembler, ``companion.link.Decoder.
+  feed_sets``) takes :func:`scan`'s tuples, reading fields by :func:`wire_index`.
 
 Both handle scalar fields and fixed-length numeric arrays (e.g. HIL_ACTUATOR_CONTROLS
 ``controls``: float[16]); strings (char arrays) are left to pymavlink.  Signing is never
@@ -35,7 +39,7 @@ from __future__ import annotations
 import struct
 from collections.abc import Callable, Sequence
 from operator import itemgetter
-from typing import Any, Final
+from typing import Any, Final, NamedTuple
 
 from pymavlink.dialects.v20 import common as mavlink2
 
@@ -179,9 +183,14 @@ def _template(cls: Any) -> dict[str, Any] | None:
     return d
 
 
-#: decode(data, i, end, mlen, compat, seq, sysid, compid, crc) -> message: one packet at
-#: data[i:end] whose header and CRC were already checked.
-_Decoder = Callable[[bytes, int, int, int, int, int, int, int, int], Any]
+#: One well-formed unsigned MAVLink 2 packet of a datagram, as :func:`scan` finds it:
+#: (msgid, sysid, compid, fields, seq, compat, mlen, i, end, crc) -- ``fields`` the payload
+#: unpacked by the message's struct (wire order, arrays spread, MAVLink 2 truncation
+#: padded), the packet at ``data[i:end]``, ``mlen`` its payload length on the wire.
+Frame = tuple[int, int, int, tuple, int, int, int, int, int, int]
+
+#: decode(data, frame) -> message: the pymavlink object of one frame of ``data``.
+_Decoder = Callable[[bytes, Frame], Any]
 
 
 def _decoder(cls: Any) -> _Decoder | None:
@@ -213,8 +222,8 @@ def _decoder(cls: Any) -> _Decoder | None:
         "_crc": "crc",
         "_header": f"_header({cls.id}, 0, compat, mlen, seq, sysid, compid)",
     }
-    env: dict[str, Any] = {"_cls": cls, "_new": object.__new__, "_unpack": cls.unpacker.unpack,
-                           "_header": mavlink2.MAVLink_header, "_ZEROS": _ZEROS}
+    env: dict[str, Any] = {"_cls": cls, "_new": object.__new__,
+                           "_header": mavlink2.MAVLink_header}
     items = []
     for k, (key, value) in enumerate(template.items()):
         if key in field_expr:
@@ -227,13 +236,9 @@ def _decoder(cls: Any) -> _Decoder | None:
             env[f"_c{k}"] = value                # the constructor's own value (same object)
             expr = f"_c{k}"
         items.append(f"{key!r}: {expr}")
-    csize = cls.unpacker.size
     src = (
-        "def decode(data, i, end, mlen, compat, seq, sysid, compid, crc):\n"
-        "    payload = data[i + 10:end - 2]\n"
-        f"    if mlen < {csize}:\n"
-        f"        payload += _ZEROS[{csize} - mlen]   # MAVLink 2 truncation, as decode pads\n"
-        "    t = _unpack(payload)\n"
+        "def decode(data, frame):\n"
+        "    _, sysid, compid, t, seq, compat, mlen, i, end, crc = frame\n"
         "    msgbuf = bytearray(data[i:end])\n"
         "    m = _new(_cls)\n"
         f"    m.__dict__ = {{{', '.join(items)}}}\n"
@@ -244,8 +249,18 @@ def _decoder(cls: Any) -> _Decoder | None:
     return decode
 
 
-def _fast_types() -> dict[int, tuple[_Decoder, int, bytes]]:
-    """The type table of :func:`fast_parse`: msgid -> (decoder, payload size, CRC extra)."""
+class _FastType(NamedTuple):
+    """What :func:`scan` and :func:`messages` need of one :data:`FAST_DECODE` type."""
+
+    decode: _Decoder
+    size: int                                  # full payload length, bytes
+    extra: bytes                               # CRC extra byte
+    unpack: Callable[[bytes], tuple]           # the message's payload struct
+    unpack_from: Callable[[bytes, int], tuple]
+
+
+def _fast_types() -> dict[int, _FastType]:
+    """The type table of :func:`scan`: msgid -> :class:`_FastType`."""
     out = {}
     for msgid, cls in mavlink2.mavlink_map.items():
         if cls.msgname not in FAST_DECODE:
@@ -253,36 +268,50 @@ def _fast_types() -> dict[int, tuple[_Decoder, int, bytes]]:
         _check_layout(cls)
         decode = _decoder(cls)
         if decode is not None:
-            out[msgid] = (decode, cls.unpacker.size, bytes((cls.crc_extra,)))
+            out[msgid] = _FastType(decode, cls.unpacker.size, bytes((cls.crc_extra,)),
+                                   cls.unpacker.unpack, cls.unpacker.unpack_from)
     return out
 
 
 _FAST_TYPES: Final = _fast_types()
 
 
-def fast_parse(mav: Any, data: bytes) -> list[Any] | None:
-    """Decode a datagram of well-formed, unsigned MAVLink 2 packets of :data:`FAST_DECODE`.
+def wire_index(cls: Any) -> dict[str, int]:
+    """Field name -> position in the unpacked payload tuple (:data:`Frame` ``fields``).
 
-    Returns the message objects exactly as ``mav.parse_buffer(data)`` would (same classes,
-    attributes and their order -- fields, arrays as lists, ``_msgbuf``/``_payload``/
-    ``_crc``/``_header``/``_signed`` --, same parser counters and buffer state afterwards),
-    or None -- without touching ``mav`` -- as soon as anything is not the plain case (a
-    signing key, leftover parser bytes, a callback, a bad prefix or a v1 frame, incompat
-    flags (a signature), a length that does not fit, an id outside :data:`FAST_DECODE`, a
-    payload longer than the message, a bad CRC): the caller then hands the datagram to
-    pymavlink, which classifies it as it always did.
+    From pymavlink's generated layout (``ordered_fieldnames``, ``array_lengths``): an
+    array field's position is that of its first element.  Consumers of :func:`scan` read
+    fields through this, so the wire order is stated in pymavlink only.
     """
-    if (mav.signing.secret_key is not None or mav.callback is not None
-            or len(mav.buf) != mav.buf_index):
-        return None
+    out, pos = {}, 0
+    for name, n in zip(cls.ordered_fieldnames, cls.array_lengths):
+        out[name] = pos
+        pos += max(n, 1)
+    return out
+
+
+def plain_ready(mav: Any) -> bool:
+    """True if ``mav`` is in the state :func:`scan` results apply to: no signing key, no
+    callback, no parser bytes left over (the state every datagram of a plain link starts in)."""
+    return (mav.signing.secret_key is None and mav.callback is None
+            and len(mav.buf) == mav.buf_index)
+
+
+def scan(data: bytes) -> list[Frame] | None:
+    """The packets of a datagram of well-formed unsigned MAVLink 2 :data:`FAST_DECODE` packets.
+
+    One :data:`Frame` per packet (header and CRC checked, payload unpacked), or None as soon
+    as anything is not the plain case (a bad prefix or a v1 frame, incompat flags (a
+    signature), a length that does not fit, an id outside :data:`FAST_DECODE`, a payload
+    longer than the message, a bad CRC).  Pure: no parser state is read or changed; see
+    :func:`fast_parse` for what a parser must be like for the result to apply.
+    """
     n = len(data)
     i = 0
     out = []
     types = _FAST_TYPES
     crc16 = _mcrf4xx
     unpack_header = _V2_HEADER.unpack_from
-    # One pass; ``mav`` is only updated at the end, so a datagram given up half-way goes
-    # to pymavlink from the parser state it had (the messages built so far are dropped).
     while i < n:
         if n - i < _FRAME_OVERHEAD:
             return None
@@ -292,20 +321,55 @@ def fast_parse(mav: Any, data: bytes) -> list[Any] | None:
         end = i + _FRAME_OVERHEAD + mlen
         if end > n:
             return None
-        t = types.get(id_lo | (id_hi << 16))
-        if t is None or mlen > t[1]:
+        msgid = id_lo | (id_hi << 16)
+        t = types.get(msgid)
+        if t is None or mlen > t.size:
             return None
         crc = data[end - 2] | (data[end - 1] << 8)
-        if crc16(data[i + 1:end - 2] + t[2], 0xFFFF) != crc:
+        if crc16(data[i + 1:end - 2] + t.extra, 0xFFFF) != crc:
             return None
-        out.append(t[0](data, i, end, mlen, compat, seq, sysid, compid, crc))
+        if mlen == t.size:
+            fields = t.unpack_from(data, i + 10)
+        else:                                   # MAVLink 2 truncation, padded as decode pads
+            fields = t.unpack(data[i + 10:end - 2] + _ZEROS[t.size - mlen])
+        out.append((msgid, sysid, compid, fields, seq, compat, mlen, i, end, crc))
         i = end
-    # What parse_buffer leaves behind after a datagram of whole v2 packets.
-    mav.total_bytes_received += n
-    mav.total_packets_received += len(out)
+    return out
+
+
+def messages(data: bytes, frames: list[Frame]) -> list[Any]:
+    """The pymavlink message objects of ``frames`` (:func:`scan` of ``data``)."""
+    types = _FAST_TYPES
+    return [types[f[0]].decode(data, f) for f in frames]
+
+
+def commit(mav: Any, n_bytes: int, n_packets: int) -> None:
+    """Leave ``mav`` as ``parse_buffer`` leaves it after a datagram of whole v2 packets
+    (``n_bytes`` long, ``n_packets`` packets), as if it had parsed them."""
+    mav.total_bytes_received += n_bytes
+    mav.total_packets_received += n_packets
     mav.buf = bytearray()
     mav.buf_index = 0
-    if out:
+    if n_packets:
         mav.expected_length = mavlink2.HEADER_LEN_V2 + 2
     mav.have_prefix_error = False
+
+
+def fast_parse(mav: Any, data: bytes) -> list[Any] | None:
+    """Decode a datagram of well-formed, unsigned MAVLink 2 packets of :data:`FAST_DECODE`.
+
+    Returns the message objects exactly as ``mav.parse_buffer(data)`` would (same classes,
+    attributes and their order -- fields, arrays as lists, ``_msgbuf``/``_payload``/
+    ``_crc``/``_header``/``_signed`` --, same parser counters and buffer state afterwards),
+    or None -- without touching ``mav`` -- as soon as anything is not the plain case (a
+    signing key, leftover parser bytes, a callback, or what :func:`scan` declines): the
+    caller then hands the datagram to pymavlink, which classifies it as it always did.
+    """
+    if not plain_ready(mav):
+        return None
+    frames = scan(data)
+    if frames is None:
+        return None
+    out = messages(data, frames)
+    commit(mav, len(data), len(out))
     return out

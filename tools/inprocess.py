@@ -251,12 +251,13 @@ class InProcessLoop:
     def _deliver(self, sset: Any) -> list[Any]:
         """Measurement sets the companion assembles from this tick (normally exactly one)."""
         if self.wire:
-            decoded = self._decoder.feed(b"".join(
-                tick_packets(self._penc, sset, self._hb_every)))
-        else:
-            msgs = self._messages(sset)
-            pack_messages(self._penc, msgs)     # sets each message's _msgbuf (wire bytes)
-            decoded = [m for m in msgs if getattr(m, "_msgbuf", None) is not None]
+            # The companion's receive path (companion.link.MavlinkEndpoint.poll_sets): the
+            # same sets and counters as Decoder.feed + Assembler.ingest per message.
+            return self._decoder.feed_sets(
+                b"".join(tick_packets(self._penc, sset, self._hb_every)), self.assembler)
+        msgs = self._messages(sset)
+        pack_messages(self._penc, msgs)     # sets each message's _msgbuf (wire bytes)
+        decoded = [m for m in msgs if getattr(m, "_msgbuf", None) is not None]
         out = []
         ingest = self.assembler.ingest
         for m in decoded:
