@@ -448,11 +448,14 @@ def run_lockstep(session: PlantSession, link: MavlinkLink, command_timeout_s: fl
     hb_every = session.scenario.rates.period_ticks("heartbeat")
     gcs_every = link.gcs_every(session.scenario.rates.control)
     stats = link.stats
+    recorder = session.recorder
     while not session.done and not stop.is_set():
         k, t_us = session.k, session.t_us
         link.stamp_us = t_us
         link.send_set(session.tick(), mavlink2.MAV_STATE_ACTIVE if k % hb_every == 0 else None,
                       k % gcs_every == 0)
+        if recorder is not None:
+            recorder.catch_up()    # truth rows now, while the companion computes
         deadline = time.monotonic() + command_timeout_s
         cmd = None
         while cmd is None:

@@ -61,13 +61,26 @@ def truth_columns(scenario: Scenario) -> list[str]:
 
 
 class TruthRecorder:
-    """Preallocated ground-truth table (one row per tick), written once at the end."""
+    """Preallocated ground-truth table (one row per tick), written once at the end.
+
+    ``record_tick`` / ``record_command`` only queue their arguments; the row values are
+    written by :meth:`catch_up` -- which the lockstep loop calls once the tick's datagram
+    is out, so that the table work overlaps the companion's computation instead of
+    lengthening the round trip --, or when :data:`MAX_QUEUED` records are waiting, and
+    always before :meth:`write_csv` or :attr:`data` is read.  The queued arrays must not
+    change afterwards (``PlantSession`` passes the plant's copies; ``d`` is copied here).
+    """
+
+    #: queued records beyond which recording catches up by itself (callers that never call
+    #: :meth:`catch_up` keep a short queue, at most this many ticks of references)
+    MAX_QUEUED = 64
 
     def __init__(self, scenario: Scenario) -> None:
         self.columns = truth_columns(scenario)
         n = scenario.n_ticks
-        self.data = np.full((n, len(self.columns)), np.nan)
-        self.rows = 0
+        self._data = np.full((n, len(self.columns)), np.nan)
+        self._rows = 0
+        self._queue: list[tuple[Any, tuple]] = []
         nd = scenario.disturbance.n_d
         self._c_d = 2 + 12 + 4 + 4
         self._c_cmd = self._c_d + nd
@@ -79,10 +92,44 @@ class TruthRecorder:
                           | set(range(self._c_sent, self._c_meas))
                           | set(range(self._c_fault, len(self.columns))))
 
+    @property
+    def data(self) -> np.ndarray:
+        """The table (ticks x columns; NaN where nothing was recorded), up to date."""
+        self.catch_up()
+        return self._data
+
+    @property
+    def rows(self) -> int:
+        """Rows recorded so far (ticks measured)."""
+        self.catch_up()
+        return self._rows
+
     def record_tick(self, k: int, t_us: int, x: np.ndarray, thrust: np.ndarray, U: np.ndarray,
                     sset: SensorSet) -> None:
-        """Row k: state, motors and what was sent at t_k."""
-        row = self.data[k]
+        """Row k: state, motors and what was sent at t_k (queued, see the class docstring)."""
+        self._queue.append((self._write_tick, (k, t_us, x, thrust, U, sset)))
+        if len(self._queue) >= self.MAX_QUEUED:
+            self.catch_up()
+
+    def record_command(self, cmd: Sequence[float], thrust_cmd: np.ndarray, source: int,
+                       d: np.ndarray | None) -> None:
+        """Command applied over the tick last recorded, and the disturbance at its start."""
+        self._queue.append((self._write_command,
+                            (cmd, thrust_cmd, source, None if d is None else np.array(d))))
+        if len(self._queue) >= self.MAX_QUEUED:
+            self.catch_up()
+
+    def catch_up(self) -> None:
+        """Write the queued records into the table (in the order they were recorded)."""
+        queue = self._queue
+        if queue:
+            for write, args in queue:
+                write(*args)
+            queue.clear()
+
+    def _write_tick(self, k: int, t_us: int, x: np.ndarray, thrust: np.ndarray,
+                    U: np.ndarray, sset: SensorSet) -> None:
+        row = self._data[k]
         row[0], row[1] = k, t_us
         row[2:14] = x
         row[14:18] = thrust
@@ -99,13 +146,12 @@ class TruthRecorder:
         row[self._c_ideal:self._c_fault] = sset.ideal
         if sset.faults_active:
             row[self._c_fault:] = sset.faults_active
-        self.rows = k + 1
+        self._rows = k + 1
         self._k = k
 
-    def record_command(self, cmd: Sequence[float], thrust_cmd: np.ndarray, source: int,
+    def _write_command(self, cmd: Sequence[float], thrust_cmd: np.ndarray, source: int,
                        d: np.ndarray | None) -> None:
-        """Command applied over the tick last recorded, and the disturbance at its start."""
-        row = self.data[self._k]
+        row = self._data[self._k]
         c = self._c_cmd
         row[c:c + 4] = cmd
         row[c + 4:c + 8] = thrust_cmd
@@ -116,7 +162,7 @@ class TruthRecorder:
     def write_csv(self, path: str | Path) -> None:
         """Write the rows recorded so far (deterministic formatting: %.10g, integers as such)."""
         fmt = ["%d" if j in self._int_cols else "%.10g" for j in range(len(self.columns))]
-        data = self.data[:self.rows].copy()
+        data = self.data[:self.rows].copy()     # (both catch up first)
         # An unanswered last tick leaves NaN in cmd_source; -1 keeps the column integer.
         cs = self._c_cmd + 8
         data[np.isnan(data[:, cs]), cs] = -1
