@@ -12,11 +12,19 @@ from typing import Any
 import numpy as np
 from numba import njit
 
-from companion.assembly_kernels import assemble_step
-from companion.core_kernels import core_propagate, core_step
-from plant_sim import kernels as pk
-from plant_sim.sensor_kernels import sensor_step
-from plant_sim.sensors import N_REC
+from design.jit_cache import drop_stale, module_files
+
+# run() has the code of every kernel it calls compiled into its cache.
+drop_stale(__file__, module_files(
+    "companion.assembly_kernels", "companion.core_kernels", "companion.kernels",
+    "companion.decision", "plant_sim.kernels", "plant_sim.sensor_kernels",
+    "design.conventions"))
+
+from companion.assembly_kernels import assemble_step  # noqa: E402 (after the cache check)
+from companion.core_kernels import core_propagate, core_step  # noqa: E402
+from plant_sim import kernels as pk  # noqa: E402
+from plant_sim.sensor_kernels import sensor_step  # noqa: E402
+from plant_sim.sensors import N_REC  # noqa: E402
 
 S_X, S_UNOW = pk.S_X, pk.S_UNOW
 C_HAS_DIST, C_EVERY, C_STEP0, C_NEXT_ROW, C_N_STEPS = (
