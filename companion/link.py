@@ -154,6 +154,23 @@ class Decoder:
 _ZERO_CONTROLS: Final[tuple[float, ...]] = (0.0,) * 12   # HIL_ACTUATOR_CONTROLS controls[4..15]
 
 
+def _is_ipv4(host: str) -> bool:
+    """True if ``host`` is a dotted IPv4 address (nothing to resolve)."""
+    try:
+        return socket.inet_aton(host) is not None and host.count(".") == 3
+    except OSError:
+        return False
+
+
+def _send_ignoring_errors(sendto: Any, addr: tuple[str, int], buf: bytes) -> None:
+    """``sendto(buf, addr)``; a socket error is ignored, as pymavlink's mavudp.write does
+    (e.g. ECONNREFUSED while the plant is not up yet: the datagram is lost, as on UDP)."""
+    try:
+        sendto(buf, addr)
+    except OSError:
+        pass
+
+
 class MavlinkEndpoint:
     """UDP (or any pymavlink connection string) endpoint of the companion; never blocks long.
 
@@ -191,6 +208,13 @@ class MavlinkEndpoint:
         direct = (isinstance(self.conn, mavutil.mavudp) and not self.conn.udp_server
                   and not self.conn.broadcast and isinstance(port, socket.socket))
         self._recv = functools.partial(port.recv, _UDP_MAX) if direct else self.conn.recv
+        # Sending likewise: mavudp.write is sendto to its destination with socket errors
+        # ignored, after a per-call broadcast and host-name check that cannot apply to a
+        # numeric udpout address; other links (and host names) keep pymavlink's write.
+        self._write = self.conn.write
+        dest = getattr(self.conn, "destination_addr", None)
+        if direct and dest is not None and _is_ipv4(dest[0]):
+            self._write = functools.partial(_send_ignoring_errors, port.sendto, tuple(dest))
         log.info("MAVLink endpoint %s (sysid %d, compid %d, MAVLink 2, signing %s)",
                  url, sysid, compid, "on" if self.signing else "off")
 
@@ -276,7 +300,7 @@ class MavlinkEndpoint:
                         float(motors[3])) + _ZERO_CONTROLS
             buf = _wire.FRAME_HIL_ACTUATOR_CONTROLS.pack(
                 mav.seq, mav.srcSystem, mav.srcComponent, (int(t_us), controls, 0, flags))
-            mav.file.write(buf)
+            self._write(buf)
             mav.seq = (mav.seq + 1) % 256
             mav.total_packets_sent += 1
             mav.total_bytes_sent += len(buf)

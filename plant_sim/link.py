@@ -62,6 +62,10 @@ log = logging.getLogger("plant_sim.link")
 DEFAULT_MAVLINK: str = "udpin:127.0.0.1:14560"   # companion default: udpout:127.0.0.1:14560
 PLANT_SYSID, PLANT_COMPID = 1, 1
 FLAG_LOCKSTEP = 1  # HIL_ACTUATOR_CONTROLS.flags bit 0
+# HIL_ACTUATOR_CONTROLS in design.mavlink_wire.scan's payload tuples (pymavlink's layout).
+_HIL_ID = mavlink2.MAVLink_hil_actuator_controls_message.id
+_HIL_TIME = _wire.wire_index(mavlink2.MAVLink_hil_actuator_controls_message)["time_usec"]
+_HIL_CONTROLS = _wire.wire_index(mavlink2.MAVLink_hil_actuator_controls_message)["controls"]
 
 
 #: Connection-string schemes the plant accepts (pymavlink would take anything else for a
@@ -274,6 +278,28 @@ class MavlinkLink:
 
     def poll(self, timeout_s: float) -> list[Any]:
         """Wait up to ``timeout_s`` for input; return the valid decoded messages (all counted)."""
+        return self._poll(timeout_s, False)
+
+    def poll_command(self, timeout_s: float, session: PlantSession,
+                     t_us: int) -> tuple[float, float, float, float] | None:
+        """Lockstep: :meth:`poll`, then :func:`_accept_command` on each message in turn
+        until one answers tick ``t_us``; that command, or None.
+
+        The same counters, tlog records and peer as that sequence; the usual datagram (one
+        unsigned, well-formed HIL_ACTUATOR_CONTROLS) is taken from its payload without
+        building a message object.
+        """
+        stats = self.stats
+        for m in self._poll(timeout_s, True):
+            if type(m) is tuple:       # (time_usec, controls[0..4]) of a plain command
+                c = _take_command(m[0], m[1], session, stats, t_us)
+            else:
+                c = _accept_command(m, session, stats, t_us)
+            if c is not None:
+                return c
+        return None
+
+    def _poll(self, timeout_s: float, plain: bool) -> list[Any]:
         try:
             ready, _, _ = select.select([self._fd], [], [], max(0.0, timeout_s))
         except (OSError, ValueError):
@@ -282,10 +308,16 @@ class MavlinkLink:
         if self.gcs is not None:
             self._drain(self.gcs, None)
         if ready:
-            self._drain(self.conn, out)
+            self._drain(self.conn, out, plain and not self.signing)
         return out
 
-    def _drain(self, conn: Any, out: list[Any] | None) -> None:
+    def _drain(self, conn: Any, out: list[Any] | None, plain: bool = False) -> None:
+        """Read and decode every waiting datagram of ``conn`` into ``out`` (None: discard).
+
+        ``plain``: a datagram of exactly one unsigned HIL_ACTUATOR_CONTROLS goes into
+        ``out`` as ``(time_usec, controls[0..4])`` instead of a message object (counted and
+        logged the same).
+        """
         stats = self.stats
         for _ in range(1000):  # bounded: a flood must not starve the simulation
             try:
@@ -298,6 +330,16 @@ class MavlinkLink:
             if out is None:
                 continue       # the GCS link is output only; its input is discarded
             mav = conn.mav
+            if plain and _wire.plain_ready(mav):
+                frames = _wire.scan(bytes(data))
+                if frames is not None and len(frames) == 1 and frames[0][0] == _HIL_ID:
+                    _, _, _, fields, _, _, _, i, end, _ = frames[0]
+                    _wire.commit(mav, len(data), 1)
+                    stats.rx_packets += 1
+                    if self.tlog is not None:
+                        self.tlog.write(self._stamp(self.stamp_us), bytes(data[i:end]))
+                    out.append((fields[_HIL_TIME], fields[_HIL_CONTROLS:_HIL_CONTROLS + 4]))
+                    continue
             # Unsigned, a datagram of well-formed packets (the companion's command) is
             # decoded by the fast path into the very messages parse_buffer would give, with
             # the parser left as parse_buffer leaves it; anything else (None) goes to
@@ -411,8 +453,14 @@ def encode_set(mav: Any, sset: SensorSet) -> list[Any]:
 
 
 def _valid_controls(m: Any, session: PlantSession) -> tuple[float, float, float, float] | None:
+    return _valid_motors(m.controls, session)
+
+
+def _valid_motors(controls: Any, session: PlantSession
+                  ) -> tuple[float, float, float, float] | None:
+    """The validated command of HIL_ACTUATOR_CONTROLS ``controls`` (first 4), or None."""
     try:
-        return validate_command(list(m.controls[:4]), session.scenario.airframe)
+        return validate_command(list(controls[:4]), session.scenario.airframe)
     except (CommandError, TypeError, ValueError):
         return None
 
@@ -426,10 +474,17 @@ def _accept_command(m: Any, session: PlantSession, stats: Any,
     """
     if m.get_type() != "HIL_ACTUATOR_CONTROLS":
         return None
-    if t_us is not None and m.time_usec != t_us:
+    return _take_command(m.time_usec, m.controls, session, stats, t_us)
+
+
+def _take_command(time_usec: int, controls: Any, session: PlantSession, stats: Any,
+                  t_us: int | None) -> tuple[float, float, float, float] | None:
+    """:func:`_accept_command` of a HIL_ACTUATOR_CONTROLS given by ``time_usec`` (us) and
+    ``controls`` (its first 4: normalised motor thrusts)."""
+    if t_us is not None and time_usec != t_us:
         stats.rx_commands_stale += 1
         return None
-    c = _valid_controls(m, session)
+    c = _valid_motors(controls, session)
     if c is None:
         stats.rx_commands_invalid += 1
         return None
@@ -465,13 +520,8 @@ def run_lockstep(session: PlantSession, link: MavlinkLink, command_timeout_s: fl
             if stop.is_set():
                 return
             tw = time.monotonic()
-            msgs = link.poll(min(remaining, 0.2))
+            cmd = link.poll_command(min(remaining, 0.2), session, t_us)
             stats.wait_s += time.monotonic() - tw
-            for m in msgs:
-                c = _accept_command(m, session, stats, t_us)
-                if c is not None:
-                    cmd = c
-                    break
         session.apply(cmd, CMD_FRESH)
 
 
