@@ -629,12 +629,20 @@ class Assembler:
         invalid: list[str] = []
         last_s = self._sensor_last_s
         timeout = self.cfg.sensor_timeout_s
-        for s, fresh in _S_FRESH:
-            if True in fresh(vl):
+        if False not in vl:
+            # Every channel valid (the usual set): every sensor is fresh, and invalid only
+            # if the timeout is negative -- the loop below, without its per-sensor work.
+            for s in last_s:
                 last_s[s] = t_s
-            last = last_s[s]
-            if t_s - (last if last is not None else first) > timeout:
-                invalid.append(s)
+            if t_s - t_s > timeout:
+                invalid = list(last_s)
+        else:
+            for s, fresh in _S_FRESH:
+                if True in fresh(vl):
+                    last_s[s] = t_s
+                last = last_s[s]
+                if t_s - (last if last is not None else first) > timeout:
+                    invalid.append(s)
         # positional, in field order: t_us, t_s, key_ms, y, valid, messages, closed_by,
         # invalid_sensors (keywords cost about a microsecond per set)
         ms = MeasurementSet(t_us, t_s, self._pending_ms, np.array(hold),
