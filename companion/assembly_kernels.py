@@ -544,7 +544,11 @@ def _ingest(mem: AssemblyMemory, kind: int, t_us: int, fields_updated: int,
     return mask
 
 
-@njit(cache=True)
+# Without reference counting (numba's ``_nrt=False``): numba increfs every array of a tuple
+# argument on entry and decrefs it on exit (atomic NRT_incref / NRT_decref calls), 21 arrays
+# here.  The caller owns mem and the outputs for the whole call and nothing here allocates
+# or keeps a reference (numba refuses to compile an allocation without NRT).
+@njit(cache=True, _nrt=False)
 def assemble_step(t_us: int, rec: np.ndarray, due: np.ndarray, fields_updated: int,
                   mem: AssemblyMemory, y: np.ndarray, valid: np.ndarray,
                   rejected: np.ndarray) -> int:

@@ -57,7 +57,7 @@ from numba import njit
 from companion import decision as _decision_mod
 from companion.decision import STATES, _decision_step
 from companion.kernels import (B_NOBS, B_NY, B_STATE, B_XH, T_XI, T_NT, T_NA, bank_correct,
-                               bank_propagate, lagged_input, tracker_gain, tracker_step)
+                               bank_propagate, lagged_input_into, tracker_gain, tracker_step)
 from design.conventions import IPSI, N_INPUT, N_STATE
 from design.gains import observer_name
 from design.measurements import sensors as _sensors
@@ -80,6 +80,18 @@ assert (_NS, _NU, _IPSI) == (N_STATE, N_INPUT, IPSI), "core_kernels constants ou
 _PI = math.pi
 _TWO_PI = 2.0 * math.pi
 
+# The per-step functions below take the whole CoreMemory (41 arrays).  numba increfs every
+# array of a tuple argument on entry to a compiled function and decrefs it on exit (atomic
+# operations through NRT_incref/NRT_decref): about 1 us per call of such a function, most
+# of the core's time.  Those that allocate nothing are compiled without reference counting
+# (numba's ``_nrt=False``): their arguments are owned by the caller, which outlives the
+# call, and they keep no reference (views made inside do not escape).  What allocates
+# (np.dot, lstsq: _bank_initialise, _tracker_reset, _desaturate, _gemv_into) keeps it.
+_no_refcount = njit(cache=True, _nrt=False)
+# numba compiles a callee without explicit options with its caller's flags (``_nrt``
+# included): every function a _no_refcount one calls that allocates says _nrt=True.
+_refcount = njit(cache=True, _nrt=True)
+
 # ``CoreMemory.ints`` slots (int64 scalars).  Owner-module constants that the compiled code
 # needs (decision flags, rows, kernels' header slots) are copied in here by core_memory,
 # not read as globals, for the cache reason above.
@@ -101,9 +113,10 @@ _K_FIRED, _K_ABOVE = 0, 1
 _X_OUTPUT, _X_OFFSET, _X_FEED, _X_DELTA = 0, 1, 2, 3
 # Rows of ``CoreMemory.cmd`` (4,) each: the tracker's last good command, the hover command,
 # the applied command of this step, scratch of the wire clamp.
+# (_C_LAG_DU: the input deviation core_propagate drives the bank with under a motor lag.)
 (_C_U, _C_MOTORS, _C_UDEM, _C_HOVER_U, _C_HOVER_MOTORS, _C_APPLIED_U, _C_APPLIED_MOTORS,
- _C_F, _C_TILT, _C_YAW, _C_DU) = range(11)
-_N_CMD = 11
+ _C_F, _C_TILT, _C_YAW, _C_DU, _C_LAG_DU) = range(12)
+_N_CMD = 12
 
 
 class CoreMemory(NamedTuple):
@@ -271,13 +284,13 @@ def core_memory(core) -> CoreMemory:
 
 
 # =========================================================================== bank
-@njit(cache=True)
+@_no_refcount
 def _wrap(a: float) -> float:
     """design.conventions.wrap_pi: a (rad) into [-pi, pi) (Python float modulo)."""
     return (a + _PI) % _TWO_PI - _PI
 
 
-@njit(cache=True)
+@_refcount
 def _bank_initialise(y: np.ndarray, valid: np.ndarray, mem: CoreMemory) -> None:
     """ObserverBank._initialise: z_j = x0 - T2_j y0 so that xhat_j = x0 (first set).
 
@@ -335,7 +348,7 @@ def _bank_initialise(y: np.ndarray, valid: np.ndarray, mem: CoreMemory) -> None:
 
 
 # =========================================================================== decision
-@njit(cache=True)
+@_no_refcount
 def _set_invalid(mask: int, mem: CoreMemory) -> None:
     """Core.step's mark/clear of the invalid sensors (``mask``: bit i <=> SENSOR_CODES[i]).
 
@@ -363,7 +376,7 @@ def _set_invalid(mask: int, mem: CoreMemory) -> None:
     ints[I_N_INVALID] = n
 
 
-@njit(cache=True)
+@_no_refcount
 def _step_residuals(t_s: float, mem: CoreMemory) -> None:
     """FaultDecision._step_residuals: persistence, hysteresis, onset back-tracking."""
     ints, fs, kf, ki = mem.ints, mem.fs, mem.dec_kf, mem.dec_ki
@@ -396,7 +409,7 @@ def _step_residuals(t_s: float, mem: CoreMemory) -> None:
                 kf[_K_BELOW, k] = np.nan
 
 
-@njit(cache=True)
+@_no_refcount
 def _evaluate_pattern(mem: CoreMemory) -> None:
     """FaultDecision._evaluate_pattern (patterns as bit masks over the GOS residuals)."""
     ints, fs, kf = mem.ints, mem.fs, mem.dec_kf
@@ -443,7 +456,7 @@ def _evaluate_pattern(mem: CoreMemory) -> None:
         ints[I_FDI_STATE], ints[I_FDI_SENSOR] = _AMBIGUOUS, -1
 
 
-@njit(cache=True)
+@_no_refcount
 def _decision_update(t_s: float, mem: CoreMemory) -> None:
     """FaultDecision.update on this step's GOS residuals (mem.gos_r, mem.gos_norm)."""
     ints, fs = mem.ints, mem.fs
@@ -470,7 +483,7 @@ def _decision_update(t_s: float, mem: CoreMemory) -> None:
 
 
 # =========================================================================== selector
-@njit(cache=True)
+@_no_refcount
 def _reanchor(j: int, t_anchor: float, mem: CoreMemory) -> None:
     """EstimateSelector._reanchor + ObserverBank.shift_estimate of observer row j."""
     ht, hx = mem.hist_t, mem.hist_x
@@ -507,7 +520,7 @@ def _reanchor(j: int, t_anchor: float, mem: CoreMemory) -> None:
         bf[o_xh + j * _NS + s] = x
 
 
-@njit(cache=True)
+@_no_refcount
 def _select(t_s: float, state: int, sensor: int, mem: CoreMemory) -> None:
     """EstimateSelector.update: the estimate fed to the tracker into mem.sel_x[_X_FEED]."""
     ints, fs = mem.ints, mem.fs
@@ -559,7 +572,7 @@ def _select(t_s: float, state: int, sensor: int, mem: CoreMemory) -> None:
 
 
 # =========================================================================== tracker, wire
-@njit(cache=True)
+@_refcount
 def _tracker_reset(x: np.ndarray, mem: CoreMemory) -> None:
     """Tracker.reset(x): xi = lstsq(K_xi, -K_x x) at K(psi of x), no previous command."""
     K, Kx, Kxi = mem.trk_K, mem.trk_Kx, mem.trk_Kxi
@@ -579,7 +592,7 @@ def _tracker_reset(x: np.ndarray, mem: CoreMemory) -> None:
     mem.ints[I_HAS_LAST] = 0
 
 
-@njit(cache=True)
+@_no_refcount
 def _max_step(F0: np.ndarray, g: np.ndarray, f_max: float) -> float:
     """companion.app._max_step: largest s in [0, 1] with 0 <= F0 + s g <= f_max."""
     s = 1.0
@@ -596,7 +609,7 @@ def _max_step(F0: np.ndarray, g: np.ndarray, f_max: float) -> float:
     return 0.0 if 0.0 > s else s             # max(s, 0.0)
 
 
-@njit(cache=True)
+@_no_refcount
 def _clip(v: float, lo: float, hi: float) -> float:
     """np.clip of one value (NaN stays NaN)."""
     if v < lo:
@@ -606,7 +619,7 @@ def _clip(v: float, lo: float, hi: float) -> float:
     return v
 
 
-@njit(cache=True)
+@_refcount
 def _desaturate(U_demand: np.ndarray, f_max: float, mem: CoreMemory) -> None:
     """companion.app.desaturate(U_demand, alloc, f_max): motor thrusts (N) into cmd[_C_F].
 
@@ -644,8 +657,16 @@ def _desaturate(U_demand: np.ndarray, f_max: float, mem: CoreMemory) -> None:
         F[m] = _clip(F[m] + s_yaw * yaw[m], 0.0, f_max)
 
 
+@_refcount
+def _gemv_into(A: np.ndarray, x: np.ndarray, out: np.ndarray) -> None:
+    """out = np.dot(A, x): numpy's A @ x (BLAS gemv), for the callers without refcounting."""
+    r = np.dot(A, x)
+    for i in range(out.shape[0]):
+        out[i] = r[i]
+
+
 # =========================================================================== the step
-@njit(cache=True)
+@_no_refcount
 def core_step(t_s: float, y: np.ndarray, valid: np.ndarray, reference: np.ndarray,
               invalid_mask: int, mem: CoreMemory, motors: np.ndarray,
               xhat_source: np.ndarray, codes: np.ndarray) -> None:
@@ -728,9 +749,7 @@ def core_step(t_s: float, y: np.ndarray, valid: np.ndarray, reference: np.ndarra
         F = cmd[_C_F]
         for i in range(_NU):
             ma[i] = F[i] / f_max
-        Um = np.dot(mem.mixer, F)             # numpy's mixer @ F (gemv)
-        for i in range(_NU):
-            Ua[i] = Um[i]
+        _gemv_into(mem.mixer, F, Ua)          # numpy's mixer @ F (gemv)
         saturated = 1
         ints[I_WIRE_CLAMPED] += 1
         codes[3] = 1
@@ -744,19 +763,20 @@ def core_step(t_s: float, y: np.ndarray, valid: np.ndarray, reference: np.ndarra
     codes[0], codes[1], codes[2] = state, sensor, ints[I_SOURCE]
 
 
-@njit(cache=True)
+@_no_refcount
 def core_propagate(mem: CoreMemory) -> None:
     """``Core.propagate(r.du)`` with the du of the last :func:`core_step` (N, N, N, N m).
 
     With a motor lag the bank is driven by the tick-average of the lagged thrusts
-    (companion.kernels.lagged_input, which also advances mem.F_lag); before the first
+    (companion.kernels.lagged_input_into, which also advances mem.F_lag); before the first
     set the bank ignores it, as ObserverBank.propagate does.
     """
     du = mem.cmd[_C_DU]
     ints = mem.ints
     if ints[I_LAG] != 0:
-        d = lagged_input(du, mem.u0, mem.alloc, mem.mixer, mem.F_lag, mem.fs[F_LAG_A],
-                         mem.fs[F_LAG_AVG])
+        d = mem.cmd[_C_LAG_DU]
+        lagged_input_into(du, mem.u0, mem.alloc, mem.mixer, mem.F_lag, mem.fs[F_LAG_A],
+                          mem.fs[F_LAG_AVG], d)
         if ints[I_BANK_INIT] != 0:
             bank_propagate(d, mem.bank_f, mem.bank_i)
     elif ints[I_BANK_INIT] != 0:

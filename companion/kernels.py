@@ -39,7 +39,7 @@ from numba import njit, types
 from design.conventions import IPSI, N_INPUT, N_STATE
 
 __all__ = ["bank_memory", "bank_correct", "bank_propagate", "tracker_memory", "tracker_step",
-           "tracker_gain", "lagged_input", "weights", "entry_point", "fresh_outputs", "NONFINITE", "HELD", "HEADING_FRAME",
+           "tracker_gain", "lagged_input", "lagged_input_into", "weights", "entry_point", "fresh_outputs", "NONFINITE", "HELD", "HEADING_FRAME",
            "PAPER_LPV"]
 
 # The kernels use these literals, not the design.conventions names: numba freezes globals
@@ -535,15 +535,14 @@ def tracker_step(xhat: np.ndarray, ref: np.ndarray, fmem: np.ndarray, imem: np.n
 
 
 # =========================================================================== motor lag
-@njit(_F1(_A1, _F1, _F2, _F2, _F1, _f8, _f8), cache=True)
-def lagged_input(du: np.ndarray, u0: np.ndarray, alloc: np.ndarray, mixer: np.ndarray,
-                  F_lag: np.ndarray, lag_a: float, lag_avg: float) -> np.ndarray:
-    """The input deviation the bank propagates with over one tick of a first-order motor lag.
+@njit(types.void(_A1, _F1, _F2, _F2, _F1, _f8, _f8, _F1), cache=True)
+def lagged_input_into(du: np.ndarray, u0: np.ndarray, alloc: np.ndarray, mixer: np.ndarray,
+                      F_lag: np.ndarray, lag_a: float, lag_avg: float,
+                      out: np.ndarray) -> None:
+    """:func:`lagged_input` written into ``out`` (u0.shape,) instead of a new array (N, N m).
 
-    ``Fc = alloc (du + u0)``; returns ``mixer (Fc + (F_lag - Fc) lag_avg) - u0`` (the
-    tick-average thrusts) and sets ``F_lag = Fc + (F_lag - Fc) lag_a`` (at the tick's end),
-    in the operation order of the numpy formula it replaces (:meth:`companion.app.Core.propagate`).
-    Compiled at import (explicit signature, cached on disk), no fastmath.
+    For compiled callers without reference counting (companion.core_kernels), which cannot
+    take ownership of a returned array.
     """
     # element-wise steps as loops (numba's array expressions take seconds to compile); the
     # products through np.dot, i.e. BLAS gemv, as numpy's @ does
@@ -558,9 +557,23 @@ def lagged_input(du: np.ndarray, u0: np.ndarray, alloc: np.ndarray, mixer: np.nd
         d = F_lag[i] - Fc[i]
         Favg[i] = Fc[i] + d * lag_avg
         F_lag[i] = Fc[i] + d * lag_a
-    out = np.dot(mixer, Favg)
+    M = np.dot(mixer, Favg)
     for i in range(n):
-        out[i] -= u0[i]
+        out[i] = M[i] - u0[i]
+
+
+@njit(_F1(_A1, _F1, _F2, _F2, _F1, _f8, _f8), cache=True)
+def lagged_input(du: np.ndarray, u0: np.ndarray, alloc: np.ndarray, mixer: np.ndarray,
+                  F_lag: np.ndarray, lag_a: float, lag_avg: float) -> np.ndarray:
+    """The input deviation the bank propagates with over one tick of a first-order motor lag.
+
+    ``Fc = alloc (du + u0)``; returns ``mixer (Fc + (F_lag - Fc) lag_avg) - u0`` (the
+    tick-average thrusts) and sets ``F_lag = Fc + (F_lag - Fc) lag_a`` (at the tick's end),
+    in the operation order of the numpy formula it replaces (:meth:`companion.app.Core.propagate`).
+    Compiled at import (explicit signature, cached on disk), no fastmath.
+    """
+    out = np.empty(u0.shape[0])
+    lagged_input_into(du, u0, alloc, mixer, F_lag, lag_a, lag_avg, out)
     return out
 
 

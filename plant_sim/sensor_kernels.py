@@ -444,7 +444,13 @@ def _apply_fault(mem: SensorMemory, k: int, tick: int, t_us: int, theta: float,
 
 
 # --------------------------------------------------------------------------- the tick
-@njit(cache=True)
+# Without reference counting (numba's ``_nrt=False``): numba increfs every array of a tuple
+# argument on entry and decrefs it on exit (atomic NRT_incref / NRT_decref calls), about
+# 0.5 us a tick for the 31 arrays of SensorMemory.  The caller owns mem and the outputs for
+# the whole call and nothing here allocates or keeps a reference.  (Callees compiled from
+# here inherit the flag; they allocate nothing either -- numba refuses to compile an
+# allocation without NRT, so that cannot slip in unnoticed.)
+@njit(cache=True, _nrt=False)
 def sensor_step(tick: int, t_us: int, x: np.ndarray, U: np.ndarray, mem: SensorMemory,
                 rec: np.ndarray, due: np.ndarray,
                 active: np.ndarray) -> int:  # pragma: no cover (compiled)
