@@ -64,8 +64,8 @@ PLANT_SYSID, PLANT_COMPID = 1, 1
 FLAG_LOCKSTEP = 1  # HIL_ACTUATOR_CONTROLS.flags bit 0
 # HIL_ACTUATOR_CONTROLS in design.mavlink_wire.scan's payload tuples (pymavlink's layout).
 _HIL_ID = mavlink2.MAVLink_hil_actuator_controls_message.id
-_HIL_TIME = _wire.wire_index(mavlink2.MAVLink_hil_actuator_controls_message)["time_usec"]
-_HIL_CONTROLS = _wire.wire_index(mavlink2.MAVLink_hil_actuator_controls_message)["controls"]
+_HIL_FIELDS = _wire.wire_index(mavlink2.MAVLink_hil_actuator_controls_message)
+_HIL_TIME, _HIL_CONTROLS = _HIL_FIELDS["time_usec"], _HIL_FIELDS["controls"]
 
 
 #: Connection-string schemes the plant accepts (pymavlink would take anything else for a
