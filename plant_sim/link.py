@@ -28,6 +28,7 @@ wrongly signed incoming packets are rejected and counted.
 
 from __future__ import annotations
 
+import functools
 import logging
 import os
 import select
@@ -62,6 +63,7 @@ log = logging.getLogger("plant_sim.link")
 DEFAULT_MAVLINK: str = "udpin:127.0.0.1:14560"   # companion default: udpout:127.0.0.1:14560
 PLANT_SYSID, PLANT_COMPID = 1, 1
 FLAG_LOCKSTEP = 1  # HIL_ACTUATOR_CONTROLS.flags bit 0
+_UDP_MAX = mavutil.UDP_MAX_PACKET_LEN   # what pymavlink's mavudp.recv reads at most
 # HIL_ACTUATOR_CONTROLS in design.mavlink_wire.scan's payload tuples (pymavlink's layout).
 _HIL_ID = mavlink2.MAVLink_hil_actuator_controls_message.id
 _HIL_FIELDS = _wire.wire_index(mavlink2.MAVLink_hil_actuator_controls_message)
@@ -161,6 +163,11 @@ class MavlinkLink:
         self._datagrams = device.startswith(("udp", "mcast"))
         self.t_first_tick: float | None = None   # monotonic time of tick 0 (for ticks/s)
         self._fd = self.conn.fd if self.conn.fd is not None else self.conn.port.fileno()
+        # The main link's reads (two per lockstep tick: the command, then "nothing more"):
+        # for a pymavlink udpin link, what its recv does without its per-call overhead.
+        self._recv_main = (functools.partial(_udp_server_recv, self.conn)
+                           if isinstance(self.conn, mavutil.mavudp) and self.conn.udp_server
+                           else self.conn.recv)
 
     def gcs_every(self, control_hz: int) -> int:
         """Ticks between two sensor sets forwarded to the GCS output."""
@@ -319,9 +326,10 @@ class MavlinkLink:
         logged the same).
         """
         stats = self.stats
+        recv = self._recv_main if conn is self.conn else conn.recv
         for _ in range(1000):  # bounded: a flood must not starve the simulation
             try:
-                data = conn.recv()
+                data = recv()
             except OSError:
                 stats.rx_socket_errors += 1
                 return
@@ -407,6 +415,19 @@ class MavlinkLink:
                 self.send_heartbeat(0, mavlink2.MAV_STATE_STANDBY)
                 next_hb += 1.0
             self.poll(min(0.1, max(0.0, next_hb - now)))
+
+
+def _udp_server_recv(conn: Any) -> bytes | str:
+    """``conn.recv()`` of a pymavlink udpin link (``mavutil.mavudp``, ``udp_server``): one
+    datagram, or "" when none is waiting (EAGAIN) or on ECONNREFUSED, the sender recorded
+    as a client (whom ``conn.write`` answers); other socket errors raise, as there."""
+    try:
+        data, addr = conn.port.recvfrom(_UDP_MAX)
+    except (BlockingIOError, ConnectionRefusedError):
+        return ""
+    conn.clients.add(addr)
+    conn.clients_last_alive[addr] = time.time()
+    return data
 
 
 # The unsigned packer and the sensor frames live in design.mavlink_wire (shared with the

@@ -6,13 +6,15 @@ at a time; after each, both must have returned the same command and agree on eve
 ``LinkStats`` counter, the tlog bytes, the peer and the pymavlink parser state.  Datagrams:
 the companion's plain command (right tick, stale tick, invalid motor values), with a
 HEARTBEAT, two commands in one datagram, garbage, a cut packet, a bad CRC, an unknown id,
-a signed packet, and a signing plant (never the plain path).
+a signed packet, and a signing plant (never the plain path); and the plant's direct
+read of its udpin socket against pymavlink's.
 """
 
 from __future__ import annotations
 
 import math
 import random
+import select
 import socket
 import struct
 from dataclasses import asdict
@@ -171,3 +173,28 @@ def test_signing_plant_matches_too(tmp_path: Path, signed_commands: bool) -> Non
         assert tw.same_tlogs()
     finally:
         tw.close()
+
+
+def test_udp_server_recv_is_pymavlinks_recv() -> None:
+    """The plant's direct read of its udpin socket gives what mavudp.recv gives: the
+    datagram, the sender recorded as a client, "" when nothing is waiting."""
+    from pymavlink import mavutil
+
+    conns = [mavutil.mavlink_connection(f"udpin:127.0.0.1:{free_udp_port()}")
+             for _ in range(2)]
+    tx = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    try:
+        reads = (conns[0].recv, lambda: plink._udp_server_recv(conns[1]))
+        for payload in (b"\xfd\x01abc", b"", bytes(range(256)) * 4):
+            got = []
+            for conn, read in zip(conns, reads):
+                tx.sendto(payload, ("127.0.0.1", conn.port.getsockname()[1]))
+                select.select([conn.port], [], [], 2.0)
+                got.append((read(), read()))
+            assert got[0] == got[1] == (payload, "")
+        assert conns[0].clients == conns[1].clients == {("127.0.0.1", tx.getsockname()[1])}
+        assert set(conns[1].clients_last_alive) == conns[1].clients
+    finally:
+        tx.close()
+        for c in conns:
+            c.close()
