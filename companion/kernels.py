@@ -125,7 +125,8 @@ B_STATE = 12      # imem offset: state index measured by each channel (n_y)
 B_PTR = 13        # imem offset: T2_j entries [ptr[2j], ptr[2j+1]), W_j [ptr[2j+1], ptr[2j+2])
 B_PAIR = 14       # imem offset: (row, channel) of each cval entry
 B_MU = 15         # weights of the last propagate (n_obs, h)
-_B_HEADER = 16
+B_SCR = 16        # bank_propagate's scratch: acc (h * 12), v_j (12 + 4 + n_y)
+_B_HEADER = 17
 
 
 def bank_memory(T2_full: np.ndarray, W_full: np.ndarray, uses: np.ndarray,
@@ -153,7 +154,7 @@ def bank_memory(T2_full: np.ndarray, W_full: np.ndarray, uses: np.ndarray,
     [Phi_ji | Gamma_u_ji | Gamma_y_ji][s, k]`` acting on ``v_j = [z_j; du; y]`` -- dense
     although about half zero: a sparse row format measured slower than this layout, whose
     inner loop covers every vertex's 12 rows at once (48 contiguous values, vectorised) --
-    and the weights mu (n_obs, h) of the last propagate.
+    the weights mu (n_obs, h) of the last propagate and bank_propagate's scratch.
     imem (int64): the header (``B_*`` slots, sizes, schedule rows, offsets), then mask, uses,
     state_of_channel, pointers, pairs.  The schedule rows are written by the bank.
     """
@@ -176,7 +177,7 @@ def bank_memory(T2_full: np.ndarray, W_full: np.ndarray, uses: np.ndarray,
         Mt[j] = blk.transpose(2, 0, 1).reshape(blk.shape[2], h * _NS)
     f_parts = [np.zeros(nv), np.zeros(nz), [1.0 / float(sigma_rad)],
                np.asarray(vertices_rad, dtype=float).ravel(), np.asarray(vals, dtype=float),
-               Mt.ravel(), np.zeros(n_obs * h)]
+               Mt.ravel(), np.zeros(n_obs * h), np.zeros(h * _NS + nv - nz + _NS)]
     f_off = np.cumsum([0] + [len(p) for p in f_parts])
     i_parts = [np.zeros(_B_HEADER, dtype=np.int64), np.zeros(ny + n_obs, dtype=np.int64),
                np.asarray(uses, dtype=np.int64).ravel(),
@@ -188,11 +189,12 @@ def bank_memory(T2_full: np.ndarray, W_full: np.ndarray, uses: np.ndarray,
     imem[B_NOBS], imem[B_NY], imem[B_H] = n_obs, ny, h
     imem[B_SCHED], imem[B_UNWRAP] = -1, 0
     imem[B_XH], imem[B_INVSIG], imem[B_VERT], imem[B_CVAL], imem[B_MT], imem[B_MU] = f_off[1:7]
+    imem[B_SCR] = f_off[7]
     imem[B_MASK], imem[B_USES], imem[B_STATE], imem[B_PTR], imem[B_PAIR] = i_off[1:6]
     return fmem, imem
 
 
-@njit(_i8(_A1, _AB1, _F1, _I1, _F1), cache=True)
+@njit(_i8(_A1, _AB1, _F1, _I1, _F1), cache=True, _nrt=False)
 def bank_correct(y: np.ndarray, valid: np.ndarray, fmem: np.ndarray, imem: np.ndarray,
                  out: np.ndarray) -> int:
     """Measurement update of every observer (``ObserverBank.correct`` after its checks).
@@ -212,6 +214,8 @@ def bank_correct(y: np.ndarray, valid: np.ndarray, fmem: np.ndarray, imem: np.nd
     Returns
     -------
     status bits: :data:`NONFINITE`, :data:`HELD`.
+
+    Without reference counting (``_nrt=False``): nothing here allocates or keeps a reference.
     """
     n_obs, ny = imem[B_NOBS], imem[B_NY]
     iy = n_obs * _NS + _NU
@@ -274,7 +278,7 @@ def bank_correct(y: np.ndarray, valid: np.ndarray, fmem: np.ndarray, imem: np.nd
     return status
 
 
-@njit(_i8(_A1, _F1, _I1), cache=True)
+@njit(_i8(_A1, _F1, _I1), cache=True, _nrt=False)
 def bank_propagate(du: np.ndarray, fmem: np.ndarray, imem: np.ndarray) -> int:
     """Time update ``z_j <- sum_i mu_ji (Phi_ji z_j + Gamma_u_ji du + Gamma_y_ji y)``.
 
@@ -288,6 +292,9 @@ def bank_propagate(du: np.ndarray, fmem: np.ndarray, imem: np.ndarray) -> int:
     Returns
     -------
     1 if a du entry was non-finite (replaced by 0), else 0.
+
+    Runs every control step: allocation-free (scratch in fmem) and without reference
+    counting (``_nrt=False``: the caller owns the arrays; views made here do not escape).
     """
     n_obs, ny, h = imem[B_NOBS], imem[B_NY], imem[B_H]
     nz = n_obs * _NS
@@ -314,8 +321,9 @@ def bank_propagate(du: np.ndarray, fmem: np.ndarray, imem: np.ndarray) -> int:
         for j in range(1, n_obs):
             for i in range(h):
                 mu[j, i] = mu[0, i]
-    acc = np.empty(hs)           # every vertex's z_j+ side by side (vertex-major)
-    v = np.empty(nv)
+    o_scr = imem[B_SCR]          # scratch in fmem: no allocation per step
+    acc = fmem[o_scr:o_scr + hs]  # every vertex's z_j+ side by side (vertex-major)
+    v = fmem[o_scr + hs:o_scr + hs + nv]
     for j in range(n_obs):
         z0 = j * _NS
         for k in range(nv):      # v_j = [z_j; du; y]: z_j from this observer's slot
@@ -351,7 +359,8 @@ T_FORM, T_CLIP, T_AW, T_PSI, T_NT, T_NPAIR, T_H, T_NA = 0, 1, 2, 3, 4, 5, 6, 7
 T_K, T_ALLOC, T_MIXER, T_DT, T_FMIN, T_FMAX, T_INVSIG, T_U0, T_VERT, T_XI = range(8, 18)
 T_TRACKED = 18    # imem offset: tracked state indices (nt)
 T_PAIRS = 19      # imem offset: (a, b) augmented-state index pairs rotated by Rz(psi)^T
-_T_HEADER = 20
+T_KP = 20         # tracker_step's scratch: K(psi) (4, 12 + nt)
+_T_HEADER = 21
 
 
 def tracker_memory(formulation: int, clip: bool, anti_windup: bool, psi_pos: int | None,
@@ -363,7 +372,8 @@ def tracker_memory(formulation: int, clip: bool, anti_windup: bool, psi_pos: int
 
     fmem (float64): K (h, 4, 12 + nt), allocation ``M^-1`` (U -> motor thrusts N) and mixer
     ``M`` (4, 4) each, dt (s), f_min, f_max (N), 1/sigma (1/rad), u0 (N, N, N, N m), the
-    gain vertices (rad), then the integrator xi (nt; m s, rad s), at the offsets of imem's
+    gain vertices (rad), the integrator xi (nt; m s, rad s), then tracker_step's scratch
+    for K(psi) (4 (12 + nt)), at the offsets of imem's
     header (``T_*`` slots: formulation, clip, anti_windup, position of psi among the tracked
     states or -1, nt, n_pairs, h, 12 + nt, offsets), followed by the tracked state indices
     and the rotated index pairs.
@@ -375,7 +385,7 @@ def tracker_memory(formulation: int, clip: bool, anti_windup: bool, psi_pos: int
     f_parts = [K.ravel(), np.asarray(alloc, dtype=float).ravel(),
                np.asarray(mixer, dtype=float).ravel(), [dt], [f_min], [f_max],
                [1.0 / float(sigma_rad)], np.asarray(u0, dtype=float).reshape(_NU),
-               np.asarray(vertices_rad, dtype=float).ravel(), np.zeros(nt)]
+               np.asarray(vertices_rad, dtype=float).ravel(), np.zeros(nt), np.zeros(nu * na)]
     f_off = np.cumsum([0] + [len(p) for p in f_parts])
     i_parts = [np.zeros(_T_HEADER, dtype=np.int64), tracked,
                np.asarray(pairs, dtype=np.int64).reshape(-1)]
@@ -386,6 +396,7 @@ def tracker_memory(formulation: int, clip: bool, anti_windup: bool, psi_pos: int
                   nt, len(pairs), h, na]
     imem[T_K:T_TRACKED] = f_off[:10]
     imem[T_TRACKED], imem[T_PAIRS] = i_off[1], i_off[2]
+    imem[T_KP] = f_off[10]
     return fmem, imem
 
 
@@ -440,7 +451,7 @@ def tracker_gain(psi: float, fmem: np.ndarray, imem: np.ndarray, out: np.ndarray
     _gain(psi, fmem, imem, out)
 
 
-@njit(_i8(_A1, _A1, _F1, _I1, _F1), cache=True)
+@njit(_i8(_A1, _A1, _F1, _I1, _F1), cache=True, _nrt=False)
 def tracker_step(xhat: np.ndarray, ref: np.ndarray, fmem: np.ndarray, imem: np.ndarray,
                  out: np.ndarray) -> int:
     """One tracker step (``Tracker.step`` after its checks); see companion/control.py.
@@ -463,6 +474,9 @@ def tracker_step(xhat: np.ndarray, ref: np.ndarray, fmem: np.ndarray, imem: np.n
     -------
     -1 if xhat or ref is non-finite (nothing written, nothing advanced: the caller holds
     its previous command), 1 if a motor was clipped, else 0.
+
+    Runs every control step: allocation-free (K(psi) in fmem's scratch) and without
+    reference counting (``_nrt=False``; views made here do not escape).
     """
     total = 0.0
     for k in range(xhat.shape[0]):
@@ -477,7 +491,7 @@ def tracker_step(xhat: np.ndarray, ref: np.ndarray, fmem: np.ndarray, imem: np.n
     xi_next = out[4 * _NU:4 * _NU + nt]
     o_alloc, o_mixer, o_u0, o_xi = imem[T_ALLOC], imem[T_MIXER], imem[T_U0], imem[T_XI]
     o_tr = imem[T_TRACKED]
-    Kp = np.empty((_NU, na))
+    Kp = fmem[imem[T_KP]:imem[T_KP] + _NU * na].reshape((_NU, na))   # scratch, no allocation
     _gain(xhat[_IPSI], fmem, imem, Kp)
     for r in range(_NU):
         U_demand[r] = 0.0
@@ -494,12 +508,14 @@ def tracker_step(xhat: np.ndarray, ref: np.ndarray, fmem: np.ndarray, imem: np.n
         for m in range(_NU):
             if thrust[m] > f_max or thrust[m] < f_min:
                 saturated = True
-    hi = np.zeros(_NU, dtype=np.bool_)
-    lo = np.zeros(_NU, dtype=np.bool_)
+    hi = 0                                    # bit m: motor m clipped at f_max / f_min
+    lo = 0
     if saturated:
         for m in range(_NU):
-            hi[m] = thrust[m] > f_max
-            lo[m] = thrust[m] < f_min
+            if thrust[m] > f_max:
+                hi |= 1 << m
+            if thrust[m] < f_min:
+                lo |= 1 << m
             thrust[m] = min(max(thrust[m], f_min), f_max)
         _matvec4(fmem, o_mixer, thrust, U)
     else:
@@ -523,7 +539,7 @@ def tracker_step(xhat: np.ndarray, ref: np.ndarray, fmem: np.ndarray, imem: np.n
                 for r in range(_NU):
                     g += fmem[o_alloc + m * _NU + r] * (-Kp[r, _NS + q])
                 contrib = g * d
-                if (contrib > 0.0 and hi[m]) or (contrib < 0.0 and lo[m]):
+                if (contrib > 0.0 and (hi >> m) & 1) or (contrib < 0.0 and (lo >> m) & 1):
                     deepen = True
             if deepen:
                 xi_next[q] = 0.0
