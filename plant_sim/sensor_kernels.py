@@ -77,6 +77,7 @@ from design.conventions import (
     rot_y,
     rot_z,
 )
+from design.jit_cache import drop_stale, module_files
 from plant_sim import kernels
 from plant_sim.channels import (
     ALIAS,
@@ -92,6 +93,11 @@ from plant_sim.faults import FAULT_KINDS
 from plant_sim.kernels import Q_BX, Q_BY, Q_BZ, Q_HOME
 from plant_sim.scenario import Scenario
 from plant_sim.sensors import N_REC, REC_ATT, REC_IMU, REC_LPN, SensorSuite, wrap_pi
+
+# sensor_step has plant_sim.kernels' sensor kernels and the design.conventions /
+# plant_sim.sensors functions compiled into its cache: drop it when one of them changed.
+drop_stale(__file__, module_files("plant_sim.kernels", "design.conventions",
+                                  "plant_sim.sensors"))
 
 if TYPE_CHECKING:
     from plant_sim.faults import _ActiveFault

@@ -148,3 +148,21 @@ def test_a_run_does_not_change_the_core_it_was_given(factory: tuple) -> None:
     b = run_fast(sc, gains, core)
     np.testing.assert_array_equal(a.position, b.position)
     assert a.state == b.state
+
+
+def test_timed_run_gives_the_same_numbers_and_fills_the_cycle_table(factory: tuple) -> None:
+    """tools.bench_kernels times the real loop: timing must not change a result."""
+    from tools import loop_kernel
+    from tools.fastloop import FastLoop
+
+    gains, f = factory
+    sc = _scenario("paper-fault-free", _fault("y", "bias", "magnitude = 0.5"), 3.0)
+    x0 = np.asarray(sc.initial_estimate, dtype=float)
+    plain = FastLoop(sc, gains, f(x0, True)).run()
+    tm = np.zeros(loop_kernel.N_PARTS + 2)
+    timed = FastLoop(sc, gains, f(x0, True)).run(cycles=tm)
+    np.testing.assert_array_equal(timed.position, plain.position)
+    assert timed.state == plain.state and timed.source == plain.source
+    assert tm[loop_kernel.N_PARTS + 1] == plain.ticks        # one core step per tick
+    assert np.all(tm[:loop_kernel.N_PARTS] > 0)
+    assert tm[loop_kernel.N_PARTS] >= tm[:loop_kernel.N_PARTS].sum()

@@ -83,11 +83,14 @@ class FastLoop:
     core: Any = None
     ftc: bool = True
 
-    def run(self, max_ticks: int | None = None) -> LoopResult:
+    def run(self, max_ticks: int | None = None,
+            cycles: np.ndarray | None = None) -> LoopResult:
         """Run to the end (or ``max_ticks`` ticks); a :class:`tools.inprocess.LoopResult`.
 
         ``wall_s`` covers everything per run: the random draws, the compiled memories and
         the loop (not the core's calibration, not the first call's compilation).
+        ``cycles``: a float64 (``tools.loop_kernel.N_PARTS + 2``,) table to which the
+        cycle-counter ticks of each part are added (``python -m tools.bench_kernels``).
         """
         from companion.assembly import REJECT_REASONS
         from companion.core_kernels import STATE_CODES, SENSOR_CODES, core_memory, source_names
@@ -136,7 +139,8 @@ class FastLoop:
         err = run(n, tick_us, steps, bool(dist.enabled), int(dist.every), st, prm, rows, ctl,
                   sens, asm, cmem, ref_t, ref_v, len(sc.faults), lo, hi,
                   np.array(session.last_command, dtype=float),
-                  t_us, codes, pos, refs, rejected, flags)
+                  t_us, codes, pos, refs, rejected, flags, cycles is not None,
+                  np.zeros(loop_kernel.N_PARTS + 2) if cycles is None else cycles)
         if err != loop_kernel.OK:
             from plant_sim.errors import CommandError
             raise CommandError(f"tick {int(flags[2])}: the compiled core sent a command the "

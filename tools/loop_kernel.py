@@ -10,7 +10,10 @@ from __future__ import annotations
 from typing import Any
 
 import numpy as np
-from numba import njit
+from llvmlite import ir
+from numba import njit, types
+from numba.core import cgutils
+from numba.extending import intrinsic
 
 from design.jit_cache import drop_stale, module_files
 
@@ -35,6 +38,38 @@ plant_tick = pk.plant_tick
 #: Return codes of :func:`run` (0: ran to the end).
 OK, BAD_COMMAND = 0, 1
 
+#: Parts timed with ``timed=True`` (rows of the cycle table ``tm``, in loop order); then
+#: ``tm[N_PARTS]`` the whole loop and ``tm[N_PARTS + 1]`` the number of core steps.
+PARTS: tuple[str, ...] = ("sensor_step", "assemble_step", "core_step", "core_propagate",
+                          "plant_tick")
+N_PARTS = len(PARTS)
+_T_SENS, _T_ASM, _T_CORE, _T_PROP, _T_PLANT = range(N_PARTS)
+
+
+@intrinsic
+def _cycle_counter(typingctx):  # type: ignore[no-untyped-def]  # pragma: no cover
+    """``llvm.readcyclecounter`` (the TSC on x86: a constant rate, a few ns to read)."""
+    sig = types.int64()
+
+    def codegen(context, builder, signature, args):  # type: ignore[no-untyped-def]
+        i64 = ir.IntType(64)
+        fn = cgutils.get_or_insert_function(builder.module, ir.FunctionType(i64, []),
+                                            "llvm.readcyclecounter")
+        return builder.call(fn, [])
+
+    return sig, codegen
+
+
+@njit(cache=True)
+def cycles() -> int:  # pragma: no cover (compiled)
+    """The cycle counter :func:`run` reads with ``timed=True`` (to calibrate it)."""
+    return _cycle_counter()
+
+
+@njit(inline="always")
+def _clock(timed: bool) -> int:  # pragma: no cover (compiled)
+    return _cycle_counter() if timed else 0
+
 
 @njit(cache=True)
 def run(n: int, tick_us: int, steps_per_tick: int, has_dist: bool, every: int,
@@ -42,15 +77,18 @@ def run(n: int, tick_us: int, steps_per_tick: int, has_dist: bool, every: int,
         sens: Any, asm: Any, core: Any, ref_t: np.ndarray, ref_v: np.ndarray,
         n_faults: int, lo: float, hi: float, c_init: np.ndarray,
         out_t_us: np.ndarray, out_codes: np.ndarray, out_pos: np.ndarray,
-        out_ref: np.ndarray, rejected: np.ndarray,
-        flags: np.ndarray) -> int:  # pragma: no cover (compiled)
+        out_ref: np.ndarray, rejected: np.ndarray, flags: np.ndarray,
+        timed: bool, tm: np.ndarray) -> int:  # pragma: no cover (compiled)
     """Run ``n`` ticks, writing the per-tick outputs; 0, or 1 for a rejected command.
 
     ``out_codes[k]``: state, sensor, source codes and 1 if tick k assembled no set
     (the command is then held, as the Python loop's ``apply(None)``).  ``flags``: [0] 1
     if an estimate fed to the tracker was non-finite, [1] commands clamped by the core's
     wire guard, [2] the tick of a rejected command.  ``c_init``: the plant's initial
-    (hover) command, held if the first tick has no set.
+    (hover) command, held if the first tick has no set.  ``timed``: add the cycle-counter
+    ticks of each part of :data:`PARTS` to ``tm`` (``N_PARTS + 2``,), the kernels' time
+    inside the real loop (``python -m tools.bench_kernels``); ``tm`` is not read otherwise.
+    The arithmetic is the same either way.
     """
     x = np.empty(12)
     U = np.empty(4)
@@ -67,6 +105,7 @@ def run(n: int, tick_us: int, steps_per_tick: int, has_dist: bool, every: int,
     ctl[C_EVERY] = every
     ctl[C_N_STEPS] = steps_per_tick
     next_row = 0
+    t_all = _clock(timed)
     for k in range(n):
         t_us = k * tick_us
         for i in range(12):
@@ -75,8 +114,14 @@ def run(n: int, tick_us: int, steps_per_tick: int, has_dist: bool, every: int,
             U[i] = st[S_UNOW + i]
         for i in range(4):
             out_pos[k, i] = x[i]
+        t0 = _clock(timed)
         bits = sensor_step(k, t_us, x, U, sens, rec, due, active)
+        t1 = _clock(timed)
         inv = assemble_step(t_us, rec, due, bits, asm, y, valid, rejected)
+        if timed:
+            t2 = _clock(timed)
+            tm[_T_SENS] += t1 - t0
+            tm[_T_ASM] += t2 - t1
         if inv < 0:
             # No measurement set this tick: no core step, the command is held.
             out_t_us[k] = t_us
@@ -91,8 +136,15 @@ def run(n: int, tick_us: int, steps_per_tick: int, has_dist: bool, every: int,
         for i in range(4):
             out_ref[k, i] = ref_v[j, i]
         if inv >= 0:
+            t0 = _clock(timed)
             core_step(t_s, y, valid, out_ref[k], inv, core, motors, xsrc, codes)
+            t1 = _clock(timed)
             core_propagate(core)
+            if timed:
+                t2 = _clock(timed)
+                tm[_T_CORE] += t1 - t0
+                tm[_T_PROP] += t2 - t1
+                tm[N_PARTS + 1] += 1
             for i in range(12):
                 if not np.isfinite(xsrc[i]):
                     flags[0] = 1
@@ -110,6 +162,11 @@ def run(n: int, tick_us: int, steps_per_tick: int, has_dist: bool, every: int,
                     return BAD_COMMAND
         ctl[C_STEP0] = k * steps_per_tick
         ctl[C_NEXT_ROW] = next_row
+        t0 = _clock(timed)
         next_row = plant_tick(st, prm, rows, ctl, c[0], c[1], c[2], c[3])
+        if timed:
+            tm[_T_PLANT] += _clock(timed) - t0
+    if timed:
+        tm[N_PARTS] += _clock(timed) - t_all
     return OK
 
