@@ -13,7 +13,7 @@ ROOT = Path(__file__).resolve().parents[1]
 ENTRY_POINTS = [
     ["design"], ["design", "verify"], ["plant_sim"], ["companion"], ["tools.sitl"],
     ["tools.plot"], ["tools.listen"], ["tools.bench"], ["tools.bench_design"],
-    ["tools.campaign"], ["tools.inprocess"],
+    ["tools.campaign"], ["tools.inprocess"], ["tools.fastloop"], ["tools.bench_kernels"],
 ]
 
 

@@ -8,6 +8,7 @@ sensor and tracker source, the same true position and the same rejection counter
 
 from __future__ import annotations
 
+import json
 import re
 from pathlib import Path
 
@@ -166,3 +167,23 @@ def test_timed_run_gives_the_same_numbers_and_fills_the_cycle_table(factory: tup
     assert tm[loop_kernel.N_PARTS + 1] == plain.ticks        # one core step per tick
     assert np.all(tm[:loop_kernel.N_PARTS] > 0)
     assert tm[loop_kernel.N_PARTS] >= tm[:loop_kernel.N_PARTS].sum()
+
+
+def test_cli_engines_print_the_same_diagnoses(capsys: pytest.CaptureFixture,
+                                              factory: tuple) -> None:
+    """python -m tools.inprocess --engine python|compiled (and tools.fastloop) agree."""
+    from tools import fastloop, inprocess
+
+    common = ["--gains", str(GAINS), "--scenario", "paper", "--duration-s", "22", "--json"]
+    outs = []
+    for run in (lambda: inprocess.main(common + ["--engine", "python"]),
+                lambda: inprocess.main(common + ["--engine", "compiled", "--repeat", "2"]),
+                lambda: fastloop.main(common)):
+        assert run() == 0
+        outs.append(json.loads(capsys.readouterr().out))
+    py, comp, fast = outs
+    assert py["engine"] == "python" and comp["engine"] == fast["engine"] == "compiled"
+    assert py["changes"] == comp["changes"] == fast["changes"]
+    assert ["isolated", "y"] in [c[1:] for c in py["changes"]]
+    assert len(comp["wall_s"]) == 2 and comp["compute_median_us"] is None
+    assert py["compute_median_us"] > 0

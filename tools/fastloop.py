@@ -25,14 +25,13 @@ Not here (as in :mod:`tools.inprocess`): Zenoh, logs, STATUSTEXT, link supervisi
 per-step compute times (``LoopResult.compute_us`` is NaN: the whole run is one call).
 The first call compiles (about a minute on a cold cache, then cached in ``__pycache__``).
 
-``python -m tools.fastloop --scenario paper`` runs one scenario and prints the diagnosis
-changes and the speed.
+``python -m tools.fastloop --scenario paper [--repeat 5]`` runs one scenario and prints the
+diagnosis changes and the speed (the CLI of :mod:`tools.inprocess` with ``--engine
+compiled``).
 """
 
 from __future__ import annotations
 
-import argparse
-import json
 import logging
 import sys
 import time
@@ -40,12 +39,10 @@ from dataclasses import dataclass
 from typing import Any, Sequence
 
 import numpy as np
-from pathlib import Path
 
 from design.gains import Gains
-from design.gains import load as load_gains
-from plant_sim.scenario import Scenario, load_scenario
-from tools.inprocess import CoreFactory, LoopResult, assembly_config
+from plant_sim.scenario import Scenario
+from tools.inprocess import LoopResult, assembly_config
 
 log = logging.getLogger(__name__)
 
@@ -179,60 +176,11 @@ def run_scenario(scenario: Scenario, gains: Gains, core: Any = None, ftc: bool =
 
 
 # --------------------------------------------------------------------------- CLI
-def build_parser() -> argparse.ArgumentParser:
-    ap = argparse.ArgumentParser(
-        prog="python -m tools.fastloop",
-        description="Run a scenario through the compiled in-process engine (plant, sensors, "
-                    "faults, assembly, companion core in one compiled loop); print the "
-                    "diagnosis changes and the speed.",
-        formatter_class=argparse.ArgumentDefaultsHelpFormatter)
-    ap.add_argument("--gains", type=Path, default=Path("gains/paper.json"),
-                    help="gains file of python -m design")
-    ap.add_argument("--scenario", default="paper", help="built-in name or TOML file")
-    ap.add_argument("--duration-s", type=float, default=None, help="override duration (s)")
-    ap.add_argument("--seed", type=int, default=None, help="override the seed")
-    ap.add_argument("--ftc", choices=("on", "off"), default="on", help="fault-tolerant control")
-    ap.add_argument("--repeat", type=int, default=1,
-                    help="runs (the first includes compilation or cache loading)")
-    ap.add_argument("--json", action="store_true", help="print one JSON object")
-    ap.add_argument("--log-level", default="WARNING", help="logging level")
-    return ap
-
-
 def main(argv: Sequence[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
-    logging.basicConfig(level=args.log_level.upper(),
-                        format="%(asctime)s %(levelname)s %(name)s: %(message)s")
-    from tools import metrics
+    """``python -m tools.fastloop``: ``python -m tools.inprocess`` with the compiled engine."""
+    from tools import inprocess
 
-    sc = load_scenario(args.scenario).with_overrides(duration_s=args.duration_s, seed=args.seed)
-    gains = load_gains(args.gains)
-    factory = CoreFactory(gains)
-    x0 = np.asarray(sc.initial_estimate, dtype=float)
-    t0 = time.perf_counter()
-    _compiled()
-    load_s = time.perf_counter() - t0
-    walls = []
-    for _ in range(max(args.repeat, 1)):
-        res = run_scenario(sc, gains, factory(x0, args.ftc == "on"))
-        walls.append(res.wall_s)
-    changes = metrics.changes_from_samples(res.t_s, res.state, res.sensor)
-    out = {"scenario": sc.name, "seed": sc.seed, "ticks": res.ticks, "sim_s": res.sim_s,
-           "wall_s": [round(w, 4) for w in walls], "load_s": round(load_s, 2),
-           "x_real_time": round(res.sim_s / min(walls), 1),
-           "estimates_finite": res.finite, "rejected": res.rejected,
-           "motor_commands_clamped": res.clamped,
-           "changes": [[round(c.t_s, 3), c.state, c.sensor] for c in changes]}
-    if args.json:
-        print(json.dumps(out))
-    else:
-        for c in changes:
-            print(f"{c.t_s:8.3f} s  {c.state:<15} {c.sensor or ''}")
-        print(f"{res.ticks} ticks, {res.sim_s:.2f} s simulated in {min(walls):.3f} s wall "
-              f"(best of {len(walls)}; {out['x_real_time']}x real time); compiled engine "
-              f"loaded in {load_s:.1f} s; rejected {res.rejected or 'none'}; clamped "
-              f"commands {res.clamped}")
-    return 0
+    return inprocess.main(argv, prog="python -m tools.fastloop", engine="compiled")
 
 
 if __name__ == "__main__":

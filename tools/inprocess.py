@@ -5,8 +5,9 @@ No sockets, no clocks in the loop, deterministic for a scenario and seed.  Per c
     sset = session.tick()                                     # plant_sim: physics + sensors
     bytes = pack(HEARTBEAT?, LOCAL_POSITION_NED, ATTITUDE,    # what plant_sim.link.send_set
                  HIGHRES_IMU, SYSTEM_TIME)                    #   puts in one datagram
-    msgs = companion.link.Decoder.feed(bytes)                 # the companion's own decoder
-    ms = companion.assembly.Assembler.ingest(...)             # validation, NED/FRD -> ENU/FLU
+    ms = companion.link.Decoder.feed_sets(bytes, assembler)   # the companion's receive path:
+                                                              #   CRC, validation, NED/FRD ->
+                                                              #   ENU/FLU (as feed + ingest)
     r = companion.app.Core.step(t, y, valid, ref, invalid)    # bank + decision + FTC + tracker
     cmd = HIL_ACTUATOR_CONTROLS packed and parsed back        # (wire mode)
     session.apply(cmd)                                        # plant_sim validates, integrates
@@ -29,8 +30,10 @@ schedule (``companion.app.ReferenceSchedule``), the initial estimate from
 ``initial.estimate`` and the barometer home from ``site.home_alt_m``, as
 ``python -m companion --scenario`` does.
 
-``python -m tools.inprocess --gains GAINS --scenario paper`` runs one scenario and prints
-the diagnosis changes and the speed (simulated seconds per wall second).
+``python -m tools.inprocess --gains GAINS --scenario paper [--engine compiled]`` runs one
+scenario and prints the diagnosis changes and the speed (simulated seconds per wall second);
+``--engine compiled`` runs it through :mod:`tools.fastloop` (``python -m tools.fastloop``
+is the same command with that default).
 """
 
 from __future__ import annotations
@@ -355,11 +358,18 @@ def run_scenario(scenario: Scenario, gains: Gains, core: Core | None = None, ftc
 
 
 # --------------------------------------------------------------------------- CLI
-def build_parser() -> argparse.ArgumentParser:
+#: Engines of the CLI: this module's Python loop, or the compiled one (tools.fastloop).
+ENGINES: tuple[str, ...] = ("python", "compiled")
+
+
+def build_parser(prog: str = "python -m tools.inprocess",
+                 engine: str = "python") -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(
-        prog="python -m tools.inprocess",
-        description="Run a scenario through the plant session and the companion core in one "
-                    "process (MAVLink bytes, no sockets); print diagnosis changes and speed.",
+        prog=prog,
+        description="Run a scenario through the plant and the companion core in one process "
+                    "(no sockets): the Python loop of tools.inprocess (MAVLink bytes) or the "
+                    "compiled engine of tools.fastloop (the same numbers); print the "
+                    "diagnosis changes and the speed.",
         formatter_class=argparse.ArgumentDefaultsHelpFormatter)
     ap.add_argument("--gains", type=Path, default=Path("gains/paper.json"),
                     help="gains file of python -m design")
@@ -367,27 +377,50 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--duration-s", type=float, default=None, help="override duration (s)")
     ap.add_argument("--seed", type=int, default=None, help="override the seed")
     ap.add_argument("--ftc", choices=("on", "off"), default="on", help="fault-tolerant control")
+    ap.add_argument("--engine", choices=ENGINES, default=engine,
+                    help="python: this module's loop; compiled: tools.fastloop")
     ap.add_argument("--direct", action="store_true",
-                    help="skip the byte parser (packed messages handed to the assembler)")
+                    help="python engine: skip the byte parser (packed messages handed to the "
+                         "assembler)")
+    ap.add_argument("--repeat", type=int, default=1,
+                    help="runs; the fastest counts (the compiled engine is loaded, or "
+                         "compiled, by a short run before them)")
     ap.add_argument("--json", action="store_true", help="print one JSON object")
     ap.add_argument("--log-level", default="WARNING", help="logging level")
     return ap
 
 
-def main(argv: Sequence[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
+def main(argv: Sequence[str] | None = None, prog: str = "python -m tools.inprocess",
+         engine: str = "python") -> int:
+    args = build_parser(prog, engine).parse_args(argv)
     logging.basicConfig(level=args.log_level.upper(),
                         format="%(asctime)s %(levelname)s %(name)s: %(message)s")
     from tools import metrics
 
     sc = load_scenario(args.scenario).with_overrides(duration_s=args.duration_s, seed=args.seed)
     gains = load_gains(args.gains)
-    res = run_scenario(sc, gains, ftc=args.ftc == "on", wire=not args.direct)
+    factory = CoreFactory(gains)
+    x0 = np.asarray(sc.initial_estimate, dtype=float)
+    ftc = args.ftc == "on"
+    if args.engine == "compiled":
+        from tools.fastloop import FastLoop
+
+        # Load (or compile) the compiled loop outside the timed runs, as tools.bench does.
+        FastLoop(sc, gains, factory(x0, ftc)).run(max_ticks=10)
+    runs = []
+    for _ in range(max(args.repeat, 1)):
+        if args.engine == "compiled":
+            runs.append(FastLoop(sc, gains, factory(x0, ftc)).run())
+        else:
+            runs.append(run_scenario(sc, gains, factory(x0, ftc), wire=not args.direct))
+    res = min(runs, key=lambda r: r.wall_s)
     changes = metrics.changes_from_samples(res.t_s, res.state, res.sensor)
-    out = {"scenario": sc.name, "seed": sc.seed, "ticks": res.ticks, "sim_s": res.sim_s,
-           "wall_s": round(res.wall_s, 3), "x_real_time": round(res.speed, 2),
-           "compute_median_us": float(np.nanmedian(res.compute_us)),
-           "compute_p99_us": float(np.nanpercentile(res.compute_us, 99)),
+    timed = bool(np.isfinite(res.compute_us).any())    # the compiled loop has no step times
+    out = {"scenario": sc.name, "seed": sc.seed, "engine": args.engine, "ticks": res.ticks,
+           "sim_s": res.sim_s, "wall_s": [round(r.wall_s, 4) for r in runs],
+           "x_real_time": round(res.speed, 2),
+           "compute_median_us": float(np.nanmedian(res.compute_us)) if timed else None,
+           "compute_p99_us": float(np.nanpercentile(res.compute_us, 99)) if timed else None,
            "estimates_finite": res.finite, "rejected": res.rejected,
            "motor_commands_clamped": res.clamped,
            "changes": [[round(c.t_s, 3), c.state, c.sensor] for c in changes]}
@@ -396,10 +429,12 @@ def main(argv: Sequence[str] | None = None) -> int:
     else:
         for c in changes:
             print(f"{c.t_s:8.3f} s  {c.state:<15} {c.sensor or ''}")
-        print(f"{res.ticks} ticks, {res.sim_s:.2f} s simulated in {res.wall_s:.2f} s wall "
-              f"({res.speed:.1f}x real time); core step median {out['compute_median_us']:.0f} us,"
-              f" p99 {out['compute_p99_us']:.0f} us; rejected {res.rejected or 'none'}; "
-              f"clamped commands {res.clamped}")
+        step = (f"core step median {out['compute_median_us']:.0f} us, p99 "
+                f"{out['compute_p99_us']:.0f} us; " if timed else "")
+        print(f"{args.engine} engine: {res.ticks} ticks, {res.sim_s:.2f} s simulated in "
+              f"{res.wall_s:.3f} s wall (fastest of {len(runs)}; {res.speed:.1f}x real "
+              f"time); {step}rejected {res.rejected or 'none'}; clamped commands "
+              f"{res.clamped}")
     return 0
 
 
