@@ -28,7 +28,9 @@ from plant_sim.scenario import load_scenario, parse_scenario
 from tools.inprocess import CoreFactory, InProcessLoop
 
 ROOT = Path(__file__).resolve().parents[1]
-GAINS = load_gains(ROOT / "gains" / "paper.json")
+#: The paper gains of this test session (designed once by conftest's paper_gains_path; a
+#: clean checkout has no gains/ folder), set by the fixture ``gains`` below.
+GAINS = None
 
 
 # --------------------------------------------------------------------------- recording
@@ -109,9 +111,16 @@ def _replay(core: Core, inputs: list[tuple], link_lost: range = range(0)) -> dic
 
 
 # --------------------------------------------------------------------------- fixtures
+@pytest.fixture(scope="module", autouse=True)
+def gains(paper_gains_path):
+    global GAINS
+    GAINS = load_gains(paper_gains_path)
+    return GAINS
+
+
 @pytest.fixture(scope="module")
-def factory() -> CoreFactory:
-    return CoreFactory(GAINS)
+def factory(gains) -> CoreFactory:
+    return CoreFactory(gains)
 
 
 @pytest.fixture(scope="module")

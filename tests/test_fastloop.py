@@ -18,14 +18,11 @@ import pytest
 from plant_sim.scenario import parse_scenario, scenario_path
 from tools.inprocess import CoreFactory, InProcessLoop
 
-GAINS = Path(__file__).resolve().parent.parent / "gains" / "paper.json"
-
-
 @pytest.fixture(scope="module")
-def factory() -> tuple:
+def factory(paper_gains_path: Path) -> tuple:
     from design.gains import load
 
-    g = load(GAINS)
+    g = load(paper_gains_path)
     return g, CoreFactory(g)
 
 
@@ -170,11 +167,11 @@ def test_timed_run_gives_the_same_numbers_and_fills_the_cycle_table(factory: tup
 
 
 def test_cli_engines_print_the_same_diagnoses(capsys: pytest.CaptureFixture,
-                                              factory: tuple) -> None:
+                                              paper_gains_path: Path) -> None:
     """python -m tools.inprocess --engine python|compiled (and tools.fastloop) agree."""
     from tools import fastloop, inprocess
 
-    common = ["--gains", str(GAINS), "--scenario", "paper", "--duration-s", "22", "--json"]
+    common = ["--gains", str(paper_gains_path), "--scenario", "paper", "--duration-s", "22", "--json"]
     outs = []
     for run in (lambda: inprocess.main(common + ["--engine", "python"]),
                 lambda: inprocess.main(common + ["--engine", "compiled", "--repeat", "2"]),
