@@ -27,6 +27,7 @@ The numerical core is reached only through :class:`Core` (a thin adapter over th
 from __future__ import annotations
 
 import bisect
+import functools
 import json
 import logging
 import math
@@ -35,7 +36,7 @@ import time
 from array import array
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Protocol, Sequence
+from typing import Any, Callable, Protocol, Sequence
 
 import numpy as np
 
@@ -685,7 +686,7 @@ class CompanionApp:
         self.housekeeping(time.monotonic())  # HEARTBEAT first: announces us to the plant
         next_hk = time.monotonic() + 0.05
         steplog = self.steplog
-        poll = self._poll_sets
+        poll = self._set_poller()
         while self.stop_reason is None:
             timeout = max(0.0, min(0.05, next_hk - time.monotonic()))
             if steplog is not None and steplog.pending:
@@ -706,18 +707,20 @@ class CompanionApp:
         log.info("stopping: %s", self.stop_reason)
         return self.stop_reason
 
-    def _poll_sets(self, timeout_s: float) -> list[MeasurementSet]:
-        """Wait up to ``timeout_s`` for input; the measurement sets it completes, in order.
+    def _set_poller(self) -> Callable[[float], list[MeasurementSet]]:
+        """``poll(timeout_s)``: wait up to ``timeout_s`` for input; the measurement sets it
+        completes, in order.
 
         A link with ``poll_sets`` (:class:`companion.link.MavlinkEndpoint`) assembles each
         datagram itself (the plant's usual datagram without message objects); any other
         link's messages go through the assembler one by one -- the same sets either way.
+        Chosen once per run, not per poll.
         """
         poll_sets = getattr(self.link, "poll_sets", None)
         if poll_sets is not None:
-            return poll_sets(timeout_s, self.asm)
-        ingest = self.asm.ingest
-        return [ms for msg in self.link.poll(timeout_s) for ms in ingest(msg)]
+            return functools.partial(poll_sets, assembler=self.asm)
+        poll, ingest = self.link.poll, self.asm.ingest
+        return lambda timeout_s: [ms for msg in poll(timeout_s) for ms in ingest(msg)]
 
     def request_stop(self, reason: str) -> None:
         """Ask :meth:`run` to return (safe from a signal handler)."""

@@ -634,7 +634,7 @@ class Assembler:
             # if the timeout is negative -- the loop below, without its per-sensor work.
             for s in last_s:
                 last_s[s] = t_s
-            if t_s - t_s > timeout:
+            if timeout < 0.0:
                 invalid = list(last_s)
         else:
             for s, fresh in _S_FRESH:

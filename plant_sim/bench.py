@@ -15,7 +15,7 @@ from collections.abc import Sequence
 
 from plant_sim import kernels  # first: its import (numba + compiled kernels) is timed there
 
-from plant_sim.link import _valid_controls, encode_set, mavlink2
+from plant_sim.link import _valid_motors, encode_set, mavlink2
 from plant_sim.physics import hover_command
 from plant_sim.scenario import load_scenario
 from plant_sim.session import PlantSession
@@ -46,7 +46,7 @@ def bench(scenario: str, duration_s: float | None, with_mavlink: bool, record: b
         if with_mavlink:
             b"".join(m.pack(plant_mav) for m in encode_set(plant_mav, sset))
             pkt = peer_mav.hil_actuator_controls_encode(sset.t_us, list(h) + [0.0] * 12, 0, 1).pack(peer_mav)
-            cmd = _valid_controls(plant_mav.parse_buffer(pkt)[0], s)
+            cmd = _valid_motors(plant_mav.parse_buffer(pkt)[0].controls, s)
         else:
             cmd = h
         a = ns()

@@ -473,10 +473,6 @@ def encode_set(mav: Any, sset: SensorSet) -> list[Any]:
     return msgs
 
 
-def _valid_controls(m: Any, session: PlantSession) -> tuple[float, float, float, float] | None:
-    return _valid_motors(m.controls, session)
-
-
 def _valid_motors(controls: Any, session: PlantSession
                   ) -> tuple[float, float, float, float] | None:
     """The validated command of HIL_ACTUATOR_CONTROLS ``controls`` (first 4), or None."""

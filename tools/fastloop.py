@@ -47,16 +47,6 @@ from tools.inprocess import LoopResult, assembly_config
 log = logging.getLogger(__name__)
 
 
-
-def _compiled() -> Any:
-    """The compiled loop (:func:`tools.loop_kernel.run`; importing numba costs ~1 s)."""
-    from tools import loop_kernel
-
-    return loop_kernel.run
-
-
-
-
 # --------------------------------------------------------------------------- set-up
 class NotCompilable(RuntimeError):
     """The compiled engine cannot give this run's exact numbers (use tools.inprocess)."""
@@ -96,10 +86,7 @@ class FastLoop:
         from design.measurements import output_matrix
         from plant_sim.sensor_kernels import sensor_memory
         from plant_sim.session import PlantSession, seed_streams
-
-        from tools import loop_kernel
-
-        run = _compiled()
+        from tools import loop_kernel     # numba and the compiled loop: about 1 s to import
         sc, gains = self.scenario, self.gains
         x0 = np.asarray(sc.initial_estimate, dtype=float)
         core = self.core if self.core is not None else Core(gains, x0, self.ftc)
@@ -133,7 +120,7 @@ class FastLoop:
         refs = np.zeros((n, 4))
         rejected = np.zeros(len(REJECT_REASONS), dtype=np.int64)
         flags = np.zeros(3, dtype=np.int64)
-        err = run(n, tick_us, steps, bool(dist.enabled), int(dist.every), st, prm, rows, ctl,
+        err = loop_kernel.run(n, tick_us, steps, bool(dist.enabled), int(dist.every), st, prm, rows, ctl,
                   sens, asm, cmem, ref_t, ref_v, len(sc.faults), lo, hi,
                   np.array(session.last_command, dtype=float),
                   t_us, codes, pos, refs, rejected, flags, cycles is not None,
