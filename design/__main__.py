@@ -43,6 +43,9 @@ def _design_parser() -> argparse.ArgumentParser:
                     help="channel noise overrides, e.g. x=0.15,y=0.15 (channel units, 1-sigma;"
                          " applied after --scenario)")
     ap.add_argument("--json", action="store_true", help="print one JSON object, not a table")
+    ap.add_argument("--write-uncertified", action="store_true",
+                    help="write the gains file even when the certificate fails (it is marked "
+                         "\"certified\": false; the companion warns when it loads it)")
     ap.add_argument("--vertices-deg", type=float, nargs="+", default=list(d.vertices_deg),
                     help="yaw vertices of the LPV model, deg (default: %(default)s)")
     ap.add_argument("--sigma-deg", type=float, default=None,
@@ -75,6 +78,11 @@ def _design_parser() -> argparse.ArgumentParser:
                     help="tracker pole disk radius, rad/s (default: %(default)s)")
     ap.add_argument("--tracker-input-weight", type=float, default=d.tracker_input_weight,
                     help="weight of u in the tracker's performance output, 1/N (default: "
+                         "%(default)s)")
+    ap.add_argument("--gamma-slacks", type=float, nargs="+", default=list(d.gamma_slacks),
+                    help="after the minimum-gamma solve, gamma is fixed at (1 + slack) x its "
+                         "minimum and every LMI's strictness margin maximised; the slacks are "
+                         "tried in turn until the required margin is reached (default: "
                          "%(default)s)")
     ap.add_argument("--solver", default=d.solver, choices=("CLARABEL", "SCS"),
                     help="conic solver (default: %(default)s)")
@@ -122,22 +130,29 @@ def print_table(summary: dict, file=sys.stdout) -> None:
     """Readable table of a design / verify summary."""
     secs = summary.get("solve_seconds", {})
     print(f"airframe: {summary.get('airframe')}", file=file)
-    hdr = f"{'observer':<10}{'gamma':>10}{'max LMI eig':>14}{'pole Re max':>13}" \
-          f"{'pole Re min':>13}{'max gain':>11}{'solve s':>9}  {'dead-reckoned':<14}{'ok':>4}"
+    hdr = f"{'observer':<10}{'gamma':>10}{'min margin':>12}{'max LMI eig':>14}" \
+          f"{'pole Re max':>13}{'pole Re min':>13}{'max gain':>11}{'solve s':>9}  " \
+          f"{'dead-reckoned':<14}{'ok':>4}"
     print(hdr, file=file)
     print("-" * len(hdr), file=file)
     for o in summary["observers"]:
-        print(f"{o['name']:<10}{_fmt(o['gamma']):>10}{_fmt(o['max_lmi_eig']):>14}"
+        print(f"{o['name']:<10}{_fmt(o['gamma']):>10}{_fmt(o['min_margin']):>12}"
+              f"{_fmt(o['max_lmi_eig']):>14}"
               f"{_fmt(o['max_pole_real']):>13}{_fmt(o['min_pole_real']):>13}"
               f"{_fmt(o['max_gain']):>11}{secs.get(o['name'], float('nan')):>9.2f}  "
               f"{','.join(o['dead_reckoned_states']) or '-':<14}"
               f"{'yes' if o['certified'] else 'NO':>4}", file=file)
     t = summary["tracker"]
-    print(f"\ntracker ({t['formulation']}): gamma_c {_fmt(t['gamma'])}, alpha {t['alpha']}, "
+    print(f"\ntracker ({t['formulation']}): gamma_c {_fmt(t['gamma'])}, "
+          f"min margin {_fmt(t['min_margin'])}, alpha {t['alpha']}, "
           f"max LMI eig {_fmt(t['max_lmi_eig'])}, poles Re in [{_fmt(t['min_pole_real'])}, "
           f"{_fmt(t['max_pole_real'])}], max gain {_fmt(t['max_gain'])}, "
           f"solve {secs.get('tracker', float('nan')):.2f} s, "
           f"{'certified' if t['certified'] else 'NOT certified'}", file=file)
+    if "required_margin" in summary:
+        print(f"margins are relative to each LMI's scale; required "
+              f"{summary['required_margin']:.0e} (100 x the solver's feasibility tolerance)",
+              file=file)
     if "total_solve" in secs:
         print(f"solve total {secs['total_solve']:.2f} s, design wall {secs['design_wall']:.2f} s,"
               f" certificate {secs['certificate']:.2f} s", file=file)
@@ -155,15 +170,17 @@ def verify_summary(path: Path) -> dict:
     g = gains_io.load(path)
     checks = certify(g)
     obs = [{"name": o.name, "gamma": o.gamma, **{k: checks[o.name].figures[k] for k in (
-        "max_lmi_eig", "max_pole_real", "min_pole_real", "max_gain")},
+        "min_margin", "max_lmi_eig", "max_pole_real", "min_pole_real", "max_gain")},
         "dead_reckoned_states": list(o.dead_reckoned_states),
         "certified": checks[o.name].passed, "failures": checks[o.name].failures}
         for o in g.observers]
     tk = checks["tracker"]
     return {"airframe": g.airframe.get("name"), "gains": str(path), "observers": obs,
+            "required_margin": tk.figures["required_margin"],
             "tracker": {"formulation": g.tracker.formulation, "gamma": g.tracker.gamma,
                         "alpha": g.tracker.alpha, **{k: tk.figures[k] for k in (
-                            "max_lmi_eig", "max_pole_real", "min_pole_real", "max_gain")},
+                            "min_margin", "max_lmi_eig", "max_pole_real", "min_pole_real",
+                            "max_gain")},
                         "certified": tk.passed, "failures": tk.failures},
             "certified": all(c.passed for c in checks.values())}
 
@@ -203,16 +220,23 @@ def main(argv: list[str] | None = None) -> int:
                 tracker_vertices_deg=None if args.tracker_vertices_deg is None
                 else tuple(args.tracker_vertices_deg),
                 tracker_alpha=args.tracker_alpha, tracker_radius=args.tracker_radius,
-                tracker_input_weight=args.tracker_input_weight, solver=args.solver)
+                tracker_input_weight=args.tracker_input_weight, solver=args.solver,
+                gamma_slacks=tuple(args.gamma_slacks))
             with warnings.catch_warnings():
                 # cvxpy warns "solution may be inaccurate"; the certificate decides instead.
                 warnings.simplefilter("ignore", UserWarning)
                 report = run_design(opts)
             summary = report.summary()
-            if args.out:
+            if args.out and (report.certified or args.write_uncertified):
                 write(report, args.out)
                 summary["gains"] = str(args.out)
-                log.info("gains written to %s", args.out)
+                log.log(logging.INFO if report.certified else logging.WARNING,
+                        "%s gains written to %s", "certified" if report.certified
+                        else "UNCERTIFIED", args.out)
+            elif args.out:
+                log.error("not certified: no gains written to %s (the failures are listed "
+                          "below; --write-uncertified writes them anyway, marked "
+                          "\"certified\": false)", args.out)
     except (QuadfdiError, ValueError) as exc:
         log.error("%s", exc)
         return 2

@@ -7,9 +7,12 @@ Observers, for each vertex i, on the feedback states S (the dead-reckoned ones e
 
 1. structure: ``T1 + T2 C = I``; ``N = T1 A - K C``, ``L = K + N T2``, ``G = T1 B`` and the
    discrete matrices equal the ZOH of (N, G, L) at the sample time;
-2. LMIs: with ``Phi_i = P K_i`` the H-infinity LMI (paper eq. 18 with the noise channel, in its
-   unreduced form), the decay-rate LMI and the disk LMI have largest eigenvalue below
-   ``-margin * scale``, ``scale`` being the norm of the matrix;
+2. LMIs: with ``Phi_i = P K_i`` the H-infinity LMI (paper eq. 18 with the noise channel, its
+   ``[C, 0, 0, -I]`` row Schur-complemented as the synthesis writes it: exact, since the
+   ``-I`` block is exact), the decay-rate LMI and the disk LMI have largest eigenvalue below
+   ``-margin * scale``, ``scale`` being the norm of the matrix (at least 1);
+   ``margin`` is :data:`design.synthesis.REQUIRED_MARGIN`, 100 times the solver's
+   feasibility tolerance, so no point passes or fails by the solver's rounding;
 3. poles of the blended error matrix ``sum mu_i(psi) N_i`` at the vertices and at
    ``samples`` interior headings: ``Re <= -alpha`` and ``|lambda| <= radius`` (tolerance
    ``pole_tol``);
@@ -42,10 +45,11 @@ from design.conventions import N_STATE, STATE_INDEX
 from design.gains import Gains, ObserverGains, TrackerGains, heading_transform
 from design.lpv import linearise, scheduling_weights
 from design.measurements import output_matrix
-from design.synthesis import decoupled_blocks  # numpy only: synthesis imports cvxpy lazily
+# numpy only: synthesis imports cvxpy lazily
+from design.synthesis import REQUIRED_MARGIN, decoupled_blocks, lmi_extremes
 from design.vehicle import airframe_from_dict
 
-DEFAULT_MARGIN = 1.0e-9      # LMI strictness demanded, relative to the matrix norm
+DEFAULT_MARGIN = REQUIRED_MARGIN   # LMI strictness demanded, relative to the matrix norm
 DEFAULT_POLE_TOL = 1.0e-6    # relative tolerance on the pole region
 DEFAULT_SAMPLES = 72         # interior headings checked (every 5 deg of a full turn)
 DEFAULT_STRUCT_TOL = 1.0e-8
@@ -70,10 +74,17 @@ class Check:
 
 def _lmax(M: np.ndarray) -> tuple[float, float]:
     """(largest eigenvalue, its value relative to the norm of M) of the symmetric part."""
-    S = 0.5 * (M + M.T)
-    ev = np.linalg.eigvalsh(S)
-    scale = max(1.0, float(np.max(np.abs(ev))))
-    return float(ev[-1]), float(ev[-1]) / scale
+    lm, margin = lmi_extremes(M)
+    return lm, -margin
+
+
+def _shortfall(lm: float, rel: float, margin: float) -> str:
+    """Why an LMI fails: not negative definite at all, or not by the required margin."""
+    if lm >= 0:
+        return (f"not negative definite (largest eigenvalue {lm:.3e}, {rel:.3e} of its "
+                f"scale)")
+    return (f"negative definite with too little margin: relative margin {-rel:.3e} < "
+            f"required {margin:.0e} (largest eigenvalue {lm:.3e})")
 
 
 def _pinv_T(C: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -97,6 +108,32 @@ def _headings(vertices: np.ndarray, samples: int, span_only: bool) -> np.ndarray
     else:
         grid = np.linspace(-math.pi, math.pi, samples, endpoint=False)
     return np.unique(np.concatenate([grid, vertices]))
+
+
+def _observer_blocks(g: Gains, o: ObserverGains, S: list[int], Cs: np.ndarray, P: np.ndarray,
+                     ck: Check) -> list[tuple[list[int], list[int]]]:
+    """Decoupled blocks of an observer (indices into S, and the channels of each), as the
+    synthesis splits it; fails ``ck`` when P, the gains or the stored matrices couple two
+    blocks (the per-block LMIs would then not be the whole LMI)."""
+    As = g.A[:, S][:, :, S]
+    blocks = decoupled_blocks(As, Cs, np.transpose(g.R[:, S], (0, 2, 1)))
+    n, p = len(S), Cs.shape[0]
+    smask, cmask = np.zeros((n, n), bool), np.zeros((n, p), bool)
+    out = []
+    for blk in blocks:
+        rows = [k for k in range(p) if np.any(Cs[k, blk] != 0)]
+        smask[np.ix_(blk, blk)] = True
+        cmask[np.ix_(blk, rows)] = True
+        out.append((blk, rows))
+    scale = max(1.0, float(np.abs(P).max()))
+    off_p = float(np.abs(P[~smask]).max()) if np.any(~smask) else 0.0
+    off_k = max((float(np.abs(o.K[i][S][~cmask]).max()) if np.any(~cmask) else 0.0)
+                for i in range(len(o.K)))
+    ck.figures["off_block_coupling"] = max(off_p / scale, off_k)
+    if off_p > 1e-12 * scale or off_k > 0:
+        ck.fail(f"P or K couples decoupled blocks (largest off-block entry P {off_p:.2e}, "
+                f"K {off_k:.2e})")
+    return out
 
 
 def certify_observer(g: Gains, o: ObserverGains, *, margin: float = DEFAULT_MARGIN,
@@ -126,13 +163,15 @@ def certify_observer(g: Gains, o: ObserverGains, *, margin: float = DEFAULT_MARG
                               if c["name"] in o.channels])
         order = [c["name"] for c in g.channels if c["name"] in o.channels]
         noise_std = noise_std[[order.index(c) for c in o.channels]]
-    Sv = np.diag(noise_std)
+    Sv = o.noise_input_weight * np.diag(noise_std)
     IC = np.eye(p) - Cs @ T2
     gam2 = o.gamma ** 2
     worst = -np.inf
     worst_rel = -np.inf
     Ns_list, Phis = [], []
     struct_err = 0.0
+    worst_disc = -np.inf
+    blocks = _observer_blocks(g, o, S, Cs, P, ck)
     for i in range(h):
         A, B, R = g.A[i], g.B[i], g.R[i]
         As, Rs = A[np.ix_(S, S)], R[S]
@@ -159,37 +198,44 @@ def certify_observer(g: Gains, o: ObserverGains, *, margin: float = DEFAULT_MARG
             if e > 1e-7:
                 ck.fail(f"vertex {i}: stored {name} differs from its definition by {e:.2e}")
         Phis.append(Phi[np.ix_(S, S)])
-        # LMIs with Phi_i = P K_i
-        PN = P @ Ns
-        He = PN + PN.T
-        PL = P @ (Ks @ IC + T1 @ As @ T2)
-        nd = Rs.shape[1]
-        Z = np.zeros
-        H = np.block([
-            [He, P @ T1 @ Rs, -PL @ Sv, Cs.T],
-            [(P @ T1 @ Rs).T, -gam2 * np.eye(nd), Z((nd, p)), Z((nd, p))],
-            [-(PL @ Sv).T, Z((p, nd)), -gam2 * np.eye(p), Z((p, p))],
-            [Cs, Z((p, nd)), Z((p, p)), -np.eye(p)],
-        ])
-        for label, M in (("hinf", H), ("decay", He + 2 * o.alpha * P),
-                         ("disk", np.block([[-o.radius * P, PN], [PN.T, -o.radius * P]]))):
-            lm, rel = _lmax(M)
-            worst, worst_rel = max(worst, lm), max(worst_rel, rel)
+        # LMIs with Phi_i = P K_i, per decoupled block (each LMI relative to its own scale;
+        # the structure checked above makes the whole LMI the direct sum of the blocks')
+        Phi_s = Phis[-1]
+        for blk, rows in blocks:
+            Pb, Nb, Ab = P[np.ix_(blk, blk)], Ns[np.ix_(blk, blk)], As[np.ix_(blk, blk)]
+            Cb, T1b, T2b = Cs[np.ix_(rows, blk)], T1[np.ix_(blk, blk)], T2[np.ix_(blk, rows)]
+            Rb, Svb = Rs[blk], Sv[np.ix_(rows, rows)]
+            PN = Pb @ Nb
+            He = PN + PN.T
+            PL = Pb @ (Ks[np.ix_(blk, rows)] @ (np.eye(len(rows)) - Cb @ T2b) + T1b @ Ab @ T2b)
+            nd, pb = Rb.shape[1], len(rows)
+            Z = np.zeros
+            H = np.block([
+                [He + Cb.T @ Cb, Pb @ T1b @ Rb, -PL @ Svb],
+                [(Pb @ T1b @ Rb).T, -gam2 * np.eye(nd), Z((nd, pb))],
+                [-(PL @ Svb).T, Z((pb, nd)), -gam2 * np.eye(pb)],
+            ])
+            where = f"vertex {i}, block {[o.lyapunov_states[j] for j in blk]}"
+            for label, M in (("hinf", H), ("decay", He + 2 * o.alpha * Pb),
+                             ("disk", np.block([[-o.radius * Pb, PN],
+                                                [PN.T, -o.radius * Pb]]))):
+                lm, rel = _lmax(M)
+                worst, worst_rel = max(worst, lm), max(worst_rel, rel)
+                if rel > -margin:
+                    ck.fail(f"{where}: {label} LMI {_shortfall(lm, rel, margin)}")
+            # discrete common Lyapunov function
+            Phib = Phi_s[np.ix_(blk, blk)]
+            lm, rel = _lmax(Phib.T @ Pb @ Phib - Pb)
+            worst_disc = max(worst_disc, lm)
             if rel > -margin:
-                ck.fail(f"vertex {i}: {label} LMI not negative definite "
-                        f"(largest eigenvalue {lm:.3e}, {rel:.3e} of its scale)")
-        # discrete common Lyapunov function
-        lm, rel = _lmax(Phis[-1].T @ P @ Phis[-1] - P)
-        worst_disc = lm
-        if rel > -margin:
-            ck.fail(f"vertex {i}: discrete Lyapunov condition Phi^T P Phi - P fails "
-                    f"(largest eigenvalue {lm:.3e})")
-        ck.figures.setdefault("max_discrete_lyapunov_eig", -np.inf)
-        ck.figures["max_discrete_lyapunov_eig"] = max(ck.figures["max_discrete_lyapunov_eig"],
-                                                      worst_disc)
+                ck.fail(f"{where}: discrete Lyapunov condition Phi^T P Phi - P "
+                        f"{_shortfall(lm, rel, margin)}")
+    ck.figures["max_discrete_lyapunov_eig"] = worst_disc
     ck.figures["structure_error"] = struct_err
     ck.figures["max_lmi_eig"] = worst
     ck.figures["max_lmi_eig_rel"] = worst_rel
+    ck.figures["min_margin"] = -worst_rel
+    ck.figures["required_margin"] = margin
     # poles over the heading circle
     psis = _headings(g.vertices_rad, samples, span_only=False)
     re_max, re_min, abs_max, rho_max = -np.inf, np.inf, 0.0, 0.0
@@ -304,13 +350,14 @@ def certify_tracker(g: Gains, *, margin: float = DEFAULT_MARGIN,
                 lm, rel = _lmax(Mx)
                 worst, worst_rel = max(worst, lm), max(worst_rel, rel)
                 if rel > -margin:
-                    ck.fail(f"vertex {i}, block {blk}: {label} LMI not negative definite "
-                            f"(largest eigenvalue {lm:.3e}, {rel:.3e} of its scale)")
+                    ck.fail(f"vertex {i}, block {blk}: {label} LMI "
+                            f"{_shortfall(lm, rel, margin)}")
     b_err = max(float(np.abs(b - Bs[0]).max()) for b in Bs)
     ck.figures["input_matrix_spread"] = b_err
     if b_err > 1e-12:
         ck.fail(f"B_ci differ between vertices by {b_err:.2e}: vertex LMIs are not sufficient")
-    ck.figures.update(max_lmi_eig=worst, max_lmi_eig_rel=worst_rel)
+    ck.figures.update(max_lmi_eig=worst, max_lmi_eig_rel=worst_rel, min_margin=-worst_rel,
+                      required_margin=margin)
     span_only = t.formulation != "heading-frame"
     psis = _headings(verts, samples, span_only=span_only)
     dt = g.sample_time_s

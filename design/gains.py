@@ -25,7 +25,10 @@ Observer record: ``name``, ``excluded_sensor`` (null for nominal), ``channels`` 
 order of its y), ``dead_reckoned_states`` (states propagated open loop), ``gamma``,
 ``alpha``, ``radius``, ``T2`` (12 x p), ``W`` (p x p), continuous ``N``, ``G``, ``L``, ``K``
 (vertex stacks), discrete ``Phi``, ``Gamma_u``, ``Gamma_y`` (vertex stacks, ZOH at
-``sample_time_s``), ``P`` (Lyapunov matrix on ``lyapunov_states``), ``certificate``.
+``sample_time_s``), ``P`` (Lyapunov matrix on ``lyapunov_states``), ``noise_input_weight``
+(the H-infinity LMI's noise input is this times the channels' ``noise_std``), ``certificate``
+(the certificate's figures, among them ``min_margin``, the smallest relative strictness of
+the observer's LMIs, and ``gamma_min``, ``gamma_slack`` of the margin stage).
 
 The discrete observer update, with ``mu`` the scheduling weights of the estimated yaw,
 ``du = u - u0`` and ``y`` the observer's channels::
@@ -38,7 +41,8 @@ Tracker record: ``formulation`` (``"heading-frame"`` or ``"paper-lpv"``), ``trac
 ``vertices_rad``, ``sigma_rad``, ``K`` (vertex stack, 4 x 16, acting on
 ``[x; xi]`` with ``xi' = w - C_t x``), ``gamma``, ``alpha``, ``radius``, ``input_weight``,
 ``X``, ``scaling`` (the design coordinates ``x~ = scaling x_c`` in which the LMIs were
-solved and are certified; a congruence, so it changes no eigenvalue sign), ``certificate``.
+solved and are certified; a congruence, so it changes no eigenvalue sign), ``certificate``
+(as for an observer).
 ``heading-frame``: one gain ``K[0]`` on the state rotated into the yaw-aligned frame
 (see :func:`heading_transform`); ``paper-lpv``: ``u = u0 - sum_i mu_i K_i x_c``.
 """
@@ -85,6 +89,9 @@ class ObserverGains:
     Gamma_y: np.ndarray
     P: np.ndarray
     certificate: dict[str, Any] = field(default_factory=dict)
+    #: The H-infinity LMI's noise input is ``noise_input_weight x diag(channel noise_std)``
+    #: (0: no noise channel); the certificate re-checks the LMI with it.
+    noise_input_weight: float = 0.0
 
 
 @dataclass
@@ -243,7 +250,8 @@ def from_dict(d: dict[str, Any], source: str = "<gains>") -> Gains:
                 dead_reckoned_states=tuple(o["dead_reckoned_states"]),
                 lyapunov_states=tuple(o["lyapunov_states"]),
                 gamma=float(o["gamma"]), alpha=float(o["alpha"]), radius=float(o["radius"]),
-                certificate=o.get("certificate", {}), **arrays))
+                certificate=o.get("certificate", {}),
+                noise_input_weight=float(o["noise_input_weight"]), **arrays))
         t = d["tracker"]
         tracker = TrackerGains(
             formulation=t["formulation"], tracked_states=tuple(t["tracked_states"]),

@@ -20,11 +20,11 @@ from design.conventions import INPUT_NAMES, STATE_NAMES, TRACKED_STATES
 from design.lpv import DEFAULT_VERTICES_RAD, LPVModel, build_lpv
 from design.measurements import (CHANNEL_NAMES, CHANNELS, DEFAULT_MONITORED_SENSORS,
                                  channels_without)
-from design.synthesis import (DEFAULT_NOISE_WEIGHT, DEFAULT_OBSERVER_ALPHA, DEFAULT_OBSERVER_RADIUS,
-                              DEFAULT_SAMPLE_TIME_S, DEFAULT_SOLVER, DEFAULT_TRACKER_ALPHA,
-                              DEFAULT_TRACKER_INPUT_WEIGHT, DEFAULT_TRACKER_RADIUS,
-                              observer_matrices, observer_structure, synthesize_observer,
-                              synthesize_tracker, zoh)
+from design.synthesis import (DEFAULT_GAMMA_SLACKS, DEFAULT_NOISE_WEIGHT, DEFAULT_OBSERVER_ALPHA,
+                              DEFAULT_OBSERVER_RADIUS, DEFAULT_SAMPLE_TIME_S, DEFAULT_SOLVER,
+                              DEFAULT_TRACKER_ALPHA, DEFAULT_TRACKER_INPUT_WEIGHT,
+                              DEFAULT_TRACKER_RADIUS, MarginPolicy, observer_matrices,
+                              observer_structure, synthesize_observer, synthesize_tracker, zoh)
 from design.vehicle import Airframe, load_airframe
 
 log = logging.getLogger(__name__)
@@ -52,6 +52,14 @@ class DesignOptions:
     tracker_radius: float = DEFAULT_TRACKER_RADIUS
     tracker_input_weight: float = DEFAULT_TRACKER_INPUT_WEIGHT
     solver: str = DEFAULT_SOLVER
+    #: gamma slacks of the margin stage, tried in turn (:class:`design.synthesis.MarginPolicy`)
+    gamma_slacks: tuple[float, ...] = DEFAULT_GAMMA_SLACKS
+    #: None: the margin stage; a number: impose this relative margin instead (studies, tests)
+    fixed_margin: float | None = None
+
+    @property
+    def margin(self) -> MarginPolicy:
+        return MarginPolicy(slacks=tuple(self.gamma_slacks), fixed=self.fixed_margin)
 
 
 @dataclass
@@ -74,6 +82,8 @@ class DesignReport:
         for o in self.gains.observers:
             ck = self.checks[o.name]
             obs.append({"name": o.name, "gamma": o.gamma,
+                        "gamma_min": o.certificate.get("gamma_min"),
+                        "min_margin": ck.figures["min_margin"],
                         "max_lmi_eig": ck.figures["max_lmi_eig"],
                         "max_pole_real": ck.figures["max_pole_real"],
                         "min_pole_real": ck.figures["min_pole_real"],
@@ -85,13 +95,16 @@ class DesignReport:
         return {
             "airframe": self.gains.airframe["name"],
             "observers": obs,
-            "tracker": {"formulation": t.formulation, "gamma": t.gamma, "alpha": t.alpha,
+            "tracker": {"formulation": t.formulation, "gamma": t.gamma,
+                        "gamma_min": t.certificate.get("gamma_min"),
+                        "min_margin": tk.figures["min_margin"], "alpha": t.alpha,
                         "max_lmi_eig": tk.figures["max_lmi_eig"],
                         "max_pole_real": tk.figures["max_pole_real"],
                         "min_pole_real": tk.figures["min_pole_real"],
                         "max_gain": tk.figures["max_gain"],
                         "certified": tk.passed, "failures": tk.failures},
             "solve_seconds": self.solve_seconds,
+            "required_margin": tk.figures["required_margin"],
             "certified": self.certified,
         }
 
@@ -116,7 +129,7 @@ def stage_observers(model: LPVModel, opts: DesignOptions
         res = synthesize_observer(model, st, alpha=opts.observer_alpha,
                                   radius=opts.observer_radius, noise_channel=opts.noise_channel,
                                   noise_weight=opts.noise_weight, noise_std=opts.noise_std,
-                                  solver=opts.solver)
+                                  solver=opts.solver, margin=opts.margin)
         secs[name] = res.solve_s
         mats = observer_matrices(model, res)
         Phi, Gu, Gy = zoh(mats["N"], mats["G"], mats["L"], opts.sample_time_s)
@@ -128,7 +141,9 @@ def stage_observers(model: LPVModel, opts: DesignOptions
             lyapunov_states=tuple(STATE_NAMES[j] for j in st.feedback_states),
             gamma=res.gamma, alpha=res.alpha, radius=res.radius, T2=mats["T2"], W=res.W,
             N=mats["N"], G=mats["G"], L=mats["L"], K=K_full, Phi=Phi, Gamma_u=Gu, Gamma_y=Gy,
-            P=res.P, certificate={"solver": res.solver, "solver_status": res.status}))
+            P=res.P, noise_input_weight=opts.noise_weight if opts.noise_channel else 0.0,
+            certificate={"solver": res.solver, "solver_status": res.status,
+                         "gamma_min": res.gamma_min, **res.margin}))
         log.info("observer %-8s gamma=%.4g  solve %.2f s  dead-reckoned %s", name, res.gamma,
                  res.solve_s, [STATE_NAMES[j] for j in st.dead_reckoned] or "-")
     return out, secs
@@ -141,7 +156,7 @@ def stage_tracker(af: Airframe, model: LPVModel, opts: DesignOptions
     res = synthesize_tracker(af, model, formulation=opts.tracker_formulation,
                              vertices_rad=verts, alpha=opts.tracker_alpha,
                              radius=opts.tracker_radius, input_weight=opts.tracker_input_weight,
-                             solver=opts.solver)
+                             solver=opts.solver, margin=opts.margin)
     log.info("tracker (%s) gamma_c=%.4g  solve %.2f s", res.formulation, res.gamma, res.solve_s)
     return gains_io.TrackerGains(
         formulation=res.formulation, tracked_states=TRACKED_STATES,
@@ -149,7 +164,8 @@ def stage_tracker(af: Airframe, model: LPVModel, opts: DesignOptions
         alpha=res.alpha, radius=res.radius, input_weight=opts.tracker_input_weight, X=res.X,
         scaling=res.scaling,
         certificate={"solver": res.solver, "solver_status": res.status,
-                     "blocks": res.extra.get("blocks")}), res.solve_s
+                     "gamma_min": res.gamma_min, **res.margin,
+                     "decoupled_blocks": res.extra.get("blocks")}), res.solve_s
 
 
 def stage_certify(g: gains_io.Gains) -> dict[str, Check]:

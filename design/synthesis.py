@@ -22,7 +22,10 @@ conditions, for every vertex i, are all linear in :math:`(P, \Phi_i, \gamma^2)`:
   at the companion's sample time is accurate (``rho * dt`` well below 1);
 * :math:`I \le P \le p_{max} I`.
 
-Strictness is a margin ``eps`` (``M <= -eps I``).  The noise input is the channel noise
+Strictness: each block is solved twice (:class:`MarginPolicy`): minimum gamma, then, with
+gamma fixed a little above it, the largest strictness margin relative to each LMI's scale; the
+certificate demands 100 times the solver's feasibility tolerance, set explicitly
+(:data:`SOLVER_SETTINGS`).  The noise input is the channel noise
 standard deviations times ``noise_weight`` (default 10): the weight sets the trade-off
 between attenuating d and passing noise, and with it how much of a position fault the
 observer absorbs.  The LMIs are solved per decoupled block of the model
@@ -85,8 +88,30 @@ DEFAULT_TRACKER_INPUT_WEIGHT = 0.1     # 1/N: weight of the input in the tracker
 DEFAULT_NOISE_WEIGHT = 10.0            # noise input = weight x channel std: lower gains keep
 #                                        the x and y channels sensitive to faults (see README)
 DEFAULT_P_MAX = 1.0e4                  # bound on the observer's Lyapunov matrix
-DEFAULT_EPS = 1.0e-6                   # strictness margin of every LMI
+DEFAULT_EPS = 1.0e-9                   # absolute floor of every LMI's strictness (min-gamma stage)
 DEFAULT_SOLVER = "CLARABEL"
+
+#: Solver tolerances, set explicitly rather than left to the solver's defaults: the certificate
+#: demands a margin of ``MARGIN_OVER_TOLERANCE`` times the feasibility tolerance, so a point the
+#: solver returns never passes or fails by rounding (names are each solver's own settings).
+SOLVER_FEAS_TOL = 1.0e-8
+SOLVER_SETTINGS: dict[str, dict[str, float | int]] = {
+    "CLARABEL": {"tol_feas": SOLVER_FEAS_TOL, "tol_gap_abs": SOLVER_FEAS_TOL,
+                 "tol_gap_rel": SOLVER_FEAS_TOL, "tol_infeas_abs": SOLVER_FEAS_TOL,
+                 "tol_infeas_rel": SOLVER_FEAS_TOL, "max_iter": 200},
+    # SCS is a first-order method: 1e-8 is out of its reach in reasonable time; at 1e-6 its
+    # points are often rejected by the certificate (tools/bench_design reports it).
+    "SCS": {"eps_abs": 1.0e-6, "eps_rel": 1.0e-6, "max_iters": 100_000},
+}
+MARGIN_OVER_TOLERANCE = 100.0
+#: Relative strictness every LMI must show in the certificate: largest eigenvalue of the LMI
+#: <= -REQUIRED_MARGIN * (its largest eigenvalue magnitude, at least 1).
+REQUIRED_MARGIN = MARGIN_OVER_TOLERANCE * SOLVER_FEAS_TOL
+#: gamma (or the tracker's gain bound) is fixed at (1 + slack) x its minimum and the LMIs'
+#: strictness maximised; the slacks are tried in turn until the margin is reached.
+DEFAULT_GAMMA_SLACKS = (0.02, 0.05)
+#: A slack is kept when its margin is this many times the requirement (else the next is tried).
+MARGIN_HEADROOM = 2.0
 
 #: Decoupled blocks are often the same problem in several observers (the vertical block of
 #: every observer that keeps z, say): each distinct block LMI is solved once per process.
@@ -130,6 +155,8 @@ class ObserverResult:
     solve_s: float
     setup_s: float
     solver: str
+    gamma_min: float = float("nan")   # stage-1 optimum (gamma is within the margin slack of it)
+    margin: dict = field(default_factory=dict)   # :func:`_margin_summary`
 
 
 @dataclass
@@ -151,6 +178,8 @@ class TrackerResult:
     setup_s: float
     solver: str
     extra: dict = field(default_factory=dict)
+    gamma_min: float = float("nan")
+    margin: dict = field(default_factory=dict)
 
 
 # --------------------------------------------------------------------------- helpers
@@ -160,11 +189,12 @@ def _sym(M):
 
 
 def _solve(problem, which: str, solver: str, hint: str, **opts) -> tuple[str, float]:
+    """Solve with the tolerances of :data:`SOLVER_SETTINGS`; (our status word, seconds)."""
     import cvxpy as cp  # solver imports stay inside the functions that need them
 
     t0 = time.perf_counter()
     try:
-        problem.solve(solver=getattr(cp, solver), **opts)
+        problem.solve(solver=getattr(cp, solver), **{**SOLVER_SETTINGS.get(solver, {}), **opts})
     except cp.error.SolverError as exc:
         raise InfeasibleLMIError(which, f"solver error: {exc}", hint) from exc
     dt = time.perf_counter() - t0
@@ -175,6 +205,129 @@ def _solve(problem, which: str, solver: str, hint: str, **opts) -> tuple[str, fl
     if status not in ("optimal", "inaccurate"):
         raise InfeasibleLMIError(which, problem.status, hint)
     return status, dt
+
+
+# --------------------------------------------------------------------------- margin
+@dataclass(frozen=True)
+class MarginPolicy:
+    r"""How every LMI of a block gets its strictness margin (two solves per block).
+
+    Stage 1 minimises the performance variable :math:`t` (:math:`\gamma^2`, or the squared
+    gain bound :math:`\kappa` of an undisturbed tracker block) with the LMIs merely strict,
+    :math:`M_k \preceq -\epsilon I`.  Stage 2 fixes :math:`t \le (1 + \delta)^2 t_{min}` and
+    maximises the common relative margin :math:`s`:
+
+    .. math:: M_k \preceq -(\epsilon + s\, c_k) I, \qquad c_k = \max(1, \|M_k(x_1)\|_2),
+
+    ``c_k`` being the scale of LMI k at the stage-1 point :math:`x_1`.  The slacks
+    :math:`\delta` are tried in turn until every LMI shows :data:`MARGIN_HEADROOM` x
+    ``required`` in the certificate's measure (:func:`relative_margin`); the last slack is
+    kept if it shows ``required``.  ``fixed`` (tests, studies) instead imposes
+    :math:`s = ` ``fixed`` and minimises :math:`t`: a point that lands where it is told.
+    """
+
+    slacks: tuple[float, ...] = DEFAULT_GAMMA_SLACKS
+    required: float = REQUIRED_MARGIN
+    fixed: float | None = None
+
+
+@dataclass
+class MarginOutcome:
+    """What the margin stage of one block achieved (all margins relative, see
+    :func:`relative_margin`)."""
+
+    perf_min: float                 # stage-1 optimum of t (gamma^2 or kappa)
+    perf: float                     # t at the returned point
+    slack: float | None             # gamma slack of the returned point (None: fixed margin)
+    margin: float                   # smallest margin over the block's LMIs
+    worst: str                      # the LMI that has it
+    tried: list[tuple[float, float]]   # (slack, margin) of every attempt
+    status: str
+    solve_s: float
+
+
+def lmi_extremes(M: np.ndarray) -> tuple[float, float]:
+    """(largest eigenvalue, relative margin) of the symmetric part of an LMI matrix ``M``.
+
+    relative margin = ``-lambda_max / max(1, max|lambda|)``: positive when ``M`` is negative
+    definite, and the measure of strictness of the whole design (the margin stage maximises
+    it, :mod:`design.certificate` demands it).
+    """
+    ev = np.linalg.eigvalsh(0.5 * (M + M.T))
+    return float(ev[-1]), float(-ev[-1] / max(1.0, float(np.max(np.abs(ev)))))
+
+
+def relative_margin(M: np.ndarray) -> float:
+    """The relative margin of :func:`lmi_extremes`."""
+    return lmi_extremes(M)[1]
+
+
+def _solve_with_margin(perf, base: list, lmis: list[tuple[str, object, int]], which: str,
+                       solver: str, hint: str, policy: MarginPolicy,
+                       eps: float) -> MarginOutcome:
+    """The two stages of :class:`MarginPolicy` on one block, as one parametrised problem.
+
+    ``perf`` is the cvxpy variable of stage 1, ``base`` the constraints without a margin
+    (bounds on the Lyapunov matrix), ``lmis`` (label, symmetric expression that must be
+    negative definite, size).  The problem is written once with parameters (cvxpy DPP): the
+    later solves reuse its compilation.  Raises :class:`InfeasibleLMIError` naming the LMI
+    and the slacks tried when no slack reaches ``policy.required``.
+    """
+    import cvxpy as cp
+
+    # Stage 1: c = 0 (s does not enter the LMIs), inv_cap = 0 (no cap on t).  A cap is
+    # written as inv_cap * t <= 1 because a large finite cap (t <= 1e12) upsets the solver.
+    s = cp.Variable(nonneg=True)
+    c = cp.Parameter(len(lmis), nonneg=True, value=np.zeros(len(lmis)))
+    inv_cap = cp.Parameter(nonneg=True, value=0.0)
+    w_t = cp.Parameter(nonneg=True, value=1.0)
+    w_s = cp.Parameter(nonneg=True, value=0.0)
+    s_lo = cp.Parameter(nonneg=True, value=0.0)
+    s_hi = cp.Parameter(nonneg=True, value=1.0)
+    cons = list(base)
+    for k, (_, M, n) in enumerate(lmis):
+        cons.append(M << -(eps + c[k] * s) * np.eye(n))
+    cons += [inv_cap * perf <= 1.0, s >= s_lo, s <= s_hi]
+    prob = cp.Problem(cp.Minimize(w_t * perf - w_s * s), cons)
+
+    def margins() -> tuple[float, str]:
+        vals = [(relative_margin(np.asarray(M.value)), label) for label, M, _ in lmis]
+        return min(vals)
+
+    status, solve_s = _solve(prob, which, solver, hint)
+    perf_min = float(perf.value)
+    c.value = np.array([max(1.0, float(np.max(np.abs(np.linalg.eigvalsh(
+        0.5 * (np.asarray(M.value) + np.asarray(M.value).T)))))) for _, M, _ in lmis])
+    tried: list[tuple[float, float]] = []
+    if policy.fixed is not None:
+        s_lo.value = s_hi.value = float(policy.fixed)
+        status, dt = _solve(prob, which, solver, hint)
+        m, worst = margins()
+        return MarginOutcome(perf_min, float(perf.value), None, m, worst, [], status,
+                             solve_s + dt)
+    w_t.value, w_s.value, s_hi.value = 0.0, 1.0, 1.0
+    m, worst = margins()
+    for slack in policy.slacks:
+        inv_cap.value = 1.0 / ((1.0 + slack) ** 2 * perf_min + 1e-12 * max(1.0, perf_min))
+        status, dt = _solve(prob, f"{which} (margin stage, gamma slack {slack:.0%})", solver,
+                            hint)
+        solve_s += dt
+        m, worst = margins()
+        tried.append((slack, m))
+        log.debug("%s: gamma slack %.0f%% -> margin %.2e (%s)", which, 100 * slack, m, worst)
+        # Twice the requirement before settling (a larger slack is tried otherwise); the
+        # last slack is kept if it reaches the requirement itself.
+        last = slack == policy.slacks[-1]
+        if m >= (1.0 if last else MARGIN_HEADROOM) * policy.required:
+            return MarginOutcome(perf_min, float(perf.value), slack, m, worst, tried, status,
+                                 solve_s)
+    raise InfeasibleLMIError(
+        which, "margin not reached",
+        f"the {worst} LMI keeps a relative margin of {m:.2e} < {policy.required:.0e} with "
+        f"gamma fixed at {', '.join(f'+{100 * d:.0f}%' for d, _ in tried)} of its minimum "
+        f"(margins {', '.join(f'{mm:.2e}' for _, mm in tried)}); allow a larger slack "
+        f"(--gamma-slacks) or "
+        f"{hint}")
 
 
 def pinv_T(C: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -261,10 +414,12 @@ def decoupled_blocks(A: np.ndarray, *maps: np.ndarray) -> list[list[int]]:
 # --------------------------------------------------------------------------- observer
 def _observer_block_lmis(A: np.ndarray, R: np.ndarray, C: np.ndarray, noise: np.ndarray, *,
                          alpha: float, radius: float, noise_channel: bool, noise_weight: float,
-                         p_max: float, eps: float):
-    """cvxpy problem of Theorem 3.1 + region + noise channel for one decoupled block.
+                         p_max: float):
+    """LMIs of Theorem 3.1 + region + noise channel for one decoupled block.
 
-    A: (h, nb, nb), R: (h, nb, nd), C: (pb, nb) (SI).  Returns (problem, P, [Phi_i], t, T1, T2).
+    A: (h, nb, nb), R: (h, nb, nd), C: (pb, nb) (SI).  Returns (t, base constraints,
+    [(label, LMI expression that must be negative definite, size)], P, [Phi_i]); ``t`` is
+    gamma^2.
     """
     import cvxpy as cp
 
@@ -276,8 +431,8 @@ def _observer_block_lmis(A: np.ndarray, R: np.ndarray, C: np.ndarray, noise: np.
     P = cp.Variable((nb, nb), symmetric=True)
     t = cp.Variable(nonneg=True)            # gamma^2
     I_, Z = np.eye, np.zeros
-    cons = [P >> I_(nb), P << p_max * I_(nb)]
-    Phis = []
+    base = [P >> I_(nb), P << p_max * I_(nb)]
+    lmis, Phis = [], []
     for i in range(h):
         Ri = R[i]
         nd = Ri.shape[1]
@@ -285,8 +440,9 @@ def _observer_block_lmis(A: np.ndarray, R: np.ndarray, C: np.ndarray, noise: np.
         Phis.append(Phi)
         PN = P @ (T1 @ A[i]) - Phi @ C
         He = PN + PN.T
-        cons.append(_sym(He + 2 * alpha * P) << -eps * I_(nb))
-        cons.append(_sym(cp.bmat([[-radius * P, PN], [PN.T, -radius * P]])) << -eps * I_(2 * nb))
+        lmis.append((f"vertex {i} decay", _sym(He + 2 * alpha * P), nb))
+        lmis.append((f"vertex {i} disk",
+                     _sym(cp.bmat([[-radius * P, PN], [PN.T, -radius * P]])), 2 * nb))
         PL = Phi @ IC + P @ (T1 @ A[i] @ T2)
         # Performance output C eps (the residual without its direct noise feedthrough, which
         # no gain can change); its row [C, 0, 0, -I] of LMI 18 is Schur-complemented into the
@@ -296,8 +452,8 @@ def _observer_block_lmis(A: np.ndarray, R: np.ndarray, C: np.ndarray, noise: np.
             [(P @ (T1 @ Ri)).T, -t * I_(nd), Z((nd, pb))],
             [-(PL @ Sv).T, Z((pb, nd)), -t * I_(pb)],
         ])
-        cons.append(_sym(H) << -eps * I_(nb + nd + pb))
-    return cp.Problem(cp.Minimize(t), cons), P, Phis, t, T1, T2
+        lmis.append((f"vertex {i} H-infinity", _sym(H), nb + nd + pb))
+    return t, base, lmis, P, Phis
 
 
 def synthesize_observer(model: LPVModel, structure: ObserverStructure, *,
@@ -307,8 +463,10 @@ def synthesize_observer(model: LPVModel, structure: ObserverStructure, *,
                         noise_weight: float = DEFAULT_NOISE_WEIGHT,
                         noise_std: dict[str, float] | None = None,
                         p_max: float = DEFAULT_P_MAX, eps: float = DEFAULT_EPS,
-                        solver: str = DEFAULT_SOLVER) -> ObserverResult:
-    """Solve Theorem 3.1 + pole region + noise channel for one observer (min gamma).
+                        solver: str = DEFAULT_SOLVER,
+                        margin: MarginPolicy = MarginPolicy()) -> ObserverResult:
+    """Solve Theorem 3.1 + pole region + noise channel for one observer (min gamma, then
+    the largest strictness margin at gamma within the slack of :class:`MarginPolicy`).
 
     ``noise_std`` overrides the channels' default noise (channel name -> 1-sigma, its units).
     Solved per decoupled block (:func:`decoupled_blocks`); gamma is the largest block value.
@@ -325,7 +483,7 @@ def synthesize_observer(model: LPVModel, structure: ObserverStructure, *,
     blocks = decoupled_blocks(A, C, np.transpose(R, (0, 2, 1)))
     P_full = np.zeros((nS, nS))
     K = np.zeros((model.h, nS, p))
-    gamma2, solve_s, statuses = 0.0, 0.0, []
+    gamma2, gamma2_min, solve_s, outcomes = 0.0, 0.0, 0.0, []
     name = f"observer {structure.excluded_sensor or 'nominal'}"
     setup_s = time.perf_counter() - t_setup
     for blk in blocks:
@@ -334,39 +492,53 @@ def synthesize_observer(model: LPVModel, structure: ObserverStructure, *,
             raise InfeasibleLMIError(name, "unobservable",
                                      f"states {[STATE_NAMES[S[j]] for j in blk]} have no channel")
         args = (A[:, blk][:, :, blk], R[:, blk], C[np.ix_(rows, blk)], noise[rows])
-        settings = (alpha, radius, noise_channel, noise_weight, p_max, eps, solver)
+        settings = (alpha, radius, noise_channel, noise_weight, p_max, eps, solver, margin,
+                    SOLVER_SETTINGS.get(solver))
         key = hashlib.sha256(b"".join(np.ascontiguousarray(a).tobytes() for a in args)
                              + repr([a.shape for a in args]).encode() + repr(settings).encode()
                              ).hexdigest()
+        label = f"{name}, block {[STATE_NAMES[S[j]] for j in blk]}"
         if key not in _BLOCK_CACHE:
             t0 = time.perf_counter()
-            prob, P, Phis, t, _, _ = _observer_block_lmis(
+            t, base, lmis, P, Phis = _observer_block_lmis(
                 *args, alpha=alpha, radius=radius, noise_channel=noise_channel,
-                noise_weight=noise_weight, p_max=p_max, eps=eps)
+                noise_weight=noise_weight, p_max=p_max)
             setup_s += time.perf_counter() - t0
-            status, dt = _solve(
-                prob, f"{name}, block {[STATE_NAMES[S[j]] for j in blk]}", solver,
+            out = _solve_with_margin(
+                t, base, lmis, label, solver,
                 f"relax the pole region (alpha={alpha} lower or radius={radius} higher), raise "
-                f"p_max={p_max}, or add channels (currently {list(chans)})")
+                f"p_max={p_max}, or add channels (currently {list(chans)})", margin, eps)
             Pv = np.asarray(P.value)
             Pv = 0.5 * (Pv + Pv.T)
             Kb = [np.linalg.solve(Pv, np.asarray(Ph.value)) for Ph in Phis]
-            _BLOCK_CACHE[key] = (status, dt, Pv, Kb, float(t.value))
-            solve_s += dt
+            _BLOCK_CACHE[key] = (out, Pv, Kb)
+            solve_s += out.solve_s
         else:
-            log.debug("%s, block %s: identical to a block solved before; reused", name,
-                      [STATE_NAMES[S[j]] for j in blk])
-        status, _, Pv, Kb, t_val = _BLOCK_CACHE[key]
-        statuses.append(status)
+            log.debug("%s: identical to a block solved before; reused", label)
+        out, Pv, Kb = _BLOCK_CACHE[key]
+        outcomes.append((label, out))
         P_full[np.ix_(blk, blk)] = Pv
         for i, Kbi in enumerate(Kb):
             K[i][np.ix_(blk, rows)] = Kbi
-        gamma2 = max(gamma2, t_val)
+        gamma2 = max(gamma2, out.perf)
+        gamma2_min = max(gamma2_min, out.perf_min)
     T1, T2 = pinv_T(C)
     W = np.diag(1.0 / noise)
-    status = "optimal" if all(s == "optimal" for s in statuses) else "inaccurate"
+    status = "optimal" if all(o.status == "optimal" for _, o in outcomes) else "inaccurate"
     return ObserverResult(structure, math.sqrt(max(gamma2, 0.0)), alpha, radius, P_full, K,
-                          T1, T2, W, noise, status, solve_s, setup_s, solver)
+                          T1, T2, W, noise, status, solve_s, setup_s, solver,
+                          gamma_min=math.sqrt(max(gamma2_min, 0.0)),
+                          margin=_margin_summary(outcomes))
+
+
+def _margin_summary(outcomes: list[tuple[str, MarginOutcome]]) -> dict:
+    """What the gains file keeps of the margin stage: the block with the smallest margin,
+    and per block the slack used and the margins tried."""
+    label, worst = min(outcomes, key=lambda lo: lo[1].margin)
+    return {"synthesis_margin": worst.margin, "worst_block": label, "worst_lmi": worst.worst,
+            "required_margin": REQUIRED_MARGIN, "solver_feas_tol": SOLVER_FEAS_TOL,
+            "blocks": [{"block": lb, "gamma_slack": o.slack, "margin": o.margin,
+                        "tried": [list(t) for t in o.tried]} for lb, o in outcomes]}
 
 
 def observer_matrices(model: LPVModel, res: ObserverResult) -> dict[str, np.ndarray]:
@@ -447,9 +619,11 @@ def _tracker_scaling(A: np.ndarray, B: np.ndarray, alpha: float) -> np.ndarray:
 
 def _tracker_block_lmis(A: np.ndarray, B: np.ndarray, R: np.ndarray, *, alpha: float,
                         radius: float, input_weight: float, x_max: float, eps: float):
-    """cvxpy problem of Corollary 4.1 + disk for one block, in Riccati-scaled coordinates.
+    """LMIs of Corollary 4.1 + disk for one block, in Riccati-scaled coordinates.
 
-    A (h, nb, nb), B (h, nb, mb), R (h, nb, nd) in SI.  Returns (problem, X, [Xi], t, Sm).
+    A (h, nb, nb), B (h, nb, mb), R (h, nb, nd) in SI.  Returns (t, base constraints,
+    [(label, LMI expression that must be negative definite, size)], X, [Xi], Sm); ``t`` is
+    gamma_c^2, or the squared gain bound kappa of a block the disturbance does not reach.
     """
     import cvxpy as cp
 
@@ -461,13 +635,12 @@ def _tracker_block_lmis(A: np.ndarray, B: np.ndarray, R: np.ndarray, *, alpha: f
     I_ = np.eye
     # A block the disturbance does not reach has gamma_c = 0 for any stabilising gain, and
     # its LMIs are homogeneous in (X, Xi): minimising gamma would drive X to zero.  There the
-    # design is instead the smallest gain bound ||Xi_i|| <= kappa with X >= I under the same
-    # pole region, which is well posed and gives the gentlest gain the region allows.
+    # design is instead the smallest gain bound ||Xi_i||^2 <= kappa with X >= I under the
+    # same pole region, which is well posed and gives the gentlest gain the region allows.
     disturbed = bool(np.any(np.abs(R) > 0))
-    t = cp.Variable(nonneg=True) if disturbed else None
-    kappa = None if disturbed else cp.Variable(nonneg=True)
-    cons = [X >> (eps if disturbed else 1.0) * I_(nb), X << x_max * I_(nb)]
-    Xis = []
+    t = cp.Variable(nonneg=True)
+    base = [X >> (eps if disturbed else 1.0) * I_(nb), X << x_max * I_(nb)]
+    lmis, Xis = [], []
     for i in range(h):
         As, Bs, Rs = Sm @ A[i] @ Smi, Sm @ B[i], Sm @ R[i]
         Xi = cp.Variable((mb, nb))
@@ -480,13 +653,15 @@ def _tracker_block_lmis(A: np.ndarray, B: np.ndarray, R: np.ndarray, *, alpha: f
             # noise the tracker passes to the motors, bounded.
             Zo = cp.vstack([Smi @ X, -input_weight * Xi]) if input_weight > 0 else Smi @ X
             nz = nb + (mb if input_weight > 0 else 0)
-            cons.append(_sym(cp.bmat([[Zi + Rs @ Rs.T + 2 * alpha * X, Zo.T],
-                                      [Zo, -t * I_(nz)]])) << -eps * I_(nb + nz))
+            lmis.append((f"vertex {i} corollary 4.1",
+                         _sym(cp.bmat([[Zi + Rs @ Rs.T + 2 * alpha * X, Zo.T],
+                                       [Zo, -t * I_(nz)]])), nb + nz))
         else:
-            cons.append(_sym(Zi + 2 * alpha * X) << -eps * I_(nb))
-            cons.append(_sym(cp.bmat([[kappa * I_(mb), Xi], [Xi.T, I_(nb)]])) >> 0)
-        cons.append(_sym(cp.bmat([[-radius * X, AX], [AX.T, -radius * X]])) << -eps * I_(2 * nb))
-    return cp.Problem(cp.Minimize(t if disturbed else kappa), cons), X, Xis, t, Sm
+            lmis.append((f"vertex {i} decay", _sym(Zi + 2 * alpha * X), nb))
+            base.append(_sym(cp.bmat([[t * I_(mb), Xi], [Xi.T, I_(nb)]])) >> 0)
+        lmis.append((f"vertex {i} disk",
+                     _sym(cp.bmat([[-radius * X, AX], [AX.T, -radius * X]])), 2 * nb))
+    return t, base, lmis, X, Xis, Sm
 
 
 def synthesize_tracker(af, model: LPVModel, *, formulation: str = "heading-frame",
@@ -495,8 +670,10 @@ def synthesize_tracker(af, model: LPVModel, *, formulation: str = "heading-frame
                        radius: float = DEFAULT_TRACKER_RADIUS,
                        input_weight: float = DEFAULT_TRACKER_INPUT_WEIGHT,
                        x_max: float = 1.0e4, eps: float = DEFAULT_EPS,
-                       solver: str = DEFAULT_SOLVER) -> TrackerResult:
-    """Corollary 4.1 (min gamma_c with alpha-stability) plus a pole disk, per decoupled block.
+                       solver: str = DEFAULT_SOLVER,
+                       margin: MarginPolicy = MarginPolicy()) -> TrackerResult:
+    """Corollary 4.1 (min gamma_c with alpha-stability) plus a pole disk, per decoupled block,
+    then the largest strictness margin within the slack of :class:`MarginPolicy`.
 
     ``heading-frame`` designs one gain on the yaw-aligned model (the hover model at psi = 0);
     ``paper-lpv`` designs vertex gains over ``vertices_rad`` (default: the model's vertices).
@@ -516,8 +693,8 @@ def synthesize_tracker(af, model: LPVModel, *, formulation: str = "heading-frame
     K = np.zeros((h, m, n))
     X_full = np.zeros((n, n))
     S_full = np.zeros((n, n))
-    gamma2, solve_s = 0.0, 0.0
-    statuses = []
+    gamma2, gamma2_min, solve_s = 0.0, 0.0, 0.0
+    outcomes = []
     names = list(STATE_NAMES) + [f"xi_{s}" for s in TRACKED_STATES]
     setup_s = time.perf_counter() - t_setup
     for blk in blocks:
@@ -526,16 +703,19 @@ def synthesize_tracker(af, model: LPVModel, *, formulation: str = "heading-frame
             raise InfeasibleLMIError(f"tracker ({formulation})", "uncontrollable",
                                      f"states {[names[j] for j in blk]} have no input")
         t0 = time.perf_counter()
-        prob, X, Xis, t, Sm = _tracker_block_lmis(
-            Ac[:, blk][:, :, blk], Bc[:, blk][:, :, inputs], Rc[:, blk], alpha=alpha,
+        Rb = Rc[:, blk]
+        t, base, lmis, X, Xis, Sm = _tracker_block_lmis(
+            Ac[:, blk][:, :, blk], Bc[:, blk][:, :, inputs], Rb, alpha=alpha,
             radius=radius, input_weight=input_weight, x_max=x_max, eps=eps)
         setup_s += time.perf_counter() - t0
-        status, dt = _solve(
-            prob, f"tracker ({formulation}), block {[names[j] for j in blk]}", solver,
+        label = f"tracker ({formulation}), block {[names[j] for j in blk]}"
+        out = _solve_with_margin(
+            t, base, lmis, label, solver,
             f"lower alpha={alpha}, raise radius={radius}, or for 'paper-lpv' narrow the "
-            f"yaw span of the tracker vertices (a common X is feasible up to about 90 deg)")
-        solve_s += dt
-        statuses.append(status)
+            f"yaw span of the tracker vertices (a common X is feasible up to about 90 deg)",
+            margin, eps)
+        solve_s += out.solve_s
+        outcomes.append((label, out))
         Xv = np.asarray(X.value)
         Xv = 0.5 * (Xv + Xv.T)
         Xinv = np.linalg.inv(Xv)
@@ -544,8 +724,13 @@ def synthesize_tracker(af, model: LPVModel, *, formulation: str = "heading-frame
         Smi = np.linalg.inv(Sm)
         X_full[np.ix_(blk, blk)] = Smi @ Xv @ Smi.T
         S_full[np.ix_(blk, blk)] = Sm
-        gamma2 = max(gamma2, float(t.value) if t is not None else 0.0)
-    status = "optimal" if all(s == "optimal" for s in statuses) else "inaccurate"
+        if np.any(np.abs(Rb) > 0):      # t is gamma_c^2 only where the disturbance acts
+            gamma2 = max(gamma2, out.perf)
+            gamma2_min = max(gamma2_min, out.perf_min)
+    status = "optimal" if all(o.status == "optimal" for _, o in outcomes) else "inaccurate"
     return TrackerResult(formulation, tmodel.vertices_rad, tmodel.sigma_rad, Ac, Bc, Rc, K,
-                         X_full, S_full, math.sqrt(max(gamma2, 0.0)), alpha, radius, status, solve_s,
-                         setup_s, solver, extra={"blocks": [[names[j] for j in b] for b in blocks]})
+                         X_full, S_full, math.sqrt(max(gamma2, 0.0)), alpha, radius, status,
+                         solve_s, setup_s, solver,
+                         extra={"blocks": [[names[j] for j in b] for b in blocks]},
+                         gamma_min=math.sqrt(max(gamma2_min, 0.0)),
+                         margin=_margin_summary(outcomes))

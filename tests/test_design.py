@@ -23,7 +23,8 @@ from design.lpv import (DEFAULT_VERTICES_RAD, build_lpv, finite_difference_jacob
                         hover_state, linearise, scheduling_weights)
 from design.measurements import (CHANNEL_NAMES, CHANNELS, DEFAULT_MONITORED_SENSORS,
                                  PAPER_OUTPUT_CHANNELS, channels_without, output_matrix)
-from design.synthesis import (observer_structure, pinv_T, synthesize_observer)
+from design.synthesis import (REQUIRED_MARGIN, SOLVER_FEAS_TOL, MarginPolicy, observer_structure,
+                              pinv_T, synthesize_observer)
 from design.vehicle import (airframe_from_dict, allocation_matrix, dynamics, load_airframe,
                             mixer_matrix)
 
@@ -162,6 +163,14 @@ def test_design_is_certified(paper_gains):
         assert ck["discrete_spectral_radius"] < 1
     assert g.tracker.certificate["passed"]
     assert g.tracker.certificate["max_pole_real"] <= -g.tracker.alpha * (1 - 1e-6)
+    # every LMI strict by 100 x the solver tolerance, relative to its own scale, with gamma at
+    # most 5 % above its minimum
+    assert REQUIRED_MARGIN >= 100 * SOLVER_FEAS_TOL
+    for rec, gamma in [*((o.certificate, o.gamma) for o in g.observers),
+                       (g.tracker.certificate, g.tracker.gamma)]:
+        assert rec["min_margin"] >= REQUIRED_MARGIN, rec
+        assert rec["synthesis_margin"] >= REQUIRED_MARGIN
+        assert rec["gamma_min"] <= gamma <= 1.05 * rec["gamma_min"] + 1e-12
     # heading-frame tracker is certified over a full turn
     lo, hi = g.tracker.certificate["heading_range_rad"]
     assert lo <= -math.pi + 1e-9 and hi >= math.pi - 0.1
@@ -214,6 +223,50 @@ def test_certificate_rejects_perturbed_gains(paper_gains):
     assert not certify_tracker(g).passed
 
 
+def _observer_with_margin(fixed: float) -> gains_io.ObserverGains:
+    """The no_z observer solved with its relative margin imposed (min gamma at that margin)."""
+    from design.pipeline import DesignOptions, stage_model, stage_observers
+
+    opts = DesignOptions(airframe="paper", monitored_sensors=("z",), fixed_margin=fixed)
+    _, model = stage_model(opts)
+    observers, _ = stage_observers(model, opts)
+    return observers[1]
+
+
+def test_a_solve_just_outside_the_margin_is_rejected(paper_gains):
+    """A real solve told to land at half the required margin fails the certificate, naming
+    the LMI; the same solve at five times the requirement passes."""
+    g = copy.deepcopy(paper_gains)
+    k = [o.name for o in g.observers].index("no_z")
+    g.observers[k] = _observer_with_margin(0.5 * REQUIRED_MARGIN)
+    ck = certify_observer(g, g.observers[k])
+    assert not ck.passed
+    assert 0 < ck.figures["min_margin"] < REQUIRED_MARGIN
+    assert any("too little margin" in f and "required 1e-06" in f for f in ck.failures), \
+        ck.failures
+    g.observers[k] = _observer_with_margin(5.0 * REQUIRED_MARGIN)
+    ck = certify_observer(g, g.observers[k])
+    assert ck.passed, ck.failures
+    assert ck.figures["min_margin"] >= REQUIRED_MARGIN
+
+
+def test_margin_not_reached_names_the_lmi_and_the_slacks_tried():
+    model = build_lpv(load_airframe("paper"))
+    st = observer_structure(model, CHANNEL_NAMES, None)
+    with pytest.raises(InfeasibleLMIError, match=r"H-infinity LMI keeps a relative margin .* "
+                                                 r"gamma fixed at \+0%.*--gamma-slacks"):
+        synthesize_observer(model, st, margin=MarginPolicy(slacks=(0.0,)))
+
+
+def test_design_cli_writes_no_gains_without_the_margin(tmp_path):
+    out = tmp_path / "g.json"
+    r = subprocess.run([sys.executable, "-m", "design", "--airframe", "paper", "--gamma-slacks",
+                        "0", "--out", str(out)], capture_output=True, text=True, cwd=ROOT)
+    assert r.returncode == 2
+    assert "margin not reached" in r.stderr and "gamma fixed at +0%" in r.stderr
+    assert not out.exists()
+
+
 def test_verify_cli_fails_on_a_perturbed_file(paper_gains, tmp_path):
     g = copy.deepcopy(paper_gains)
     _perturb_observer(g, "no_z", 0.05)       # too slow: decay rate violated
@@ -235,9 +288,10 @@ def test_design_cli_json_keys(tmp_path):
     d = json.loads(r.stdout)
     assert set(d) >= {"observers", "tracker", "solve_seconds", "certified"}
     assert d["certified"] is True
-    for o in d["observers"]:
-        assert set(o) >= {"name", "gamma", "max_lmi_eig", "max_pole_real", "min_pole_real"}
-    assert set(d["tracker"]) >= {"gamma", "alpha", "max_lmi_eig", "max_pole_real"}
+    for o in d["observers"] + [d["tracker"]]:
+        assert set(o) >= {"gamma", "gamma_min", "min_margin", "max_lmi_eig", "max_pole_real",
+                          "min_pole_real"}
+        assert o["min_margin"] >= d["required_margin"] == REQUIRED_MARGIN
     assert d["tracker"]["alpha"] == 2.0
     assert gains_io.load(out).airframe["name"] == "small_quad"
 
