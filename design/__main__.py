@@ -11,6 +11,7 @@ from __future__ import annotations
 import argparse
 import json
 import logging
+import math
 import sys
 from pathlib import Path
 
@@ -34,14 +35,13 @@ def _design_parser() -> argparse.ArgumentParser:
                     help=f"built-in airframe {builtin_airframes()} or a TOML file (default: "
                          f"%(default)s)")
     ap.add_argument("--out", type=Path, help="write the gains file here (JSON)")
-    ap.add_argument("--scenario", default=None,
-                    help="take the airframe, the sensor noise levels and the disturbance matrix "
-                         "R from this scenario "
-                         "(built-in name or TOML file; see python -m plant_sim "
-                         "--list-scenarios)")
     ap.add_argument("--noise-std", default="",
-                    help="channel noise overrides, e.g. x=0.15,y=0.15 (channel units, 1-sigma;"
-                         " applied after --scenario)")
+                    help="channel noise overrides, e.g. x=0.15,y=0.15 (channel units, 1-sigma)")
+    ap.add_argument("--disturbance-matrix", default=None, metavar="JSON",
+                    help="disturbance input matrix R: a JSON list of 12 numbers (one column) "
+                         "or of 12-number columns, STATE_NAMES order (default: the paper's "
+                         "R = e1)")
+    ap.add_argument("--scenario", default=None, help=argparse.SUPPRESS)
     ap.add_argument("--json", action="store_true", help="print one JSON object, not a table")
     ap.add_argument("--write-uncertified", action="store_true",
                     help="write the gains file even when the certificate fails (it is marked "
@@ -122,6 +122,26 @@ def _parse_noise(text: str) -> dict[str, float]:
     return out
 
 
+def _parse_disturbance(text: str | None) -> tuple[tuple[float, ...], ...] | None:
+    """``--disturbance-matrix`` -> columns of R (each 12 numbers), or None for the default."""
+    from design.conventions import N_STATE
+
+    if text is None:
+        return None
+    try:
+        v = json.loads(text)
+    except json.JSONDecodeError as exc:
+        raise ValueError(f"--disturbance-matrix: not JSON ({exc})") from None
+    cols = [v] if isinstance(v, list) and v and not isinstance(v[0], list) else v
+    if not (isinstance(cols, list) and cols and all(
+            isinstance(c, list) and len(c) == N_STATE
+            and all(isinstance(x, (int, float)) and math.isfinite(x) for x in c)
+            for c in cols)):
+        raise ValueError(f"--disturbance-matrix: expected a list of {N_STATE} finite numbers "
+                         f"or a list of such columns, got {text!r}")
+    return tuple(tuple(float(x) for x in c) for c in cols)
+
+
 def _fmt(v: float) -> str:
     return f"{v:.3g}" if abs(v) >= 1e-3 or v == 0 else f"{v:.2e}"
 
@@ -200,17 +220,17 @@ def main(argv: list[str] | None = None) -> int:
 
             from design.pipeline import DesignOptions, run_design, write
 
-            airframe, noise, R = args.airframe, {}, None
             if args.scenario:
-                # plant_sim knows how its sensor noise maps onto the measured channels
-                from plant_sim.scenario import load_scenario, measurement_noise_std
-
-                sc = load_scenario(args.scenario)
-                airframe, noise = sc.airframe_name, measurement_noise_std(sc)
-                R = sc.disturbance.matrix
-            noise.update(_parse_noise(args.noise_std))
+                # design sits below plant_sim: it does not read scenario files
+                raise ValueError(
+                    "python -m design takes no --scenario (scenarios belong to plant_sim); "
+                    f"`python -m tools.sitl --scenario {args.scenario} --design-only` designs "
+                    "for a scenario's airframe, sensor noise and disturbance matrix, or pass "
+                    "--airframe, --noise-std and --disturbance-matrix")
             opts = DesignOptions(
-                airframe=airframe, noise_std=noise, disturbance_matrix=R, vertices_deg=tuple(args.vertices_deg),
+                airframe=args.airframe, noise_std=_parse_noise(args.noise_std),
+                disturbance_matrix=_parse_disturbance(args.disturbance_matrix),
+                vertices_deg=tuple(args.vertices_deg),
                 sigma_deg=args.sigma_deg, sample_time_s=1.0 / args.sample_rate_hz,
                 monitored_sensors=tuple(s for s in args.sensors.split(",") if s),
                 channels=tuple(c for c in args.channels.split(",") if c),

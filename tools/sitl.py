@@ -7,9 +7,10 @@ sides, the .tlog, the captured diagnoses, the figures and ``summary.json``.
 
 Order of work (each step awaited on an event, with a deadline and a clear error):
 
-1. gains: ``--gains FILE``, else ``python -m design --scenario <scenario>`` (airframe, sensor
-   noise and disturbance matrix of the scenario; cached in ``<out>/../.gains-cache`` keyed by
-   those and the design sources);
+1. gains: ``--gains FILE``, else ``python -m design --airframe .. --noise-std ..
+   --disturbance-matrix ..`` with the scenario's airframe, sensor noise and disturbance
+   matrix (:func:`design_inputs`; cached in ``<out>/../.gains-cache`` keyed by those and the
+   design sources);
 2. companion (``--zenoh-listen tcp/127.0.0.1:<free>``, ``--mavlink udpout:127.0.0.1:<free>``);
 3. the runner's Zenoh session connects to that endpoint; the first ``status`` payload proves
    the path works (``before_plant`` hooks, e.g. a test's own subscriber, run here);
@@ -171,21 +172,30 @@ def _design_sources_digest() -> str:
 def design_inputs(scenario) -> tuple[list[str], str]:
     """(``python -m design`` arguments, cache key material) for a scenario's gains.
 
-    The design takes the airframe, the sensor noise and the disturbance matrix from the
-    scenario (``--scenario``); two scenarios that agree on those share the gains.
+    The design takes the scenario's airframe, sensor noise (mapped onto the measured channels
+    by :func:`plant_sim.scenario.measurement_noise_std`) and disturbance matrix, passed as
+    arguments (design sits below plant_sim and reads no scenario); two scenarios that agree
+    on those share the gains.
     """
     from plant_sim.scenario import measurement_noise_std
 
-    material = json.dumps([scenario.airframe.digest(), measurement_noise_std(scenario),
-                           [list(c) for c in scenario.disturbance.matrix]], sort_keys=True)
-    return ["--scenario", str(scenario.source)], material
+    noise = measurement_noise_std(scenario)
+    R = [list(c) for c in scenario.disturbance.matrix]
+    airframe = scenario.airframe_name
+    if airframe.endswith(".toml") and (Path(scenario.source).parent / airframe).is_file():
+        airframe = str(Path(scenario.source).parent / airframe)   # relative to the scenario
+    material = json.dumps([scenario.airframe.digest(), noise, R], sort_keys=True)
+    args = ["--airframe", airframe,
+            "--noise-std", ",".join(f"{k}={v!r}" for k, v in noise.items()),
+            "--disturbance-matrix", json.dumps(R)]
+    return args, material
 
 
 def ensure_gains(scenario, run_dir: Path, gains: Path | None = None,
                  cache_dir: Path | None = None) -> Path:
     """Put a gains file at ``run_dir/gains.json`` and return its path.
 
-    ``gains`` given: copied.  Otherwise ``python -m design --scenario <scenario>`` is run,
+    ``gains`` given: copied.  Otherwise ``python -m design`` is run (:func:`design_inputs`),
     unless ``cache_dir`` (default ``run_dir/../.gains-cache``) already holds a file for the
     same airframe, sensor noise, disturbance matrix and design sources.
     """
@@ -720,6 +730,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.add_argument("--json", action="store_true",
                    help="print the summary as one JSON object instead of a table")
+    p.add_argument("--design-only", action="store_true",
+                   help="only design (or find cached) the scenario's gains, print the gains "
+                        "file's path and exit")
     p.add_argument("--log-level", default="info", choices=("debug", "info", "warning", "error"))
     return p
 
@@ -753,6 +766,10 @@ def main(argv: Sequence[str] | None = None) -> int:
                 vehicle=args.vehicle, zenoh_config=args.zenoh_config,
                 timeout_s=args.timeout_s, progress=not args.no_progress, gcs=args.gcs)
     try:
+        if args.design_only:
+            cfg = SitlConfig(**base, ftc=args.ftc, run_dir=out, figures=False)
+            print(cfg.gains or _gains_for(out, cfg))
+            return 0
         if args.with_fault_free:
             ff = SitlConfig(**{**base, "scenario": args.with_fault_free},
                             run_dir=out / "fault-free", figures=False)
