@@ -103,6 +103,10 @@ SOLVER_SETTINGS: dict[str, dict[str, float | int]] = {
     # points are often rejected by the certificate (tools/bench_design reports it).
     "SCS": {"eps_abs": 1.0e-6, "eps_rel": 1.0e-6, "max_iters": 100_000},
 }
+#: The minimum-gamma stage needs gamma_min only well inside the slack: looser, fewer iterations.
+STAGE1_SETTINGS: dict[str, dict[str, float]] = {
+    "CLARABEL": {"tol_gap_abs": 1.0e-6, "tol_gap_rel": 1.0e-6, "tol_feas": 1.0e-7},
+}
 MARGIN_OVER_TOLERANCE = 100.0
 #: Relative strictness every LMI must show in the certificate: largest eigenvalue of the LMI
 #: <= -REQUIRED_MARGIN * (its largest eigenvalue magnitude, at least 1).
@@ -294,7 +298,9 @@ def _solve_with_margin(perf, base: list, lmis: list[tuple[str, object, int]], wh
         vals = [(relative_margin(np.asarray(M.value)), label) for label, M, _ in lmis]
         return min(vals)
 
-    status, solve_s = _solve(prob, which, solver, hint)
+    # Stage 1 only locates gamma_min for the cap (to 1e-6 of itself: far inside any slack);
+    # the point kept comes from stage 2, at the full tolerances.
+    status, solve_s = _solve(prob, which, solver, hint, **STAGE1_SETTINGS.get(solver, {}))
     perf_min = float(perf.value)
     c.value = np.array([max(1.0, float(np.max(np.abs(np.linalg.eigvalsh(
         0.5 * (np.asarray(M.value) + np.asarray(M.value).T)))))) for _, M, _ in lmis])
