@@ -50,9 +50,6 @@ from design.conventions import (
     altitude_from_pressure,
     heading_from_mag,
     pressure_from_altitude,
-    rot_x,
-    rot_y,
-    rot_z,
 )
 from plant_sim.channels import (
     ALIAS,
@@ -169,13 +166,14 @@ def view_set(view: tuple[str, int, float], vals: list[float], ctx: SensorContext
         if not math.isfinite(value):
             vals[i] = vals[i + 1] = vals[i + 2] = value
             return
+        from plant_sim import kernels    # numba: loaded by the SensorSuite already
+
         delta = value - view_get(view, vals, ctx)
         # Level the body vector, turn it by -delta about the vertical (the field seen from a
         # vehicle yawed by +delta), tilt it back: only the heading changes, noise is kept.
-        level = rot_y(ctx.theta_rad) @ rot_x(ctx.phi_rad)
-        m_flu = np.array([vals[i], -vals[i + 1], -vals[i + 2]])
-        m_new = level.T @ (rot_z(-delta) @ (level @ m_flu))
-        vals[i], vals[i + 1], vals[i + 2] = float(m_new[0]), float(-m_new[1]), float(-m_new[2])
+        n0, n1, n2 = kernels.mag_rotate(vals[i], -vals[i + 1], -vals[i + 2], ctx.theta_rad,
+                                        ctx.phi_rad, delta)
+        vals[i], vals[i + 1], vals[i + 2] = n0, -n1, -n2
     else:
         raise ValueError(f"unknown view kind {kind!r}")
 

@@ -16,10 +16,11 @@ Python calls; compiled, it costs a few microseconds.  Everything here is a *tran
 
 No ``fastmath``: LLVM then neither reassociates nor contracts into FMAs, so the arithmetic
 is IEEE double in source order, like CPython's.  ``math.sin``/``cos``/``pow`` go to the same
-libm as CPython's ``math`` module.  Deliberately *not* here: the mixer products ``U = M F``.
-numpy hands them to OpenBLAS, whose summation order depends on the CPU's kernel; they stay
-in numpy (:mod:`plant_sim.physics`) so that the plant stays bit-identical to its pure-Python
-version on any machine.
+libm as CPython's ``math`` module.  The small matrix products (the mixer ``U = M F``,
+:func:`mix_into`; the magnetometer rotation of a heading fault, :func:`mag_rotate`) are
+written out here as explicit sums in index order: they are the plant's only implementation
+of them (:class:`plant_sim.physics.Plant` and :mod:`plant_sim.faults` call these kernels),
+so no result depends on the summation order of a BLAS build or CPU kernel.
 
 Every function is compiled eagerly (explicit signatures) when this module is imported,
 or loaded from numba's cache in ``plant_sim/__pycache__`` (``cache=True``): nothing is
@@ -173,47 +174,54 @@ def dynamics_into(x: np.ndarray, u: np.ndarray, prm: np.ndarray, dist: np.ndarra
 @njit("void(float64[::1], float64[::1], int64, float64[::1], int64)", cache=True)
 def mix_into(prm: np.ndarray, F: np.ndarray, f0: int, out: np.ndarray,
              o0: int) -> None:  # pragma: no cover (compiled)
-    """``out[o0:o0+4] = M F[f0:f0+4]`` (N, N m) with ``M`` from ``prm[P_MIX:]``.
+    """``out[o0:o0+4] = M F[f0:f0+4]`` (N, N m) with ``M`` from ``prm[P_MIX:]`` (row-major).
 
-    Summation order ``(m0 F0 + m2 F2) + (m1 F1 + m3 F3)``: what numpy's ``M @ F`` gives
-    through OpenBLAS's AVX2 dgemv (four products in one register, then its horizontal
-    sum).  Another CPU kernel may sum otherwise; :func:`mixer_matches_numpy` checks it and
-    the plant then keeps the products in numpy.
+    ``U_i = ((M_i0 F_0 + M_i1 F_1) + M_i2 F_2) + M_i3 F_3``: the sum in column order, the
+    plant's one implementation of the mixer product (``F`` motor thrusts N, MOTOR_NAMES
+    order; ``U`` = U1 N, U2 N, U3 N, U4 N m).  ``out`` may be ``F``'s array if the ranges
+    do not overlap.
     """
     for i in range(4):
         b = P_MIX + 4 * i
-        out[o0 + i] = ((prm[b] * F[f0] + prm[b + 2] * F[f0 + 2])
-                       + (prm[b + 1] * F[f0 + 1] + prm[b + 3] * F[f0 + 3]))
+        acc = prm[b] * F[f0]
+        for j in range(1, 4):
+            acc += prm[b + j] * F[f0 + j]
+        out[o0 + i] = acc
 
 
-def mixer_matches_numpy(mixer: np.ndarray, n_probe: int = 512) -> bool:
-    """True if :func:`mix_into` is bit-identical to numpy's ``mixer @ F`` on random thrusts.
+@njit("UniTuple(float64, 3)(float64, float64, float64, float64, float64, float64)", cache=True)
+def mag_rotate(m0: float, m1: float, m2: float, theta: float, phi: float,
+               delta: float) -> tuple[float, float, float]:  # pragma: no cover (compiled)
+    """``L^T Rz(-delta) L m`` with ``L = Ry(theta) Rx(phi)``: a body field turned in heading.
 
-    Wrong summation orders differ on about half of random inputs, so a few hundred probes
-    (fixed seed, about 1 ms) settle it for this CPU and BLAS build.
+    ``m`` (m0, m1, m2) is a body-FLU magnetometer vector (gauss), ``theta``, ``phi`` the
+    pitch and roll that level it (rad, ENU/FLU), ``delta`` the heading change (rad).  The
+    levelled vector is turned by ``-delta`` about the vertical (the field seen from a
+    vehicle yawed by ``+delta``) and tilted back: only the heading changes, the tilt and
+    the norm are kept.  :func:`plant_sim.faults.view_set` (MAG_HEADING) and
+    :func:`plant_sim.sensor_kernels.view_set` both call this.  Matrices as
+    :func:`design.conventions.rot_x` / ``rot_y`` / ``rot_z`` build them; each product is
+    summed in index order.
     """
-    key = np.asarray(mixer, dtype=float).tobytes()
-    hit = _MIXER_OK.get(key)
-    if hit is None:
-        M = np.frombuffer(key).reshape(4, 4)
-        prm = np.zeros(N_PLANT_PARAMS)
-        prm[P_MIX:P_MIX + 16] = M.reshape(16)
-        rng = np.random.default_rng(12345)
-        F = np.concatenate([rng.uniform(-5.0, 15.0, (n_probe, 4)),
-                            rng.normal(0.0, 1e3, (n_probe, 4))])
-        out = np.empty(4)
-        hit = True
-        for f in F:
-            mix_into(prm, f, 0, out, 0)
-            if not np.array_equal(out, M @ f):
-                hit = False
-                break
-        _MIXER_OK[key] = hit
-        log.debug("compiled mixer %s numpy's BLAS product", "matches" if hit else "differs from")
-    return hit
-
-
-_MIXER_OK: dict[bytes, bool] = {}
+    ct, st = math.cos(theta), math.sin(theta)
+    cp, sp = math.cos(phi), math.sin(phi)
+    # L = Ry(theta) Rx(phi), row-major
+    l00, l01, l02 = ct, st * sp, st * cp
+    l10, l11, l12 = 0.0, cp, -sp
+    l20, l21, l22 = -st, ct * sp, ct * cp
+    # a = L m (levelled)
+    a0 = (l00 * m0 + l01 * m1) + l02 * m2
+    a1 = (l10 * m0 + l11 * m1) + l12 * m2
+    a2 = (l20 * m0 + l21 * m1) + l22 * m2
+    # b = Rz(-delta) a
+    cd, sd = math.cos(-delta), math.sin(-delta)
+    b0 = cd * a0 - sd * a1
+    b1 = sd * a0 + cd * a1
+    b2 = a2
+    # L^T b (tilted back)
+    return ((l00 * b0 + l10 * b1) + l20 * b2,
+            (l01 * b0 + l11 * b1) + l21 * b2,
+            (l02 * b0 + l12 * b1) + l22 * b2)
 
 
 @njit("void(float64[::1], float64[::1], float64, float64, float64, float64)", cache=True)
@@ -224,8 +232,7 @@ def set_command(st: np.ndarray, prm: np.ndarray, c0: float, c1: float, c2: float
     ``c`` is the normalised command (MOTOR_NAMES order, already validated).  The clip is
     :func:`design.vehicle.saturate_motors` (``np.clip``: max with the floor, then min with
     the ceiling) unless the airframe ignores saturation.  The caller then sets
-    ``U_cmd = M F_cmd`` and ``U0 = M F`` with numpy (see the module docstring) and clears
-    ``st[S_SETTLED]``.
+    ``U_cmd = M F_cmd`` and ``U0 = M F`` (:func:`mix_into`) and clears ``st[S_SETTLED]``.
     """
     tmax = prm[P_TMAX]
     c = (c0 * tmax, c1 * tmax, c2 * tmax, c3 * tmax)
@@ -333,9 +340,8 @@ def plant_tick(st: np.ndarray, prm: np.ndarray, rd_rows: np.ndarray, ctl: np.nda
                c0: float, c1: float, c2: float, c3: float) -> int:  # pragma: no cover
     """A whole control tick in one call: new command, then ``ctl[C_N_STEPS]`` steps.
 
-    ``c`` is the normalised command (validated); :func:`set_command` clips it, the compiled
-    mixer (:func:`mix_into`, only when :func:`mixer_matches_numpy`) gives ``U_cmd = M F_cmd``
-    and ``U0 = M F``, then :func:`plant_steps` with the disturbance controls of ``ctl``
+    ``c`` is the normalised command (validated); :func:`set_command` clips it, the mixer
+    (:func:`mix_into`) gives ``U_cmd = M F_cmd`` and ``U0 = M F``, then :func:`plant_steps` with the disturbance controls of ``ctl``
     (``C_HAS_DIST`` 0/1, ``C_EVERY``, ``C_STEP0``, ``C_NEXT_ROW``); finally ``U = M F`` of
     the new thrusts into ``st[S_UNOW:]`` (what the sensors of the next tick see).  Returns
     the next disturbance row.
@@ -359,8 +365,8 @@ def ideal_into(x: np.ndarray, U: np.ndarray, q: np.ndarray,
     The arithmetic of :func:`plant_sim.sensors.ideal_channels` as it was in numpy:
     ``R = Rz(psi) Ry(theta) Rx(phi)`` (:func:`design.conventions.rotation_world_body`),
     specific force FLU ``(0, 0, U1/m) + R^T drag_world``
-    (:func:`design.vehicle.specific_force_body`), magnetometer ``R^T B`` (computed as
-    numpy's ``B @ R``), then FLU -> FRD flips; ISA pressure (Pa) and temperature (degC) at
+    (:func:`design.vehicle.specific_force_body`), magnetometer ``R^T B`` (each sum in
+    index order), then FLU -> FRD flips; ISA pressure (Pa) and temperature (degC) at
     ``home_alt + z``.  Frames: position/velocity/Euler ENU/FLU, rates/accel/gyro/mag FRD.
     """
     psi, th, ph = x[3], x[4], x[5]

@@ -11,8 +11,9 @@ own times, so the motor lag costs no extra state.  Generalised inputs ``U = M F`
 "+" mixer :func:`design.vehicle.mixer_matrix`.
 
 The per-step arithmetic is compiled (:mod:`plant_sim.kernels`, numba): the dynamics there are
-a bit-identical transcription of :func:`design.vehicle.dynamics`, the single source of the
-model.  A control tick is one compiled call (:meth:`Plant.advance`).
+a transcription of :func:`design.vehicle.dynamics`, the single source of the model, and the
+mixer product ``U = M F`` is :func:`plant_sim.kernels.mix_into` wherever the plant forms it.
+A control tick is one compiled call (:meth:`Plant.apply_tick`).
 """
 
 from __future__ import annotations
@@ -119,9 +120,9 @@ class Plant:
     thrust_cmd_N : commanded (clipped) motor thrusts (4,), N.
 
     The arithmetic runs in :mod:`plant_sim.kernels` (compiled) on one float64 vector
-    holding state, motors and inputs (layout ``kernels.S_*``); the mixer products
-    ``U = M F`` stay numpy calls (see the kernels' module docstring).  Results are
-    bit-identical to the former pure-Python RK4 (``tests/test_plant_kernels.py``).
+    holding state, motors and inputs (layout ``kernels.S_*``), mixer products included
+    (:func:`plant_sim.kernels.mix_into`).  ``tests/test_plant_kernels.py`` holds it to a
+    pure-Python/numpy RK4 reference within 1e-12 relative.
     """
 
     def __init__(self, af: Airframe, x0: Sequence[float], dt_s: float,
@@ -148,34 +149,25 @@ class Plant:
         self.M = mixer_matrix(af)
         self._tau = af.motor_time_constant_s
         self._prm = kernels.plant_params(af, self.dt_s, self.M)
-        # The whole tick in one compiled call needs the mixer product compiled too; only
-        # where that is bit-identical to numpy's (kernels.mix_into); else numpy does it.
-        self._fast_mix = kernels.mixer_matches_numpy(self.M)
         self._ctl = np.zeros(kernels.N_CTL, dtype=np.int64)
-        self._mix(self._Fcv, self._Ucv)
-        self._mix(self._Fv, self._U0v)
+        self._mix(kernels.S_FC, kernels.S_UC)
+        self._mix(kernels.S_F, kernels.S_U0)
         # st[S_UNOW] holds M F of the current thrusts while this is True (U reads it, the
         # next set_command reuses it as U0 instead of another product).
         self._unow_ok = False
         # A one-row disturbance buffer for step(); a dummy row when there is none.
         self._rd1 = np.zeros((1, N_STATE))
 
-    def _mix(self, F: np.ndarray, out: np.ndarray) -> None:
-        # numpy (OpenBLAS dgemv) like the former code: its summation order is CPU-dependent,
-        # so a compiled sum could differ in the last bit (module docstring of kernels).
-        # np.dot with out= is the same BLAS call as ``M @ F``, with less call overhead.
-        np.dot(self.M, F, out=out)
+    def _mix(self, f0: int, o0: int) -> None:
+        """``st[o0:o0+4] = M st[f0:f0+4]``: the mixer product of :func:`kernels.mix_into`."""
+        kernels.mix_into(self._prm, self._st, f0, self._st, o0)
 
-    def kernel_memory(self) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
+    def kernel_memory(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """``(st, prm, ctl)`` of :func:`plant_sim.kernels.plant_tick`, for a compiled loop.
 
-        The arrays themselves (a loop that advances them advances this plant).  None when
-        the compiled mixer is not bit-identical to numpy's on this CPU (then only
-        :meth:`apply_tick` gives this plant's exact numbers).  ``st[S_UNOW:]`` holds
-        ``U = M F`` once :attr:`U` has been read.
+        The arrays themselves (a loop that advances them advances this plant).
+        ``st[S_UNOW:]`` holds ``U = M F`` once :attr:`U` has been read.
         """
-        if not self._fast_mix:
-            return None
         return self._st, self._prm, self._ctl
 
     @property
@@ -216,7 +208,7 @@ class Plant:
     def U(self) -> np.ndarray:
         """Generalised input U = M F (4,) from the actual motor thrusts at :attr:`t_s`."""
         if not self._unow_ok:
-            self._Unowv[:] = self.M.dot(self._Fv)   # the same BLAS product as M @ F
+            self._mix(kernels.S_F, kernels.S_UNOW)
             self._unow_ok = True
         return self._Unowv.copy()
 
@@ -228,11 +220,11 @@ class Plant:
         c = commands_normalised
         kernels.set_command(self._st, self._prm, float(c[0]), float(c[1]), float(c[2]),
                             float(c[3]))
-        self._mix(self._Fcv, self._Ucv)
+        self._mix(kernels.S_FC, kernels.S_UC)
         if self._unow_ok:   # M F of these very thrusts was computed for this tick's sensors
             self._U0v[:] = self._Unowv
         else:
-            self._mix(self._Fv, self._U0v)
+            self._mix(kernels.S_F, kernels.S_U0)
         # The lag starts again from the actual thrusts: the stage inputs interpolate.
         self._st[kernels.S_SETTLED] = 0.0
         return self._Fcv.copy()
@@ -306,14 +298,11 @@ class Plant:
                    first_step: int) -> np.ndarray | None:
         """``set_command(command)`` then ``advance(n_steps, disturbance, first_step)``.
 
-        One compiled call (:func:`plant_sim.kernels.plant_tick`) where the compiled mixer
-        is bit-identical to numpy's, else the two calls.  ``command``: 4 validated
+        One compiled call (:func:`plant_sim.kernels.plant_tick`; the two calls only when the
+        disturbance generator cannot plan the tick's rows).  ``command``: 4 validated
         normalised motor commands (MOTOR_NAMES order).  Returns the ``d`` of the first
         step, as :meth:`advance`.
         """
-        if not self._fast_mix:
-            self.set_command(command)
-            return self.advance(n_steps, disturbance, first_step)
         ctl = self._ctl
         d_first = None
         has_dist = disturbance is not None and disturbance.enabled

@@ -28,21 +28,15 @@ Outputs (``plant_sim.sensors`` layout):
 * ``mem.sent`` (23,) float64: SensorSet.sent (raw channels as sent, internal frames, NaN
   where nothing was sent); ``mem.ideal`` (23,): SensorSet.ideal.
 
-Bit identity with the Python reference (``tests/test_sensor_kernels.py``): every output,
-for every fault kind and view kind, on this machine.  The arithmetic is a transcription in
-source order (no ``fastmath``: no reassociation, no FMA contraction; the only FMAs are the
-explicit ones that reproduce OpenBLAS below), the scalar helpers of
-:mod:`design.conventions` and :func:`plant_sim.sensors.wrap_pi` are compiled from their own
-source, and the ideal channels, bias, noise and hold are :mod:`plant_sim.kernels` itself.
-The one place where the Python reference is not plain Python arithmetic is the
-``psi_mag`` (MAG_HEADING) write-back of :func:`plant_sim.faults.view_set`: three numpy
-3x3 products, which numpy hands to OpenBLAS.  :func:`_matvec_c` / :func:`_matvec_t`
-reproduce what OpenBLAS 0.3.31's Haswell ``dgemv`` kernels compute for a 3x3 matrix (found by
-probing; checked bit for bit by the tests; :func:`mag_products_match_numpy` checks it on
-random probes and :func:`sensor_memory` logs a warning if it fails).  Another BLAS build or
-CPU kernel may sum in another order; then only the magnetometer channels written back by a
-``psi_mag`` value fault differ from numpy, in the last bit or so (the tests then allow
-1e-15 relative there, and only there).
+Agreement with the Python reference (``tests/test_sensor_kernels.py``): every output, for
+every fault kind and view kind, within 1e-12 relative, and the same discrete outputs
+(messages sent, fields_updated, faults_active, NaN where nothing was sent).  The arithmetic is
+a transcription in source order (no ``fastmath``: no reassociation, no FMA contraction);
+the scalar helpers of :mod:`design.conventions` and :func:`plant_sim.sensors.wrap_pi` are
+compiled from their own source, and the ideal channels, bias, noise, hold and the
+magnetometer rotation of the ``psi_mag`` (MAG_HEADING) write-back
+(:func:`plant_sim.kernels.mag_rotate`, which :func:`plant_sim.faults.view_set` calls too)
+are :mod:`plant_sim.kernels` itself: no product goes through a BLAS.
 
 Outside the reference's own domain the two part ways: a pressure <= 0 Pa read through the
 ``z_baro`` view (``(p / p0) ** (1 / 5.26)`` of a negative number) is a complex number in
@@ -58,24 +52,17 @@ calling :func:`sensor_step` more often than that raises ``IndexError``.
 
 from __future__ import annotations
 
-import logging
 import math
 from typing import TYPE_CHECKING, NamedTuple
 
 import numpy as np
-from llvmlite import ir
-from numba import njit, types
-from numba.core import cgutils
-from numba.extending import intrinsic
+from numba import njit
 
 from design.conventions import (
     PA_PER_HPA,
     altitude_from_pressure,
     heading_from_mag,
     pressure_from_altitude,
-    rot_x,
-    rot_y,
-    rot_z,
 )
 from design.jit_cache import drop_stale, module_files
 from plant_sim import kernels
@@ -87,7 +74,6 @@ from plant_sim.channels import (
     N_RAW,
     RAW,
     RPRESSURE,
-    TARGETS,
 )
 from plant_sim.faults import FAULT_KINDS
 from plant_sim.kernels import Q_BX, Q_BY, Q_BZ, Q_HOME
@@ -102,7 +88,6 @@ drop_stale(__file__, module_files("plant_sim.kernels", "design.conventions",
 if TYPE_CHECKING:
     from plant_sim.faults import _ActiveFault
 
-log = logging.getLogger(__name__)
 _NAN = math.nan
 
 # --------------------------------------------------------------------------- codes
@@ -189,105 +174,6 @@ _heading_from_mag = njit(cache=True)(heading_from_mag)
 _wrap_pi = njit(cache=True)(wrap_pi)
 
 
-@intrinsic
-def _fma(typingctx, a, b, c):  # type: ignore[no-untyped-def]  # pragma: no cover (compiled)
-    """``a * b + c`` with one rounding (llvm.fma.f64: the FMA instruction, else libm fma)."""
-    sig = types.float64(types.float64, types.float64, types.float64)
-
-    def codegen(context, builder, signature, args):  # type: ignore[no-untyped-def]
-        dbl = ir.DoubleType()
-        fn = cgutils.get_or_insert_function(builder.module, ir.FunctionType(dbl, [dbl] * 3),
-                                            "llvm.fma.f64")
-        return builder.call(fn, args)
-
-    return sig, codegen
-
-
-@njit(cache=True)
-def _matmul3(a: tuple, b: tuple) -> tuple:  # pragma: no cover (compiled)
-    """``a @ b`` of two row-major 3x3 matrices (9-tuples).
-
-    Only used for ``rot_y(theta) @ rot_x(phi)``, where every entry has at most one non-zero
-    product: the result is that product whatever order (or FMA) a BLAS sums in.
-    """
-    return ((a[0] * b[0] + a[1] * b[3]) + a[2] * b[6], (a[0] * b[1] + a[1] * b[4]) + a[2] * b[7],
-            (a[0] * b[2] + a[1] * b[5]) + a[2] * b[8],
-            (a[3] * b[0] + a[4] * b[3]) + a[5] * b[6], (a[3] * b[1] + a[4] * b[4]) + a[5] * b[7],
-            (a[3] * b[2] + a[4] * b[5]) + a[5] * b[8],
-            (a[6] * b[0] + a[7] * b[3]) + a[8] * b[6], (a[6] * b[1] + a[7] * b[4]) + a[8] * b[7],
-            (a[6] * b[2] + a[7] * b[5]) + a[8] * b[8])
-
-
-@njit(cache=True)
-def _matvec_c(a: tuple, x0: float, x1: float,
-              x2: float) -> tuple[float, float, float]:  # pragma: no cover (compiled)
-    """numpy's ``A @ x`` for a C-contiguous 3x3 ``A`` (row-major 9-tuple).
-
-    OpenBLAS (Haswell dgemv_t, m = 3 tail): per row ``fma(a2, x2, fma(a0, x0, a1 x1))``
-    added to the zeroed ``y`` (``+ 0.0``: a -0.0 sum becomes +0.0 as there).
-    """
-    return (_fma(a[2], x2, _fma(a[0], x0, a[1] * x1)) + 0.0,
-            _fma(a[5], x2, _fma(a[3], x0, a[4] * x1)) + 0.0,
-            _fma(a[8], x2, _fma(a[6], x0, a[7] * x1)) + 0.0)
-
-
-@njit(cache=True)
-def _matvec_t(a: tuple, x0: float, x1: float,
-              x2: float) -> tuple[float, float, float]:  # pragma: no cover (compiled)
-    """numpy's ``A.T @ x`` for a C-contiguous 3x3 ``A`` (so ``A.T`` is F-contiguous).
-
-    OpenBLAS (Haswell dgemv_n, m = 3 tail): plain sums in column order, no FMA.
-    """
-    return (((a[0] * x0 + a[3] * x1) + a[6] * x2) + 0.0,
-            ((a[1] * x0 + a[4] * x1) + a[7] * x2) + 0.0,
-            ((a[2] * x0 + a[5] * x1) + a[8] * x2) + 0.0)
-
-
-@njit(cache=True)
-def _mag_rotate(m0: float, m1: float, m2: float, theta: float, phi: float,
-                delta: float) -> tuple[float, float, float]:  # pragma: no cover (compiled)
-    """``level.T @ (rot_z(-delta) @ (level @ m))``, ``level = rot_y(theta) @ rot_x(phi)``.
-
-    The product chain of :func:`plant_sim.faults.view_set` (MAG_HEADING) on a body-FLU
-    field ``m`` (gauss); angles in rad.  Matrices written as :mod:`design.conventions`
-    builds them.
-    """
-    c, s = math.cos(theta), math.sin(theta)
-    ry = (c, 0.0, s, 0.0, 1.0, 0.0, -s, 0.0, c)
-    c, s = math.cos(phi), math.sin(phi)
-    rx = (1.0, 0.0, 0.0, 0.0, c, -s, 0.0, s, c)
-    level = _matmul3(ry, rx)
-    c, s = math.cos(-delta), math.sin(-delta)
-    rz = (c, -s, 0.0, s, c, 0.0, 0.0, 0.0, 1.0)
-    a0, a1, a2 = _matvec_c(level, m0, m1, m2)
-    b0, b1, b2 = _matvec_c(rz, a0, a1, a2)
-    return _matvec_t(level, b0, b1, b2)
-
-
-def mag_products_match_numpy(n_probe: int = 256) -> bool:
-    """True if :func:`_mag_rotate` is bit-identical to numpy's products on random probes.
-
-    Like :func:`plant_sim.kernels.mixer_matches_numpy`: a wrong summation order differs on
-    a large share of random inputs, so a few hundred probes (fixed seed, a few ms) settle
-    it for this CPU and BLAS build.  The answer is kept for the process.
-    """
-    hit = _MAG_OK.get(n_probe)
-    if hit is None:
-        rng = np.random.default_rng(2024)
-        hit = True
-        for th, ph, d, m0, m1, m2 in rng.uniform(-1.5, 1.5, (n_probe, 6)):
-            level = rot_y(th) @ rot_x(ph)
-            ref = level.T @ (rot_z(-d) @ (level @ np.array([m0, m1, m2])))
-            if tuple(ref.tolist()) != _mag_rotate(m0, m1, m2, th, ph, d):
-                hit = False
-                break
-        _MAG_OK[n_probe] = hit
-    return hit
-
-
-_MAG_OK: dict[int, bool] = {}
-
-
 # --------------------------------------------------------------------------- scalar views
 @njit(cache=True)
 def view_get(kind: int, i: int, sign: float, vals: np.ndarray, q: np.ndarray, theta: float,
@@ -326,7 +212,8 @@ def view_set(kind: int, i: int, sign: float, vals: np.ndarray, q: np.ndarray, th
             return
         delta = value - view_get(kind, i, sign, vals, q, theta, phi)
         # Level, turn by -delta about the vertical, tilt back (see plant_sim.faults).
-        n0, n1, n2 = _mag_rotate(vals[i], -vals[i + 1], -vals[i + 2], theta, phi, delta)
+        n0, n1, n2 = kernels.mag_rotate(vals[i], -vals[i + 1], -vals[i + 2], theta, phi,
+                                        delta)
         vals[i] = n0
         vals[i + 1] = -n1
         vals[i + 2] = -n2
@@ -594,10 +481,6 @@ def sensor_memory(scenario: Scenario, noise_seed: np.random.SeedSequence,
     ``start_us <= tick * tick_us < end_us``, ``tick < n_ticks``).
     """
     suite = SensorSuite(scenario, _copy_seed(noise_seed), _copy_seed(fault_seed))
-    if any(TARGETS[f.sensor].kind == MAG_HEADING for f in scenario.faults) \
-            and not mag_products_match_numpy():
-        log.warning("psi_mag faults: numpy's 3x3 products sum in another order on this "
-                    "CPU/BLAS; the compiled magnetometer write-back may differ in the last bit")
     n_ticks, tick_us = scenario.n_ticks, scenario.rates.tick_us
     faults = suite.faults.faults
     n_faults = len(faults)

@@ -10,9 +10,15 @@
 * the compiled ideal sensor channels against the former numpy version (``_ref_ideal``);
 * eager compilation: nothing is compiled lazily while a session runs.
 
-The plant is expected to be bit-identical to the reference (same operations in the same
-order, no fastmath); the dynamics are held to the brief's 1e-12 relative and checked for
-exact equality with the scalar ``dynamics_list_fn`` too.
+The compiled plant and the references are two implementations (the references form the
+mixer products with numpy, whose summation order is the BLAS build's), so they are compared
+with stated tolerances: dynamics 1e-12 relative to ``max(|x'|, 1)``; states, thrusts and
+inputs of whole runs ``REL`` = 1e-12 relative to ``max(|value|, 1)`` (the last-bit
+differences of the mixer sums grow to about 2e-15 over these few thousand open-loop RK4
+steps, measured with OpenBLAS's Haswell kernel; 0 with Sandybridge's, whose order is the
+kernel's); discrete outcomes (the disturbance samples drawn, the plant time, clipping)
+exactly.  Bit equality only where the same code runs twice: ``Plant.apply_tick``
+against ``set_command`` + ``advance`` (the same kernels), and ``truth.csv`` of two runs.
 """
 
 from __future__ import annotations
@@ -147,6 +153,19 @@ def _same(a, b) -> bool:
     return a.shape == b.shape and bool(np.all(a.view(np.int64) == b.view(np.int64)))
 
 
+#: Agreement of two implementations: relative to max(|reference|, 1) (module docstring).
+REL = 1e-12
+
+
+def _close(a, b, rel: float = REL) -> bool:
+    """``|a - b| <= rel max(|b|, 1)`` elementwise, same shape, NaN where the other is NaN."""
+    a, b = np.asarray(a, dtype=float), np.asarray(b, dtype=float)
+    if a.shape != b.shape or not np.array_equal(np.isnan(a), np.isnan(b)):
+        return False
+    ok = ~np.isnan(b)
+    return bool(np.all(np.abs(a[ok] - b[ok]) <= rel * np.maximum(np.abs(b[ok]), 1.0)))
+
+
 # --------------------------------------------------------------------------- dynamics
 @pytest.mark.parametrize("name", AIRFRAMES)
 def test_dynamics_kernel_matches_design_vehicle(name: str) -> None:
@@ -165,8 +184,9 @@ def test_dynamics_kernel_matches_design_vehicle(name: str) -> None:
                               dist is not None, out)
         scale = np.maximum(np.abs(want), 1.0)
         worst = max(worst, float(np.max(np.abs(out - want) / scale)))
-        # And exactly what the scalar path of the same model gives.
-        assert _same(out, f_list(x.tolist(), u.tolist(), None if dist is None else dist.tolist()))
+        # And the scalar path of the same model (another transcription of it).
+        assert _close(out, f_list(x.tolist(), u.tolist(),
+                                  None if dist is None else dist.tolist()))
     assert worst <= 1e-12, worst
 
 
@@ -179,7 +199,7 @@ def test_dynamics_kernel_hover_and_drag_signs() -> None:
     kernels.dynamics_into(x, af.trim_input(), prm, np.zeros(12), False, out)
     # At hover thrust only the linear drag acts, against the velocity.
     assert np.all(np.sign(out[6:9]) == -np.sign(x[6:9]))
-    assert _same(out, dynamics(x, af.trim_input(), af))
+    assert _close(out, dynamics(x, af.trim_input(), af))
 
 
 # --------------------------------------------------------------------------- RK4 / motors
@@ -189,10 +209,10 @@ def _compare_steps(af, commands, disturbances, x0=None) -> None:
     for c, d in zip(commands, disturbances):
         got = p.step(c, d)
         want = r.step(c, d)
-        assert isinstance(got, list) and _same(got, want)
-        assert _same(p.thrust_N, r.thrust_N) and _same(p.U, r.U)
+        assert isinstance(got, list) and _close(got, want)
+        assert _close(p.thrust_N, r.thrust_N) and _close(p.U, r.U)
         assert p.t_s == r.t_s
-    assert _same(p.x, r.x)
+    assert _close(p.x, r.x)
 
 
 def test_rk4_step_no_lag_matches_reference_paper_negative_commands() -> None:
@@ -229,11 +249,11 @@ def test_thrust_and_state_setters_keep_the_reference_semantics() -> None:
     # Overwriting the thrusts: the lag restarts from them at the next command.
     p.thrust_N = [1.0, 2.0, 3.0, 4.0]
     r._F = [1.0, 2.0, 3.0, 4.0]
-    assert _same(p.U, r.U)
+    assert _close(p.U, r.U)
     for k in range(50):
         c = [0.3, 0.4, 0.5, 0.6] if k == 0 else None
-        assert _same(p.step(c), r.step(c))
-    assert _same(p.thrust_N, r.thrust_N)
+        assert _close(p.step(c), r.step(c))
+    assert _close(p.thrust_N, r.thrust_N)
     p.x = np.arange(12.0)
     assert list(p.x) == list(np.arange(12.0)) and p.x is not p.x
 
@@ -273,59 +293,64 @@ def test_tick_matches_reference_with_held_disturbance(name: str, rate_hz: int, n
             if j == 0:
                 want_first = g_ref.d.copy()
         step += n_steps
+        # the same samples (the same generator code, drawn in the same order): exactly
         assert _same(d_first, want_first), k
         assert _same(g_new.d, g_ref.d) and _same(g_new.Rd, g_ref.Rd)
-        assert _same(p.x, r.x), k
-        assert _same(p.thrust_N, r.thrust_N) and _same(p.U, r.U)
+        assert _close(p.x, r.x), k
+        assert _close(p.thrust_N, r.thrust_N) and _close(p.U, r.U)
 
 
-def test_advance_and_numpy_mixer_fallback_match_reference() -> None:
-    # The path without the compiled mixer (a CPU whose BLAS sums differently) and
-    # Plant.advance after set_command give the same numbers as the one-call tick.
+def test_apply_tick_equals_set_command_and_advance() -> None:
+    # The one-call tick and Plant.set_command + Plant.advance run the same kernels (bit for
+    # bit); both agree with the reference plant within REL.
     af = load_airframe("small_quad")
     spec = DisturbanceSpec(kind="gaussian", amplitude=0.3, rate_hz=500,
                            matrix=(tuple([0.0] * 6 + [1.0] + [0.0] * 5),), matrix_name="custom",
                            correlation_time_s=0.2)
     x0 = np.zeros(12)
-    plants = [Plant(af, x0, 1e-3) for _ in range(3)]
-    plants[1]._fast_mix = False
-    gens = [DisturbanceGenerator(spec, 1000, np.random.default_rng(5)) for _ in range(4)]
+    plants = [Plant(af, x0, 1e-3) for _ in range(2)]
+    gens = [DisturbanceGenerator(spec, 1000, np.random.default_rng(5)) for _ in range(3)]
     r = _RefPlant(af, x0, 1e-3)
     rng = np.random.default_rng(6)
     for k in range(300):
         c = tuple(rng.uniform(0.2, 0.9, 4).tolist())
         plants[0].apply_tick(c, 4, gens[0], 4 * k)
-        plants[1].apply_tick(c, 4, gens[1], 4 * k)
-        plants[2].set_command(c)
-        plants[2].advance(4, gens[2], 4 * k)
+        plants[1].set_command(c)
+        plants[1].advance(4, gens[1], 4 * k)
         r.set_command(c)
         for j in range(4):
-            r.step(None, gens[3].at_step(4 * k + j))
-        for p in plants:
-            assert _same(p.x, r.x) and _same(p.thrust_N, r.thrust_N), k
-            assert _same(p.U, r.U)
+            r.step(None, gens[2].at_step(4 * k + j))
+        a, b = plants
+        assert _same(a.x, b.x) and _same(a.thrust_N, b.thrust_N) and _same(a.U, b.U), k
+        assert _close(a.x, r.x) and _close(a.thrust_N, r.thrust_N), k
+        assert _close(a.U, r.U)
 
 
-def test_compiled_mixer_and_its_check(monkeypatch: pytest.MonkeyPatch) -> None:
+def test_mixer_product_against_numpy() -> None:
+    """kernels.mix_into is U = M F (sums in column order): numpy's product within rounding."""
+    rng = np.random.default_rng(12)
     for name in AIRFRAMES:
         af = load_airframe(name)
         M = mixer_matrix(af)
         prm = kernels.plant_params(af, 1e-3, M)
         out = np.empty(4)
-        F = np.array([1.0, 2.5, 3.25, 4.125])    # exact in any order
-        kernels.mix_into(prm, F, 0, out, 0)
-        assert _same(out, M @ F)
-        assert Plant(af, np.zeros(12), 1e-3)._fast_mix == kernels.mixer_matches_numpy(M)
-    # A compiled product that differs in the last bit is detected (the plant then keeps
-    # numpy's product): simulate one with a mixer off by one ulp.
-    real = kernels.mix_into
-
-    def off_by_one_ulp(prm, F, f0, out, o0):
-        real(prm, F, f0, out, o0)
-        out[o0] = np.nextafter(out[o0], np.inf)
-
-    monkeypatch.setattr(kernels, "mix_into", off_by_one_ulp)
-    assert not kernels.mixer_matches_numpy(3.0 * mixer_matrix(load_airframe("small_quad")))
+        for _ in range(2000):
+            F = rng.uniform(-5.0, 15.0, 4) * rng.choice([1.0, 1e3])
+            kernels.mix_into(prm, F, 0, out, 0)
+            # both sums are within 3 eps |M| |F| of the exact one, whatever their order
+            bound = 6 * np.finfo(float).eps * (np.abs(M) @ np.abs(F))
+            assert np.all(np.abs(out - M @ F) <= bound), (name, F)
+        # Offsets into one state vector, as the plant uses it; the same call twice: bit-equal.
+        st = np.arange(34.0)
+        kernels.mix_into(prm, st, kernels.S_F, st, kernels.S_UNOW)
+        again = st.copy()
+        kernels.mix_into(prm, again, kernels.S_F, again, kernels.S_UNOW)
+        assert _close(st[kernels.S_UNOW:kernels.S_UNOW + 4], M @ np.arange(12.0, 16.0))
+        assert _same(st, again)
+        # Plant.U is this product of the current thrusts.
+        p = Plant(af, np.zeros(12), 1e-3, motor_thrust0_N=[1.0, 2.0, 3.0, 4.0])
+        kernels.mix_into(prm, np.array([1.0, 2.0, 3.0, 4.0]), 0, out, 0)
+        assert _same(p.U, out)
 
 
 # --------------------------------------------------------------------------- sessions
@@ -352,15 +377,15 @@ def test_session_matches_reference_plant(key: str) -> None:
     step = 0
     while not s.done:
         sset = s.tick()
-        assert _same(sset.ideal, _ref_ideal(r.x, r.U, sc))
+        assert _close(sset.ideal, _ref_ideal(r.x, r.U, sc))
         c = np.clip(h + rng.normal(0, 0.03, 4), 0.0, 1.0).tolist()
         s.apply(c if s.k % 3 else None)
         r.set_command(s.last_command)
         for _ in range(s.steps_per_tick):
             r.step(None, g.at_step(step))
             step += 1
-        assert _same(s.plant.x, r.x), s.k
-        assert _same(s.plant.thrust_N, r.thrust_N)
+        assert _close(s.plant.x, r.x), s.k
+        assert _close(s.plant.thrust_N, r.thrust_N)
 
 
 def test_truth_csv_is_deterministic(tmp_path) -> None:
@@ -390,9 +415,9 @@ def test_ideal_channels_kernel_matches_numpy_reference(name: str, site: str) -> 
         U = np.array([rng.uniform(0, 40), rng.normal(0, 3), rng.normal(0, 3), rng.normal(0, 0.3)])
         got = ideal_channels(x, U, sc)
         assert isinstance(got, list) and all(type(v) is float for v in got)
-        assert _same(got, _ref_ideal(x, U, sc))
-    # Any sequence of numbers is accepted, as before (converted once).
-    assert _same(ideal_channels(x.tolist(), U, sc), _ref_ideal(x, U, sc))
+        assert _close(got, _ref_ideal(x, U, sc))
+    # Any sequence of numbers is accepted, as before (converted once): the same numbers.
+    assert _same(ideal_channels(x.tolist(), U, sc), got)
     with pytest.raises(ValueError):
         ideal_channels(x[:5], U, sc)
 

@@ -1,11 +1,15 @@
-"""plant_sim.sensor_kernels: the compiled sensor tick is SensorSuite.measure, bit for bit.
+"""plant_sim.sensor_kernels: the compiled sensor tick against SensorSuite.measure.
 
 Each case runs a PlantSession (the reference: its SensorSuite measures every tick) with
 hover commands plus a small deterministic wobble (so attitude, rates and the magnetometer
 move), records the true state and input it measured, then replays exactly those inputs
 through :func:`plant_sim.sensor_kernels.sensor_step` with seeds derived the same way and
-compares every output of every tick: record fields (NaN == NaN, otherwise equal bits),
-message presence, fields_updated, faults_active, sent and ideal.
+compares every output of every tick.  Discrete outputs exactly: message presence,
+fields_updated, faults_active, and where a record field or channel is NaN (not sent).
+Values (record fields, sent, ideal) within ``REL`` = 1e-12 relative to ``max(|value|, 1)``:
+the fault handlers are Python in the reference and a numba transcription here (two
+implementations; in practice they agree to the last bit, as both do IEEE arithmetic in the
+same order and share the plant's kernels for the channels and the magnetometer rotation).
 """
 
 from __future__ import annotations
@@ -16,7 +20,8 @@ import pytest
 
 from plant_sim import sensor_kernels as sk
 from plant_sim.channels import MESSAGES, RAW_INDEX
-from plant_sim.faults import FaultInjector, SensorContext, view_set
+from design.conventions import rot_x, rot_y, rot_z, wrap_pi
+from plant_sim.faults import FaultInjector, SensorContext, view_get, view_set
 from plant_sim.physics import hover_command
 from plant_sim.scenario import Scenario, load_scenario, parse_scenario
 from plant_sim.sensors import N_REC, REC_ATT, REC_IMU, REC_LPN, SensorSet
@@ -31,8 +36,8 @@ SLOW_RATES = ("[rates]\ncontrol = 250\nlocal_position_ned = 50\nattitude = 125\n
               "highres_imu = 125\nmag = 25\nbaro = 25\n")
 REC_OFFSETS = (REC_LPN, REC_ATT, REC_IMU)
 REC_LENGTHS = (6, 6, 13)
-EXACT_MAG = sk.mag_products_match_numpy()
-MAG = slice(RAW_INDEX["mag_x"], RAW_INDEX["mag_z"] + 1)
+#: Agreement of the two implementations, relative to max(|reference|, 1) (module docstring).
+REL = 1e-12
 
 
 # --------------------------------------------------------------------------- helpers
@@ -69,28 +74,26 @@ def _seeds(sc: Scenario) -> tuple[np.random.SeedSequence, np.random.SeedSequence
     return noise_seed, fault_seed
 
 
-def _same(a: np.ndarray, b: np.ndarray, tol: float = 0.0) -> bool:
-    """Equal arrays: NaN where the other is NaN, otherwise the same bits (or within ``tol``)."""
+def _same(a: np.ndarray, b: np.ndarray, rel: float = REL) -> bool:
+    """NaN exactly where the other is NaN, else ``|a - b| <= rel max(|b|, 1)``
+    (``rel = 0``: the same bits)."""
     a, b = np.asarray(a, dtype=float), np.asarray(b, dtype=float)
     na, nb = np.isnan(a), np.isnan(b)
     if a.shape != b.shape or not np.array_equal(na, nb):
         return False
-    if tol > 0.0:
-        return bool(np.all(np.abs(a[~na] - b[~na]) <= tol * np.abs(b[~na])))
+    if rel > 0.0:
+        return bool(np.all(np.abs(a[~na] - b[~na]) <= rel * np.maximum(np.abs(b[~na]), 1.0)))
     return np.array_equal(a[~na].view(np.uint64), b[~na].view(np.uint64))
 
 
 def _check_tick(k: int, ref: SensorSet, rec: np.ndarray, due: np.ndarray, bits: int,
                 active: np.ndarray, sent: np.ndarray, ideal: np.ndarray) -> None:
-    """Every output of tick ``k`` equals the reference sensor set."""
+    """Every output of tick ``k`` agrees with the reference sensor set (module docstring)."""
     nf = len(ref.faults_active)
     assert active[:nf].tolist() == ref.faults_active, k
     assert not active[nf:].any(), k
     assert _same(ideal, ref.ideal), k
-    tol = 0.0 if EXACT_MAG else 1e-15     # only the psi_mag write-back may differ (docstring)
-    rest = np.r_[0:MAG.start, MAG.stop:len(sent)]
-    assert _same(sent[rest], np.array(ref.sent)[rest]), (k, sent, ref.sent)
-    assert _same(sent[MAG], np.array(ref.sent)[MAG], tol), (k, sent[MAG], ref.sent[MAG])
+    assert _same(sent, ref.sent), (k, sent, ref.sent)
     for i, m in enumerate(MESSAGES):
         r = getattr(ref, m)
         assert bool(due[i]) == (r is not None), (k, m)
@@ -101,9 +104,6 @@ def _check_tick(k: int, ref: SensorSet, rec: np.ndarray, due: np.ndarray, bits: 
         got = rec[o:o + n]
         if i == 2:
             assert bits == r.fields_updated, (k, bits, r.fields_updated)
-            mag = slice(6, 9)
-            assert _same(got[mag], fields[mag], tol), (k, m)
-            got, fields = np.delete(got, [6, 7, 8]), np.delete(fields, [6, 7, 8])
         assert _same(got, fields), (k, m, got, fields)
 
 
@@ -157,7 +157,7 @@ SINGLE += [("mag", "scale", "factor = 1.5\n"), ("mag", "garbage", ""),
 
 @pytest.mark.parametrize("sensor,variant,params", SINGLE,
                          ids=[f"{s}-{v}" for s, v, _ in SINGLE])
-def test_single_fault_is_bit_identical(sensor: str, variant: str, params: str) -> None:
+def test_single_fault_matches_reference(sensor: str, variant: str, params: str) -> None:
     sets = _compare(_scenario(_fault(sensor, variant.split("-")[0], params)))
     # The window opens and closes inside the run (so both edges were compared).
     flags = [s.faults_active[0] for s in sets]
@@ -201,7 +201,7 @@ MULTI = {
 
 
 @pytest.mark.parametrize("name", list(MULTI))
-def test_several_faults_in_file_order_are_bit_identical(name: str) -> None:
+def test_several_faults_in_file_order_match_reference(name: str) -> None:
     sets = _compare(_scenario(MULTI[name]))
     assert any(any(s.faults_active) for s in sets)
 
@@ -222,7 +222,7 @@ SLOW = {
 
 
 @pytest.mark.parametrize("name", list(SLOW))
-def test_slow_rates_are_bit_identical(name: str) -> None:
+def test_slow_rates_match_reference(name: str) -> None:
     sets = _compare(_scenario(SLOW[name], rates=SLOW_RATES))
     # The rates table really thins the messages out.
     assert sum(s.local_position_ned is not None for s in sets) < len(sets)
@@ -241,7 +241,7 @@ NO_FAULT = {
 
 
 @pytest.mark.parametrize("name", list(NO_FAULT))
-def test_no_fault_and_noise_off_are_bit_identical(name: str) -> None:
+def test_no_fault_and_noise_off_match_reference(name: str) -> None:
     sc = NO_FAULT[name]()
     sets = _compare(sc)
     assert len(sets) == sc.n_ticks
@@ -277,25 +277,43 @@ def test_bulk_fault_draws_equal_the_scalar_draws() -> None:
         assert got.tolist() == want, fb.spec.kind
 
 
-def test_mag_heading_write_back_matches_numpy_products() -> None:
-    """view_set of psi_mag (numpy 3x3 products in the reference) on random inputs."""
+def test_mag_heading_write_back() -> None:
+    """view_set of psi_mag: the heading becomes the value, the tilt and the norm are kept.
+
+    Python (plant_sim.faults) and compiled (sensor_kernels) against each other within REL,
+    the rotated field against a dense numpy ``L^T Rz(-delta) L m`` within 1e-14 of |m|, and
+    known answers: the heading read back is the value written (wrapped, to 1e-12 rad),
+    |m| and the levelled vertical component are unchanged (to 1e-14 of |m|).
+    """
     rng = np.random.default_rng(7)
-    q = sk.kernels.sensor_params(_scenario().airframe, (0.01, 0.2, -0.43), 120.0)
-    view = ("mag_heading", RAW_INDEX["mag_x"], 1.0)
-    worst = 0.0
+    field = (0.01, 0.2, -0.43)
+    q = sk.kernels.sensor_params(_scenario().airframe, field, 120.0)
+    i = RAW_INDEX["mag_x"]
+    view = ("mag_heading", i, 1.0)
     for _ in range(500):
         vals = rng.normal(0.0, 0.3, 23)
         th, ph = rng.uniform(-0.8, 0.8, 2)
         value = rng.uniform(-4.0, 4.0)
+        ctx = SensorContext(th, ph, 120.0, field)
         ref = vals.tolist()
-        view_set(view, ref, SensorContext(th, ph, 120.0, (0.01, 0.2, -0.43)), value)
+        delta = value - view_get(view, ref, ctx)
+        view_set(view, ref, ctx, value)
         got = vals.copy()
-        sk.view_set(sk.V_MAG, RAW_INDEX["mag_x"], 1.0, got, q, th, ph, value)
+        sk.view_set(sk.V_MAG, i, 1.0, got, q, th, ph, value)
         ref_a = np.array(ref)
-        worst = max(worst, float(np.max(np.abs(got - ref_a) / np.maximum(np.abs(ref_a), 1e-300))))
-        if EXACT_MAG:
-            assert _same(got, ref_a)
-    assert worst <= 1e-15
+        assert _same(got, ref_a)
+        m = np.array([vals[i], -vals[i + 1], -vals[i + 2]])             # body FLU
+        m_new = np.array([ref_a[i], -ref_a[i + 1], -ref_a[i + 2]])
+        level = rot_y(th) @ rot_x(ph)
+        dense = level.T @ (rot_z(-delta) @ (level @ m))
+        scale = np.linalg.norm(m)
+        assert np.all(np.abs(m_new - dense) <= 1e-14 * scale)
+        assert abs(np.linalg.norm(m_new) - scale) <= 1e-14 * scale
+        assert abs((level @ m_new)[2] - (level @ m)[2]) <= 1e-14 * scale
+        back = view_get(view, ref_a.tolist(), ctx)
+        assert abs(wrap_pi(back - value)) <= 1e-12, (back, value)
+        assert np.array_equal(np.delete(ref_a, [i, i + 1, i + 2]),
+                              np.delete(vals, [i, i + 1, i + 2]))            # nothing else
 
 
 def test_callable_from_njit_with_memory_as_one_argument() -> None:
