@@ -43,7 +43,9 @@ import numpy as np
 from companion import schema
 from companion.assembly import Assembler, AssemblyConfig, MeasurementSet, RejectCounters
 from companion.link import DEFAULT_URL, MavlinkEndpoint, load_signing_key
+from companion.kernels import desaturate_into as _desaturate_into
 from companion.kernels import lagged_input as _lagged_input
+from companion.kernels import matvec_into as _matvec_into
 from companion.steplog import StepLog
 from companion.zenoh_io import LatestValue, NullPublisher, ZenohPublisher, ZenohSettings
 from design.conventions import DEFAULT_EARTH_FIELD_ENU_G, IZ, N_STATE
@@ -181,37 +183,21 @@ class CoreLike(Protocol):
     def propagate(self, du: np.ndarray) -> None: ...
 
 
-def _max_step(F0: np.ndarray, g: np.ndarray, f_max: float) -> float:
-    """Largest s in [0, 1] with 0 <= F0 + s g <= f_max (F0 feasible)."""
-    s = 1.0
-    for f, d in zip(F0.tolist(), g.tolist()):
-        if d > 0.0 and f + d > f_max:
-            s = min(s, (f_max - f) / d)
-        elif d < 0.0 and f + d < 0.0:
-            s = min(s, -f / d)
-    return max(s, 0.0)
-
-
 def desaturate(U: np.ndarray, alloc: np.ndarray, f_max: float) -> np.ndarray:
     """Motor thrusts (N) in [0, f_max] closest in priority to the demand ``U`` (4,).
 
     The wire-side safety net (the plant rejects a motor command outside its range): keep
     total thrust, give up yaw torque first, then roll/pitch (the order PX4's mixer uses),
     and only then clip total thrust to [0, 4 f_max].  ``alloc`` maps U to motor thrusts.
+    Compiled (:func:`companion.kernels.desaturate_into`, which the compiled core calls too).
     """
-    U = np.where(np.isfinite(U), U, 0.0)
-    F = alloc @ U
-    if F.min() >= 0.0 and F.max() <= f_max:
-        return F
-    u1 = float(np.clip(U[0], 0.0, 4.0 * f_max if math.isfinite(f_max) else U[0]))
-    base = alloc[:, 0] * u1
-    tilt = alloc[:, 1] * U[1] + alloc[:, 2] * U[2]
-    s_tilt = _max_step(base, tilt, f_max)
-    F0 = base + s_tilt * tilt
-    if s_tilt < 1.0:
-        return np.clip(F0, 0.0, f_max)
-    yaw = alloc[:, 3] * U[3]
-    return np.clip(F0 + _max_step(F0, yaw, f_max) * yaw, 0.0, f_max)
+    U = np.asarray(U, dtype=np.float64)
+    A = np.ascontiguousarray(alloc, dtype=np.float64)
+    if U.shape != (4,) or A.shape != (4, 4):     # the kernel reads these without bounds checks
+        raise ValueError(f"need U (4,) and alloc (4, 4), got {U.shape} and {A.shape}")
+    F = np.empty(4)
+    _desaturate_into(U, A, float(f_max), F)
+    return F
 
 
 class Core:
@@ -330,7 +316,8 @@ class Core:
             F = desaturate(np.asarray(cmd.U_demand),
                            self._alloc, self._wire_hi * self._f_max)
             motors = F / self._f_max
-            U = self._mixer @ F
+            U = np.empty(4)
+            _matvec_into(self._mixer, F, U)            # the mixer U = M F of what is applied
             saturated = True
             self.wire_clamped += 1
             if self.wire_clamped == 1 or self.wire_clamped % 1000 == 0:
@@ -364,8 +351,8 @@ class Core:
         du = np.asarray(du, dtype=np.float64)
         if du.shape != (4,):     # the compiled kernel reads four values without bounds checks
             raise ValueError(f"du must have shape (4,), got {du.shape}")
-        # One compiled call instead of ten small numpy operations (same formula, and the
-        # products through BLAS as numpy's @); updates _F_lag in place.
+        # One compiled call (the compiled core's own, companion.kernels.lagged_input_into);
+        # updates _F_lag in place.
         self.bank.propagate(_lagged_input(du, self.u0,
                                           self._alloc, self._mixer, self._F_lag,
                                           self._lag_a, self._lag_avg))

@@ -52,7 +52,8 @@ from typing import Any, Mapping
 import numpy as np
 
 from companion import kernels
-from design.conventions import IPSI, IU, IV, IX, IY, N_STATE, STATE_INDEX, STATE_NAMES, wrap_pi
+from design.conventions import (IPSI, IU, IV, IX, IY, N_INPUT, N_STATE, STATE_INDEX, STATE_NAMES,
+                               wrap_pi)
 from design.gains import Gains, observer_name
 from design.vehicle import Airframe, airframe_from_dict, allocation_matrix, mixer_matrix
 
@@ -153,8 +154,8 @@ class Tracker:
         if "x" in names and "y" in names:
             pairs.append((N_STATE + names.index("x"), N_STATE + names.index("y")))
         self._pairs = tuple(pairs)
-        self.alloc = allocation_matrix(self.af)
-        self.mixer = mixer_matrix(self.af)
+        self.alloc = np.ascontiguousarray(allocation_matrix(self.af), dtype=np.float64)
+        self.mixer = np.ascontiguousarray(mixer_matrix(self.af), dtype=np.float64)
         self.f_max = float(self.af.thrust_max_per_motor_N)
         self.f_min = float(self.af.thrust_min_per_motor_N)
         # Constants and the integrator in one packed memory (kernels.tracker_memory).
@@ -216,10 +217,12 @@ class Tracker:
         if xhat is None:
             self.xi = np.zeros(self.nt)
         else:
-            x = np.asarray(xhat, dtype=float)
-            K = self.gain(float(x[IPSI]))
-            Kx, Kxi = K[:, :N_STATE], K[:, N_STATE:]
-            self.xi = np.linalg.lstsq(Kxi, -(Kx @ x), rcond=None)[0]
+            # xi = lstsq(K_xi, -K_x x) at K(psi of x) (compiled: the core's own reset)
+            x = np.asarray(xhat, dtype=np.float64)
+            if x.shape != self._x_shape:       # the kernel reads 12 values
+                raise ValueError(f"xhat must have shape {self._x_shape}, got {x.shape}")
+            kernels.tracker_reset(x, self._fmem, self._imem)
+            self._xi = self._xi_mem.copy()
         self.last = None
 
     def tracking_error(self, xhat: np.ndarray, reference: np.ndarray) -> np.ndarray:
@@ -268,7 +271,8 @@ class Tracker:
         return cmd
 
     def _hover(self) -> Command:
-        F = self.alloc @ self.u0
+        F = np.empty(N_INPUT)
+        kernels.matvec_into(self.alloc, self.u0, F)        # allocation F = M^-1 u0
         return Command(U=self.u0.copy(), motor_normalised=F / self.f_max, saturated=False,
                        U_demand=self.u0.copy(), thrust_N=F)
 

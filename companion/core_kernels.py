@@ -16,14 +16,14 @@ built (or reset) Python :class:`~companion.app.Core` by :func:`core_memory`.  Bo
     wire clamp (companion.app.desaturate) when a motor is outside [lo, hi]
 
 and :func:`core_propagate`: ``companion.kernels.lagged_input`` (motor lag) then
-``companion.kernels.bank_propagate``.  The compiled kernels of those modules are called,
-not copied; the state machines of ``companion.decision.FaultDecision`` and
-``companion.control.EstimateSelector`` and the bank's first-set initialisation, which are
-Python there, are rewritten here, statement for statement (same comparisons, same
-operation order), so that the results are bit-identical (``tests/test_core_kernels.py``
-checks state, sensor, source, motors and the fed estimate against the Python core on
-recorded runs).  Matrix-vector products the Python code does with numpy's ``@`` go through
-``np.dot`` here, i.e. the same BLAS gemv (tested bit-identical on this machine).
+``companion.kernels.bank_propagate``.  The compiled kernels of :mod:`companion.kernels`
+that the Python classes call (bank initialisation, correction and propagation, tracker
+step and reset, motor lag, wire clamp, the small matrix products) are called here too, not
+copied.  The state machines of ``companion.decision.FaultDecision`` and
+``companion.control.EstimateSelector``, which are Python there, are rewritten here,
+statement for statement (same comparisons, same operation order).
+``tests/test_core_kernels.py`` replays recorded runs through both: the same state, sensor,
+source and clamp flag at every step, motors and the fed estimate within 1e-12 relative.
 
 Codes (what ``codes`` returns): the state is the index in :data:`STATE_CODES`, the sensor the
 index in :data:`SENSOR_CODES` (-1: None), the source the index in :func:`source_names`.
@@ -57,7 +57,8 @@ from numba import njit
 from companion import decision as _decision_mod
 from companion.decision import STATES, _decision_step
 from companion.kernels import (B_NOBS, B_NY, B_STATE, B_XH, T_XI, T_NT, T_NA, bank_correct,
-                               bank_propagate, lagged_input_into, tracker_gain, tracker_step)
+                               bank_initialise, bank_propagate, desaturate_into,
+                               lagged_input_into, matvec_into, tracker_reset, tracker_step)
 from design.conventions import IPSI, N_INPUT, N_STATE
 from design.gains import observer_name
 from design.jit_cache import drop_stale, module_files
@@ -85,17 +86,16 @@ assert (_NS, _NU, _IPSI) == (N_STATE, N_INPUT, IPSI), "core_kernels constants ou
 _PI = math.pi
 _TWO_PI = 2.0 * math.pi
 
-# The per-step functions below take the whole CoreMemory (41 arrays).  numba increfs every
+# The per-step functions below take the whole CoreMemory (34 arrays).  numba increfs every
 # array of a tuple argument on entry to a compiled function and decrefs it on exit (atomic
 # operations through NRT_incref/NRT_decref): about 1 us per call of such a function, most
-# of the core's time.  Those that allocate nothing are compiled without reference counting
+# of the core's time.  They allocate nothing and are compiled without reference counting
 # (numba's ``_nrt=False``): their arguments are owned by the caller, which outlives the
-# call, and they keep no reference (views made inside do not escape).  What allocates
-# (np.dot, lstsq: _bank_initialise, _tracker_reset, _desaturate, _gemv_into) keeps it.
+# call, and they keep no reference (views made inside do not escape).  numba compiles a
+# callee without explicit options with its caller's flags; the kernels of
+# companion.kernels that allocate (tracker_reset's lstsq, desaturate_into's and
+# lagged_input_into's scratch) have explicit signatures and their own flags.
 _no_refcount = njit(cache=True, _nrt=False)
-# numba compiles a callee without explicit options with its caller's flags (``_nrt``
-# included): every function a _no_refcount one calls that allocates says _nrt=True.
-_refcount = njit(cache=True, _nrt=True)
 
 # ``CoreMemory.ints`` slots (int64 scalars).  Owner-module constants that the compiled code
 # needs (decision flags, rows, kernels' header slots) are copied in here by core_memory,
@@ -109,19 +109,19 @@ _refcount = njit(cache=True, _nrt=True)
 _N_INTS = 42
 # ``CoreMemory.fs`` slots (float64 scalars; NaN stands for None in the time slots).
 (F_T0, F_EPISODE_ONSET, F_ALPHA, F_ALPHA_MEAN, F_T_CONV, F_CLEAR_TIME, F_ANCHOR_GUARD,
- F_WIRE_LO, F_WIRE_HI, F_FMAX, F_LAG_A, F_LAG_AVG, F_RCOND) = range(13)
-_N_FS = 13
+ F_WIRE_LO, F_WIRE_HI, F_FMAX, F_LAG_A, F_LAG_AVG) = range(12)
+_N_FS = 12
 # Rows of ``CoreMemory.dec_kf`` (per GOS residual, time or NaN = None) and ``dec_ki``.
 _K_RISE, _K_ONSET, _K_BELOW = 0, 1, 2
 _K_FIRED, _K_ABOVE = 0, 1
 # Rows of ``CoreMemory.sel_x`` (12,) each.
 _X_OUTPUT, _X_OFFSET, _X_FEED, _X_DELTA = 0, 1, 2, 3
 # Rows of ``CoreMemory.cmd`` (4,) each: the tracker's last good command, the hover command,
-# the applied command of this step, scratch of the wire clamp.
+# the applied command of this step, the wire clamp's motor thrusts, the input deviation.
 # (_C_LAG_DU: the input deviation core_propagate drives the bank with under a motor lag.)
 (_C_U, _C_MOTORS, _C_UDEM, _C_HOVER_U, _C_HOVER_MOTORS, _C_APPLIED_U, _C_APPLIED_MOTORS,
- _C_F, _C_TILT, _C_YAW, _C_DU, _C_LAG_DU) = range(12)
-_N_CMD = 12
+ _C_F, _C_DU, _C_LAG_DU) = range(10)
+_N_CMD = 10
 
 
 class CoreMemory(NamedTuple):
@@ -136,11 +136,7 @@ class CoreMemory(NamedTuple):
     bank_f: np.ndarray      # ObserverBank._fmem (companion.kernels.bank_memory layout)
     bank_i: np.ndarray      # ObserverBank._imem
     bank_out: np.ndarray    # bank_correct output: xhat, residual, rms, peak
-    T2: np.ndarray          # (n_obs, 12, n_y) ObserverBank.T2_full (first-set initialisation)
     x0: np.ndarray          # (12,) initial estimate (valid when ints[I_HAS_X0])
-    psi_ch: np.ndarray      # (k,) int64 channels that measure psi
-    y0: np.ndarray          # (n_y,) scratch of the initialisation
-    cnt: np.ndarray         # (12,) scratch of the initialisation (channel counts)
     gos: np.ndarray         # (n_gos,) int64 bank rows of the GOS observers
     gos_r: np.ndarray       # (n_gos, n_y) GOS residual vectors of this step
     gos_norm: np.ndarray    # (n_gos,) GOS residual norms of this step
@@ -164,9 +160,6 @@ class CoreMemory(NamedTuple):
     trk_f: np.ndarray       # Tracker._fmem (companion.kernels.tracker_memory layout)
     trk_i: np.ndarray       # Tracker._imem
     trk_out: np.ndarray     # tracker_step output: U, motors, U_demand, thrust, xi
-    trk_K: np.ndarray       # (4, 12 + nt) gain scratch of the tracker reset
-    trk_Kx: np.ndarray      # (4, 12) scratch, contiguous K_x for the reset's product
-    trk_Kxi: np.ndarray     # (4, nt) scratch, contiguous K_xi for the reset's lstsq
     alloc: np.ndarray       # (4, 4) Core._alloc (U -> motor thrusts)
     mixer: np.ndarray       # (4, 4) Core._mixer
     u0: np.ndarray          # (4,) trim input
@@ -260,18 +253,15 @@ def core_memory(core) -> CoreMemory:
     fs[F_WIRE_LO], fs[F_WIRE_HI], fs[F_FMAX] = core._wire_lo, core._wire_hi, core._f_max
     fs[F_LAG_A] = core._lag_a if core._lag_a is not None else np.nan
     fs[F_LAG_AVG] = core._lag_avg
-    nt, na = trk.nt, trk.K.shape[2]
-    # numpy's lstsq with rcond=None: eps * max(M, N) (numba's default would be LAPACK's)
-    fs[F_RCOND] = np.finfo(np.float64).eps * max(trk.K.shape[1], nt)
+    nt = trk.nt
     cmd = np.zeros((_N_CMD, N_INPUT))
-    hover_F = trk.alloc @ trk.u0              # Tracker._hover, the same expression
-    cmd[_C_HOVER_U] = trk.u0
-    cmd[_C_HOVER_MOTORS] = hover_F / trk.f_max
+    hover = trk._hover()                      # the tracker's command before its first step
+    cmd[_C_HOVER_U] = hover.U
+    cmd[_C_HOVER_MOTORS] = hover.motor_normalised
     n_sens = len(SENSOR_CODES)
     return CoreMemory(
         bank_f=_c(bank._fmem), bank_i=_c(bank._imem, np.int64),
-        bank_out=np.zeros(n_obs * (N_STATE + ny + 2)), T2=_c(bank.T2_full), x0=x0,
-        psi_ch=_c(bank._psi_channels, np.int64), y0=np.zeros(ny), cnt=np.zeros(N_STATE),
+        bank_out=np.zeros(n_obs * (N_STATE + ny + 2)), x0=x0,
         gos=_c(bank.gos_index, np.int64), gos_r=np.zeros((n, ny)), gos_norm=np.zeros(n),
         dec_res=_c(dec._res), dec_chan=_c(dec._chan), dec_thr=_c(dec.thresholds),
         dec_low=_c(dec._low), dec_col=_c(dec_col, np.int64),
@@ -282,8 +272,7 @@ def core_memory(core) -> CoreMemory:
         sens_target=_c(sens_target, np.int64), obs_sensor=_c(obs_sensor, np.int64),
         dr_idx=dr_idx, dr_n=dr_n, hist_t=_c(sel._hist_t), hist_x=_c(sel._hist_x),
         sel_x=np.zeros((4, N_STATE)), trk_f=_c(trk._fmem), trk_i=_c(trk._imem, np.int64),
-        trk_out=np.zeros(4 * N_INPUT + nt), trk_K=np.zeros((N_INPUT, na)),
-        trk_Kx=np.zeros((N_INPUT, N_STATE)), trk_Kxi=np.zeros((N_INPUT, na - N_STATE)),
+        trk_out=np.zeros(4 * N_INPUT + nt),
         alloc=_c(core._alloc), mixer=_c(core._mixer), u0=_c(core.u0), F_lag=_c(core._F_lag),
         cmd=cmd, ints=ints, fs=fs)
 
@@ -295,60 +284,16 @@ def _wrap(a: float) -> float:
     return (a + _PI) % _TWO_PI - _PI
 
 
-@_refcount
+@_no_refcount
 def _bank_initialise(y: np.ndarray, valid: np.ndarray, mem: CoreMemory) -> None:
-    """ObserverBank._initialise: z_j = x0 - T2_j y0 so that xhat_j = x0 (first set).
+    """ObserverBank._initialise (companion.kernels.bank_initialise): xhat_j = x0 (first set).
 
-    Without an initial estimate, x0 is the mean of the valid channels of each state (the
-    yaw channels unwrapped near the first valid one); channels not valid are held at
-    ``C x0``; the yaw channels of y0 are unwrapped near x0's psi.
+    Without an initial estimate, x0 is the mean of the valid channels of each state,
+    written into mem.x0 (as the Python bank keeps it in ``_x0``).
     """
-    bf, bi, ints = mem.bank_f, mem.bank_i, mem.ints
-    n_obs, ny = bi[ints[I_B_NOBS]], bi[ints[I_B_NY]]
-    o_state, o_xh = bi[ints[I_B_STATE]], bi[ints[I_B_XH]]
-    iy = n_obs * _NS + _NU
-    x0, y0, cnt, psi = mem.x0, mem.y0, mem.cnt, mem.psi_ch
-    if ints[I_HAS_X0] == 0:
-        # initial_estimate_from_y: C is a 0/1 selection and at most two channels measure a
-        # state, so the channel-order sum below equals numpy's gemv whatever its order
-        for c in range(ny):
-            y0[c] = y[c] if (math.isfinite(y[c]) and valid[c]) else 0.0
-        first = -1
-        for i in range(psi.shape[0]):
-            p = psi[i]
-            if first < 0 and math.isfinite(y[p]) and valid[p]:
-                first = p
-        if first >= 0:
-            ref = y0[first]
-            for i in range(psi.shape[0]):
-                p = psi[i]
-                if math.isfinite(y[p]) and valid[p]:
-                    y0[p] = ref + _wrap(y0[p] - ref)
-        for s in range(_NS):
-            x0[s] = 0.0
-            cnt[s] = 0.0
-        for c in range(ny):
-            if math.isfinite(y[c]) and valid[c]:
-                s = bi[o_state + c]
-                x0[s] += y0[c]
-                cnt[s] += 1.0
-        for s in range(_NS):
-            # where(counts > 0, sums / maximum(counts, 1), 0)
-            x0[s] = x0[s] / cnt[s] if cnt[s] > 0.0 else 0.0
-        ints[I_HAS_X0] = 1
-    for c in range(ny):
-        # C @ x0 for a held channel: 0.0 + x0[state] is what the gemv sums (sign of zero too)
-        y0[c] = y[c] if (math.isfinite(y[c]) and valid[c]) else 0.0 + x0[bi[o_state + c]]
-    for i in range(psi.shape[0]):
-        p = psi[i]
-        y0[p] = x0[_IPSI] + _wrap(y0[p] - x0[_IPSI])
-    for c in range(ny):
-        bf[iy + c] = y0[c]
-    for j in range(n_obs):
-        t2y = np.dot(mem.T2[j], y0)           # the gemv of numpy's T2_full @ y0
-        for s in range(_NS):
-            bf[o_xh + j * _NS + s] = x0[s]
-            bf[j * _NS + s] = x0[s] - t2y[s]
+    ints = mem.ints
+    bank_initialise(y, valid, mem.x0, ints[I_HAS_X0] != 0, mem.bank_f, mem.bank_i)
+    ints[I_HAS_X0] = 1
     ints[I_BANK_INIT] = 1
 
 
@@ -577,97 +522,11 @@ def _select(t_s: float, state: int, sensor: int, mem: CoreMemory) -> None:
 
 
 # =========================================================================== tracker, wire
-@_refcount
+@_no_refcount
 def _tracker_reset(x: np.ndarray, mem: CoreMemory) -> None:
-    """Tracker.reset(x): xi = lstsq(K_xi, -K_x x) at K(psi of x), no previous command."""
-    K, Kx, Kxi = mem.trk_K, mem.trk_Kx, mem.trk_Kxi
-    tracker_gain(x[_IPSI], mem.trk_f, mem.trk_i, K)
-    for r in range(_NU):
-        for k in range(_NS):
-            Kx[r, k] = K[r, k]
-        for k in range(Kxi.shape[1]):
-            Kxi[r, k] = K[r, _NS + k]
-    b = np.dot(Kx, x)                         # numpy's Kx @ x (gemv)
-    for r in range(_NU):
-        b[r] = -b[r]
-    xi = np.linalg.lstsq(Kxi, b, mem.fs[F_RCOND])[0]
-    o = mem.trk_i[mem.ints[I_T_XI]]
-    for q in range(xi.shape[0]):
-        mem.trk_f[o + q] = xi[q]
+    """Tracker.reset(x) (companion.kernels.tracker_reset), no previous command."""
+    tracker_reset(x, mem.trk_f, mem.trk_i)
     mem.ints[I_HAS_LAST] = 0
-
-
-@_no_refcount
-def _max_step(F0: np.ndarray, g: np.ndarray, f_max: float) -> float:
-    """companion.app._max_step: largest s in [0, 1] with 0 <= F0 + s g <= f_max."""
-    s = 1.0
-    for i in range(F0.shape[0]):
-        f, d = F0[i], g[i]
-        if d > 0.0 and f + d > f_max:
-            v = (f_max - f) / d
-            if v < s:                         # Python's min(s, v)
-                s = v
-        elif d < 0.0 and f + d < 0.0:
-            v = -f / d
-            if v < s:
-                s = v
-    return 0.0 if 0.0 > s else s             # max(s, 0.0)
-
-
-@_no_refcount
-def _clip(v: float, lo: float, hi: float) -> float:
-    """np.clip of one value (NaN stays NaN)."""
-    if v < lo:
-        v = lo
-    if v > hi:
-        v = hi
-    return v
-
-
-@_refcount
-def _desaturate(U_demand: np.ndarray, f_max: float, mem: CoreMemory) -> None:
-    """companion.app.desaturate(U_demand, alloc, f_max): motor thrusts (N) into cmd[_C_F].
-
-    Keep total thrust, give up yaw torque first, then roll/pitch, then clip the total.
-    """
-    cmd, alloc = mem.cmd, mem.alloc
-    U = cmd[_C_DU]                            # scratch (du is written after the clamp)
-    for i in range(_NU):
-        U[i] = U_demand[i] if math.isfinite(U_demand[i]) else 0.0
-    F = cmd[_C_F]
-    Fd = np.dot(alloc, U)                     # numpy's alloc @ U (gemv)
-    inside = True                             # F.min() >= 0 and F.max() <= f_max
-    for m in range(_NU):
-        F[m] = Fd[m]
-        if not (F[m] >= 0.0 and F[m] <= f_max):   # (a NaN fails both, as numpy's min/max)
-            inside = False
-    if inside:
-        return
-    u1 = _clip(U[0], 0.0, 4.0 * f_max if math.isfinite(f_max) else U[0])
-    tilt, yaw = cmd[_C_TILT], cmd[_C_YAW]
-    for m in range(_NU):
-        F[m] = alloc[m, 0] * u1               # base
-        tilt[m] = alloc[m, 1] * U[1] + alloc[m, 2] * U[2]
-    s_tilt = _max_step(F, tilt, f_max)
-    for m in range(_NU):
-        F[m] = F[m] + s_tilt * tilt[m]        # F0
-    if s_tilt < 1.0:
-        for m in range(_NU):
-            F[m] = _clip(F[m], 0.0, f_max)
-        return
-    for m in range(_NU):
-        yaw[m] = alloc[m, 3] * U[3]
-    s_yaw = _max_step(F, yaw, f_max)
-    for m in range(_NU):
-        F[m] = _clip(F[m] + s_yaw * yaw[m], 0.0, f_max)
-
-
-@_refcount
-def _gemv_into(A: np.ndarray, x: np.ndarray, out: np.ndarray) -> None:
-    """out = np.dot(A, x): numpy's A @ x (BLAS gemv), for the callers without refcounting."""
-    r = np.dot(A, x)
-    for i in range(out.shape[0]):
-        out[i] = r[i]
 
 
 # =========================================================================== the step
@@ -750,11 +609,11 @@ def core_step(t_s: float, y: np.ndarray, valid: np.ndarray, reference: np.ndarra
         # the plant would reject this command: send the nearest acceptable one and
         # propagate the bank with what is applied
         f_max = fs[F_FMAX]
-        _desaturate(cmd[ud_row], hi * f_max, mem)
         F = cmd[_C_F]
+        desaturate_into(cmd[ud_row], mem.alloc, hi * f_max, F)   # companion.app.desaturate
         for i in range(_NU):
             ma[i] = F[i] / f_max
-        _gemv_into(mem.mixer, F, Ua)          # numpy's mixer @ F (gemv)
+        matvec_into(mem.mixer, F, Ua)         # U = M F of what is applied
         saturated = 1
         ints[I_WIRE_CLAMPED] += 1
         codes[3] = 1

@@ -94,8 +94,8 @@ _BOOL = np.dtype(np.bool_)
 _DU_SHAPE = (N_INPUT,)
 _NONFINITE, _HELD = kernels.NONFINITE, kernels.HELD
 
-__all__ = ["ObserverBank", "unwrap_near", "output_matrix_from_gains", "initial_estimate_from_y",
-           "RESIDUAL_KINDS", "DEFAULT_RESIDUAL_KIND"]
+__all__ = ["ObserverBank", "unwrap_near", "output_matrix_from_gains", "RESIDUAL_KINDS",
+           "DEFAULT_RESIDUAL_KIND"]
 
 
 def unwrap_near(angle_rad: float | np.ndarray, reference_rad: float) -> float | np.ndarray:
@@ -113,18 +113,6 @@ def output_matrix_from_gains(gains: Gains) -> np.ndarray:
     for k, ch in enumerate(gains.channels):
         C[k, STATE_INDEX[ch["state"]]] = 1.0
     return C
-
-
-def initial_estimate_from_y(C: np.ndarray, y: np.ndarray, valid: np.ndarray) -> np.ndarray:
-    """State (12,) from one measurement set: mean of the valid channels of each state, else 0.
-
-    Used when no initial estimate is given (the paper's remark: initial conditions "correspond
-    to the initial measured value of the states").
-    """
-    Cv = C[valid]
-    counts = Cv.sum(axis=0)
-    sums = Cv.T @ y[valid]
-    return np.where(counts > 0, sums / np.maximum(counts, 1.0), 0.0)
 
 
 def _weights_function(vertices_rad: np.ndarray, sigma_rad: float):
@@ -156,7 +144,8 @@ class ObserverBank:
     x0 : (12,) initial state estimate (STATE_NAMES order, SI, ENU/FLU), e.g. the scenario's
         ``initial.estimate``; every observer starts at it: at the first :meth:`correct`,
         ``z = x0 - T2 y0`` so that ``xhat = x0``.  ``None``: start from the first measurement
-        (:func:`initial_estimate_from_y`).
+        (the mean of the valid channels of each state,
+        :func:`companion.kernels.bank_initialise`).
     schedule_source : ``"own"`` (each observer on its own psi estimate) or the name of the
         observer whose psi estimate schedules the whole bank.
     residual_kind : ``"peak"`` (default) or ``"rms"``, see :data:`RESIDUAL_KINDS`.
@@ -241,8 +230,6 @@ class ObserverBank:
         self._all_valid.flags.writeable = False
         self._none_affected = np.zeros(n_obs, dtype=bool)
         self._none_affected.flags.writeable = False
-        self._psi_channels = np.array([k for k, ch in enumerate(gains.channels)
-                                       if ch["state"] == "psi"], dtype=np.intp)
         self._vertices = np.ascontiguousarray(gains.vertices_rad, dtype=np.float64)
         self._sigma = float(gains.sigma_rad)
         self._weights = _weights_function(self._vertices, self._sigma)
@@ -306,7 +293,9 @@ class ObserverBank:
 
     def reset(self, x0: np.ndarray | None = None) -> None:
         """Forget all state; the next :meth:`correct` re-initialises from ``x0`` (or from y)."""
-        self._x0 = None if x0 is None else np.asarray(x0, dtype=float).copy()
+        self._x0 = None if x0 is None else np.array(x0, dtype=np.float64, order="C")
+        if self._x0 is not None and self._x0.shape != (N_STATE,):   # a kernel reads 12 values
+            raise ValueError(f"x0 must have shape ({N_STATE},), got {self._x0.shape}")
         self._v[:] = 0.0
         self.xhat = np.zeros((self.n_obs, N_STATE)) if x0 is None else np.tile(self._x0, (self.n_obs, 1))
         self._xh[:] = self.xhat                # the kernels' copy (unwrap reference, schedule)
@@ -392,7 +381,7 @@ class ObserverBank:
             if valid.shape != self._y_shape:
                 raise ValueError(f"valid must have shape {self._y_shape}, got {valid.shape}")
         if not self._initialised:
-            self._initialise(y, np.logical_and(np.isfinite(y), valid))
+            self._initialise(y, valid)
         # Fresh outputs every step (callers keep last step's arrays, see the module docstring),
         # from blocks made ahead (kernels.fresh_outputs; topped up in propagate).
         fresh = self._fresh
@@ -427,24 +416,19 @@ class ObserverBank:
             self.valid, self.affected = self._all_valid, self._none_affected
             self._shared_masks = True
 
-    def _initialise(self, y: np.ndarray, ok: np.ndarray) -> None:
-        """First measurement set: z = x0 - T2 y0 for every observer (so xhat = x0)."""
-        psi = self._psi_channels
-        if self._x0 is None:
-            y_ok = np.where(ok, y, 0.0)
-            vpsi = psi[ok[psi]]
-            if vpsi.size:  # unwrap the yaw channels near the first so the mean cannot straddle pi
-                y_ok[vpsi] = unwrap_near(y_ok[vpsi], float(y_ok[vpsi[0]]))
-            self._x0 = initial_estimate_from_y(self.C, y_ok, ok)
-        x0 = self._x0
-        # Channels not valid at start are held at what the initial estimate predicts.
-        y0 = np.where(ok, y, self.C @ x0)
-        if psi.size:
-            y0[psi] = unwrap_near(y0[psi], float(x0[IPSI]))
-        self._y[:] = y0                   # the hold lives in the work vector (kernel input)
-        self.xhat = np.tile(x0, (self.n_obs, 1))
-        self._xh[:] = self.xhat
-        self._v[:self._nz] = (x0[None, :] - self.T2_full @ y0).ravel()
+    def _initialise(self, y: np.ndarray, valid: np.ndarray) -> None:
+        """First measurement set: z = x0 - T2 y0 for every observer (so xhat = x0).
+
+        :func:`companion.kernels.bank_initialise`: without an initial estimate, x0 is the
+        mean of the valid channels of each state (the paper's remark: initial conditions
+        "correspond to the initial measured value of the states"); channels not valid at
+        start are held at what x0 predicts.
+        """
+        has_x0 = self._x0 is not None
+        x0 = self._x0.copy() if has_x0 else np.zeros(N_STATE)
+        kernels.bank_initialise(y, valid, x0, has_x0, self._fmem, self._imem)
+        self._x0 = x0
+        self.xhat = self._xh.copy()
         self._initialised = True
         log.debug("observer bank initialised at xhat = %s", np.array2string(x0, precision=3))
 

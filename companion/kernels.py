@@ -15,8 +15,11 @@ because every array argument costs about 0.3 us per call in a cache-cold control
 classes hold named numpy views into them for their Python side.
 
 Determinism: ``@njit(cache=True)`` without ``fastmath``, so floating-point operations are
-not reordered by the compiler; the results equal the numpy formulation up to the summation
-order of the matrix-vector products (about 1e-15 relative, tested to 1e-12 in
+not reordered by the compiler.  Every product is an explicit loop here (no BLAS call, whose
+summation order depends on the library build and the CPU kernel), and the Python classes
+call these kernels rather than keeping a numpy copy of the math, so a run gives the same
+numbers in a Python process and in the compiled engine.  The results equal the dense numpy
+formulation up to summation order (about 1e-15 relative, tested to 1e-12 in
 ``tests/test_companion_kernels.py``).  Skipping exact zeros (sparse T2, W) changes no sum.
 
 Compilation: every kernel has an explicit signature, so it is compiled (or loaded from the
@@ -38,9 +41,10 @@ from numba import njit, types
 
 from design.conventions import IPSI, N_INPUT, N_STATE
 
-__all__ = ["bank_memory", "bank_correct", "bank_propagate", "tracker_memory", "tracker_step",
-           "tracker_gain", "lagged_input", "lagged_input_into", "weights", "entry_point", "fresh_outputs", "NONFINITE", "HELD", "HEADING_FRAME",
-           "PAPER_LPV"]
+__all__ = ["bank_memory", "bank_initialise", "bank_correct", "bank_propagate", "tracker_memory",
+           "tracker_step", "tracker_gain", "tracker_reset", "lagged_input", "lagged_input_into",
+           "matvec_into", "desaturate_into", "weights", "entry_point", "fresh_outputs",
+           "NONFINITE", "HELD", "HEADING_FRAME", "PAPER_LPV"]
 
 # The kernels use these literals, not the design.conventions names: numba freezes globals
 # into the cached machine code and invalidates the cache only when *this* file changes, so a
@@ -52,6 +56,8 @@ assert (_NS, _NU, _IPSI) == (N_STATE, N_INPUT, IPSI), "kernels.py constants out 
 
 _PI = math.pi
 _TWO_PI = 2.0 * math.pi
+_EPS = 2.220446049250313e-16   # np.finfo(float).eps (a literal, for the cache reason above)
+assert _EPS == np.finfo(np.float64).eps
 
 #: bank_correct status bits.
 NONFINITE = 1     # some y entry was non-finite (treated as invalid)
@@ -75,10 +81,28 @@ def _ro(dtype: types.Type, ndim: int) -> types.Array:
 
 
 _R1 = _ro(_f8, 1)
+_R2 = _ro(_f8, 2)
 # Per-step inputs from callers (y, valid, du, xhat, reference): any layout, so a strided
 # view needs no copy and the callers only check the type, dtype and shape (cheap).
 _A1 = types.Array(_f8, 1, "A", readonly=True)
 _AB1 = types.Array(_b1, 1, "A", readonly=True)
+
+
+# =========================================================================== products
+@njit(types.void(_R2, _A1, _F1), cache=True, _nrt=False)
+def matvec_into(A: np.ndarray, x: np.ndarray, out: np.ndarray) -> None:
+    """``out = A x`` for a C-contiguous (n, m) ``A``: each row summed in column order from 0.0.
+
+    The companion's small matrix-vector products (mixer ``U = M F``, allocation
+    ``F = M^-1 U``), for its Python classes and the compiled core alike.  ``out`` (n,) must
+    not alias ``x``.  Allocation-free, no reference counting.
+    """
+    n, m = A.shape
+    for i in range(n):
+        acc = 0.0
+        for j in range(m):
+            acc += A[i, j] * x[j]
+        out[i] = acc
 
 
 # =========================================================================== weights
@@ -192,6 +216,72 @@ def bank_memory(T2_full: np.ndarray, W_full: np.ndarray, uses: np.ndarray,
     imem[B_SCR] = f_off[7]
     imem[B_MASK], imem[B_USES], imem[B_STATE], imem[B_PTR], imem[B_PAIR] = i_off[1:6]
     return fmem, imem
+
+
+@njit(types.void(_A1, _AB1, _F1, _b1, _F1, _I1), cache=True, _nrt=False)
+def bank_initialise(y: np.ndarray, valid: np.ndarray, x0: np.ndarray, has_x0: bool,
+                    fmem: np.ndarray, imem: np.ndarray) -> None:
+    """First measurement set: ``z_j = x0 - T2_j y0`` for every observer, so ``xhat_j = x0``.
+
+    Parameters
+    ----------
+    y : (n_y,) measurements, SI, ENU/FLU (yaw channels any branch; non-finite allowed).
+    valid : (n_y,) channel received; a non-finite y counts as invalid.
+    x0 : (12,) the initial estimate when ``has_x0``; otherwise written: the mean of the
+        valid channels of each state (0 where none), the yaw channels first unwrapped near
+        the first valid one (so the mean cannot straddle +-pi).
+    fmem, imem : :func:`bank_memory`, written: the held y of the work vector is ``y0`` --
+        ``y`` where valid, ``C x0`` (the state the channel measures) elsewhere, the yaw
+        channels unwrapped near ``x0``'s psi -- then z and the xhat copy.
+
+    ``T2_j y0`` is formed from the sparse T2 entries as :func:`bank_correct` forms it.
+    Called by ``ObserverBank.correct`` and the compiled core alike.  Scratch: the counts
+    per state live in bank_propagate's scratch (no allocation, no reference counting).
+    """
+    n_obs, ny = imem[B_NOBS], imem[B_NY]
+    nz = n_obs * _NS
+    iy = nz + _NU
+    o_xh, o_val, o_state = imem[B_XH], imem[B_CVAL], imem[B_STATE]
+    o_ptr, o_pair = imem[B_PTR], imem[B_PAIR]
+    y0 = fmem[iy:iy + ny]
+    if not has_x0:
+        cnt = fmem[imem[B_SCR]:imem[B_SCR] + _NS]
+        first = -1
+        for c in range(ny):
+            ok = math.isfinite(y[c]) and valid[c]
+            y0[c] = y[c] if ok else 0.0
+            if ok and first < 0 and imem[o_state + c] == _IPSI:
+                first = c
+        if first >= 0:
+            ref = y0[first]
+            for c in range(ny):
+                if imem[o_state + c] == _IPSI and math.isfinite(y[c]) and valid[c]:
+                    y0[c] = ref + ((y0[c] - ref + _PI) % _TWO_PI - _PI)
+        for s in range(_NS):
+            x0[s] = 0.0
+            cnt[s] = 0.0
+        for c in range(ny):
+            if math.isfinite(y[c]) and valid[c]:
+                s = imem[o_state + c]
+                x0[s] += y0[c]
+                cnt[s] += 1.0
+        for s in range(_NS):
+            x0[s] = x0[s] / cnt[s] if cnt[s] > 0.0 else 0.0
+    for c in range(ny):
+        s = imem[o_state + c]
+        y0[c] = y[c] if (math.isfinite(y[c]) and valid[c]) else x0[s]
+        if s == _IPSI:
+            y0[c] = x0[_IPSI] + ((y0[c] - x0[_IPSI] + _PI) % _TWO_PI - _PI)
+    for j in range(n_obs):
+        z0 = j * _NS
+        for s in range(_NS):
+            fmem[z0 + s] = 0.0
+        for t in range(imem[o_ptr + 2 * j], imem[o_ptr + 2 * j + 1]):   # T2_j y0
+            s, c = imem[o_pair + 2 * t], imem[o_pair + 2 * t + 1]
+            fmem[z0 + s] += fmem[o_val + t] * y0[c]
+        for s in range(_NS):
+            fmem[z0 + s] = x0[s] - fmem[z0 + s]
+            fmem[o_xh + z0 + s] = x0[s]
 
 
 @njit(_i8(_A1, _AB1, _F1, _I1, _F1), cache=True, _nrt=False)
@@ -550,6 +640,33 @@ def tracker_step(xhat: np.ndarray, ref: np.ndarray, fmem: np.ndarray, imem: np.n
     return 1 if saturated else 0
 
 
+@njit(types.void(_A1, _F1, _I1), cache=True)
+def tracker_reset(x: np.ndarray, fmem: np.ndarray, imem: np.ndarray) -> None:
+    """Integrator where the feedback vanishes at ``x``: ``K_xi xi = -K_x x`` at K(psi of x).
+
+    ``x`` (12,) estimate (SI, ENU/FLU); ``K = [K_x | K_xi]`` is :func:`tracker_gain` at
+    ``x``'s psi; ``xi`` (nt,) the least-squares solution (``np.linalg.lstsq`` with numpy's
+    default ``rcond = eps max(4, nt)``), written into fmem's integrator.  The first command
+    after it is the hover trim.  ``Tracker.reset`` and the compiled core both call this.
+    """
+    nt, na = imem[T_NT], imem[T_NA]
+    Kp = fmem[imem[T_KP]:imem[T_KP] + _NU * na].reshape((_NU, na))   # scratch
+    _gain(x[_IPSI], fmem, imem, Kp)
+    Kxi = np.empty((_NU, nt))
+    b = np.empty(_NU)
+    for r in range(_NU):
+        acc = 0.0
+        for k in range(_NS):
+            acc += Kp[r, k] * x[k]
+        b[r] = -acc
+        for q in range(nt):
+            Kxi[r, q] = Kp[r, _NS + q]
+    xi = np.linalg.lstsq(Kxi, b, _EPS * max(_NU, nt))[0]
+    o = imem[T_XI]
+    for q in range(nt):
+        fmem[o + q] = xi[q]
+
+
 # =========================================================================== motor lag
 @njit(types.void(_A1, _F1, _F2, _F2, _F1, _f8, _f8, _F1), cache=True)
 def lagged_input_into(du: np.ndarray, u0: np.ndarray, alloc: np.ndarray, mixer: np.ndarray,
@@ -560,22 +677,22 @@ def lagged_input_into(du: np.ndarray, u0: np.ndarray, alloc: np.ndarray, mixer: 
     For compiled callers without reference counting (companion.core_kernels), which cannot
     take ownership of a returned array.
     """
-    # element-wise steps as loops (numba's array expressions take seconds to compile); the
-    # products through np.dot, i.e. BLAS gemv, as numpy's @ does
-    n = u0.shape[0]
+    # element-wise steps as loops (numba's array expressions take seconds to compile), the
+    # products through matvec_into (sums in column order)
+    n, m = u0.shape[0], alloc.shape[0]
     u = np.empty(n)
     for i in range(n):
         u[i] = du[i] + u0[i]
-    Fc = np.dot(alloc, u)
-    m = Fc.shape[0]
+    Fc = np.empty(m)
+    matvec_into(alloc, u, Fc)
     Favg = np.empty(m)
     for i in range(m):
         d = F_lag[i] - Fc[i]
         Favg[i] = Fc[i] + d * lag_avg
         F_lag[i] = Fc[i] + d * lag_a
-    M = np.dot(mixer, Favg)
+    matvec_into(mixer, Favg, out)
     for i in range(n):
-        out[i] = M[i] - u0[i]
+        out[i] = out[i] - u0[i]
 
 
 @njit(_F1(_A1, _F1, _F2, _F2, _F1, _f8, _f8), cache=True)
@@ -591,6 +708,78 @@ def lagged_input(du: np.ndarray, u0: np.ndarray, alloc: np.ndarray, mixer: np.nd
     out = np.empty(u0.shape[0])
     lagged_input_into(du, u0, alloc, mixer, F_lag, lag_a, lag_avg, out)
     return out
+
+
+# =========================================================================== wire clamp
+@njit(_f8(_F1, _F1, _f8), cache=True, _nrt=False)
+def _max_step(F0: np.ndarray, g: np.ndarray, f_max: float) -> float:
+    """Largest s in [0, 1] with 0 <= F0 + s g <= f_max (F0 feasible)."""
+    s = 1.0
+    for i in range(F0.shape[0]):
+        f, d = F0[i], g[i]
+        if d > 0.0 and f + d > f_max:
+            v = (f_max - f) / d
+            if v < s:
+                s = v
+        elif d < 0.0 and f + d < 0.0:
+            v = -f / d
+            if v < s:
+                s = v
+    return 0.0 if 0.0 > s else s
+
+
+@njit(_f8(_f8, _f8, _f8), cache=True, _nrt=False)
+def _clip(v: float, lo: float, hi: float) -> float:
+    """np.clip of one value (max with lo, then min with hi; NaN stays NaN)."""
+    if v < lo:
+        v = lo
+    if v > hi:
+        v = hi
+    return v
+
+
+@njit(types.void(_A1, _R2, _f8, _F1), cache=True)
+def desaturate_into(U_demand: np.ndarray, alloc: np.ndarray, f_max: float,
+                    F: np.ndarray) -> None:
+    """Motor thrusts ``F`` (N) in [0, f_max] closest in priority to the demand ``U_demand``.
+
+    The wire-side safety net (:func:`companion.app.desaturate`, the compiled core alike):
+    ``U_demand`` (4,) N, N, N, N m (non-finite entries taken as 0), ``alloc`` (4, 4) maps U
+    to motor thrusts.  ``F = alloc U`` if that is inside [0, f_max]; otherwise keep the
+    total thrust U1 (clipped to [0, 4 f_max]), scale the roll/pitch torques U2, U3 down by
+    the largest feasible step, and only if all of those fit, add as much of the yaw torque
+    U4 as fits; finally clip each motor to [0, f_max].
+    """
+    n = U_demand.shape[0]
+    U = np.empty(n)
+    for i in range(n):
+        U[i] = U_demand[i] if math.isfinite(U_demand[i]) else 0.0
+    matvec_into(alloc, U, F)
+    m = F.shape[0]
+    inside = True                             # F.min() >= 0 and F.max() <= f_max
+    for i in range(m):
+        if not (F[i] >= 0.0 and F[i] <= f_max):   # (a NaN fails both)
+            inside = False
+    if inside:
+        return
+    u1 = _clip(U[0], 0.0, 4.0 * f_max if math.isfinite(f_max) else U[0])
+    tilt = np.empty(m)
+    for i in range(m):
+        F[i] = alloc[i, 0] * u1               # base
+        tilt[i] = alloc[i, 1] * U[1] + alloc[i, 2] * U[2]
+    s_tilt = _max_step(F, tilt, f_max)
+    for i in range(m):
+        F[i] = F[i] + s_tilt * tilt[i]        # F0
+    if s_tilt < 1.0:
+        for i in range(m):
+            F[i] = _clip(F[i], 0.0, f_max)
+        return
+    yaw = tilt
+    for i in range(m):
+        yaw[i] = alloc[i, 3] * U[3]
+    s_yaw = _max_step(F, yaw, f_max)
+    for i in range(m):
+        F[i] = _clip(F[i] + s_yaw * yaw[i], 0.0, f_max)
 
 
 # =========================================================================== calling

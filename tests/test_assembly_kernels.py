@@ -1,11 +1,14 @@
-"""companion.assembly_kernels.assemble_step against the reference path, bit for bit.
+"""companion.assembly_kernels.assemble_step against the reference path.
 
 Reference (what ``tools.inprocess.InProcessLoop._deliver`` does in wire mode): the plant's
 ``tick_packets`` -> ``companion.link.Decoder.feed`` -> ``Assembler.ingest``.  Per tick the
-kernel must give the same y (float64 bits), valid, invalid_sensors, set t_us and the same
-cumulative rejection counts by reason.  Inputs: real plant sessions (the paper scenario and
-fault scenarios that reach every validation branch; each case also asserts that its branch
-was reached) and hand-made hostile records and time stamps.
+kernel must give the same discrete outcome -- a set or none, valid, invalid_sensors, set
+t_us, the cumulative rejection counts by reason -- and y within ``REL`` = 1e-12 relative
+to ``max(|y|, 1)`` (two implementations of the unit and frame conversions; they agree to
+the last bit in practice).  Bit equality only for the same kernel called twice.  Inputs:
+real plant sessions (the paper scenario and fault scenarios that reach every validation
+branch; each case also asserts that its branch was reached) and hand-made hostile records
+and time stamps.
 """
 
 from __future__ import annotations
@@ -30,7 +33,7 @@ from companion.assembly_kernels import (
     invalid_sensor_names,
 )
 from companion.link import Decoder, new_mavlink
-from design.conventions import IZ, attitude_ned_to_enu, heading_from_mag
+from design.conventions import IZ, attitude_ned_to_enu, heading_from_mag, wrap_pi
 from design.measurements import CHANNEL_NAMES, N_CHANNEL, output_matrix
 from plant_sim.channels import MESSAGES
 from plant_sim.physics import hover_command
@@ -52,6 +55,8 @@ from tools.inprocess import tick_packets
 _F32_MAX = float(np.finfo(np.float32).max)
 _F32_EDGE = _F32_MAX + 2.0 ** 103          # half an ulp above FLT_MAX: rounds to inf
 _RECORDS = ((REC_LPN, LocalPositionNed), (REC_ATT, Attitude), (REC_IMU, HighresImu))
+#: Agreement of y between the two paths (module docstring).
+REL = 1e-12
 
 
 # --------------------------------------------------------------------------- the two paths
@@ -101,7 +106,8 @@ class Twin:
             return
         ms = sets[-1]
         assert mask >= 0, where
-        assert np.array_equal(self.y.view(np.int64), ms.y.view(np.int64)), \
+        assert np.array_equal(np.isnan(self.y), np.isnan(ms.y)), where
+        assert np.all(np.abs(self.y - ms.y) <= REL * np.maximum(np.abs(ms.y), 1.0)), \
             (where, self.y - ms.y)
         assert np.array_equal(self.valid, ms.valid), (where, self.valid, ms.valid)
         assert invalid_sensor_names(mask) == ms.invalid_sensors, where
@@ -150,7 +156,7 @@ def paper_short(noise: bool) -> Scenario:
 
 
 @pytest.mark.parametrize("noise", [False, True], ids=["noise-off", "noise-on"])
-def test_paper_scenario_bit_identical(noise: bool) -> None:
+def test_paper_scenario_matches_reference(noise: bool) -> None:
     sc = paper_short(noise)
     assert all(f.start_s < sc.duration_s for f in sc.faults)
     assert (sum(sc.noise.values()) > 0) == noise
@@ -242,7 +248,7 @@ CASES: list[tuple[str, str, dict, Callable[[Counter], bool]]] = [
 
 
 @pytest.mark.parametrize("name,extra,changes,check", CASES, ids=[c[0] for c in CASES])
-def test_fault_scenarios_bit_identical(name: str, extra: str, changes: dict,
+def test_fault_scenarios_match_reference(name: str, extra: str, changes: dict,
                                        check: Callable[[Counter], bool]) -> None:
     sc = parse_scenario(scenario_text(extra=extra, duration_s=1.0, state=STATE))
     seen = run_twin(sc, **changes)
@@ -353,17 +359,20 @@ def test_hostile_time_stamps() -> None:
 
 # --------------------------------------------------------------------------- pieces and API
 def test_kernel_conversions_match_conventions() -> None:
-    """The compiled psi and heading formulas are conventions' own, bit for bit."""
+    """The compiled psi and heading formulas against design.conventions' (to 1e-12 rad,
+    compared modulo 2 pi: both wrap into [-pi, pi))."""
     rng = np.random.default_rng(3)
     yaws = np.concatenate([rng.uniform(-4.0, 4.0, 500),
                            [0.0, -0.0, math.pi, -math.pi, math.pi / 2, -math.pi / 2, 1e-17]])
     for yaw in yaws:
-        assert _psi_from_yaw(float(yaw)) == attitude_ned_to_enu(0.0, 0.0, float(yaw))[0]
+        got, want = _psi_from_yaw(float(yaw)), attitude_ned_to_enu(0.0, 0.0, float(yaw))[0]
+        assert abs(wrap_pi(got - want)) <= 1e-12 and -math.pi <= got < math.pi, (yaw, got)
     field = (0.01, 0.2, -0.43)
     beta = math.atan2(field[1], field[0])
     for m, th, ph in zip(rng.normal(0, 0.3, (500, 3)), rng.uniform(-1.5, 1.5, 500),
                          rng.uniform(-3.1, 3.1, 500)):
-        assert _heading(m[0], m[1], m[2], th, ph, beta) == heading_from_mag(m, th, ph, field)
+        got, want = _heading(m[0], m[1], m[2], th, ph, beta), heading_from_mag(m, th, ph, field)
+        assert abs(wrap_pi(got - want)) <= 1e-12 and -math.pi <= got < math.pi, (m, got)
 
 
 def test_api_memory_and_convenience() -> None:

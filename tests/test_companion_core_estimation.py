@@ -10,7 +10,7 @@ import pytest
 from _core_sim import PAPER_X0, PAPER_XHAT0, simulate
 from _fixture_gains import any_gains, design_gains, fixture_gains  # noqa: F401  (fixtures)
 from companion import kernels
-from companion.estimation import ObserverBank, _weights_function, initial_estimate_from_y, unwrap_near
+from companion.estimation import ObserverBank, _weights_function, unwrap_near
 from design.conventions import IPSI, STATE_INDEX, wrap_pi
 from design.lpv import scheduling_weights
 from design.vehicle import load_airframe
@@ -48,12 +48,17 @@ def test_fast_weights_equal_design_scheduling_weights(fixture_gains):
 
 
 def test_initial_estimate_from_y_averages_channels(fixture_gains):
+    """No x0: the first set starts every observer at the mean of each state's channels."""
     bank = ObserverBank(fixture_gains)
     y = bank.C @ PAPER_X0
     y[bank.channel_names.index("z_baro")] = 0.2        # z = 0 and z_baro = 0.2 -> 0.1
-    x = initial_estimate_from_y(bank.C, y, np.ones(len(y), bool))
-    assert x[STATE_INDEX["z"]] == pytest.approx(0.1)
-    assert x[IPSI] == pytest.approx(PAPER_X0[IPSI])
+    psi_ch = [k for k, c in enumerate(fixture_gains.channels) if c["state"] == "psi"]
+    y[psi_ch[1]] += 2 * math.pi                         # another branch: unwrapped first
+    bank.correct(y)
+    for x in bank.xhat:
+        assert x[STATE_INDEX["z"]] == pytest.approx(0.1, abs=1e-12)
+        assert x[IPSI] == pytest.approx(PAPER_X0[IPSI], abs=1e-12)
+        assert x[STATE_INDEX["x"]] == pytest.approx(PAPER_X0[STATE_INDEX["x"]], abs=1e-12)
 
 
 # --------------------------------------------------------------------------- the equations

@@ -218,7 +218,15 @@ def test_bank_matches_numpy_reference(any_gains, schedule):
             du[rng.integers(N_INPUT)] = np.nan
         bank.propagate(du)
         ref.propagate(du)
-        np.testing.assert_allclose(bank.mu, ref.mu, rtol=0, atol=1e-14)
+        # mu is the weight function of the bank's own psi estimates (to 1e-14), and it is
+        # the reference's to what the psi estimates' agreement allows: they agree to
+        # TOL (1e-12 of |psi| <= ~20 rad) and |d mu / d psi| <= 2 pi / sigma^2 (about 10
+        # for sigma = pi / 4), so 1e-9
+        psis = bank.xhat[:, IPSI] if ref.sched is None else \
+            np.full(ref.n, bank.xhat[ref.sched, IPSI])
+        own = np.array([scheduling_weights(p, g.vertices_rad, g.sigma_rad) for p in psis])
+        np.testing.assert_allclose(bank.mu, own, rtol=0, atol=1e-14)
+        np.testing.assert_allclose(bank.mu, ref.mu, rtol=0, atol=1e-9)
         z = bank.z
         assert np.isfinite(z).all()
         np.testing.assert_allclose(z, ref.v[:ref.nz].reshape(ref.n, N_STATE), **TOL)
@@ -434,11 +442,97 @@ def test_tracker_flags_assignable_after_construction():
     assert cmd.thrust_N.max() > af.thrust_max_per_motor_N
 
 
+# =========================================================================== small products
+def _ref_desaturate(U, alloc, f_max):
+    """The wire clamp in numpy (the formulation companion.app.desaturate had)."""
+    U = np.where(np.isfinite(U), U, 0.0)
+    F = alloc @ U
+    if F.min() >= 0.0 and F.max() <= f_max:
+        return F
+
+    def max_step(F0, g):
+        s = 1.0
+        for f, d in zip(F0, g):
+            if d > 0.0 and f + d > f_max:
+                s = min(s, (f_max - f) / d)
+            elif d < 0.0 and f + d < 0.0:
+                s = min(s, -f / d)
+        return max(s, 0.0)
+
+    u1 = float(np.clip(U[0], 0.0, 4.0 * f_max if math.isfinite(f_max) else U[0]))
+    base = alloc[:, 0] * u1
+    tilt = alloc[:, 1] * U[1] + alloc[:, 2] * U[2]
+    s_tilt = max_step(base, tilt)
+    F0 = base + s_tilt * tilt
+    if s_tilt < 1.0:
+        return np.clip(F0, 0.0, f_max)
+    yaw = alloc[:, 3] * U[3]
+    return np.clip(F0 + max_step(F0, yaw) * yaw, 0.0, f_max)
+
+
+def test_matvec_and_wire_clamp_against_numpy():
+    """matvec_into: numpy's product within the rounding bound of a 4-term sum; the wire
+    clamp (desaturate_into) against its numpy formulation within 1e-12 relative."""
+    from companion.app import desaturate
+
+    rng = np.random.default_rng(21)
+    A, M = allocation_matrix(PAPER), mixer_matrix(PAPER)
+    out = np.empty(4)
+    n_clamped = 0
+    for _ in range(3000):
+        x = rng.normal(0.0, 1.0, 4) * rng.choice([1.0, 1e-3, 1e4], 4)
+        kernels.matvec_into(A, x, out)
+        assert np.all(np.abs(out - A @ x) <= 6 * np.finfo(float).eps * (np.abs(A) @ np.abs(x)))
+        U = np.array([rng.uniform(-5.0, 40.0), *rng.normal(0.0, 1.5, 2), rng.normal(0.0, 0.5)])
+        if rng.random() < 0.02:
+            U[rng.integers(4)] = np.nan
+        f_max = float(rng.choice([4.0, 8.0, np.inf]))
+        want = _ref_desaturate(U, A, f_max)
+        F = desaturate(U, A, f_max)
+        n_clamped += not np.allclose(want, A @ np.where(np.isfinite(U), U, 0.0))
+        np.testing.assert_allclose(F, want, rtol=1e-12, atol=1e-12)
+        assert F.min() >= 0.0 and F.max() <= f_max
+        kernels.matvec_into(M, F, out)                  # what the core applies: U = M F
+        np.testing.assert_allclose(out, M @ F, rtol=1e-12, atol=1e-12)
+    assert n_clamped > 500
+
+
+def test_bank_initialise_starts_every_observer_at_x0(fixture_gains):
+    """The first set moves z so that xhat = x0 whatever y; channels not valid are held at
+    C x0; the kernel is what ObserverBank.correct calls (the same numbers)."""
+    g = fixture_gains
+    rng = np.random.default_rng(22)
+    x0 = rng.normal(0.0, 1.0, 12)
+    x0[IPSI] = 3.0
+    C = output_matrix_from_gains(g)
+    y = C @ x0 + rng.normal(0.0, 0.5, 14)
+    y[[k for k, c in enumerate(g.channels) if c["state"] == "psi"]] -= 2 * math.pi
+    valid = np.ones(14, bool)
+    valid[[0, 5]] = False
+    bank = ObserverBank(g, x0)
+    bank.correct(y, valid)
+    np.testing.assert_allclose(bank.xhat, np.tile(x0, (bank.n_obs, 1)), rtol=1e-12, atol=1e-12)
+    held = bank.y_used
+    assert held[[0, 5]].tolist() == [x0[STATE_INDEX[g.channels[k]["state"]]] for k in (0, 5)]
+    ref = RefBank(g, x0)
+    ref.correct(y, valid)
+    np.testing.assert_allclose(bank.z, ref.v[:ref.nz].reshape(ref.n, N_STATE), **TOL)
+    # the kernel alone, on a fresh bank's memory: the same numbers as the bank (same code)
+    fresh = ObserverBank(g, x0)
+    xs = x0.copy()
+    kernels.bank_initialise(y, valid, xs, True, fresh._fmem, fresh._imem)
+    b2 = ObserverBank(g, x0)
+    b2._initialise(y, valid)
+    np.testing.assert_array_equal(fresh._fmem, b2._fmem)
+
+
 # =========================================================================== compilation
 def test_kernels_compiled_at_import_never_lazily():
     """Explicit signatures: compiled (or loaded from cache) at import, no JIT in a step."""
     for f in (kernels.bank_correct, kernels.bank_propagate, kernels.tracker_step,
-              kernels.tracker_gain, kernels.weights):
+              kernels.tracker_gain, kernels.weights, kernels.bank_initialise,
+              kernels.tracker_reset, kernels.matvec_into, kernels.desaturate_into,
+              kernels.lagged_input_into):
         assert len(f.signatures) == 1 and len(f.overloads) == 1
         assert not f._can_compile                 # a new type raises instead of compiling
         assert not f.targetoptions.get("fastmath", False)

@@ -2,12 +2,15 @@
 
 Differential tests: the inputs the in-process loop (tools.inprocess.InProcessLoop, wire mode)
 passes to ``Core.step`` are recorded per tick, then fed to a fresh Python Core and to a fresh
-compiled memory (companion.core_kernels.core_memory) step by step.  State, sensor and source
-must be equal at every step and the motors and the estimate fed to the tracker bit-identical
-(the compiled code keeps the Python operation order, and numpy's ``@`` products go through
-the same BLAS gemv); at the end the packed memories (bank, tracker, decision filters) must
-be bit-identical too.  Replays are open loop, so one recording serves several core
-configurations (FTC off, other decision statistics, a saturating airframe with motor lag).
+compiled memory (companion.core_kernels.core_memory) step by step.  The discrete outcomes
+must be equal at every step: state, sensor, source, wire-clamp flag (and at the end the
+clamp count).  The numbers within ``REL`` = 1e-12 relative to ``max(|value|, 1)``: motors
+and the estimate fed to the tracker every step, the packed memories (bank, tracker,
+decision filters, motor lag) at the end.  Both sides call the same numerical kernels
+(companion.kernels); the state machines are Python on one side and compiled rewrites on
+the other, so this is two implementations, compared within a tolerance.  Replays are open
+loop, so one recording serves several core configurations (FTC off, other decision
+statistics, a saturating airframe with motor lag).
 """
 
 from __future__ import annotations
@@ -28,6 +31,8 @@ from plant_sim.scenario import load_scenario, parse_scenario
 from tools.inprocess import CoreFactory, InProcessLoop
 
 ROOT = Path(__file__).resolve().parents[1]
+#: Agreement of the Python core and the compiled one (module docstring).
+REL = 1e-12
 #: The paper gains of this test session (designed once by conftest's paper_gains_path; a
 #: clean checkout has no gains/ folder), set by the fixture ``gains`` below.
 GAINS = None
@@ -73,6 +78,16 @@ def _short_scenario(name: str, duration_s: float, faults: str):
 
 
 # --------------------------------------------------------------------------- replay
+def _close(a, b, where: str = "") -> None:
+    """``|a - b| <= REL max(|b|, 1)`` elementwise; NaN/inf exactly where the other has them."""
+    a, b = np.asarray(a, dtype=float), np.asarray(b, dtype=float)
+    assert a.shape == b.shape, where
+    fin = np.isfinite(b)
+    np.testing.assert_array_equal(a[~fin], b[~fin], err_msg=where)
+    err = np.abs(a[fin] - b[fin]) / np.maximum(np.abs(b[fin]), 1.0)
+    assert err.size == 0 or err.max() <= REL, (where, float(err.max()))
+
+
 def _replay(core: Core, inputs: list[tuple], link_lost: range = range(0)) -> dict[str, list]:
     """Feed ``inputs`` to ``core`` and to a compiled memory of it; assert they agree.
 
@@ -93,18 +108,18 @@ def _replay(core: Core, inputs: list[tuple], link_lost: range = range(0)) -> dic
         where = f"step {k} (t = {t:.3f} s)"
         assert (state, sensor, source) == (r.state, r.sensor, r.source), where
         assert clamped == (core.wire_clamped != clamped_before), where
-        np.testing.assert_array_equal(motors, r.motors, err_msg=where)
-        np.testing.assert_array_equal(xs, r.xhat_source, err_msg=where)
+        _close(motors, r.motors, where)
+        _close(xs, r.xhat_source, where)
         seen["state"].append(state)
         seen["sensor"].append(sensor)
         seen["source"].append(source)
         seen["clamped"] += clamped
     # the whole persistent state, not only what the step returns
-    np.testing.assert_array_equal(mem.bank_f, core.bank._fmem)
-    np.testing.assert_array_equal(mem.trk_f, core.tracker._fmem)
-    np.testing.assert_array_equal(mem.dec_res, core.decision._res)
-    np.testing.assert_array_equal(mem.dec_chan, core.decision._chan)
-    np.testing.assert_array_equal(mem.F_lag, core._F_lag)
+    _close(mem.bank_f, core.bank._fmem, "bank memory")
+    _close(mem.trk_f, core.tracker._fmem, "tracker memory")
+    _close(mem.dec_res, core.decision._res, "decision filters")
+    _close(mem.dec_chan, core.decision._chan, "decision channel filters")
+    _close(mem.F_lag, core._F_lag, "motor lag")
     assert mem.ints[ck.I_WIRE_CLAMPED] == core.wire_clamped
     assert ck.source_names(core) == core.observer_names
     return seen

@@ -25,6 +25,10 @@ from companion.decision import (DecisionConfig, Diagnosis, FaultDecision, MeanFi
 SENSORS = ("x", "y", "z", "psi")
 DT = 0.004
 N_Y = 14
+#: The compiled filters against the Python reference (two implementations): 1e-12 relative
+#: on the statistics; every discrete field of a diagnosis (state, sensor, onset, fired,
+#: candidates, ...) exactly.  Copies of one decision (the same code) are compared exactly.
+REL = 1e-12
 
 
 # --------------------------------------------------------------------------- the reference
@@ -212,10 +216,11 @@ def _fields(d: Diagnosis) -> tuple:
 
 
 def _assert_same(a: Diagnosis, b: Diagnosis, k: int) -> None:
+    """The same diagnosis (every discrete field exactly), statistics within REL."""
     assert _fields(a) == _fields(b), (k, a, b)
     sa, sb = np.array(a.statistics), np.array(b.statistics)
     both_nan = np.isnan(sa) & np.isnan(sb)
-    assert (both_nan | (sa == sb) | np.isclose(sa, sb, rtol=1e-12, atol=0)).all(), (k, sa, sb)
+    assert (both_nan | (sa == sb) | np.isclose(sa, sb, rtol=REL, atol=0)).all(), (k, sa, sb)
 
 
 # --------------------------------------------------------------------------- tests
@@ -271,7 +276,7 @@ def test_filters_alone_match_the_reference():
             if k == 600:
                 f.reset()
                 g = RefRMS(4, f.alpha, window)
-            np.testing.assert_array_equal(f.update(v), g.update(v))
+            np.testing.assert_allclose(f.update(v), g.update(v), rtol=REL, atol=0)
     w = np.where(rng.random((3, 5)) < 0.7, rng.random((3, 5)), 0.0)
     for window in (1, 3):
         m = MeanFilter(w, DT, 0.2, window)
@@ -283,8 +288,8 @@ def test_filters_alone_match_the_reference():
             if k == 500:
                 m.restart()
                 h.restart()
-            np.testing.assert_array_equal(m.update(r), h.update(r))
-        np.testing.assert_array_equal(m.mean, np.array(h.mean))
+            np.testing.assert_allclose(m.update(r), h.update(r), rtol=REL, atol=0)
+        np.testing.assert_allclose(m.mean, np.array(h.mean), rtol=REL, atol=0)
 
 
 def test_statistic_arrays_are_live_views():
