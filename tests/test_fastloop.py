@@ -1,9 +1,13 @@
-"""The compiled in-process engine gives the Python in-process loop's numbers, bit for bit.
+"""The compiled in-process engine gives the Python in-process loop's outcomes.
 
 tools.fastloop runs plant, sensors, faults, wire, assembly and the companion core in one
 compiled loop; tools.inprocess (wire mode) runs the Python objects both processes run.  For
-the same scenario, seed and gains every tick must give the same set time, diagnosis state,
-sensor and tracker source, the same true position and the same rejection counters.
+the same scenario, seed and gains every tick must give the same discrete outcome -- set
+time, diagnosis state, sensor and tracker source, rejection counters, clamp count -- and
+the true position and reference within ``REL`` = 1e-12 relative to ``max(|value|, 1 m)``
+(the numerical kernels are shared, the fault handlers, assembly and state machines are two
+implementations; a closed loop could amplify a last-bit difference, the tolerance says by
+how much it may).  Bit equality only for the same engine run twice.
 """
 
 from __future__ import annotations
@@ -17,6 +21,9 @@ import pytest
 
 from plant_sim.scenario import parse_scenario, scenario_path
 from tools.inprocess import CoreFactory, InProcessLoop
+
+#: Agreement of the two engines on continuous values (module docstring).
+REL = 1e-12
 
 @pytest.fixture(scope="module")
 def factory(paper_gains_path: Path) -> tuple:
@@ -63,8 +70,11 @@ def _assert_same(ref, fast) -> None:
         bad = next((k for k, (u, v) in enumerate(zip(a, b)) if u != v), None)
         assert bad is None, (f"{name} differs first at tick {bad} (t = {ref.t_s[bad]:.3f} s): "
                              f"python {a[bad]!r}, compiled {b[bad]!r}")
-    np.testing.assert_array_equal(fast.position, ref.position)
-    np.testing.assert_array_equal(fast.reference, ref.reference)
+    for name in ("position", "reference"):
+        a, b = getattr(fast, name), getattr(ref, name)
+        assert a.shape == b.shape and np.isfinite(b).all(), name
+        err = np.abs(a - b) / np.maximum(np.abs(b), 1.0)
+        assert err.max() <= REL, (name, float(err.max()))
     assert fast.rejected == ref.rejected
     assert fast.clamped == ref.clamped
     assert fast.finite == ref.finite

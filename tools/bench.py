@@ -25,7 +25,7 @@ Figures (median and p99 where a distribution exists; targets of issue 6):
   Target >= 10x.
 * ``inprocess_x_real_time`` — the ``paper`` scenario through the compiled in-process engine
   :mod:`tools.fastloop` (plant, sensors, faults, float32 wire, assembly and companion core
-  in one compiled loop; the same numbers as :mod:`tools.inprocess` bit for bit), pinned to
+  in one compiled loop; the diagnoses of :mod:`tools.inprocess`), pinned to
   one CPU (``os.sched_setaffinity``): simulated seconds per wall second, best of
   ``--inprocess-repeat`` runs after a warm-up, the per-run set-up (random draws, memories)
   included.  Target >= 200x.  ``inprocess_python_x_real_time`` /

@@ -10,11 +10,10 @@ validated by :func:`plant_sim.scenario.parse_scenario` and shortened / re-seeded
 fault, one per seed and ``--fault-free-runs``) give the false-alarm rate.  Every run goes
 through the compiled in-process engine :mod:`tools.fastloop` (``--engine compiled``, the
 default: plant, sensors, faults, float32 wire, assembly and companion core in one compiled
-loop, the same numbers as the Python loop bit for bit) or :mod:`tools.inprocess`
-(``--engine python``: the plant session and the companion's decoder, assembler and core,
-MAVLink bytes, no sockets); a run the compiled engine cannot reproduce exactly
-(:class:`tools.fastloop.NotCompilable`) falls back to the Python loop.  Each run is scored
-with :mod:`tools.metrics` (detection, isolation, false alarms; convergence window and grace
+loop; the same diagnoses as the Python loop, its trajectory within 1e-12 relative) or
+:mod:`tools.inprocess` (``--engine python``: the plant session and the companion's decoder,
+assembler and core, MAVLink bytes, no sockets).  Each run is scored with
+:mod:`tools.metrics` (detection, isolation, false alarms; convergence window and grace
 period as defined there).
 
 Kinds and what "magnitude" means (target units: m for x, y, z; rad for psi):
@@ -188,8 +187,7 @@ ENGINES: tuple[str, ...] = ("compiled", "python")
 def run_one(task: RunTask, gains_path: str, engine: str = "compiled") -> dict[str, Any]:
     """Run and score one task (worker entry point; loads gains once per process).
 
-    ``engine``: "compiled" (:mod:`tools.fastloop`, falling back to the Python loop for a
-    run it cannot reproduce exactly) or "python" (:mod:`tools.inprocess`).
+    ``engine``: "compiled" (:mod:`tools.fastloop`) or "python" (:mod:`tools.inprocess`).
     """
     from tools.inprocess import InProcessLoop
 
@@ -199,21 +197,14 @@ def run_one(task: RunTask, gains_path: str, engine: str = "compiled") -> dict[st
     sc = make_scenario(task)
     core = factory(np.asarray(sc.initial_estimate, dtype=float), True)
     t0 = time.perf_counter()
-    used = engine
-    res = None
     if engine == "compiled":
-        from tools.fastloop import FastLoop, NotCompilable
+        from tools.fastloop import FastLoop
 
-        try:
-            res = FastLoop(sc, gains, core).run()
-        except NotCompilable as exc:
-            log.info("seed %d: compiled engine not exact here (%s): Python loop", task.seed,
-                     exc)
-            used = "python"
-    if res is None:
+        res = FastLoop(sc, gains, core).run()
+    else:
         res = InProcessLoop(sc, gains, core, wire=True, record=False).run()
     row = evaluate(task, res.t_s, res.state, res.sensor, sc.duration_s)
-    row.update({"engine": used, "wall_s": time.perf_counter() - t0, "sim_s": res.sim_s,
+    row.update({"engine": engine, "wall_s": time.perf_counter() - t0, "sim_s": res.sim_s,
                 "estimates_finite": res.finite, "motor_commands_clamped": res.clamped,
                 "rejected": res.rejected})
     return row
@@ -419,7 +410,7 @@ def build_parser() -> argparse.ArgumentParser:
     ex.add_argument("--scheduler", default=None, metavar="ADDRESS",
                     help="Dask distributed scheduler, e.g. tcp://127.0.0.1:8786")
     ap.add_argument("--engine", choices=ENGINES, default="compiled",
-                    help="compiled: tools.fastloop (same numbers as python, much faster); "
+                    help="compiled: tools.fastloop (same diagnoses as python, much faster); "
                          "python: tools.inprocess")
     ap.add_argument("--out", type=Path, default=None,
                     help="write campaign.json, campaign.txt, campaign.png here")

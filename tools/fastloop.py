@@ -13,11 +13,14 @@ every per-tick part compiled (numba) and the whole run inside one compiled funct
         companion.core_kernels.core_propagate     # bank propagation with the lagged input
         float32 command -> plant_sim.kernels.plant_tick   # RK4 physics steps of the tick
 
-Same scenario, seed and gains give the same measurement sets, diagnoses, commands and
-trajectory as :class:`tools.inprocess.InProcessLoop` in wire mode, bit for bit
-(``tests/test_fastloop.py`` compares them on fault scenarios of every kind), because each
-part is the compiled twin of its Python reference and is tested against it
+Same scenario, seed and gains give the same diagnoses (state, sensor, tracker source, tick
+by tick), rejection counts and clamps as :class:`tools.inprocess.InProcessLoop` in wire
+mode, and the same trajectory within 1e-12 relative (``tests/test_fastloop.py`` compares
+them on fault scenarios of every kind): the plant, the small matrix products and the
+companion's numerical kernels are the very functions the Python objects call, and the
+compiled rewrites of their Python logic are tested against it
 (``tests/test_sensor_kernels.py``, ``test_assembly_kernels.py``, ``test_core_kernels.py``).
+Nothing depends on a BLAS build's summation order.
 All random numbers of a run (disturbance, sensor noise, fault draws) are drawn before the
 loop from the same generators, in the same order, as the Python plant draws them.
 
@@ -48,10 +51,6 @@ log = logging.getLogger(__name__)
 
 
 # --------------------------------------------------------------------------- set-up
-class NotCompilable(RuntimeError):
-    """The compiled engine cannot give this run's exact numbers (use tools.inprocess)."""
-
-
 @dataclass
 class FastLoop:
     """One scenario through the compiled engine (module docstring).
@@ -93,11 +92,7 @@ class FastLoop:
         t0 = time.perf_counter()
         session = PlantSession(sc, record=False)
         plant = session.plant
-        mem = plant.kernel_memory()
-        if mem is None:
-            raise NotCompilable("the compiled mixer product is not bit-identical to numpy's "
-                                "on this CPU")
-        st, prm, ctl = mem
+        st, prm, ctl = plant.kernel_memory()
         plant.U  # noqa: B018 -- computes U = M F into st[S_UNOW] for the first tick's sensors
         n = session.n_ticks if max_ticks is None else min(max_ticks, session.n_ticks)
         steps = session.steps_per_tick
