@@ -60,7 +60,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="gains file written by `python -m design` (JSON, schema quadfdi.gains)")
     p.add_argument("--scenario", default=None,
                    help="scenario name or TOML file: reference schedule, initial estimate, "
-                        "home altitude (plant_sim.scenario.load_scenario)")
+                        "home altitude (shared.scenario.load_scenario)")
     p.add_argument("--setpoint", default=None, metavar="X,Y,Z,PSI",
                    help="constant reference x,y,z (m, ENU) and psi (rad); overrides the "
                         "scenario schedule; a Zenoh setpoint overrides both")

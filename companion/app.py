@@ -121,7 +121,7 @@ def parse_setpoint_arg(text: str) -> tuple[float, float, float, float]:
 
 @dataclass
 class ScenarioInputs:
-    """What the companion takes from a scenario file (plant_sim.scenario.load_scenario)."""
+    """What the companion takes from a scenario file (shared.scenario.load_scenario)."""
 
     name: str
     initial_estimate: np.ndarray | None
@@ -132,8 +132,8 @@ class ScenarioInputs:
 
 
 def scenario_inputs(name_or_path: str) -> ScenarioInputs:
-    """Load a scenario through ``plant_sim.scenario.load_scenario`` (pure parsing)."""
-    from plant_sim.scenario import load_scenario
+    """Load a scenario through ``shared.scenario.load_scenario`` (pure parsing)."""
+    from shared.scenario import load_scenario
 
     scn = load_scenario(name_or_path)
     return ScenarioInputs(

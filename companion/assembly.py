@@ -51,7 +51,7 @@ from pymavlink.dialects.v20 import common as _dialect
 from design.conventions import (DEFAULT_EARTH_FIELD_ENU_G, MS_PER_S, US_PER_S,
                                 attitude_ned_to_enu, frd_to_flu, heading_from_mag, ned_to_enu,
                                 rates_frd_to_flu)
-from design.mavlink_wire import Frame, wire_index
+from shared.mavlink_wire import Frame, wire_index
 from design.measurements import CHANNEL_INDEX, CHANNELS, N_CHANNEL, sensors
 
 # --------------------------------------------------------------------------- reasons
@@ -218,7 +218,7 @@ _LPN_STEPS: Final = tuple(
     for (j, sign), ch in zip(NED_TO_ENU_MAP, chans))
 
 # --------------------------------------------------------------------------- plain datagrams
-# Positions of the fields in the payload tuples of design.mavlink_wire.scan (pymavlink's
+# Positions of the fields in the payload tuples of shared.mavlink_wire.scan (pymavlink's
 # wire layout, through wire_index), for Assembler.ingest_plain.
 _CLS_HB = _dialect.MAVLink_heartbeat_message
 _CLS_LPN = _dialect.MAVLink_local_position_ned_message
@@ -382,7 +382,7 @@ class Assembler:
         return self._emit("flush") if self._pending_ms is not None else None
 
     def ingest_plain(self, frames: Sequence[Frame]) -> list[MeasurementSet] | None:
-        """Take one datagram's packets (:func:`design.mavlink_wire.scan`) when it is one set.
+        """Take one datagram's packets (:func:`shared.mavlink_wire.scan`) when it is one set.
 
         The usual lockstep datagram -- [HEARTBEAT], then LOCAL_POSITION_NED, ATTITUDE,
         HIGHRES_IMU (each at most once, any order), then the SYSTEM_TIME marker, all from

@@ -4,7 +4,7 @@ One call of :func:`assemble_step` does for one control tick what the in-process 
 (:mod:`tools.inprocess`, wire mode) does between the plant's sensor records and the
 companion's :class:`companion.assembly.MeasurementSet`:
 
-1. *Plant side* (:func:`plant_sim.link.set_frames` + :meth:`design.mavlink_wire.FixedFrame.pack`):
+1. *Plant side* (:func:`plant_sim.link.set_frames` + :meth:`shared.mavlink_wire.FixedFrame.pack`):
    the due messages LOCAL_POSITION_NED, ATTITUDE, HIGHRES_IMU, then the SYSTEM_TIME marker.
    Float fields go to the wire as float32; a message with a finite float64 field past the
    float32 range (``struct`` raises OverflowError) or an integer field outside its MAVLink
@@ -59,8 +59,8 @@ from companion.assembly import (
 )
 from design.conventions import MS_PER_S, US_PER_S, attitude_ned_to_enu, rates_frd_to_flu
 from design.measurements import CHANNEL_INDEX, CHANNELS, N_CHANNEL, sensors
-from plant_sim.channels import MESSAGES
-from plant_sim.sensors import (
+from shared.channels import MESSAGES
+from shared.records import (
     N_REC,
     REC_ATT,
     REC_IMU,
@@ -559,7 +559,7 @@ def assemble_step(t_us: int, rec: np.ndarray, due: np.ndarray, fields_updated: i
     t_us : the tick's sensor time (us); time_boot_ms = t_us // 1000, time_usec = t_us.
     rec : float64 (N_REC,), the plant_sim.sensors packed record (NED/FRD, MAVLink units,
         before float32 quantisation); only the due messages' slices are read.
-    due : bool (3,), message sent this tick, plant_sim.channels.MESSAGES order.
+    due : bool (3,), message sent this tick, shared.channels.MESSAGES order.
     fields_updated : HIGHRES_IMU.fields_updated (ignored if HIGHRES_IMU is not due).
     mem : from :func:`assembly_memory`, updated in place.
     y, valid : float64 (14,) / bool (14,), written with the emitted set (ENU/FLU, SI;

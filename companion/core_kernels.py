@@ -61,11 +61,11 @@ from companion.kernels import (B_NOBS, B_NY, B_STATE, B_XH, T_XI, T_NT, T_NA, ba
                                lagged_input_into, matvec_into, tracker_reset, tracker_step)
 from design.conventions import IPSI, N_INPUT, N_STATE
 from design.gains import observer_name
-from design.jit_cache import drop_stale, module_files
+from shared.jit_cache import drop_stale, module_files
 from design.measurements import sensors as _sensors
 
 # The compiled functions here have the bank, tracker and decision kernels compiled into
-# their cache: drop it when one of those modules changed (design.jit_cache).
+# their cache: drop it when one of those modules changed (shared.jit_cache).
 drop_stale(__file__, module_files("companion.kernels", "companion.decision"))
 
 __all__ = ["STATE_CODES", "SENSOR_CODES", "CoreMemory", "core_memory", "source_names",

@@ -11,7 +11,7 @@
   HEARTBEAT (1 Hz, MAV_TYPE_ONBOARD_CONTROLLER), HIL_ACTUATOR_CONTROLS and STATUSTEXT as
   system 1, component 191 (MAV_COMP_ID_ONBOARD_COMPUTER).
 
-Signing key file (the rule of :mod:`design.mavlink_signing`, shared with the plant): a
+Signing key file (the rule of :mod:`shared.mavlink_signing`, shared with the plant): a
 file of exactly 32 bytes is the raw key; otherwise its UTF-8 text, stripped, is either 64
 hexadecimal digits (the key) or a passphrase whose SHA-256 digest is the key (what MAVProxy's
 ``signing setup <passphrase>`` does).  :func:`write_signing_key` writes the hex form (0600).  With
@@ -32,9 +32,9 @@ from pymavlink import mavutil
 from pymavlink.dialects.v20 import common as mavlink2
 
 from companion.assembly import Assembler, MeasurementSet, RejectCounters
-from design import mavlink_wire as _wire
+from shared import mavlink_wire as _wire
 from design.errors import SigningKeyError  # noqa: F401  (re-exported: callers catch it here)
-from design.mavlink_signing import (check_signature_first, configure_signing,  # noqa: F401
+from shared.mavlink_signing import (check_signature_first, configure_signing,  # noqa: F401
                                     load_signing_key, parse_signing_key,
                                     signing_timestamp_now, write_signing_key)
 
@@ -69,7 +69,7 @@ def new_mavlink(file: Any = None, sysid: int = COMPANION_SYSID,
 
 
 # --------------------------------------------------------------------------- decoder
-# The unsigned fast paths live in design.mavlink_wire (shared with the plant); re-exported
+# The unsigned fast paths live in shared.mavlink_wire (shared with the plant); re-exported
 # here because tests and tools import them from companion.link.
 FAST_DECODE: Final[tuple[str, ...]] = _wire.FAST_DECODE
 fast_parse = _wire.fast_parse

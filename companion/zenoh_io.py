@@ -19,25 +19,18 @@ from __future__ import annotations
 import collections
 import json
 import logging
-import socket
 import threading
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Callable, Final, Mapping, Sequence
 
 from companion import schema
+from shared.net import free_tcp_port
 
 log = logging.getLogger(__name__)
 
 DEFAULT_QUEUE_SIZE: Final[int] = 256
 LOOPBACK: Final[str] = "127.0.0.1"
-
-
-def free_tcp_port(host: str = LOOPBACK) -> int:
-    """A TCP port free on ``host`` right now (the OS picks it; small race accepted)."""
-    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
-        s.bind((host, 0))
-        return int(s.getsockname()[1])
 
 
 def loopback_endpoint(port: int | None = None) -> str:

@@ -17,7 +17,7 @@ from plant_sim import kernels  # first: its import (numba + compiled kernels) is
 
 from plant_sim.link import _valid_motors, encode_set, mavlink2
 from plant_sim.physics import hover_command
-from plant_sim.scenario import load_scenario
+from shared.scenario import load_scenario
 from plant_sim.session import PlantSession
 
 

@@ -18,10 +18,11 @@ import time
 from collections.abc import Sequence
 from pathlib import Path
 
-from plant_sim.channels import target_table
-from plant_sim.errors import LockstepTimeoutError, PeerTimeoutError, ScenarioError
-from plant_sim.faults import FAULT_KINDS, is_required
-from plant_sim.scenario import builtin_scenarios, load_scenario
+from shared.channels import target_table
+from plant_sim.errors import LockstepTimeoutError, PeerTimeoutError
+from shared.errors import ScenarioError
+from shared.fault_spec import FAULT_KINDS, is_required
+from shared.scenario import builtin_scenarios, load_scenario
 
 log = logging.getLogger("plant_sim")
 

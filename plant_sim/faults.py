@@ -1,6 +1,6 @@
 """Fault injection on what the plant sends (never on the true state).
 
-Each fault has a target (:data:`plant_sim.channels.TARGETS`), a kind, a window
+Each fault has a target (:data:`shared.channels.TARGETS`), a kind, a window
 ``[start_s, end_s)`` in simulation time (``end_s`` omitted: to the end of the run) and the
 parameters of its kind (:data:`FAULT_KINDS`, units of the target).  Several faults on one
 target apply in file order, each to the output of the previous one.  Per tick the plant
@@ -41,8 +41,8 @@ from __future__ import annotations
 
 import math
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass, field
-from typing import Any, Final
+from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 
@@ -51,7 +51,7 @@ from design.conventions import (
     heading_from_mag,
     pressure_from_altitude,
 )
-from plant_sim.channels import (
+from shared.channels import (
     ALIAS,
     BARO_ALT,
     MAG_HEADING,
@@ -62,63 +62,7 @@ from plant_sim.channels import (
     TARGETS,
     Target,
 )
-
-_REQ: Final[object] = object()
-
-#: Parameters of each kind: name -> default (``_REQ`` = required, None = optional).
-FAULT_KINDS: Final[dict[str, dict[str, Any]]] = {
-    "bias": {"magnitude": _REQ},
-    "drift": {"rate": _REQ},
-    "sinusoid": {"amplitude": _REQ, "frequency_hz": _REQ, "phase_rad": 0.0},
-    "stuck": {"value": None},
-    "noise": {"sigma": _REQ},
-    "scale": {"factor": _REQ},
-    "spikes": {"probability": _REQ, "magnitude": _REQ},
-    "garbage": {"low": None, "high": None},
-    "dropout": {},
-    "slow": {"rate_hz": _REQ},
-    "delayed": {"delay_s": _REQ},
-    "intermittent": {"period_s": _REQ, "duty": 0.5},
-}
-#: Kinds that change availability rather than values (allowed on message targets as such).
-AVAILABILITY_KINDS: Final[frozenset[str]] = frozenset({"dropout", "slow", "intermittent"})
-#: Common keys of every [[fault]] table.
-COMMON_KEYS: Final[tuple[str, ...]] = ("sensor", "kind", "start_s", "end_s", "label")
-
-
-def is_required(default: Any) -> bool:
-    """True if a :data:`FAULT_KINDS` default marks a required parameter."""
-    return default is _REQ
-
-
-@dataclass(frozen=True)
-class FaultSpec:
-    """One validated fault of a scenario.
-
-    Parameters
-    ----------
-    index : 1-based position in the scenario file (``fault_<index>_active`` in truth.csv).
-    sensor : fault target name (:data:`plant_sim.channels.TARGETS`).
-    kind : one of :data:`FAULT_KINDS`.
-    start_s, end_s : window ``[start_s, end_s)`` in simulation seconds; ``end_s`` None = to
-        the end of the run.
-    params : kind parameters with defaults filled in (target units, seconds, Hz).
-    label : free text for plots and logs.
-    """
-
-    index: int
-    sensor: str
-    kind: str
-    start_s: float
-    end_s: float | None
-    params: dict[str, Any] = field(default_factory=dict)
-    label: str = ""
-
-    def to_dict(self) -> dict[str, Any]:
-        """JSON-ready description (run_meta.json ``faults``)."""
-        return {"index": self.index, "sensor": self.sensor, "kind": self.kind,
-                "start_s": self.start_s, "end_s": self.end_s, "params": dict(self.params),
-                "label": self.label}
+from shared.fault_spec import FaultSpec
 
 
 @dataclass
@@ -268,11 +212,11 @@ class FaultInjector:
         Parameters
         ----------
         tick, t_us : tick index and its simulation time (us).
-        vals : raw values (internal frames, see :mod:`plant_sim.channels`), changed in place.
+        vals : raw values (internal frames, see :mod:`shared.channels`), changed in place.
         fresh : per raw channel, True if refreshed this tick; cleared by slow/dropout.
         dropped : per raw channel, set by dropout/intermittent (NaN in messages without a
             fields_updated bitmask).
-        msg_due : per message (:data:`plant_sim.channels.MESSAGES`), cleared to suppress it.
+        msg_due : per message (:data:`shared.channels.MESSAGES`), cleared to suppress it.
         ctx : context of the derived views.
         history : ``history(n)`` gives the pre-fault raw values of ``n`` ticks ago.
         active_out : filled with 1/0 per fault (window active at ``t_us``).

@@ -83,7 +83,7 @@ Q_M, Q_KX, Q_KY, Q_KZ = 0, 1, 2, 3       # kg; linear drag N s/m (world axes)
 Q_BX, Q_BY, Q_BZ = 4, 5, 6               # earth field, ENU gauss
 Q_HOME = 7                               # home altitude, m AMSL
 N_SENSOR_PARAMS = 8
-N_IDEAL = 23                             # raw channels (plant_sim.channels.RAW_NAMES)
+N_IDEAL = 23                             # raw channels (shared.channels.RAW_NAMES)
 
 _NAN = math.nan
 

@@ -43,8 +43,8 @@ os.environ.setdefault("MAVLINK20", "1")  # before mavutil is imported: MAVLink 2
 from pymavlink import mavutil
 from pymavlink.dialects.v20 import common as mavlink2
 
-from design import mavlink_wire as _wire
-from design.mavlink_signing import configure_signing, load_signing_key  # noqa: F401
+from shared import mavlink_wire as _wire
+from shared.mavlink_signing import configure_signing, load_signing_key  # noqa: F401
 from plant_sim.errors import CommandError, LockstepTimeoutError, PeerTimeoutError
 from plant_sim.logs import TlogWriter
 from plant_sim.physics import hover_command, validate_command
@@ -64,7 +64,7 @@ DEFAULT_MAVLINK: str = "udpin:127.0.0.1:14560"   # companion default: udpout:127
 PLANT_SYSID, PLANT_COMPID = 1, 1
 FLAG_LOCKSTEP = 1  # HIL_ACTUATOR_CONTROLS.flags bit 0
 _UDP_MAX = mavutil.UDP_MAX_PACKET_LEN   # what pymavlink's mavudp.recv reads at most
-# HIL_ACTUATOR_CONTROLS in design.mavlink_wire.scan's payload tuples (pymavlink's layout).
+# HIL_ACTUATOR_CONTROLS in shared.mavlink_wire.scan's payload tuples (pymavlink's layout).
 _HIL_ID = mavlink2.MAVLink_hil_actuator_controls_message.id
 _HIL_FIELDS = _wire.wire_index(mavlink2.MAVLink_hil_actuator_controls_message)
 _HIL_TIME, _HIL_CONTROLS = _HIL_FIELDS["time_usec"], _HIL_FIELDS["controls"]
@@ -148,7 +148,7 @@ class MavlinkLink:
             raise
         if signing_key is not None:
             # Reject every unsigned packet (counted by pymavlink's reject_count), and check
-            # the HMAC before the replay window (design.mavlink_signing says why).
+            # the HMAC before the replay window (shared.mavlink_signing says why).
             configure_signing(self.conn.mav, signing_key, count_unsigned=True)
             if self.gcs is not None:
                 configure_signing(self.gcs.mav, signing_key, count_unsigned=True)
@@ -430,7 +430,7 @@ def _udp_server_recv(conn: Any) -> bytes | str:
     return data
 
 
-# The unsigned packer and the sensor frames live in design.mavlink_wire (shared with the
+# The unsigned packer and the sensor frames live in shared.mavlink_wire (shared with the
 # companion); re-exported here because tools and tests import them from plant_sim.link.
 FixedFrame = _wire.FixedFrame
 FRAME_LOCAL_POSITION_NED = _wire.FRAME_LOCAL_POSITION_NED

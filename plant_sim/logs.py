@@ -14,7 +14,7 @@ wall clock, so the same scenario and seed in lockstep give byte-identical files.
   hold, 3 failsafe descend, 4 failsafe cut).  NaN if the tick was never answered.
 * ``sent_<msg>`` -- 1 if the message was sent this tick; ``imu_fields_updated`` its bitmask.
 * ``meas_<channel>`` -- raw channels as sent (internal frame/unit of
-  :mod:`plant_sim.channels`; NaN if not sent or dropped), then ``meas_pressure_alt_m``.
+  :mod:`shared.channels`; NaN if not sent or dropped), then ``meas_pressure_alt_m``.
 * ``ideal_<channel>`` -- the same channel without noise, bias or fault.
 * ``fault_<n>_active`` -- 1 inside the window of scenario fault n (1-based, file order).
 """
@@ -30,8 +30,8 @@ import numpy as np
 
 from design.conventions import STATE_NAMES, STATE_UNITS, altitude_from_pressure
 from design.vehicle import MOTOR_NAMES
-from plant_sim.channels import MESSAGES, RAW_CHANNELS, RPRESSURE
-from plant_sim.scenario import Scenario
+from shared.channels import MESSAGES, RAW_CHANNELS, RPRESSURE
+from shared.scenario import Scenario
 from plant_sim.sensors import SensorSet
 
 TRUTH_SCHEMA_VERSION = 1

@@ -27,7 +27,7 @@ import numpy as np
 from design.conventions import N_STATE
 from design.vehicle import Airframe, mixer_matrix
 from plant_sim.errors import CommandError
-from plant_sim.scenario import DisturbanceSpec
+from shared.scenario import DisturbanceSpec
 
 # plant_sim.kernels (numba and the compiled functions: about 1 s to load, 5-6 s to compile on
 # a cold cache) is imported at the first Plant / SensorSuite construction, not with this

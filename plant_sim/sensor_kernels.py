@@ -20,7 +20,7 @@ Outputs (``plant_sim.sensors`` layout):
   m/s), ``rec[REC_ATT:+6]`` = Attitude.roll .. yawspeed (FRD w.r.t. NED, rad, rad/s),
   ``rec[REC_IMU:+13]`` = HighresImu.xacc .. temperature (FRD; m/s^2, rad/s, gauss, hPa, -,
   m AMSL, degC).  Entries of a message that is not due are NaN.
-* ``due`` (3,) bool: message ``i`` of :data:`plant_sim.channels.MESSAGES` is sent this tick.
+* ``due`` (3,) bool: message ``i`` of :data:`shared.channels.MESSAGES` is sent this tick.
 * ``active`` (``max(1, n_faults)``,) int64: SensorSet.faults_active (1/0 per fault, file
   order; the single entry of a fault-free scenario stays 0).
 * return value: HighresImu.fields_updated (the bits refreshed this tick; it is what the
@@ -64,9 +64,9 @@ from design.conventions import (
     heading_from_mag,
     pressure_from_altitude,
 )
-from design.jit_cache import drop_stale, module_files
+from shared.jit_cache import drop_stale, module_files
 from plant_sim import kernels
-from plant_sim.channels import (
+from shared.channels import (
     ALIAS,
     BARO_ALT,
     MAG_HEADING,
@@ -75,10 +75,11 @@ from plant_sim.channels import (
     RAW,
     RPRESSURE,
 )
-from plant_sim.faults import FAULT_KINDS
+from shared.fault_spec import FAULT_KINDS
 from plant_sim.kernels import Q_BX, Q_BY, Q_BZ, Q_HOME
-from plant_sim.scenario import Scenario
-from plant_sim.sensors import N_REC, REC_ATT, REC_IMU, REC_LPN, SensorSuite, wrap_pi
+from shared.scenario import Scenario
+from plant_sim.sensors import SensorSuite, wrap_pi
+from shared.records import N_REC, REC_ATT, REC_IMU, REC_LPN
 
 # sensor_step has plant_sim.kernels' sensor kernels and the design.conventions /
 # plant_sim.sensors functions compiled into its cache: drop it when one of them changed.
@@ -91,7 +92,7 @@ if TYPE_CHECKING:
 _NAN = math.nan
 
 # --------------------------------------------------------------------------- codes
-#: View kinds (plant_sim.channels target views).
+#: View kinds (shared.channels target views).
 V_RAW, V_ALIAS, V_BARO, V_MAG = 0, 1, 2, 3
 _VIEW_CODE = {RAW: V_RAW, ALIAS: V_ALIAS, BARO_ALT: V_BARO, MAG_HEADING: V_MAG}
 
@@ -127,7 +128,7 @@ class SensorMemory(NamedTuple):
 
     Fixed dtypes and dimensions whatever the scenario, so one compiled :func:`sensor_step`
     serves them all.  ``nf = max(1, n_faults)``; raw-channel vectors are in
-    :data:`plant_sim.channels.RAW_NAMES` order (internal frames and units).
+    :data:`shared.channels.RAW_NAMES` order (internal frames and units).
     """
 
     # constants

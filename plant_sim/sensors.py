@@ -1,7 +1,7 @@
 """Sensor models: true state -> raw channels (noise, bias, rates, faults) -> MAVLink records.
 
 Per tick :meth:`SensorSuite.measure` computes every raw channel of
-:mod:`plant_sim.channels` from the true state (ideal value + constant bias + Gaussian
+:mod:`shared.channels` from the true state (ideal value + constant bias + Gaussian
 noise), applies the faults, works out which fields are fresh, holds or drops the others,
 and packs the due messages into records whose fields are exactly the arguments of
 pymavlink's ``*_encode`` (wire frames NED/FRD, MAVLink units):
@@ -24,7 +24,7 @@ from typing import Any, NamedTuple
 import numpy as np
 
 from design.conventions import PA_PER_HPA, altitude_from_pressure
-from plant_sim.channels import (
+from shared.channels import (
     HIGHRES_IMU,
     MESSAGES,
     MSG_INDEX,
@@ -33,7 +33,8 @@ from plant_sim.channels import (
     RPRESSURE,
 )
 from plant_sim.faults import FaultInjector, SensorContext
-from plant_sim.scenario import Scenario
+from shared.records import Attitude, HighresImu, LocalPositionNed
+from shared.scenario import Scenario
 
 # plant_sim.kernels (numba and the compiled functions: about 1 s to load, 5-6 s to compile on
 # a cold cache) is imported at the first Plant / SensorSuite construction, not with this
@@ -53,64 +54,10 @@ NAN = float("nan")
 _TWO_PI = 2.0 * math.pi
 
 
-class LocalPositionNed(NamedTuple):
-    """LOCAL_POSITION_NED fields (NED, m and m/s), in ``local_position_ned_encode`` order."""
-
-    time_boot_ms: int
-    x: float
-    y: float
-    z: float
-    vx: float
-    vy: float
-    vz: float
-
-
-class Attitude(NamedTuple):
-    """ATTITUDE fields (FRD w.r.t. NED, rad and rad/s), in ``attitude_encode`` order."""
-
-    time_boot_ms: int
-    roll: float
-    pitch: float
-    yaw: float
-    rollspeed: float
-    pitchspeed: float
-    yawspeed: float
-
-
-class HighresImu(NamedTuple):
-    """HIGHRES_IMU fields (FRD; m/s^2, rad/s, gauss, hPa, m, degC), ``highres_imu_encode`` order."""
-
-    time_usec: int
-    xacc: float
-    yacc: float
-    zacc: float
-    xgyro: float
-    ygyro: float
-    zgyro: float
-    xmag: float
-    ymag: float
-    zmag: float
-    abs_pressure: float
-    diff_pressure: float
-    pressure_alt: float
-    temperature: float
-    fields_updated: int
-
-
-#: Packed record layout of the compiled engines (plant_sim.sensor_kernels writes it,
-#: companion.assembly_kernels reads it): one float64 vector per tick holding the float
-#: fields of the three records in their NamedTuple order (the time fields follow from
-#: ``t_us``; HIGHRES_IMU.fields_updated and the per-message "sent" flags travel apart).
-REC_LPN: int = 0                               # LocalPositionNed.x .. vz (6)
-REC_ATT: int = REC_LPN + 6                     # Attitude.roll .. yawspeed (6)
-REC_IMU: int = REC_ATT + 6                     # HighresImu.xacc .. temperature (13)
-N_REC: int = REC_IMU + 13
-
-
 class SensorSet(NamedTuple):
     """What the plant sends at one tick (a message is None when not sent this tick).
 
-    ``sent`` holds the raw channels as sent (internal frames, :data:`plant_sim.channels.RAW_NAMES`
+    ``sent`` holds the raw channels as sent (internal frames, :data:`shared.channels.RAW_NAMES`
     order; NaN where nothing was sent), ``ideal`` the noise-free, fault-free values and
     ``faults_active`` 1/0 per scenario fault (file order).
     """
@@ -145,7 +92,7 @@ def _as_vector(v: np.ndarray | list[float], n: int, what: str) -> np.ndarray:
 
 
 def ideal_channels(x: np.ndarray, U: np.ndarray, scenario: Scenario) -> list[float]:
-    """Noise-free raw channels (:data:`plant_sim.channels.RAW_NAMES` order) of a true state.
+    """Noise-free raw channels (:data:`shared.channels.RAW_NAMES` order) of a true state.
 
     Parameters
     ----------

@@ -29,7 +29,7 @@ from plant_sim.physics import (
     hover_command,
     validate_command,
 )
-from plant_sim.scenario import Scenario
+from shared.scenario import Scenario
 from plant_sim.sensors import SensorSet, SensorSuite
 
 #: cmd_source codes of truth.csv: where the command applied over a tick came from.

@@ -166,7 +166,7 @@ class UdpProxy:
 def write_scenario(path: Path, duration_s: float, fault: dict[str, Any] | None = None,
                    seed: int = 1, base: str = "paper-fault-free") -> Path:
     """A scenario file: ``base`` with one fault table appended (``fault`` keys of [[fault]])."""
-    from plant_sim.scenario import parse_scenario, scenario_path
+    from shared.scenario import parse_scenario, scenario_path
 
     text = _drop_late_references(scenario_path(base).read_text(), duration_s)
     text = text.replace("duration_s = 50.0", f"duration_s = {float(duration_s)!r}", 1)

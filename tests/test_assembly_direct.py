@@ -31,11 +31,11 @@ from pymavlink.dialects.v20 import common as mavlink2
 
 from companion.assembly import Assembler, AssemblyConfig, MeasurementSet, RejectCounters
 from companion.link import Decoder, new_mavlink
-from design import mavlink_wire as wire
+from shared import mavlink_wire as wire
 from design.measurements import output_matrix
 from plant_sim.link import set_frames
 from plant_sim.physics import hover_command
-from plant_sim.scenario import Scenario, load_scenario, parse_scenario
+from shared.scenario import Scenario, load_scenario, parse_scenario
 from plant_sim.session import PlantSession
 from plant_sim.testing import scenario_text
 from tools.inprocess import pack_messages, tick_messages, tick_packets

@@ -35,19 +35,11 @@ from companion.assembly_kernels import (
 from companion.link import Decoder, new_mavlink
 from design.conventions import IZ, attitude_ned_to_enu, heading_from_mag, wrap_pi
 from design.measurements import CHANNEL_NAMES, N_CHANNEL, output_matrix
-from plant_sim.channels import MESSAGES
+from shared.channels import MESSAGES
 from plant_sim.physics import hover_command
-from plant_sim.scenario import Scenario, load_scenario, parse_scenario
-from plant_sim.sensors import (
-    N_REC,
-    REC_ATT,
-    REC_IMU,
-    REC_LPN,
-    Attitude,
-    HighresImu,
-    LocalPositionNed,
-    SensorSet,
-)
+from shared.scenario import Scenario, load_scenario, parse_scenario
+from plant_sim.sensors import SensorSet
+from shared.records import N_REC, REC_ATT, REC_IMU, REC_LPN, Attitude, HighresImu, LocalPositionNed
 from plant_sim.session import PlantSession
 from plant_sim.testing import scenario_text
 from tools.inprocess import tick_packets

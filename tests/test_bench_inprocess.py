@@ -21,7 +21,7 @@ def gains(paper_gains_path):
 
 
 def _scenario(name: str, duration_s: float):
-    from plant_sim.scenario import load_scenario
+    from shared.scenario import load_scenario
     return load_scenario(name).with_overrides(duration_s=duration_s)
 
 

@@ -27,14 +27,9 @@ from companion.assembly import Assembler, AssemblyConfig, RejectCounters
 from companion.link import MavlinkEndpoint, new_mavlink
 from design.conventions import N_STATE
 from test_companion_io import TRUTH, Plant
+from shared.net import free_udp_port
 
 ROOT = Path(__file__).resolve().parents[1]
-
-
-def free_udp_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
 
 
 class MiniPlant:

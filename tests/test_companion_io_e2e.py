@@ -9,7 +9,6 @@ from __future__ import annotations
 
 import csv
 import json
-import socket
 import subprocess
 import sys
 import threading
@@ -20,15 +19,10 @@ import pytest
 
 from companion import schema
 from companion.zenoh_io import ZenohSettings, loopback_endpoint, subscribe
+from shared.net import free_udp_port
 
 ROOT = Path(__file__).resolve().parents[1]
 pytestmark = pytest.mark.integration
-
-
-def free_udp_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
 
 
 def plant_cli_available() -> str | None:

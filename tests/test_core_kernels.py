@@ -27,7 +27,7 @@ from companion import core_kernels as ck
 from companion.app import Core
 from companion.decision import DecisionConfig, FaultDecision
 from design.gains import load as load_gains
-from plant_sim.scenario import load_scenario, parse_scenario
+from shared.scenario import load_scenario, parse_scenario
 from tools.inprocess import CoreFactory, InProcessLoop
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -67,7 +67,7 @@ def _record(scenario, factory: CoreFactory, ftc: bool = True) -> list[tuple]:
 
 def _short_scenario(name: str, duration_s: float, faults: str):
     """The paper scenario cut to ``duration_s`` with other faults (TOML ``[[fault]]`` text)."""
-    text = (ROOT / "plant_sim" / "scenarios" / "paper.toml").read_text()
+    text = (ROOT / "shared" / "scenarios" / "paper.toml").read_text()
     text = text[:text.index("[[fault]]")] + faults
     # only the reference points inside the run (the first two, at 0 and 5 s)
     third = text.index("[[reference]]", text.index("[[reference]]", text.index("[[reference]]") + 1) + 1)

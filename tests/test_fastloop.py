@@ -19,7 +19,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from plant_sim.scenario import parse_scenario, scenario_path
+from shared.scenario import parse_scenario, scenario_path
 from tools.inprocess import CoreFactory, InProcessLoop
 
 #: Agreement of the two engines on continuous values (module docstring).
@@ -127,7 +127,7 @@ def test_compiled_engine_matches_at_slower_sensor_rates(case: str, factory: tupl
 
 
 def test_paper_scenario_matches_and_isolates(factory: tuple) -> None:
-    from plant_sim.scenario import load_scenario
+    from shared.scenario import load_scenario
     from tools import metrics
 
     sc = load_scenario("paper")

@@ -1,4 +1,4 @@
-"""design.jit_cache: a cached numba caller is recompiled after a callee's module changes."""
+"""shared.jit_cache: a cached numba caller is recompiled after a callee's module changes."""
 
 from __future__ import annotations
 
@@ -11,7 +11,7 @@ from pathlib import Path
 
 import pytest
 
-from design.jit_cache import cache_dirs, drop_stale, module_files
+from shared.jit_cache import cache_dirs, drop_stale, module_files
 
 REPO = Path(__file__).resolve().parent.parent
 
@@ -33,7 +33,7 @@ def g():
     return callee.f() * 10
 """
 
-CHECK = ("from design.jit_cache import drop_stale\n"
+CHECK = ("from shared.jit_cache import drop_stale\n"
          "drop_stale(__file__, [__import__('pathlib').Path(__file__).with_name('callee.py')])")
 
 

@@ -16,6 +16,10 @@ ROOT = Path(__file__).resolve().parents[1]
 #: What each package may import of the project's packages (itself always).
 ALLOWED: dict[str, set[str]] = {
     "design": set(),
+    "shared": {"design"},
+    "plant_sim": {"design", "shared"},
+    "companion": {"design", "shared"},
+    "tools": {"design", "shared", "plant_sim", "companion"},
 }
 
 
@@ -32,7 +36,7 @@ def _project_imports(path: Path) -> set[str]:
 
 @pytest.mark.parametrize("package", sorted(ALLOWED))
 def test_a_package_imports_nothing_above_it(package):
-    project = {"design", "plant_sim", "companion", "tools"}
+    project = set(ALLOWED)
     bad = []
     for path in sorted((ROOT / package).rglob("*.py")):
         for mod in _project_imports(path) & project - {package} - ALLOWED[package]:

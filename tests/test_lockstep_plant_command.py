@@ -24,13 +24,13 @@ from typing import Any
 import pytest
 
 from companion.link import new_mavlink
-from design import mavlink_wire as wire
+from shared import mavlink_wire as wire
 from plant_sim import link as plink
 from plant_sim.logs import TlogWriter
 from plant_sim.physics import hover_command
-from plant_sim.scenario import load_scenario
+from shared.scenario import load_scenario
 from plant_sim.session import PlantSession
-from plant_sim.testing import free_udp_port
+from shared.net import free_udp_port
 
 KEY = bytes(range(1, 33))
 _PARSER_STATE = ("buf", "buf_index", "expected_length", "have_prefix_error",

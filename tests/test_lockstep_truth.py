@@ -19,7 +19,7 @@ import numpy as np
 import pytest
 
 from plant_sim.physics import hover_command
-from plant_sim.scenario import load_scenario
+from shared.scenario import load_scenario
 from plant_sim.session import PlantSession
 
 

@@ -1,4 +1,4 @@
-"""design.mavlink_wire against pymavlink, differentially (no mocks, real pymavlink objects).
+"""shared.mavlink_wire against pymavlink, differentially (no mocks, real pymavlink objects).
 
 * ``FixedFrame.pack`` must give the bytes of ``mav.<name>_encode(*values).pack(mav)`` for an
   unsigned MAVLink 2 ``mav`` (byte-identical), and raise the same exception class when
@@ -23,8 +23,8 @@ from pymavlink.dialects.v20 import common as mavlink2
 import companion.link as clink
 import plant_sim.link as plink
 from companion.assembly import RejectCounters
-from design import mavlink_wire as wire
-from design.mavlink_signing import configure_signing
+from shared import mavlink_wire as wire
+from shared.mavlink_signing import configure_signing
 
 KEY = bytes(range(32))
 F32_MAX = struct.unpack("<f", b"\xff\xff\x7f\x7f")[0]

@@ -8,9 +8,9 @@ import numpy as np
 import pytest
 
 from design.conventions import altitude_from_pressure, heading_from_mag
-from plant_sim.channels import MESSAGES, RAW_INDEX, RAW_NAMES, TARGETS
+from shared.channels import MESSAGES, RAW_INDEX, RAW_NAMES, TARGETS
 from plant_sim.physics import hover_command
-from plant_sim.scenario import parse_scenario
+from shared.scenario import parse_scenario
 from plant_sim.session import PlantSession
 from plant_sim.testing import scenario_text
 

@@ -16,7 +16,8 @@ import pytest
 
 from plant_sim.hover_client import run_client
 from plant_sim.link import ensure_mavlink2, mavlink2, mavutil
-from plant_sim.testing import REPO_ROOT, free_udp_port, start_plant
+from plant_sim.testing import REPO_ROOT, start_plant
+from shared.net import free_udp_port
 
 pytestmark = pytest.mark.integration
 HOVER = [0.4291875] * 4     # paper airframe: m g / 4 / thrust_max
@@ -169,7 +170,7 @@ def test_garbage_and_bad_commands_are_counted_not_fatal(tmp_path: Path) -> None:
 def test_signing_rejects_unsigned_and_accepts_signed(tmp_path: Path) -> None:
     key_file = tmp_path / "key.txt"
     key_file.write_text("correct horse battery staple\n")
-    from design.mavlink_signing import load_signing_key
+    from shared.mavlink_signing import load_signing_key
     key = load_signing_key(key_file)
     assert len(key) == 32
     # Unsigned peer: its HEARTBEATs are rejected, the plant never starts.

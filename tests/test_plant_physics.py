@@ -36,7 +36,7 @@ from plant_sim.physics import (
     rk4_step,
     validate_command,
 )
-from plant_sim.scenario import DisturbanceSpec, parse_scenario
+from shared.scenario import DisturbanceSpec, parse_scenario
 from plant_sim.session import PlantSession
 from plant_sim.testing import scenario_text
 

@@ -9,8 +9,8 @@ import pytest
 
 from design.lpv import paper_disturbance_matrix
 from plant_sim import cli
-from plant_sim.errors import ScenarioError
-from plant_sim.scenario import builtin_scenarios, load_scenario, parse_scenario
+from shared.errors import ScenarioError
+from shared.scenario import builtin_scenarios, load_scenario, parse_scenario
 from plant_sim.testing import scenario_text
 
 

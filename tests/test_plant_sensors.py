@@ -21,7 +21,7 @@ from design.conventions import (
 )
 from plant_sim.link import encode_set
 from plant_sim.physics import hover_command
-from plant_sim.scenario import parse_scenario
+from shared.scenario import parse_scenario
 from plant_sim.session import PlantSession
 from plant_sim.testing import scenario_text
 

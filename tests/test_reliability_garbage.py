@@ -30,7 +30,8 @@ from pymavlink.generator.mavcrc import x25crc
 
 from _reliability import (UdpProxy, all_finite, read_csv, read_json, start_realtime_pair,
                           write_scenario)
-from tools.bench import free_udp_port, process_groups, stop_group
+from tools.bench import process_groups, stop_group
+from shared.net import free_udp_port
 
 pytestmark = [pytest.mark.integration, pytest.mark.timeout(240)]
 

@@ -35,7 +35,8 @@ import pytest
 from _reliability import (UdpProxy, all_finite, read_csv, read_json, start_realtime_pair,
                           write_scenario)
 from tools import metrics
-from tools.bench import free_udp_port, process_groups, stop_group
+from tools.bench import process_groups, stop_group
+from shared.net import free_udp_port
 
 pytestmark = [pytest.mark.integration, pytest.mark.timeout(240)]
 
@@ -53,7 +54,7 @@ def verdict(t_s, states, sensors) -> tuple[metrics.FaultOutcome, list[metrics.Fa
 def test_loss_and_delay_realtime(tmp_path: Path, paper_gains_path: Path) -> None:
     drop_down = drop_up = 0.10
     from design.gains import load as load_gains
-    from plant_sim.scenario import load_scenario
+    from shared.scenario import load_scenario
     from tools.inprocess import run_scenario
 
     scn = write_scenario(tmp_path / "scn.toml", DURATION_S, FAULT)

@@ -20,8 +20,8 @@ from pathlib import Path
 import pytest
 
 from _reliability import all_finite, read_csv, read_json, write_scenario
-from tools.bench import (companion_command, free_udp_port, plant_command, process_groups,
-                         start_group, stop_group)
+from tools.bench import companion_command, plant_command, process_groups, start_group, stop_group
+from shared.net import free_udp_port
 
 pytestmark = [pytest.mark.integration, pytest.mark.timeout(240)]
 

@@ -19,8 +19,8 @@ import pytest
 
 from _reliability import read_csv, read_json, write_scenario
 from companion.link import write_signing_key
-from tools.bench import (companion_command, free_udp_port, plant_command, process_groups,
-                         start_group)
+from tools.bench import companion_command, plant_command, process_groups, start_group
+from shared.net import free_udp_port
 
 pytestmark = [pytest.mark.integration, pytest.mark.timeout(240)]
 

@@ -18,8 +18,8 @@ from pathlib import Path
 import pytest
 
 from _reliability import read_json, write_scenario
-from tools.bench import (companion_command, free_tcp_port, free_udp_port, plant_command,
-                         process_groups, start_group, stop_group)
+from tools.bench import companion_command, plant_command, process_groups, start_group, stop_group
+from shared.net import free_tcp_port, free_udp_port
 
 pytestmark = [pytest.mark.integration, pytest.mark.timeout(240)]
 

@@ -19,12 +19,13 @@ import numpy as np
 import pytest
 
 from plant_sim import sensor_kernels as sk
-from plant_sim.channels import MESSAGES, RAW_INDEX
+from shared.channels import MESSAGES, RAW_INDEX
 from design.conventions import rot_x, rot_y, rot_z, wrap_pi
 from plant_sim.faults import FaultInjector, SensorContext, view_get, view_set
 from plant_sim.physics import hover_command
-from plant_sim.scenario import Scenario, load_scenario, parse_scenario
-from plant_sim.sensors import N_REC, REC_ATT, REC_IMU, REC_LPN, SensorSet
+from shared.scenario import Scenario, load_scenario, parse_scenario
+from plant_sim.sensors import SensorSet
+from shared.records import N_REC, REC_ATT, REC_IMU, REC_LPN
 from plant_sim.session import PlantSession
 from plant_sim.testing import scenario_text
 

@@ -57,6 +57,8 @@ from typing import Any, Iterator, Sequence
 
 import numpy as np
 
+from shared.net import free_udp_port
+
 log = logging.getLogger(__name__)
 
 REPO_ROOT = Path(__file__).resolve().parent.parent
@@ -72,20 +74,6 @@ TARGETS: dict[str, tuple[str, str, float]] = {
 
 
 # =========================================================================== processes
-def free_udp_port() -> int:
-    """A UDP port on 127.0.0.1 that was free a moment ago."""
-    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
-
-
-def free_tcp_port() -> int:
-    """A TCP port on 127.0.0.1 that was free a moment ago (for Zenoh endpoints)."""
-    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
-
-
 def _env() -> dict[str, str]:
     env = dict(os.environ)
     env["PYTHONPATH"] = str(REPO_ROOT) + os.pathsep + env.get("PYTHONPATH", "")
@@ -199,7 +187,7 @@ def bench_inprocess(gains_path: Path, steps: int, scenario: str = "paper",
     its own throughput figures for comparison.
     """
     from design.gains import load as load_gains
-    from plant_sim.scenario import load_scenario
+    from shared.scenario import load_scenario
     from tools.fastloop import FastLoop
     from tools.inprocess import CoreFactory, InProcessLoop
 
@@ -337,7 +325,7 @@ class PlantHarness:
 def bench_loopback(gains_path: Path, ticks: int, scenario: str = "paper", zenoh: bool = True,
                    warmup: int = 250) -> dict[str, Any]:
     """Loopback latency against a real companion process (see the module docstring)."""
-    from plant_sim.scenario import load_scenario
+    from shared.scenario import load_scenario
 
     sc = load_scenario(scenario)
     n = min(ticks + warmup, sc.n_ticks)
@@ -370,7 +358,7 @@ def bench_lockstep(gains_path: Path, scenario: str = "paper", zenoh: bool = True
 
     ``duration_s`` shortens the scenario (plant ``--duration-s``; tests).
     """
-    from plant_sim.scenario import load_scenario
+    from shared.scenario import load_scenario
 
     sc = load_scenario(scenario)
     short = ["--duration-s", str(duration_s)] if duration_s else []

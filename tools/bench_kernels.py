@@ -46,7 +46,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     args = ap.parse_args(argv)
 
     from design.gains import load as load_gains
-    from plant_sim.scenario import load_scenario
+    from shared.scenario import load_scenario
     from tools import fastloop, loop_kernel
     from tools.inprocess import CoreFactory
 

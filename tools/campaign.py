@@ -5,7 +5,7 @@
 Each run is a short scenario derived from ``paper-fault-free`` (same airframe, noise,
 disturbance, reference): the TOML of that file with one ``[[fault]]`` table appended
 (``--fault-start-s`` to ``--fault-end-s`` on one monitored sensor, one kind and magnitude),
-validated by :func:`plant_sim.scenario.parse_scenario` and shortened / re-seeded with
+validated by :func:`shared.scenario.parse_scenario` and shortened / re-seeded with
 ``Scenario.with_overrides(duration_s, seed)``.  Fault-free runs (the same file without a
 fault, one per seed and ``--fault-free-runs``) give the false-alarm rate.  Every run goes
 through the compiled in-process engine :mod:`tools.fastloop` (``--engine compiled``, the
@@ -110,7 +110,7 @@ def fault_table(task: RunTask) -> str:
 
 def make_scenario(task: RunTask, base: str = BASE_SCENARIO) -> Any:
     """The validated scenario of a task: ``base`` TOML + the fault table, with overrides."""
-    from plant_sim.scenario import parse_scenario, scenario_path
+    from shared.scenario import parse_scenario, scenario_path
 
     path = scenario_path(base)
     sc = parse_scenario(path.read_text() + fault_table(task), source=str(path))

@@ -44,7 +44,7 @@ from typing import Any, Sequence
 import numpy as np
 
 from design.gains import Gains
-from plant_sim.scenario import Scenario
+from shared.scenario import Scenario
 from tools.inprocess import LoopResult, assembly_config
 
 log = logging.getLogger(__name__)

@@ -59,9 +59,9 @@ from design.conventions import IZ
 from design.gains import Gains
 from design.gains import load as load_gains
 from design.measurements import output_matrix
-from design.mavlink_wire import FRAME_HIL_ACTUATOR_CONTROLS, fast_parse
+from shared.mavlink_wire import FRAME_HIL_ACTUATOR_CONTROLS, fast_parse
 from plant_sim.link import encode_set, set_frames
-from plant_sim.scenario import Scenario, load_scenario
+from shared.scenario import Scenario, load_scenario
 from plant_sim.session import PlantSession
 
 log = logging.getLogger(__name__)

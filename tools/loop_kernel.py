@@ -15,7 +15,7 @@ from numba import njit, types
 from numba.core import cgutils
 from numba.extending import intrinsic
 
-from design.jit_cache import drop_stale, module_files
+from shared.jit_cache import drop_stale, module_files
 
 # run() has the code of every kernel it calls compiled into its cache.
 drop_stale(__file__, module_files(
@@ -27,7 +27,7 @@ from companion.assembly_kernels import assemble_step  # noqa: E402 (after the ca
 from companion.core_kernels import core_propagate, core_step  # noqa: E402
 from plant_sim import kernels as pk  # noqa: E402
 from plant_sim.sensor_kernels import sensor_step  # noqa: E402
-from plant_sim.sensors import N_REC  # noqa: E402
+from shared.records import N_REC  # noqa: E402
 
 S_X, S_UNOW = pk.S_X, pk.S_UNOW
 C_HAS_DIST, C_EVERY, C_STEP0, C_NEXT_ROW, C_N_STEPS = (

@@ -32,7 +32,6 @@ import logging
 import os
 import shutil
 import signal
-import socket
 import subprocess
 import sys
 import threading
@@ -40,6 +39,7 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import IO, Any, Callable, Sequence
+from shared.net import free_tcp_port, free_udp_port
 
 log = logging.getLogger("tools.sitl")
 
@@ -63,20 +63,6 @@ class SitlError(RuntimeError):
 
 
 # --------------------------------------------------------------------------- ports
-def free_udp_port(host: str = LOOPBACK) -> int:
-    """A UDP port free on ``host`` now (bind port 0, read it, release; small race accepted)."""
-    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
-        s.bind((host, 0))
-        return int(s.getsockname()[1])
-
-
-def free_tcp_port(host: str = LOOPBACK) -> int:
-    """A TCP port free on ``host`` now (bind port 0, read it, release)."""
-    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
-        s.bind((host, 0))
-        return int(s.getsockname()[1])
-
-
 # --------------------------------------------------------------------------- processes
 def _child_setup() -> None:  # pragma: no cover - runs in the child
     """preexec: own process group (via start_new_session) + SIGTERM when the parent dies."""
@@ -173,11 +159,11 @@ def design_inputs(scenario) -> tuple[list[str], str]:
     """(``python -m design`` arguments, cache key material) for a scenario's gains.
 
     The design takes the scenario's airframe, sensor noise (mapped onto the measured channels
-    by :func:`plant_sim.scenario.measurement_noise_std`) and disturbance matrix, passed as
+    by :func:`shared.scenario.measurement_noise_std`) and disturbance matrix, passed as
     arguments (design sits below plant_sim and reads no scenario); two scenarios that agree
     on those share the gains.
     """
-    from plant_sim.scenario import measurement_noise_std
+    from shared.scenario import measurement_noise_std
 
     noise = measurement_noise_std(scenario)
     R = [list(c) for c in scenario.disturbance.matrix]
@@ -354,7 +340,7 @@ class SitlRun:
     """
 
     def __init__(self, cfg: SitlConfig) -> None:
-        from plant_sim.scenario import load_scenario
+        from shared.scenario import load_scenario
 
         self.cfg = cfg
         if cfg.ftc not in ("on", "off"):
@@ -813,7 +799,7 @@ def main(argv: Sequence[str] | None = None) -> int:
 
 def _gains_for(out: Path, cfg: SitlConfig) -> Path:
     """Design (or reuse cached) gains once for a multi-run invocation: ``<out>/gains.json``."""
-    from plant_sim.scenario import load_scenario
+    from shared.scenario import load_scenario
 
     sc = load_scenario(cfg.scenario)
     return ensure_gains(sc, out, None,

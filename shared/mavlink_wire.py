@@ -3,7 +3,7 @@
 pymavlink builds a message object and walks generic code for every packet it packs or
 parses (about 15 us to encode and pack, 25 us to parse one HIL_ACTUATOR_CONTROLS); at
 lockstep rates that is most of a tick.  This module owns the two shortcuts both
-processes use for the plain case, as :mod:`design.mavlink_signing` owns signing:
+processes use for the plain case, as :mod:`shared.mavlink_signing` owns signing:
 
 * :class:`FixedFrame` packs one message type from its field values, unsigned, without
   building a message object.  Its output is *byte-identical* to pymavlink's: for an

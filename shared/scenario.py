@@ -4,7 +4,7 @@ The format is in ``notes/INTERFACES.md`` (section "Scenario files") and ``plant_
 :func:`load_scenario` accepts a built-in name (``paper``, ``paper-fault-free``,
 ``realistic``; see :func:`builtin_scenarios`) or a path, validates everything and returns a
 frozen :class:`Scenario`.  Every problem is reported with file, line and field
-(:class:`plant_sim.errors.ScenarioError`); validation never stops at the first problem.
+(:class:`shared.errors.ScenarioError`); validation never stops at the first problem.
 
 The companion imports this module for ``initial.estimate`` and the ``[[reference]]``
 schedule (:meth:`Scenario.reference_at`).
@@ -28,9 +28,9 @@ from design.conventions import DEFAULT_EARTH_FIELD_ENU_G, N_STATE, STATE_NAMES
 from design.errors import AirframeError
 from design.lpv import paper_disturbance_matrix
 from design.vehicle import Airframe, airframe_path, load_airframe
-from plant_sim.channels import MESSAGES, RAW_NAMES, TARGETS
-from plant_sim.errors import Issue, ScenarioError
-from plant_sim.faults import (
+from shared.channels import MESSAGES, RAW_NAMES, TARGETS
+from shared.errors import Issue, ScenarioError
+from shared.fault_spec import (
     COMMON_KEYS,
     FAULT_KINDS,
     FaultSpec,
@@ -323,7 +323,7 @@ class _Checker:
 
 # --------------------------------------------------------------------------- loading
 def _scenario_folder() -> Path:
-    return Path(str(resources.files("plant_sim") / "scenarios"))
+    return Path(str(resources.files("shared") / "scenarios"))
 
 
 def builtin_scenarios() -> dict[str, str]:
@@ -671,7 +671,7 @@ def _check_fault_params(ck: _Checker, k: int, kind: str, p: dict[str, Any], sens
 
 def _nominal_rate(target: Any, rates: Rates) -> int:
     """Slowest nominal refresh rate (Hz) among the raw channels of a target."""
-    from plant_sim.channels import RAW_CHANNELS
+    from shared.channels import RAW_CHANNELS
     return min(int(getattr(rates, RAW_CHANNELS[i].rate_key)) for i in target.channels)
 
 
