@@ -4,8 +4,12 @@ Each fault has a target (:data:`shared.channels.TARGETS`), a kind, a window
 ``[start_s, end_s)`` in simulation time (``end_s`` omitted: to the end of the run) and the
 parameters of its kind (:data:`FAULT_KINDS`, units of the target).  Several faults on one
 target apply in file order, each to the output of the previous one.  Per tick the plant
-computes every raw channel (truth + bias + noise), then calls :meth:`FaultInjector.apply`,
-which changes values, marks fields stale/dropped and suppresses messages.
+computes every raw channel (truth + bias + noise), then applies every active fault: it
+changes values, marks fields stale/dropped and suppresses messages.  The per-tick arithmetic
+is compiled, once, in :mod:`plant_sim.sensor_kernels` (``_apply_fault``); this module holds
+the vocabulary of that kernel (kind, view and column codes) and :func:`fault_tables`, which
+turns a scenario's fault specs into the kernel's integer/float tables and pre-draws every
+random number a fault will use (no numba here: importing this is cheap).
 
 Kinds (time ``tau = t - start_s`` inside the window):
 
@@ -35,91 +39,52 @@ and its ``fields_updated`` bits are clear; in LOCAL_POSITION_NED and ATTITUDE (n
 bitmask) a *dropped* field is sent as NaN and a *stale* (``slow``) one repeats its last
 value.  On a message target, dropout/slow/intermittent suppress the message itself.
 ``delayed`` delays the values, not the stamp (a lagging sensor driver).
+
+Value faults act on a target's *scalar views* (:data:`shared.channels.TARGETS`): a raw
+channel, a sign-flipped alias (``p q r`` = FLU gyro), the barometric altitude ``z_baro``
+(m above home, through the ISA) or the tilt-compensated magnetometer heading ``psi_mag``
+(rad; written back by turning the body field about the vertical, tilt and norm kept).
+
+Random streams: fault ``k`` draws from child ``k`` of the fault seed sequence (so adding a
+fault never changes another's numbers): ``standard_normal()`` per view and active tick
+(noise), ``random(2)`` (spikes: hit, sign -- both drawn whatever the outcome) and
+``uniform(lo, hi)`` (garbage).
 """
 
 from __future__ import annotations
 
 import math
-from collections.abc import Callable, Sequence
-from dataclasses import dataclass
-from typing import Any
+from collections.abc import Sequence
+from typing import NamedTuple
 
 import numpy as np
 
-from design.conventions import (
-    altitude_from_pressure,
-    heading_from_mag,
-    pressure_from_altitude,
-)
-from shared.channels import (
-    ALIAS,
-    BARO_ALT,
-    MAG_HEADING,
-    MESSAGE,
-    MSG_INDEX,
-    RAW,
-    RAW_CHANNELS,
-    TARGETS,
-    Target,
-)
-from shared.fault_spec import FaultSpec
+from shared.channels import ALIAS, BARO_ALT, MAG_HEADING, MESSAGE, MSG_INDEX, N_RAW, RAW, \
+    RAW_CHANNELS, TARGETS
+from shared.fault_spec import FAULT_KINDS, FaultSpec
 
+# --------------------------------------------------------------------------- codes
+#: View kinds of a target scalar (shared.channels target views).
+V_RAW, V_ALIAS, V_BARO, V_MAG = 0, 1, 2, 3
+VIEW_CODE = {RAW: V_RAW, ALIAS: V_ALIAS, BARO_ALT: V_BARO, MAG_HEADING: V_MAG}
 
-@dataclass
-class SensorContext:
-    """What the derived views need besides the raw values (updated every tick).
+#: Fault kinds, in shared.fault_spec.FAULT_KINDS order (value faults first, up to garbage).
+(K_BIAS, K_DRIFT, K_SINUSOID, K_STUCK, K_NOISE, K_SCALE, K_SPIKES, K_GARBAGE, K_DROPOUT,
+ K_SLOW, K_DELAYED, K_INTERMITTENT) = range(12)
+KIND_CODE = {k: i for i, k in enumerate(FAULT_KINDS)}
+assert list(FAULT_KINDS) == ["bias", "drift", "sinusoid", "stuck", "noise", "scale", "spikes",
+                             "garbage", "dropout", "slow", "delayed", "intermittent"]
 
-    theta_rad, phi_rad : true pitch and roll (ENU/FLU) used to level the magnetometer.
-    home_alt_m : altitude of the local origin (m AMSL).
-    earth_field_enu_g : earth magnetic field (gauss, ENU).
-    """
-
-    theta_rad: float = 0.0
-    phi_rad: float = 0.0
-    home_alt_m: float = 0.0
-    earth_field_enu_g: tuple[float, float, float] = (0.0, 0.2, -0.43)
-
-
-# --------------------------------------------------------------------------- scalar views
-def view_get(view: tuple[str, int, float], vals: list[float], ctx: SensorContext) -> float:
-    """Value of one target scalar (target units) from the raw values."""
-    kind, i, sign = view
-    if kind == RAW:
-        return vals[i]
-    if kind == ALIAS:
-        return sign * vals[i]
-    if kind == BARO_ALT:
-        return altitude_from_pressure(vals[i]) - ctx.home_alt_m
-    if kind == MAG_HEADING:
-        m_flu = np.array([vals[i], -vals[i + 1], -vals[i + 2]])
-        return heading_from_mag(m_flu, ctx.theta_rad, ctx.phi_rad, ctx.earth_field_enu_g)
-    raise ValueError(f"unknown view kind {kind!r}")
-
-
-def view_set(view: tuple[str, int, float], vals: list[float], ctx: SensorContext,
-             value: float) -> None:
-    """Write one target scalar back into the raw values (inverse of :func:`view_get`)."""
-    kind, i, sign = view
-    if kind == RAW:
-        vals[i] = value
-    elif kind == ALIAS:
-        vals[i] = sign * value
-    elif kind == BARO_ALT:
-        vals[i] = pressure_from_altitude(value + ctx.home_alt_m)
-    elif kind == MAG_HEADING:
-        if not math.isfinite(value):
-            vals[i] = vals[i + 1] = vals[i + 2] = value
-            return
-        from plant_sim import kernels    # numba: loaded by the SensorSuite already
-
-        delta = value - view_get(view, vals, ctx)
-        # Level the body vector, turn it by -delta about the vertical (the field seen from a
-        # vehicle yawed by +delta), tilt it back: only the heading changes, noise is kept.
-        n0, n1, n2 = kernels.mag_rotate(vals[i], -vals[i + 1], -vals[i + 2], ctx.theta_rad,
-                                        ctx.phi_rad, delta)
-        vals[i], vals[i + 1], vals[i + 2] = n0, -n1, -n2
-    else:
-        raise ValueError(f"unknown view kind {kind!r}")
+#: Columns of the integer table (per fault, int64).
+(FI_KIND, FI_START_US, FI_END_US, FI_MSG, FI_SLOW_TICKS, FI_DELAY_TICKS, FI_PERIOD_US,
+ FI_OFF_US, FI_N_VIEWS, FI_N_CHAN, FI_HAS_VALUE, FI_N_DRAWS) = range(12)
+N_FI = 12
+#: Columns of the float table (per fault): the kind's parameters, in PARAM_NAMES order.
+FP_A, FP_B, FP_C = 0, 1, 2
+N_FP = 3
+PARAM_NAMES = {K_BIAS: ("magnitude",), K_DRIFT: ("rate",),
+               K_SINUSOID: ("amplitude", "frequency_hz", "phase_rad"), K_STUCK: ("value",),
+               K_NOISE: ("sigma",), K_SCALE: ("factor",), K_SPIKES: ("probability", "magnitude")}
 
 
 def view_garbage_range(view: tuple[str, int, float]) -> tuple[float, float]:
@@ -132,202 +97,90 @@ def view_garbage_range(view: tuple[str, int, float]) -> tuple[float, float]:
     return RAW_CHANNELS[i].garbage_range
 
 
-# --------------------------------------------------------------------------- runtime
-class _ActiveFault:
-    """Run-time state of one fault (window in integer microseconds, RNG, memory)."""
+class FaultTables(NamedTuple):
+    """The fault part of :class:`plant_sim.sensor_kernels.SensorMemory` (``nf = max(1, n)``)."""
 
-    def __init__(self, spec: FaultSpec, end_us: int, control_hz: int,
-                 message_rates_hz: dict[str, int], rng: np.random.Generator) -> None:
-        self.spec = spec
-        self.target: Target = TARGETS[spec.sensor]
-        self.start_us = round(spec.start_s * 1e6)
-        self.end_us = end_us if spec.end_s is None else round(spec.end_s * 1e6)
-        self.rng = rng
-        self.p = spec.params
-        self.msg_index = MSG_INDEX[self.target.message] if self.target.kind == MESSAGE else None
-        self.frozen: list[float] | None = None
-        self.slow_period_ticks = 0
-        if spec.kind == "slow":
-            self.slow_period_ticks = round(control_hz / float(spec.params["rate_hz"]))
-        self.delay_ticks = 0
-        if spec.kind == "delayed":
-            self.delay_ticks = round(float(spec.params["delay_s"]) * control_hz)
-        if spec.kind == "intermittent":
-            self.period_us = round(float(spec.params["period_s"]) * 1e6)
-            self.off_us = round(float(spec.params["duty"]) * self.period_us)
-        if spec.kind == "garbage":
-            self.ranges = []
-            for v in self.target.views:
-                lo, hi = view_garbage_range(v)
-                lo = lo if spec.params.get("low") is None else float(spec.params["low"])
-                hi = hi if spec.params.get("high") is None else float(spec.params["high"])
-                self.ranges.append((lo, hi))
-
-    def active(self, t_us: int) -> bool:
-        return self.start_us <= t_us < self.end_us
+    f_int: np.ndarray       # int64 (nf, N_FI): FI_* (times in us, periods in ticks)
+    f_par: np.ndarray       # float64 (nf, N_FP): FP_* (target units, s, Hz)
+    view_kind: np.ndarray   # int64 (nf, 23): V_* of each scalar view of the target
+    view_idx: np.ndarray    # int64 (nf, 23): raw channel of each view (mag_x for V_MAG)
+    view_sign: np.ndarray   # float64 (nf, 23): sign of an alias view
+    chan: np.ndarray        # int64 (nf, 23): raw channels of the target
+    draws: np.ndarray       # float64 (nf, max draws): each fault's random draws, in order
+    max_delay_ticks: int    # longest delay (ticks): the history ring keeps this + 1 rows
 
 
-class FaultInjector:
-    """Applies a scenario's faults, tick by tick, to the raw values about to be sent.
+def _draws(rng: np.random.Generator, kind: int, views: Sequence[tuple[str, int, float]],
+           ranges: list[tuple[float, float]], n_active: int) -> np.ndarray:
+    """Every random draw of one fault over its ``n_active`` active ticks, in draw order."""
+    nv = len(views)
+    if kind == K_NOISE:
+        return rng.standard_normal(n_active * nv)
+    if kind == K_SPIKES:
+        return rng.random(n_active * nv * 2)
+    if kind == K_GARBAGE:
+        lo = np.array([r[0] for r in ranges])
+        hi = np.array([r[1] for r in ranges])
+        return rng.uniform(lo, hi, (n_active, nv)).reshape(-1)
+    return np.zeros(0)
 
-    Parameters
-    ----------
-    faults : validated fault specs (file order).
-    duration_us : run length (a fault with ``end_s`` None lasts until then).
-    control_hz : tick rate (Hz); slow and delayed faults are counted in ticks.
-    message_rates_hz : nominal rate of each sensor message (Hz).
-    seed_sequence : parent seed; fault i draws from its own child stream, so adding a fault
-        never changes the noise of the others.
+
+def fault_tables(faults: Sequence[FaultSpec], duration_us: int, control_hz: int,
+                 n_ticks: int, tick_us: int, seed: np.random.SeedSequence) -> FaultTables:
+    """Tables of ``faults`` (file order) for the compiled sensor tick, draws included.
+
+    Windows in integer microseconds (``end_s`` None: ``duration_us``); ``slow`` and
+    ``delayed`` in ticks of ``control_hz``; ``intermittent`` period and off time in us.
+    Draws cover the active ticks ``start_us <= tick * tick_us < end_us``, ``tick < n_ticks``.
+    ``seed`` is spawned from (``max(1, len(faults))`` children): pass a copy to keep it.
     """
-
-    def __init__(self, faults: Sequence[FaultSpec], duration_us: int, control_hz: int,
-                 message_rates_hz: dict[str, int], seed_sequence: np.random.SeedSequence) -> None:
-        children = seed_sequence.spawn(max(1, len(faults)))
-        self.faults = [_ActiveFault(f, duration_us, control_hz, message_rates_hz,
-                                    np.random.default_rng(children[k]))
-                       for k, f in enumerate(faults)]
-        self.max_delay_ticks = max((f.delay_ticks for f in self.faults), default=0)
-        self._dispatch: dict[str, Callable[..., None]] = {
-            "bias": self._additive, "drift": self._additive, "sinusoid": self._additive,
-            "stuck": self._stuck, "noise": self._noise, "scale": self._scale,
-            "spikes": self._spikes, "garbage": self._garbage, "dropout": self._dropout,
-            "slow": self._slow, "delayed": self._delayed, "intermittent": self._intermittent,
-        }
-
-    def __len__(self) -> int:
-        return len(self.faults)
-
-    def any_active(self, t_us: int) -> bool:
-        """True if at least one fault window contains ``t_us`` (cheap pre-check per tick)."""
-        for f in self.faults:
-            if f.start_us <= t_us < f.end_us:
-                return True
-        return False
-
-    def apply(self, tick: int, t_us: int, vals: list[float], fresh: list[bool],
-              dropped: list[bool], msg_due: list[bool], ctx: SensorContext,
-              history: Callable[[int], list[float]] | None, active_out: list[int]) -> None:
-        """Apply every fault active at ``t_us`` in place.
-
-        Parameters
-        ----------
-        tick, t_us : tick index and its simulation time (us).
-        vals : raw values (internal frames, see :mod:`shared.channels`), changed in place.
-        fresh : per raw channel, True if refreshed this tick; cleared by slow/dropout.
-        dropped : per raw channel, set by dropout/intermittent (NaN in messages without a
-            fields_updated bitmask).
-        msg_due : per message (:data:`shared.channels.MESSAGES`), cleared to suppress it.
-        ctx : context of the derived views.
-        history : ``history(n)`` gives the pre-fault raw values of ``n`` ticks ago.
-        active_out : filled with 1/0 per fault (window active at ``t_us``).
-        """
-        for k, f in enumerate(self.faults):
-            if f.start_us <= t_us < f.end_us:
-                active_out[k] = 1
-                self._dispatch[f.spec.kind](f, tick, t_us, vals, fresh, dropped, msg_due,
-                                            ctx, history)
-            else:
-                active_out[k] = 0
-
-    # Each handler has the same signature so that apply() is one table lookup.
-    @staticmethod
-    def _additive(f: _ActiveFault, tick: int, t_us: int, vals: list[float], fresh: list[bool],
-                  dropped: list[bool], msg_due: list[bool], ctx: SensorContext,
-                  history: Any) -> None:
-        tau = (t_us - f.start_us) * 1e-6
-        kind = f.spec.kind
-        if kind == "bias":
-            add = float(f.p["magnitude"])
-        elif kind == "drift":
-            add = float(f.p["rate"]) * tau
-        else:
-            add = float(f.p["amplitude"]) * math.sin(
-                2.0 * math.pi * float(f.p["frequency_hz"]) * tau + float(f.p["phase_rad"]))
-        for v in f.target.views:
-            view_set(v, vals, ctx, view_get(v, vals, ctx) + add)
-
-    @staticmethod
-    def _stuck(f: _ActiveFault, tick: int, t_us: int, vals: list[float], fresh: list[bool],
-               dropped: list[bool], msg_due: list[bool], ctx: SensorContext,
-               history: Any) -> None:
-        if f.p.get("value") is not None:
-            for v in f.target.views:
-                view_set(v, vals, ctx, float(f.p["value"]))
-            return
-        if f.frozen is None:
-            f.frozen = [vals[i] for i in f.target.channels]
-        for i, val in zip(f.target.channels, f.frozen):
-            vals[i] = val
-
-    @staticmethod
-    def _noise(f: _ActiveFault, tick: int, t_us: int, vals: list[float], fresh: list[bool],
-               dropped: list[bool], msg_due: list[bool], ctx: SensorContext,
-               history: Any) -> None:
-        sigma = float(f.p["sigma"])
-        for v in f.target.views:
-            view_set(v, vals, ctx, view_get(v, vals, ctx) + sigma * float(f.rng.standard_normal()))
-
-    @staticmethod
-    def _scale(f: _ActiveFault, tick: int, t_us: int, vals: list[float], fresh: list[bool],
-               dropped: list[bool], msg_due: list[bool], ctx: SensorContext,
-               history: Any) -> None:
-        k = float(f.p["factor"])
-        for v in f.target.views:
-            view_set(v, vals, ctx, view_get(v, vals, ctx) * k)
-
-    @staticmethod
-    def _spikes(f: _ActiveFault, tick: int, t_us: int, vals: list[float], fresh: list[bool],
-                dropped: list[bool], msg_due: list[bool], ctx: SensorContext,
-                history: Any) -> None:
-        prob, mag = float(f.p["probability"]), float(f.p["magnitude"])
-        for v in f.target.views:
-            # Draw both numbers every sample so the stream does not depend on the outcome.
-            hit, sign = f.rng.random(2)
-            if hit < prob:
-                view_set(v, vals, ctx, view_get(v, vals, ctx) + (mag if sign < 0.5 else -mag))
-
-    @staticmethod
-    def _garbage(f: _ActiveFault, tick: int, t_us: int, vals: list[float], fresh: list[bool],
-                 dropped: list[bool], msg_due: list[bool], ctx: SensorContext,
-                 history: Any) -> None:
-        for v, (lo, hi) in zip(f.target.views, f.ranges):
-            view_set(v, vals, ctx, float(f.rng.uniform(lo, hi)))
-
-    @staticmethod
-    def _dropout(f: _ActiveFault, tick: int, t_us: int, vals: list[float], fresh: list[bool],
-                 dropped: list[bool], msg_due: list[bool], ctx: SensorContext,
-                 history: Any) -> None:
-        if f.msg_index is not None:
-            msg_due[f.msg_index] = False
-            return
-        for i in f.target.channels:
-            fresh[i] = False
-            dropped[i] = True
-
-    @staticmethod
-    def _slow(f: _ActiveFault, tick: int, t_us: int, vals: list[float], fresh: list[bool],
-              dropped: list[bool], msg_due: list[bool], ctx: SensorContext,
-              history: Any) -> None:
-        if tick % f.slow_period_ticks == 0:
-            return
-        if f.msg_index is not None:
-            msg_due[f.msg_index] = False
-            return
-        for i in f.target.channels:
-            fresh[i] = False
-
-    @staticmethod
-    def _delayed(f: _ActiveFault, tick: int, t_us: int, vals: list[float], fresh: list[bool],
-                 dropped: list[bool], msg_due: list[bool], ctx: SensorContext,
-                 history: Callable[[int], list[float]] | None) -> None:
-        assert history is not None
-        old = history(f.delay_ticks)
-        for i in f.target.channels:
-            vals[i] = old[i]
-
-    @staticmethod
-    def _intermittent(f: _ActiveFault, tick: int, t_us: int, vals: list[float],
-                      fresh: list[bool], dropped: list[bool], msg_due: list[bool],
-                      ctx: SensorContext, history: Any) -> None:
-        if (t_us - f.start_us) % f.period_us < f.off_us:
-            FaultInjector._dropout(f, tick, t_us, vals, fresh, dropped, msg_due, ctx, history)
+    children = seed.spawn(max(1, len(faults)))
+    nf = max(1, len(faults))
+    f_int = np.zeros((nf, N_FI), dtype=np.int64)
+    f_int[:, FI_MSG] = -1
+    f_par = np.zeros((nf, N_FP))
+    view_kind = np.zeros((nf, N_RAW), dtype=np.int64)
+    view_idx = np.zeros((nf, N_RAW), dtype=np.int64)
+    view_sign = np.zeros((nf, N_RAW))
+    chan = np.zeros((nf, N_RAW), dtype=np.int64)
+    t_grid = np.arange(n_ticks, dtype=np.int64) * tick_us
+    draws_of = []
+    for k, spec in enumerate(faults):
+        target = TARGETS[spec.sensor]
+        kind, p = KIND_CODE[spec.kind], spec.params
+        row = f_int[k]
+        start_us = round(spec.start_s * 1e6)
+        end_us = duration_us if spec.end_s is None else round(spec.end_s * 1e6)
+        row[FI_KIND], row[FI_START_US], row[FI_END_US] = kind, start_us, end_us
+        if target.kind == MESSAGE:
+            row[FI_MSG] = MSG_INDEX[target.message]
+        if kind == K_SLOW:
+            row[FI_SLOW_TICKS] = round(control_hz / float(p["rate_hz"]))
+        if kind == K_DELAYED:
+            row[FI_DELAY_TICKS] = round(float(p["delay_s"]) * control_hz)
+        if kind == K_INTERMITTENT:
+            row[FI_PERIOD_US] = round(float(p["period_s"]) * 1e6)
+            row[FI_OFF_US] = round(float(p["duty"]) * row[FI_PERIOD_US])
+        row[FI_N_VIEWS], row[FI_N_CHAN] = len(target.views), len(target.channels)
+        for j, name in enumerate(PARAM_NAMES.get(kind, ())):
+            if p.get(name) is not None:
+                f_par[k, j] = float(p[name])
+        row[FI_HAS_VALUE] = 1 if kind == K_STUCK and p.get("value") is not None else 0
+        for j, (vkind, i, sign) in enumerate(target.views):
+            view_kind[k, j], view_idx[k, j], view_sign[k, j] = VIEW_CODE[vkind], i, sign
+        chan[k, :len(target.channels)] = target.channels
+        ranges = []
+        if kind == K_GARBAGE:
+            for v in target.views:
+                lo, hi = view_garbage_range(v)
+                ranges.append((lo if p.get("low") is None else float(p["low"]),
+                               hi if p.get("high") is None else float(p["high"])))
+        n_active = int(np.count_nonzero((t_grid >= start_us) & (t_grid < end_us)))
+        d = _draws(np.random.default_rng(children[k]), kind, target.views, ranges, n_active)
+        row[FI_N_DRAWS] = len(d)
+        draws_of.append(d)
+    draws = np.zeros((nf, max([1] + [len(d) for d in draws_of])))
+    for k, d in enumerate(draws_of):
+        draws[k, :len(d)] = d
+    return FaultTables(f_int, f_par, view_kind, view_idx, view_sign, chan, draws,
+                       int(f_int[:, FI_DELAY_TICKS].max()))

@@ -9,17 +9,19 @@ Python calls; compiled, it costs a few microseconds.  Everything here is a *tran
   evaluation order, so the results are bit-identical to both (``tests/test_plant_kernels.py``
   checks it on random states for every built-in airframe; any change to the model must be
   made in ``design/vehicle.py`` first, then here).
-* :func:`plant_steps` is the RK4 of :meth:`plant_sim.physics.Plant.step` (motor lag solved
-  exactly at the stage times, ``R d`` held over each physics step) for one or more steps.
-* :func:`sensor_values` / :func:`sensor_tick` are :func:`plant_sim.sensors.ideal_channels`
-  plus bias, noise and the sample-and-hold of :meth:`plant_sim.sensors.SensorSuite.measure`.
+* :func:`plant_steps` is the plant's one RK4 (motor lag solved exactly at the stage times,
+  ``R d`` held over each physics step) for one or more steps; :class:`plant_sim.physics.Plant`
+  and the compiled engine (``tools/loop_kernel.py``) both call it.
+* :func:`ideal_into` / :func:`sensor_values` / :func:`hold_and_send` are the ideal sensor
+  channels, bias and noise, and the sample-and-hold of the sensor tick
+  (:func:`plant_sim.sensor_kernels.sensor_step`, which adds the faults and the records).
 
 No ``fastmath``: LLVM then neither reassociates nor contracts into FMAs, so the arithmetic
 is IEEE double in source order, like CPython's.  ``math.sin``/``cos``/``pow`` go to the same
 libm as CPython's ``math`` module.  The small matrix products (the mixer ``U = M F``,
 :func:`mix_into`; the magnetometer rotation of a heading fault, :func:`mag_rotate`) are
 written out here as explicit sums in index order: they are the plant's only implementation
-of them (:class:`plant_sim.physics.Plant` and :mod:`plant_sim.faults` call these kernels),
+of them (:class:`plant_sim.physics.Plant` and :mod:`plant_sim.sensor_kernels` call them),
 so no result depends on the summation order of a BLAS build or CPU kernel.
 
 Every function is compiled eagerly (explicit signatures) when this module is imported,
@@ -198,8 +200,8 @@ def mag_rotate(m0: float, m1: float, m2: float, theta: float, phi: float,
     pitch and roll that level it (rad, ENU/FLU), ``delta`` the heading change (rad).  The
     levelled vector is turned by ``-delta`` about the vertical (the field seen from a
     vehicle yawed by ``+delta``) and tilted back: only the heading changes, the tilt and
-    the norm are kept.  :func:`plant_sim.faults.view_set` (MAG_HEADING) and
-    :func:`plant_sim.sensor_kernels.view_set` both call this.  Matrices as
+    the norm are kept (the ``psi_mag`` write-back of
+    :func:`plant_sim.sensor_kernels.view_set`).  Matrices as
     :func:`design.conventions.rot_x` / ``rot_y`` / ``rot_z`` build them; each product is
     summed in index order.
     """
@@ -251,7 +253,14 @@ def set_command(st: np.ndarray, prm: np.ndarray, c0: float, c1: float, c2: float
 @njit("void(float64[::1], float64[::1], float64[::1], boolean, float64[:, ::1])", cache=True)
 def _rk4_step(st: np.ndarray, prm: np.ndarray, d: np.ndarray, has_dist: bool,
               w: np.ndarray) -> None:  # pragma: no cover (compiled)
-    """One physics step of ``st`` (the former Python ``Plant.step``, same arithmetic).
+    """One classical RK4 step of ``st`` over ``dt = prm[P_DT]`` (s).
+
+    ``x_{n+1} = x_n + dt/6 (k1 + 2 k2 + 2 k3 + k4)`` with ``k1 = f(x_n, u(0))``,
+    ``k2 = f(x_n + dt/2 k1, u(dt/2))``, ``k3 = f(x_n + dt/2 k2, u(dt/2))``,
+    ``k4 = f(x_n + dt k3, u(dt))``, ``f`` = :func:`dynamics_into` with ``R d`` held; the
+    input at the stage offsets ``s`` is ``U(s) = U_cmd + (U_0 - U_cmd) exp(-s / tau)``
+    (the exact first-order motor lag, linear through the mixer; ``U_cmd`` when there is no
+    lag).  Then ``F`` and ``U_0`` advance by ``exp(-dt / tau)`` and ``t`` by ``dt``.
 
     ``w`` is scratch (8, 12): rows 0-3 k1..k4, row 4 the stage state, rows 5-7 the stage
     inputs at offsets 0, dt/2, dt.
@@ -362,7 +371,6 @@ def ideal_into(x: np.ndarray, U: np.ndarray, q: np.ndarray,
                out: np.ndarray) -> None:  # pragma: no cover (compiled)
     """Noise-free raw channels (RAW_NAMES order, 23) of true state ``x`` with input ``U``.
 
-    The arithmetic of :func:`plant_sim.sensors.ideal_channels` as it was in numpy:
     ``R = Rz(psi) Ry(theta) Rx(phi)`` (:func:`design.conventions.rotation_world_body`),
     specific force FLU ``(0, 0, U1/m) + R^T drag_world``
     (:func:`design.vehicle.specific_force_body`), magnetometer ``R^T B`` (each sum in
@@ -426,18 +434,6 @@ def hold_and_send(vals: np.ndarray, fresh: np.ndarray, due: np.ndarray, held: np
         if fresh[i]:
             held[i] = vals[i]
         sent[i] = held[i] if due[i] else _NAN
-
-
-@njit("void(float64[::1], float64[::1], float64[::1], float64[::1], float64[::1], "
-      "float64[::1], boolean, boolean[::1], boolean[::1], float64[::1], float64[::1], "
-      "float64[::1], float64[::1])", cache=True)
-def sensor_tick(x: np.ndarray, U: np.ndarray, q: np.ndarray, bias: np.ndarray,
-                sigma: np.ndarray, noise: np.ndarray, noisy: bool, fresh: np.ndarray,
-                due: np.ndarray, held: np.ndarray, ideal: np.ndarray, vals: np.ndarray,
-                sent: np.ndarray) -> None:  # pragma: no cover (compiled)
-    """A fault-free tick in one call: :func:`sensor_values` then :func:`hold_and_send`."""
-    sensor_values(x, U, q, bias, sigma, noise, noisy, ideal, vals)
-    hold_and_send(vals, fresh, due, held, sent)
 
 
 _load_s = time.perf_counter() - _t0

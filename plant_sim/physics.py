@@ -19,7 +19,7 @@ A control tick is one compiled call (:meth:`Plant.apply_tick`).
 from __future__ import annotations
 
 import math
-from collections.abc import Callable, Sequence
+from collections.abc import Sequence
 from typing import Any
 
 import numpy as np
@@ -42,33 +42,6 @@ def _load_kernels() -> None:
     if kernels is None:
         from plant_sim import kernels as k
         kernels = k
-
-
-def rk4_step(f: Callable[[float, list[float]], Sequence[float]], t: float,
-             x: Sequence[float], dt: float) -> list[float]:
-    """One classical Runge-Kutta step of ``x' = f(t, x)`` from ``t`` to ``t + dt``.
-
-    Works on plain sequences of floats (lists are much faster than 12-element numpy
-    arrays in CPython; the plant takes 16 derivative evaluations per control tick).
-
-    Parameters
-    ----------
-    f : right-hand side, ``f(t, x) -> x'`` (any sequence of the same length as x).
-    t : time at the start of the step (s; whatever origin ``f`` expects).
-    x : state at ``t``.
-    dt : step (s).
-
-    Returns
-    -------
-    The state at ``t + dt`` as a list.
-    """
-    h = 0.5 * dt
-    k1 = f(t, x)
-    k2 = f(t + h, [a + h * b for a, b in zip(x, k1)])
-    k3 = f(t + h, [a + h * b for a, b in zip(x, k2)])
-    k4 = f(t + dt, [a + dt * b for a, b in zip(x, k3)])
-    c = dt / 6.0
-    return [a + c * (b1 + 2.0 * (b2 + b3) + b4) for a, b1, b2, b3, b4 in zip(x, k1, k2, k3, k4)]
 
 
 def validate_command(controls: Sequence[float], af: Airframe) -> tuple[float, float, float, float]:
@@ -121,8 +94,7 @@ class Plant:
 
     The arithmetic runs in :mod:`plant_sim.kernels` (compiled) on one float64 vector
     holding state, motors and inputs (layout ``kernels.S_*``), mixer products included
-    (:func:`plant_sim.kernels.mix_into`).  ``tests/test_plant_kernels.py`` holds it to a
-    pure-Python/numpy RK4 reference within 1e-12 relative.
+    (:func:`plant_sim.kernels.mix_into`): this class owns that memory and reads it out.
     """
 
     def __init__(self, af: Airframe, x0: Sequence[float], dt_s: float,
@@ -242,9 +214,9 @@ class Plant:
         -------
         The new state (12,) as a list (also :attr:`x`).
 
-        Classical RK4 (:func:`rk4_step`'s arithmetic) with the motor thrust of each stage
-        taken from the exact lag solution at the stage's time (compiled:
-        :func:`plant_sim.kernels.plant_steps`).
+        Classical RK4 with the motor thrust of each stage taken from the exact lag solution
+        at the stage's time (compiled: :func:`plant_sim.kernels.plant_steps`, whose
+        docstring has the stages).
         """
         if commands_normalised is not None:
             self.set_command(commands_normalised)

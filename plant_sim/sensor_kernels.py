@@ -1,59 +1,62 @@
-"""Compiled (numba) :meth:`plant_sim.sensors.SensorSuite.measure`, faults included.
+"""Compiled (numba) sensor tick: ideal channels, bias, noise, every fault kind, hold, records.
 
-:func:`sensor_step` is one tick of the sensor suite -- ideal channels, bias, noise, every
-fault kind of :mod:`plant_sim.faults`, the sample-and-hold, and the packing of the three
-records -- callable from inside another ``@njit`` function (``tools/fastloop.py``)::
+This is the plant's one implementation of its sensors and faults.
+:class:`plant_sim.sensors.SensorSuite` (the plant process, :class:`PlantSession`) and the
+compiled engine (``tools/loop_kernel.py``, from inside its own ``@njit`` loop) both call
+:func:`sensor_step`::
 
     mem = sensor_memory(scenario, noise_seed, fault_seed)       # once, at load time
     bits = sensor_step(tick, t_us, x, U, mem, rec, due, active)  # per control tick
 
-Everything that is not per-tick arithmetic is prepared by :func:`sensor_memory` from a real
-:class:`~plant_sim.sensors.SensorSuite` (so the constants, the refresh pattern, the fault
-windows and parameters are *its* values, not a second derivation of them), including every
-random number of the run: the noise blocks of the suite's generator and, per fault, the
-draws of its child stream.  :func:`sensor_step` then does a fixed amount of work per tick
-(at most 23 scalar views per fault) and allocates nothing.
+Per tick (``tick`` counts from 0, ``t_us = tick * tick_us``):
 
-Outputs (``plant_sim.sensors`` layout):
+1. ``vals = ideal(x, U) + bias + sigma * n`` (:func:`plant_sim.kernels.sensor_values`;
+   ``n`` a row of standard normals, raw units of :mod:`shared.channels`);
+2. the refresh pattern of the tick (``tick % cycle``): messages due, channels fresh;
+3. every fault whose window ``[start_us, end_us)`` holds ``t_us``, in file order, each on
+   the output of the previous one (:func:`_apply_fault`; kinds and their effect:
+   :mod:`plant_sim.faults`);
+4. sample-and-hold: ``held[fresh] = vals[fresh]``; ``sent = held`` where the message is due,
+   NaN elsewhere; a *dropped* field outside HIGHRES_IMU (no fields_updated bitmask) is NaN;
+5. the due records in wire frames and units (below).
 
-* ``rec`` (``N_REC``,) float64: ``rec[REC_LPN:+6]`` = LocalPositionNed.x .. vz (NED, m,
-  m/s), ``rec[REC_ATT:+6]`` = Attitude.roll .. yawspeed (FRD w.r.t. NED, rad, rad/s),
-  ``rec[REC_IMU:+13]`` = HighresImu.xacc .. temperature (FRD; m/s^2, rad/s, gauss, hPa, -,
-  m AMSL, degC).  Entries of a message that is not due are NaN.
+:func:`sensor_memory` prepares everything that is not per-tick arithmetic, including every
+random number of the run (the noise rows, and per fault the draws of its child stream:
+:func:`plant_sim.faults.fault_tables`); :func:`sensor_step` then does a fixed amount of work
+per tick and allocates nothing.
+
+Outputs:
+
+* ``rec`` (``N_REC``,) float64 (layout :mod:`shared.records`): ``rec[REC_LPN:+6]`` =
+  LocalPositionNed.x .. vz (NED, m, m/s), ``rec[REC_ATT:+6]`` = Attitude.roll .. yawspeed
+  (FRD w.r.t. NED, rad, rad/s), ``rec[REC_IMU:+13]`` = HighresImu.xacc .. temperature (FRD;
+  m/s^2, rad/s, gauss, hPa, -, m AMSL, degC).  Entries of a message not due are NaN.
 * ``due`` (3,) bool: message ``i`` of :data:`shared.channels.MESSAGES` is sent this tick.
-* ``active`` (``max(1, n_faults)``,) int64: SensorSet.faults_active (1/0 per fault, file
-  order; the single entry of a fault-free scenario stays 0).
-* return value: HighresImu.fields_updated (the bits refreshed this tick; it is what the
-  record would carry, meaningful when ``due[2]``).
-* ``mem.sent`` (23,) float64: SensorSet.sent (raw channels as sent, internal frames, NaN
-  where nothing was sent); ``mem.ideal`` (23,): SensorSet.ideal.
+* ``active`` (``max(1, n_faults)``,) int64: 1/0 per fault (window open, file order).
+* return value: HighresImu.fields_updated (bits of the fields refreshed this tick).
+* ``mem.sent`` (23,): the raw channels as sent (internal frames, NaN where nothing was
+  sent); ``mem.ideal`` (23,): the noise-free, fault-free values.
 
-Agreement with the Python reference (``tests/test_sensor_kernels.py``): every output, for
-every fault kind and view kind, within 1e-12 relative, and the same discrete outputs
-(messages sent, fields_updated, faults_active, NaN where nothing was sent).  The arithmetic is
-a transcription in source order (no ``fastmath``: no reassociation, no FMA contraction);
-the scalar helpers of :mod:`design.conventions` and :func:`plant_sim.sensors.wrap_pi` are
-compiled from their own source, and the ideal channels, bias, noise, hold and the
-magnetometer rotation of the ``psi_mag`` (MAG_HEADING) write-back
-(:func:`plant_sim.kernels.mag_rotate`, which :func:`plant_sim.faults.view_set` calls too)
-are :mod:`plant_sim.kernels` itself: no product goes through a BLAS.
+Wire frames: LOCAL_POSITION_NED north = y, east = x, down = -z (m); vx = v, vy = u,
+vz = -w (m/s).  ATTITUDE roll = phi, pitch = -theta, yaw = wrap(pi/2 - psi) in [-pi, pi)
+(rad), rates FRD.  HIGHRES_IMU abs_pressure = p / 100 (hPa), pressure_alt = ISA altitude
+of p (m AMSL; NaN for p <= 0), diff_pressure 0.
 
-Outside the reference's own domain the two part ways: a pressure <= 0 Pa read through the
-``z_baro`` view (``(p / p0) ** (1 / 5.26)`` of a negative number) is a complex number in
-Python and NaN here; no scenario value reaches it (garbage ranges and ISA pressures are
-positive).
+No ``fastmath`` (no reassociation, no FMA contraction); the scalar helpers of
+:mod:`design.conventions` are compiled from their own source.  A pressure <= 0 Pa read
+through the ``z_baro`` view gives NaN (no scenario value reaches it: garbage ranges and ISA
+pressures are positive).
 
-Random streams: :func:`sensor_memory` spawns from *copies* of the given seed sequences
-(same entropy, spawn key and spawn count), so it does not consume them: the streams are
-those a ``SensorSuite(scenario, noise_seed, fault_seed)`` built from the same objects now
-would draw.  The draws cover ``scenario.n_ticks`` calls with ``t_us = tick * tick_us``;
-calling :func:`sensor_step` more often than that raises ``IndexError``.
+Random streams: :func:`sensor_memory` spawns from *copies* of the given seed sequences (same
+entropy, spawn key and spawn count), so it does not consume them.  The draws cover
+``scenario.n_ticks`` calls with ``t_us = tick * tick_us``; calling :func:`sensor_step` more
+often than that raises ``IndexError``.
 """
 
 from __future__ import annotations
 
 import math
-from typing import TYPE_CHECKING, NamedTuple
+from typing import NamedTuple
 
 import numpy as np
 from numba import njit
@@ -64,63 +67,62 @@ from design.conventions import (
     heading_from_mag,
     pressure_from_altitude,
 )
-from shared.jit_cache import drop_stale, module_files
 from plant_sim import kernels
-from shared.channels import (
-    ALIAS,
-    BARO_ALT,
-    MAG_HEADING,
-    MESSAGES,
-    N_RAW,
-    RAW,
-    RPRESSURE,
+from plant_sim.faults import (
+    FI_DELAY_TICKS,
+    FI_END_US,
+    FI_HAS_VALUE,
+    FI_KIND,
+    FI_MSG,
+    FI_N_CHAN,
+    FI_N_DRAWS,
+    FI_N_VIEWS,
+    FI_OFF_US,
+    FI_PERIOD_US,
+    FI_SLOW_TICKS,
+    FI_START_US,
+    FP_A,
+    FP_B,
+    FP_C,
+    K_BIAS,
+    K_DELAYED,
+    K_DRIFT,
+    K_DROPOUT,
+    K_GARBAGE,
+    K_NOISE,
+    K_SCALE,
+    K_SINUSOID,
+    K_SLOW,
+    K_SPIKES,
+    K_STUCK,
+    V_ALIAS,
+    V_BARO,
+    V_RAW,
+    fault_tables,
 )
-from shared.fault_spec import FAULT_KINDS
 from plant_sim.kernels import Q_BX, Q_BY, Q_BZ, Q_HOME
-from shared.scenario import Scenario
-from plant_sim.sensors import SensorSuite, wrap_pi
+from shared.channels import HIGHRES_IMU, MESSAGES, MSG_INDEX, N_RAW, RAW_CHANNELS, RPRESSURE
+from shared.jit_cache import drop_stale, module_files
 from shared.records import N_REC, REC_ATT, REC_IMU, REC_LPN
+from shared.scenario import Scenario
 
-# sensor_step has plant_sim.kernels' sensor kernels and the design.conventions /
-# plant_sim.sensors functions compiled into its cache: drop it when one of them changed.
-drop_stale(__file__, module_files("plant_sim.kernels", "design.conventions",
-                                  "plant_sim.sensors"))
-
-if TYPE_CHECKING:
-    from plant_sim.faults import _ActiveFault
+# sensor_step has plant_sim.kernels' sensor kernels, the design.conventions helpers and the
+# codes of plant_sim.faults / shared.records compiled into its cache: drop it when one of
+# them changed.
+drop_stale(__file__, module_files("plant_sim.kernels", "design.conventions", "plant_sim.faults",
+                                  "shared.records", "shared.channels"))
 
 _NAN = math.nan
+_TWO_PI = 2.0 * math.pi
 
-# --------------------------------------------------------------------------- codes
-#: View kinds (shared.channels target views).
-V_RAW, V_ALIAS, V_BARO, V_MAG = 0, 1, 2, 3
-_VIEW_CODE = {RAW: V_RAW, ALIAS: V_ALIAS, BARO_ALT: V_BARO, MAG_HEADING: V_MAG}
-
-#: Fault kinds, in plant_sim.faults.FAULT_KINDS order.
-(K_BIAS, K_DRIFT, K_SINUSOID, K_STUCK, K_NOISE, K_SCALE, K_SPIKES, K_GARBAGE, K_DROPOUT,
- K_SLOW, K_DELAYED, K_INTERMITTENT) = range(12)
-_KIND_CODE = {k: i for i, k in enumerate(FAULT_KINDS)}
-assert list(FAULT_KINDS) == ["bias", "drift", "sinusoid", "stuck", "noise", "scale", "spikes",
-                             "garbage", "dropout", "slow", "delayed", "intermittent"]
-
-#: Columns of SensorMemory.f_int (per fault, int64).
-(FI_KIND, FI_START_US, FI_END_US, FI_MSG, FI_SLOW_TICKS, FI_DELAY_TICKS, FI_PERIOD_US,
- FI_OFF_US, FI_N_VIEWS, FI_N_CHAN, FI_HAS_VALUE, FI_N_DRAWS) = range(12)
-N_FI = 12
-#: Columns of SensorMemory.f_par (per fault, float64): the kind's parameters.
-FP_A, FP_B, FP_C = 0, 1, 2      # bias magnitude | drift rate | sinusoid amplitude, freq, phase
-#                                 stuck value | noise sigma | scale factor | spikes prob, mag
-N_FP = 3
 #: Entries of SensorMemory.cfg (int64).
 C_NOISY, C_CYCLE, C_N_HIST, C_N_FAULTS, C_N_ROWS = range(5)
 N_CFG = 5
-#: Entries of SensorMemory.counters (int64): noise rows used (the suite's call count).
+#: Entries of SensorMemory.counters (int64): noise rows used (the tick count).
 CT_NOISE = 0
 N_COUNTERS = 1
-#: Kind parameters stored in f_par columns FP_A, FP_B, FP_C (in that order).
-_PARAM_NAMES = {K_BIAS: ("magnitude",), K_DRIFT: ("rate",),
-                K_SINUSOID: ("amplitude", "frequency_hz", "phase_rad"), K_STUCK: ("value",),
-                K_NOISE: ("sigma",), K_SCALE: ("factor",), K_SPIKES: ("probability", "magnitude")}
+#: Noise rows drawn per call of the noise generator (the stream is drawn block by block).
+NOISE_BLOCK = 1024
 
 
 class SensorMemory(NamedTuple):
@@ -136,14 +138,14 @@ class SensorMemory(NamedTuple):
     q: np.ndarray           # float64 (8,): plant_sim.kernels.sensor_params
     bias: np.ndarray        # float64 (23,): constant bias (raw units)
     sigma: np.ndarray       # float64 (23,): noise 1-sigma (raw units)
-    noise: np.ndarray       # float64 (rows, 23): the suite's standard-normal rows (zeros(1, 23) if noiseless)
+    noise: np.ndarray       # float64 (rows, 23): standard-normal rows (zeros(1, 23) if noiseless)
     pat_msg: np.ndarray     # bool (cycle, 3): messages due at tick % cycle
     pat_fresh: np.ndarray   # bool (cycle, 23): channels refreshed (and their message due)
     pat_bits: np.ndarray    # int64 (cycle,): fields_updated of the fresh channels
     msg_of: np.ndarray      # int64 (23,): message index of each channel
     is_imu: np.ndarray      # bool (23,): channel belongs to HIGHRES_IMU
     imu_bits: np.ndarray    # int64 (23,): HIGHRES_IMU.fields_updated bits of each channel
-    f_int: np.ndarray       # int64 (nf, N_FI): per fault FI_* (times in us, periods in ticks)
+    f_int: np.ndarray       # int64 (nf, N_FI): per fault FI_* (plant_sim.faults)
     f_par: np.ndarray       # float64 (nf, N_FP): per fault FP_* (target units, s, Hz)
     view_kind: np.ndarray   # int64 (nf, 23): V_* of each scalar view of the target
     view_idx: np.ndarray    # int64 (nf, 23): raw channel of each view
@@ -157,8 +159,8 @@ class SensorMemory(NamedTuple):
     frozen_set: np.ndarray  # bool (nf,): the onset values are taken
     hist: np.ndarray        # float64 (n_hist, 23): pre-fault values of the last ticks (ring)
     held: np.ndarray        # float64 (23,): last sent value of every channel
-    sent: np.ndarray        # float64 (23,): SensorSet.sent of the last tick
-    ideal: np.ndarray       # float64 (23,): SensorSet.ideal of the last tick
+    sent: np.ndarray        # float64 (23,): raw channels sent at the last tick
+    ideal: np.ndarray       # float64 (23,): noise-free, fault-free values of the last tick
     # scratch (per tick)
     vals: np.ndarray        # float64 (23,): measured values (truth + bias + noise, then faults)
     fresh: np.ndarray       # bool (23,)
@@ -168,18 +170,28 @@ class SensorMemory(NamedTuple):
 
 
 # --------------------------------------------------------------------------- scalar helpers
-# The reference's own functions, compiled from their source (one definition of each).
+# design.conventions' own functions, compiled from their source (one definition of each).
 _altitude_from_pressure = njit(cache=True)(altitude_from_pressure)
 _pressure_from_altitude = njit(cache=True)(pressure_from_altitude)
 _heading_from_mag = njit(cache=True)(heading_from_mag)
-_wrap_pi = njit(cache=True)(wrap_pi)
+
+
+@njit(cache=True)
+def wrap_pi(a: float) -> float:  # pragma: no cover (compiled)
+    """An angle (rad) wrapped to [-pi, pi): ``(a + pi) mod 2 pi - pi`` (Python's modulo)."""
+    return (a + math.pi) % _TWO_PI - math.pi
 
 
 # --------------------------------------------------------------------------- scalar views
 @njit(cache=True)
 def view_get(kind: int, i: int, sign: float, vals: np.ndarray, q: np.ndarray, theta: float,
              phi: float) -> float:  # pragma: no cover (compiled)
-    """:func:`plant_sim.faults.view_get`: one target scalar (target units) from raw ``vals``.
+    """One target scalar (target units) from the raw values ``vals``.
+
+    raw: ``vals[i]``; alias: ``sign * vals[i]``; z_baro: ISA altitude of ``vals[i]`` (Pa)
+    minus home (m); psi_mag: the tilt-compensated heading (rad, ENU, from east
+    counter-clockwise) of the FRD field ``vals[i:i+3]`` (gauss), levelled with the true
+    ``theta``, ``phi`` (:func:`design.conventions.heading_from_mag`).
 
     ``kind`` a ``V_*`` code, ``i`` its raw channel (mag_x for V_MAG), ``sign`` of an alias;
     ``q`` the sensor constants (home altitude m AMSL, earth field ENU gauss); ``theta``,
@@ -198,7 +210,12 @@ def view_get(kind: int, i: int, sign: float, vals: np.ndarray, q: np.ndarray, th
 @njit(cache=True)
 def view_set(kind: int, i: int, sign: float, vals: np.ndarray, q: np.ndarray, theta: float,
              phi: float, value: float) -> None:  # pragma: no cover (compiled)
-    """:func:`plant_sim.faults.view_set`: write one target scalar back into ``vals``."""
+    """Write one target scalar back into ``vals`` (the inverse of :func:`view_get`).
+
+    z_baro: the ISA pressure of ``value + home`` (Pa); psi_mag: the body field turned about
+    the vertical by the heading change (:func:`plant_sim.kernels.mag_rotate`: tilt, norm
+    and noise kept); a non-finite heading writes itself into the three components.
+    """
     if kind == V_RAW:
         vals[i] = value
     elif kind == V_ALIAS:
@@ -212,7 +229,8 @@ def view_set(kind: int, i: int, sign: float, vals: np.ndarray, q: np.ndarray, th
             vals[i + 2] = value
             return
         delta = value - view_get(kind, i, sign, vals, q, theta, phi)
-        # Level, turn by -delta about the vertical, tilt back (see plant_sim.faults).
+        # Level, turn by -delta about the vertical (the field seen from a vehicle
+        # yawed by +delta), tilt back.
         n0, n1, n2 = kernels.mag_rotate(vals[i], -vals[i + 1], -vals[i + 2], theta, phi,
                                         delta)
         vals[i] = n0
@@ -252,8 +270,12 @@ def _value_fault(fi: np.ndarray, fp: np.ndarray, vk: np.ndarray, vi: np.ndarray,
                  vs: np.ndarray, draws: np.ndarray, draw_pos: np.ndarray, k: int,
                  vals: np.ndarray, q: np.ndarray, t_us: int, theta: float,
                  phi: float) -> None:  # pragma: no cover (compiled)
-    """Value fault ``k`` (bias, drift, sinusoid, stuck at a value, noise, scale, spikes,
-    garbage) on each scalar view of its target, in view order, as the reference handlers.
+    """Value fault ``k`` on each scalar view ``v`` of its target, in view order.
+
+    With ``tau = (t_us - start_us) 1e-6`` s and ``n``, ``h``, ``s``, ``g`` the fault's next
+    draws: bias ``v + a``; drift ``v + a tau``; sinusoid ``v + a sin(2 pi f tau + phase)``;
+    stuck at a value ``a``; noise ``v + sigma n``; scale ``v k``; spikes ``v +/- m`` when
+    ``h < probability`` (``+`` when ``s < 0.5``); garbage ``g`` (uniform in its range).
 
     ``fi``, ``fp``, ``vk``, ``vi``, ``vs``, ``draws``: the fault's rows of SensorMemory.
     One :func:`view_get` / :func:`view_set` call site for all kinds: each is compiled with
@@ -272,7 +294,7 @@ def _value_fault(fi: np.ndarray, fp: np.ndarray, vk: np.ndarray, vi: np.ndarray,
     if kind == K_NOISE or kind == K_GARBAGE:
         p = _take(draw_pos, k, nv, fi[FI_N_DRAWS])
     elif kind == K_SPIKES:
-        # Both numbers every sample, as the reference (the stream ignores the outcome).
+        # Both numbers every sample (the stream does not depend on the outcome).
         p = _take(draw_pos, k, 2 * nv, fi[FI_N_DRAWS])
     for j in range(nv):
         if kind == K_STUCK:
@@ -301,7 +323,12 @@ def _apply_fault(mem: SensorMemory, k: int, tick: int, t_us: int, theta: float,
                  phi: float) -> None:  # pragma: no cover (compiled)
     """Fault ``k`` (active at ``t_us``) on ``mem.vals/fresh/dropped/msg_due``.
 
-    The handlers of :class:`plant_sim.faults.FaultInjector`, one branch per kind.
+    stuck (no value): the target's raw values at onset, frozen; value faults:
+    :func:`_value_fault`; dropout: the message not sent, or the fields not fresh and
+    dropped; slow: not fresh (message not sent) except every ``slow_ticks``-th tick;
+    delayed: the pre-fault values of ``delay_ticks`` ticks ago (the first tick's values
+    stand in before t = 0); intermittent: dropout over the first ``off_us`` of each
+    ``period_us`` since the onset.
     """
     fi = mem.f_int[k]
     kind = fi[FI_KIND]
@@ -348,7 +375,7 @@ def _apply_fault(mem: SensorMemory, k: int, tick: int, t_us: int, theta: float,
 def sensor_step(tick: int, t_us: int, x: np.ndarray, U: np.ndarray, mem: SensorMemory,
                 rec: np.ndarray, due: np.ndarray,
                 active: np.ndarray) -> int:  # pragma: no cover (compiled)
-    """One tick of :meth:`plant_sim.sensors.SensorSuite.measure`, compiled.
+    """One tick of the sensor suite (steps 1-5 of the module docstring).
 
     Parameters
     ----------
@@ -361,7 +388,7 @@ def sensor_step(tick: int, t_us: int, x: np.ndarray, U: np.ndarray, mem: SensorM
     active : (max(1, n_faults),) int64, written: faults_active.
 
     Returns HighresImu.fields_updated of this tick.  Call once per tick, in tick order
-    (the noise rows and fault draws are consumed in call order, as in the reference).
+    (the noise rows and fault draws are consumed in call order).
     """
     cfg = mem.cfg
     noisy = cfg[C_NOISY] != 0
@@ -430,7 +457,7 @@ def sensor_step(tick: int, t_us: int, x: np.ndarray, U: np.ndarray, mem: SensorM
         rec[o + 3], rec[o + 4], rec[o + 5] = s[4], s[3], -s[5]
     if msg_due[1]:
         o = REC_ATT
-        rec[o], rec[o + 1], rec[o + 2] = s[8], -s[7], _wrap_pi(math.pi / 2.0 - s[6])
+        rec[o], rec[o + 1], rec[o + 2] = s[8], -s[7], wrap_pi(math.pi / 2.0 - s[6])
         rec[o + 3], rec[o + 4], rec[o + 5] = s[9], s[10], s[11]
     if msg_due[2]:
         o = REC_IMU
@@ -451,100 +478,66 @@ def _copy_seed(ss: np.random.SeedSequence) -> np.random.SeedSequence:
                                   n_children_spawned=ss.n_children_spawned)
 
 
-def _fault_draws(f: _ActiveFault, kind: int, n_active: int) -> np.ndarray:
-    """All random draws of fault ``f`` over ``n_active`` active ticks, in draw order.
+def refresh_pattern(scenario: Scenario) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """``(pat_msg, pat_fresh, pat_bits)`` over one cycle of the message and channel rates.
 
-    The reference draws per active tick and view ``standard_normal()`` (noise),
-    ``random(2)`` (spikes) or ``uniform(lo, hi)`` (garbage, ``f.ranges`` per view); numpy's
-    bulk calls give the same numbers in the same order (``tests/test_sensor_kernels.py``
-    compares them with the scalar calls).
+    At tick ``k`` message ``m`` is due when ``k % period(m) == 0`` and channel ``c`` is
+    fresh when its own period divides ``k`` *and* its message is due; the pattern repeats
+    every ``lcm`` of the periods (ticks).  ``pat_bits``: the fields_updated bits of the
+    fresh channels.
     """
-    nv = len(f.target.views)
-    if kind == K_NOISE:
-        return f.rng.standard_normal(n_active * nv)
-    if kind == K_SPIKES:
-        return f.rng.random(n_active * nv * 2)
-    if kind == K_GARBAGE:
-        lo = np.array([r[0] for r in f.ranges])
-        hi = np.array([r[1] for r in f.ranges])
-        return f.rng.uniform(lo, hi, (n_active, nv)).reshape(-1)
-    return np.zeros(0)
+    rates = scenario.rates
+    ch_period = [rates.period_ticks(c.rate_key) for c in RAW_CHANNELS]
+    msg_period = [rates.period_ticks(m) for m in MESSAGES]
+    msg_of = [MSG_INDEX[c.message] for c in RAW_CHANNELS]
+    cycle = math.lcm(*ch_period, *msg_period)
+    k = np.arange(cycle)[:, None]
+    pat_msg = k % np.array(msg_period) == 0
+    pat_fresh = (k % np.array(ch_period) == 0) & pat_msg[:, msg_of]
+    bits = np.array([c.imu_bits for c in RAW_CHANNELS], dtype=np.int64)
+    return (np.ascontiguousarray(pat_msg), np.ascontiguousarray(pat_fresh),
+            (pat_fresh * bits).sum(axis=1).astype(np.int64))
 
 
 def sensor_memory(scenario: Scenario, noise_seed: np.random.SeedSequence,
                   fault_seed: np.random.SeedSequence) -> SensorMemory:
     """Memory of :func:`sensor_step` for ``scenario``, with every random draw of the run.
 
-    Built from a :class:`~plant_sim.sensors.SensorSuite` of the same scenario and (copied)
-    seeds: its constants, refresh pattern, fault windows and parameters, its noise generator
-    (``ceil(n_ticks / 1024)`` blocks of ``standard_normal((1024, 23))``, as it draws them)
-    and each fault's child generator (draws for its active ticks
-    ``start_us <= tick * tick_us < end_us``, ``tick < n_ticks``).
+    Noise: ``default_rng(noise_seed)``, ``ceil(n_ticks / NOISE_BLOCK)`` blocks of
+    ``standard_normal((NOISE_BLOCK, 23))`` (row ``k`` is tick ``k``'s); faults:
+    :func:`plant_sim.faults.fault_tables` with the fault seed.  Neither seed is consumed.
     """
-    suite = SensorSuite(scenario, _copy_seed(noise_seed), _copy_seed(fault_seed))
-    n_ticks, tick_us = scenario.n_ticks, scenario.rates.tick_us
-    faults = suite.faults.faults
-    n_faults = len(faults)
-    nf = max(1, n_faults)
-
-    if suite._noisy:
-        n_blocks = -(-n_ticks // suite._BLOCK)
-        noise = np.concatenate([suite.rng.standard_normal((suite._BLOCK, N_RAW))
-                                for _ in range(max(1, n_blocks))])
+    af, rates = scenario.airframe, scenario.rates
+    n_ticks = scenario.n_ticks
+    sigma = np.array([scenario.noise[c.noise_key] for c in RAW_CHANNELS], dtype=float)
+    bias = np.array([scenario.bias.get(c.name, 0.0) for c in RAW_CHANNELS], dtype=float)
+    noisy = bool(np.any(sigma > 0))
+    if noisy:
+        rng = np.random.default_rng(_copy_seed(noise_seed))
+        n_blocks = max(1, -(-n_ticks // NOISE_BLOCK))
+        noise = np.concatenate([rng.standard_normal((NOISE_BLOCK, N_RAW))
+                                for _ in range(n_blocks)])
     else:
         noise = np.zeros((1, N_RAW))
-    cycle = suite._cycle
-    pat_msg = np.array([p[0] for p in suite._pattern], dtype=np.bool_).reshape(cycle, 3)
-    pat_fresh = np.array([p[2] for p in suite._pattern], dtype=np.bool_).reshape(cycle, N_RAW)
-    pat_bits = np.array([p[3] for p in suite._pattern], dtype=np.int64)
-    n_hist = 1 if suite._hist is None else len(suite._hist)
-
-    f_int = np.zeros((nf, N_FI), dtype=np.int64)
-    f_int[:, FI_MSG] = -1
-    f_par = np.zeros((nf, N_FP))
-    view_kind = np.zeros((nf, N_RAW), dtype=np.int64)
-    view_idx = np.zeros((nf, N_RAW), dtype=np.int64)
-    view_sign = np.zeros((nf, N_RAW))
-    chan = np.zeros((nf, N_RAW), dtype=np.int64)
-    t_grid = np.arange(n_ticks, dtype=np.int64) * tick_us
-    draws_of = []
-    for k, f in enumerate(faults):
-        kind, p = _KIND_CODE[f.spec.kind], f.p
-        row = f_int[k]
-        row[FI_KIND], row[FI_START_US], row[FI_END_US] = kind, f.start_us, f.end_us
-        row[FI_MSG] = -1 if f.msg_index is None else f.msg_index
-        row[FI_SLOW_TICKS], row[FI_DELAY_TICKS] = f.slow_period_ticks, f.delay_ticks
-        if kind == K_INTERMITTENT:
-            row[FI_PERIOD_US], row[FI_OFF_US] = f.period_us, f.off_us
-        row[FI_N_VIEWS], row[FI_N_CHAN] = len(f.target.views), len(f.target.channels)
-        for j, name in enumerate(_PARAM_NAMES.get(kind, ())):
-            if p.get(name) is not None:
-                f_par[k, j] = float(p[name])
-        row[FI_HAS_VALUE] = 1 if kind == K_STUCK and p.get("value") is not None else 0
-        for j, (vkind, i, sign) in enumerate(f.target.views):
-            view_kind[k, j], view_idx[k, j], view_sign[k, j] = _VIEW_CODE[vkind], i, sign
-        chan[k, :len(f.target.channels)] = f.target.channels
-        n_active = int(np.count_nonzero((t_grid >= f.start_us) & (t_grid < f.end_us)))
-        d = _fault_draws(f, kind, n_active)
-        row[FI_N_DRAWS] = len(d)
-        draws_of.append(d)
-    draws = np.zeros((nf, max([1] + [len(d) for d in draws_of])))
-    for k, d in enumerate(draws_of):
-        draws[k, :len(d)] = d
+    pat_msg, pat_fresh, pat_bits = refresh_pattern(scenario)
+    ft = fault_tables(scenario.faults, scenario.duration_us, rates.control, n_ticks,
+                      rates.tick_us, _copy_seed(fault_seed))
+    nf = ft.f_int.shape[0]
+    n_hist = ft.max_delay_ticks + 1
 
     cfg = np.zeros(N_CFG, dtype=np.int64)
-    cfg[C_NOISY], cfg[C_CYCLE], cfg[C_N_HIST] = int(suite._noisy), cycle, n_hist
-    cfg[C_N_FAULTS], cfg[C_N_ROWS] = n_faults, len(noise)
-
-    def vec(a: np.ndarray, dtype: type = np.float64) -> np.ndarray:
-        return np.ascontiguousarray(a, dtype=dtype)
-
+    cfg[C_NOISY], cfg[C_CYCLE], cfg[C_N_HIST] = int(noisy), len(pat_bits), n_hist
+    cfg[C_N_FAULTS], cfg[C_N_ROWS] = len(scenario.faults), len(noise)
     return SensorMemory(
-        cfg=cfg, q=vec(suite._q), bias=vec(suite.bias), sigma=vec(suite.sigma),
-        noise=vec(noise), pat_msg=pat_msg, pat_fresh=pat_fresh, pat_bits=pat_bits,
-        msg_of=vec(suite.msg_of, np.int64), is_imu=vec(suite.is_imu, np.bool_),
-        imu_bits=vec(suite.bits, np.int64), f_int=f_int, f_par=f_par, view_kind=view_kind,
-        view_idx=view_idx, view_sign=view_sign, chan=chan, draws=draws,
+        cfg=cfg,
+        q=kernels.sensor_params(af, scenario.earth_field_enu_gauss, scenario.home_alt_m),
+        bias=bias, sigma=sigma, noise=np.ascontiguousarray(noise), pat_msg=pat_msg,
+        pat_fresh=pat_fresh, pat_bits=pat_bits,
+        msg_of=np.array([MSG_INDEX[c.message] for c in RAW_CHANNELS], dtype=np.int64),
+        is_imu=np.array([c.message == HIGHRES_IMU for c in RAW_CHANNELS], dtype=np.bool_),
+        imu_bits=np.array([c.imu_bits for c in RAW_CHANNELS], dtype=np.int64),
+        f_int=ft.f_int, f_par=ft.f_par, view_kind=ft.view_kind, view_idx=ft.view_idx,
+        view_sign=ft.view_sign, chan=ft.chan, draws=ft.draws,
         counters=np.zeros(N_COUNTERS, dtype=np.int64), draw_pos=np.zeros(nf, dtype=np.int64),
         frozen=np.zeros((nf, N_RAW)), frozen_set=np.zeros(nf, dtype=np.bool_),
         hist=np.zeros((n_hist, N_RAW)), held=np.full(N_RAW, _NAN), sent=np.full(N_RAW, _NAN),
@@ -553,16 +546,6 @@ def sensor_memory(scenario: Scenario, noise_seed: np.random.SeedSequence,
         msg_due=np.zeros(len(MESSAGES), dtype=np.bool_))
 
 
-def measure(mem: SensorMemory, tick: int, t_us: int, x: np.ndarray,
-            U: np.ndarray) -> tuple[np.ndarray, np.ndarray, int, np.ndarray]:
-    """Python convenience around :func:`sensor_step`: ``(rec, due, fields_updated, active)``.
-
-    ``x`` (12,) true state ENU/FLU SI and ``U`` (4,) input (N, N m) are copied to
-    C-contiguous float64; the outputs are fresh arrays (``mem.sent`` holds SensorSet.sent).
-    """
-    rec = np.empty(N_REC)
-    due = np.zeros(len(MESSAGES), dtype=np.bool_)
-    active = np.zeros(max(1, int(mem.cfg[C_N_FAULTS])), dtype=np.int64)
-    bits = sensor_step(int(tick), int(t_us), np.ascontiguousarray(x, dtype=np.float64),
-                       np.ascontiguousarray(U, dtype=np.float64), mem, rec, due, active)
-    return rec, due, int(bits), active
+def scratch_copy(mem: SensorMemory) -> SensorMemory:
+    """A copy of ``mem`` (every array copied): for a warm-up call that must not advance it."""
+    return SensorMemory(*[a.copy() for a in mem])

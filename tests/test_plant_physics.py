@@ -1,7 +1,9 @@
-"""Physics of the plant: RK4, hover, free fall, torque signs, motors, disturbance, frames."""
+"""Physics of the plant by known answers: RK4 order, hover, free fall, torque signs, motors,
+disturbance, frames."""
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import numpy as np
@@ -33,7 +35,6 @@ from plant_sim.physics import (
     DisturbanceGenerator,
     Plant,
     hover_command,
-    rk4_step,
     validate_command,
 )
 from shared.scenario import DisturbanceSpec, parse_scenario
@@ -44,11 +45,29 @@ PAPER = load_airframe("paper")
 SMALL = load_airframe("small_quad")
 
 
-def test_rk4_is_fourth_order() -> None:
-    # x' = -x: the one-step error of RK4 is O(dt^5).
-    f = lambda t, x: [-v for v in x]
-    err = [abs(rk4_step(f, 0.0, [1.0], dt)[0] - math.exp(-dt)) for dt in (0.1, 0.05)]
-    assert 25 < err[0] / err[1] < 40   # ~2^5 = 32
+def _drag_decay_error(dt: float, t_end: float = 1.0) -> float:
+    """|x(t_end) - exact| of the compiled plant on ``u' = -k u``, ``x' = u`` (level hover).
+
+    An airframe with linear drag ``k = kx / m = 2 /s`` (no lag), at hover thrust and level,
+    starting with u = 1 m/s: ``u(t) = exp(-k t)``, ``x(t) = (1 - exp(-k t)) / k``.
+    """
+    k = 2.0
+    af = dataclasses.replace(PAPER, linear_drag_N_s_m=(k * PAPER.mass_kg, 0.0, 0.0))
+    x0 = np.zeros(12)
+    x0[IU] = 1.0
+    p = Plant(af, x0, dt)
+    p.set_command(hover_command(af))
+    for _ in range(round(t_end / dt)):
+        p.step()
+    return abs(p.x[IX] - (1.0 - math.exp(-k * t_end)) / k)
+
+
+def test_rk4_global_error_is_fourth_order() -> None:
+    # Halving dt divides the global error of RK4 by 2^4 = 16 (to within 10 % here).
+    e = [_drag_decay_error(dt) for dt in (0.1, 0.05, 0.025)]
+    assert e[0] > 1e-8      # far above rounding
+    for a, b in zip(e, e[1:]):
+        assert 16 * 0.9 < a / b < 16 * 1.1, e
 
 
 def test_frame_conversions_round_trip() -> None:

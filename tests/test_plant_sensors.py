@@ -139,10 +139,10 @@ def test_fields_updated_is_honest_for_slower_mag_and_baro() -> None:
     assert seen[1][0].xmag == seen[0][0].xmag and seen[5][0].xmag != seen[4][0].xmag
 
 
-def test_compiled_fault_free_and_fault_paths_agree() -> None:
-    # A scenario with a delayed fault takes the longer path (history kept every tick, faults
-    # in Python); outside its window, and on other channels inside it, everything sent must
-    # be bit-identical to the one-call fault-free path (noise streams do not depend on faults).
+def test_noise_streams_do_not_depend_on_the_faults() -> None:
+    # The same seed with and without a fault: outside its window, and on other channels
+    # inside it, everything sent is bit-identical (the noise and the faults draw from
+    # independent streams), and the faulty channel differs inside the window.
     fault = ('[[fault]]\nsensor = "x"\nkind = "delayed"\nstart_s = 0.2\nend_s = 0.3\n'
              'delay_s = 0.008\n')
     runs = []
