@@ -26,3 +26,22 @@ def paper_gains_path(tmp_path_factory) -> Path:
 def paper_gains(paper_gains_path) -> gains_io.Gains:
     """A fresh copy of the paper gains (tests may modify it)."""
     return gains_io.load(paper_gains_path)
+
+
+@pytest.fixture(scope="session")
+def compiled_kernels(paper_gains_path):
+    """Every kernel of plant_sim and companion compiled (or loaded) once, in this process.
+
+    The processes a test starts then load them from numba's cache instead of compiling
+    them side by side while a peer waits (``tools.compile``).
+    """
+    from tools.compile import compile_all
+
+    return compile_all(paper_gains_path)
+
+
+@pytest.fixture(autouse=True)
+def _kernels_before_processes(request):
+    """Integration tests (they start processes) run after :func:`compiled_kernels`."""
+    if request.node.get_closest_marker("integration") is not None:
+        request.getfixturevalue("compiled_kernels")

@@ -1,4 +1,4 @@
-"""tools.inprocess and tools.bench: the in-process loop is the two-process rig, the figures."""
+"""tools.inprocess and tools.bench: the in-process engine is the two-process rig, the figures."""
 
 from __future__ import annotations
 
@@ -25,18 +25,8 @@ def _scenario(name: str, duration_s: float):
     return load_scenario(name).with_overrides(duration_s=duration_s)
 
 
-def test_wire_and_direct_modes_agree(gains) -> None:
-    sc = _scenario("paper", 1.0)
-    a = run_scenario(sc, gains, wire=True)
-    b = run_scenario(sc, gains, wire=False)
-    assert a.ticks == b.ticks == 250
-    assert a.state == b.state and a.source == b.source
-    # Direct mode skips the wire's float32 rounding of every field (sensors and command).
-    np.testing.assert_allclose(a.position, b.position, rtol=0, atol=1e-5)
-    assert a.finite and not a.rejected and a.clamped == 0
-
-
 def test_core_factory_gives_independent_cores(gains) -> None:
+    """Cores of one factory (one calibration, copied) run as a self-calibrated core does."""
     f = CoreFactory(gains)
     sc = _scenario("paper", 1.0)
     x0 = np.asarray(sc.initial_estimate, dtype=float)
@@ -78,33 +68,35 @@ def test_inprocess_equals_two_process_lockstep(tmp_path: Path, paper_gains_path:
 
 
 def test_bench_inprocess_figures(paper_gains_path: Path) -> None:
-    out = bench.bench_inprocess(paper_gains_path, steps=250)
-    s = out["step_compute_us"]
-    assert s["n"] == 250 and 0 < s["median"] <= s["p99"] <= s["max"]
-    assert out["step_compute_cpu_us"]["n"] == 250
+    out = bench.bench_inprocess(paper_gains_path, steps=250, repeat=2)
     x = out["inprocess_x_real_time"]
-    assert x["sim_s"] == pytest.approx(1.0) and x["median"] > 0
+    assert x["sim_s"] == pytest.approx(1.0) and x["ticks"] == 250 and x["median"] > 0
+    assert len(x["runs_s"]) == 2 and x["deterministic"]
 
 
 def test_bench_targets_and_table() -> None:
-    figs = {"step_compute_us": {"median": 100.0, "p99": 250.0},
-            "loopback_latency_ms": {"median": 0.6, "p99": 1.0},
-            "lockstep_x_real_time": {"median": 12.0, "p99": None},
-            "inprocess_x_real_time": {"median": 5.0, "p99": None}}
+    figs = {"companion_compute_us": {"median": 10.0, "p99": 25.0},
+            "loopback_latency_ms": {"median": 0.2, "p99": 0.4},
+            "lockstep_x_real_time": {"median": 31.0, "p99": None},
+            "inprocess_x_real_time": {"median": 5.0, "p99": None},
+            "cold_start_s": {"median": 31.0, "p99": None}}
     met = bench.judge(figs)
-    assert met == {"step_compute_us": True, "loopback_latency_ms": False,
+    assert met == {"companion_compute_us": True, "loopback_latency_ms": False,
                    "loopback_latency_ms.p99": True, "lockstep_x_real_time": True,
-                   "inprocess_x_real_time": False}
+                   "inprocess_x_real_time": False, "cold_start_s": False,
+                   "companion_start_s": None, "plant_start_s": None}
     t = bench.table(figs)
-    assert "step_compute_us" in t and "NO" in t and "yes" in t
+    assert "companion_compute_us" in t and "NO" in t and "yes" in t
+    assert "plant_start_s" not in t          # a figure not measured is not printed
     assert bench.dist([1.0, float("nan"), 3.0])["n"] == 2
 
 
 def test_bench_cli_json(paper_gains_path: Path, capsys) -> None:
     assert bench.main(["--gains", str(paper_gains_path), "--skip-design", "--skip-processes",
-                       "--steps", "250", "--json"]) == 0
+                       "--skip-start", "--steps", "250", "--json"]) == 0
     res = json.loads(capsys.readouterr().out)
-    assert {"step_compute_us", "inprocess_x_real_time", "targets_met"} <= set(res)
+    assert {"inprocess_x_real_time", "targets_met"} <= set(res)
+    assert "cold_start_s" not in res and "lockstep_x_real_time" not in res
 
 
 @pytest.mark.integration
@@ -115,12 +107,18 @@ def test_bench_process_figures_small(paper_gains_path: Path) -> None:
     ls = bench.bench_lockstep(paper_gains_path, zenoh=False, duration_s=2.0)
     x = ls["lockstep_x_real_time"]
     assert x["ticks"] == 500 and x["median"] > 0 and math.isfinite(x["median"])
+    c = ls["companion_compute_us"]
+    assert 0 < c["median"] <= c["p99"]
+    st = bench.bench_process_start(paper_gains_path, zenoh=False)
+    assert 0 < st["companion_start_s"]["median"] < 60
+    assert 0 < st["plant_start_s"]["median"] < 60
 
 
 def test_help() -> None:
     import subprocess
     import sys
-    for mod in ("tools.bench", "tools.inprocess", "tools.campaign"):
+    for mod in ("tools.bench", "tools.inprocess", "tools.fastloop", "tools.campaign",
+                "tools.compile"):
         r = subprocess.run([sys.executable, "-m", mod, "--help"], cwd=bench.REPO_ROOT,
                            capture_output=True, text=True, timeout=60)
         assert r.returncode == 0 and "usage" in r.stdout, (mod, r.stderr)

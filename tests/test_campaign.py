@@ -90,17 +90,14 @@ def test_local_pool(local_rows) -> None:
     assert fault["detected"] and fault["correct"], fault["changes"]
 
 
-def test_compiled_and_python_engines_score_alike(small_tasks, local_rows,
-                                                paper_gains_path) -> None:
-    """The default (compiled) engine's rows equal the Python loop's, timing aside."""
-    assert {r["engine"] for r in local_rows} == {"compiled"}
-    rows = campaign.run_local(small_tasks, str(paper_gains_path), workers=1, engine="python")
-    assert {r["engine"] for r in rows} == {"python"}
-    skip = {"wall_s", "engine"}
+def test_pool_and_serial_runs_give_the_same_rows(small_tasks, local_rows,
+                                                 paper_gains_path) -> None:
+    """A run's row does not depend on where it ran (pool of 2, or in this process)."""
+    rows = campaign.run_local(small_tasks, str(paper_gains_path), workers=1)
     key = lambda r: (r["fault_free"], r["seed"])  # noqa: E731
     for a, b in zip(sorted(rows, key=key), sorted(local_rows, key=key)):
-        assert {k: v for k, v in a.items() if k not in skip} == \
-            {k: v for k, v in b.items() if k not in skip}
+        assert {k: v for k, v in a.items() if k != "wall_s"} == \
+            {k: v for k, v in b.items() if k != "wall_s"}
 
 
 def test_dask_local_cluster_same_results(small_tasks, local_rows, paper_gains_path) -> None:

@@ -1,40 +1,38 @@
-"""Benchmarks of the rig, one table: design, companion step, loopback latency, throughput.
+"""Benchmarks of the rig, one table: design, throughput, companion compute, latency, start.
 
 ``python -m tools.bench [--gains GAINS] [--steps 20000] [--latency-ticks 5000] [--json]``
 
-Figures (median and p99 where a distribution exists; targets of issue 6):
+Figures (median and p99 where a distribution exists; targets of issue 12):
 
-* ``design_<lmi>`` — wall seconds of every LMI (and ``total_solve`` / ``total_wall``) with
+* ``design_<lmi>`` -- wall seconds of every LMI (and ``total_solve`` / ``total_wall``) with
   clarabel and SCS side by side: :func:`tools.bench_design.measure` (``--design-repeat``,
   ``--skip-design``).  No target.
-* ``step_compute_us`` — ``companion.app.Core.step`` + ``Core.propagate`` (observer bank,
-  decision, FTC selector, tracker) per control step, measured in process by
-  :mod:`tools.inprocess` over ``--steps`` steps of the ``paper`` scenario (extended past
-  50 s when more steps are asked for).  Target p99 <= 300 us.
-* ``loopback_latency_ms`` — from sending a sensor set (one datagram, as ``plant_sim.link``
+* ``lockstep_x_real_time`` -- the two-process run (real ``python -m plant_sim`` + real
+  ``python -m companion``, lockstep, the ``paper`` scenario, Zenoh on unless
+  ``--no-zenoh``): the plant's ``link_stats.json`` ``ticks_per_s`` times the tick period.
+  Target >= 30x.
+* ``companion_compute_us`` -- the companion's own compute time per measurement set in that
+  run (``companion_summary.json`` ``loop_timing``: assembly to command, per set).  Target
+  p99 <= 30 us.
+* ``loopback_latency_ms`` -- from sending a sensor set (one datagram, as ``plant_sim.link``
   builds it) to receiving the ``HIL_ACTUATOR_CONTROLS`` answering its time stamp, over UDP
   loopback, against a real ``python -m companion`` process in lockstep.  The plant side is
-  a harness in this process (:class:`PlantHarness`: a ``PlantSession`` + the plant's
-  encoder + a UDP socket), because ``plant_sim`` does not log per-tick latency; the stamp
-  is taken right before ``sendto`` and right after the answer's ``recvfrom`` (before it is
-  parsed).  The first 250 ticks (start-up, calibration) are excluded.  Targets median
-  <= 0.5 ms, p99 <= 2 ms.
-* ``lockstep_x_real_time`` — the two-process run (real ``python -m plant_sim`` + real
-  ``python -m companion``, lockstep, the ``paper`` scenario): the plant's
-  ``link_stats.json`` ``ticks_per_s`` (from tick 0 to the end) times the tick period.
-  Target >= 10x.
-* ``inprocess_x_real_time`` — the ``paper`` scenario through the compiled in-process engine
-  :mod:`tools.fastloop` (plant, sensors, faults, float32 wire, assembly and companion core
-  in one compiled loop; the diagnoses of :mod:`tools.inprocess`), pinned to
-  one CPU (``os.sched_setaffinity``): simulated seconds per wall second, best of
-  ``--inprocess-repeat`` runs after a warm-up, the per-run set-up (random draws, memories)
-  included.  Target >= 200x.  ``inprocess_python_x_real_time`` /
-  ``inprocess_direct_x_real_time``: the Python loop of :mod:`tools.inprocess` with and
-  without the MAVLink byte layer, for comparison (no target).
+  a harness in this process (:class:`PlantHarness`); the stamp is taken right before
+  ``sendto`` and right after the answer's ``recvfrom``.  The first 250 ticks are excluded.
+  Targets median <= 0.15 ms, p99 <= 0.5 ms.
+* ``inprocess_x_real_time`` -- the ``paper`` scenario (extended or cut to ``--steps``
+  ticks) through the in-process engine :mod:`tools.inprocess`, pinned to one CPU
+  (``os.sched_setaffinity``): simulated seconds per wall second, best of
+  ``--inprocess-repeat`` runs after a warm-up, the per-run set-up included.  Target >= 600x.
+* ``cold_start_s`` -- :func:`tools.compile.compile_all` in a fresh copy of the packages
+  (no ``__pycache__``: every kernel compiled from an empty cache), one process.  Target
+  <= 30 s.  ``warm_compile_s``: the same call again (every kernel loaded from the cache).
+* ``companion_start_s`` / ``plant_start_s`` -- warm start of either process: from
+  ``Popen`` to its first datagram (the companion's HEARTBEAT; the plant's first sensor set
+  after it hears a HEARTBEAT).  Target <= 2 s.  ``--skip-start`` skips these three.
 
-The companion process runs as the SITL runner runs it (Zenoh on, loopback defaults, logs
-written) unless ``--no-zenoh``.  Process helpers (:func:`start_group`, :func:`stop_group`,
-:func:`companion_command`, :func:`plant_command`) are shared with the reliability tests.
+Process helpers (:func:`start_group`, :func:`stop_group`, :func:`companion_command`,
+:func:`plant_command`) are shared with the reliability tests.
 """
 
 from __future__ import annotations
@@ -63,13 +61,16 @@ log = logging.getLogger(__name__)
 
 REPO_ROOT = Path(__file__).resolve().parent.parent
 
-#: Targets of issue 6 (figure -> (statistic, comparison, value)).
+#: Targets of issue 12 (figure -> (statistic, comparison, value)).
 TARGETS: dict[str, tuple[str, str, float]] = {
-    "step_compute_us": ("p99", "<=", 300.0),
-    "loopback_latency_ms": ("median", "<=", 0.5),
-    "loopback_latency_ms.p99": ("p99", "<=", 2.0),
-    "lockstep_x_real_time": ("median", ">=", 10.0),
-    "inprocess_x_real_time": ("median", ">=", 200.0),
+    "lockstep_x_real_time": ("median", ">=", 30.0),
+    "companion_compute_us": ("p99", "<=", 30.0),
+    "loopback_latency_ms": ("median", "<=", 0.15),
+    "loopback_latency_ms.p99": ("p99", "<=", 0.5),
+    "inprocess_x_real_time": ("median", ">=", 600.0),
+    "cold_start_s": ("median", "<=", 30.0),
+    "companion_start_s": ("median", "<=", 2.0),
+    "plant_start_s": ("median", "<=", 2.0),
 }
 
 
@@ -179,22 +180,18 @@ def judge(figures: dict[str, Any]) -> dict[str, bool | None]:
 # =========================================================================== in process
 def bench_inprocess(gains_path: Path, steps: int, scenario: str = "paper",
                     pin_cpu: bool = True, repeat: int = 3) -> dict[str, Any]:
-    """Step compute (us per step) and in-process throughput (x real time) on one CPU.
+    """In-process throughput (x real time) of :mod:`tools.inprocess` on one CPU.
 
-    The throughput figure is the compiled engine (:mod:`tools.fastloop`, best of
-    ``repeat`` runs after one warm-up that loads or compiles it); the Python loop
-    (:mod:`tools.inprocess`, wire and direct modes) gives the per-step compute times and
-    its own throughput figures for comparison.
+    Best of ``repeat`` runs after one short run that loads (or compiles) the loop; every
+    run must give the same diagnoses and trajectory (``deterministic``).
     """
     from design.gains import load as load_gains
     from shared.scenario import load_scenario
-    from tools.fastloop import FastLoop
     from tools.inprocess import CoreFactory, InProcessLoop
 
     gains = load_gains(gains_path)
     base = load_scenario(scenario)
-    # The scenario's own duration, or longer/shorter to give ``steps`` steps (the faults and
-    # the reference schedule keep their times).
+    # ``steps`` ticks of the scenario (the faults and the reference keep their times).
     sc = base.with_overrides(duration_s=round(steps * base.rates.tick_us * 1e-6, 6))
     x0 = np.asarray(sc.initial_estimate, dtype=float)
     affinity = None
@@ -203,46 +200,133 @@ def bench_inprocess(gains_path: Path, steps: int, scenario: str = "paper",
         os.sched_setaffinity(0, {min(affinity)})
     try:
         factory = CoreFactory(gains)
-        prev = logging.getLogger("companion").level
-        logging.getLogger("companion").setLevel(logging.ERROR)  # the clamp warnings
-        try:
-            res = InProcessLoop(sc, gains, factory(x0, True), wire=True, record=False).run()
-            # The same run without the MAVLink byte layer (tools.inprocess wire=False): how
-            # much of a tick the encode/parse of the datagrams costs.
-            direct = InProcessLoop(sc, gains, factory(x0, True), wire=False,
-                                   record=False).run()
-            t0 = time.perf_counter()
-            FastLoop(sc, gains, factory(x0, True)).run(max_ticks=10)   # load / compile
-            load_s = time.perf_counter() - t0
-            fast = [FastLoop(sc, gains, factory(x0, True)).run() for _ in range(max(repeat, 1))]
-        finally:
-            logging.getLogger("companion").setLevel(prev)
+        t0 = time.perf_counter()
+        InProcessLoop(sc, gains, factory(x0, True)).run(max_ticks=10)   # load / compile
+        load_s = time.perf_counter() - t0
+        runs = [InProcessLoop(sc, gains, factory(x0, True)).run() for _ in range(max(repeat, 1))]
     finally:
         if affinity is not None:
             os.sched_setaffinity(0, affinity)
-    same = all(f.state == res.state and f.source == res.source
-               and np.array_equal(f.position, fast[0].position) for f in fast)
-    best = min(fast, key=lambda f: f.wall_s)
-    one_cpu = affinity is not None
-    step = dist(res.compute_us)
-    return {"step_compute_us": {**step, "scenario": sc.name, "steps": res.ticks},
-            "step_compute_cpu_us": {**dist(res.compute_cpu_us), "clock": "thread CPU time"},
-            "inprocess_x_real_time": {"median": best.speed, "p99": None, "sim_s": best.sim_s,
-                                      "wall_s": best.wall_s, "one_cpu": one_cpu,
-                                      "scenario": sc.name, "engine": "tools.fastloop",
-                                      "runs_s": [round(f.wall_s, 4) for f in fast],
-                                      "load_s": round(load_s, 2),
-                                      "same_diagnoses_as_python_loop": same},
-            "inprocess_python_x_real_time": {"median": res.speed, "p99": None,
-                                             "sim_s": res.sim_s, "wall_s": res.wall_s,
-                                             "one_cpu": one_cpu, "scenario": sc.name,
-                                             "engine": "tools.inprocess (wire)"},
-            "inprocess_direct_x_real_time": {"median": direct.speed, "p99": None,
-                                             "sim_s": direct.sim_s, "wall_s": direct.wall_s,
-                                             "one_cpu": one_cpu, "scenario": sc.name,
-                                             "engine": "tools.inprocess (direct)"},
-            "_inprocess_notes": {"clamped_commands": res.clamped, "rejected": res.rejected,
-                                 "estimates_finite": res.finite}}
+    same = all(r.state == runs[0].state and np.array_equal(r.position, runs[0].position)
+               for r in runs)
+    best = min(runs, key=lambda r: r.wall_s)
+    return {"inprocess_x_real_time": {"median": best.speed, "p99": None, "sim_s": best.sim_s,
+                                      "wall_s": best.wall_s, "one_cpu": affinity is not None,
+                                      "scenario": sc.name, "ticks": best.ticks,
+                                      "runs_s": [round(r.wall_s, 4) for r in runs],
+                                      "load_s": round(load_s, 2), "deterministic": same}}
+
+
+# =========================================================================== start-up
+#: The packages a fresh copy of the tree needs to run tools.compile.
+_PACKAGES = ("design", "shared", "plant_sim", "companion", "tools")
+
+
+def bench_cold_start(gains_path: Path) -> dict[str, Any]:
+    """:func:`tools.compile.compile_all` in a fresh copy of the packages, twice.
+
+    The copy has no ``__pycache__`` (numba's cache lives there), so the first call compiles
+    every kernel from an empty cache; the second loads them.  Both in a new process
+    (``python -m tools.compile`` run from the copy, which it imports first).
+    """
+    import shutil
+
+    with tempfile.TemporaryDirectory(prefix="bench-cold-") as tmp:
+        root = Path(tmp)
+        for pkg in _PACKAGES:
+            shutil.copytree(REPO_ROOT / pkg, root / pkg,
+                            ignore=shutil.ignore_patterns("__pycache__"))
+        env = _env()
+        env["PYTHONPATH"] = str(root)
+        env.pop("NUMBA_CACHE_DIR", None)
+        out = []
+        for _ in range(2):
+            t0 = time.perf_counter()
+            r = subprocess.run([sys.executable, "-m", "tools.compile", "--gains",
+                                str(gains_path.resolve()), "--json"], cwd=root, env=env,
+                               capture_output=True, text=True, timeout=900, check=False)
+            wall = time.perf_counter() - t0
+            if r.returncode != 0:
+                raise RuntimeError("python -m tools.compile failed: " + r.stderr[-2000:])
+            out.append({**json.loads(r.stdout), "process_wall_s": round(wall, 3)})
+    cold, warm = out
+    return {"cold_start_s": {"median": cold["process_wall_s"], "p99": None, **cold},
+            "warm_compile_s": {"median": warm["process_wall_s"], "p99": None, **warm}}
+
+
+def _first_datagram(sock: socket.socket, timeout_s: float, poke: Any = None,
+                    min_len: int = 0) -> bytes | None:
+    """The first datagram of at least ``min_len`` bytes on ``sock`` within ``timeout_s``
+    (``poke()`` every 50 ms)."""
+    t_end = time.monotonic() + timeout_s
+    while time.monotonic() < t_end:
+        if poke is not None:
+            poke()
+        r, _, _ = select.select([sock], [], [], 0.05)
+        if r:
+            data, _ = sock.recvfrom(65535)
+            if len(data) >= min_len:
+                return data
+    return None
+
+
+#: Bytes of an unsigned MAVLink 2 HEARTBEAT datagram (12 header + CRC, 9 payload).
+_HEARTBEAT_LEN = 21
+
+
+def bench_process_start(gains_path: Path, scenario: str = "paper",
+                        zenoh: bool = True) -> dict[str, Any]:
+    """Warm start of each process: ``Popen`` to its first datagram (s).
+
+    Companion: its first HEARTBEAT to a socket playing the plant (it sends it once it is
+    ready to step).  Plant: its first sensor set (a datagram longer than a lone HEARTBEAT)
+    after a socket playing the companion starts sending it HEARTBEATs (the plant in
+    lockstep sends set 0 when it hears a peer).  The kernels are compiled first (:mod:`tools.compile`),
+    so this is a start from a warm cache.
+    """
+    from companion.link import new_mavlink
+    from tools.compile import compile_all
+
+    compile_all(gains_path)
+    out: dict[str, Any] = {}
+    with tempfile.TemporaryDirectory(prefix="bench-start-") as tmp, process_groups() as procs:
+        d = Path(tmp)
+        port = free_udp_port()
+        sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        sock.bind(("127.0.0.1", port))
+        try:
+            extra = ["--exit-after-silence-s", "1", "--max-duration-s", "30",
+                     "--log-dir", str(d / "comp"), "--log-level", "warning"]
+            if not zenoh:
+                extra.append("--no-zenoh")
+            t0 = time.perf_counter()
+            procs.append(start_group(companion_command(gains_path, scenario, port, *extra),
+                                     d / "companion.log"))
+            got = _first_datagram(sock, 60.0)
+            if got is None:
+                raise RuntimeError("no HEARTBEAT from the companion within 60 s")
+            out["companion_start_s"] = {"median": time.perf_counter() - t0, "p99": None,
+                                        "zenoh": zenoh}
+        finally:
+            sock.close()
+        stop_group(procs.pop())
+        port = free_udp_port()
+        t0 = time.perf_counter()
+        procs.append(start_group(plant_command(scenario, port, "--lockstep", "--duration-s",
+                                               "1", "--log-dir", str(d / "plant"),
+                                               "--peer-timeout-s", "30"), d / "plant.log"))
+        mav = new_mavlink(None, 255, 190)
+        hb = mav.heartbeat_encode(6, 8, 0, 0, 4).pack(mav)   # GCS, invalid autopilot, active
+        sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        try:
+            got = _first_datagram(sock, 60.0, lambda: sock.sendto(hb, ("127.0.0.1", port)),
+                                  min_len=_HEARTBEAT_LEN + 1)
+            if got is None:
+                raise RuntimeError("no datagram from the plant within 60 s")
+            out["plant_start_s"] = {"median": time.perf_counter() - t0, "p99": None}
+        finally:
+            sock.close()
+    return out
 
 
 # =========================================================================== loopback
@@ -389,12 +473,17 @@ def bench_lockstep(gains_path: Path, scenario: str = "paper", zenoh: bool = True
     tps = float(stats["ticks_per_s"])
     x = tps * sc.rates.tick_us * 1e-6
     lt = summary.get("loop_timing", {})
+
+    def us(key: str) -> float | None:
+        v = lt.get(key)
+        return None if v is None else float(v) * 1e3
+
     return {"lockstep_x_real_time": {"median": x, "p99": None, "ticks_per_s": tps,
                                      "ticks": stats.get("ticks_done"),
-                                     "wall_s": stats.get("wall_time_s"), "zenoh": zenoh,
-                                     "companion_compute_median_ms": lt.get("compute_median_ms"),
-                                     "companion_compute_p99_ms": lt.get("compute_p99_ms"),
-                                     "companion_step_p99_ms": lt.get("step_p99_ms")}}
+                                     "wall_s": stats.get("wall_time_s"), "zenoh": zenoh},
+            "companion_compute_us": {"median": us("compute_median_ms"),
+                                     "p99": us("compute_p99_ms"), "n": lt.get("steps"),
+                                     "zenoh": zenoh, "source": "companion_summary.json"}}
 
 
 def bench_design(airframe: str, repeat: int) -> dict[str, Any]:
@@ -430,15 +519,16 @@ def table(res: dict[str, Any]) -> str:
                          "-", "-"))
         rows.append(("design certified (clarabel | SCS)", "", f"{_f(d['CLARABEL'].get('certified'))}"
                      f" | {_f(d.get('SCS', {}).get('certified'))}", "", "", ""))
-    specs = [("step_compute_us", "us", "p99 <= 300", met.get("step_compute_us")),
-             ("step_compute_cpu_us", "us", "(CPU time)", None),
-             ("loopback_latency_ms", "ms", "med <= 0.5, p99 <= 2",
-              None if met.get("loopback_latency_ms") is None
-              else bool(met["loopback_latency_ms"] and met.get("loopback_latency_ms.p99"))),
-             ("lockstep_x_real_time", "x", ">= 10", met.get("lockstep_x_real_time")),
-             ("inprocess_x_real_time", "x", ">= 200", met.get("inprocess_x_real_time")),
-             ("inprocess_python_x_real_time", "x", "(Python loop)", None),
-             ("inprocess_direct_x_real_time", "x", "(Python, no bytes)", None)]
+    lat = (None if met.get("loopback_latency_ms") is None
+           else bool(met["loopback_latency_ms"] and met.get("loopback_latency_ms.p99")))
+    specs = [("lockstep_x_real_time", "x", ">= 30", met.get("lockstep_x_real_time")),
+             ("companion_compute_us", "us", "p99 <= 30", met.get("companion_compute_us")),
+             ("loopback_latency_ms", "ms", "med <= 0.15, p99 <= 0.5", lat),
+             ("inprocess_x_real_time", "x", ">= 600", met.get("inprocess_x_real_time")),
+             ("cold_start_s", "s", "<= 30", met.get("cold_start_s")),
+             ("warm_compile_s", "s", "(cache loaded)", None),
+             ("companion_start_s", "s", "<= 2", met.get("companion_start_s")),
+             ("plant_start_s", "s", "<= 2", met.get("plant_start_s"))]
     for name, unit, target, ok in specs:
         f = res.get(name)
         if not f:
@@ -459,21 +549,24 @@ def table(res: dict[str, Any]) -> str:
 def build_parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(
         prog="python -m tools.bench",
-        description="Benchmarks: design time per LMI (clarabel vs SCS), companion step "
-                    "compute, UDP loopback latency, lockstep and in-process throughput.",
+        description="Benchmarks: design time per LMI (clarabel vs SCS), lockstep and "
+                    "in-process throughput, companion compute, UDP loopback latency, cold "
+                    "and warm start.",
         formatter_class=argparse.ArgumentDefaultsHelpFormatter)
     ap.add_argument("--gains", type=Path, default=REPO_ROOT / "gains" / "paper.json",
                     help="gains file (python -m design)")
     ap.add_argument("--airframe", default="paper", help="airframe of the design benchmark")
     ap.add_argument("--scenario", default="paper", help="scenario of the loop benchmarks")
     ap.add_argument("--steps", type=int, default=20000,
-                    help="in-process steps for step compute and throughput")
+                    help="in-process ticks for the throughput figure")
     ap.add_argument("--latency-ticks", type=int, default=5000,
                     help="loopback ticks measured (after 250 warm-up ticks)")
     ap.add_argument("--design-repeat", type=int, default=1, help="design runs per solver")
     ap.add_argument("--skip-design", action="store_true", help="no design benchmark")
     ap.add_argument("--skip-processes", action="store_true",
                     help="no process benchmarks (loopback latency, lockstep)")
+    ap.add_argument("--skip-start", action="store_true",
+                    help="no start-up figures (cold compile in a fresh copy, warm starts)")
     ap.add_argument("--no-zenoh", action="store_true", help="companion processes without Zenoh")
     ap.add_argument("--no-pin", action="store_true", help="do not pin the in-process run to one CPU")
     ap.add_argument("--inprocess-repeat", type=int, default=3,
@@ -489,7 +582,12 @@ def run_all(args: argparse.Namespace) -> dict[str, Any]:
     if not args.skip_design:
         log.info("design benchmark (clarabel and SCS, %d run(s) each)", args.design_repeat)
         res.update(bench_design(args.airframe, args.design_repeat))
-    log.info("in-process: %d steps of %s", args.steps, args.scenario)
+    if not args.skip_start:
+        log.info("cold start: every kernel compiled in a fresh copy of the packages")
+        res.update(bench_cold_start(args.gains))
+        log.info("warm start of each process")
+        res.update(bench_process_start(args.gains, args.scenario, not args.no_zenoh))
+    log.info("in-process: %d ticks of %s", args.steps, args.scenario)
     res.update(bench_inprocess(args.gains, args.steps, args.scenario, not args.no_pin,
                                args.inprocess_repeat))
     if not args.skip_processes:

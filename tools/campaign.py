@@ -8,11 +8,9 @@ disturbance, reference): the TOML of that file with one ``[[fault]]`` table appe
 validated by :func:`shared.scenario.parse_scenario` and shortened / re-seeded with
 ``Scenario.with_overrides(duration_s, seed)``.  Fault-free runs (the same file without a
 fault, one per seed and ``--fault-free-runs``) give the false-alarm rate.  Every run goes
-through the compiled in-process engine :mod:`tools.fastloop` (``--engine compiled``, the
-default: plant, sensors, faults, float32 wire, assembly and companion core in one compiled
-loop; the same diagnoses as the Python loop, its trajectory within 1e-12 relative) or
-:mod:`tools.inprocess` (``--engine python``: the plant session and the companion's decoder,
-assembler and core, MAVLink bytes, no sockets).  Each run is scored with
+through the in-process engine :mod:`tools.inprocess` (plant, sensors, faults, float32 wire,
+assembly and companion core in one compiled loop of the kernels both processes run).  Each
+run is scored with
 :mod:`tools.metrics` (detection, isolation, false alarms; convergence window and grace
 period as defined there).
 
@@ -180,31 +178,17 @@ def evaluate(task: RunTask, t_s: np.ndarray, states: Sequence[str],
     return row
 
 
-#: Engines of :func:`run_one`.
-ENGINES: tuple[str, ...] = ("compiled", "python")
-
-
-def run_one(task: RunTask, gains_path: str, engine: str = "compiled") -> dict[str, Any]:
-    """Run and score one task (worker entry point; loads gains once per process).
-
-    ``engine``: "compiled" (:mod:`tools.fastloop`) or "python" (:mod:`tools.inprocess`).
-    """
+def run_one(task: RunTask, gains_path: str) -> dict[str, Any]:
+    """Run and score one task (worker entry point; loads gains once per process)."""
     from tools.inprocess import InProcessLoop
 
-    if engine not in ENGINES:
-        raise ValueError(f"engine must be one of {ENGINES}, got {engine!r}")
     gains, factory = _factory(gains_path)
     sc = make_scenario(task)
     core = factory(np.asarray(sc.initial_estimate, dtype=float), True)
     t0 = time.perf_counter()
-    if engine == "compiled":
-        from tools.fastloop import FastLoop
-
-        res = FastLoop(sc, gains, core).run()
-    else:
-        res = InProcessLoop(sc, gains, core, wire=True, record=False).run()
+    res = InProcessLoop(sc, gains, core).run()
     row = evaluate(task, res.t_s, res.state, res.sensor, sc.duration_s)
-    row.update({"engine": engine, "wall_s": time.perf_counter() - t0, "sim_s": res.sim_s,
+    row.update({"wall_s": time.perf_counter() - t0, "sim_s": res.sim_s,
                 "estimates_finite": res.finite, "motor_commands_clamped": res.clamped,
                 "rejected": res.rejected})
     return row
@@ -217,21 +201,21 @@ def _progress(total: int, desc: str) -> Any:
     return tqdm(total=total, desc=desc, unit="run", file=sys.stderr, dynamic_ncols=True)
 
 
-def run_local(tasks: Sequence[RunTask], gains_path: str, workers: int,
-              engine: str = "compiled") -> list[dict[str, Any]]:
+def run_local(tasks: Sequence[RunTask], gains_path: str,
+              workers: int) -> list[dict[str, Any]]:
     """Run on a local process pool (``workers`` processes; 1 = in this process)."""
     rows: list[dict[str, Any]] = []
     bar = _progress(len(tasks), "campaign")
     try:
         if workers <= 1:
             for t in tasks:
-                rows.append(run_one(t, gains_path, engine))
+                rows.append(run_one(t, gains_path))
                 bar.update(1)
             return rows
         import multiprocessing as mp
 
         with ProcessPoolExecutor(max_workers=workers, mp_context=mp.get_context("spawn")) as ex:
-            futs = [ex.submit(run_one, t, gains_path, engine) for t in tasks]
+            futs = [ex.submit(run_one, t, gains_path) for t in tasks]
             for f in as_completed(futs):
                 rows.append(f.result())
                 bar.update(1)
@@ -240,8 +224,8 @@ def run_local(tasks: Sequence[RunTask], gains_path: str, workers: int,
     return rows
 
 
-def run_dask(tasks: Sequence[RunTask], gains_path: str, scheduler: str | Any,
-             engine: str = "compiled") -> list[dict[str, Any]]:
+def run_dask(tasks: Sequence[RunTask], gains_path: str,
+             scheduler: str | Any) -> list[dict[str, Any]]:
     """Run on a Dask distributed cluster (``scheduler`` address or an existing Client)."""
     from dask.distributed import Client, as_completed as dask_completed
 
@@ -250,8 +234,7 @@ def run_dask(tasks: Sequence[RunTask], gains_path: str, scheduler: str | Any,
     rows: list[dict[str, Any]] = []
     bar = _progress(len(tasks), "campaign (dask)")
     try:
-        futs = client.map(run_one, list(tasks), gains_path=gains_path, engine=engine,
-                          pure=False)
+        futs = client.map(run_one, list(tasks), gains_path=gains_path, pure=False)
         for f in dask_completed(futs):
             rows.append(f.result())
             bar.update(1)
@@ -409,9 +392,6 @@ def build_parser() -> argparse.ArgumentParser:
                     help="local worker processes (1: in this process)")
     ex.add_argument("--scheduler", default=None, metavar="ADDRESS",
                     help="Dask distributed scheduler, e.g. tcp://127.0.0.1:8786")
-    ap.add_argument("--engine", choices=ENGINES, default="compiled",
-                    help="compiled: tools.fastloop (same diagnoses as python, much faster); "
-                         "python: tools.inprocess")
     ap.add_argument("--out", type=Path, default=None,
                     help="write campaign.json, campaign.txt, campaign.png here")
     ap.add_argument("--json", action="store_true", help="print the summary as one JSON object")
@@ -456,15 +436,14 @@ def main(argv: Sequence[str] | None = None) -> int:
         return 2
     t0 = time.monotonic()
     gp = str(a.gains.resolve())
-    rows = (run_dask(tasks, gp, a.scheduler, a.engine) if a.scheduler
-            else run_local(tasks, gp, a.workers, a.engine))
+    rows = (run_dask(tasks, gp, a.scheduler) if a.scheduler
+            else run_local(tasks, gp, a.workers))
     wall = time.monotonic() - t0
     rows.sort(key=lambda r: (not r["fault_free"], r["sensor"] or "", r["kind"] or "",
                              r["magnitude"], r["seed"]))
     summary = summarize(rows, a.detect_rate)
     summary["wall_s"] = wall
     summary["executor"] = f"dask {a.scheduler}" if a.scheduler else f"processes x{a.workers}"
-    summary["engines"] = {e: sum(r.get("engine") == e for r in rows) for e in ENGINES}
     text = table(summary)
     if a.out is not None:
         a.out.mkdir(parents=True, exist_ok=True)

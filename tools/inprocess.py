@@ -1,39 +1,37 @@
-"""The closed loop in one process: :class:`plant_sim.session.PlantSession` + the companion core.
+"""The closed loop in one process, compiled: the in-process engine (and the campaign's).
 
-No sockets, no clocks in the loop, deterministic for a scenario and seed.  Per control tick::
+Plant, sensors, faults, float32 wire, assembly and companion core run as one compiled call
+(:func:`tools.loop_kernel.run`, numba) of the very kernels ``python -m plant_sim`` and
+``python -m companion`` call; no sockets, no clocks in the loop, deterministic for a
+scenario and seed.  Per control tick k (t_k = k * tick)::
 
-    sset = session.tick()                                     # plant_sim: physics + sensors
-    bytes = pack(HEARTBEAT?, LOCAL_POSITION_NED, ATTITUDE,    # what plant_sim.link.send_set
-                 HIGHRES_IMU, SYSTEM_TIME)                    #   puts in one datagram
-    ms = companion.link.Decoder.feed_sets(bytes, assembler)   # the companion's receive path:
-                                                              #   CRC, validation, NED/FRD ->
-                                                              #   ENU/FLU (as feed + ingest)
-    r = companion.app.Core.step(t, y, valid, ref, invalid)    # bank + decision + FTC + tracker
-    cmd = HIL_ACTUATOR_CONTROLS packed and parsed back        # (wire mode)
-    session.apply(cmd)                                        # plant_sim validates, integrates
-    core.propagate(r.du)
+    plant_sim.sensor_kernels.sensor_step      # ideal sensors + bias + noise + faults
+                                              #   -> the records plant_sim would send
+    companion.assembly_kernels.assemble_step  # float32 wire, validation, NED/FRD ->
+                                              #   ENU/FLU, holds, sensor timeouts
+    companion.core_kernels.core_step          # bank, decision, FTC selector, tracker
+    companion.core_kernels.core_propagate     # bank propagation with the lagged input
+    float32 command -> plant_sim.kernels.plant_tick   # RK4 physics steps of the tick
 
-**Wire mode** (``wire=True``, the default) runs exactly the code paths of the two-process
-rig on the companion side (encode, parse, CRC, assembly) and the command's encode/parse
-on the way back, so a run here gives bit-for-bit the same measurement sets, diagnoses and
-commands as ``python -m plant_sim`` + ``python -m companion`` in lockstep with the same
-scenario and gains (``tests/test_bench_inprocess.py`` checks it against real processes).
-``wire=False`` hands the *packed* pymavlink message objects straight to the assembler and
-the command tuple straight to the plant: the byte parser (the decoder) is skipped, nothing
-else; validation, conversion and assembly are the companion's own.  The values then keep
-float64 precision instead of the wire's float32, so the two modes agree to about 1e-6,
-not bit for bit.
+All random numbers of a run (disturbance, sensor noise, fault draws) are drawn before the
+loop from the generators :func:`plant_sim.session.seed_streams` gives, in the plant's
+order.  The reference is the scenario's schedule (``companion.app.ReferenceSchedule``),
+the initial estimate ``initial.estimate``, the barometer home ``site.home_alt_m``, as
+``python -m companion --scenario`` sets them.
 
-What is *not* here: Zenoh publishing, ``companion.csv`` logging, STATUSTEXT, wall-clock link
-supervision (no link can be lost in process).  The reference comes from the scenario's
-schedule (``companion.app.ReferenceSchedule``), the initial estimate from
-``initial.estimate`` and the barometer home from ``site.home_alt_m``, as
-``python -m companion --scenario`` does.
+Not here: Zenoh, logs, STATUSTEXT, wall-clock link supervision (no link can be lost in
+process), per-step compute times (the whole run is one call: ``python -m tools.bench``
+measures the companion process, ``python -m tools.bench_kernels`` the kernels inside
+this loop).  The first call compiles, or loads from numba's cache
+(``python -m tools.compile`` does it for every kernel at once).
 
-``python -m tools.inprocess --gains GAINS --scenario paper [--engine compiled]`` runs one
-scenario and prints the diagnosis changes and the speed (simulated seconds per wall second);
-``--engine compiled`` runs it through :mod:`tools.fastloop` (``python -m tools.fastloop``
-is the same command with that default).
+``python -m tools.inprocess --gains GAINS --scenario paper [--repeat 5]`` runs one scenario
+and prints the diagnosis changes and the speed; ``python -m tools.fastloop`` is the same
+command (a thin alias, its old name).
+
+Also here, because harnesses and tests need them: the plant's datagram of a tick
+(:func:`tick_packets`), the companion's assembly settings of a scenario
+(:func:`assembly_config`) and :class:`CoreFactory` (calibrate once, a fresh core per run).
 """
 
 from __future__ import annotations
@@ -52,39 +50,31 @@ from typing import Any, Sequence
 import numpy as np
 from pymavlink.dialects.v20 import common as mavlink2
 
-from companion.app import Core, ReferenceSchedule
-from companion.assembly import Assembler, AssemblyConfig, RejectCounters
-from companion.link import Decoder, new_mavlink
+from companion.assembly import AssemblyConfig
 from design.conventions import IZ
 from design.gains import Gains
 from design.gains import load as load_gains
-from design.measurements import output_matrix
-from shared.mavlink_wire import FRAME_HIL_ACTUATOR_CONTROLS, fast_parse
 from plant_sim.link import encode_set, set_frames
 from shared.scenario import Scenario, load_scenario
-from plant_sim.session import PlantSession
 
 log = logging.getLogger(__name__)
 
-#: HIL_ACTUATOR_CONTROLS.flags bit 0: lockstep (what the companion sets in lockstep).
-_FLAG_LOCKSTEP = 1
 _PLANT_SYSID, _PLANT_COMPID = 1, 1
 
 
 # --------------------------------------------------------------------------- results
 @dataclass
 class LoopResult:
-    """What one in-process run produced (one entry per answered tick; times sim time).
+    """What one in-process run produced (one entry per tick; times sim time).
 
-    ``t_s`` (N,) s; ``state`` / ``sensor`` / ``source`` per step (the published diagnosis
-    state, its sensor or None, the observer feeding the tracker); ``position`` (N, 4) true
-    x, y, z (m, ENU) and psi (rad) at t_k; ``reference`` (N, 4) the same order;
-    ``compute_us`` (N,) wall time of ``Core.step`` + ``Core.propagate`` per step (us);
-    ``compute_cpu_us`` (N,) the same in thread CPU time (us; excludes preemption by other
-    processes, which on a loaded machine adds whole scheduler slices of ~4 ms to the wall
-    figure);
-    ``finite`` False if any estimate fed to the tracker was non-finite; ``wall_s`` wall time
-    of the loop (s); ``rejected`` the companion's rejection counters (non-zero reasons).
+    ``t_s`` (N,) s, the measurement set's time (the tick's time where no set was
+    assembled); ``state`` / ``sensor`` / ``source`` per tick (the published diagnosis
+    state, its sensor or None, the observer feeding the tracker; a tick without a set
+    repeats the previous one); ``position`` (N, 4) true x, y, z (m, ENU) and psi (rad) at
+    t_k; ``reference`` (N, 4) the same order; ``finite`` False if any estimate fed to the
+    tracker was non-finite; ``wall_s`` wall time of the run (s: random draws, memories and
+    the loop; not the core's calibration nor a first compile); ``rejected`` the companion's
+    rejection counters (non-zero reasons); ``clamped`` commands clamped by the wire guard.
     """
 
     scenario: str
@@ -95,8 +85,6 @@ class LoopResult:
     source: list[str]
     position: np.ndarray
     reference: np.ndarray
-    compute_us: np.ndarray
-    compute_cpu_us: np.ndarray
     finite: bool
     wall_s: float
     ticks: int
@@ -202,174 +190,128 @@ class CoreFactory:
         self._decision = decision_from_gains(gains)
         self.calibration_s = time.perf_counter() - t0
 
-    def __call__(self, x0: np.ndarray | None, ftc: bool) -> Core:
+    def __call__(self, x0: np.ndarray | None, ftc: bool) -> Any:
+        from companion.app import Core
+
         dec = copy.deepcopy(self._decision)
         dec.reset()
         return Core(self.gains, x0, ftc, decision=dec)
 
 
-# --------------------------------------------------------------------------- the loop
+# --------------------------------------------------------------------------- the engine
+@dataclass
 class InProcessLoop:
-    """One scenario through the plant session and the companion core (module docstring).
+    """One scenario through the compiled loop (module docstring).
 
     Parameters
     ----------
     scenario : validated scenario (``Scenario.with_overrides`` for duration/seed).
     gains : loaded gains (``design.gains.load``).
-    core : a fresh core (``CoreFactory``); built (with calibration) when None.
+    core : a fresh :class:`companion.app.Core` (:class:`CoreFactory`); built (with its
+        calibration) when None.  Only its state is copied: it is not advanced.
     ftc : fault-tolerant control on/off (when ``core`` is built here).
-    wire : True: encode to MAVLink bytes and parse them with the companion's decoder (and
-        the command back); False: packed messages handed over directly (no byte parser).
-    record : keep per-step records (diagnosis, true position, reference); False keeps only
-        the diagnosis change points' inputs (state/sensor per step are still kept).
     """
 
-    def __init__(self, scenario: Scenario, gains: Gains, core: Core | None = None,
-                 ftc: bool = True, wire: bool = True, record: bool = True) -> None:
-        self.scenario = scenario
-        self.gains = gains
-        self.wire = wire
-        self.record = record
-        x0 = np.asarray(scenario.initial_estimate, dtype=float)
-        self.core = core if core is not None else Core(gains, x0, ftc)
-        self.counters = RejectCounters()
-        self.assembler = Assembler(assembly_config(scenario), self.counters,
-                                   output_matrix() @ x0)
-        self.reference = ReferenceSchedule([(r.t_s, r.x_m, r.y_m, r.z_m, r.psi_rad)
-                                            for r in scenario.reference])
-        self.session = PlantSession(scenario, record=False)
-        # The plant's encoder (system 1, component 1) and the companion's decoder.
-        self._penc = new_mavlink(None, _PLANT_SYSID, _PLANT_COMPID)
-        self._decoder = Decoder(new_mavlink(), self.counters)
-        # The companion's encoder (1, 191) and the plant's parser for the command.
-        self._cenc = new_mavlink()
-        self._pdec = new_mavlink(None, _PLANT_SYSID, _PLANT_COMPID)
-        self._hb_every = scenario.rates.period_ticks("heartbeat")
-        self._zeros12 = [0.0] * 12
+    scenario: Scenario
+    gains: Gains
+    core: Any = None
+    ftc: bool = True
 
-    # ---------------------------------------------------------------- plant -> companion
-    def _messages(self, sset: Any) -> list[Any]:
-        return tick_messages(self._penc, sset, self._hb_every)
+    def run(self, max_ticks: int | None = None,
+            cycles: np.ndarray | None = None) -> LoopResult:
+        """Run to the end (or ``max_ticks`` ticks); a :class:`LoopResult`.
 
-    def _deliver(self, sset: Any) -> list[Any]:
-        """Measurement sets the companion assembles from this tick (normally exactly one)."""
-        if self.wire:
-            # The companion's receive path (companion.link.MavlinkEndpoint.poll_sets): the
-            # same sets and counters as Decoder.feed + Assembler.ingest per message.
-            return self._decoder.feed_sets(
-                b"".join(tick_packets(self._penc, sset, self._hb_every)), self.assembler)
-        msgs = self._messages(sset)
-        pack_messages(self._penc, msgs)     # sets each message's _msgbuf (wire bytes)
-        decoded = [m for m in msgs if getattr(m, "_msgbuf", None) is not None]
-        out = []
-        ingest = self.assembler.ingest
-        for m in decoded:
-            out.extend(ingest(m))
-        return out
+        ``wall_s`` covers everything per run: the random draws, the compiled memories and
+        the loop (not the core's calibration, not the first call's compilation).
+        ``cycles``: a float64 (``tools.loop_kernel.N_PARTS + 2``,) table to which the
+        cycle-counter ticks of each part are added (``python -m tools.bench_kernels``).
+        """
+        from companion.app import Core, ReferenceSchedule
+        from companion.assembly import REJECT_REASONS
+        from companion.assembly_kernels import assembly_memory
+        from companion.core_kernels import SENSOR_CODES, STATE_CODES, core_memory, source_names
+        from design.measurements import output_matrix
+        from plant_sim.sensor_kernels import sensor_memory
+        from plant_sim.session import PlantSession, seed_streams
+        from tools import loop_kernel  # numba and the compiled loop: about 1 s to import
 
-    # ---------------------------------------------------------------- companion -> plant
-    def _command(self, t_us: int, motors: np.ndarray) -> list[float] | None:
-        m = motors.tolist()
-        if not self.wire:
-            return m
-        # The bytes companion.link.MavlinkEndpoint.send_actuator_controls sends (unsigned),
-        # decoded the way plant_sim.link.MavlinkLink._drain decodes them.
-        enc = self._cenc
-        buf = FRAME_HIL_ACTUATOR_CONTROLS.pack(
-            enc.seq, enc.srcSystem, enc.srcComponent,
-            (int(t_us), (m[0], m[1], m[2], m[3], *self._zeros12), 0, _FLAG_LOCKSTEP))
-        enc.seq = (enc.seq + 1) % 256
-        msgs = fast_parse(self._pdec, buf)
-        if msgs is None:
-            msgs = self._pdec.parse_buffer(buf) or []
-        for msg in msgs:
-            if msg.get_type() == "HIL_ACTUATOR_CONTROLS" and msg.time_usec == t_us:
-                return list(msg.controls[:4])
-        return None
-
-    # ---------------------------------------------------------------- run
-    def run(self, max_ticks: int | None = None) -> LoopResult:
-        """Run to the end of the scenario (or ``max_ticks`` ticks); see :class:`LoopResult`."""
-        s, core, ref_at = self.session, self.core, self.reference.at
-        n = s.n_ticks if max_ticks is None else min(max_ticks, s.n_ticks)
-        t_s = np.empty(n)
-        comp = np.empty(n)
-        comp_cpu = np.empty(n)
-        cpu = time.thread_time_ns
-        pos = np.empty((n, 4)) if self.record else np.empty((0, 4))
-        refs = np.empty((n, 4)) if self.record else np.empty((0, 4))
-        states: list[str] = []
-        sensors: list[str | None] = []
-        sources: list[str] = []
-        finite = True
-        perf = time.perf_counter
-        k = 0
-        t_wall0 = perf()
-        while k < n and not s.done:
-            sset = s.tick()
-            sets = self._deliver(sset)
-            cmd = None
-            if sets:
-                ms = sets[-1]
-                ref = ref_at(ms.t_s)
-                u0 = cpu()
-                c0 = perf()
-                r = core.step(ms.t_s, ms.y, ms.valid, ref, ms.invalid_sensors)
-                core.propagate(r.du)
-                comp[k] = (perf() - c0) * 1e6
-                comp_cpu[k] = (cpu() - u0) * 1e-3
-                if finite and not np.isfinite(r.xhat_source).all():
-                    finite = False
-                cmd = self._command(ms.t_us, r.motors)
-                t_s[k] = ms.t_s
-                states.append(r.state)
-                sensors.append(r.sensor)
-                sources.append(r.source)
-                if self.record:
-                    x = s.plant.x
-                    pos[k] = (x[0], x[1], x[2], x[3])
-                    refs[k] = ref
-            else:  # cannot happen with a healthy plant; keep the arrays aligned
-                comp[k] = comp_cpu[k] = np.nan
-                t_s[k] = sset.t_us * 1e-6
-                states.append("nominal" if not states else states[-1])
-                sensors.append(sensors[-1] if sensors else None)
-                sources.append(sources[-1] if sources else "nominal")
-                if self.record:
-                    pos[k] = s.plant.x[:4]
-                    refs[k] = ref_at(t_s[k])
-            s.apply(cmd)
-            k += 1
-        wall = perf() - t_wall0
+        sc, gains = self.scenario, self.gains
+        x0 = np.asarray(sc.initial_estimate, dtype=float)
+        core = self.core if self.core is not None else Core(gains, x0, self.ftc)
+        t0 = time.perf_counter()
+        session = PlantSession(sc, record=False)
+        plant = session.plant
+        st, prm, ctl = plant.kernel_memory()
+        plant.U  # noqa: B018 -- computes U = M F into st[S_UNOW] for the first tick's sensors
+        n = session.n_ticks if max_ticks is None else min(max_ticks, session.n_ticks)
+        steps = session.steps_per_tick
+        dist = session.disturbance
+        rows = dist.draw_rows(n * steps)
+        _, noise_seed, fault_seed = seed_streams(sc.seed)
+        sens = sensor_memory(sc, noise_seed, fault_seed)
+        asm = assembly_memory(assembly_config(sc), output_matrix() @ x0)
+        cmem = core_memory(core)
+        schedule = ReferenceSchedule([(r.t_s, r.x_m, r.y_m, r.z_m, r.psi_rad)
+                                      for r in sc.reference])
+        ref_t = np.array(schedule.times, dtype=float)
+        ref_v = np.ascontiguousarray(np.array(schedule.values, dtype=float).reshape(-1, 4))
+        tick_us = session.tick_us
+        af = sc.airframe
+        lo, hi = (-np.inf, np.inf) if af.ignore_saturation else (0.0, 1.0)
+        t_us = np.zeros(n, dtype=np.int64)
+        codes = np.zeros((n, 4), dtype=np.int64)
+        pos = np.zeros((n, 4))
+        refs = np.zeros((n, 4))
+        rejected = np.zeros(len(REJECT_REASONS), dtype=np.int64)
+        flags = np.zeros(3, dtype=np.int64)
+        err = loop_kernel.run(n, tick_us, steps, bool(dist.enabled), int(dist.every), st, prm,
+                              rows, ctl, sens, asm, cmem, ref_t, ref_v, len(sc.faults), lo, hi,
+                              np.array(session.last_command, dtype=float),
+                              t_us, codes, pos, refs, rejected, flags, cycles is not None,
+                              np.zeros(loop_kernel.N_PARTS + 2) if cycles is None else cycles)
+        if err != loop_kernel.OK:
+            from plant_sim.errors import CommandError
+            raise CommandError(f"tick {int(flags[2])}: the core sent a command the plant "
+                               "rejects")
+        # Codes -> names by table look-up (a Python loop over the ticks would cost several
+        # per cent of a run); a tick without a set repeats the previous diagnosis.
+        no_set = codes[:, 3] != 0
+        t_s = t_us / 1e6                                  # MeasurementSet.t_s
+        if no_set.any():
+            t_s[no_set] = t_us[no_set] * 1e-6             # the tick's time
+            # The row of the last tick with a set (-1 before the first: nominal, nominal).
+            last = np.maximum.accumulate(np.where(no_set, -1, np.arange(n)))
+            have = last >= 0
+            codes[have, :3] = codes[last[have], :3]
+            codes[~have, :3] = (STATE_CODES.index("nominal"), -1, 0)
+        state_of = np.array(STATE_CODES, dtype=object)
+        sensor_of = np.array(SENSOR_CODES + (None,), dtype=object)   # code -1 -> None
+        source_of = np.array(source_names(core), dtype=object)
+        states = state_of[codes[:, 0]].tolist()
+        sensors = sensor_of[codes[:, 1]].tolist()
+        sources = source_of[codes[:, 2]].tolist()
+        wall = time.perf_counter() - t0
         return LoopResult(
-            scenario=self.scenario.name, seed=self.scenario.seed, t_s=t_s[:k], state=states,
-            sensor=sensors, source=sources, position=pos[:k], reference=refs[:k],
-            compute_us=comp[:k], compute_cpu_us=comp_cpu[:k], finite=finite, wall_s=wall, ticks=k,
-            tick_s=s.tick_us * 1e-6,
-            rejected=self.counters.as_dict(),
-            clamped=int(getattr(core, "wire_clamped", 0)))
+            scenario=sc.name, seed=sc.seed, t_s=t_s, state=states, sensor=sensors,
+            source=sources, position=pos, reference=refs, finite=not flags[0], wall_s=wall,
+            ticks=n, tick_s=tick_us * 1e-6,
+            rejected={r: int(v) for r, v in zip(REJECT_REASONS, rejected.tolist()) if v},
+            clamped=int(flags[1]))
 
 
-def run_scenario(scenario: Scenario, gains: Gains, core: Core | None = None, ftc: bool = True,
-                 wire: bool = True, record: bool = True,
+def run_scenario(scenario: Scenario, gains: Gains, core: Any = None, ftc: bool = True,
                  max_ticks: int | None = None) -> LoopResult:
-    """Convenience: build an :class:`InProcessLoop` and run it."""
-    return InProcessLoop(scenario, gains, core, ftc, wire, record).run(max_ticks)
+    """Convenience: :class:`InProcessLoop` ``(scenario, gains, core, ftc).run(max_ticks)``."""
+    return InProcessLoop(scenario, gains, core, ftc).run(max_ticks)
 
 
 # --------------------------------------------------------------------------- CLI
-#: Engines of the CLI: this module's Python loop, or the compiled one (tools.fastloop).
-ENGINES: tuple[str, ...] = ("python", "compiled")
-
-
-def build_parser(prog: str = "python -m tools.inprocess",
-                 engine: str = "python") -> argparse.ArgumentParser:
+def build_parser(prog: str = "python -m tools.inprocess") -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(
         prog=prog,
         description="Run a scenario through the plant and the companion core in one process "
-                    "(no sockets): the Python loop of tools.inprocess (MAVLink bytes) or the "
-                    "compiled engine of tools.fastloop (the same numbers); print the "
-                    "diagnosis changes and the speed.",
+                    "(one compiled loop, no sockets); print the diagnosis changes and the "
+                    "speed.",
         formatter_class=argparse.ArgumentDefaultsHelpFormatter)
     ap.add_argument("--gains", type=Path, default=Path("gains/paper.json"),
                     help="gains file of python -m design")
@@ -377,22 +319,16 @@ def build_parser(prog: str = "python -m tools.inprocess",
     ap.add_argument("--duration-s", type=float, default=None, help="override duration (s)")
     ap.add_argument("--seed", type=int, default=None, help="override the seed")
     ap.add_argument("--ftc", choices=("on", "off"), default="on", help="fault-tolerant control")
-    ap.add_argument("--engine", choices=ENGINES, default=engine,
-                    help="python: this module's loop; compiled: tools.fastloop")
-    ap.add_argument("--direct", action="store_true",
-                    help="python engine: skip the byte parser (packed messages handed to the "
-                         "assembler)")
     ap.add_argument("--repeat", type=int, default=1,
-                    help="runs; the fastest counts (the compiled engine is loaded, or "
-                         "compiled, by a short run before them)")
+                    help="runs; the fastest counts (the loop is loaded, or compiled, by a "
+                         "short run before them)")
     ap.add_argument("--json", action="store_true", help="print one JSON object")
     ap.add_argument("--log-level", default="WARNING", help="logging level")
     return ap
 
 
-def main(argv: Sequence[str] | None = None, prog: str = "python -m tools.inprocess",
-         engine: str = "python") -> int:
-    args = build_parser(prog, engine).parse_args(argv)
+def main(argv: Sequence[str] | None = None, prog: str = "python -m tools.inprocess") -> int:
+    args = build_parser(prog).parse_args(argv)
     logging.basicConfig(level=args.log_level.upper(),
                         format="%(asctime)s %(levelname)s %(name)s: %(message)s")
     from tools import metrics
@@ -402,25 +338,14 @@ def main(argv: Sequence[str] | None = None, prog: str = "python -m tools.inproce
     factory = CoreFactory(gains)
     x0 = np.asarray(sc.initial_estimate, dtype=float)
     ftc = args.ftc == "on"
-    if args.engine == "compiled":
-        from tools.fastloop import FastLoop
-
-        # Load (or compile) the compiled loop outside the timed runs, as tools.bench does.
-        FastLoop(sc, gains, factory(x0, ftc)).run(max_ticks=10)
-    runs = []
-    for _ in range(max(args.repeat, 1)):
-        if args.engine == "compiled":
-            runs.append(FastLoop(sc, gains, factory(x0, ftc)).run())
-        else:
-            runs.append(run_scenario(sc, gains, factory(x0, ftc), wire=not args.direct))
+    # Load (or compile) the loop outside the timed runs, as tools.bench does.
+    InProcessLoop(sc, gains, factory(x0, ftc)).run(max_ticks=10)
+    runs = [InProcessLoop(sc, gains, factory(x0, ftc)).run()
+            for _ in range(max(args.repeat, 1))]
     res = min(runs, key=lambda r: r.wall_s)
     changes = metrics.changes_from_samples(res.t_s, res.state, res.sensor)
-    timed = bool(np.isfinite(res.compute_us).any())    # the compiled loop has no step times
-    out = {"scenario": sc.name, "seed": sc.seed, "engine": args.engine, "ticks": res.ticks,
-           "sim_s": res.sim_s, "wall_s": [round(r.wall_s, 4) for r in runs],
-           "x_real_time": round(res.speed, 2),
-           "compute_median_us": float(np.nanmedian(res.compute_us)) if timed else None,
-           "compute_p99_us": float(np.nanpercentile(res.compute_us, 99)) if timed else None,
+    out = {"scenario": sc.name, "seed": sc.seed, "ticks": res.ticks, "sim_s": res.sim_s,
+           "wall_s": [round(r.wall_s, 4) for r in runs], "x_real_time": round(res.speed, 2),
            "estimates_finite": res.finite, "rejected": res.rejected,
            "motor_commands_clamped": res.clamped,
            "changes": [[round(c.t_s, 3), c.state, c.sensor] for c in changes]}
@@ -429,12 +354,9 @@ def main(argv: Sequence[str] | None = None, prog: str = "python -m tools.inproce
     else:
         for c in changes:
             print(f"{c.t_s:8.3f} s  {c.state:<15} {c.sensor or ''}")
-        step = (f"core step median {out['compute_median_us']:.0f} us, p99 "
-                f"{out['compute_p99_us']:.0f} us; " if timed else "")
-        print(f"{args.engine} engine: {res.ticks} ticks, {res.sim_s:.2f} s simulated in "
-              f"{res.wall_s:.3f} s wall (fastest of {len(runs)}; {res.speed:.1f}x real "
-              f"time); {step}rejected {res.rejected or 'none'}; clamped commands "
-              f"{res.clamped}")
+        print(f"{res.ticks} ticks, {res.sim_s:.2f} s simulated in {res.wall_s:.3f} s wall "
+              f"(fastest of {len(runs)}; {res.speed:.1f}x real time); rejected "
+              f"{res.rejected or 'none'}; clamped commands {res.clamped}")
     return 0
 
 

@@ -1,4 +1,4 @@
-"""The compiled closed loop of :mod:`tools.fastloop` (numba; imported on first use).
+"""The compiled closed loop of :mod:`tools.inprocess` (numba; imported on first use).
 
 A module of its own, with the kernels it calls imported at module level: numba caches a
 module-level function in ``__pycache__`` (a closure built at run time would be compiled
@@ -82,7 +82,7 @@ def run(n: int, tick_us: int, steps_per_tick: int, has_dist: bool, every: int,
     """Run ``n`` ticks, writing the per-tick outputs; 0, or 1 for a rejected command.
 
     ``out_codes[k]``: state, sensor, source codes and 1 if tick k assembled no set
-    (the command is then held, as the Python loop's ``apply(None)``).  ``flags``: [0] 1
+    (the command is then held, as the plant holds it without a fresh command).  ``flags``: [0] 1
     if an estimate fed to the tracker was non-finite, [1] commands clamped by the core's
     wire guard, [2] the tick of a rejected command.  ``c_init``: the plant's initial
     (hover) command, held if the first tick has no set.  ``timed``: add the cycle-counter
@@ -126,7 +126,7 @@ def run(n: int, tick_us: int, steps_per_tick: int, has_dist: bool, every: int,
             # No measurement set this tick: no core step, the command is held.
             out_t_us[k] = t_us
             out_codes[k, 3] = 1
-            t_s = t_us * 1e-6                 # tools.inprocess's time of such a tick
+            t_s = t_us * 1e-6                 # the tick's own time
         else:
             set_t_us = asm.set_t_us[0]
             out_t_us[k] = set_t_us

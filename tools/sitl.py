@@ -505,6 +505,8 @@ class SitlRun:
     def run(self, before_plant: Sequence[Callable[["SitlRun"], None]] = ()) -> float:
         """Steps 1-5; returns the wall time of the run (s, plant start to companion stop)."""
         self.prepare_gains()
+        from tools.compile import compile_all   # every kernel once, before either process
+        compile_all(self.gains_path)
         self.start_companion()
         for hook in before_plant:
             hook(self)
