@@ -109,7 +109,7 @@ def plant_params(af: Airframe, dt_s: float, mixer: np.ndarray | None = None) -> 
     p[P_AR], p[P_IZ], p[P_CR] = (Ix - Iy) / Iz, Iz, kr / Iz
     p[P_DT] = dt_s
     if tau > 0.0:
-        # The same expressions as the former Python Plant (bit-identical lag factors).
+        # Lag factors exp(-s / tau) at the RK4 stage offsets s = 0, dt/2, dt.
         p[P_A0], p[P_AH], p[P_A1] = 1.0, math.exp(-0.5 * dt_s / tau), math.exp(-dt_s / tau)
         p[P_LAG] = 1.0
     p[P_TMAX], p[P_TMIN] = af.thrust_max_per_motor_N, af.thrust_min_per_motor_N
@@ -233,8 +233,8 @@ def set_command(st: np.ndarray, prm: np.ndarray, c0: float, c1: float, c2: float
 
     ``c`` is the normalised command (MOTOR_NAMES order, already validated).  The clip is
     :func:`design.vehicle.saturate_motors` (``np.clip``: max with the floor, then min with
-    the ceiling) unless the airframe ignores saturation.  The caller then sets
-    ``U_cmd = M F_cmd`` and ``U0 = M F`` (:func:`mix_into`) and clears ``st[S_SETTLED]``.
+    the ceiling) unless the airframe ignores saturation.  :func:`command_into` is the whole
+    new-command step.
     """
     tmax = prm[P_TMAX]
     c = (c0 * tmax, c1 * tmax, c2 * tmax, c3 * tmax)
@@ -248,6 +248,20 @@ def set_command(st: np.ndarray, prm: np.ndarray, c0: float, c1: float, c2: float
             if not v <= hi:
                 v = hi
         st[S_FC + i] = v
+
+
+@njit("void(float64[::1], float64[::1], float64, float64, float64, float64)", cache=True)
+def command_into(st: np.ndarray, prm: np.ndarray, c0: float, c1: float, c2: float,
+                 c3: float) -> None:  # pragma: no cover (compiled)
+    """A new motor command: ``F_cmd`` (:func:`set_command`), ``U_cmd = M F_cmd``, ``U0 = M F``.
+
+    The lag starts again from the actual thrusts ``F`` (``st[S_SETTLED]`` cleared: the
+    stage inputs interpolate between ``U0`` and ``U_cmd``).
+    """
+    set_command(st, prm, c0, c1, c2, c3)
+    mix_into(prm, st, S_FC, st, S_UC)
+    mix_into(prm, st, S_F, st, S_U0)
+    st[S_SETTLED] = 0.0
 
 
 @njit("void(float64[::1], float64[::1], float64[::1], boolean, float64[:, ::1])", cache=True)
@@ -349,16 +363,13 @@ def plant_tick(st: np.ndarray, prm: np.ndarray, rd_rows: np.ndarray, ctl: np.nda
                c0: float, c1: float, c2: float, c3: float) -> int:  # pragma: no cover
     """A whole control tick in one call: new command, then ``ctl[C_N_STEPS]`` steps.
 
-    ``c`` is the normalised command (validated); :func:`set_command` clips it, the mixer
-    (:func:`mix_into`) gives ``U_cmd = M F_cmd`` and ``U0 = M F``, then :func:`plant_steps` with the disturbance controls of ``ctl``
-    (``C_HAS_DIST`` 0/1, ``C_EVERY``, ``C_STEP0``, ``C_NEXT_ROW``); finally ``U = M F`` of
-    the new thrusts into ``st[S_UNOW:]`` (what the sensors of the next tick see).  Returns
-    the next disturbance row.
+    ``c`` is the normalised command (validated): :func:`command_into`, then
+    :func:`plant_steps` with the disturbance controls of ``ctl`` (``C_HAS_DIST`` 0/1,
+    ``C_EVERY``, ``C_STEP0``, ``C_NEXT_ROW``); finally ``U = M F`` of the new thrusts into
+    ``st[S_UNOW:]`` (what the sensors of the next tick see).  Returns the next disturbance
+    row.
     """
-    set_command(st, prm, c0, c1, c2, c3)
-    mix_into(prm, st, S_FC, st, S_UC)
-    mix_into(prm, st, S_F, st, S_U0)
-    st[S_SETTLED] = 0.0
+    command_into(st, prm, c0, c1, c2, c3)
     nxt = plant_steps(st, prm, rd_rows, ctl[C_HAS_DIST] != 0, ctl[C_EVERY], ctl[C_STEP0],
                       ctl[C_NEXT_ROW], ctl[C_N_STEPS])
     mix_into(prm, st, S_F, st, S_UNOW)

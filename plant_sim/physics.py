@@ -111,8 +111,6 @@ class Plant:
         self._xv = st[kernels.S_X:kernels.S_X + N_STATE]
         self._Fv = st[kernels.S_F:kernels.S_F + 4]
         self._Fcv = st[kernels.S_FC:kernels.S_FC + 4]
-        self._U0v = st[kernels.S_U0:kernels.S_U0 + 4]
-        self._Ucv = st[kernels.S_UC:kernels.S_UC + 4]
         self._xv[:] = x0a
         self._Fv[:] = (np.full(4, af.hover_thrust_N / 4.0) if motor_thrust0_N is None
                        else np.array(motor_thrust0_N, float))
@@ -187,18 +185,13 @@ class Plant:
     def set_command(self, commands_normalised: Sequence[float]) -> np.ndarray:
         """Set the motor command (normalised, MOTOR_NAMES order); returns the clipped thrusts (N).
 
-        Values are not validated here (see :func:`validate_command`).
+        Values are not validated here (see :func:`validate_command`).  One compiled call
+        (:func:`plant_sim.kernels.command_into`: clip, ``U_cmd = M F_cmd``, ``U0 = M F``; the
+        lag restarts from the actual thrusts).
         """
         c = commands_normalised
-        kernels.set_command(self._st, self._prm, float(c[0]), float(c[1]), float(c[2]),
-                            float(c[3]))
-        self._mix(kernels.S_FC, kernels.S_UC)
-        if self._unow_ok:   # M F of these very thrusts was computed for this tick's sensors
-            self._U0v[:] = self._Unowv
-        else:
-            self._mix(kernels.S_F, kernels.S_U0)
-        # The lag starts again from the actual thrusts: the stage inputs interpolate.
-        self._st[kernels.S_SETTLED] = 0.0
+        kernels.command_into(self._st, self._prm, float(c[0]), float(c[1]), float(c[2]),
+                             float(c[3]))
         return self._Fcv.copy()
 
     def step(self, commands_normalised: Sequence[float] | None = None,

@@ -276,9 +276,9 @@ def test_ideal_channels_kernel_matches_dense_numpy(name: str, site: str) -> None
 
 # --------------------------------------------------------------------------- compilation
 def test_kernels_are_compiled_eagerly_and_never_lazily() -> None:
-    fns = [kernels.dynamics_into, kernels.mix_into, kernels.set_command, kernels._rk4_step,
-           kernels.plant_steps, kernels.plant_tick, kernels.ideal_into, kernels.sensor_values,
-           kernels.hold_and_send, kernels.mag_rotate]
+    fns = [kernels.dynamics_into, kernels.mix_into, kernels.set_command, kernels.command_into,
+           kernels._rk4_step, kernels.plant_steps, kernels.plant_tick, kernels.ideal_into,
+           kernels.sensor_values, kernels.hold_and_send, kernels.mag_rotate]
     before = {f.__name__: len(f.signatures) for f in fns}
     assert all(n == 1 for n in before.values()), before
     sc = parse_scenario(scenario_text(duration_s=0.2, extra=(
