@@ -2,12 +2,10 @@
 
 Per measurement set (one per plant tick, :mod:`companion.assembly`)::
 
-    bank.correct(y, valid)                       # companion.estimation
-    diagnosis = decision.update(t, r_gos)        # companion.decision
-    source = selector (FTC)                      # companion.control
-    command = tracker.step(xhat[source], ref)    # companion.control
-    HIL_ACTUATOR_CONTROLS(time_usec = t, controls[0..3] = command.motor_normalised)
-    bank.propagate(U_applied - u0)
+    r = core.step(t, y, valid, reference, invalid_sensors)   # companion.core_kernels.core_step:
+                                                 #   bank, decision, FTC, tracker, wire clamp
+    HIL_ACTUATOR_CONTROLS(time_usec = t, controls[0..3] = r.motors)
+    core.propagate(r.du)                         # core_propagate: the bank's time update
 
 then logging (``companion.csv``), Zenoh publishing (queued, never blocking) and STATUSTEXT on
 diagnosis changes.  Between sets the loop waits on the socket (at most 50 ms) and does the
@@ -16,12 +14,12 @@ housekeeping: HEARTBEAT 1 Hz, status 1 Hz, diagnosis keep-alive 1 Hz, link-loss 
 
 Published diagnosis state, first that applies: ``link-lost`` (no accepted measurement set for
 ``link_timeout_s`` of wall time; decided here), ``sensor-invalid`` (a sensor has had no valid
-channel for ``sensor_timeout_s`` of sensor time: the assembler lists it, the decision is told
-with ``mark_sensor_invalid`` and ranks it above its residual verdict), then the fault
-decision's state (``nominal`` / ``detected`` / ``isolated`` / ``ambiguous``).
+channel for ``sensor_timeout_s`` of sensor time: the assembler lists it, the compiled
+decision ranks it above its residual verdict), then the fault decision's state
+(``nominal`` / ``detected`` / ``isolated`` / ``ambiguous``).
 
-The numerical core is reached only through :class:`Core` (a thin adapter over the API of
-``notes/INTERFACES.md``), so the I/O shell can be tested with a stand-in core.
+The numerical core is reached only through :class:`Core` (a thin shell that owns the
+compiled core's memory), so the I/O shell can be tested with a stand-in core.
 """
 
 from __future__ import annotations
@@ -44,17 +42,17 @@ from companion import schema
 from companion.assembly import Assembler, AssemblyConfig, MeasurementSet, RejectCounters
 from companion.link import DEFAULT_URL, MavlinkEndpoint, load_signing_key
 from companion.kernels import desaturate_into as _desaturate_into
-from companion.kernels import lagged_input as _lagged_input
-from companion.kernels import matvec_into as _matvec_into
 from companion.steplog import StepLog
 from companion.zenoh_io import LatestValue, NullPublisher, ZenohPublisher, ZenohSettings
 from design.conventions import DEFAULT_EARTH_FIELD_ENU_G, IZ, N_STATE
-from design.vehicle import allocation_matrix, mixer_matrix
 from design.measurements import CHANNEL_INDEX, CHANNEL_NAMES
 
 log = logging.getLogger(__name__)
 
-_FLOAT32_MAX: float = float(np.finfo(np.float32).max)
+_ndarray = np.ndarray
+_F8 = np.dtype(np.float64)      # canonical dtype instances: an identity test is enough
+_BOOL = np.dtype(np.bool_)
+_REF_SHAPE = (4,)
 
 NOMINAL = "nominal"
 
@@ -201,23 +199,40 @@ def desaturate(U: np.ndarray, alloc: np.ndarray, f_max: float) -> np.ndarray:
 
 
 class Core:
-    """Adapter over companion.estimation / decision / control (their APIs, INTERFACES.md).
+    """The companion core: a thin shell over the compiled one (:mod:`companion.core_kernels`).
 
-    ``step``: ``bank.correct`` -> invalid-sensor overrides -> ``decision.update`` ->
-    ``selector.update`` (FTC, bumpless) -> ``tracker.step``; ``propagate``:
-    ``bank.propagate(U_applied - u0)``.
+    Owns the packed :class:`~companion.core_kernels.CoreMemory` (built from the gains),
+    calls :func:`~companion.core_kernels.core_step` / ``core_propagate`` on it and turns
+    their codes into a :class:`StepResult` (names by table look-up).  No numerics here.
+
+    Parameters
+    ----------
+    gains : loaded gains (``design.gains.load``).
+    x0 : (12,) initial estimate, or None: from the first measurement set.
+    ftc : fault-tolerant control on / off.
+    decision : a calibrated :class:`companion.decision.FaultDecision` (thresholds, filter
+        layout); None: calibrated here (``decision_from_gains``, a second or so).
+    airframe : default the one recorded in the gains file.
+    ramp_s, anchor_guard_s, history_s : the FTC selector's bumpless ramp (s), re-anchoring
+        guard before the onset (s) and estimate history (s)
+        (:func:`companion.core_kernels.build_memory`).
     """
 
     def __init__(self, gains: Any, x0: np.ndarray | None, ftc: bool,
-                 decision: Any | None = None) -> None:
-        from companion.control import EstimateSelector, Tracker, airframe_of_gains
-        from companion.decision import decision_from_gains
-        from companion.estimation import ObserverBank
+                 decision: Any | None = None, airframe: Any | None = None, *,
+                 ramp_s: float = 0.5, anchor_guard_s: float = 0.5,
+                 history_s: float = 6.0) -> None:
+        from companion import core_kernels as ck
+        from companion.decision import consistent_sensors, decision_from_gains
+        from design.gains import observer_name
 
+        self._ck = ck
         self.gains = gains
         self.ftc = ftc
-        self.bank = ObserverBank(gains, None if x0 is None else np.asarray(x0, dtype=float))
-        self.observer_names = tuple(self.bank.names)
+        self.airframe = airframe
+        self._selector = {"ramp_s": ramp_s, "anchor_guard_s": anchor_guard_s,
+                          "history_s": history_s}
+        self.observer_names = tuple(o.name for o in gains.observers)
         self.monitored_sensors = tuple(gains.monitored_sensors)
         t0 = time.perf_counter()
         self.decision = decision if decision is not None else decision_from_gains(gains)
@@ -225,137 +240,148 @@ class Core:
                  dict(zip(self.monitored_sensors,
                           (round(t, 3) for t in self.decision.thresholds))),
                  time.perf_counter() - t0)
-        af = airframe_of_gains(gains)
-        self.tracker = Tracker(gains, af)
-        # What the plant accepts on the wire (plant_sim.physics.validate_command): [0, 1], or
-        # any finite value when the airframe ignores saturation.  Never send anything else.
-        self._wire_max = math.inf if af.ignore_saturation else 1.0
-        self._wire_min = -math.inf if af.ignore_saturation else 0.0
-        # The same range clipped to the finite floats: one chained comparison per motor then
-        # also rejects inf and NaN (what the plant checks, in Python floats, is cheaper than
-        # four numpy reductions on four numbers).
-        # HIL_ACTUATOR_CONTROLS carries float32: a finite double beyond its range cannot be
-        # packed (the send would raise), so that is the widest range ever sent.
-        self._wire_lo = max(self._wire_min, -_FLOAT32_MAX)
-        self._wire_hi = min(self._wire_max, _FLOAT32_MAX)
-        self._f_max = float(af.thrust_max_per_motor_N)
-        self._mixer = mixer_matrix(af)
-        self._alloc = allocation_matrix(af)
-        self.wire_clamped = 0
-        self.selector = EstimateSelector(gains, ftc=ftc)
         self.u0 = np.ascontiguousarray(gains.trim_input, dtype=float)
-        self._gos = np.asarray(self.bank.gos_index)
-        # The GOS rows are normally consecutive (1..n after the nominal observer): a slice
-        # then takes them as a view, where the bank's gos_* properties fancy-index a copy
-        # (a few microseconds per step).  Same values either way.
-        g = self._gos.tolist()
+        self._templates: dict[bytes | None, Any] = {}
+        self.mem = self._fresh_memory(x0)
+        n_obs, n_y = len(self.observer_names), len(gains.channels)
+        n = len(self.monitored_sensors)
+        # bank_out layout (companion.kernels.bank_correct): xhat, residual, rms, peak
+        o_norm = n_obs * N_STATE + n_obs * n_y + (n_obs if self.mem.ints[ck.I_PEAK] else 0)
+        self._norm = slice(o_norm, o_norm + n_obs)
+        self._nominal = self.observer_names.index(observer_name(None))
+        self._gos = np.asarray(self.mem.gos)
+        self._thr = np.full(n_obs, np.nan)
+        self._thr[self._gos] = self.decision.thresholds
+        self._thr.flags.writeable = False
+        # tables: codes -> names, invalid-sensor tuples -> masks, pattern -> signature
+        self._state_of = ck.STATE_CODES
+        self._sensor_of = ck.SENSOR_CODES + (None,)          # code -1 -> None
+        self._masks: dict[tuple[str, ...], int] = {(): 0}
+        inc = np.asarray(self.decision.incidence, dtype=bool)
+        self._signature = []
+        self._candidates = []
+        for p in range(1 << n):
+            fired = tuple(bool((p >> k) & 1) for k in range(n))
+            self._signature.append(dict(zip(self.monitored_sensors, fired)))
+            self._candidates.append(tuple(self.monitored_sensors[k]
+                                          for k in consistent_sensors(fired, inc)))
+        self._motors = np.empty(4)
+        self._xs = np.empty(N_STATE)
+        self._codes = np.zeros(4, dtype=np.int64)
+        self._y_shape = (len(CHANNEL_NAMES),)
+        g = self._gos.tolist()      # the GOS rows, a slice when consecutive (a view, no copy)
         self._gos_rows: slice | np.ndarray = (
             slice(g[0], g[-1] + 1) if g and g == list(range(g[0], g[0] + len(g))) else self._gos)
-        n = len(self.observer_names)
-        self._stat = np.full(n, np.nan)
-        self._thr = np.full(n, np.nan)
-        self._thr[self._gos] = self.decision.thresholds
-        # the moving-mean statistic needs the residual vectors, not only their norms; the
-        # moving RMS of their restricted peak does not need the norms at all
-        self._vectors = bool(getattr(self.decision, "uses_residual_vectors", False))
-        self._norms = bool(getattr(self.decision, "uses_residual_norms", True))
-        self._signatures: dict[tuple[bool, ...], dict[str, bool]] = {}
-        self._fresh_tracker = True
-        # Motor lag model for propagate: exp(-dt/tau) per tick and the tick-average factor.
-        tau, dt = float(af.motor_time_constant_s), float(gains.sample_time_s)
-        self._lag_a = math.exp(-dt / tau) if tau > 0 else None
-        self._lag_avg = tau / dt * (1.0 - math.exp(-dt / tau)) if tau > 0 else 0.0
-        self._alloc = np.ascontiguousarray(self._alloc, dtype=float)
-        self._mixer = np.ascontiguousarray(self._mixer, dtype=float)
-        self._F_hover = self._alloc @ self.u0
-        self._F_lag = self._F_hover.copy()
+        self._stat0 = np.full(n_obs, np.nan)
+        self._step, self._propagate = self._compiled()
+
+    def _compiled(self) -> tuple[Callable[..., None], Callable[..., None]]:
+        """core_step / core_propagate, compiled (or loaded from numba's cache) now, on a
+        throwaway copy of the memory: no compile may fall on the first control step (a
+        lockstep plant waits at most a few seconds for an answer).  Returned as their
+        compiled entry points, without the dispatcher's type resolution of the 34 arrays
+        (``step`` checks its inputs' class, dtype and shape; the rest is our own memory)."""
+        from numba import typeof
+
+        ck = self._ck
+        mem = ck.copy_memory(self.mem)
+        y = np.zeros(self._y_shape)
+        args = (0.0, y, np.zeros(self._y_shape, dtype=np.bool_), np.zeros(4), 0, mem,
+                np.empty(4), np.empty(N_STATE), np.zeros(4, dtype=np.int64))
+        ck.core_step(*args)
+        ck.core_propagate(mem)
+        entries = []
+        for kernel, a in ((ck.core_step, args), (ck.core_propagate, (mem,))):
+            ov = kernel.overloads.get(tuple(typeof(v) for v in a))
+            ep = getattr(ov, "entry_point", None)
+            entries.append(ep if callable(ep) else kernel)
+        return entries[0], entries[1]
+
+    def _fresh_memory(self, x0: np.ndarray | None) -> Any:
+        """A fresh memory for ``x0`` (built once per x0, then copied)."""
+        key = None if x0 is None else np.asarray(x0, dtype=float).tobytes()
+        t = self._templates.get(key)
+        if t is None:
+            t = self._templates[key] = self._ck.build_memory(
+                self.gains, None if x0 is None else np.asarray(x0, dtype=float), self.ftc,
+                self.decision, self.airframe, **self._selector)
+        return self._ck.copy_memory(t)
+
+    @property
+    def wire_clamped(self) -> int:
+        """Motor commands clamped to what the plant accepts so far."""
+        return int(self.mem.ints[self._ck.I_WIRE_CLAMPED])
 
     def reset(self, x0: np.ndarray | None) -> None:
-        """Re-initialise bank, decision and tracker (x0 None: from the next set)."""
-        self._F_lag = self._F_hover.copy()
-        self.bank.reset(x0)
-        self.decision.reset()
-        self.selector.reset(self.bank)
-        self._fresh_tracker = True
+        """Re-initialise bank, decision, selector and tracker (x0 None: from the next set)."""
+        clamped = self.wire_clamped
+        link_lost = self.mem.ints[self._ck.I_LINK_LOST]
+        self.mem = self._fresh_memory(x0)
+        self.mem.ints[self._ck.I_WIRE_CLAMPED] = clamped      # a count over the whole run
+        self.mem.ints[self._ck.I_LINK_LOST] = link_lost
 
     def set_link_lost(self, lost: bool) -> None:
-        self.decision.set_link_lost(lost)
+        self.mem.ints[self._ck.I_LINK_LOST] = int(bool(lost))
+
+    def _mask(self, invalid_sensors: Sequence[str]) -> int:
+        key = tuple(invalid_sensors)
+        m = self._masks.get(key)
+        if m is None:
+            m = self._masks[key] = sum(1 << self._ck.SENSOR_CODES.index(s) for s in set(key))
+        return m
 
     def step(self, t_s: float, y: np.ndarray, valid: np.ndarray, reference: np.ndarray,
              invalid_sensors: Sequence[str]) -> StepResult:
-        bank, dec = self.bank, self.decision
-        bank.correct(y, valid)
-        marked = dec.invalid_sensors
-        if invalid_sensors or marked:
-            for s in invalid_sensors:
-                if s not in marked:
-                    dec.mark_sensor_invalid(s)
-            for s in marked:
-                if s not in invalid_sensors:
-                    dec.clear_sensor_invalid(s)
-        rows = self._gos_rows
-        diag = dec.update(t_s, bank.residual_norm[rows] if self._norms else None,
-                          bank.residual[rows] if self._vectors else None)
-        x_feed = self.selector.update(diag, bank)
-        if self._fresh_tracker:
-            # Integrator where the feedback vanishes: the first command is the hover trim.
-            self.tracker.reset(x_feed)
-            self._fresh_tracker = False
-        cmd = self.tracker.step(x_feed, reference)
-        self._stat[rows] = diag.statistics
-        U, motors, saturated = cmd.U, cmd.motor_normalised, cmd.saturated
-        lo, hi = self._wire_lo, self._wire_hi
-        accepted = True
-        for m in motors.tolist():
-            if not lo <= m <= hi:
-                accepted = False
-                break
-        if not accepted:
-            # The plant would reject this command (and a lockstep plant would stop): send
-            # the nearest acceptable one and propagate the bank with what is applied.
-            F = desaturate(np.asarray(cmd.U_demand),
-                           self._alloc, self._wire_hi * self._f_max)
-            motors = F / self._f_max
-            U = np.empty(4)
-            _matvec_into(self._mixer, F, U)            # the mixer U = M F of what is applied
-            saturated = True
-            self.wire_clamped += 1
-            if self.wire_clamped == 1 or self.wire_clamped % 1000 == 0:
+        """One measurement set (``core_step``); the result's arrays are this step's own."""
+        ck, mem, codes = self._ck, self.mem, self._codes
+        shape = self._y_shape
+        if y.__class__ is not _ndarray or y.dtype is not _F8 or not y.flags.c_contiguous:
+            y = np.ascontiguousarray(y, dtype=np.float64)
+        if valid.__class__ is not _ndarray or valid.dtype is not _BOOL \
+                or not valid.flags.c_contiguous:
+            valid = np.ascontiguousarray(valid, dtype=np.bool_)
+        ref = reference
+        if ref.__class__ is not _ndarray or ref.dtype is not _F8 or not ref.flags.c_contiguous:
+            ref = np.ascontiguousarray(ref, dtype=np.float64)
+        if y.shape != shape or valid.shape != shape or ref.shape != _REF_SHAPE:
+            raise ValueError(f"need y and valid {shape}, reference (4,); got "
+                             f"{y.shape}, {valid.shape}, {ref.shape}")
+        self._step(float(t_s), y, valid, ref, self._mask(invalid_sensors), mem,
+                   self._motors, self._xs, codes)
+        state, sensor, source, clamped = codes.tolist()
+        ints = mem.ints
+        if clamped:
+            n = int(ints[ck.I_WIRE_CLAMPED])
+            if n == 1 or n % 1000 == 0:
                 log.warning("motor command outside what the plant accepts, clamped (%d so "
-                            "far): %s", self.wire_clamped, np.round(cmd.motor_normalised, 3))
-        # {sensor: fired}: a fresh dict per step, copied from one cached per pattern (a
-        # fifth of the cost of building it)
-        sig = self._signatures.get(diag.fired)
-        if sig is None:
-            sig = self._signatures[diag.fired] = dict(zip(self.monitored_sensors, diag.fired))
-        # Positional, in field order (keywords cost another microsecond per step):
-        # xhat_source, xhat_nominal, residual_norm, statistic, threshold, state, sensor,
-        # onset_t_s, signature, candidates, source, U, motors, saturated, du.
+                            "far): %s", n, np.round(self._motors, 3))
+        stat = self._stat0.copy()
+        stat[self._gos_rows] = mem.dec_res[ints[ck.I_STAT_ROW]]
+        out = mem.bank_out
+        onset = float(mem.fs[ck.F_EPISODE_ONSET])
+        pattern = int(ints[ck.I_PATTERN_MASK])
+        cmd = mem.cmd
+        nom = self._nominal * N_STATE
+        # Positional, in field order: xhat_source, xhat_nominal, residual_norm, statistic,
+        # threshold, state, sensor, onset_t_s, signature, candidates, source, U, motors,
+        # saturated, du.
         return StepResult(
-            x_feed, bank.xhat[0], bank.residual_norm, self._stat, self._thr,
-            diag.state, diag.sensor, diag.onset_s, sig.copy(), diag.candidates,
-            self.selector.source, U, motors, saturated, U - self.u0)
+            self._xs.copy(), out[nom:nom + N_STATE].copy(), out[self._norm].copy(), stat,
+            self._thr, self._state_of[state], self._sensor_of[sensor],
+            None if ints[ck.I_FDI_STATE] == 0 or onset != onset else onset,
+            self._signature[pattern].copy(), self._candidates[pattern],
+            self.observer_names[source], cmd[ck._C_APPLIED_U].copy(), self._motors.copy(),
+            bool(ints[ck.I_SATURATED]), cmd[ck._C_DU].copy())
 
     def propagate(self, du: np.ndarray) -> None:
-        """Advance the bank with the input the vehicle actually produces over the tick.
-
-        The motors follow their commands with a first-order lag (airframe
-        ``motor_time_constant_s``), which the LPV model leaves out; with a lag of a few ticks
-        and a small airframe's inertia the gap shows as large gyro residuals.  So the bank
-        is driven with the tick-average of the lagged motor thrusts, the same exact
-        first-order response the plant integrates, instead of the command itself.
-        """
-        if self._lag_a is None:
-            self.bank.propagate(du)
-            return
-        du = np.asarray(du, dtype=np.float64)
-        if du.shape != (4,):     # the compiled kernel reads four values without bounds checks
-            raise ValueError(f"du must have shape (4,), got {du.shape}")
-        # One compiled call (the compiled core's own, companion.kernels.lagged_input_into);
-        # updates _F_lag in place.
-        self.bank.propagate(_lagged_input(du, self.u0,
-                                          self._alloc, self._mixer, self._F_lag,
-                                          self._lag_a, self._lag_avg))
+        """The bank's time update over the tick with the input deviation ``du`` (4,)
+        (``StepResult.du``: U applied - u0, N, N, N, N m); ``core_propagate`` (with the
+        airframe's motor lag, the tick-average of the lagged thrusts)."""
+        d = np.asarray(du, dtype=np.float64)
+        if d.shape != (4,):      # the compiled kernel reads four values without bounds checks
+            raise ValueError(f"du must have shape (4,), got {d.shape}")
+        self.mem.cmd[self._ck._C_DU] = d
+        self._propagate(self.mem)
 
 
 # =========================================================================== the loop

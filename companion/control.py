@@ -29,17 +29,10 @@ as in the paper.  With ``xi' = w - C_t x`` and ``u = -K [x; xi]`` a stabilising 
 * start: :meth:`Tracker.reset` puts the integrator where the feedback is zero at the given
   estimate (``K_xi xi = -K_x xhat``), so the first command is the hover trim (no kick).
 
-FTC (:class:`EstimateSelector`, ``--ftc on|off``): once a monitored sensor is isolated (or
-marked invalid), the tracker is fed the estimate of the GOS observer that ignores it
-(``observer_name(sensor)``); when the diagnosis returns to nominal it is fed the nominal
-observer again.  Every switch is bumpless by *offset decay*: at the switch the offset
-``delta = (estimate fed so far) - (new source's estimate)`` is stored and the fed estimate is
-``new source + lambda delta`` with ``lambda`` ramping linearly from 1 to 0 over ``ramp_s``
-(default 0.5 s).  The fed estimate is therefore continuous at the switch, and the added
-rate is at most ``|delta| / ramp_s``.  This was preferred to re-initialising the nominal
-observer from the FTC one before switching back because it leaves every observer (and so
-every residual the decision watches) untouched, and it handles a switch in the middle of a
-ramp the same way.  Detected / ambiguous / link-lost keep the current source.
+FTC: once a monitored sensor is isolated (or marked invalid), the tracker is fed the estimate
+of the GOS observer that ignores it, with a bumpless offset decay over ``ramp_s`` and the
+dead-reckoned states re-anchored; the selector is compiled, written once in
+:func:`companion.core_kernels.select`.
 """
 
 from __future__ import annotations
@@ -52,14 +45,13 @@ from typing import Any, Mapping
 import numpy as np
 
 from companion import kernels
-from design.conventions import (IPSI, IU, IV, IX, IY, N_INPUT, N_STATE, STATE_INDEX, STATE_NAMES,
-                               wrap_pi)
-from design.gains import Gains, observer_name
+from design.conventions import (IU, IV, IX, IY, N_INPUT, N_STATE, STATE_INDEX)
+from design.gains import Gains
 from design.vehicle import Airframe, airframe_from_dict, allocation_matrix, mixer_matrix
 
 log = logging.getLogger(__name__)
 
-__all__ = ["Command", "Tracker", "EstimateSelector", "airframe_of_gains"]
+__all__ = ["Command", "Tracker", "airframe_of_gains"]
 
 FORMULATIONS = ("heading-frame", "paper-lpv")
 
@@ -275,131 +267,3 @@ class Tracker:
         kernels.matvec_into(self.alloc, self.u0, F)        # allocation F = M^-1 u0
         return Command(U=self.u0.copy(), motor_normalised=F / self.f_max, saturated=False,
                        U_demand=self.u0.copy(), thrust_N=F)
-
-
-class EstimateSelector:
-    """Which observer feeds the tracker (fault-tolerant control), with bumpless switching.
-
-    Parameters
-    ----------
-    gains : gains file (observer names, monitored sensors, dead-reckoned states, sample time).
-    ftc : False -> always ``nominal``; True -> switch as in the module docstring.
-    ramp_s : duration of the offset decay after a switch (s); 0 switches instantly.
-    drive_schedule : also make the bank schedule on the selected observer's psi (off by
-        default: the bank schedules every observer on its own estimate).
-    anchor_guard_s : how far before the diagnosed onset the dead-reckoned states are
-        re-anchored (s), see :meth:`update`.
-    history_s : length of the estimate history kept for the re-anchoring (s).
-    """
-
-    def __init__(self, gains: Gains, ftc: bool = True, ramp_s: float = 0.5,
-                 drive_schedule: bool = False, anchor_guard_s: float = 0.5,
-                 history_s: float = 6.0) -> None:
-        self.ftc = bool(ftc)
-        self.names = tuple(o.name for o in gains.observers)
-        self.monitored = tuple(gains.monitored_sensors)
-        self.ramp_steps = max(int(round(ramp_s / gains.sample_time_s)), 0)
-        self.drive_schedule = drive_schedule
-        self.anchor_guard_s = float(anchor_guard_s)
-        self.dead_reckoned = {o.name: np.array([STATE_INDEX[s] for s in o.dead_reckoned_states],
-                                               dtype=np.intp)
-                              for o in gains.observers if o.dead_reckoned_states}
-        n_hist = max(int(round(history_s / gains.sample_time_s)), 1) if self.ftc else 0
-        self._hist_t = np.full(n_hist, -np.inf)
-        self._hist_x = np.zeros((n_hist, len(self.names), N_STATE))
-        self._pos = 0
-        self.source = "nominal"
-        self.output: np.ndarray | None = None
-        self._offset = np.zeros(N_STATE)
-        self._left = 0
-        self.switches = 0
-
-    def reset(self, bank: Any | None = None) -> None:
-        """Back to ``nominal`` with no history, no ramp and no previous output (a new run or
-        a re-initialised bank: nothing of the old estimates may leak into the new ones).
-        ``bank``: also give it back its own scheduling when ``drive_schedule`` moved it."""
-        self._hist_t.fill(-np.inf)
-        self._pos = 0
-        self.source = "nominal"
-        self.output = None
-        self._offset = np.zeros(N_STATE)
-        self._left = 0
-        if bank is not None and self.drive_schedule:
-            bank.schedule_source = "own"
-
-    def target(self, state: str | None, sensor: str | None) -> str:
-        """The observer that should feed the tracker for a diagnosis (state, sensor)."""
-        if not self.ftc:
-            return "nominal"
-        if state in ("isolated", "sensor-invalid") and sensor in self.monitored:
-            name = observer_name(sensor)
-            if name in self.names:
-                return name
-        if state == "nominal":
-            return "nominal"
-        return self.source  # detected / ambiguous / link-lost / unmonitored invalid: hold
-
-    def update(self, diagnosis: Any, bank: Any) -> np.ndarray:
-        """The estimate (12,) to feed the tracker this step (also kept in :attr:`output`).
-
-        On a switch to an observer with dead-reckoned states (``no_x``: x, ``no_y``: y),
-        those states are first re-anchored in the bank: they take the nominal estimate of
-        ``anchor_guard_s`` before the diagnosed onset (before the faulty sensor corrupted
-        it) plus the observer's own dead-reckoned motion since then.  Otherwise they would
-        carry the error they started with (nothing corrects them).
-
-        Parameters
-        ----------
-        diagnosis : the step's :class:`companion.decision.Diagnosis` (None: keep the source).
-        bank : the :class:`companion.estimation.ObserverBank`, after ``correct``.
-        """
-        t = None if diagnosis is None else float(diagnosis.t_s)
-        new = self.source if diagnosis is None else self.target(diagnosis.state, diagnosis.sensor)
-        if new != self.source:
-            if new in self.dead_reckoned:
-                onset = getattr(diagnosis, "onset_s", None)
-                self._reanchor(bank, new, (t if onset is None else onset) - self.anchor_guard_s)
-            x_new = bank.xhat[bank.index(new)]
-            if self.output is not None and self.ramp_steps > 0:
-                off = self.output - x_new
-                off[IPSI] = wrap_pi(float(off[IPSI]))
-                self._offset = off
-                self._left = self.ramp_steps
-            log.info("FTC: tracker fed by '%s' (was '%s')", new, self.source)
-            self.source = new
-            self.switches += 1
-            if self.drive_schedule:
-                bank.schedule_source = new
-        if self._hist_t.size and t is not None:
-            self._hist_t[self._pos] = t
-            self._hist_x[self._pos] = bank.xhat
-            self._pos = (self._pos + 1) % self._hist_t.size
-        x = bank.xhat[bank.index(self.source)].copy()
-        if self._left > 0:
-            x += (self._left / self.ramp_steps) * self._offset
-            self._left -= 1
-        self.output = x
-        return x
-
-    def select(self, diagnosis: Any, bank: Any) -> str:
-        """:meth:`update`, returning the source name; the estimate is :attr:`output`."""
-        self.update(diagnosis, bank)
-        return self.source
-
-    def _reanchor(self, bank: Any, name: str, t_anchor: float) -> None:
-        """Shift ``name``'s dead-reckoned states to the nominal estimate at ``t_anchor``."""
-        if not self._hist_t.size or not np.isfinite(self._hist_t).any():
-            return
-        past = np.flatnonzero(self._hist_t <= t_anchor)
-        if past.size:
-            row = past[np.argmax(self._hist_t[past])]
-        else:  # older than the history: use the oldest sample kept
-            row = int(np.argmin(np.where(np.isfinite(self._hist_t), self._hist_t, np.inf)))
-        idx = self.dead_reckoned[name]
-        j, nom = bank.index(name), bank.index("nominal")
-        delta = np.zeros(N_STATE)
-        delta[idx] = self._hist_x[row, nom, idx] - self._hist_x[row, j, idx]
-        bank.shift_estimate(name, delta)
-        log.info("FTC: re-anchored %s of '%s' to the nominal estimate at t = %.3f s (shift %s)",
-                 [STATE_NAMES[i] for i in idx], name, self._hist_t[row],
-                 np.array2string(delta[idx], precision=3))

@@ -1,49 +1,38 @@
-"""The companion core (:class:`companion.app.Core`) as compiled code, callable from numba.
+"""The companion core, compiled: the one implementation, called by everything.
 
-:func:`core_step` is ``Core.step`` and :func:`core_propagate` is ``Core.propagate(r.du)``
-with the ``du`` of the last step, on one packed :class:`CoreMemory` copied from a freshly
-built (or reset) Python :class:`~companion.app.Core` by :func:`core_memory`.  Both are
-``@njit(cache=True)`` so that a whole in-process simulation loop written in numba
-(:mod:`tools.fastloop`) can call them per control tick.  Per step, as the Python core::
+:func:`core_step` runs one measurement set and :func:`core_propagate` the time update
+after it, on one packed :class:`CoreMemory` built from the gains by :func:`build_memory`.
+``python -m companion`` reaches them through :class:`companion.app.Core` (a thin shell
+that owns the memory and decodes the codes), the in-process engine (:mod:`tools.fastloop`,
+:mod:`tools.loop_kernel`) calls them from its own compiled loop.  Per set::
 
-    bank.correct(y, valid)                 # first set: the bank's initialisation, then
-                                           #   companion.kernels.bank_correct
-    invalid-sensor overrides               # mark / clear, first-marked order kept
-    decision.update(t, r_gos)              # companion.decision._decision_step (filters) +
-                                           #   the FaultDecision state machine below
-    selector.update(diagnosis, bank)       # FTC target, re-anchoring, bumpless ramp
-    tracker.reset(x_feed) on the first step, companion.kernels.tracker_step
-    wire clamp (companion.app.desaturate) when a motor is outside [lo, hi]
+    bank correction                  companion.kernels.bank_correct (first set: bank_initialise)
+    fault decision (:func:`decide`)  invalid-sensor overrides, companion.decision._decision_step
+                                     (filters), persistence / hysteresis / isolation
+    FTC selector (:func:`select`)    target observer, re-anchoring, bumpless ramp
+    tracker                          companion.kernels.tracker_reset (first set), tracker_step
+    wire clamp                       companion.kernels.desaturate_into when a motor is
+                                     outside what the plant accepts
 
-and :func:`core_propagate`: ``companion.kernels.lagged_input`` (motor lag) then
-``companion.kernels.bank_propagate``.  The compiled kernels of :mod:`companion.kernels`
-that the Python classes call (bank initialisation, correction and propagation, tracker
-step and reset, motor lag, wire clamp, the small matrix products) are called here too, not
-copied.  The state machines of ``companion.decision.FaultDecision`` and
-``companion.control.EstimateSelector``, which are Python there, are rewritten here,
-statement for statement (same comparisons, same operation order).
-``tests/test_core_kernels.py`` replays recorded runs through both: the same state, sensor,
-source and clamp flag at every step, motors and the fed estimate within 1e-12 relative.
+and :func:`core_propagate`: companion.kernels.lagged_input_into (motor lag) then
+companion.kernels.bank_propagate.  The state machine's states and transitions are written
+once, in :func:`decide`'s docstring.
 
 Codes (what ``codes`` returns): the state is the index in :data:`STATE_CODES`, the sensor the
-index in :data:`SENSOR_CODES` (-1: None), the source the index in :func:`source_names`.
+index in :data:`SENSOR_CODES` (-1: None), the source the observer row (``source_names``).
 The invalid sensors come as a bit mask over :data:`SENSOR_CODES`; sensors that become
-invalid in the same step are marked in code order (the order in which
-:class:`companion.assembly.Assembler` lists them).
+invalid in the same step are marked in code order.
 
-Frames and units are those of the Python core: y (14,) in ``design.measurements`` channel
-order, SI, ENU world / FLU body, yaw channels any branch; reference (4,) x, y, z (m, ENU),
-psi (rad); estimates (12,) in ``design.conventions.STATE_NAMES`` order; motors normalised
-thrusts, MOTOR_NAMES order; du (4,) N, N, N, N m.  Times are sensor time (s) and must be
-finite (a NaN time would read as "no time" below).
+Frames and units: y (14,) in ``design.measurements`` channel order, SI, ENU world / FLU
+body, yaw channels any branch; reference (4,) x, y, z (m, ENU), psi (rad); estimates (12,)
+in ``design.conventions.STATE_NAMES`` order; motors normalised thrusts, MOTOR_NAMES order;
+du (4,) N, N, N, N m.  Times are sensor time (s) and must be finite (a NaN time would read
+as "no time" below).
 
-Compilation: lazily at the first call (about 35 s cold on the dev VM), then from numba's
-on-disk cache.  numba keys that cache on *this* file only, and the compiled kernels of
-companion/kernels.py and companion/decision.py that core_step calls are linked into its
-cached code: after editing those, delete ``companion/__pycache__/core_kernels.*``.
-
-Not supported (``core_memory`` refuses): an FTC selector with ``drive_schedule`` on (the
-Core never sets it).
+Compilation: lazily at the first call, then from numba's on-disk cache.  numba keys that
+cache on *this* file only, and the compiled kernels of companion/kernels.py and
+companion/decision.py that core_step calls are linked into its cached code:
+``shared.jit_cache.drop_stale`` below drops it when one of those changed.
 """
 
 from __future__ import annotations
@@ -59,7 +48,7 @@ from companion.decision import STATES, _decision_step
 from companion.kernels import (B_NOBS, B_NY, B_STATE, B_XH, T_XI, T_NT, T_NA, bank_correct,
                                bank_initialise, bank_propagate, desaturate_into,
                                lagged_input_into, matvec_into, tracker_reset, tracker_step)
-from design.conventions import IPSI, N_INPUT, N_STATE
+from design.conventions import IPSI, N_INPUT, N_STATE, STATE_INDEX
 from design.gains import observer_name
 from shared.jit_cache import drop_stale, module_files
 from design.measurements import sensors as _sensors
@@ -69,7 +58,8 @@ from design.measurements import sensors as _sensors
 drop_stale(__file__, module_files("companion.kernels", "companion.decision"))
 
 __all__ = ["STATE_CODES", "SENSOR_CODES", "CoreMemory", "core_memory", "source_names",
-           "core_step", "core_propagate", "step", "I_LINK_LOST", "I_WIRE_CLAMPED"]
+           "build_memory", "copy_memory", "core_step", "core_propagate", "decide", "select",
+           "feed_decision", "I_LINK_LOST", "I_WIRE_CLAMPED"]
 
 #: State code = index in this tuple (companion.decision.STATES).
 STATE_CODES: tuple[str, ...] = STATES
@@ -84,6 +74,7 @@ assert STATES[:6] == ("nominal", "detected", "isolated", "ambiguous", "sensor-in
 _NS, _NU, _IPSI = 12, 4, 3
 assert (_NS, _NU, _IPSI) == (N_STATE, N_INPUT, IPSI), "core_kernels constants out of date"
 _PI = math.pi
+_FLOAT32_MAX: float = float(np.finfo(np.float32).max)
 _TWO_PI = 2.0 * math.pi
 
 # The per-step functions below take the whole CoreMemory (34 arrays).  numba increfs every
@@ -130,7 +121,7 @@ class CoreMemory(NamedTuple):
     Built by :func:`core_memory`; C-contiguous float64 / int64 / bool.  One argument in
     numba (a heterogeneous tuple).  Scalars live in ``ints`` / ``fs`` at the ``I_*`` /
     ``F_*`` slots of this module (e.g. ``mem.ints[I_LINK_LOST] = 1`` is
-    ``Core.set_link_lost(True)``, ``mem.ints[I_WIRE_CLAMPED]`` is ``Core.wire_clamped``).
+    ``Core.set_link_lost(True)``, ``mem.ints[I_WIRE_CLAMPED]`` counts the wire clamps).
     """
 
     bank_f: np.ndarray      # ObserverBank._fmem (companion.kernels.bank_memory layout)
@@ -140,8 +131,8 @@ class CoreMemory(NamedTuple):
     gos: np.ndarray         # (n_gos,) int64 bank rows of the GOS observers
     gos_r: np.ndarray       # (n_gos, n_y) GOS residual vectors of this step
     gos_norm: np.ndarray    # (n_gos,) GOS residual norms of this step
-    dec_res: np.ndarray     # FaultDecision._res (companion.decision kernel layout)
-    dec_chan: np.ndarray    # FaultDecision._chan
+    dec_res: np.ndarray     # decision filters per residual (companion.decision layout)
+    dec_chan: np.ndarray    # decision filters per residual and channel
     dec_thr: np.ndarray     # (n_gos,) alarm thresholds
     dec_low: np.ndarray     # (n_gos,) lower (clear) thresholds
     dec_col: np.ndarray     # (n_gos,) int64 incidence column k as a bit mask over residuals
@@ -154,16 +145,16 @@ class CoreMemory(NamedTuple):
     obs_sensor: np.ndarray  # (n_obs,) int64 sensor code each observer ignores (-1 nominal)
     dr_idx: np.ndarray      # (n_obs, 12) int64 dead-reckoned state indices per observer
     dr_n: np.ndarray        # (n_obs,) int64 their count
-    hist_t: np.ndarray      # (n_hist,) EstimateSelector history times (s)
+    hist_t: np.ndarray      # (n_hist,) selector history times (s; -inf unfilled)
     hist_x: np.ndarray      # (n_hist, n_obs, 12) history of every observer's estimate
     sel_x: np.ndarray       # (4, 12) selector output, ramp offset, fed estimate, scratch
     trk_f: np.ndarray       # Tracker._fmem (companion.kernels.tracker_memory layout)
     trk_i: np.ndarray       # Tracker._imem
     trk_out: np.ndarray     # tracker_step output: U, motors, U_demand, thrust, xi
-    alloc: np.ndarray       # (4, 4) Core._alloc (U -> motor thrusts)
-    mixer: np.ndarray       # (4, 4) Core._mixer
+    alloc: np.ndarray       # (4, 4) allocation (U -> motor thrusts, N)
+    mixer: np.ndarray       # (4, 4) mixer (motor thrusts -> U)
     u0: np.ndarray          # (4,) trim input
-    F_lag: np.ndarray       # (4,) lagged motor thrusts (N) of Core.propagate
+    F_lag: np.ndarray       # (4,) lagged motor thrusts (N) of core_propagate
     cmd: np.ndarray         # (_N_CMD, 4) command rows (see the _C_* slots)
     ints: np.ndarray        # int64 scalars (I_* slots)
     fs: np.ndarray          # float64 scalars (F_* slots)
@@ -175,33 +166,55 @@ def source_names(core) -> tuple[str, ...]:
 
 
 def _c(a, dtype=np.float64) -> np.ndarray:
-    """A C-contiguous copy (never a view of the Core's memory)."""
+    """A C-contiguous copy (never a view of the builders' memory)."""
     return np.array(a, dtype=dtype, order="C", copy=True)
 
 
-def core_memory(core) -> CoreMemory:
-    """The compiled core's memory from a freshly built (or reset) :class:`companion.app.Core`.
+def build_memory(gains, x0: np.ndarray | None, ftc: bool, decision, airframe=None, *,
+                 ramp_s: float = 0.5, anchor_guard_s: float = 0.5,
+                 history_s: float = 6.0) -> CoreMemory:
+    """A fresh :class:`CoreMemory` for ``gains`` (nothing stepped yet).
 
-    Copies the Core's packed memories (bank, tracker, decision filters) and its configuration;
-    the Core itself is left untouched.  Raises ValueError if the Core has already stepped
-    (its Python-side state would not be copied) or uses what is not supported here.
+    Parameters
+    ----------
+    gains : :class:`design.gains.Gains` (observers, tracker, trim, sample time).
+    x0 : (12,) initial estimate (STATE_NAMES order, SI, ENU/FLU), or None: the first set's
+        measurements (companion.kernels.bank_initialise).
+    ftc : fault-tolerant control (the tracker follows the GOS observer of an isolated or
+        invalid monitored sensor) on / off (always ``nominal``).
+    decision : a calibrated :class:`companion.decision.FaultDecision` (thresholds and
+        filter memory; it is copied, not advanced).
+    airframe : default ``companion.control.airframe_of_gains(gains)`` (thrust limits,
+        mixer, motor lag, whether saturation is ignored).
+    ramp_s : bumpless FTC switch, the offset decays linearly over this time (s).
+    anchor_guard_s : a dead-reckoned state is re-anchored to the nominal estimate this long
+        before the episode onset (s).
+    history_s : length of the estimate history kept for the re-anchoring (s).
+
+    The bank and the tracker memories are laid out by their owners
+    (:class:`companion.estimation.ObserverBank`, :class:`companion.control.Tracker`, via
+    companion.kernels.bank_memory / tracker_memory), the decision filters by
+    :class:`companion.decision.FaultDecision`; this copies them and adds the state machine's
+    and the selector's slots.
     """
-    bank, dec, sel, trk = core.bank, core.decision, core.selector, core.tracker
-    if bank.initialised or dec._t0 is not None or not core._fresh_tracker \
-            or sel.output is not None:
-        raise ValueError("core_memory needs a freshly built or reset Core (it has stepped)")
-    if sel.drive_schedule:
-        raise ValueError("core_memory: EstimateSelector.drive_schedule is not supported")
-    names = tuple(core.observer_names)
+    from companion.control import Tracker, airframe_of_gains
+    from companion.estimation import ObserverBank
+
+    af = airframe if airframe is not None else airframe_of_gains(gains)
+    bank = ObserverBank(gains, None if x0 is None else np.asarray(x0, dtype=float))
+    trk = Tracker(gains, af)
+    dec = decision
+    names = tuple(bank.names)
     n_obs, ny = bank.n_obs, bank.n_y
-    monitored = tuple(dec.sensors)
-    if monitored != tuple(core.monitored_sensors) or monitored != tuple(sel.monitored):
-        raise ValueError("decision, selector and core disagree on the monitored sensors")
+    monitored = tuple(gains.monitored_sensors)
+    if tuple(dec.sensors) != monitored:
+        raise ValueError(f"decision sensors {dec.sensors} differ from the gains' monitored "
+                         f"sensors {monitored}")
     for s in monitored:
         if s not in SENSOR_CODES:
             raise ValueError(f"monitored sensor {s!r} is not in SENSOR_CODES {SENSOR_CODES}")
     n = len(monitored)
-    # observer j ignores sensor obs_sensor[j] (-1: nominal); step() names sources by it
+    # observer j ignores sensor obs_sensor[j] (-1: nominal); sources are named by it
     obs_sensor = []
     for name in names:
         code = next((i for i, s in enumerate(SENSOR_CODES) if observer_name(s) == name), None)
@@ -213,23 +226,26 @@ def core_memory(core) -> CoreMemory:
                    for s in SENSOR_CODES]
     dr_idx = np.zeros((n_obs, N_STATE), dtype=np.int64)
     dr_n = np.zeros(n_obs, dtype=np.int64)
-    for name, idx in sel.dead_reckoned.items():
-        j = names.index(name)
-        dr_n[j] = len(idx)
-        dr_idx[j, :len(idx)] = idx
+    for o in gains.observers:
+        if o.dead_reckoned_states:
+            j = names.index(o.name)
+            idx = [STATE_INDEX[s] for s in o.dead_reckoned_states]
+            dr_n[j] = len(idx)
+            dr_idx[j, :len(idx)] = idx
+    dt = float(gains.sample_time_s)
+    n_hist = max(int(round(history_s / dt)), 1) if ftc else 0
     inc = np.asarray(dec.incidence, dtype=bool)
     dec_col = [sum(1 << j for j in range(n) if inc[j, k]) for k in range(n)]
     ints = np.zeros(_N_INTS, dtype=np.int64)
     fs = np.zeros(_N_FS)
-    x0 = np.zeros(N_STATE)
-    if bank._x0 is not None:
-        x0[:] = bank._x0
+    x0m = np.zeros(N_STATE)
+    if x0 is not None:
+        x0m[:] = bank._x0
         ints[I_HAS_X0] = 1
     ints[I_PEAK] = int(bank._peak)
-    ints[I_SETTLED] = int(dec._settled)
-    ints[I_FDI_STATE] = STATES.index(dec._fdi_state)
+    ints[I_SETTLED] = 1
+    ints[I_FDI_STATE] = _NOMINAL
     ints[I_FDI_SENSOR] = -1
-    ints[I_LINK_LOST] = int(dec._link_lost)
     ints[I_DEC_FLAGS] = dec._flags
     ints[I_RESTART] = _decision_mod._RESTART
     ints[I_WINDOW], ints[I_MEAN_WINDOW] = dec._window, dec._mean_window
@@ -237,31 +253,39 @@ def core_memory(core) -> CoreMemory:
     ints[I_PERSIST] = dec.config.persistence_samples
     ints[I_STABLE_SAMPLES] = dec.config.stable_samples
     ints[I_LATCH] = int(dec.config.latch)
-    ints[I_FTC] = int(sel.ftc)
-    ints[I_RAMP_STEPS] = sel.ramp_steps
-    ints[I_SOURCE] = names.index(sel.source)
+    ints[I_FTC] = int(bool(ftc))
+    ints[I_RAMP_STEPS] = max(int(round(ramp_s / dt)), 0)
+    ints[I_NOMINAL] = ints[I_SOURCE] = names.index(observer_name(None))
     ints[I_FRESH_TRACKER] = 1
-    ints[I_LAG] = int(core._lag_a is not None)
-    ints[I_NOMINAL] = names.index(observer_name(None))
     # the kernels' header slots, copied for the cache reason above
     ints[I_B_NOBS], ints[I_B_NY], ints[I_B_STATE], ints[I_B_XH] = B_NOBS, B_NY, B_STATE, B_XH
     ints[I_T_XI], ints[I_T_NT], ints[I_T_NA] = T_XI, T_NT, T_NA
     fs[F_T0] = fs[F_EPISODE_ONSET] = np.nan
     fs[F_ALPHA], fs[F_ALPHA_MEAN] = dec._alpha, dec._alpha_mean
     fs[F_T_CONV], fs[F_CLEAR_TIME] = dec._t_conv, dec.config.clear_time_s
-    fs[F_ANCHOR_GUARD] = sel.anchor_guard_s
-    fs[F_WIRE_LO], fs[F_WIRE_HI], fs[F_FMAX] = core._wire_lo, core._wire_hi, core._f_max
-    fs[F_LAG_A] = core._lag_a if core._lag_a is not None else np.nan
-    fs[F_LAG_AVG] = core._lag_avg
-    nt = trk.nt
+    fs[F_ANCHOR_GUARD] = float(anchor_guard_s)
+    # What the plant accepts on the wire (plant_sim.physics.validate_command): [0, 1], or
+    # any finite value when the airframe ignores saturation, clipped to the float32 range
+    # of HIL_ACTUATOR_CONTROLS (a finite double beyond it cannot be packed).
+    fs[F_WIRE_LO] = -_FLOAT32_MAX if af.ignore_saturation else 0.0
+    fs[F_WIRE_HI] = _FLOAT32_MAX if af.ignore_saturation else 1.0
+    fs[F_FMAX] = float(af.thrust_max_per_motor_N)
+    # Motor lag of core_propagate: exp(-dt/tau) per tick and the tick-average factor.
+    tau = float(af.motor_time_constant_s)
+    ints[I_LAG] = int(tau > 0)
+    fs[F_LAG_A] = math.exp(-dt / tau) if tau > 0 else np.nan
+    fs[F_LAG_AVG] = tau / dt * (1.0 - math.exp(-dt / tau)) if tau > 0 else 0.0
+    alloc, mixer = _c(trk.alloc), _c(trk.mixer)
+    u0 = _c(gains.trim_input)
+    F_hover = np.empty(N_INPUT)
+    matvec_into(alloc, u0, F_hover)           # allocation F = M^-1 u0
     cmd = np.zeros((_N_CMD, N_INPUT))
-    hover = trk._hover()                      # the tracker's command before its first step
-    cmd[_C_HOVER_U] = hover.U
-    cmd[_C_HOVER_MOTORS] = hover.motor_normalised
+    cmd[_C_HOVER_U] = u0                      # the command before the tracker's first step
+    cmd[_C_HOVER_MOTORS] = F_hover / fs[F_FMAX]
     n_sens = len(SENSOR_CODES)
     return CoreMemory(
         bank_f=_c(bank._fmem), bank_i=_c(bank._imem, np.int64),
-        bank_out=np.zeros(n_obs * (N_STATE + ny + 2)), x0=x0,
+        bank_out=np.zeros(n_obs * (N_STATE + ny + 2)), x0=x0m,
         gos=_c(bank.gos_index, np.int64), gos_r=np.zeros((n, ny)), gos_norm=np.zeros(n),
         dec_res=_c(dec._res), dec_chan=_c(dec._chan), dec_thr=_c(dec.thresholds),
         dec_low=_c(dec._low), dec_col=_c(dec_col, np.int64),
@@ -270,17 +294,40 @@ def core_memory(core) -> CoreMemory:
         inv_order=np.full(n_sens, -1, dtype=np.int64),
         inv_scratch=np.zeros(n_sens, dtype=np.int64),
         sens_target=_c(sens_target, np.int64), obs_sensor=_c(obs_sensor, np.int64),
-        dr_idx=dr_idx, dr_n=dr_n, hist_t=_c(sel._hist_t), hist_x=_c(sel._hist_x),
+        dr_idx=dr_idx, dr_n=dr_n, hist_t=np.full(n_hist, -np.inf),
+        hist_x=np.zeros((n_hist, n_obs, N_STATE)),
         sel_x=np.zeros((4, N_STATE)), trk_f=_c(trk._fmem), trk_i=_c(trk._imem, np.int64),
-        trk_out=np.zeros(4 * N_INPUT + nt),
-        alloc=_c(core._alloc), mixer=_c(core._mixer), u0=_c(core.u0), F_lag=_c(core._F_lag),
+        trk_out=np.zeros(4 * N_INPUT + trk.nt),
+        alloc=alloc, mixer=mixer, u0=u0, F_lag=F_hover.copy(),
         cmd=cmd, ints=ints, fs=fs)
+
+
+def copy_memory(mem: CoreMemory) -> CoreMemory:
+    """An independent copy of ``mem`` (every array copied)."""
+    return CoreMemory(*(a.copy() for a in mem))
+
+
+def fresh(mem: CoreMemory) -> bool:
+    """True when ``mem`` has not stepped yet (as :func:`build_memory` made it)."""
+    return mem.ints[I_BANK_INIT] == 0 and mem.ints[I_FRESH_TRACKER] == 1 \
+        and mem.ints[I_HAS_OUTPUT] == 0 and math.isnan(mem.fs[F_T0])
+
+
+def core_memory(core) -> CoreMemory:
+    """A copy of a freshly built (or reset) :class:`companion.app.Core`'s memory.
+
+    For the in-process engine (tools.fastloop), which steps the copy in its compiled loop;
+    the Core itself is left untouched.  Raises ValueError if the Core has already stepped.
+    """
+    if not fresh(core.mem):
+        raise ValueError("core_memory needs a freshly built or reset Core (it has stepped)")
+    return copy_memory(core.mem)
 
 
 # =========================================================================== bank
 @_no_refcount
 def _wrap(a: float) -> float:
-    """design.conventions.wrap_pi: a (rad) into [-pi, pi) (Python float modulo)."""
+    """a (rad) into [-pi, pi) (as design.conventions.wrap_pi, float modulo)."""
     return (a + _PI) % _TWO_PI - _PI
 
 
@@ -289,7 +336,7 @@ def _bank_initialise(y: np.ndarray, valid: np.ndarray, mem: CoreMemory) -> None:
     """ObserverBank._initialise (companion.kernels.bank_initialise): xhat_j = x0 (first set).
 
     Without an initial estimate, x0 is the mean of the valid channels of each state,
-    written into mem.x0 (as the Python bank keeps it in ``_x0``).
+    written into mem.x0.
     """
     ints = mem.ints
     bank_initialise(y, valid, mem.x0, ints[I_HAS_X0] != 0, mem.bank_f, mem.bank_i)
@@ -300,9 +347,9 @@ def _bank_initialise(y: np.ndarray, valid: np.ndarray, mem: CoreMemory) -> None:
 # =========================================================================== decision
 @_no_refcount
 def _set_invalid(mask: int, mem: CoreMemory) -> None:
-    """Core.step's mark/clear of the invalid sensors (``mask``: bit i <=> SENSOR_CODES[i]).
+    """Mark / clear the invalid sensors (``mask``: bit i <=> SENSOR_CODES[i]).
 
-    The marked ones keep their marking order (what FaultDecision._invalid, a dict, keeps);
+    The marked ones keep their marking order;
     newly invalid ones are appended in code order.
     """
     ints, order, scratch = mem.ints, mem.inv_order, mem.inv_scratch
@@ -328,7 +375,7 @@ def _set_invalid(mask: int, mem: CoreMemory) -> None:
 
 @_no_refcount
 def _step_residuals(t_s: float, mem: CoreMemory) -> None:
-    """FaultDecision._step_residuals: persistence, hysteresis, onset back-tracking."""
+    """Per residual: persistence, hysteresis, onset back-tracking (see :func:`decide`)."""
     ints, fs, kf, ki = mem.ints, mem.fs, mem.dec_kf, mem.dec_ki
     stats = mem.dec_res[ints[I_STAT_ROW]]
     n_fire, t_clear, latch = ints[I_PERSIST], fs[F_CLEAR_TIME], ints[I_LATCH] != 0
@@ -361,7 +408,7 @@ def _step_residuals(t_s: float, mem: CoreMemory) -> None:
 
 @_no_refcount
 def _evaluate_pattern(mem: CoreMemory) -> None:
-    """FaultDecision._evaluate_pattern (patterns as bit masks over the GOS residuals)."""
+    """The residual state machine of :func:`decide` (patterns: bit masks over residuals)."""
     ints, fs, kf = mem.ints, mem.fs, mem.dec_kf
     fired, old = ints[I_FIRED_MASK], ints[I_PATTERN_MASK]
     if fired == old:
@@ -408,7 +455,8 @@ def _evaluate_pattern(mem: CoreMemory) -> None:
 
 @_no_refcount
 def _decision_update(t_s: float, mem: CoreMemory) -> None:
-    """FaultDecision.update on this step's GOS residuals (mem.gos_r, mem.gos_norm)."""
+    """Filters, then the residual state machine, on this step's GOS residuals
+    (mem.gos_r, mem.gos_norm): see :func:`decide`."""
     ints, fs = mem.ints, mem.fs
     if math.isnan(fs[F_T0]):
         fs[F_T0] = t_s
@@ -427,15 +475,67 @@ def _decision_update(t_s: float, mem: CoreMemory) -> None:
     state = ints[I_FDI_STATE]
     if fired == ints[I_PATTERN_MASK] and (fired == 0 or state == _ISOLATED
                                           or state == _AMBIGUOUS):
-        ints[I_STABLE] += 1                   # FaultDecision.update's short path
+        ints[I_STABLE] += 1                   # a settled verdict: only count the set
     else:
         _evaluate_pattern(mem)
+
+
+@_no_refcount
+def decide(t_s: float, invalid_mask: int, mem: CoreMemory, codes: np.ndarray) -> None:
+    """The fault decision of one measurement set: codes[0] = state, codes[1] = sensor.
+
+    Input: this step's GOS residual vectors ``mem.gos_r`` (n_gos, n_y) and norms
+    ``mem.gos_norm`` (n_gos,) (dimensionless, channel-noise sigmas), residual k from the
+    observer that ignores monitored sensor k; ``invalid_mask`` (bit i: SENSOR_CODES[i] has
+    had no valid channel for the sensor timeout); ``mem.ints[I_LINK_LOST]`` (set by the I/O
+    shell).  Filters: companion.decision._decision_step gives the statistic s_k.
+
+    Per residual k (:func:`_step_residuals`), only after the convergence window
+    ``t - t0 >= t_conv`` (t0 = the first set's time)::
+
+        fires  after ``persistence`` consecutive sets with s_k > T_k
+                 (onset_k = first set of the rise with s_k > low_k, back-tracked)
+        clears after s_k < low_k = clear_ratio T_k for ``clear_time`` s without
+                 interruption (never with ``latch``)
+
+    The residual state machine (:func:`_evaluate_pattern`) on the pattern P (bit mask of
+    the fired residuals) and the incidence columns col_k (every residual but k):
+
+    ==========  ==========================================  ===========================
+    from        condition (first that applies)               to
+    ==========  ==========================================  ===========================
+    any         P = 0                                         nominal
+    isolated,   P lost residuals only (no new bit since the   unchanged (an episode's
+    ambiguous   last change)                                  verdict holds as it fades)
+    isolated k  P a subset of col_k                           isolated k
+    any         P changed less than ``stable`` sets ago       detected
+    any         P stable, P = col_k for exactly one k         isolated k
+    any         P stable, no column equal                     ambiguous
+    ==========  ==========================================  ===========================
+
+    The published state (written to codes), first that applies: ``link-lost`` (sensor -1),
+    ``sensor-invalid`` (the first-marked invalid sensor; newly invalid sensors are marked in
+    code order), the residual state above (sensor = SENSOR_CODES index of monitored sensor k
+    when isolated, else -1).  The residual logic runs underneath the overrides.
+    """
+    ints = mem.ints
+    _set_invalid(invalid_mask, mem)
+    _decision_update(t_s, mem)
+    if ints[I_LINK_LOST] != 0:
+        codes[0], codes[1] = _LINK_LOST, -1
+    elif ints[I_N_INVALID] > 0:
+        codes[0], codes[1] = _SENSOR_INVALID, mem.inv_order[0]
+    else:
+        codes[0] = ints[I_FDI_STATE]
+        k = ints[I_FDI_SENSOR]
+        codes[1] = mem.mon_code[k] if k >= 0 else -1
 
 
 # =========================================================================== selector
 @_no_refcount
 def _reanchor(j: int, t_anchor: float, mem: CoreMemory) -> None:
-    """EstimateSelector._reanchor + ObserverBank.shift_estimate of observer row j."""
+    """Shift observer j's dead-reckoned states to the nominal estimate at ``t_anchor`` (s):
+    the history row latest at or before it (the oldest kept if none)."""
     ht, hx = mem.hist_t, mem.hist_x
     size = ht.shape[0]
     any_finite = False
@@ -471,8 +571,22 @@ def _reanchor(j: int, t_anchor: float, mem: CoreMemory) -> None:
 
 
 @_no_refcount
-def _select(t_s: float, state: int, sensor: int, mem: CoreMemory) -> None:
-    """EstimateSelector.update: the estimate fed to the tracker into mem.sel_x[_X_FEED]."""
+def select(t_s: float, state: int, sensor: int, mem: CoreMemory) -> None:
+    """The FTC selector: the estimate fed to the tracker, into ``mem.sel_x[_X_FEED]`` (12,).
+
+    Target observer (``ints[I_SOURCE]`` becomes it): FTC off -> nominal; ``isolated`` or
+    ``sensor-invalid`` on a monitored sensor s with an observer ``no_<s>`` -> that observer;
+    ``nominal`` -> nominal; otherwise (detected, ambiguous, link-lost) the current source.
+    On a switch to observer j:
+
+    * re-anchoring: its dead-reckoned states (``dr_idx[j]``, which no channel of j
+      measures) take the nominal estimate of ``anchor_guard`` s before the episode onset
+      (from the estimate history ``hist_*``) plus j's own motion since:
+      ``z_j += delta``, ``xhat_j += delta``, ``delta = xhat_nom(t_a) - xhat_j(t_a)``;
+    * bumpless: ``offset = fed_before - xhat_j`` (psi wrapped to [-pi, pi)), then the fed
+      estimate is ``xhat_source + (left / ramp_steps) offset``, ``left`` counting down from
+      ``ramp_steps`` to 1 (one set each).
+    """
     ints, fs = mem.ints, mem.fs
     source = ints[I_SOURCE]
     if ints[I_FTC] == 0:
@@ -534,7 +648,7 @@ def _tracker_reset(x: np.ndarray, mem: CoreMemory) -> None:
 def core_step(t_s: float, y: np.ndarray, valid: np.ndarray, reference: np.ndarray,
               invalid_mask: int, mem: CoreMemory, motors: np.ndarray,
               xhat_source: np.ndarray, codes: np.ndarray) -> None:
-    """``Core.step(t_s, y, valid, reference, invalid_sensors)`` on ``mem``.
+    """One measurement set on ``mem``: bank correction, decision, FTC, tracker, wire clamp.
 
     Parameters
     ----------
@@ -543,7 +657,7 @@ def core_step(t_s: float, y: np.ndarray, valid: np.ndarray, reference: np.ndarra
     valid : (14,) bool, channel received this step.
     reference : (4,) x, y, z (m, ENU), psi (rad).
     invalid_mask : bit i set <=> SENSOR_CODES[i] in MeasurementSet.invalid_sensors.
-    mem : :func:`core_memory`; updated in place.
+    mem : :func:`build_memory`; updated in place.
     motors : (4,) written: StepResult.motors (normalised thrusts, MOTOR_NAMES order).
     xhat_source : (12,) written: StepResult.xhat_source (the estimate fed to the tracker).
     codes : (4,) int64 written: state code, sensor code (-1 None), source code, 1 if the
@@ -562,19 +676,11 @@ def core_step(t_s: float, y: np.ndarray, valid: np.ndarray, reference: np.ndarra
         for c in range(ny):
             mem.gos_r[k, c] = mem.bank_out[o_r + row * ny + c]
         mem.gos_norm[k] = mem.bank_out[o_norm + row]
-    # ---- overrides, decision.update, _emit
-    _set_invalid(invalid_mask, mem)
-    _decision_update(t_s, mem)
-    if ints[I_LINK_LOST] != 0:
-        state, sensor = _LINK_LOST, -1
-    elif ints[I_N_INVALID] > 0:
-        state, sensor = _SENSOR_INVALID, mem.inv_order[0]
-    else:
-        state = ints[I_FDI_STATE]
-        k = ints[I_FDI_SENSOR]
-        sensor = mem.mon_code[k] if k >= 0 else -1
-    # ---- selector.update, tracker
-    _select(t_s, state, sensor, mem)
+    # ---- overrides, the fault decision, the FTC selector
+    decide(t_s, invalid_mask, mem, codes)
+    state, sensor = codes[0], codes[1]
+    select(t_s, state, sensor, mem)
+    # ---- tracker
     x_feed = mem.sel_x[_X_FEED]
     if ints[I_FRESH_TRACKER] != 0:
         # integrator where the feedback vanishes: the first command is the hover trim
@@ -629,11 +735,11 @@ def core_step(t_s: float, y: np.ndarray, valid: np.ndarray, reference: np.ndarra
 
 @_no_refcount
 def core_propagate(mem: CoreMemory) -> None:
-    """``Core.propagate(r.du)`` with the du of the last :func:`core_step` (N, N, N, N m).
+    """The bank's time update with the du of the last :func:`core_step` (N, N, N, N m).
 
     With a motor lag the bank is driven by the tick-average of the lagged thrusts
     (companion.kernels.lagged_input_into, which also advances mem.F_lag); before the first
-    set the bank ignores it, as ObserverBank.propagate does.
+    set the bank is not advanced.
     """
     du = mem.cmd[_C_DU]
     ints = mem.ints
@@ -656,23 +762,16 @@ def _invalid_mask(invalid_sensors) -> int:
     return mask
 
 
-def step(mem: CoreMemory, t_s: float, y: np.ndarray, valid: np.ndarray,
-         reference: np.ndarray, invalid_sensors: tuple[str, ...]
-         ) -> tuple[str, str | None, str, np.ndarray, np.ndarray, bool]:
-    """Python convenience (tests): :func:`core_step` then :func:`core_propagate`.
+def feed_decision(mem: CoreMemory, t_s: float, residuals: np.ndarray, norms: np.ndarray,
+                  invalid_mask: int = 0) -> tuple[int, int]:
+    """:func:`decide` on given GOS residuals (a scripted stream, calibration, tests).
 
-    Returns (state, sensor or None, source observer name, motors (4,), xhat_source (12,),
-    clamped) of the step, as StepResult's fields of the same names.
+    ``residuals`` (n_gos, n_y) weighted residual vectors, ``norms`` (n_gos,) their norms
+    (dimensionless); returns (state code, sensor code).  The bank and tracker parts of
+    ``mem`` are not touched.
     """
-    motors = np.empty(N_INPUT)
-    xs = np.empty(N_STATE)
+    mem.gos_r[:] = residuals
+    mem.gos_norm[:] = norms
     codes = np.zeros(4, dtype=np.int64)
-    core_step(float(t_s), np.ascontiguousarray(y, dtype=np.float64),
-              np.ascontiguousarray(valid, dtype=np.bool_),
-              np.ascontiguousarray(reference, dtype=np.float64),
-              _invalid_mask(invalid_sensors), mem, motors, xs, codes)
-    core_propagate(mem)
-    obs = int(mem.obs_sensor[codes[2]])
-    return (STATE_CODES[codes[0]], None if codes[1] < 0 else SENSOR_CODES[codes[1]],
-            observer_name(None if obs < 0 else SENSOR_CODES[obs]), motors, xs,
-            bool(codes[3]))
+    decide(float(t_s), int(invalid_mask), mem, codes)
+    return int(codes[0]), int(codes[1])

@@ -1,7 +1,7 @@
 """Residual evaluation and the FDI decision (GOS incidence matrix, paper Table II).
 
-Python/numpy, with the per-step filter numerics in numba kernels compiled (or loaded from
-numba's cache) at import; called once per measurement set with the normalised residual
+The per-step filter numerics are numba kernels compiled (or loaded from numba's cache) at
+import, called once per measurement set by the compiled core with the normalised residual
 norms of the GOS observers (:attr:`companion.estimation.ObserverBank.gos_residual_norm`,
 residual k is the observer that ignores monitored sensor k; by default the infinity norm of the weighted
 residual ``W_j (y_j - C_j xhat_j)``, i.e. its largest component in channel-noise sigmas)
@@ -58,32 +58,17 @@ Threshold rule (one threshold per statistic and residual), :func:`calibrate`:
     (default 0.5).  Thresholds given in the config are used as given (the mean part only
     if its weights and thresholds are given too; otherwise the decision is ``"rms"``).
 
-Decision, :class:`FaultDecision`:
-    * convergence window: no residual can fire before ``t_conv_s`` (default 3 s) after the
-      first update -- the paper's initial estimation error (0.2 m in y, 1.22 rad in psi) makes
-      every residual large at first; the state is ``nominal`` meanwhile, and at its end the
-      moving RMS restarts from the current sample and the moving mean from zero, so the
-      transient does not leak past it;
-    * persistence: residual k fires after ``persistence_samples`` (default 10, 40 ms at
-      250 Hz) consecutive samples with ``s_k > threshold_k``;
-    * hysteresis: a fired residual clears after ``s_k < clear_ratio threshold_k`` for
-      ``clear_time_s`` (default 1 s) without interruption (``latch=True``: never clears);
-    * isolation: the fired pattern (tuple of bools over the GOS residuals) is matched to the
-      columns of the incidence matrix (a fault on sensor k fires every residual but k):
-      no residual fired -> ``nominal``; a pattern that changed within the last
-      ``stable_samples`` (default 25, 0.1 s) -> ``detected``; a stable pattern equal to
-      column k -> ``isolated`` (sensor k); any other stable pattern -> ``ambiguous``.
-      Once isolated on k, a pattern that is a non-empty subset of column k (residuals
-      clearing one after the other as the fault ends) keeps ``isolated`` on k; more
-      generally, residuals clearing never change the verdict of an episode (an ``ambiguous``
-      episode stays ambiguous while it fades instead of passing through some column's
-      pattern), only newly fired residuals do;
-    * onset estimate: back-tracking, the time of the first sample after which the statistic
-      stayed above the lower threshold up to the alarm (the earliest over the residuals of
-      the episode); it lags the true onset by the filter delay (a fraction of ``tau_s``);
-    * overrides (the I/O layer calls them): ``link-lost`` (:meth:`FaultDecision.set_link_lost`)
-      wins over ``sensor-invalid`` (:meth:`FaultDecision.mark_sensor_invalid`), which wins
-      over the residual verdict; the residual logic keeps running underneath.
+Decision (compiled, :func:`companion.core_kernels.decide`, whose docstring tables the
+states and transitions): a convergence window of ``t_conv_s`` (default 3 s) after the first
+set (no residual fires; at its end the moving RMS restarts from the current sample and the
+moving mean from zero); persistence (``persistence_samples`` consecutive samples above
+threshold fire a residual), hysteresis (``clear_time_s`` below ``clear_ratio x threshold``
+clears it, never with ``latch``); the fired pattern matched to the columns of the incidence
+matrix (a fault on sensor k fires every residual but k): ``nominal`` / ``detected`` (the
+pattern changed within ``stable_samples``) / ``isolated`` / ``ambiguous``; residuals
+clearing never change an episode's verdict; the onset back-tracked to the first sample above
+the lower threshold; overrides ``link-lost`` > ``sensor-invalid`` > the residual verdict.
+:class:`FaultDecision` here is its configuration (thresholds, filter memory).
 
 Note on observability: a constant bias on the x or y position is indistinguishable from a
 displacement (nothing else measures absolute horizontal position), so it shows in the
@@ -108,10 +93,9 @@ from design.gains import Gains
 log = logging.getLogger(__name__)
 
 __all__ = ["NOMINAL", "DETECTED", "ISOLATED", "AMBIGUOUS", "SENSOR_INVALID", "LINK_LOST",
-           "STATES", "STATISTICS", "DecisionConfig", "Diagnosis", "ResidualFilter", "MeanFilter",
-           "FaultDecision", "mean_channel_mask",
-           "incidence_matrix", "match_pattern", "consistent_sensors", "calibrate_thresholds", "calibrate", "Calibration",
-           "decision_from_gains"]
+           "STATES", "STATISTICS", "DecisionConfig", "ResidualFilter", "MeanFilter",
+           "FaultDecision", "mean_channel_mask", "incidence_matrix", "consistent_sensors",
+           "calibrate_thresholds", "calibrate", "Calibration", "decision_from_gains"]
 
 NOMINAL: Final[str] = "nominal"
 DETECTED: Final[str] = "detected"
@@ -142,7 +126,7 @@ class DecisionConfig:
     clear_time_s : continuous time below the lower threshold before a residual clears (s).
     stable_samples : samples the fired pattern must stay unchanged before isolating.
     t_conv_s : convergence window after the first update, no decision before it (s).
-    latch : keep residuals fired until :meth:`FaultDecision.reset` (off by default).
+    latch : keep residuals fired until the core is reset (off by default).
     margin, percentile : of the threshold rule (used by :func:`calibrate_thresholds`).
     statistic : ``"max"`` (default: the larger of the moving-RMS and the moving-mean
         statistics, each relative to its own threshold) or ``"rms"`` (moving RMS only).
@@ -207,36 +191,6 @@ class DecisionConfig:
             raise ValueError(f"thresholds must be positive and finite, got {self.thresholds}")
 
 
-@dataclass(frozen=True, slots=True)
-class Diagnosis:
-    """One decision (what the Zenoh diagnosis payload carries).
-
-    Attributes
-    ----------
-    t_s : simulation time of the measurement set (s).
-    state : one of :data:`STATES`.
-    sensor : isolated sensor (``isolated``), invalid sensor (``sensor-invalid``), else None.
-    onset_s : estimated onset of the current episode (s), None when nominal.
-    fired : per GOS residual (monitored_sensors order), after persistence/hysteresis.
-    statistics : smoothed statistic per GOS residual (dimensionless).
-    thresholds : alarm threshold per GOS residual (dimensionless).
-    changed : ``(state, sensor)`` differs from the previous diagnosis returned.
-    candidates : sensors whose incidence column contains the fired pattern (empty if nominal).
-    invalid_sensors : sensors currently marked invalid by the I/O layer.
-    """
-
-    t_s: float
-    state: str
-    sensor: str | None
-    onset_s: float | None
-    fired: tuple[bool, ...]
-    statistics: tuple[float, ...]
-    thresholds: tuple[float, ...]
-    changed: bool
-    candidates: tuple[str, ...] = ()
-    invalid_sensors: tuple[str, ...] = ()
-
-
 # --------------------------------------------------------------------------- pure helpers
 def incidence_matrix(monitored_sensors: Sequence[str]) -> np.ndarray:
     """(n, n) bool, ``[j, k]`` = residual j fires for a fault on sensor k (paper Table II).
@@ -245,13 +199,6 @@ def incidence_matrix(monitored_sensors: Sequence[str]) -> np.ndarray:
     """
     n = len(monitored_sensors)
     return ~np.eye(n, dtype=bool)
-
-
-def match_pattern(fired: Sequence[bool], incidence: np.ndarray) -> int | None:
-    """Column of ``incidence`` equal to the fired pattern, or None (no exact match)."""
-    f = np.asarray(fired, dtype=bool)
-    hits = np.flatnonzero((incidence == f[:, None]).all(axis=0))
-    return int(hits[0]) if hits.size == 1 else None
 
 
 def consistent_sensors(fired: Sequence[bool], incidence: np.ndarray) -> tuple[int, ...]:
@@ -431,7 +378,8 @@ _IN1 = nbtypes.Array(nbtypes.float64, 1, "A", readonly=True)
 def _decision_step(r: np.ndarray, norms: np.ndarray, res: np.ndarray, chan: np.ndarray,
                    alpha: float, alpha_mean: float, window: int, mean_window: int,
                    flags: int) -> int:
-    """The numeric part of one :meth:`FaultDecision.update` on the decision's arrays.
+    """The filters of one decision step (:func:`companion.core_kernels.decide`) on the
+    decision's arrays.
 
     Moving RMS (ResidualFilter at row 0 of ``res``) of the restricted peak
     (``flags & _USE_PEAK``: ``max_c w[k, c] |r[k, c]|`` with the weights in
@@ -617,43 +565,14 @@ def mean_channel_mask(gains: Gains, states: Sequence[str]) -> np.ndarray:
 
 
 # --------------------------------------------------------------------------- the decision
-_object_new = object.__new__
-_F64 = np.dtype(np.float64)     # the canonical instance: an identity test is enough
-# Diagnosis is a frozen slots dataclass; its generated __init__ sets each field through
-# object.__setattr__ (about 3 us for the ten fields).  Setting the slots through their
-# descriptors builds the same object in about a third of that, once per control step.
-(_set_t, _set_state, _set_sensor, _set_onset, _set_fired, _set_stats, _set_thr, _set_changed,
- _set_cand, _set_invalid) = (Diagnosis.__dict__[f].__set__ for f in Diagnosis.__slots__)
-
-
-def _new_diagnosis(t_s: float, state: str, sensor: str | None, onset_s: float | None,
-                   fired: tuple[bool, ...], statistics: tuple[float, ...],
-                   thresholds: tuple[float, ...], changed: bool, candidates: tuple[str, ...],
-                   invalid_sensors: tuple[str, ...]) -> Diagnosis:
-    """``Diagnosis(...)`` with the fields in declaration order, without the dataclass init."""
-    d = _object_new(Diagnosis)
-    _set_t(d, t_s)
-    _set_state(d, state)
-    _set_sensor(d, sensor)
-    _set_onset(d, onset_s)
-    _set_fired(d, fired)
-    _set_stats(d, statistics)
-    _set_thr(d, thresholds)
-    _set_changed(d, changed)
-    _set_cand(d, candidates)
-    _set_invalid(d, invalid_sensors)
-    return d
-
-
 class FaultDecision:
-    """GOS residual evaluation: persistence, hysteresis, isolation (see module docstring).
+    """The configured fault decision: thresholds, incidence, filter memory (its layout).
 
-    The filters run in one compiled kernel (:func:`_decision_step`) on the state arrays of
-    :attr:`filter` and :attr:`mean_filter`; the state machine is Python, with a short path
-    for the steps where it has nothing to do: every residual on the same side of its lower
-    threshold as the step before and fired exactly when above it (in particular the
-    common step: nothing above, nothing fired), the same pattern and overrides, so that
-    only the statistics and the time of the diagnosis change.
+    What the compiled core needs to run the decision (:func:`companion.core_kernels.decide`,
+    where the persistence, hysteresis and isolation state machine is written, once):
+    the thresholds and lower thresholds, the incidence matrix, and the filters' state arrays
+    ``_res`` / ``_chan`` (layout above the kernels) with the kernel scalars.
+    :func:`companion.core_kernels.build_memory` copies them; this object is never advanced.
 
     Parameters
     ----------
@@ -707,7 +626,6 @@ class FaultDecision:
         if self._rms_w is not None:
             self._chan[_PEAK_W] = self._rms_w
         self._stat_row = d0 + _DV_STAT
-        self._vshape = None if self.mean_filter is None else self.mean_filter.weights.shape
         self._flags = ((_USE_PEAK if self._rms_w is not None else 0)
                        | (_USE_MEAN if mean_on else 0))
         # kernel scalars, read once per step (attribute chains cost as much as the maths)
@@ -715,264 +633,19 @@ class FaultDecision:
         self._alpha_mean = 0.0 if self.mean_filter is None else self.mean_filter.alpha
         self._t_conv = config.t_conv_s
         self._mean_window = 1 if self.mean_filter is None else self.mean_filter.window
-        # placeholders for the inputs of the parts that are off (the kernel never reads them)
-        self._no_vec = np.zeros((1, 1))
-        self._no_norms = np.zeros(n)
-        self._invalid: dict[str, None] = {}
-        self._invalid_t: tuple[str, ...] = ()
-        self._link_lost = False
-        self._candidates: dict[tuple[bool, ...], tuple[str, ...]] = {}
         self.reset()
 
     def reset(self) -> None:
-        """Back to the start (the convergence window starts again at the next update)."""
-        n = len(self.sensors)
+        """The filters back to their start (statistics zero)."""
         self.filter.reset()
         if self.mean_filter is not None:
             self.mean_filter.reset()
         self._res[self._stat_row] = 0.0
-        self._stats: list[float] = [0.0] * n
-        self._t0: float | None = None
-        self._converged = False
-        self._fired = [False] * n
-        self._above = [0] * n
-        self._below_since: list[float | None] = [None] * n
-        self._rise_t: list[float | None] = [None] * n   # first sample above low, this rise
-        self._onset_k: list[float | None] = [None] * n
-        self._pattern: tuple[bool, ...] = (False,) * n
-        self._stable = 0
-        self._shrinking = False
-        self._fdi_state = NOMINAL
-        self._fdi_sensor: str | None = None
-        self._episode_onset: float | None = None
-        self._last: Diagnosis | None = None
-        self._t_last = 0.0
-        # Short-path book-keeping (see update).  _fired_mask / _pattern_mask: bit k set when
-        # residual k is fired / in _pattern.  _settled: _step_residuals would change nothing
-        # for statistics whose above-lower-threshold mask equals _fired_mask (a fired
-        # residual above low has its rise time and no clear timer; a quiet one below low
-        # has neither rise time nor count).  _dirty: the next diagnosis may differ from
-        # _last in more than t_s and the statistics.
-        self._fired_mask = 0
-        self._pattern_mask = 0
-        self._settled = True
-        self._dirty = True
 
-    # ------------------------------------------------------------------ overrides
-    def mark_sensor_invalid(self, sensor: str) -> None:
-        """Report that ``sensor`` (any failure unit, e.g. ``"baro"``) delivers no valid data."""
-        if sensor not in self._invalid:
-            log.info("sensor '%s' marked invalid", sensor)
-            self._invalid[sensor] = None
-            self._invalid_t = tuple(self._invalid)
-            self._dirty = True
-
-    def clear_sensor_invalid(self, sensor: str | None = None) -> None:
-        """``sensor`` valid again (None: all of them)."""
-        if sensor is None:
-            self._invalid.clear()
-        else:
-            self._invalid.pop(sensor, None)
-        self._invalid_t = tuple(self._invalid)
-        self._dirty = True
-
-    def set_link_lost(self, lost: bool) -> None:
-        """The I/O layer's view of the MAVLink link (True: no measurement sets arrive)."""
-        self._link_lost = bool(lost)
-        self._dirty = True
-
-    @property
-    def invalid_sensors(self) -> tuple[str, ...]:
-        return self._invalid_t
-
-    # ------------------------------------------------------------------ the update
     @property
     def uses_residual_vectors(self) -> bool:
-        """True when :meth:`update` needs the GOS residual vectors (moving-mean part on)."""
+        """True when the moving-mean part runs (it needs the GOS residual vectors)."""
         return self.mean_filter is not None
-
-    @property
-    def uses_residual_norms(self) -> bool:
-        """False when :meth:`update` ignores ``residual_norm_gos`` (the moving RMS is of the
-        restricted peak of the vectors): the caller may then pass None."""
-        return self._rms_w is None
-
-    def update(self, t_s: float, residual_norm_gos: Sequence[float] | np.ndarray | None,
-               residual_gos: np.ndarray | None = None) -> Diagnosis:
-        """One decision step.
-
-        Parameters
-        ----------
-        t_s : simulation time of the measurement set (s).
-        residual_norm_gos : (n_gos,) normalised residual norms of the GOS observers,
-            monitored_sensors order (dimensionless); may be None when
-            :attr:`uses_residual_norms` is False.
-        residual_gos : (n_gos, n_y) weighted residual vectors of the GOS observers
-            (:attr:`companion.estimation.ObserverBank.gos_residual`); required when the
-            moving-mean part is on (:attr:`uses_residual_vectors`).
-        """
-        if self._t0 is None:
-            self._t0 = t_s
-        flags = self._flags
-        if flags & _USE_MEAN:
-            r = residual_gos
-            if type(r) is not np.ndarray or r.dtype is not _F64:
-                if r is None:
-                    raise ValueError("this decision evaluates the moving mean of the residual "
-                                     "vectors: pass residual_gos (ObserverBank.gos_residual)")
-                r = np.asarray(r, dtype=np.float64)
-            if r.shape != self._vshape:   # the kernel does not check bounds
-                raise ValueError(f"residual_gos must be {self._vshape}, got {r.shape}")
-        else:
-            r = self._no_vec
-        if flags & _USE_PEAK:
-            norms = self._no_norms
-        else:
-            norms = residual_norm_gos
-            if type(norms) is not np.ndarray or norms.dtype is not _F64:
-                norms = np.asarray(norms, dtype=np.float64)
-            if norms.shape != self._no_norms.shape:
-                raise ValueError(f"residual_norm_gos must have {len(self.sensors)} values, "
-                                 f"got shape {norms.shape}")
-        converged = t_s - self._t0 >= self._t_conv
-        if converged and not self._converged:
-            # The initial-error transient must not leak past the window through the EMA's
-            # memory: the kernel restarts the moving RMS from the current sample (a fault
-            # present now still shows) and the moving mean from zero, before combining.
-            self._converged = True
-            flags |= _RESTART
-        up = _decision_step(r, norms, self._res, self._chan, self._alpha, self._alpha_mean,
-                            self._window, self._mean_window, flags)
-        stats = self._stats = self._res[self._stat_row].tolist()
-        if converged and (up != self._fired_mask or not self._settled):
-            self._step_residuals(t_s, stats)
-            # Every residual that is above low is fired and vice versa: the lists are now at
-            # the values this step gave them, which a step with the same mask would repeat.
-            self._settled = up == self._fired_mask
-        fired = self._fired_mask
-        if fired == self._pattern_mask and (not fired or self._fdi_state in (ISOLATED,
-                                                                              AMBIGUOUS)):
-            # Unchanged pattern, nominal or a settled verdict: _evaluate_pattern would only
-            # count the step (an isolated/ambiguous verdict changes with the pattern only).
-            self._stable += 1
-        else:
-            self._evaluate_pattern()
-        self._t_last = t_s
-        if self._dirty or self._last is None:
-            return self._emit(t_s)
-        # Same state, sensor, onset, pattern and overrides as the last diagnosis.
-        last = self._last
-        d = self._last = _new_diagnosis(
-            float(t_s), last.state, last.sensor, last.onset_s, last.fired, tuple(stats),
-            self.thresholds, False, last.candidates, last.invalid_sensors)
-        return d
-
-    def _combine(self) -> list[float]:
-        """The decision statistic per residual (on the scale of :attr:`thresholds`), from the
-        filters' current statistics (the kernel does the same in :meth:`update`)."""
-        rms = self.filter.statistic.tolist()
-        mf = self.mean_filter
-        if mf is None:
-            self._stats = rms
-        else:
-            ms = mf.statistic.tolist()
-            self._stats = [r if r >= m * c else m * c
-                           for r, m, c in zip(rms, ms, self._mean_scale)]
-        return self._stats
-
-    def _step_residuals(self, t_s: float, stats: list[float]) -> None:
-        """Persistence, hysteresis and onset back-tracking of each residual (after t_conv)."""
-        cfg = self.config
-        rise, fired, above, below = self._rise_t, self._fired, self._above, self._below_since
-        n_fire, t_clear, latch = cfg.persistence_samples, cfg.clear_time_s, cfg.latch
-        for k, (s, thr, low) in enumerate(zip(stats, self.thresholds, self._low)):
-            if s <= low:
-                rise[k] = None
-            elif rise[k] is None:
-                rise[k] = t_s
-            if not fired[k]:
-                above[k] = above[k] + 1 if s > thr else 0
-                if above[k] >= n_fire:
-                    fired[k] = True
-                    self._fired_mask |= 1 << k
-                    below[k] = None
-                    self._onset_k[k] = rise[k] if rise[k] is not None else t_s
-                    log.debug("residual %s fired at %.3f s (onset %.3f s)", self.sensors[k],
-                              t_s, self._onset_k[k])
-            elif not latch:
-                if s < low:
-                    if below[k] is None:
-                        below[k] = t_s
-                    elif t_s - below[k] >= t_clear:
-                        fired[k] = False
-                        self._fired_mask &= ~(1 << k)
-                        above[k] = 0
-                        self._onset_k[k] = None
-                else:
-                    below[k] = None
-
-    def refresh(self, t_s: float) -> Diagnosis:
-        """The current diagnosis with the overrides applied, without new residual data."""
-        return self._emit(t_s)
-
-    def _evaluate_pattern(self) -> None:
-        # Whatever it decides, the emitted diagnosis is rebuilt in full (_emit).
-        self._dirty = True
-        pattern = tuple(self._fired)
-        if pattern == self._pattern:
-            self._stable += 1
-        else:
-            # Alarms ending never change an episode's verdict; only new alarms do.
-            grew = any(p and not q for p, q in zip(pattern, self._pattern))
-            self._shrinking = not grew
-            self._pattern, self._stable = pattern, 1
-            self._pattern_mask = sum(1 << k for k, f in enumerate(pattern) if f)
-        if not self._pattern_mask:
-            self._fdi_state, self._fdi_sensor, self._episode_onset = NOMINAL, None, None
-            self._shrinking = False
-            return
-        if self._shrinking and self._fdi_state in (ISOLATED, AMBIGUOUS):
-            return
-        onsets = [o for o, f in zip(self._onset_k, pattern) if f and o is not None]
-        if onsets:
-            first = min(onsets)
-            self._episode_onset = first if self._episode_onset is None else min(
-                self._episode_onset, first)
-        if self._fdi_state == ISOLATED and self._fdi_sensor is not None:
-            k = self.sensors.index(self._fdi_sensor)
-            if all(self.incidence[j, k] or not pattern[j] for j in range(len(pattern))):
-                return  # a fault fading (or re-growing) within its own signature
-        if self._stable < self.config.stable_samples:
-            self._fdi_state, self._fdi_sensor = DETECTED, None
-            return
-        k = match_pattern(pattern, self.incidence)
-        if k is None:
-            if self._fdi_state != AMBIGUOUS:
-                log.info("ambiguous residual pattern %s", pattern)
-            self._fdi_state, self._fdi_sensor = AMBIGUOUS, None
-        else:
-            if self._fdi_state != ISOLATED or self._fdi_sensor != self.sensors[k]:
-                log.info("fault isolated on sensor '%s'", self.sensors[k])
-            self._fdi_state, self._fdi_sensor = ISOLATED, self.sensors[k]
-
-    def _emit(self, t_s: float) -> Diagnosis:
-        state, sensor = self._fdi_state, self._fdi_sensor
-        onset = self._episode_onset if state != NOMINAL else None
-        if self._link_lost:
-            state, sensor = LINK_LOST, None
-        elif self._invalid:
-            state, sensor = SENSOR_INVALID, next(iter(self._invalid))
-        prev = self._last
-        changed = prev is None or prev.state != state or prev.sensor != sensor
-        cand = self._candidates.get(self._pattern)
-        if cand is None:
-            cand = tuple(self.sensors[k] for k in consistent_sensors(self._pattern, self.incidence))
-            self._candidates[self._pattern] = cand
-        d = _new_diagnosis(float(t_s), state, sensor, onset, self._pattern, tuple(self._stats),
-                           self.thresholds, changed, cand, self._invalid_t)
-        self._last = d
-        self._dirty = False
-        return d
 
 
 # --------------------------------------------------------------------------- thresholds

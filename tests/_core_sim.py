@@ -1,9 +1,10 @@
 """TEST SCAFFOLDING: an in-process closed loop of the companion core (no sockets, no MAVLink).
 
 The nonlinear model :func:`design.vehicle.dynamics` is integrated with RK4 at
-``substeps`` per control period; the companion core runs once per period in the order the
-companion uses: ``bank.correct`` -> ``decision.update`` -> ``selector.update`` ->
-``tracker.step`` -> ``bank.propagate(cmd.U - u0)``.  Measurements are ``C x`` plus white
+``substeps`` per control period.  With a decision, the companion runs once per period as
+:class:`companion.app.Core` (the compiled core: bank, decision, FTC, tracker); without one,
+the bank and tracker shells alone (``bank.correct`` -> ``tracker.step(nominal)`` ->
+``bank.propagate(cmd.U - u0)``).  Measurements are ``C x`` plus white
 Gaussian noise (the design's channel noise), yaw channels wrapped to [-pi, pi) as on the
 wire, plus an optional fault function.
 """
@@ -15,7 +16,8 @@ from typing import Callable
 
 import numpy as np
 
-from companion.control import EstimateSelector, Tracker
+from companion.app import Core
+from companion.control import Tracker
 from companion.decision import FaultDecision
 from companion.estimation import ObserverBank
 from design.conventions import wrap_pi
@@ -62,15 +64,21 @@ def simulate(gains: Gains, af: Airframe, seconds: float, x0: np.ndarray, xhat0: 
     rng = np.random.default_rng(seed)
     dt = gains.sample_time_s
     bank = ObserverBank(gains, xhat0)
-    trk = tracker if tracker is not None else Tracker(gains, af)
-    trk.reset(xhat0)
-    sel = EstimateSelector(gains, ftc=ftc, ramp_s=ramp_s)
+    core = None
+    if decision is not None:
+        core = Core(gains, xhat0, ftc, decision=decision, airframe=af, ramp_s=ramp_s)
+        from companion import core_kernels as ck
+    else:
+        trk = tracker if tracker is not None else Tracker(gains, af)
+        trk.reset(xhat0)
     C = bank.C
     noise = noise_scale * np.array([c["noise_std"] for c in gains.channels])
     psi_ch = [k for k, c in enumerate(gains.channels) if c["state"] == "psi"]
     u0 = np.asarray(gains.trim_input, dtype=float)
     R = gains.R[0]
     n = int(round(seconds / dt))
+    n_obs = len(gains.observers)
+    valid = np.ones(len(noise), dtype=bool)
     rec = {k: [] for k in ("t", "x", "xhat", "xall", "rn", "stat", "state", "sensor", "source",
                            "sat", "xi")}
     x = np.asarray(x0, dtype=float).copy()
@@ -80,27 +88,35 @@ def simulate(gains: Gains, af: Airframe, seconds: float, x0: np.ndarray, xhat0: 
         if fault is not None:
             y = fault(t, y)
         y[psi_ch] = wrap_pi(y[psi_ch])
-        bank.correct(y)
-        diag = decision.update(t, bank.gos_residual_norm,
-                               bank.gos_residual if getattr(decision, "uses_residual_vectors",
-                                                            False) else None) \
-            if decision is not None else None
-        xs = sel.update(diag, bank)
-        cmd = trk.step(xs, reference(t))
-        bank.propagate(cmd.U - u0)
+        if core is not None:
+            r = core.step(t, y, valid, reference(t), ())
+            core.propagate(r.du)
+            U, xs = r.U, r.xhat_source
+            rec["xall"].append(core.mem.bank_out[:n_obs * 12].reshape(n_obs, 12).copy())
+            rec["rn"].append(r.residual_norm)
+            rec["stat"].append(r.statistic[core.mem.gos])
+            rec["state"].append(r.state); rec["sensor"].append(r.sensor)
+            rec["source"].append(r.source); rec["sat"].append(r.saturated)
+            o = core.mem.trk_i[ck.T_XI]
+            rec["xi"].append(core.mem.trk_f[o:o + 4].copy())
+        else:
+            bank.correct(y)
+            xs = bank.xhat[0]
+            cmd = trk.step(xs, reference(t))
+            bank.propagate(cmd.U - u0)
+            U = cmd.U
+            rec["xall"].append(bank.xhat.copy()); rec["rn"].append(bank.residual_norm.copy())
+            rec["stat"].append((0.0,) * len(bank.gos_index))
+            rec["state"].append("nominal"); rec["sensor"].append(None)
+            rec["source"].append("nominal"); rec["sat"].append(cmd.saturated)
+            rec["xi"].append(trk.xi.copy())
         rec["t"].append(t); rec["x"].append(x.copy()); rec["xhat"].append(xs)
-        rec["xall"].append(bank.xhat.copy()); rec["rn"].append(bank.residual_norm.copy())
-        rec["stat"].append(diag.statistics if diag is not None else (0.0,) * len(bank.gos_index))
-        rec["state"].append(diag.state if diag is not None else "nominal")
-        rec["sensor"].append(diag.sensor if diag is not None else None)
-        rec["source"].append(sel.source); rec["sat"].append(cmd.saturated)
-        rec["xi"].append(trk.xi.copy())
         h = dt / substeps
         for _ in range(substeps):
             dist = None
             if disturbance_amplitude > 0.0:
                 dist = R @ rng.uniform(-disturbance_amplitude, disturbance_amplitude, R.shape[1])
-            x = rk4(x, cmd.U, af, h, dist)
+            x = rk4(x, U, af, h, dist)
     return Run(t=np.array(rec["t"]), x=np.array(rec["x"]), xhat=np.array(rec["xhat"]),
                xhat_all=np.array(rec["xall"]), rn=np.array(rec["rn"]),
                stat=np.array(rec["stat"]), state=rec["state"], sensor=rec["sensor"],

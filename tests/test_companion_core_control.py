@@ -5,15 +5,16 @@ from __future__ import annotations
 
 import dataclasses
 import math
-from types import SimpleNamespace
 
 import numpy as np
 import pytest
 
 from _core_sim import PAPER_X0, PAPER_XHAT0, simulate, step_reference
 from _fixture_gains import any_gains, cached_fixture_gains, design_gains, fixture_gains  # noqa: F401
-from companion.control import EstimateSelector, Tracker, airframe_of_gains
-from companion.decision import decision_from_gains
+from companion import core_kernels as ck
+from companion import kernels
+from companion.control import Tracker, airframe_of_gains
+from companion.decision import DecisionConfig, FaultDecision, decision_from_gains
 from companion.estimation import ObserverBank
 from design.conventions import IPSI, IY, STATE_INDEX
 from design.gains import heading_transform
@@ -136,17 +137,67 @@ def test_anti_windup_keeps_saturation_bounded():
 
 
 # --------------------------------------------------------------------------- FTC selector
-def fake(state: str, sensor: str | None, t: float, onset: float | None = None):
-    return SimpleNamespace(state=state, sensor=sensor, t_s=t, onset_s=onset)
+# The compiled selector (companion.core_kernels.select) driven by scripted diagnoses on a
+# CoreMemory whose bank is advanced by the bank kernels.
+ST = {n: i for i, n in enumerate(ck.STATE_CODES)}
+
+
+class Sel:
+    def __init__(self, g, x0, ftc, ramp_s=0.5):
+        dec = FaultDecision(g.monitored_sensors, DecisionConfig(
+            thresholds=(1.0,) * len(g.monitored_sensors)))
+        self.mem = ck.build_memory(g, x0, ftc, dec, PAPER, ramp_s=ramp_s)
+        self.names = tuple(o.name for o in g.observers)
+        self.valid = np.ones(len(g.channels), dtype=bool)
+
+    def correct(self, y):
+        mem = self.mem
+        if mem.ints[ck.I_BANK_INIT] == 0:
+            ck._bank_initialise(y, self.valid, mem)
+        kernels.bank_correct(y, self.valid, mem.bank_f, mem.bank_i, mem.bank_out)
+
+    def propagate(self):
+        kernels.bank_propagate(np.zeros(4), self.mem.bank_f, self.mem.bank_i)
+
+    def xhat(self, name):
+        j = self.names.index(name)
+        return self.mem.bank_out[12 * j:12 * (j + 1)].copy()
+
+    def update(self, state, sensor, t, onset=None):
+        mem = self.mem
+        mem.ints[ck.I_FDI_STATE] = ST[state] if state in ("detected", "isolated",
+                                                          "ambiguous") else 0
+        mem.fs[ck.F_EPISODE_ONSET] = np.nan if onset is None else onset
+        ck.select(t, ST[state], -1 if sensor is None else ck.SENSOR_CODES.index(sensor), mem)
+        return mem.sel_x[ck._X_FEED].copy()
+
+    @property
+    def source(self):
+        return self.names[self.mem.ints[ck.I_SOURCE]]
 
 
 def test_selector_off_is_always_nominal(fixture_gains):
-    bank = ObserverBank(fixture_gains, PAPER_X0)
-    bank.correct(bank.C @ PAPER_X0)
-    sel = EstimateSelector(fixture_gains, ftc=False)
-    for d in (fake("isolated", "y", 0.0), fake("sensor-invalid", "z", 0.1), fake("nominal", None, 0.2)):
-        sel.update(d, bank)
+    sel = Sel(fixture_gains, PAPER_X0, ftc=False)
+    sel.correct(ObserverBank(fixture_gains).C @ PAPER_X0)
+    for st, se, t in (("isolated", "y", 0.0), ("sensor-invalid", "z", 0.1), ("nominal", None, 0.2)):
+        x = sel.update(st, se, t)
         assert sel.source == "nominal"
+        np.testing.assert_array_equal(x, sel.xhat("nominal"))
+
+
+def test_selector_targets(fixture_gains):
+    """isolated / sensor-invalid on a monitored sensor -> its GOS observer; detected,
+    ambiguous, link-lost and an unmonitored invalid sensor hold; nominal -> nominal."""
+    sel = Sel(fixture_gains, PAPER_X0, ftc=True, ramp_s=0.0)
+    sel.correct(ObserverBank(fixture_gains).C @ PAPER_X0)
+    script = [("isolated", "y", "no_y"), ("detected", None, "no_y"),
+              ("ambiguous", None, "no_y"), ("link-lost", None, "no_y"),
+              ("sensor-invalid", "baro", "no_y"), ("sensor-invalid", "z", "no_z"),
+              ("nominal", None, "nominal"), ("detected", None, "nominal")]
+    for k, (st, se, want) in enumerate(script):
+        sel.update(st, se, 0.004 * k)
+        assert sel.source == want, (st, se)
+    assert sel.mem.ints[ck.I_SWITCHES] == 3
 
 
 def test_selector_switches_without_bump_and_reanchors(fixture_gains):
@@ -157,27 +208,24 @@ def test_selector_switches_without_bump_and_reanchors(fixture_gains):
     """
     g = fixture_gains
     dt = g.sample_time_s
-    bank = ObserverBank(g, PAPER_XHAT0)          # y error 0.2 m at start: no_y keeps it
-    sel = EstimateSelector(g, ftc=True, ramp_s=0.5)
+    C = ObserverBank(g).C
+    sel = Sel(g, PAPER_XHAT0, ftc=True, ramp_s=0.5)     # y error 0.2 m at start: no_y keeps it
     rng = np.random.default_rng(6)
-    iy = bank.channel_names.index("y")
+    iy = g.channel_names.index("y")
     noise = np.array([c["noise_std"] for c in g.channels])
     out, src = [], []
     for k in range(int(8.0 / dt)):
         t = k * dt
-        y = bank.C @ PAPER_X0 + rng.standard_normal(14) * noise
+        y = C @ PAPER_X0 + rng.standard_normal(14) * noise
         if 2.0 <= t < 5.0:
             y[iy] += 0.3
-        bank.correct(y)
-        if t < 3.0:
-            d = fake("nominal", None, t)
-        elif t < 6.0:
-            d = fake("isolated", "y", t, onset=2.0)
+        sel.correct(y)
+        if 3.0 <= t < 6.0:
+            out.append(sel.update("isolated", "y", t, onset=2.0))
         else:
-            d = fake("nominal", None, t)
-        out.append(sel.update(d, bank).copy())
+            out.append(sel.update("nominal", None, t))
         src.append(sel.source)
-        bank.propagate(np.zeros(4))
+        sel.propagate()
     out = np.array(out)
     k_on, k_off = int(round(3.0 / dt)), int(round(6.0 / dt))
     assert src[k_on - 1] == "nominal" and src[k_on] == "no_y" and src[k_off] == "nominal"
@@ -187,27 +235,49 @@ def test_selector_switches_without_bump_and_reanchors(fixture_gains):
     assert steps[k_on:k_on + int(0.5 / dt)].max() < 0.3 * dt / 0.5 + 2 * quiet
     # re-anchored: after the ramp the fed y is the true 0.5 m (not 0.3 = xhat0, not 0.8 = faulty)
     assert abs(out[int(4.5 / dt), IY] - PAPER_X0[IY]) < 0.05
-    assert sel.switches == 2
+    assert sel.mem.ints[ck.I_SWITCHES] == 2
 
 
-def test_selector_reset_forgets_source_ramp_and_history(fixture_gains):
-    """After reset (a new run) the next step feeds the nominal estimate itself: no ramp from
-    the old output, no switch back from an old source, no history to re-anchor from."""
+def test_ramp_is_linear_offset_decay(fixture_gains):
+    """Known answer of the bumpless ramp: at a switch the fed estimate is
+    x_new + (left / ramp_steps) (x_fed_before - x_new), left = ramp_steps .. 1."""
     g = fixture_gains
-    bank = ObserverBank(g, PAPER_X0)
-    sel = EstimateSelector(g, ftc=True, ramp_s=0.5)
+    sel = Sel(g, PAPER_X0, ftc=True, ramp_s=10 * g.sample_time_s)      # 10 steps
+    C = ObserverBank(g).C
+    sel.correct(C @ PAPER_X0)
+    before = sel.update("nominal", None, 0.0)
+    y = C @ PAPER_X0
+    y[g.channel_names.index("z")] += 0.4            # no_z and nominal now differ
+    sel.correct(y)
+    off = before - sel.xhat("no_z")
+    for left in range(10, 0, -1):
+        x = sel.update("isolated", "z", 0.004, onset=0.0)
+        np.testing.assert_allclose(x, sel.xhat("no_z") + left / 10 * off, rtol=1e-12,
+                                   atol=1e-12)
+    np.testing.assert_array_equal(sel.update("isolated", "z", 0.008), sel.xhat("no_z"))
+
+
+def test_core_reset_forgets_source_ramp_and_history(fixture_gains):
+    """After Core.reset (a new run) the memory is as built: nominal source, no history, no
+    ramp; the next step feeds the nominal estimate itself."""
+    from companion.app import Core
+
+    g = fixture_gains
+    dec = FaultDecision(g.monitored_sensors, DecisionConfig(
+        thresholds=(1.0,) * len(g.monitored_sensors)))
+    core = Core(g, PAPER_X0, True, decision=dec)
+    C = ObserverBank(g).C
     for k in range(50):
-        bank.correct(bank.C @ PAPER_X0)
-        sel.update(fake("isolated", "y", k * g.sample_time_s, onset=0.0), bank)
-    assert sel.source == "no_y" and sel.output is not None
-    sel.reset(bank)
-    assert sel.source == "nominal" and sel.output is None
-    assert not np.isfinite(sel._hist_t).any()
-    bank.reset(PAPER_XHAT0)                       # the new run starts elsewhere
-    bank.correct(bank.C @ PAPER_XHAT0)
-    x = sel.update(fake("nominal", None, 0.0), bank)
-    np.testing.assert_array_equal(x, bank.xhat[bank.index("nominal")])
-    assert sel.switches == 1                      # the reset is not a switch
+        r = core.step(k * g.sample_time_s, C @ PAPER_X0, np.ones(14, bool), PAPER_X0[TRK],
+                      ("y",))                        # sensor-invalid y: fed by no_y
+        core.propagate(r.du)
+    assert r.source == "no_y" and np.isfinite(core.mem.hist_t).any()
+    core.reset(PAPER_XHAT0)                          # the new run starts elsewhere
+    assert ck.fresh(core.mem) and core.mem.ints[ck.I_SOURCE] == 0
+    assert not np.isfinite(core.mem.hist_t).any()
+    r = core.step(0.0, C @ PAPER_XHAT0, np.ones(14, bool), PAPER_X0[TRK], ())
+    assert r.source == "nominal"
+    np.testing.assert_array_equal(r.xhat_source, r.xhat_nominal)
 
 
 @pytest.mark.parametrize("ftc", [True, False])

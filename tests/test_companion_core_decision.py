@@ -1,29 +1,75 @@
-"""companion.decision: incidence matrix, persistence, hysteresis, isolation, overrides, thresholds.
+"""The fault decision (compiled, companion.core_kernels.decide): incidence matrix,
+persistence, hysteresis, isolation, overrides, thresholds.
 
-Residual streams here are synthetic (the decision only sees numbers); the bank-driven tests
-are in test_companion_core_estimation.py / test_companion_core_loop.py.
+Residual streams here are scripted (the decision only sees numbers), fed to the compiled
+decision on a CoreMemory (:func:`companion.core_kernels.feed_decision`); the bank-driven
+tests are in test_companion_core_estimation.py / test_companion_core_control.py.  Known
+answers: exact fire / isolate / clear ticks on streams with binary-exact sample times.
 """
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import numpy as np
 import pytest
 
-from _fixture_gains import fixture_gains  # noqa: F401  (pytest fixture)
+from _fixture_gains import cached_fixture_gains, fixture_gains  # noqa: F401  (pytest fixture)
+from companion import core_kernels as ck
 from companion.decision import (AMBIGUOUS, DETECTED, ISOLATED, LINK_LOST, NOMINAL,
                                 SENSOR_INVALID, STATES, DecisionConfig, FaultDecision,
                                 MeanFilter, ResidualFilter, calibrate_thresholds,
-                                consistent_sensors,
-                                decision_from_gains, incidence_matrix, match_pattern)
+                                consistent_sensors, decision_from_gains, incidence_matrix)
 
 SENSORS = ("x", "y", "z", "psi")
 DT = 0.004
 THR = (1.0, 1.0, 1.0, 1.0)
+N_Y = 14
 
 
-def run(dec: FaultDecision, values: np.ndarray, t0: float = 0.0):
-    """Feed rows of ``values`` at DT; return the list of diagnoses."""
-    return [dec.update(t0 + k * DT, row) for k, row in enumerate(values)]
+@dataclass
+class Out:
+    """One decision, decoded from the codes and the memory."""
+
+    t_s: float
+    state: str
+    sensor: str | None
+    fired: tuple[bool, ...]          # the pattern the verdict is on
+    onset_s: float | None
+    statistics: tuple[float, ...]
+
+    @property
+    def candidates(self) -> tuple[str, ...]:
+        return tuple(SENSORS[k] for k in consistent_sensors(self.fired, incidence_matrix(SENSORS)))
+
+
+class Dec:
+    """The compiled decision on a fresh CoreMemory of the fixture gains (x, y, z, psi)."""
+
+    def __init__(self, config: DecisionConfig) -> None:
+        self.config = config
+        self.fd = FaultDecision(SENSORS, config)
+        g = cached_fixture_gains()
+        assert tuple(g.monitored_sensors) == SENSORS
+        self.mem = ck.build_memory(g, None, False, self.fd)
+        self.thresholds = self.fd.thresholds
+
+    def update(self, t_s: float, norms, vectors=None, invalid: tuple[str, ...] = ()) -> Out:
+        mem = self.mem
+        vec = np.zeros((len(SENSORS), N_Y)) if vectors is None else vectors
+        mask = sum(1 << ck.SENSOR_CODES.index(s) for s in invalid)
+        state, sensor = ck.feed_decision(mem, t_s, vec, np.asarray(norms, dtype=float), mask)
+        pattern = int(mem.ints[ck.I_PATTERN_MASK])
+        onset = float(mem.fs[ck.F_EPISODE_ONSET])
+        return Out(t_s, ck.STATE_CODES[state], None if sensor < 0 else ck.SENSOR_CODES[sensor],
+                   tuple(bool((pattern >> k) & 1) for k in range(len(SENSORS))),
+                   None if mem.ints[ck.I_FDI_STATE] == 0 or onset != onset else onset,
+                   tuple(mem.dec_res[mem.ints[ck.I_STAT_ROW]].tolist()))
+
+
+def run(dec: Dec, values: np.ndarray, t0: float = 0.0, dt: float = DT):
+    """Feed rows of ``values`` every ``dt``; return the list of decisions."""
+    return [dec.update(t0 + k * dt, row) for k, row in enumerate(values)]
 
 
 def stream(seconds: float, low: float = 0.3) -> np.ndarray:
@@ -41,8 +87,8 @@ def fault_rows(values: np.ndarray, t_from: float, t_to: float, sensor: str, leve
 
 
 @pytest.fixture()
-def dec() -> FaultDecision:
-    return FaultDecision(SENSORS, DecisionConfig(sample_time_s=DT, thresholds=THR))
+def dec() -> Dec:
+    return Dec(DecisionConfig(sample_time_s=DT, thresholds=THR))
 
 
 # --------------------------------------------------------------------------- pure helpers
@@ -55,14 +101,14 @@ def test_incidence_matrix_is_table_ii():
 @pytest.mark.parametrize("k", range(4))
 def test_each_incidence_column_maps_to_its_sensor(k):
     inc = incidence_matrix(SENSORS)
-    assert match_pattern(inc[:, k], inc) == k
     assert consistent_sensors(inc[:, k], inc) == (k,)
+    col = ck.build_memory(cached_fixture_gains(), None, False,
+                          FaultDecision(SENSORS, DecisionConfig(thresholds=THR))).dec_col
+    assert [int(c) for c in col] == [sum(1 << j for j in range(4) if j != i) for i in range(4)]
 
 
 def test_unmatched_patterns():
     inc = incidence_matrix(SENSORS)
-    assert match_pattern([True] * 4, inc) is None
-    assert match_pattern([True, False, False, False], inc) is None
     assert consistent_sensors([True, False, False, False], inc) == (1, 2, 3)
     assert consistent_sensors([False] * 4, inc) == ()
 
@@ -153,7 +199,7 @@ def test_persistence_counts_samples():
     cfg = DecisionConfig(sample_time_s=DT, thresholds=THR, tau_s=1e-6, median_window=1,
                          persistence_samples=10, t_conv_s=0.0)
     for n, fires in ((9, False), (10, True)):
-        d = FaultDecision(SENSORS, cfg)
+        d = Dec(cfg)
         v = stream(1.0)
         v[100:100 + n, :3] = 2.0
         assert any(x.fired[0] for x in run(d, v)) is fires
@@ -167,25 +213,76 @@ def test_no_decision_in_convergence_window(dec):
 
 
 def test_latch_keeps_the_verdict():
-    d = FaultDecision(SENSORS, DecisionConfig(sample_time_s=DT, thresholds=THR, latch=True))
+    d = Dec(DecisionConfig(sample_time_s=DT, thresholds=THR, latch=True))
     v = fault_rows(stream(10.0), 4.0, 5.0, "z")
     last = run(d, v)[-1]
     assert (last.state, last.sensor) == (ISOLATED, "z")
 
 
-def test_overrides_and_changed_flag(dec):
-    out = run(dec, stream(4.0))
-    assert out[0].changed and not any(d.changed for d in out[1:])
-    dec.mark_sensor_invalid("baro")
-    d = dec.update(4.0, [0.3] * 4)
-    assert (d.state, d.sensor, d.changed, d.invalid_sensors) == (SENSOR_INVALID, "baro", True, ("baro",))
-    dec.set_link_lost(True)
-    d = dec.refresh(4.1)
-    assert (d.state, d.sensor, d.changed) == (LINK_LOST, None, True)
-    dec.set_link_lost(False)
-    dec.clear_sensor_invalid("baro")
-    d = dec.update(4.2, [0.3] * 4)
-    assert (d.state, d.changed) == (NOMINAL, True)
+# Binary-exact sample times (2^-8 s) so that "1 s below the lower threshold" is exactly
+# 256 samples; a filter with no memory (tau ~ 0, no median), no convergence window.
+EXACT = 2.0 ** -8
+
+
+def _exact_decision(**kw) -> Dec:
+    return Dec(DecisionConfig(sample_time_s=EXACT, thresholds=THR, tau_s=1e-9,
+                              median_window=1, t_conv_s=0.0, **kw))
+
+
+def test_scripted_stream_fires_isolates_and_clears_at_exact_ticks():
+    """y fault (residuals x, z, psi at 2.0) on samples [100, 300), 0.3 elsewhere:
+    fired at 109 (10th sample above), detected there, isolated y at 133 (the pattern stable
+    for 25 samples), cleared at 556 (256 samples = 1 s below the lower threshold 0.5),
+    onset back-tracked to sample 100."""
+    d = _exact_decision()
+    v = np.full((700, 4), 0.3)
+    v[100:300, [0, 2, 3]] = 2.0
+    out = run(d, v, dt=EXACT)
+    states = [o.state for o in out]
+    assert set(states[:109]) == {NOMINAL}
+    assert states[109:133] == [DETECTED] * 24
+    assert set(states[133:556]) == {ISOLATED} and {o.sensor for o in out[133:556]} == {"y"}
+    assert set(states[556:]) == {NOMINAL}
+    assert out[109].onset_s == 100 * EXACT and out[555].onset_s == 100 * EXACT
+    assert out[556].onset_s is None and out[555].fired == (True, False, True, True)
+
+
+def test_scripted_ambiguous_episode_then_nominal():
+    d = _exact_decision()
+    v = np.full((700, 4), 0.3)
+    v[100:300, :] = 2.0                       # every residual: no single-sensor column
+    out = run(d, v, dt=EXACT)
+    states = [o.state for o in out]
+    assert states[109:133] == [DETECTED] * 24 and set(states[133:556]) == {AMBIGUOUS}
+    assert {o.sensor for o in out[133:556]} == {None} and set(states[556:]) == {NOMINAL}
+
+
+def test_scripted_overrides_sensor_invalid_and_link_lost():
+    """sensor-invalid wins over the residual verdict and link-lost over both; the residual
+    logic runs underneath (the isolation is back when the overrides end)."""
+    d = _exact_decision()
+    out = []
+    for k in range(400):
+        v = np.full(4, 0.3)
+        if k >= 100:
+            v[[0, 2, 3]] = 2.0                # y fault from 100 on
+        invalid = ("baro",) if 140 <= k < 160 else (("mag", "baro") if 160 <= k < 170 else ())
+        d.mem.ints[ck.I_LINK_LOST] = 1 if 150 <= k < 155 else 0
+        out.append(d.update(k * EXACT, v, invalid=invalid))
+    assert (out[139].state, out[139].sensor) == (ISOLATED, "y")
+    assert (out[140].state, out[140].sensor) == (SENSOR_INVALID, "baro")
+    assert (out[150].state, out[150].sensor) == (LINK_LOST, None)
+    assert (out[155].state, out[155].sensor) == (SENSOR_INVALID, "baro")
+    assert (out[165].state, out[165].sensor) == (SENSOR_INVALID, "baro")   # first marked
+    assert (out[170].state, out[170].sensor) == (ISOLATED, "y")
+    assert (out[399].state, out[399].sensor) == (ISOLATED, "y")
+
+
+def test_newly_invalid_sensors_are_marked_in_code_order():
+    d = _exact_decision()
+    both = tuple(s for s in ck.SENSOR_CODES if s in ("mag", "baro"))
+    o = d.update(0.0, np.full(4, 0.3), invalid=both[::-1])
+    assert (o.state, o.sensor) == (SENSOR_INVALID, both[0])
 
 
 def test_config_validation():
@@ -220,7 +317,7 @@ def test_calibrated_thresholds_no_false_alarm_on_fresh_noise(fixture_gains):
 
 
 # --------------------------------------------------------------------------- moving mean
-def _white(seconds: float, seed: int, n_y: int = 6) -> np.ndarray:
+def _white(seconds: float, seed: int, n_y: int = N_Y) -> np.ndarray:
     """(steps, 4, n_y) unit white noise: the weighted residual vectors of a healthy bank."""
     rng = np.random.default_rng(seed)
     return rng.standard_normal((int(round(seconds / DT)), len(SENSORS), n_y))
@@ -230,7 +327,7 @@ def _norms(vectors: np.ndarray) -> np.ndarray:
     return np.abs(vectors).max(axis=2)                     # the bank's "peak" residual norm
 
 
-def _mean_decision(n_y: int = 6) -> FaultDecision:
+def _mean_decision(n_y: int = N_Y) -> Dec:
     """Statistic "max" on synthetic white residual vectors, thresholds by the module's rule
     (3 x P99.9 of each statistic on a noise-only run), channel weights 1."""
     cal = _white(40.0, seed=0, n_y=n_y)
@@ -243,10 +340,10 @@ def _mean_decision(n_y: int = 6) -> FaultDecision:
                          thresholds=tuple(3.0 * np.percentile(s_r, 99.9, axis=0)),
                          mean_weights=tuple((1.0,) * n_y for _ in SENSORS),
                          mean_thresholds=tuple(3.0 * np.percentile(s_m, 99.9, axis=0)))
-    return FaultDecision(SENSORS, cfg)
+    return Dec(cfg)
 
 
-def _run_vectors(dec: FaultDecision, vectors: np.ndarray):
+def _run_vectors(dec: Dec, vectors: np.ndarray):
     norms = _norms(vectors)
     return [dec.update(k * DT, norms[k], vectors[k]) for k in range(len(vectors))]
 
@@ -314,11 +411,9 @@ def test_mean_statistic_keeps_the_rms_sensitivity():
     assert (last.state, last.sensor) == (ISOLATED, "x")
 
 
-def test_mean_statistic_needs_the_vectors_and_both_settings():
+def test_mean_statistic_needs_both_settings():
     dec = _mean_decision()
-    assert dec.uses_residual_vectors
-    with pytest.raises(ValueError):
-        dec.update(0.0, [0.3] * 4)
+    assert dec.fd.uses_residual_vectors
     with pytest.raises(ValueError):
         DecisionConfig(thresholds=THR, mean_thresholds=THR)              # weights missing
     with pytest.raises(ValueError):
@@ -356,136 +451,14 @@ def test_calibration_of_the_mean_statistic(fixture_gains):
                                    seconds=8.0, seed=4).uses_residual_vectors
 
 
-# --------------------------------------------------------------------------- the Core adapter
-def _reference_core_class():
-    """companion.app.Core with the adapter as it was before the fast path (numpy checks,
-    fancy-indexed GOS rows, keyword StepResult, the lag propagate in numpy operations)."""
-    from companion.app import Core, StepResult, desaturate
-
-    class RefCore(Core):
-        def step(self, t_s, y, valid, reference, invalid_sensors):
-            bank, dec = self.bank, self.decision
-            bank.correct(y, valid)
-            marked = dec.invalid_sensors
-            if invalid_sensors or marked:
-                for s in invalid_sensors:
-                    if s not in marked:
-                        dec.mark_sensor_invalid(s)
-                for s in marked:
-                    if s not in invalid_sensors:
-                        dec.clear_sensor_invalid(s)
-            diag = dec.update(t_s, bank.gos_residual_norm,
-                              bank.gos_residual if self._vectors else None)
-            x_feed = self.selector.update(diag, bank)
-            if self._fresh_tracker:
-                self.tracker.reset(x_feed)
-                self._fresh_tracker = False
-            cmd = self.tracker.step(x_feed, reference)
-            self._stat[self._gos] = diag.statistics
-            U, motors, saturated = cmd.U, cmd.motor_normalised, cmd.saturated
-            if not (np.isfinite(motors).all() and motors.min() >= self._wire_min
-                    and motors.max() <= self._wire_max):
-                F = desaturate(np.asarray(cmd.U_demand), self._alloc,
-                               self._wire_max * self._f_max)
-                motors = F / self._f_max
-                U = self._mixer @ F
-                saturated = True
-                self.wire_clamped += 1
-            return StepResult(
-                xhat_source=x_feed, xhat_nominal=bank.xhat[0],
-                residual_norm=bank.residual_norm, statistic=self._stat, threshold=self._thr,
-                state=diag.state, sensor=diag.sensor, onset_t_s=diag.onset_s,
-                signature=dict(zip(self.monitored_sensors, diag.fired)),
-                candidates=diag.candidates, source=self.selector.source,
-                U=U, motors=motors, saturated=saturated, du=U - self.u0)
-
-        def propagate(self, du):
-            if self._lag_a is None:
-                self.bank.propagate(du)
-                return
-            Fc = self._alloc @ (du + self.u0)
-            F0 = self._F_lag
-            self._F_lag = Fc + (F0 - Fc) * self._lag_a
-            self.bank.propagate(self._mixer @ (Fc + (F0 - Fc) * self._lag_avg) - self.u0)
-
-    return RefCore
-
-
-@pytest.mark.parametrize("lag,wire_max", [(False, None), (True, None), (False, 0.24)])
-def test_core_adapter_matches_the_reference(fixture_gains, lag, wire_max):
-    """Core.step / propagate give what the former adapter gave, step by step (a z fault,
-    an invalid sensor, NaN measurements; optionally a motor lag and a narrow wire range)."""
-    import copy
-    import math
-
-    from companion.app import Core
-    from companion.estimation import output_matrix_from_gains
-
-    g = fixture_gains
-    dec = decision_from_gains(g, seconds=8.0, seed=4)
-    x0 = np.zeros(12)
-    cores = [Core(g, x0, True, decision=copy.deepcopy(dec)),
-             _reference_core_class()(g, x0, True, decision=copy.deepcopy(dec))]
-    for c in cores:
-        if lag:      # small_quad's 20 ms motor lag (the paper airframe has none)
-            tau, dt = 0.02, g.sample_time_s
-            c._lag_a = math.exp(-dt / tau)
-            c._lag_avg = tau / dt * (1.0 - math.exp(-dt / tau))
-        if wire_max is not None:
-            c._wire_min, c._wire_max = 0.0, wire_max
-            c._wire_lo, c._wire_hi = 0.0, wire_max
-    C = output_matrix_from_gains(g)
-    sigma = np.array([ch["noise_std"] for ch in g.channels])
-    iz = [k for k, ch in enumerate(g.channels) if ch["state"] == "z"][0]
-    rng = np.random.default_rng(3)
-    ref = np.array([0.1, -0.1, 0.2, 0.0])
-    states = set()
-
-    def a_fired(r):
-        return tuple(r.signature.values())
-
-    for k in range(int(7.0 / DT)):
-        t = k * DT
-        y = C @ x0 + sigma * rng.standard_normal(len(sigma))
-        if t >= 4.0:
-            y[iz] += 1.0                                    # a z bias
-        valid = np.ones(len(y), bool)
-        if k % 211 == 0:
-            y[3] = np.nan
-            valid[3] = False
-        invalid = ("baro",) if 2.0 <= t < 2.5 else ()
-        a, b = (c.step(t, y, valid, ref, invalid) for c in cores)
-        for f in ("xhat_source", "xhat_nominal", "residual_norm", "statistic", "threshold",
-                  "U", "motors", "du"):
-            np.testing.assert_allclose(getattr(a, f), getattr(b, f), rtol=1e-12, atol=1e-12,
-                                       err_msg=f"{f} at step {k}")
-        for f in ("state", "sensor", "onset_t_s", "signature", "candidates", "source",
-                  "saturated"):
-            assert getattr(a, f) == getattr(b, f), (f, k, getattr(a, f), getattr(b, f))
-        assert a.signature is not cores[0]._signatures.get(a_fired(a))   # fresh every step
-        states.add(a.state)
-        for c, r in zip(cores, (a, b)):
-            c.propagate(r.du)
-    assert {"nominal", "sensor-invalid"} <= states and len(states) >= 3
-    np.testing.assert_allclose(cores[0].bank.xhat, cores[1].bank.xhat, rtol=1e-12, atol=1e-12)
-    assert cores[0].wire_clamped == cores[1].wire_clamped
-    if wire_max is not None:
-        assert cores[0].wire_clamped > 0
-    if lag:
-        np.testing.assert_allclose(cores[0]._F_lag, cores[1]._F_lag, rtol=1e-12, atol=1e-12)
-
-
+# --------------------------------------------------------------------------- the Core shell
 def test_core_propagate_rejects_a_wrong_input_length(fixture_gains):
-    """The motor-lag propagate is a compiled kernel without bounds checks: a du that is not
+    """The compiled propagate reads four values without bounds checks: a du that is not
     four numbers is refused before it (not read past its end)."""
-    import math
-
     from companion.app import Core
 
     g = fixture_gains
     core = Core(g, np.zeros(12), True, decision=decision_from_gains(g, seconds=8.0, seed=4))
-    core._lag_a = math.exp(-g.sample_time_s / 0.02)          # small_quad's 20 ms lag
-    core._lag_avg = 0.02 / g.sample_time_s * (1.0 - core._lag_a)
     with pytest.raises(ValueError, match="shape"):
         core.propagate(np.arange(100.0)[:2])
     core.propagate(np.zeros(4))                              # the right shape still works

@@ -259,13 +259,19 @@ def test_gos_residual_is_the_gos_rows(fixture_gains):
 
 def _decided_hover(g, dec, bias_sigma: float, seed: int, seconds: float = 10.0,
                    t_fault: float = 5.0, channel: str = "z"):
-    """Linear hover, channel noise, a bias of ``bias_sigma`` channel sigmas from t_fault."""
+    """Linear hover, channel noise, a bias of ``bias_sigma`` channel sigmas from t_fault; the
+    bank's GOS residuals fed to the compiled decision (core_kernels.feed_decision)."""
+    from types import SimpleNamespace
+
+    from companion import core_kernels as ck
     from design.conventions import N_STATE
 
     rng = np.random.default_rng(seed)
     bank = ObserverBank(g, np.zeros(N_STATE))
+    mem = ck.build_memory(g, None, False, dec)
     sig = noise_std(g)
     ic = g.channel_names.index(channel)
+    n = len(g.monitored_sensors)
     out = []
     for k in range(int(round(seconds / g.sample_time_s))):
         t = k * g.sample_time_s
@@ -273,7 +279,12 @@ def _decided_hover(g, dec, bias_sigma: float, seed: int, seconds: float = 10.0,
         if t >= t_fault:
             y[ic] += bias_sigma * sig[ic]
         bank.correct(y)
-        out.append(dec.update(t, bank.gos_residual_norm, bank.gos_residual))
+        st, se = ck.feed_decision(mem, t, bank.gos_residual, bank.gos_residual_norm)
+        pat = int(mem.ints[ck.I_PATTERN_MASK])
+        out.append(SimpleNamespace(
+            t_s=t, state=ck.STATE_CODES[st], sensor=None if se < 0 else ck.SENSOR_CODES[se],
+            fired=tuple(bool((pat >> j) & 1) for j in range(n)),
+            statistics=mem.dec_res[mem.ints[ck.I_STAT_ROW]].copy()))
         bank.propagate(np.zeros(4))
     return out
 

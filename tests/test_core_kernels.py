@@ -1,293 +1,205 @@
-"""companion.core_kernels (compiled Core.step + Core.propagate) against the Python Core.
+"""companion.core_kernels through the Core shell: known answers, invariants, determinism.
 
-Differential tests: the inputs the in-process loop (tools.inprocess.InProcessLoop, wire mode)
-passes to ``Core.step`` are recorded per tick, then fed to a fresh Python Core and to a fresh
-compiled memory (companion.core_kernels.core_memory) step by step.  The discrete outcomes
-must be equal at every step: state, sensor, source, wire-clamp flag (and at the end the
-clamp count).  The numbers within ``REL`` = 1e-12 relative to ``max(|value|, 1)``: motors
-and the estimate fed to the tracker every step, the packed memories (bank, tracker,
-decision filters, motor lag) at the end.  Both sides call the same numerical kernels
-(companion.kernels); the state machines are Python on one side and compiled rewrites on
-the other, so this is two implementations, compared within a tolerance.  Replays are open
-loop, so one recording serves several core configurations (FTC off, other decision
-statistics, a saturating airframe with motor lag).
+The compiled core is the one implementation (the Core only owns its memory and decodes
+codes), so nothing here compares two copies of it.  Known answers: the first command is the
+hover trim; a non-finite reference holds the previous command; the wire clamp keeps every
+motor inside the accepted range and applies ``U = M F`` of the clamped thrusts
+(``du = U - u0``); the motor lag advances the lagged thrusts by the exact first-order
+response ``F' = F_c + (F - F_c) exp(-dt / tau)`` (dense numpy, 1e-12 relative).
+Determinism: two cores on the same inputs give bit-identical results and memories, and a
+:func:`~companion.core_kernels.core_memory` copy stepped directly (as the in-process engine
+does) gives the Core's codes and motors exactly.
 """
 
 from __future__ import annotations
 
 import copy
 import dataclasses
-import re
-from pathlib import Path
+import math
 
 import numpy as np
 import pytest
 
+from _fixture_gains import fixture_gains  # noqa: F401  (pytest fixture)
 from companion import core_kernels as ck
 from companion.app import Core
-from companion.decision import DecisionConfig, FaultDecision
-from design.gains import load as load_gains
-from shared.scenario import load_scenario, parse_scenario
-from tools.inprocess import CoreFactory, InProcessLoop
+from companion.control import airframe_of_gains
+from companion.decision import decision_from_gains
+from companion.estimation import output_matrix_from_gains
 
-ROOT = Path(__file__).resolve().parents[1]
-#: Agreement of the Python core and the compiled one (module docstring).
+#: Dense numpy against the compiled kernels (different operation order): relative tolerance.
 REL = 1e-12
-#: The paper gains of this test session (designed once by conftest's paper_gains_path; a
-#: clean checkout has no gains/ folder), set by the fixture ``gains`` below.
-GAINS = None
+X0 = np.zeros(12)
+REF = np.array([0.1, -0.1, 0.2, 0.0])
 
 
-# --------------------------------------------------------------------------- recording
-class _Recorder:
-    """A Core stand-in for InProcessLoop: records every step's inputs, delegates."""
-
-    def __init__(self, core: Core) -> None:
-        self.core = core
-        self.inputs: list[tuple] = []
-
-    def step(self, t_s, y, valid, reference, invalid_sensors):
-        self.inputs.append((float(t_s), np.array(y, dtype=float), np.array(valid, dtype=bool),
-                            np.array(reference, dtype=float), tuple(invalid_sensors)))
-        return self.core.step(t_s, y, valid, reference, invalid_sensors)
-
-    def propagate(self, du):
-        self.core.propagate(du)
-
-    @property
-    def wire_clamped(self) -> int:
-        return self.core.wire_clamped
+@pytest.fixture(scope="module")
+def decision(fixture_gains):
+    return decision_from_gains(fixture_gains, seconds=8.0, seed=4)
 
 
-def _record(scenario, factory: CoreFactory, ftc: bool = True) -> list[tuple]:
-    rec = _Recorder(factory(np.asarray(scenario.initial_estimate, dtype=float), ftc))
-    InProcessLoop(scenario, GAINS, core=rec, record=False).run()
-    return rec.inputs
+def _inputs(g, seconds: float = 7.0, seed: int = 3):
+    """(t, y, valid, invalid) per step: hover noise, a z bias from 4 s, a NaN channel now
+    and then, baro invalid for 2-2.5 s."""
+    C = output_matrix_from_gains(g)
+    sigma = np.array([ch["noise_std"] for ch in g.channels])
+    iz = [k for k, ch in enumerate(g.channels) if ch["state"] == "z"][0]
+    rng = np.random.default_rng(seed)
+    out = []
+    for k in range(int(seconds / g.sample_time_s)):
+        t = k * g.sample_time_s
+        y = C @ X0 + sigma * rng.standard_normal(len(sigma))
+        if t >= 4.0:
+            y[iz] += 1.0
+        valid = np.ones(len(y), bool)
+        if k % 211 == 0:
+            y[3] = np.nan
+            valid[3] = False
+        out.append((t, y, valid, ("baro",) if 2.0 <= t < 2.5 else ()))
+    return out
 
 
-def _short_scenario(name: str, duration_s: float, faults: str):
-    """The paper scenario cut to ``duration_s`` with other faults (TOML ``[[fault]]`` text)."""
-    text = (ROOT / "shared" / "scenarios" / "paper.toml").read_text()
-    text = text[:text.index("[[fault]]")] + faults
-    # only the reference points inside the run (the first two, at 0 and 5 s)
-    third = text.index("[[reference]]", text.index("[[reference]]", text.index("[[reference]]") + 1) + 1)
-    text = text[:third] + text[text.index("[disturbance]"):]
-    text = re.sub(r"duration_s = [0-9.]+", f"duration_s = {duration_s}", text, count=1)
-    text = text.replace('name = "paper"', f'name = "{name}"', 1)
-    return parse_scenario(text, source=name)
+_FIELDS = ("xhat_source", "xhat_nominal", "residual_norm", "statistic", "threshold", "U",
+           "motors", "du", "state", "sensor", "onset_t_s", "signature", "candidates",
+           "source", "saturated")
 
 
-# --------------------------------------------------------------------------- replay
-def _close(a, b, where: str = "") -> None:
-    """``|a - b| <= REL max(|b|, 1)`` elementwise; NaN/inf exactly where the other has them."""
-    a, b = np.asarray(a, dtype=float), np.asarray(b, dtype=float)
-    assert a.shape == b.shape, where
-    fin = np.isfinite(b)
-    np.testing.assert_array_equal(a[~fin], b[~fin], err_msg=where)
-    err = np.abs(a[fin] - b[fin]) / np.maximum(np.abs(b[fin]), 1.0)
-    assert err.size == 0 or err.max() <= REL, (where, float(err.max()))
-
-
-def _replay(core: Core, inputs: list[tuple], link_lost: range = range(0)) -> dict[str, list]:
-    """Feed ``inputs`` to ``core`` and to a compiled memory of it; assert they agree.
-
-    ``link_lost``: the steps before which the link is declared lost (and after which it
-    is up again), ``Core.set_link_lost`` and the memory's flag alike.
-    """
-    mem = ck.core_memory(core)
-    seen: dict[str, list] = {"state": [], "sensor": [], "source": [], "clamped": 0}
-    for k, (t, y, valid, ref, inv) in enumerate(inputs):
-        if link_lost and k in (link_lost.start, link_lost.stop):
-            lost = k == link_lost.start
-            core.set_link_lost(lost)
-            mem.ints[ck.I_LINK_LOST] = int(lost)
-        clamped_before = core.wire_clamped
-        r = core.step(t, y, valid, ref, inv)
+def _run(core: Core, inputs) -> list[tuple]:
+    rows = []
+    for t, y, valid, invalid in inputs:
+        r = core.step(t, y, valid, REF, invalid)
         core.propagate(r.du)
-        state, sensor, source, motors, xs, clamped = ck.step(mem, t, y, valid, ref, inv)
-        where = f"step {k} (t = {t:.3f} s)"
-        assert (state, sensor, source) == (r.state, r.sensor, r.source), where
-        assert clamped == (core.wire_clamped != clamped_before), where
-        _close(motors, r.motors, where)
-        _close(xs, r.xhat_source, where)
-        seen["state"].append(state)
-        seen["sensor"].append(sensor)
-        seen["source"].append(source)
-        seen["clamped"] += clamped
-    # the whole persistent state, not only what the step returns
-    _close(mem.bank_f, core.bank._fmem, "bank memory")
-    _close(mem.trk_f, core.tracker._fmem, "tracker memory")
-    _close(mem.dec_res, core.decision._res, "decision filters")
-    _close(mem.dec_chan, core.decision._chan, "decision channel filters")
-    _close(mem.F_lag, core._F_lag, "motor lag")
-    assert mem.ints[ck.I_WIRE_CLAMPED] == core.wire_clamped
-    assert ck.source_names(core) == core.observer_names
-    return seen
+        rows.append(tuple(getattr(r, f) for f in _FIELDS))
+    return rows
 
 
-# --------------------------------------------------------------------------- fixtures
-@pytest.fixture(scope="module", autouse=True)
-def gains(paper_gains_path):
-    global GAINS
-    GAINS = load_gains(paper_gains_path)
-    return GAINS
+def _same(a, b) -> bool:
+    if isinstance(a, np.ndarray):
+        return a.shape == b.shape and bool(((a == b) | (np.isnan(a) & np.isnan(b))).all())
+    return a == b
 
 
-@pytest.fixture(scope="module")
-def factory(gains) -> CoreFactory:
-    return CoreFactory(gains)
+def test_two_cores_are_bit_identical(fixture_gains, decision):
+    """Same-machine determinism: every field of every step and the final memories."""
+    inputs = _inputs(fixture_gains)
+    a = Core(fixture_gains, X0, True, decision=copy.deepcopy(decision))
+    b = Core(fixture_gains, X0, True, decision=copy.deepcopy(decision))
+    ra, rb = _run(a, inputs), _run(b, inputs)
+    for k, (x, y) in enumerate(zip(ra, rb)):
+        for f, u, v in zip(_FIELDS, x, y):
+            assert _same(u, v), (k, f)
+    for name, u, v in zip(ck.CoreMemory._fields, a.mem, b.mem):
+        assert _same(u, v), name
+    states = {row[_FIELDS.index("state")] for row in ra}
+    assert {"nominal", "sensor-invalid", "isolated"} <= states
 
 
-@pytest.fixture(scope="module")
-def paper_inputs(factory) -> list[tuple]:
-    return _record(load_scenario("paper"), factory)
+def test_step_results_are_consistent(fixture_gains, decision):
+    """Invariants of each StepResult: the isolated sensor is among the candidates, the
+    signature is the pattern of the candidates' columns, the fed estimate is the source's
+    (outside a ramp), du = U - u0, thresholds only on the GOS rows."""
+    core = Core(fixture_gains, X0, True, decision=copy.deepcopy(decision))
+    gos = set(core.mem.gos.tolist())
+    u0 = np.asarray(fixture_gains.trim_input, dtype=float)
+    for t, y, valid, invalid in _inputs(fixture_gains):
+        r = core.step(t, y, valid, REF, invalid)
+        core.propagate(r.du)
+        if r.state == "isolated":
+            assert r.sensor in r.candidates
+            assert r.signature == {s: s != r.sensor for s in core.monitored_sensors}
+        if r.state == "nominal":
+            assert not any(r.signature.values()) and r.onset_t_s is None
+        if r.state == "sensor-invalid":
+            assert r.sensor == invalid[0]
+        np.testing.assert_array_equal(r.du, r.U - u0)
+        assert [i for i, v in enumerate(r.threshold) if v == v] == sorted(gos)
+        assert [i for i, v in enumerate(r.statistic) if v == v] == sorted(gos)
 
 
-# Two simultaneous faults (z and psi bias, 5-8 s): every residual fires, which no incidence
-# column matches (ambiguous), then the residuals clear one after the other.
-_AMBIGUOUS = """
-[[fault]]
-sensor = "z"
-kind = "bias"
-start_s = 5.0
-end_s = 8.0
-magnitude = 0.5
-
-[[fault]]
-sensor = "psi"
-kind = "bias"
-start_s = 5.0
-end_s = 8.0
-magnitude = 0.2
-"""
-
-# Whole messages missing for longer than the assembly's sensor timeout (0.25 s): position
-# (x, y, z, velocity) from 4 s, attitude (psi, attitude) from 4.5 s; position back at 5 s,
-# so the first-marked sensor still invalid changes from x to psi.
-_DROPOUT = """
-[[fault]]
-sensor = "local_position_ned"
-kind = "dropout"
-start_s = 4.0
-end_s = 5.0
-
-[[fault]]
-sensor = "attitude"
-kind = "dropout"
-start_s = 4.5
-end_s = 5.6
-"""
+def test_core_memory_copy_runs_as_the_core(fixture_gains, decision):
+    """The in-process engine's path: core_memory(core) stepped by core_step/core_propagate
+    gives the Core's codes and motors exactly (the same compiled code, one memory each)."""
+    core = Core(fixture_gains, X0, True, decision=copy.deepcopy(decision))
+    mem = ck.core_memory(core)
+    motors, xs, codes = np.empty(4), np.empty(12), np.zeros(4, dtype=np.int64)
+    mask = {(): 0, ("baro",): 1 << ck.SENSOR_CODES.index("baro")}
+    for t, y, valid, invalid in _inputs(fixture_gains, seconds=5.0):
+        r = core.step(t, y, valid, REF, invalid)
+        core.propagate(r.du)
+        ck.core_step(t, y, valid, REF, mask[invalid], mem, motors, xs, codes)
+        ck.core_propagate(mem)
+        assert ck.STATE_CODES[codes[0]] == r.state and core.observer_names[codes[2]] == r.source
+        np.testing.assert_array_equal(motors, r.motors)
+        np.testing.assert_array_equal(xs, r.xhat_source)
 
 
-@pytest.fixture(scope="module")
-def ambiguous_inputs(factory) -> list[tuple]:
-    return _record(_short_scenario("ambiguous", 11.0, _AMBIGUOUS), factory)
-
-
-@pytest.fixture(scope="module")
-def dropout_inputs(factory) -> list[tuple]:
-    return _record(_short_scenario("dropout", 7.0, _DROPOUT), factory)
-
-
-def _fresh(factory: CoreFactory, ftc: bool = True, x0=None, **decision_changes) -> Core:
-    """A fresh Core of the paper gains (x0 default: the paper's initial estimate)."""
-    x0 = np.asarray(load_scenario("paper").initial_estimate, dtype=float) if x0 is None else x0
-    core = factory(None if isinstance(x0, str) else x0, ftc)
-    if decision_changes:
-        cfg = dataclasses.replace(core.decision.config, **decision_changes)
-        core = Core(GAINS, core.bank._x0, ftc, decision=FaultDecision(GAINS.monitored_sensors,
-                                                                      cfg))
-    return core
-
-
-def _changes(values: list) -> list:
-    """The sequence without repeats (what a run went through)."""
-    return [v for i, v in enumerate(values) if i == 0 or v != values[i - 1]]
-
-
-# --------------------------------------------------------------------------- tests
-def test_paper_ftc_on(factory, paper_inputs):
-    seen = _replay(_fresh(factory), paper_inputs)
-    # isolations of y then z, FTC switches (no_y re-anchored) and the clear in between
-    assert ("isolated", "y") in zip(seen["state"], seen["sensor"])
-    assert ("isolated", "z") in zip(seen["state"], seen["sensor"])
-    assert {"no_y", "no_z", "nominal"} <= set(seen["source"])
-    assert "nominal" in _changes(seen["state"])[2:]
-
-
-def test_paper_ftc_off(factory, paper_inputs):
-    seen = _replay(_fresh(factory, ftc=False), paper_inputs)
-    assert set(seen["source"]) == {"nominal"}
-    assert "isolated" in seen["state"]
-
-
-def test_ambiguous_and_clear(factory, ambiguous_inputs):
-    seen = _replay(_fresh(factory), ambiguous_inputs)
-    assert "ambiguous" in seen["state"]
-    assert seen["state"][-1] == "nominal"
-
-
-def test_sensor_invalid_order(factory, dropout_inputs):
-    # the link declared lost for a while after the dropouts: it wins over everything
-    seen = _replay(_fresh(factory), dropout_inputs, link_lost=range(1500, 1600))
-    assert set(seen["state"][1500:1600]) == {"link-lost"}
-    assert "link-lost" not in (seen["state"][1499], seen["state"][1600])
-    invalid = _changes([s for st, s in zip(seen["state"], seen["sensor"])
-                        if st == "sensor-invalid"])
-    assert invalid[:2] == ["x", "psi"]
-    assert "no_psi" in seen["source"]           # a monitored invalid sensor switches FTC
-
-
-@pytest.mark.parametrize("changes", [
-    {"statistic": "rms"},                                        # moving RMS of the norms
-    {"rms_channels": None},                                      # mean part, norm RMS
-    {"mean_weights": None, "mean_thresholds": None, "rms_channels": None},  # max, no mean
-    {"latch": True, "median_window": 5, "stable_samples": 3},
-], ids=["rms", "max-norms", "max-no-mean", "latch-median5"])
-def test_decision_configurations(factory, ambiguous_inputs, changes):
-    seen = _replay(_fresh(factory, **changes), ambiguous_inputs)
-    assert set(seen["state"]) - {"nominal"}      # the faults are seen in every configuration
-
-
-def test_no_initial_estimate(factory, dropout_inputs):
-    """x0 None: the bank starts from the first measurement set."""
-    seen = _replay(_fresh(factory, x0="from-y"), dropout_inputs)
-    assert "sensor-invalid" in seen["state"]
-
-
-def test_saturating_airframe_with_motor_lag(factory, ambiguous_inputs):
-    """Thrust limits (tracker clipping, anti-windup) and the motor-lag propagation."""
-    af = dict(GAINS.airframe, ignore_saturation=False, motor_time_constant_s=0.02,
-              thrust_max_per_motor_N=2.0)
-    gains = dataclasses.replace(GAINS, airframe=af)
-    core = Core(gains, np.asarray(load_scenario("paper").initial_estimate, dtype=float), True,
-                decision=_fresh(factory).decision)
-    assert core._lag_a is not None
-    _replay(core, ambiguous_inputs)
-    assert core.tracker.last is not None
-
-
-def test_wire_clamp_and_non_finite_inputs(factory, ambiguous_inputs):
-    """Inputs no plant sends: a huge x (the demand overflows the float32 wire range, so
-    desaturate acts), non-finite y (held channels) and a non-finite reference (the
-    tracker holds its previous command; hover before the first)."""
-    inputs = [tuple(copy.deepcopy(list(s))) for s in ambiguous_inputs[:1500]]
-    for k in range(3):                       # NaN reference first: the hover command
-        inputs[k][3][:] = np.nan
-    for k in range(900, 905):
-        inputs[k][1][0] = 1e40
-    for k in range(1000, 1003):
-        inputs[k][1][2] = np.nan
-        inputs[k][1][9] = np.inf
-    for k in range(1100, 1102):
-        inputs[k][3][1] = np.nan
-    seen = _replay(_fresh(factory), inputs)
-    assert seen["clamped"] > 0
-
-
-def test_core_memory_refuses_a_stepped_core(factory, dropout_inputs):
-    core = _fresh(factory)
-    t, y, valid, ref, inv = dropout_inputs[0]
-    core.step(t, y, valid, ref, inv)
-    with pytest.raises(ValueError, match="freshly built"):
+def test_core_memory_refuses_a_stepped_core(fixture_gains, decision):
+    core = Core(fixture_gains, X0, True, decision=decision)
+    t, y, valid, _ = _inputs(fixture_gains, seconds=0.01)[0]
+    core.step(t, y, valid, REF, ())
+    with pytest.raises(ValueError, match="stepped"):
         ck.core_memory(core)
+    core.reset(X0)
+    assert ck.fresh(ck.core_memory(core))
+
+
+def test_first_command_is_hover_and_nonfinite_reference_holds(fixture_gains, decision):
+    g = fixture_gains
+    core = Core(g, X0, True, decision=decision)
+    af = airframe_of_gains(g)
+    from design.vehicle import allocation_matrix
+
+    hover = allocation_matrix(af) @ np.asarray(g.trim_input) / af.thrust_max_per_motor_N
+    inputs = _inputs(g, seconds=0.1)
+    t, y, valid, _ = inputs[0]
+    r = core.step(t, y, valid, np.zeros(4), ())         # at the reference: the trim
+    np.testing.assert_allclose(r.motors, hover, rtol=REL, atol=1e-14)
+    core.propagate(r.du)
+    t, y, valid, _ = inputs[1]
+    last = core.step(t, y, valid, REF, ())
+    core.propagate(last.du)
+    t, y, valid, _ = inputs[2]
+    r = core.step(t, y, valid, np.array([np.nan, 0.0, 0.0, 0.0]), ())
+    np.testing.assert_array_equal(r.motors, last.motors)
+
+
+def test_wire_clamp_keeps_motors_in_range(fixture_gains, decision):
+    """A narrow accepted range (0.24 of full thrust): every motor sent is inside it, the
+    applied input is the mixer of the clamped thrusts, the clamps are counted."""
+    g = fixture_gains
+    core = Core(g, X0, True, decision=decision)
+    for m in (core.mem, *core._templates.values()):
+        m.fs[ck.F_WIRE_HI] = 0.24
+    af = airframe_of_gains(g)
+    from design.vehicle import mixer_matrix
+
+    M, f_max = mixer_matrix(af), af.thrust_max_per_motor_N
+    clamped = 0
+    for t, y, valid, invalid in _inputs(g, seconds=2.0):
+        r = core.step(t, y, valid, REF, invalid)
+        core.propagate(r.du)
+        assert ((r.motors >= 0.0) & (r.motors <= 0.24)).all()
+        if core.wire_clamped > clamped:
+            clamped = core.wire_clamped
+            assert r.saturated
+            np.testing.assert_allclose(r.U, M @ (r.motors * f_max), rtol=REL, atol=1e-12)
+    assert clamped > 0
+
+
+def test_motor_lag_is_the_exact_first_order_response(fixture_gains, decision):
+    """With a 20 ms motor lag, core_propagate advances the lagged thrusts by
+    ``F' = F_c + (F - F_c) a``, ``a = exp(-dt / tau)``, ``F_c = A (du + u0)``."""
+    g = fixture_gains
+    af = dataclasses.replace(airframe_of_gains(g), motor_time_constant_s=0.02)
+    core = Core(g, X0, True, decision=decision, airframe=af)
+    from design.vehicle import allocation_matrix
+
+    A = allocation_matrix(af)
+    a = math.exp(-g.sample_time_s / 0.02)
+    u0 = np.asarray(g.trim_input, dtype=float)
+    for t, y, valid, invalid in _inputs(g, seconds=0.5):
+        r = core.step(t, y, valid, REF, invalid)
+        F0 = core.mem.F_lag.copy()
+        core.propagate(r.du)
+        Fc = A @ (r.du + u0)
+        np.testing.assert_allclose(core.mem.F_lag, Fc + (F0 - Fc) * a, rtol=REL, atol=1e-12)

@@ -1,12 +1,11 @@
-"""companion.decision's compiled kernels and short paths against a pure-Python reference.
+"""The decision filters against a dense reference, the compiled state machine's invariants.
 
-The reference keeps the filters as they were written before the numba kernels (median of 3
-or of a longer window over a deque + EMA of the square, moving mean of a median of 3 with
-zero-filled start, the combine rule) and runs the full state machine
-(``_step_residuals`` -> ``_evaluate_pattern`` -> ``_emit``) every step, so the decision's
-short paths (settled residuals, unchanged pattern, unchanged diagnosis) are checked too.
-Streams are random with faults, spikes, NaN/inf and huge values; the convergence-window
-restart and ``reset()`` fall inside them.
+The reference filters are the textbook definitions in Python floats (median of 3 or of a
+longer window over a deque + EMA of the square, moving mean of a median of 3 with a
+zero-filled start, the combine rule); the compiled statistic is compared within 1e-12
+relative.  The state machine (written once, companion.core_kernels.decide) is checked by
+invariants and determinism on random streams with faults, spikes, NaN/inf and huge values;
+its exact fire / clear ticks by scripted streams in test_companion_core_decision.py.
 """
 
 from __future__ import annotations
@@ -19,15 +18,13 @@ from collections import deque
 import numpy as np
 import pytest
 
-from companion.decision import (DecisionConfig, Diagnosis, FaultDecision, MeanFilter,
-                                ResidualFilter)
+from companion import core_kernels as ck
+from companion.decision import DecisionConfig, FaultDecision, MeanFilter, ResidualFilter
 
 SENSORS = ("x", "y", "z", "psi")
 DT = 0.004
 N_Y = 14
-#: The compiled filters against the Python reference (two implementations): 1e-12 relative
-#: on the statistics; every discrete field of a diagnosis (state, sensor, onset, fired,
-#: candidates, ...) exactly.  Copies of one decision (the same code) are compared exactly.
+#: The compiled filters against the reference definitions: 1e-12 relative on the statistics.
 REL = 1e-12
 
 
@@ -113,48 +110,38 @@ def restricted_peak(r: np.ndarray, w: np.ndarray) -> list[float]:
     return out
 
 
-class RefDecision(FaultDecision):
-    """FaultDecision with the reference filters and the full state machine every step."""
+class RefStat:
+    """The decision statistic by the reference filters: moving RMS (of the restricted peak or
+    of the norms), moving mean, both restarted at the end of the convergence window, then
+    ``s_k = max(rms_k, mean_k x T_k / Tm_k)``."""
 
-    def __init__(self, sensors, config: DecisionConfig) -> None:
-        super().__init__(sensors, config)
-        self._ref_new()
+    def __init__(self, fd: FaultDecision) -> None:
+        cfg = fd.config
+        self.fd, self.cfg = fd, cfg
+        self.rms = RefRMS(len(fd.sensors), fd.filter.alpha, cfg.median_window)
+        self.mean = None if fd.mean_filter is None else RefMean(
+            np.array(cfg.mean_weights, dtype=float), fd.mean_filter.alpha, fd.mean_filter.window)
+        self.scale = ([t / m for t, m in zip(fd.thresholds, cfg.mean_thresholds)]
+                      if self.mean is not None else [])
+        self.t0 = None
+        self.converged = False
 
-    def _ref_new(self) -> None:
-        cfg = self.config
-        self.ref_rms = RefRMS(len(self.sensors), self.filter.alpha, cfg.median_window)
-        self.ref_mean = None if self.mean_filter is None else RefMean(
-            np.array(cfg.mean_weights, dtype=float), self.mean_filter.alpha,
-            self.mean_filter.window)
-
-    def reset(self) -> None:
-        super().reset()
-        if hasattr(self, "ref_rms"):
-            self._ref_new()
-
-    def update(self, t_s, residual_norm_gos, residual_gos=None) -> Diagnosis:
-        if self._t0 is None:
-            self._t0 = t_s
-        if self._rms_w is not None:
-            self.ref_rms.update(restricted_peak(np.asarray(residual_gos, dtype=float),
-                                                self._rms_w))
+    def update(self, t_s, norms, r) -> list[float]:
+        if self.t0 is None:
+            self.t0 = t_s
+        if self.fd._rms_w is not None:
+            self.rms.update(restricted_peak(np.asarray(r, dtype=float), self.fd._rms_w))
         else:
-            self.ref_rms.update(residual_norm_gos)
-        if self.ref_mean is not None:
-            self.ref_mean.update(np.asarray(residual_gos, dtype=float))
-        converged = t_s - self._t0 >= self.config.t_conv_s
-        if converged and not self._converged:
-            self._converged = True
-            self.ref_rms.restart()
-            if self.ref_mean is not None:
-                self.ref_mean.restart()
-        self._stats = combine(self.ref_rms.stat,
-                              None if self.ref_mean is None else self.ref_mean.stat,
-                              self._mean_scale)
-        if converged:
-            self._step_residuals(t_s, self._stats)
-        self._evaluate_pattern()
-        return self._emit(t_s)
+            self.rms.update(norms)
+        if self.mean is not None:
+            self.mean.update(np.asarray(r, dtype=float))
+        if t_s - self.t0 >= self.cfg.t_conv_s and not self.converged:
+            self.converged = True
+            self.rms.restart()
+            if self.mean is not None:
+                self.mean.restart()
+        return combine(self.rms.stat, None if self.mean is None else self.mean.stat,
+                       self.scale)
 
 
 # --------------------------------------------------------------------------- streams
@@ -210,55 +197,78 @@ def _stream(rng: np.random.Generator, steps: int) -> list[tuple[float, np.ndarra
     return out
 
 
-def _fields(d: Diagnosis) -> tuple:
-    return (d.t_s, d.state, d.sensor, d.onset_s, d.fired, d.thresholds, d.changed,
-            d.candidates, d.invalid_sensors)
+def _memory(cfg: DecisionConfig):
+    from _fixture_gains import cached_fixture_gains
+
+    fd = FaultDecision(SENSORS, cfg)
+    return fd, ck.build_memory(cached_fixture_gains(), None, False, fd)
 
 
-def _assert_same(a: Diagnosis, b: Diagnosis, k: int) -> None:
-    """The same diagnosis (every discrete field exactly), statistics within REL."""
-    assert _fields(a) == _fields(b), (k, a, b)
-    sa, sb = np.array(a.statistics), np.array(b.statistics)
-    both_nan = np.isnan(sa) & np.isnan(sb)
-    assert (both_nan | (sa == sb) | np.isclose(sa, sb, rtol=REL, atol=0)).all(), (k, sa, sb)
+def _close(a, b, k) -> None:
+    a, b = np.asarray(a, dtype=float), np.asarray(b, dtype=float)
+    same = (np.isnan(a) & np.isnan(b)) | (a == b) | np.isclose(a, b, rtol=REL, atol=0)
+    assert same.all(), (k, a, b)
+
+
+def _feed(mem, stream, events=True) -> list[tuple[int, int, int]]:
+    """Codes (state, sensor, pattern) per step; overrides scripted at fixed steps."""
+    out = []
+    for k, (t, norms, r) in enumerate(stream):
+        mask = (1 << ck.SENSOR_CODES.index("baro")) if events and 2000 <= k < 2300 else 0
+        mem.ints[ck.I_LINK_LOST] = 1 if events and 2600 <= k < 2650 else 0
+        st, se = ck.feed_decision(mem, t, r, norms, mask)
+        out.append((st, se, int(mem.ints[ck.I_PATTERN_MASK])))
+    return out
 
 
 # --------------------------------------------------------------------------- tests
-@pytest.mark.parametrize("kind,seed,over", [
-    ("max", 0, {}), ("max", 1, {"median_window": 1}), ("max", 2, {"latch": True}),
-    ("max-norms", 3, {}), ("rms", 4, {}), ("rms", 5, {"median_window": 5}),
-    ("max", 6, {"clear_ratio": 1.0, "persistence_samples": 1, "stable_samples": 1}),
-])
-def test_decision_matches_the_reference(kind, seed, over):
+CASES = [("max", 0, {}), ("max", 1, {"median_window": 1}), ("max", 2, {"latch": True}),
+         ("max-norms", 3, {}), ("rms", 4, {}), ("rms", 5, {"median_window": 5}),
+         ("max", 6, {"clear_ratio": 1.0, "persistence_samples": 1, "stable_samples": 1})]
+
+
+@pytest.mark.parametrize("kind,seed,over", CASES)
+def test_decision_statistic_matches_the_reference_filters(kind, seed, over):
+    """The compiled decision's statistic, step by step, within 1e-12 relative of the
+    reference filters (random streams with faults, spikes, NaN/inf, huge values)."""
     rng = np.random.default_rng(seed)
     cfg = _config(rng, kind, **over)
-    fast, ref = FaultDecision(SENSORS, cfg), RefDecision(SENSORS, cfg)
-    states = set()
-    for k, (t, norms, r) in enumerate(_stream(rng, 6000)):
-        if k == 3500:                                      # a restart mid-stream
-            fast.reset()
-            ref.reset()
-        if k == 2000:
-            for d in (fast, ref):
-                d.mark_sensor_invalid("baro")
-        if k == 2300:
-            for d in (fast, ref):
-                d.clear_sensor_invalid()
-        if k == 2600:
-            for d in (fast, ref):
-                d.set_link_lost(True)
-        if k == 2650:
-            for d in (fast, ref):
-                d.set_link_lost(False)
-        a, b = fast.update(t, norms, r), ref.update(t, norms, r)
-        _assert_same(a, b, k)
-        states.add(a.state)
-    # the stream exercises the whole state machine
-    want = {"nominal", "detected", "isolated", "ambiguous", "sensor-invalid", "link-lost"}
+    fd, mem = _memory(cfg)
+    ref = RefStat(fd)
+    for k, (t, norms, r) in enumerate(_stream(rng, 3000)):
+        ck.feed_decision(mem, t, r, norms)
+        _close(mem.dec_res[mem.ints[ck.I_STAT_ROW]], ref.update(t, norms, r), k)
+
+
+@pytest.mark.parametrize("kind,seed,over", CASES)
+def test_decision_invariants_on_random_streams(kind, seed, over):
+    """Invariants of the state machine: nominal exactly when nothing is fired (without an
+    override); isolated on k only on a pattern inside column k (every residual but k);
+    the overrides rank link-lost > sensor-invalid > the residual verdict; every state is
+    visited; the same stream on a fresh memory gives the same codes (determinism)."""
+    rng = np.random.default_rng(seed)
+    cfg = _config(rng, kind, **over)
+    stream = _stream(rng, 6000)
+    codes = _feed(_memory(cfg)[1], stream)
+    S = {n: i for i, n in enumerate(ck.STATE_CODES)}
+    mon = [ck.SENSOR_CODES.index(s) for s in SENSORS]
+    for k, (st, se, pat) in enumerate(codes):
+        if 2600 <= k < 2650:
+            assert (st, se) == (S["link-lost"], -1), k
+        elif 2000 <= k < 2300:
+            assert (st, se) == (S["sensor-invalid"], ck.SENSOR_CODES.index("baro")), k
+        else:
+            assert (st == S["nominal"]) == (pat == 0), (k, st, pat)
+            if st == S["isolated"]:
+                j = mon.index(se)
+                assert pat & (1 << j) == 0, (k, se, pat)
+            else:
+                assert se == -1, k
+    want = set(ck.STATE_CODES)
     if cfg.stable_samples == 1:
         want.discard("detected")                           # isolates at the first sample
-    assert want <= states
-    assert fast.refresh(99.0) == ref.refresh(99.0)
+    assert {ck.STATE_CODES[c[0]] for c in codes} >= want
+    assert _feed(_memory(cfg)[1], stream) == codes
 
 
 def test_filters_alone_match_the_reference():
@@ -300,62 +310,37 @@ def test_statistic_arrays_are_live_views():
     assert np.shares_memory(s, f.statistic) and s.tolist() == f.statistic.tolist()
     dec = FaultDecision(SENSORS, _config(np.random.default_rng(0), "max"))
     assert np.shares_memory(dec.filter.statistic, dec._res)       # one state array
-    dec.update(0.0, None, np.ones((4, N_Y)))
-    assert dec.filter.statistic.tolist() != [0.0] * 4
 
 
 @pytest.mark.parametrize("clone", [copy.deepcopy, lambda d: pickle.loads(pickle.dumps(d))])
 def test_copies_keep_their_state_together(clone):
-    """tools/inprocess.py deep-copies a calibrated decision per run; a copy must run as the
-    original (its filters on its own state arrays, not on copies made apart)."""
-    rng = np.random.default_rng(8)
-    cfg = _config(rng, "max")
-    stream = _stream(rng, 3000)
+    """tools/inprocess.py deep-copies a calibrated decision per run: a copy keeps its
+    filters on its own state arrays (not on copies made apart) and builds the same memory."""
+    cfg = _config(np.random.default_rng(8), "max")
     orig = FaultDecision(SENSORS, cfg)
-    for t, n, r in stream[:1000]:
-        orig.update(t, n, r)
     twin = clone(orig)
-    ref = clone(orig)
     assert twin.filter._res is twin._res and twin.mean_filter._chan is twin._chan
-    for k, (t, n, r) in enumerate(stream[1000:]):
-        a, b = twin.update(t, n, r), orig.update(t, n, r)
-        _assert_same(a, b, k)
-    assert twin.filter.statistic.tolist() == orig.filter.statistic.tolist()
-    assert ref.filter.statistic.tolist() != orig.filter.statistic.tolist()
+    assert twin._res is not orig._res
+    np.testing.assert_array_equal(twin._res, orig._res)
+    np.testing.assert_array_equal(twin._chan, orig._chan)
 
 
-def test_norms_may_be_omitted_with_the_restricted_peak():
-    cfg = _config(np.random.default_rng(9), "max")
-    dec = FaultDecision(SENSORS, cfg)
-    assert not dec.uses_residual_norms and dec.uses_residual_vectors
-    dec.update(0.0, None, np.zeros((4, N_Y)))
-    assert FaultDecision(SENSORS, _config(np.random.default_rng(9), "rms")).uses_residual_norms
-    with pytest.raises(ValueError):
-        dec.update(0.004, None, np.zeros((4, N_Y - 1)))      # the kernel does not check bounds
-    with pytest.raises(ValueError):
-        FaultDecision(SENSORS, _config(np.random.default_rng(9), "rms")).update(0.0, [1.0] * 3)
+def test_filter_rejects_a_wrong_length():
     with pytest.raises(ValueError):
         ResidualFilter(4, DT, 0.2).update([1.0] * 5)
 
 
 def test_kernels_are_compiled_at_import():
-    """No lazy compile in the control loop: the decision's kernel (and the Core's motor-lag
-    kernel) have their one signature at import, and the inputs the loop passes match it."""
-    import companion.app as app
+    """No lazy compile of the decision filters: one signature at import, matched by the
+    strided / read-only residual views a caller may pass."""
     import companion.decision as d
 
-    for k in (d._decision_step, app._lagged_input):
-        assert len(k.signatures) == 1, k
-    dec = FaultDecision(SENSORS, _config(np.random.default_rng(10), "max"))
-    r = np.zeros((5, N_Y))
-    dec.update(0.0, None, r[1:])                          # a view of the bank's rows
-    r.setflags(write=False)
-    dec.update(0.004, None, r[1:])                        # read-only
-    dec.update(0.008, None, np.zeros((4, 2 * N_Y))[:, ::2])   # strided
-    rms = FaultDecision(SENSORS, _config(np.random.default_rng(10), "rms"))
-    rms.update(0.0, np.zeros(5)[1:])
-    rms.update(0.004, [0.5] * 4)
     assert len(d._decision_step.signatures) == 1
-    out = app._lagged_input(np.zeros(4), np.ones(4), np.eye(4), np.eye(4), np.ones(4), 0.5, 0.5)
-    np.testing.assert_array_equal(out, np.zeros(4))
-    assert len(app._lagged_input.signatures) == 1
+    fd = FaultDecision(SENSORS, _config(np.random.default_rng(10), "max"))
+    r = np.zeros((5, N_Y))
+    r.setflags(write=False)
+    d._decision_step(r[1:], np.zeros(4), fd._res, fd._chan, fd._alpha, fd._alpha_mean,
+                     fd._window, fd._mean_window, fd._flags)
+    d._decision_step(np.zeros((4, 2 * N_Y))[:, ::2], np.zeros(5)[1:], fd._res, fd._chan,
+                     fd._alpha, fd._alpha_mean, fd._window, fd._mean_window, fd._flags)
+    assert len(d._decision_step.signatures) == 1
