@@ -1,6 +1,8 @@
 """The companion's MAVLink 2 endpoint: a thin socket shell around a pure decoder.
 
-* :class:`Decoder` (pure, no sockets): bytes of one datagram -> decoded pymavlink messages.
+* :class:`Decoder` (pure, no sockets): bytes of one datagram -> decoded pymavlink messages
+  (:meth:`Decoder.feed`), or straight to measurement sets (:meth:`Decoder.feed_sets`: the
+  plain datagram's payload tuples into the compiled assembly, the rest through pymavlink).
   pymavlink's robust parser turns garbage, bad CRCs and rejected signatures into BAD_DATA
   records (which :class:`companion.assembly.Assembler` counts by reason); anything else the
   parser raises is caught and counted as ``parse_error``, so hostile bytes are never fatal.
@@ -26,17 +28,23 @@ import logging
 import select
 import socket
 import time
-from typing import Any, Final, Sequence
+from collections.abc import Sequence
+from typing import Any, Final
 
 from pymavlink import mavutil
 from pymavlink.dialects.v20 import common as mavlink2
 
 from companion.assembly import Assembler, MeasurementSet, RejectCounters
-from shared import mavlink_wire as _wire
 from design.errors import SigningKeyError  # noqa: F401  (re-exported: callers catch it here)
-from shared.mavlink_signing import (check_signature_first, configure_signing,  # noqa: F401
-                                    load_signing_key, parse_signing_key,
-                                    signing_timestamp_now, write_signing_key)
+from shared import mavlink_wire as _wire
+from shared.mavlink_signing import (  # noqa: F401
+    check_signature_first,
+    configure_signing,
+    load_signing_key,
+    parse_signing_key,
+    signing_timestamp_now,
+    write_signing_key,
+)
 
 log = logging.getLogger(__name__)
 
@@ -102,11 +110,12 @@ class Decoder:
     def feed_sets(self, data: bytes, assembler: Assembler) -> list[MeasurementSet]:
         """One UDP datagram -> the measurement sets ``assembler`` completes with it.
 
-        The same as ``assembler.ingest`` of every message :meth:`feed` returns (same sets,
-        counters, parser state), but the usual datagram -- one plant tick, unsigned,
-        well-formed -- goes from the payload bytes to the set without message objects
-        (:meth:`companion.assembly.Assembler.ingest_plain`); anything else takes
-        :meth:`feed` and :meth:`Assembler.ingest`.
+        The plain datagram (unsigned, well-formed MAVLink 2 of the fast types:
+        :func:`shared.mavlink_wire.scan`) goes from its payload tuples to the assembly
+        kernel without message objects (:meth:`Assembler.ingest_frames`); anything else is
+        parsed by pymavlink (:meth:`feed`) and each message taken by
+        :meth:`Assembler.ingest`.  Both end in the same kernel, and leave the parser in
+        the state ``parse_buffer`` would.
         """
         if type(data) is not bytes:
             data = bytes(data)
@@ -115,19 +124,10 @@ class Decoder:
         mav = self.mav
         frames = _wire.scan(data) if _wire.plain_ready(mav) else None
         if frames is not None:
-            sets = assembler.ingest_plain(frames)
-            # The parser ends as fast_parse leaves it whichever path takes the packets.
-            msgs = _wire.messages(data, frames) if sets is None else None
             _wire.commit(mav, len(data), len(frames))
-            if sets is not None:
-                return sets
-        else:
-            msgs = self._parse(data, True)
-        out: list[MeasurementSet] = []
+            return assembler.ingest_frames(frames)
         ingest = assembler.ingest
-        for m in msgs:
-            out.extend(ingest(m))
-        return out
+        return [ms for m in self._parse(data, True) for ms in ingest(m)]
 
     def _parse(self, data: bytes | bytearray, datagram: bool) -> list[Any]:
         """pymavlink's parser on ``data`` (whatever the fast paths declined)."""
@@ -228,11 +228,8 @@ class MavlinkEndpoint:
         return out
 
     def poll_sets(self, timeout_s: float, assembler: Assembler) -> list[MeasurementSet]:
-        """:meth:`poll`, each message through ``assembler.ingest``: the sets completed.
-
-        The same sets and counters as ingesting what :meth:`poll` returns, faster for the
-        plant's usual datagram (:meth:`Decoder.feed_sets`).
-        """
+        """Wait up to ``timeout_s``, read every waiting datagram: the sets ``assembler``
+        completes with them (:meth:`Decoder.feed_sets`)."""
         out: list[MeasurementSet] = []
         feed_sets = self.decoder.feed_sets
         for data in self._receive(timeout_s):

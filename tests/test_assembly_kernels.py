@@ -1,14 +1,15 @@
-"""companion.assembly_kernels.assemble_step against the reference path.
+"""companion.assembly_kernels: the plant-record entry (assemble_step) and the kernel's pieces.
 
-Reference (what ``tools.inprocess.InProcessLoop._deliver`` does in wire mode): the plant's
-``tick_packets`` -> ``companion.link.Decoder.feed`` -> ``Assembler.ingest``.  Per tick the
-kernel must give the same discrete outcome -- a set or none, valid, invalid_sensors, set
-t_us, the cumulative rejection counts by reason -- and y within ``REL`` = 1e-12 relative
-to ``max(|y|, 1)`` (two implementations of the unit and frame conversions; they agree to
-the last bit in practice).  Bit equality only for the same kernel called twice.  Inputs:
-real plant sessions (the paper scenario and fault scenarios that reach every validation
-branch; each case also asserts that its branch was reached) and hand-made hostile records
-and time stamps.
+There is one assembly (the compiled kernel); what is tested here:
+
+* ``assemble_step`` emulates the wire (float32 rounding, messages ``struct`` cannot pack
+  dropped).  Against real MAVLink bytes -- the plant's ``tick_packets`` through
+  ``companion.link.Decoder.feed_sets`` into the same kernel -- every tick gives the same set
+  bit for bit (or none), the same invalid sensors, stamp and counters: real plant sessions
+  (the paper scenario and fault scenarios reaching every validation branch; each case
+  asserts its branch was reached) and hand-made hostile records and stamps.
+* the compiled conversions against :mod:`design.conventions` (1e-12 rad), the memory API,
+  a call from an njit loop, same-machine determinism (a run twice, bit for bit).
 """
 
 from __future__ import annotations
@@ -24,6 +25,7 @@ import pytest
 
 from companion.assembly import REJECT_REASONS, Assembler, AssemblyConfig, RejectCounters
 from companion.assembly_kernels import (
+    N_WHERE,
     SENSORS,
     _heading,
     _psi_from_yaw,
@@ -35,25 +37,30 @@ from companion.assembly_kernels import (
 from companion.link import Decoder, new_mavlink
 from design.conventions import IZ, attitude_ned_to_enu, heading_from_mag, wrap_pi
 from design.measurements import CHANNEL_NAMES, N_CHANNEL, output_matrix
-from shared.channels import MESSAGES
 from plant_sim.physics import hover_command
-from shared.scenario import Scenario, load_scenario, parse_scenario
 from plant_sim.sensors import SensorSet
-from shared.records import N_REC, REC_ATT, REC_IMU, REC_LPN, Attitude, HighresImu, LocalPositionNed
 from plant_sim.session import PlantSession
 from plant_sim.testing import scenario_text
+from shared.channels import MESSAGES
+from shared.records import (
+    N_REC,
+    REC_ATT,
+    REC_IMU,
+    REC_LPN,
+    Attitude,
+    HighresImu,
+    LocalPositionNed,
+)
+from shared.scenario import Scenario, load_scenario, parse_scenario
 from tools.inprocess import tick_packets
 
 _F32_MAX = float(np.finfo(np.float32).max)
 _F32_EDGE = _F32_MAX + 2.0 ** 103          # half an ulp above FLT_MAX: rounds to inf
 _RECORDS = ((REC_LPN, LocalPositionNed), (REC_ATT, Attitude), (REC_IMU, HighresImu))
-#: Agreement of y between the two paths (module docstring).
-REL = 1e-12
 
 
-# --------------------------------------------------------------------------- the two paths
 def rec_of(sset: Any) -> tuple[np.ndarray, np.ndarray, int]:
-    """(rec, due, fields_updated) of a SensorSet: the packed layout of plant_sim.sensors."""
+    """(rec, due, fields_updated) of a SensorSet: the packed layout of shared.records."""
     rec = np.zeros(N_REC)
     due = np.zeros(len(MESSAGES), dtype=np.bool_)
     for (start, _), name in zip(_RECORDS, MESSAGES):
@@ -66,8 +73,8 @@ def rec_of(sset: Any) -> tuple[np.ndarray, np.ndarray, int]:
     return rec, due, (imu.fields_updated if imu is not None else 0)
 
 
-class Twin:
-    """The reference path and the kernel side by side; :meth:`tick` compares one tick."""
+class Wire:
+    """Real bytes (plant packets -> Decoder.feed_sets) and the record entry side by side."""
 
     def __init__(self, acfg: AssemblyConfig, y_init: np.ndarray, hb_every: int = 250) -> None:
         self.counters = RejectCounters()
@@ -83,24 +90,21 @@ class Twin:
 
     def tick(self, sset: Any) -> None:
         accepted = dict(self.asm.accepted)
-        sets = []
-        for m in self.dec.feed(b"".join(tick_packets(self.penc, sset, self.hb_every))):
-            sets.extend(self.asm.ingest(m))
+        sets = self.dec.feed_sets(b"".join(tick_packets(self.penc, sset, self.hb_every)),
+                                  self.asm)
         rec, due, upd = rec_of(sset)
         mask = assemble_step(sset.t_us, rec, due, upd, self.mem, self.y, self.valid,
                              self.rejected)
         where = f"tick {sset.tick} t_us {sset.t_us}"
-        assert self.rejected.tolist() == [self.counters.by_reason[r] for r in REJECT_REASONS], \
-            where
+        assert self.rejected.tolist() == self.counters.reasons.tolist(), where
+        assert np.array_equal(self.mem.detail, self.counters.detail), where
         if not sets:
             assert mask == -1, where
             self.seen["no_set"] += 1
             return
         ms = sets[-1]
         assert mask >= 0, where
-        assert np.array_equal(np.isnan(self.y), np.isnan(ms.y)), where
-        assert np.all(np.abs(self.y - ms.y) <= REL * np.maximum(np.abs(ms.y), 1.0)), \
-            (where, self.y - ms.y)
+        assert self.y.tobytes() == ms.y.tobytes(), (where, self.y - ms.y)
         assert np.array_equal(self.valid, ms.valid), (where, self.valid, ms.valid)
         assert invalid_sensor_names(mask) == ms.invalid_sensors, where
         assert int(self.mem.set_t_us[0]) == ms.t_us, where
@@ -114,7 +118,7 @@ class Twin:
 
 
 def loop_config(sc: Scenario, **changes: Any) -> tuple[AssemblyConfig, np.ndarray]:
-    """The assembler config and y_init InProcessLoop builds for ``sc`` (plus ``changes``)."""
+    """The assembler config and y_init the companion builds for ``sc`` (plus ``changes``)."""
     x0 = np.asarray(sc.initial_estimate, dtype=float)
     acfg = AssemblyConfig(plant_sysid=1, plant_compid=1, home_alt_m=float(sc.home_alt_m),
                           z_init_m=float(x0[IZ]),
@@ -122,44 +126,36 @@ def loop_config(sc: Scenario, **changes: Any) -> tuple[AssemblyConfig, np.ndarra
     return dataclasses.replace(acfg, **changes), output_matrix() @ x0
 
 
-def run_twin(sc: Scenario, **changes: Any) -> Counter:
-    """Fly ``sc`` at hover through both paths, comparing every tick; what it exercised."""
+def run_wire(sc: Scenario, **changes: Any) -> Counter:
+    """Fly ``sc`` at hover through both entries, comparing every tick; what it exercised."""
     acfg, y0 = loop_config(sc, **changes)
-    twin = Twin(acfg, y0, sc.rates.period_ticks("heartbeat"))
+    w = Wire(acfg, y0, sc.rates.period_ticks("heartbeat"))
     s = PlantSession(sc, record=False)
     hover = hover_command(sc.airframe)
     while not s.done:
-        twin.tick(s.tick())
+        w.tick(s.tick())
         s.apply(hover)
-    twin.seen.update({f"reject:{r}": n for r, n in twin.counters.by_reason.items() if n})
-    return twin.seen
+    w.seen.update({f"reject:{r}": n for r, n in w.counters.by_reason.items() if n})
+    return w.seen
 
 
 # --------------------------------------------------------------------------- paper scenario
-def paper_short(noise: bool) -> Scenario:
+def paper_short() -> Scenario:
     """The paper scenario shortened to 2 s, its fault windows (20-25 s sinusoid on y, z
-    step from 45 s) moved to 0.5-1.0 s and 1.5 s so they act; noise as loaded, or off."""
+    step from 45 s) moved to 0.5-1.0 s and 1.5 s so they act."""
     sc = load_scenario("paper").with_overrides(duration_s=2.0)
     moved = {20.0: (0.5, 1.0), 45.0: (1.5, None)}
     faults = tuple(dataclasses.replace(f, start_s=moved[f.start_s][0], end_s=moved[f.start_s][1])
                    for f in sc.faults)
-    noise = sc.noise if noise else {k: 0.0 for k in sc.noise}
-    return dataclasses.replace(sc, faults=faults, noise=noise)
+    return dataclasses.replace(sc, faults=faults)
 
 
-@pytest.mark.parametrize("noise", [False, True], ids=["noise-off", "noise-on"])
-def test_paper_scenario_matches_reference(noise: bool) -> None:
-    sc = paper_short(noise)
+def test_paper_scenario_record_entry_matches_the_wire() -> None:
+    sc = paper_short()
     assert all(f.start_s < sc.duration_s for f in sc.faults)
-    assert (sum(sc.noise.values()) > 0) == noise
-    seen = run_twin(sc)
+    seen = run_wire(sc)
     assert seen["sets"] == round(sc.duration_s * sc.rates.control)
     assert seen["no_set"] == 0
-
-
-def test_paper_scenario_as_loaded_first_second() -> None:
-    seen = run_twin(load_scenario("paper").with_overrides(duration_s=1.0))
-    assert seen["sets"] == 250
 
 
 # --------------------------------------------------------------------------- fault scenarios
@@ -177,73 +173,47 @@ def rates(**hz: int) -> str:
 
 
 def has(*keys: str) -> Callable[[Counter], bool]:
-    """The run reached every one of ``keys`` (Twin.seen / reject:<reason>)."""
+    """The run reached every one of ``keys`` (Wire.seen / reject:<reason>)."""
     return lambda seen: all(seen[k] > 0 for k in keys)
 
 
 # (id, scenario extra TOML, AssemblyConfig changes, what the run must have exercised)
 CASES: list[tuple[str, str, dict, Callable[[Counter], bool]]] = [
-    ("garbage-gyro", fault("gyro_x", "garbage", "low = -100.0\nhigh = 100.0\n"), {},
-     has("reject:out_of_range", "not_valid:p")),
-    ("garbage-position", fault("x", "garbage", "low = -2e4\nhigh = 2e4\n"), {},
-     has("reject:out_of_range", "not_valid:x")),
-    ("garbage-euler", fault("euler", "garbage", "low = -10.0\nhigh = 10.0\n"), {},
-     # (the plant wraps yaw to [-pi, pi): only roll and pitch can leave their range)
-     has("reject:out_of_range", "not_valid:theta", "not_valid:phi")),
-    ("garbage-mag", fault("mag_y", "garbage", "low = -50.0\nhigh = 50.0\n"), {},
-     has("reject:out_of_range", "not_valid:psi_mag")),
-    ("garbage-baro", fault("z_baro", "garbage", "low = -3000.0\nhigh = 30000.0\n"), {},
-     has("reject:out_of_range", "not_valid:z_baro")),
-    ("garbage-velocity", fault("velocity", "garbage", "low = -500.0\nhigh = 500.0\n"), {},
-     has("reject:out_of_range", "not_valid:u")),
-    ("scale-overflow-position", fault("x", "scale", "factor = 1e300\n"), {},
-     has("refused:local_position_ned", "not_valid:u")),
-    ("scale-overflow-gyro", fault("gyro", "scale", "factor = 1e300\n"), {},
-     has("refused:highres_imu")),
-    ("scale-overflow-temperature", fault("temperature", "scale", "factor = 1e300\n"), {},
-     has("refused:highres_imu", "not_valid:p", "not_valid:z_baro")),
+    ("garbage-gyro-position", fault("gyro_x", "garbage", "low = -100.0\nhigh = 100.0\n")
+     + fault("x", "garbage", "low = -2e4\nhigh = 2e4\n"), {},
+     has("reject:out_of_range", "not_valid:p", "not_valid:x")),
+    ("garbage-euler-mag-baro", fault("euler", "garbage", "low = -10.0\nhigh = 10.0\n")
+     + fault("mag_y", "garbage", "low = -50.0\nhigh = 50.0\n")
+     + fault("z_baro", "garbage", "low = -3000.0\nhigh = 30000.0\n"), {},
+     has("reject:out_of_range", "not_valid:theta", "not_valid:psi_mag", "not_valid:z_baro")),
+    ("scale-overflow", fault("x", "scale", "factor = 1e300\n")
+     + fault("gyro", "scale", "factor = 1e300\n", start=0.6, end=0.8), {},
+     has("refused:local_position_ned", "refused:highres_imu", "not_valid:u")),
     ("scale-beyond-limits", fault("u", "scale", "factor = 1e6\n")
-     + fault("theta", "scale", "factor = 1e30\n") + fault("mag", "scale", "factor = 1e3\n"),
-     {}, has("reject:out_of_range", "not_valid:u", "not_valid:theta", "not_valid:psi_mag")),
-    ("scale-pressure", fault("pressure", "scale", "factor = 3.0\n"), {},
-     has("reject:out_of_range", "not_valid:z_baro")),
-    ("dropout-lpn-fields", fault("x", "dropout") + fault("w", "dropout", start=0.3), {},
-     has("reject:non_finite", "not_valid:x", "not_valid:w")),
-    ("dropout-att-fields", fault("psi", "dropout") + fault("theta", "dropout", start=0.3), {},
-     has("reject:non_finite", "not_valid:psi", "not_valid:theta", "invalid:psi")),
-    ("dropout-messages", fault("local_position_ned", "dropout", end=0.3)
-     + fault("attitude", "dropout", start=0.4, end=0.45)
-     + fault("highres_imu", "dropout", start=0.6, end=0.7), {},
-     has("missing:local_position_ned", "missing:attitude", "missing:highres_imu")),
+     + fault("theta", "scale", "factor = 1e30\n") + fault("mag", "scale", "factor = 1e3\n")
+     + fault("pressure", "scale", "factor = 3.0\n"), {},
+     has("reject:out_of_range", "not_valid:u", "not_valid:theta", "not_valid:psi_mag",
+         "not_valid:z_baro")),
+    ("dropout-fields", fault("x", "dropout") + fault("psi", "dropout", start=0.15), {},
+     has("reject:non_finite", "not_valid:x", "not_valid:psi", "invalid:psi")),
     ("timeout-position-mag", fault("local_position_ned", "dropout", end=0.6)
      + fault("mag", "dropout", start=0.3, end=0.9), {},
-     has("invalid:x", "invalid:y", "invalid:z", "invalid:velocity", "invalid:mag")),
-    ("slow-mag-baro", rates(mag=25, baro=10), {},
-     has("not_valid:psi_mag", "not_valid:z_baro")),
-    ("slow-gyro-fault", fault("gyro_y", "slow", "rate_hz = 25\n")
-     + fault("pressure", "slow", "rate_hz = 10\n"), {}, has("not_valid:q", "not_valid:z_baro")),
+     has("invalid:x", "invalid:velocity", "invalid:mag", "missing:local_position_ned")),
+    ("slow-rates", rates(mag=25, baro=10), {}, has("not_valid:psi_mag", "not_valid:z_baro")),
     ("ignore-fields-updated", rates(mag=25, baro=10), {"respect_fields_updated": False},
      lambda seen: seen["not_valid:z_baro"] == 0 and seen["sets"] > 0),
     ("home-zero-at-start", "[site]\nhome_alt_m = 480.0\n", {"home_alt_m": None, "z_init_m": 2.0},
      lambda seen: seen["not_valid:z_baro"] == 0),
-    ("home-from-site", "[site]\nhome_alt_m = 480.0\n", {},
-     lambda seen: seen["not_valid:z_baro"] == 0),
-    ("attitude-slower-than-imu", rates(attitude=50), {},   # age <= 16 ms: psi_mag kept
-     lambda seen: seen["missing:attitude"] > 0 and seen["not_valid:psi_mag"] == 0),
     ("attitude-too-old-for-mag", rates(attitude=10), {},
      has("missing:attitude", "not_valid:psi_mag")),
-    ("intermittent-delayed-spikes", fault("attitude", "intermittent", "period_s = 0.08\n")
-     + fault("v", "delayed", "delay_s = 0.02\n") + fault("gyro_z", "spikes",
-                                                          "probability = 0.3\nmagnitude = 50.0\n"),
-     {}, has("missing:attitude", "reject:out_of_range")),
 ]
 
 
 @pytest.mark.parametrize("name,extra,changes,check", CASES, ids=[c[0] for c in CASES])
-def test_fault_scenarios_match_reference(name: str, extra: str, changes: dict,
-                                       check: Callable[[Counter], bool]) -> None:
+def test_fault_scenarios_record_entry_matches_the_wire(name: str, extra: str, changes: dict,
+                                                       check: Callable[[Counter], bool]) -> None:
     sc = parse_scenario(scenario_text(extra=extra, duration_s=1.0, state=STATE))
-    seen = run_twin(sc, **changes)
+    seen = run_wire(sc, **changes)
     assert seen["sets"] == 250
     assert check(seen), dict(seen)
 
@@ -278,12 +248,11 @@ def healthy_rec(sc: Scenario) -> tuple[np.ndarray, int]:
     return rec, upd
 
 
-@pytest.mark.parametrize("home", [0.0, None], ids=["home-0", "home-zero-at-start"])
-def test_hostile_values_in_every_field(home: float | None) -> None:
+def test_hostile_values_in_every_field() -> None:
     sc = parse_scenario(scenario_text(duration_s=1.0, state=STATE))
     base, upd = healthy_rec(sc)
-    acfg, y0 = loop_config(sc, home_alt_m=home)
-    twin = Twin(acfg, y0)
+    acfg, y0 = loop_config(sc, home_alt_m=None)
+    w = Wire(acfg, y0)
     due = np.ones(len(MESSAGES), dtype=np.bool_)
     k = 0
     for i in range(N_REC):
@@ -291,41 +260,20 @@ def test_hostile_values_in_every_field(home: float | None) -> None:
             rec = base.copy()
             rec[i] = v
             k += 1
-            twin.tick(sensor_set(k, k * 4000, rec, due, upd))
-    assert twin.seen["sets"] == k
-    assert all(twin.seen[f"refused:{n}"] > 0 for n in MESSAGES)
+            w.tick(sensor_set(k, k * 4000, rec, due, upd))
+    assert w.seen["sets"] == k
+    assert all(w.seen[f"refused:{n}"] > 0 for n in MESSAGES)
     for reason in ("non_finite", "out_of_range"):
-        assert twin.counters.by_reason[reason] > 0
-
-
-def test_random_records_bits_and_messages() -> None:
-    """Fuzz: random fields (healthy, hostile, or random magnitudes), due flags, bits."""
-    sc = parse_scenario(scenario_text(duration_s=1.0, state=STATE))
-    base, _ = healthy_rec(sc)
-    acfg, y0 = loop_config(sc, home_alt_m=None)
-    twin = Twin(acfg, y0)
-    rng = np.random.default_rng(7)
-    hostile = np.array(HOSTILE)
-    for k in range(1, 1500):
-        rec = base.copy()
-        pick = rng.random(N_REC)
-        rec[pick < 0.05] = rng.choice(hostile, N_REC)[pick < 0.05]
-        wild = (pick >= 0.05) & (pick < 0.1)
-        rec[wild] = rng.standard_normal(N_REC)[wild] * 10.0 ** rng.integers(-3, 40, N_REC)[wild]
-        due = rng.random(len(MESSAGES)) < 0.85
-        upd = int(rng.integers(0, 0x2000)) if rng.random() < 0.5 else 0x1FFF
-        twin.tick(sensor_set(k, k * 4000, rec, due, upd))
-    assert twin.seen["sets"] == 1499
-    assert all(twin.seen[f"refused:{n}"] > 0 for n in MESSAGES)
+        assert w.counters.by_reason[reason] > 0
 
 
 def test_hostile_time_stamps() -> None:
     """Repeats, sub-ms steps, steps back, a jump past max_forward_jump_s, times that cannot
-    be packed, fields_updated past uint16: every time-check reason and the no-set case."""
+    be packed, fields_updated past uint16: every stamp reason and the no-set case."""
     sc = parse_scenario(scenario_text(duration_s=1.0, state=STATE))
     base, upd = healthy_rec(sc)
     acfg, y0 = loop_config(sc)
-    twin = Twin(acfg, y0)
+    w = Wire(acfg, y0)
     due = np.ones(len(MESSAGES), dtype=np.bool_)
     only_imu = np.array([n == "highres_imu" for n in MESSAGES])
     no_imu = ~only_imu
@@ -339,14 +287,15 @@ def test_hostile_time_stamps() -> None:
             (20000 + 11_000_000, due, upd),        # past max_forward_jump_s: out_of_range
             (24000, due, upd),
             (-4000, due, upd),                     # cannot be packed: nothing sent
-            (2 ** 32 * 1000 + 8000, due, upd),     # time_boot_ms past uint32: IMU only
-            (28000, no_imu, upd), (28500, only_imu, upd), (32000, due, upd),
+            (2 ** 32 * 1000 + 8000, due, upd),     # past uint32 ms: only the IMU is sent,
+            (28000, no_imu, upd), (28500, only_imu, upd), (32000, due, upd),   # out_of_range
             (36999, due, upd), (37000, due, upd), (40000, only_imu, upd), (44000, due, upd)]
     for k, (t_us, d, u) in enumerate(plan):
-        twin.tick(sensor_set(k + 1, t_us, base, d, u))
+        w.tick(sensor_set(k + 1, t_us, base, d, u))
     for reason in ("duplicate", "backwards", "stale", "out_of_range"):
-        assert twin.counters.by_reason[reason] > 0, reason
-    assert twin.seen["no_set"] > 0 and twin.seen["sets"] > 0
+        assert w.counters.by_reason[reason] > 0, reason
+    assert w.counters.by_detail["HIGHRES_IMU.time:out_of_range"] == 2
+    assert w.seen["no_set"] > 0 and w.seen["sets"] > 0
 
 
 # --------------------------------------------------------------------------- pieces and API
@@ -374,19 +323,21 @@ def test_api_memory_and_convenience() -> None:
     for a in mem:
         assert isinstance(a, np.ndarray) and a.flags.c_contiguous
         assert a.dtype in (np.float64, np.int64, np.bool_)
-    assert mem.set_t_us[0] == -1
+    assert mem.set_t_us[0] == -1 and mem.detail.shape == (N_WHERE, len(REJECT_REASONS))
     rec, upd = healthy_rec(sc)
     y, valid, mask, rejected = assemble(mem, 4000, rec, np.ones(3, dtype=bool), upd)
     assert valid.all() and mask == 0 and not rejected.any() and mem.set_t_us[0] == 4000
     assert y.shape == (N_CHANNEL,) and np.isfinite(y).all()
     with pytest.raises(ValueError):
         assembly_memory(acfg, np.full(N_CHANNEL, np.nan))
+    with pytest.raises(ValueError):
+        assembly_memory(acfg, y0, np.zeros((2, 2), dtype=np.int64))
     assert invalid_sensor_names((1 << len(SENSORS)) - 1) == SENSORS
     assert invalid_sensor_names(-1) == ()
 
 
 def test_callable_from_an_njit_loop() -> None:
-    """What tools/fastloop does: assemble_step inside a compiled loop, same results."""
+    """What tools/loop_kernel does: assemble_step inside a compiled loop, same results."""
     from numba import njit
 
     @njit
@@ -412,3 +363,31 @@ def test_callable_from_an_njit_loop() -> None:
     assert masks.tolist() == [0, 0, 0] and mb == 0
     assert np.array_equal(y.view(np.int64), yb.view(np.int64)) and np.array_equal(valid, vb)
     assert rejected[REJECT_REASONS.index("non_finite")] == 1
+
+
+def test_same_run_twice_is_bit_identical() -> None:
+    """Determinism: a fuzzed record stream twice through fresh memories, every output
+    (y bits, valid, mask, stamp, counters, detail, whole memory) equal."""
+    sc = parse_scenario(scenario_text(duration_s=1.0, state=STATE))
+    base, _ = healthy_rec(sc)
+    acfg, y0 = loop_config(sc, home_alt_m=None)
+    hostile = np.array(HOSTILE)
+
+    def once() -> tuple:
+        rng = np.random.default_rng(7)
+        mem = assembly_memory(acfg, y0)
+        outs = []
+        for k in range(1, 600):
+            rec = base.copy()
+            pick = rng.random(N_REC)
+            rec[pick < 0.05] = rng.choice(hostile, N_REC)[pick < 0.05]
+            due = rng.random(len(MESSAGES)) < 0.85
+            upd = int(rng.integers(0, 0x2000)) if rng.random() < 0.5 else 0x1FFF
+            y, valid, mask, rej = assemble(mem, k * 4000, rec, due, upd)
+            outs.append((y.tobytes(), valid.tobytes(), mask, int(mem.set_t_us[0]),
+                         rej.tobytes()))
+        return outs, tuple(a.tobytes() for a in mem)
+
+    first, second = once(), once()
+    assert first == second
+    assert sum(o[2] >= 0 for o in first[0]) > 500

@@ -11,12 +11,28 @@ import math
 import numpy as np
 import pytest
 
-from companion.assembly import (REJECT_REASONS, Assembler, AssemblyConfig, RejectCounters,
-                                classify_bad_data)
-from companion.link import (Decoder, load_signing_key, new_mavlink, parse_signing_key,
-                            write_signing_key)
-from design.conventions import (DEFAULT_EARTH_FIELD_ENU_G, attitude_enu_to_ned, enu_to_ned,
-                                flu_to_frd, rates_flu_to_frd, rotation_world_body)
+from companion.assembly import (
+    REJECT_REASONS,
+    Assembler,
+    AssemblyConfig,
+    RejectCounters,
+    classify_bad_data,
+)
+from companion.link import (
+    Decoder,
+    load_signing_key,
+    new_mavlink,
+    parse_signing_key,
+    write_signing_key,
+)
+from design.conventions import (
+    DEFAULT_EARTH_FIELD_ENU_G,
+    attitude_enu_to_ned,
+    enu_to_ned,
+    flu_to_frd,
+    rates_flu_to_frd,
+    rotation_world_body,
+)
 from design.measurements import CHANNEL_INDEX, CHANNEL_NAMES, N_CHANNEL
 
 ALL_FIELDS = 0x1FFF  # every HIGHRES_IMU.fields_updated bit
@@ -343,5 +359,99 @@ def test_companion_does_not_import_cvxpy():
     import subprocess
     import sys
     code = "import companion.app, sys; assert 'cvxpy' not in sys.modules, 'cvxpy imported'"
-    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
+    r = subprocess.run([sys.executable, "-c", code], check=False, capture_output=True, text=True)
     assert r.returncode == 0, r.stderr
+
+
+# --------------------------------------------------------------------------- more known answers
+def test_mag_heading_known_answer_and_norm_rule():
+    """Level attitude, FRD field (0, 0.3, 0.4) G -> FLU (0, -0.3, -0.4): levelled
+    (l_x, l_y) = (0, -0.3), psi_mag = wrap(beta + pi/2) with beta = atan2(E_n, E_e)."""
+    p = Plant()
+    dec, asm, counters = make()
+    e, n, _ = DEFAULT_EARTH_FIELD_ENU_G
+    want = (math.atan2(n, e) + math.pi / 2 + math.pi) % (2 * math.pi) - math.pi
+    (s,) = feed(dec, asm, [p.attitude(4, 0.0, 0.0, 0.0), p.imu(4000, 0.0, 0.0, 0.0,
+                                                                mag_frd=(0.0, 0.3, 0.4)),
+                           p.marker(4)])
+    assert y_of(s, "psi_mag") == pytest.approx(want, abs=1e-6)
+    # A field below mag_min_norm_gauss (0.02 G) has no direction: psi_mag invalid (held).
+    (s2,) = feed(dec, asm, [p.attitude(8, 0.0, 0.0, 0.0), p.imu(8000, 0.0, 0.0, 0.0,
+                                                                 mag_frd=(0.01, 0.0, 0.01)),
+                            p.marker(8)])
+    assert not s2.valid[CHANNEL_INDEX["psi_mag"]]
+    assert y_of(s2, "psi_mag") == y_of(s, "psi_mag")
+    assert counters.by_detail == {"HIGHRES_IMU.mag_norm:out_of_range": 1}
+
+
+def test_mag_uses_an_attitude_no_older_than_its_limit():
+    """attitude_max_age_s = 0.05: a set without ATTITUDE takes the last one 40 ms old, not
+    one 60 ms old."""
+    p = Plant()
+    dec, asm, _ = make()
+    feed(dec, asm, p.tick(4, TRUTH))
+    (s44,) = feed(dec, asm, [p.imu(44000, TRUTH["psi"], TRUTH["theta"], TRUTH["phi"]),
+                             p.marker(44)])
+    (s64,) = feed(dec, asm, [p.imu(64000, TRUTH["psi"], TRUTH["theta"], TRUTH["phi"]),
+                             p.marker(64)])
+    im = CHANNEL_INDEX["psi_mag"]
+    assert s44.valid[im] and y_of(s44, "psi_mag") == pytest.approx(TRUTH["psi"], abs=1e-5)
+    assert not s64.valid[im] and not s64.valid[CHANNEL_INDEX["psi"]]
+
+
+def test_baro_zeroed_at_start_reads_the_initial_height():
+    dec, asm, _ = make(AssemblyConfig(home_alt_m=None, z_init_m=2.0))
+    p = Plant()
+    (s1,) = feed(dec, asm, p.tick(4, TRUTH, pressure_alt=480.0))
+    (s2,) = feed(dec, asm, p.tick(8, TRUTH, pressure_alt=479.5))
+    assert asm.home_alt_m == pytest.approx(478.0)
+    assert y_of(s1, "z_baro") == pytest.approx(2.0) and y_of(s2, "z_baro") == pytest.approx(1.5)
+
+
+def test_holds_start_at_y_init_and_keep_the_last_valid_value():
+    p = Plant()
+    counters = RejectCounters()
+    y0 = np.arange(N_CHANNEL, dtype=float)
+    dec, asm = Decoder(new_mavlink(), counters), Assembler(None, counters, y0)
+    (s,) = feed(dec, asm, [p.marker(4)])
+    assert s.y.tolist() == y0.tolist() and not s.valid.any()
+    (s,) = feed(dec, asm, p.tick(8, TRUTH))
+    (s2,) = feed(dec, asm, [p.local_position(12, (9.0, 9.0, 9.0), (0, 0, 0)), p.marker(12)])
+    assert y_of(s2, "x") == pytest.approx(9.0)
+    assert y_of(s2, "psi") == y_of(s, "psi") and not s2.valid[CHANNEL_INDEX["psi"]]
+    assert s2.messages == ("LOCAL_POSITION_NED",)
+
+
+def test_heartbeat_poweroff_flush_and_reset_time_base():
+    p = Plant()
+    dec, asm, counters = make()
+    feed(dec, asm, p.tick(8, TRUTH))
+    feed(dec, asm, [p.pack(p.mav.heartbeat_encode(2, 0, 0, 0, 7))])     # MAV_STATE_POWEROFF
+    assert asm.plant_finished and asm.stats["heartbeats"] == 1
+    feed(dec, asm, p.tick(12, TRUTH)[:-1])                                 # no marker yet
+    assert asm.plant_finished
+    s = asm.flush()
+    assert s.closed_by == "flush" and s.t_us == 12000 and not asm.plant_finished
+    assert asm.flush() is None
+    # A restarted plant (time back at 4 ms) goes backwards until the time base is reset.
+    assert feed(dec, asm, p.tick(4, TRUTH)) == []
+    assert counters.as_dict() == {"backwards": 4}
+    asm.reset_time_base()
+    (s,) = feed(dec, asm, p.tick(4, TRUTH))
+    assert s.t_us == 4000 and s.valid.all()
+
+
+def test_accepted_plus_rejected_is_received():
+    p = Plant()
+    dec, asm, counters = make()
+    gcs = Plant(sysid=255)
+    stream = (p.tick(4, TRUTH) + [gcs.attitude(8, 0, 0, 0), p.attitude(4, 0, 0, 0)]
+              + p.tick(8, TRUTH) + [p.imu(8500, 0, 0, 0)] + p.tick(12, TRUTH))
+    feed(dec, asm, stream)
+    t = asm.tally
+    assert t["received"] == 15
+    assert sum(t[f"accepted.{k}"] for k in ("LOCAL_POSITION_NED", "ATTITUDE", "HIGHRES_IMU",
+                                            "SYSTEM_TIME")) == 12
+    assert t["rejected_messages"] == 3 == counters.total
+    # sysid 255; ATTITUDE at 4 ms again (its own last stamp); IMU at 8.5 ms, after set 8.
+    assert counters.as_dict() == {"wrong_sysid": 1, "duplicate": 1, "stale": 1}
