@@ -51,6 +51,8 @@ COMPANION_READY_TIMEOUT_S = 60.0     # companion start (calibration ~1-3 s) + Ze
 PEER_TIMEOUT_S = 30.0                # plant: wait for the companion's HEARTBEAT
 COMPANION_STOP_TIMEOUT_S = 20.0      # SIGINT -> exit (flushes companion.csv)
 COMPANION_SILENCE_S = 60.0           # companion exits by itself if orphaned
+LINK_LOST_WAIT_S = 3.0               # a dead plant: the companion's link-lost diagnosis
+PLANT_STOP_TIMEOUT_S = 15.0          # an orphaned plant: its own timeout + writing its logs
 LOCKSTEP_WALL_PER_SIM = 6.0          # default run deadline: 6 s wall per s sim, +60 s
 DESIGN_TIMEOUT_S = 600.0
 
@@ -97,12 +99,25 @@ class Child:
 
     def tail(self, n: int = 15) -> str:
         """The last ``n`` lines of the child's log (for error messages)."""
-        self._fh.flush()
+        if not self._fh.closed:
+            self._fh.flush()
         try:
             lines = self.log_path.read_text(errors="replace").splitlines()
         except OSError:
             return ""
         return "\n".join("    " + ln for ln in lines[-n:])
+
+    def describe_exit(self) -> str:
+        """``exit code N`` or ``killed by SIGKILL`` (a negative return code is a signal)."""
+        rc = self.proc.returncode
+        if rc is None:
+            return "still running"
+        if rc < 0:
+            try:
+                return f"killed by {signal.Signals(-rc).name}"
+            except ValueError:
+                return f"killed by signal {-rc}"
+        return f"exit code {rc}"
 
     def signal_group(self, sig: int) -> None:
         """Send ``sig`` to the child's process group (ignored if it is gone)."""
@@ -111,15 +126,18 @@ class Child:
         except (ProcessLookupError, PermissionError):
             pass
 
-    def stop(self, sig: int = signal.SIGINT, timeout_s: float = 10.0) -> int | None:
-        """``sig``, wait ``timeout_s``; then SIGTERM (5 s) and SIGKILL.  Returns the exit code."""
+    def stop(self, sig: int | None = signal.SIGINT, timeout_s: float = 10.0) -> int | None:
+        """``sig`` (None: none, let it end by itself), wait ``timeout_s``; then SIGTERM (5 s)
+        and SIGKILL.  Returns the exit code."""
         if self.proc.poll() is None:
-            self.signal_group(sig)
+            if sig is not None:
+                self.signal_group(sig)
             try:
                 self.proc.wait(timeout_s)
             except subprocess.TimeoutExpired:
-                log.error("%s (pid %d) did not exit %.0f s after signal %d; SIGTERM",
-                          self.name, self.pid, timeout_s, sig)
+                log.error("%s (pid %d) did not exit %.0f s after %s; SIGTERM",
+                          self.name, self.pid, timeout_s,
+                          f"signal {sig}" if sig is not None else "its peer died")
                 self.signal_group(signal.SIGTERM)
                 try:
                     self.proc.wait(5.0)
@@ -250,6 +268,7 @@ class ZenohCapture:
         self.last_rx = time.monotonic()
         self.first_status = threading.Event()
         self.first_diagnosis = threading.Event()
+        self.link_lost = threading.Event()      # a link-lost diagnosis arrived
         self.listen = [loopback_endpoint()] if config_file is None else []
         settings = ZenohSettings(listen=self.listen, connect=list(connect),
                                  config_file=config_file)
@@ -281,6 +300,8 @@ class ZenohCapture:
             self.first_status.set()
         elif topic == "diagnosis":
             self.first_diagnosis.set()
+            if payload.get("state") == "link-lost":
+                self.link_lost.set()
 
     def drain(self, quiet_s: float = 0.3, timeout_s: float = 2.0) -> None:
         """Return once no payload arrived for ``quiet_s`` (at most ``timeout_s``)."""
@@ -291,6 +312,13 @@ class ZenohCapture:
             if idle >= quiet_s:
                 return
             time.sleep(0.05)
+
+    def flush(self) -> None:
+        """Write what was captured so far to the files."""
+        with self._lock:
+            for fh in self._files.values():
+                if not fh.closed:
+                    fh.flush()
 
     def close(self) -> None:
         from companion.zenoh_io import close_quietly
@@ -352,7 +380,10 @@ class SitlRun:
         self.run_dir = Path(cfg.run_dir or default_run_dir(cfg.scenario))
         self.run_dir.mkdir(parents=True, exist_ok=True)
         self.udp_port = free_udp_port()
-        self.zenoh_endpoint = f"tcp/{LOOPBACK}:{free_tcp_port()}"
+        # With a Zenoh config file both sessions use it as it is (a client of a router, or
+        # peers that scout): the runner adds no endpoint of its own.
+        self.zenoh_endpoint: str | None = (None if cfg.zenoh_config
+                                           else f"tcp/{LOOPBACK}:{free_tcp_port()}")
         self.companion: Child | None = None
         self.plant: Child | None = None
         self.capture: ZenohCapture | None = None
@@ -373,7 +404,7 @@ class SitlRun:
                 "--scenario", self._scenario_arg(),
                 "--mavlink", f"udpout:{LOOPBACK}:{self.udp_port}",
                 "--vehicle", self.cfg.vehicle, "--ftc", self.cfg.ftc,
-                "--zenoh-listen", self.zenoh_endpoint,
+                *(["--zenoh-listen", self.zenoh_endpoint] if self.zenoh_endpoint else []),
                 *[a for ep in (self.capture.listen if self.capture else [])
                   for a in ("--zenoh-connect", ep)],
                 "--exit-after-silence-s", str(COMPANION_SILENCE_S),
@@ -410,14 +441,18 @@ class SitlRun:
             self.prepare_gains()
         # The capture listens first and the companion also connects to it, so the Zenoh link
         # comes up as soon as the companion's session opens (no connect-retry back-off).
-        self.capture = ZenohCapture(self.cfg.vehicle, [self.zenoh_endpoint], self.run_dir,
-                                    self.cfg.zenoh_config)
+        self.capture = ZenohCapture(self.cfg.vehicle,
+                                    [self.zenoh_endpoint] if self.zenoh_endpoint else [],
+                                    self.run_dir, self.cfg.zenoh_config)
         self.companion = Child("companion", self.companion_argv(), self.run_dir / "companion.log")
-        log.info("companion pid %d, MAVLink udpout:%s:%d, Zenoh listen %s, FTC %s",
-                 self.companion.pid, LOOPBACK, self.udp_port, self.zenoh_endpoint, self.cfg.ftc)
+        log.info("companion pid %d, MAVLink udpout:%s:%d, Zenoh %s, FTC %s",
+                 self.companion.pid, LOOPBACK, self.udp_port,
+                 f"listen {self.zenoh_endpoint}" if self.zenoh_endpoint
+                 else f"config {self.cfg.zenoh_config}", self.cfg.ftc)
         self._await(self.capture.first_status, COMPANION_READY_TIMEOUT_S,
                     "the companion's first Zenoh status payload", [self.companion])
-        log.info("Zenoh capture connected to %s (listen %s)", self.zenoh_endpoint,
+        log.info("Zenoh capture connected to %s (listen %s)",
+                 self.zenoh_endpoint or f"the companion through {self.cfg.zenoh_config}",
                  self.capture.listen)
 
     def start_plant(self) -> None:
@@ -470,9 +505,7 @@ class SitlRun:
                     break
                 crc = self.companion.poll()
                 if crc is not None:
-                    raise SitlError(f"the companion exited (code {crc}) before the plant "
-                                    f"finished; {self.companion.log_path}:\n"
-                                    f"{self.companion.tail()}")
+                    self._companion_died(t)
                 if time.monotonic() > deadline:
                     raise SitlError(f"the plant did not finish {total:.1f} s of simulation "
                                     f"within {self.run_deadline_s():.0f} s wall (reached "
@@ -486,18 +519,59 @@ class SitlRun:
         self.plant.close_log()
         self.exit_codes["plant"] = rc
         if rc != 0:
-            raise SitlError(f"the plant exited with code {rc} ({PLANT_EXIT.get(rc, '?')}); "
+            # The companion is still running and writing its logs: let it see the link go
+            # (it publishes link-lost after its link timeout), then stop it as at the end of
+            # a run (SIGINT: it flushes companion.csv and writes its summary).
+            if self.capture is not None:
+                self.capture.link_lost.wait(LINK_LOST_WAIT_S)
+            crc = self.stop_companion(check=False)
+            how = self.plant.describe_exit() + (f": {PLANT_EXIT.get(rc, '?')}" if rc > 0 else "")
+            raise SitlError(f"the plant died ({how}) before the end of the run; the "
+                            f"companion was stopped "
+                            f"(exit code {crc}); files: {self._file_report()}; "
                             f"{self.plant.log_path}:\n{self.plant.tail()}")
         return rc
 
-    def stop_companion(self) -> int | None:
-        """Step 5: SIGINT, wait, escalate; error on an unclean exit."""
+    def _companion_died(self, t_sim: float | None) -> None:
+        """The companion is gone before the plant finished: let the plant end on its own
+        command timeout (it writes its logs), stop it gently if it does not, and report."""
+        assert self.plant is not None and self.companion is not None
+        self.exit_codes["companion"] = self.companion.poll()
+        self.companion.close_log()
+        log.error("the companion died (%s) at t = %s s sim; waiting for the plant to end "
+                  "and write its logs", self.companion.describe_exit(), t_sim)
+        prc = self.plant.stop(None, PLANT_STOP_TIMEOUT_S)
+        self.exit_codes["plant"] = prc
+        raise SitlError(f"the companion died ({self.companion.describe_exit()}) at t = {t_sim} "
+                        f"s sim; the plant then ended ({self.plant.describe_exit()}); files: "
+                        f"{self._file_report()}; {self.companion.log_path}:\n"
+                        f"{self.companion.tail()}")
+
+    def _file_report(self) -> str:
+        """What each process left in the run folder (name: rows or bytes)."""
+        if self.capture is not None:
+            self.capture.flush()
+        out = []
+        for name in ("truth.csv", "companion.csv", "diagnoses.jsonl", "run_meta.json",
+                     "link_stats.json", "summary.json", "companion_summary.json"):
+            f = self.run_dir / name
+            if not f.exists():
+                out.append(f"{name} missing")
+            elif f.suffix in (".csv", ".jsonl"):
+                with open(f, "rb") as fh:
+                    out.append(f"{name} {sum(1 for _ in fh)} lines")
+            else:
+                out.append(f"{name} {f.stat().st_size} bytes")
+        return ", ".join(out)
+
+    def stop_companion(self, check: bool = True) -> int | None:
+        """Step 5: SIGINT, wait, escalate; error on an unclean exit (``check``)."""
         assert self.companion is not None
         rc = self.companion.stop(signal.SIGINT, COMPANION_STOP_TIMEOUT_S)
         self.exit_codes["companion"] = rc
         if self.capture is not None:
             self.capture.drain()
-        if rc != 0:
+        if check and rc != 0:
             raise SitlError(f"the companion exited with code {rc} after SIGINT; "
                             f"{self.companion.log_path}:\n{self.companion.tail()}")
         return rc
@@ -507,15 +581,17 @@ class SitlRun:
         self.prepare_gains()
         from tools.compile import compile_all   # every kernel once, before either process
         compile_all(self.gains_path)
-        self.start_companion()
-        for hook in before_plant:
-            hook(self)
-        t0 = time.monotonic()
-        self.start_plant()
-        self.wait_plant()
-        self.stop_companion()
-        self.wall_s = time.monotonic() - t0
-        self.write_info()
+        try:
+            self.start_companion()
+            for hook in before_plant:
+                hook(self)
+            t0 = time.monotonic()
+            self.start_plant()
+            self.wait_plant()
+            self.stop_companion()
+            self.wall_s = time.monotonic() - t0
+        finally:
+            self.write_info()      # also after a failure: which process ended how
         return self.wall_s
 
     def write_info(self) -> Path:
@@ -544,8 +620,10 @@ class SitlRun:
         """Kill whatever is still running (process groups), close the capture."""
         for ch in (self.plant, self.companion):
             if ch is not None and ch.poll() is None:
-                log.warning("killing %s (pid %d, process group)", ch.name, ch.pid)
-                ch.kill()
+                # SIGINT first: both processes flush and close their logs on it; SIGTERM and
+                # SIGKILL only if they do not exit (Child.stop escalates).
+                log.warning("stopping %s (pid %d, process group)", ch.name, ch.pid)
+                ch.stop(signal.SIGINT, 10.0)
             elif ch is not None:
                 ch.close_log()
         if self.capture is not None:
@@ -747,6 +825,9 @@ def main(argv: Sequence[str] | None = None) -> int:
                         format="%(asctime)s %(levelname)s %(name)s: %(message)s")
     if args.speed <= 0:
         log.error("--speed must be positive")
+        return 2
+    if args.zenoh_config is not None and not Path(args.zenoh_config).is_file():
+        log.error("--zenoh-config %s: no such file", args.zenoh_config)
         return 2
     out = args.out or default_run_dir(args.scenario)
     base = dict(scenario=args.scenario, gains=args.gains, realtime=args.realtime,
