@@ -442,7 +442,7 @@ def _evaluate_pattern(mem: CoreMemory) -> None:
     if ints[I_STABLE] < ints[I_STABLE_SAMPLES]:
         ints[I_FDI_STATE], ints[I_FDI_SENSOR] = _DETECTED, -1
         return
-    hit, n_hit = -1, 0                        # match_pattern: the unique equal column
+    hit, n_hit = -1, 0                        # the unique column equal to the pattern
     for k in range(mem.dec_col.shape[0]):
         if mem.dec_col[k] == pattern:
             hit = k
@@ -602,7 +602,7 @@ def select(t_s: float, state: int, sensor: int, mem: CoreMemory) -> None:
     out, off = mem.sel_x[_X_OUTPUT], mem.sel_x[_X_OFFSET]
     if new != source:
         if mem.dr_n[new] > 0:
-            # Diagnosis.onset_s: the episode onset unless the residual verdict is nominal
+            # the episode onset unless the residual verdict is nominal
             onset = fs[F_EPISODE_ONSET] if ints[I_FDI_STATE] != _NOMINAL else np.nan
             _reanchor(new, (t_s if math.isnan(onset) else onset) - fs[F_ANCHOR_GUARD], mem)
         if ints[I_HAS_OUTPUT] != 0 and ints[I_RAMP_STEPS] > 0:

@@ -2,7 +2,7 @@
 
 The per-step math of :class:`companion.estimation.ObserverBank` (``correct``, ``propagate``),
 :class:`companion.control.Tracker` (``step``, ``gain``) and the motor-lag input of
-:meth:`companion.app.Core.propagate` (:func:`lagged_input`).  Those classes keep the public
+:func:`companion.core_kernels.core_propagate` (:func:`lagged_input_into`).  Those classes keep the public
 API, the input checks, the logging and the fresh output arrays; the kernels only compute,
 writing into arrays the caller passes in.  Why compiled: with 5 observers x 12 states and 14
 channels every array is tiny, so the numpy version spent most of its ~150 us per step in call
@@ -672,10 +672,13 @@ def tracker_reset(x: np.ndarray, fmem: np.ndarray, imem: np.ndarray) -> None:
 def lagged_input_into(du: np.ndarray, u0: np.ndarray, alloc: np.ndarray, mixer: np.ndarray,
                       F_lag: np.ndarray, lag_a: float, lag_avg: float,
                       out: np.ndarray) -> None:
-    """:func:`lagged_input` written into ``out`` (u0.shape,) instead of a new array (N, N m).
+    """The input deviation the bank propagates with over one tick of a first-order motor
+    lag, into ``out`` (u0.shape,) (N, N, N, N m).
 
-    For compiled callers without reference counting (companion.core_kernels), which cannot
-    take ownership of a returned array.
+    ``Fc = alloc (du + u0)``; ``out = mixer (Fc + (F_lag - Fc) lag_avg) - u0`` (the
+    tick-average thrusts) and ``F_lag = Fc + (F_lag - Fc) lag_a`` (at the tick's end), with
+    ``lag_a = exp(-dt / tau)`` and ``lag_avg = tau / dt (1 - lag_a)``.  Written into ``out``
+    for compiled callers without reference counting (companion.core_kernels.core_propagate).
     """
     # element-wise steps as loops (numba's array expressions take seconds to compile), the
     # products through matvec_into (sums in column order)
@@ -693,21 +696,6 @@ def lagged_input_into(du: np.ndarray, u0: np.ndarray, alloc: np.ndarray, mixer: 
     matvec_into(mixer, Favg, out)
     for i in range(n):
         out[i] = out[i] - u0[i]
-
-
-@njit(_F1(_A1, _F1, _F2, _F2, _F1, _f8, _f8), cache=True)
-def lagged_input(du: np.ndarray, u0: np.ndarray, alloc: np.ndarray, mixer: np.ndarray,
-                  F_lag: np.ndarray, lag_a: float, lag_avg: float) -> np.ndarray:
-    """The input deviation the bank propagates with over one tick of a first-order motor lag.
-
-    ``Fc = alloc (du + u0)``; returns ``mixer (Fc + (F_lag - Fc) lag_avg) - u0`` (the
-    tick-average thrusts) and sets ``F_lag = Fc + (F_lag - Fc) lag_a`` (at the tick's end),
-    in the operation order of the numpy formula it replaces (:meth:`companion.app.Core.propagate`).
-    Compiled at import (explicit signature, cached on disk), no fastmath.
-    """
-    out = np.empty(u0.shape[0])
-    lagged_input_into(du, u0, alloc, mixer, F_lag, lag_a, lag_avg, out)
-    return out
 
 
 # =========================================================================== wire clamp
