@@ -33,7 +33,8 @@ A run whose alarm is already active at the fault onset has no genuine detection 
 fault: it is counted as *masked* (not detected) and reported.
 
 Execution: a local process pool (``concurrent.futures.ProcessPoolExecutor``, ``--workers``,
-default the CPU count), or a Dask distributed cluster with ``--scheduler tcp://host:port``
+default the CPU count; the kernels are compiled or loaded once before the pool starts,
+:mod:`tools.compile`), or a Dask distributed cluster with ``--scheduler tcp://host:port``
 (the workers must be able to import this repository and read ``--gains``).  A tqdm bar shows
 progress on stderr.  Outputs with ``--out DIR``: ``campaign.json`` (rows + summary),
 ``campaign.txt`` (the table), ``campaign.png`` (detection rate vs magnitude, delay per sensor
@@ -436,6 +437,12 @@ def main(argv: Sequence[str] | None = None) -> int:
         return 2
     t0 = time.monotonic()
     gp = str(a.gains.resolve())
+    if a.scheduler is None and a.workers > 1:
+        # Compile (or load) the engine once here: the workers then load it from numba's
+        # cache instead of each compiling it at the same time.
+        from tools.compile import compile_all
+
+        compile_all(gp)
     rows = (run_dask(tasks, gp, a.scheduler) if a.scheduler
             else run_local(tasks, gp, a.workers))
     wall = time.monotonic() - t0
