@@ -1,4 +1,4 @@
-"""Per-kernel time of the compiled closed loop (:mod:`tools.fastloop`), in us per call.
+"""Per-kernel time of the in-process engine's loop (:mod:`tools.inprocess`), in us per call.
 
 ``python -m tools.bench_kernels --scenario paper`` runs the scenario through the compiled
 loop :func:`tools.loop_kernel.run` with ``timed=True``: a cycle counter
@@ -47,8 +47,8 @@ def main(argv: Sequence[str] | None = None) -> int:
 
     from design.gains import load as load_gains
     from shared.scenario import load_scenario
-    from tools import fastloop, loop_kernel
-    from tools.inprocess import CoreFactory
+    from tools import loop_kernel
+    from tools.inprocess import CoreFactory, InProcessLoop
 
     sc = load_scenario(args.scenario)
     gains = load_gains(args.gains)
@@ -60,7 +60,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     results = []
     for r in range(max(args.repeat, 1) + 1):     # the first run may compile: not counted
         tm[:] = 0.0
-        res = fastloop.FastLoop(sc, gains, factory(x0, True)).run(cycles=tm)
+        res = InProcessLoop(sc, gains, factory(x0, True)).run(cycles=tm)
         if r > 0:
             results.append(tm.copy())
     best = min(results, key=lambda t: t[n_parts])
