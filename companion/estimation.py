@@ -241,9 +241,6 @@ class ObserverBank:
         self._unwrap_default = self.index(ref if ref in self.names else self.names[0])
         self.schedule_source = schedule_source
         self._peak = residual_kind == "peak"
-        self.dead_reckoned_index: dict[str, np.ndarray] = {
-            o.name: np.array([STATE_INDEX[s] for s in o.dead_reckoned_states], dtype=np.intp)
-            for o in gains.observers}
         self.reset(x0)
 
     # ------------------------------------------------------------------ bookkeeping
@@ -334,26 +331,16 @@ class ObserverBank:
     def shift_estimate(self, name: str, delta: np.ndarray) -> None:
         """Add ``delta`` (12,) to observer ``name``'s state (z and xhat alike).
 
-        Meant for the dead-reckoned states (:attr:`dead_reckoned_index`), which no channel
-        of that observer measures and nothing else depends on, so the shift changes
-        neither its residual nor its other estimates (the FTC selector re-anchors them).
+        Meant for the dead-reckoned states (``dead_reckoned_states`` of the observer's
+        gains), which no channel of that observer measures and nothing else depends on, so
+        the shift changes neither its residual nor its other estimates (the compiled FTC
+        selector, companion.core_kernels.select, re-anchors them in its own memory).
         """
         j = self.index(name)
         d = np.asarray(delta, dtype=float)
         self._v[j * N_STATE:(j + 1) * N_STATE] += d
         self.xhat[j] = self.xhat[j] + d
         self._xh[j] = self.xhat[j]
-
-    def set_estimate(self, name: str, xhat: np.ndarray) -> None:
-        """Move observer ``name`` so that its estimate is ``xhat`` with the current y.
-
-        ``z = xhat - T2 y``; its residual is refreshed at the next :meth:`correct`.
-        """
-        j = self.index(name)
-        x = np.asarray(xhat, dtype=float)
-        self._v[j * N_STATE:(j + 1) * N_STATE] = x - self.T2_full[j] @ self._y
-        self.xhat[j] = x
-        self._xh[j] = x
 
     # ------------------------------------------------------------------ the update
     def correct(self, y: np.ndarray, valid: np.ndarray | None = None) -> None:
