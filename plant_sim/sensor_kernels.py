@@ -471,35 +471,6 @@ def sensor_step(tick: int, t_us: int, x: np.ndarray, U: np.ndarray, mem: SensorM
     return bits
 
 
-# The entry point for calls from Python.  numba unboxes a NamedTuple argument through its
-# generic (Python-level) type resolution: about 4 us for the 31 arrays of SensorMemory at
-# best and tens of us on a busy machine, against about 1.5 us for the same arrays passed
-# one by one (measured on the 2-core dev VM, minimum and median of interleaved runs).
-@njit(cache=True, _nrt=False)
-def sensor_step_arrays(
-        tick: int, t_us: int, x: np.ndarray, U: np.ndarray, rec: np.ndarray,
-        due: np.ndarray, active: np.ndarray, cfg: np.ndarray, q: np.ndarray,
-        bias: np.ndarray, sigma: np.ndarray, noise: np.ndarray, pat_msg: np.ndarray,
-        pat_fresh: np.ndarray, pat_bits: np.ndarray, msg_of: np.ndarray, is_imu: np.ndarray,
-        imu_bits: np.ndarray, f_int: np.ndarray, f_par: np.ndarray, view_kind: np.ndarray,
-        view_idx: np.ndarray, view_sign: np.ndarray, chan: np.ndarray, draws: np.ndarray,
-        counters: np.ndarray, draw_pos: np.ndarray, frozen: np.ndarray,
-        frozen_set: np.ndarray, hist: np.ndarray, held: np.ndarray, sent: np.ndarray,
-        ideal: np.ndarray, vals: np.ndarray, fresh: np.ndarray, dropped: np.ndarray,
-        due_mask: np.ndarray, msg_due: np.ndarray) -> int:  # pragma: no cover (compiled)
-    """:func:`sensor_step` with the memory's arrays as separate arguments (field order).
-
-    ``sensor_step_arrays(tick, t_us, x, U, rec, due, active, *mem)`` is
-    ``sensor_step(tick, t_us, x, U, mem, rec, due, active)``: the memory tuple is rebuilt
-    inside (no copy) and the same compiled tick runs.
-    """
-    mem = SensorMemory(cfg, q, bias, sigma, noise, pat_msg, pat_fresh, pat_bits, msg_of,
-                       is_imu, imu_bits, f_int, f_par, view_kind, view_idx, view_sign,
-                       chan, draws, counters, draw_pos, frozen, frozen_set, hist, held,
-                       sent, ideal, vals, fresh, dropped, due_mask, msg_due)
-    return sensor_step(tick, t_us, x, U, mem, rec, due, active)
-
-
 # --------------------------------------------------------------------------- load time
 def _copy_seed(ss: np.random.SeedSequence) -> np.random.SeedSequence:
     """A seed sequence in the same state (spawning from it leaves ``ss`` untouched)."""

@@ -1,8 +1,6 @@
 """Sensor suite: true state -> raw channels (noise, bias, rates, faults) -> MAVLink records.
 
 A thin shell around the compiled sensor tick :func:`plant_sim.sensor_kernels.sensor_step`
-(called through :func:`~plant_sim.sensor_kernels.sensor_step_arrays`, its entry point for
-Python)
 (the one implementation of the ideal channels, noise, bias, every fault kind, the
 sample-and-hold and the record packing; its docstring gives the steps, frames and units).
 :class:`SensorSuite` owns the tick's memory (:class:`~plant_sim.sensor_kernels.SensorMemory`,
@@ -117,9 +115,9 @@ class SensorSuite:
         self._due = np.zeros(3, dtype=np.bool_)
         self._active = np.zeros(self.mem.f_int.shape[0], dtype=np.int64)
         self._n_faults = len(scenario.faults)
-        # First call now (compiles or loads the tick), on a copy: the run starts afresh.
-        sk.sensor_step_arrays(0, 0, np.zeros(12), np.zeros(4), self._rec, self._due,
-                              self._active, *sk.scratch_copy(self.mem))
+        # First call now (compiles or loads sensor_step), on a copy: the run starts afresh.
+        sk.sensor_step(0, 0, np.zeros(12), np.zeros(4), sk.scratch_copy(self.mem), self._rec,
+                       self._due, self._active)
 
     def measure(self, tick: int, t_us: int, x: np.ndarray, U: np.ndarray) -> SensorSet:
         """Sensor set of tick ``tick`` at sim time ``t_us = tick * tick_us`` (us).
@@ -133,7 +131,7 @@ class SensorSuite:
                 or not (x.flags.c_contiguous and U.flags.c_contiguous) or U.shape[0] < 1):
             x, U = _as_vector(x, 12, "x"), _as_vector(U, 1, "U")
         rec, due = self._rec, self._due
-        bits = sk.sensor_step_arrays(tick, t_us, x, U, rec, due, self._active, *self.mem)
+        bits = sk.sensor_step(tick, t_us, x, U, self.mem, rec, due, self._active)
         r = rec.tolist()
         lpn = att = imu = None
         if due[0]:
