@@ -27,6 +27,7 @@ import numpy as np
 
 from companion.assembly_kernels import (  # noqa: F401  (config and tables re-exported)
     _F_HOME,
+    _P_HOLD,
     _S_FINISHED,
     _S_HOME_SET,
     CLOSED_BY,
@@ -35,7 +36,6 @@ from companion.assembly_kernels import (  # noqa: F401  (config and tables re-ex
     K_STATUSTEXT,
     K_UNKNOWN,
     KINDS,
-    N_OUT,
     N_REASON,
     N_WHERE,
     REJECT_REASONS,
@@ -44,11 +44,13 @@ from companion.assembly_kernels import (  # noqa: F401  (config and tables re-ex
     AssemblyConfig,
     FieldLimits,
     assembly_memory,
+    counts,
     flush,
     ingest_records,
     invalid_sensor_names,
     message_kind,
     message_names,
+    part,
     payload_fields,
     reset_time_base,
 )
@@ -152,12 +154,9 @@ class Assembler:
         self.cfg = config or AssemblyConfig()
         self.counters = counters if counters is not None else RejectCounters()
         y0 = np.zeros(N_CHANNEL) if y_init is None else y_init
-        self.mem = assembly_memory(self.cfg, y0, self.counters.detail)
+        self.mem = assembly_memory(self.cfg, y0, self.counters.detail, rows=_BATCH + 1)
         self.plant_statustext: list[str] = []
-        self._out_y = np.zeros((_BATCH + 1, N_CHANNEL))
-        self._out_valid = np.zeros((_BATCH + 1, N_CHANNEL), dtype=np.bool_)
-        self._out_i = np.zeros((_BATCH + 1, N_OUT), dtype=np.int64)
-        self._status = np.zeros(_BATCH, dtype=np.int64)
+        self._ingest = self._compiled()
         # What the kernel reads of a pymavlink message, per kind: its payload field names.
         self._fields = tuple(payload_fields(k) for k in range(len(KINDS)))
 
@@ -179,7 +178,7 @@ class Assembler:
     @property
     def tally(self) -> dict[str, int]:
         """The kernel's counts (:data:`companion.assembly_kernels.COUNTS`)."""
-        return dict(zip(COUNTS, self.mem.counts.tolist()))
+        return dict(zip(COUNTS, counts(self.mem).tolist()))
 
     @property
     def stats(self) -> dict[str, int]:
@@ -225,7 +224,7 @@ class Assembler:
         flat = [kind, msg.get_srcSystem(), msg.get_srcComponent(), version]
         flat += [getattr(msg, n) for n in self._fields[kind]]
         sets = self._run(flat, 1)
-        if kind == K_STATUSTEXT and self._status[0] < 0:
+        if kind == K_STATUSTEXT and self.mem.status[0] < 0:
             text = msg.text if isinstance(msg.text, str) else bytes(msg.text).decode(
                 "utf-8", "replace")
             self.plant_statustext.append(text[:50])
@@ -234,21 +233,39 @@ class Assembler:
 
     def flush(self) -> MeasurementSet | None:
         """Close the pending set without a marker (e.g. at shutdown); None if there is none."""
-        n = flush(self.mem, self._out_y, self._out_valid, self._out_i)
+        n = flush(self.mem)
         return self._sets(n)[0] if n else None
 
     # ------------------------------------------------------------------ kernel calls
+    def _compiled(self) -> Any:
+        """Compile (or load from numba's cache) the kernels now, on a scratch memory: no
+        compile may fall on the first datagram or on a link loss (a lockstep plant waits a
+        few seconds at most).  Returns ingest_records' compiled entry point for our
+        argument types, called without the dispatcher's type resolution (the arguments are
+        ours: a float64 vector we build, an int, our memory, our counters)."""
+        from numba import typeof
+
+        scratch = assembly_memory(self.cfg, part(self.mem, _P_HOLD), rows=_BATCH + 1)
+        args = (np.zeros(0), 0, scratch, np.zeros(N_REASON, dtype=np.int64))
+        ingest_records(*args)
+        flush(scratch)
+        reset_time_base(scratch)
+        ov = ingest_records.overloads.get(tuple(typeof(a) for a in args))
+        ep = getattr(ov, "entry_point", None)
+        return ep if callable(ep) else ingest_records
+
     def _run(self, flat: list[float], n_msgs: int) -> list[MeasurementSet]:
-        n = ingest_records(np.array(flat, dtype=np.float64), n_msgs, self.mem, self._out_y,
-                           self._out_valid, self._out_i, self._status, self.counters.reasons)
+        n = self._ingest(np.array(flat, dtype=np.float64), n_msgs, self.mem,
+                         self.counters.reasons)
         return self._sets(n) if n else []
 
     def _sets(self, n: int) -> list[MeasurementSet]:
         """MeasurementSet objects of the kernel's first ``n`` output rows."""
         out = []
+        m = self.mem
         for k in range(n):
-            t_us, key, mask, bits, closed = self._out_i[k].tolist()
-            out.append(MeasurementSet(t_us, t_us / 1e6, key, self._out_y[k].copy(),
-                                      self._out_valid[k].copy(), _message_names(bits),
+            t_us, key, mask, bits, closed = m.out_i[k].tolist()
+            out.append(MeasurementSet(t_us, t_us / 1e6, key, m.out_y[k].copy(),
+                                      m.out_valid[k].copy(), _message_names(bits),
                                       CLOSED_BY[closed], _invalid_names(mask)))
         return out

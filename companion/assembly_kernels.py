@@ -289,7 +289,20 @@ _CI_NVAL = 14
 _CI_TPOS = _CI_NVAL + _N_KIND
 _CI_REC_START = _CI_TPOS + _N_SET_KIND
 _CI_REC_LEN, _CI_DUE_SLOT, _CI_ROW0, _CI_NROW = (_CI_REC_START + 3 * i for i in range(1, 5))
-_N_CI = _CI_REC_START + 15
+# ... then (offset, length) of each part (_P_*) inside icfg, state or fstate.
+_CI_PARTS = _CI_REC_START + 15
+# Parts: per-channel and per-sensor vectors kept inside the few memory arrays (one array
+# fewer is about 0.3 us less per call from Python: numba unboxes each array of the tuple).
+(_P_CHAN_SENSOR, _P_PACK_POS,                 # in icfg: sensor of each channel (SENSORS
+                                              # index), payload position of each rec entry
+ _P_COUNTS, _P_OK, _P_VALID, _P_SEEN,         # in state: COUNTS, per-row field result of
+                                              # the current message, validity of the pending
+                                              # set, a channel of the sensor ever valid
+ _P_HOLD, _P_Y, _P_LAST_S, _P_WIRE) = range(10)   # in fstate: last valid value of each
+                                              # channel, values of the pending set, sensor
+                                              # time of each sensor's last valid channel,
+                                              # one message's payload (assemble_step)
+_N_CI = _CI_PARTS + 2 * 10
 
 # fcfg: float64 configuration.
 (_CF_US_PER_S, _CF_Z_INIT, _CF_BETA, _CF_ATT_MAX_AGE_US, _CF_TIMEOUT_S, _CF_JUMP_MS,
@@ -322,22 +335,17 @@ class AssemblyMemory(NamedTuple):
     # (output = sign * value).
     itab: np.ndarray
     ftab: np.ndarray
-    pack_pos: np.ndarray      # int64 (N_REC,): payload position of each rec entry
-    chan_sensor: np.ndarray   # int64 (N_CHANNEL,): index into SENSORS of each channel
-    state: np.ndarray         # int64 (_N_S,): time base, flags (see _S_*)
-    fstate: np.ndarray        # float64 (_N_F,): last attitude, pending mag, home, first set
-    hold: np.ndarray          # float64 (N_CHANNEL,): last valid value of each channel
-    y_work: np.ndarray        # float64 (N_CHANNEL,): values of the pending set
-    valid_work: np.ndarray    # bool (N_CHANNEL,): validity of the pending set
-    ok_work: np.ndarray       # bool (_N_ROW,): per-field result of the current message
-    sensor_last_s: np.ndarray  # float64 (n_sensor,): sensor time of the last valid channel
-    sensor_seen: np.ndarray   # bool (n_sensor,): a channel of the sensor was ever valid
-    wire: np.ndarray          # float64 (_N_VAL_MAX,): one message's payload (assemble_step)
-    counts: np.ndarray        # int64 (len(COUNTS),): see COUNTS
+    state: np.ndarray         # int64: time base, flags (_S_*), then parts (_P_*)
+    fstate: np.ndarray        # float64: last attitude, pending mag, home, first set (_F_*),
+                              #   then parts (_P_*)
     detail: np.ndarray        # int64 (N_WHERE, N_REASON): rejections by where and reason
-    out_y: np.ndarray         # float64 (2, N_CHANNEL): assemble_step's sets of one tick
-    out_valid: np.ndarray     # bool (2, N_CHANNEL)
-    out_i: np.ndarray         # int64 (2, N_OUT)
+    # Output rows (rows >= 2: a tick emits at most two sets; ingest_records takes at most
+    # rows - 1 messages): y (rows, N_CHANNEL), valid (rows, N_CHANNEL), out_i (rows, N_OUT)
+    # (see ingest_records), per message status (rows - 1,).
+    out_y: np.ndarray
+    out_valid: np.ndarray
+    out_i: np.ndarray
+    status: np.ndarray
     set_t_us: np.ndarray      # int64 (1,): t_us of the last emitted set (output)
 
 
@@ -417,13 +425,36 @@ def _fill_tables(config: AssemblyConfig, itab: np.ndarray, ftab: np.ndarray) -> 
         w["pressure_alt"], ch["z_baro"], _UPD_PRESSURE_ALT)
 
 
+def _place(arr_len: int, parts: list[tuple[int, int]], icfg: np.ndarray) -> int:
+    """Lay ``parts`` ((part, length) each) one after the other from ``arr_len``; write each
+    (offset, length) into icfg; the array's new length."""
+    for part, n in parts:
+        icfg[_CI_PARTS + 2 * part] = arr_len
+        icfg[_CI_PARTS + 2 * part + 1] = n
+        arr_len += n
+    return arr_len
+
+
+def part(mem: AssemblyMemory, p: int) -> np.ndarray:
+    """The view of part ``p`` (_P_*) in its array (Python side; the kernels use _part)."""
+    arr = (mem.icfg if p <= _P_PACK_POS else mem.state if p <= _P_SEEN else mem.fstate)
+    off, n = mem.icfg[_CI_PARTS + 2 * p], mem.icfg[_CI_PARTS + 2 * p + 1]
+    return arr[off:off + n]
+
+
+def counts(mem: AssemblyMemory) -> np.ndarray:
+    """The kernel's counts (:data:`COUNTS` order), a view."""
+    return part(mem, _P_COUNTS)
+
+
 def assembly_memory(config: AssemblyConfig, y_init: np.ndarray,
-                    detail: np.ndarray | None = None) -> AssemblyMemory:
+                    detail: np.ndarray | None = None, rows: int = 2) -> AssemblyMemory:
     """Fresh memory of the kernels for ``config``.
 
     ``y_init`` (14,), ENU/FLU SI: what invalid channels carry before their first valid
     value; must be finite.  ``detail``: the (N_WHERE, N_REASON) int64 array rejections
-    are counted in by where (``RejectCounters.detail``); a new one if None.
+    are counted in by where (``RejectCounters.detail``); a new one if None.  ``rows``:
+    output rows (>= 2; :func:`ingest_records` takes at most ``rows - 1`` messages a call).
     """
     hold = np.array(y_init, dtype=np.float64).reshape(-1)
     if hold.shape != (N_CHANNEL,) or not np.all(np.isfinite(hold)):
@@ -435,7 +466,15 @@ def assembly_memory(config: AssemblyConfig, y_init: np.ndarray,
     lim = config.limits
     marker_cls, imu_cls = _KIND_CLASSES[K_MARKER], _KIND_CLASSES[K_IMU]
 
-    icfg = np.zeros(_N_CI, dtype=np.int64)
+    if rows < 2:
+        raise ValueError("rows must be at least 2")
+    n_s = len(SENSORS)
+    icfg = np.zeros(_N_CI + N_CHANNEL + N_REC, dtype=np.int64)
+    _place(_N_CI, [(_P_CHAN_SENSOR, N_CHANNEL), (_P_PACK_POS, N_REC)], icfg)
+    n_state = _place(_N_S, [(_P_COUNTS, len(COUNTS)), (_P_OK, _N_ROW), (_P_VALID, N_CHANNEL),
+                            (_P_SEEN, n_s)], icfg)
+    n_fstate = _place(_N_F, [(_P_HOLD, N_CHANNEL), (_P_Y, N_CHANNEL), (_P_LAST_S, n_s),
+                             (_P_WIRE, _N_VAL_MAX)], icfg)
     icfg[_CI_US_PER_MS] = US_PER_S // MS_PER_S
     icfg[_CI_MS_MAX] = _uint_max(marker_cls, "time_boot_ms")
     icfg[_CI_T_US_MAX] = (icfg[_CI_MS_MAX] + 1) * icfg[_CI_US_PER_MS] - 1
@@ -455,7 +494,8 @@ def assembly_memory(config: AssemblyConfig, y_init: np.ndarray,
     for kind, name in ((K_LPN, "time_boot_ms"), (K_ATT, "time_boot_ms"),
                        (K_IMU, "time_usec"), (K_MARKER, "time_boot_ms")):
         icfg[_CI_TPOS + kind] = _WIRE[kind][name]
-    pack_pos = np.zeros(N_REC, dtype=np.int64)
+    off = icfg[_CI_PARTS + 2 * _P_PACK_POS]
+    pack_pos = icfg[off:off + N_REC]                  # (a view: written through)
     for kind in range(len(_MSG_RECORDS)):
         floats = _float_fields(_KIND_CLASSES[kind])
         icfg[_CI_REC_START + kind] = _MSG_REC_START[kind]
@@ -485,23 +525,21 @@ def assembly_memory(config: AssemblyConfig, y_init: np.ndarray,
     ftab = np.zeros((_N_ROW, 2))
     _fill_tables(config, itab, ftab)
 
-    state = np.full(_N_S, -1, dtype=np.int64)
+    state = np.zeros(n_state, dtype=np.int64)
+    state[:_N_S] = -1
     state[[_S_HAS_MAG, _S_ATT_OK, _S_HOME_SET, _S_HAS_FIRST, _S_FINISHED, _S_PENDING_MSGS]] = 0
-    fstate = np.zeros(_N_F)
+    fstate = np.zeros(n_fstate)
     if config.home_alt_m is not None:
         state[_S_HOME_SET] = 1
         fstate[_F_HOME] = float(config.home_alt_m)
-    n_s = len(SENSORS)
-    return AssemblyMemory(
-        icfg=icfg, fcfg=fcfg, itab=itab, ftab=ftab, pack_pos=pack_pos,
-        chan_sensor=np.array([SENSORS.index(c.sensor) for c in CHANNELS], dtype=np.int64),
-        state=state, fstate=fstate, hold=hold, y_work=np.zeros(N_CHANNEL),
-        valid_work=np.zeros(N_CHANNEL, dtype=np.bool_), ok_work=np.zeros(_N_ROW, dtype=np.bool_),
-        sensor_last_s=np.zeros(n_s), sensor_seen=np.zeros(n_s, dtype=np.bool_),
-        wire=np.zeros(_N_VAL_MAX), counts=np.zeros(len(COUNTS), dtype=np.int64),
-        detail=detail, out_y=np.zeros((2, N_CHANNEL)),
-        out_valid=np.zeros((2, N_CHANNEL), dtype=np.bool_),
-        out_i=np.zeros((2, N_OUT), dtype=np.int64), set_t_us=np.full(1, -1, dtype=np.int64))
+    mem = AssemblyMemory(
+        icfg=icfg, fcfg=fcfg, itab=itab, ftab=ftab, state=state, fstate=fstate, detail=detail,
+        out_y=np.zeros((rows, N_CHANNEL)), out_valid=np.zeros((rows, N_CHANNEL), dtype=np.bool_),
+        out_i=np.zeros((rows, N_OUT), dtype=np.int64), status=np.zeros(rows - 1, dtype=np.int64),
+        set_t_us=np.full(1, -1, dtype=np.int64))
+    part(mem, _P_CHAN_SENSOR)[:] = [SENSORS.index(c.sensor) for c in CHANNELS]
+    part(mem, _P_HOLD)[:] = hold
+    return mem
 
 
 # --------------------------------------------------------------------------- kernels
@@ -509,6 +547,13 @@ def assembly_memory(config: AssemblyConfig, y_init: np.ndarray,
 #: compiled call per helper passing the whole AssemblyMemory costs microseconds in
 #: reference counting and argument packing.
 _inline = njit(inline="always")
+
+
+@_inline
+def _part(arr: np.ndarray, ic: np.ndarray, p: int) -> np.ndarray:
+    """The view of part ``p`` (_P_*) in ``arr`` (its layout in ``ic``)."""
+    off = ic[_CI_PARTS + 2 * p]
+    return arr[off:off + ic[_CI_PARTS + 2 * p + 1]]
 
 
 @njit(cache=True)
@@ -581,7 +626,7 @@ def _open(st: np.ndarray, vw: np.ndarray, key_ms: int, t_us: int) -> None:
     st[_S_ATT_OK] = 0
     st[_S_PENDING_MSGS] = 0
     for i in range(vw.shape[0]):
-        vw[i] = False
+        vw[i] = 0
 
 
 @_inline
@@ -590,7 +635,8 @@ def _emit(mem: AssemblyMemory, closed_by: int, out_y: np.ndarray, out_valid: np.
     """Close the pending set into output row ``n`` (psi_mag, hold, sensor timeouts);
     returns the next row (rows past the last overwrite the last)."""
     st, fs, fc, ic = mem.state, mem.fstate, mem.fcfg, mem.icfg
-    yw, vw, hold = mem.y_work, mem.valid_work, mem.hold
+    yw, vw = _part(fs, ic, _P_Y), _part(st, ic, _P_VALID)
+    hold = _part(fs, ic, _P_HOLD)
     row = min(n, out_y.shape[0] - 1)
     t_us = st[_S_PENDING_T_US]
     t_s = t_us / fc[_CF_US_PER_S]
@@ -610,12 +656,13 @@ def _emit(mem: AssemblyMemory, closed_by: int, out_y: np.ndarray, out_valid: np.
     if st[_S_HAS_FIRST] == 0:
         st[_S_HAS_FIRST] = 1
         fs[_F_FIRST_S] = t_s
-    last_s, seen = mem.sensor_last_s, mem.sensor_seen
+    last_s, seen = _part(fs, ic, _P_LAST_S), _part(st, ic, _P_SEEN)
+    chan_sensor = _part(ic, ic, _P_CHAN_SENSOR)
     for i in range(yw.shape[0]):
         if vw[i]:
-            s = mem.chan_sensor[i]
+            s = chan_sensor[i]
             last_s[s] = t_s
-            seen[s] = True
+            seen[s] = 1
     mask = 0
     for s in range(ic[_CI_N_SENSOR]):
         since = last_s[s] if seen[s] else fs[_F_FIRST_S]
@@ -623,17 +670,18 @@ def _emit(mem: AssemblyMemory, closed_by: int, out_y: np.ndarray, out_valid: np.
             mask |= 1 << s
     for i in range(yw.shape[0]):
         out_y[row, i] = hold[i]
-        out_valid[row, i] = vw[i]
-        vw[i] = False
+        out_valid[row, i] = vw[i] != 0
+        vw[i] = 0
     out_i[row, O_T_US] = t_us
     out_i[row, O_KEY_MS] = st[_S_PENDING_MS]
     out_i[row, O_MASK] = mask
     out_i[row, O_MSGS] = st[_S_PENDING_MSGS]
     out_i[row, O_CLOSED] = closed_by
     mem.set_t_us[0] = t_us
-    mem.counts[_N_SETS] += 1
+    cnt = _part(st, ic, _P_COUNTS)
+    cnt[_N_SETS] += 1
     if not any_valid:
-        mem.counts[_N_EMPTY] += 1
+        cnt[_N_EMPTY] += 1
     st[_S_FINISHED] = 0
     st[_S_LAST_EMITTED_MS] = st[_S_PENDING_MS]
     st[_S_PENDING_MS] = -1
@@ -650,7 +698,8 @@ def _take_simple(mem: AssemblyMemory, vals: np.ndarray, base: int, row0: int, n:
     """Rows row0..row0+n: validate each fresh field, then output channel ``_T_CH`` of row r
     (valid iff row r is) = sign * wire value of row ``_T_SRC`` (0 if that one is invalid):
     the LOCAL_POSITION_NED and gyro fields."""
-    ok, it, ft = mem.ok_work, mem.itab, mem.ftab
+    ic, it, ft = mem.icfg, mem.itab, mem.ftab
+    ok, yw, vw = _part(mem.state, ic, _P_OK), _part(mem.fstate, ic, _P_Y), _part(mem.state, ic, _P_VALID)
     for r in range(row0, row0 + n):
         bit = it[r, _T_BIT]
         ok[r] = ((bit == 0 or (upd & bit) == bit)
@@ -660,15 +709,16 @@ def _take_simple(mem: AssemblyMemory, vals: np.ndarray, base: int, row0: int, n:
             src = it[r, _T_SRC]
             v = vals[base + it[src, _T_POS]] if ok[src] else 0.0
             c = it[r, _T_CH]
-            mem.y_work[c] = ft[r, _T_SIGN] * v
-            mem.valid_work[c] = True
+            yw[c] = ft[r, _T_SIGN] * v
+            vw[c] = 1
 
 
 @_inline
 def _take_attitude(mem: AssemblyMemory, vals: np.ndarray, base: int, t_us: int,
                    rejected: np.ndarray) -> None:
     """ATTITUDE: roll -> phi, pitch -> theta, yaw -> psi; the set's (and last) attitude."""
-    ok, it, ft = mem.ok_work, mem.itab, mem.ftab
+    ic, it, ft = mem.icfg, mem.itab, mem.ftab
+    ok, yw, vw = _part(mem.state, ic, _P_OK), _part(mem.fstate, ic, _P_Y), _part(mem.state, ic, _P_VALID)
     for r in range(_ROW_ATT, _ROW_ATT + 3):
         ok[r] = _field_ok(mem, r, vals[base + it[r, _T_POS]], rejected)
     # roll, pitch, yaw; an invalid one enters the conversion as 0 (its output is unused).
@@ -681,8 +731,8 @@ def _take_attitude(mem: AssemblyMemory, vals: np.ndarray, base: int, t_us: int,
     for k in range(3):
         if ok[_ROW_ATT + k]:
             c = it[_ROW_ATT + k, _T_CH]
-            mem.y_work[c] = enu[k]
-            mem.valid_work[c] = True
+            yw[c] = enu[k]
+            vw[c] = 1
     if ok[_ROW_ATT] and ok[_ROW_ATT + 1]:
         mem.state[_S_ATT_OK] = 1
         mem.state[_S_LAST_ATT_T_US] = t_us
@@ -713,7 +763,7 @@ def _take_mag_baro(mem: AssemblyMemory, vals: np.ndarray, base: int, upd: int,
                     mem.fstate[_F_MAG + k] = ft[r, _T_SIGN] * vals[base + it[it[r, _T_SRC], _T_POS]]
                 mem.state[_S_HAS_MAG] = 1
     else:
-        mem.counts[_N_NOT_UPDATED] += 1
+        _part(mem.state, ic, _P_COUNTS)[_N_NOT_UPDATED] += 1
     if upd & it[_ROW_BARO, _T_BIT]:
         alt = vals[base + it[_ROW_BARO, _T_POS]]
         if not math.isfinite(alt):
@@ -725,10 +775,10 @@ def _take_mag_baro(mem: AssemblyMemory, vals: np.ndarray, base: int, upd: int,
                 mem.state[_S_HOME_SET] = 1
                 mem.fstate[_F_HOME] = alt - fc[_CF_Z_INIT]
             c = it[_ROW_BARO, _T_CH]
-            mem.y_work[c] = alt - mem.fstate[_F_HOME]
-            mem.valid_work[c] = True
+            _part(mem.fstate, ic, _P_Y)[c] = alt - mem.fstate[_F_HOME]
+            _part(mem.state, ic, _P_VALID)[c] = 1
     else:
-        mem.counts[_N_NOT_UPDATED] += 1
+        _part(mem.state, ic, _P_COUNTS)[_N_NOT_UPDATED] += 1
 
 
 @_inline
@@ -759,7 +809,8 @@ def _ingest_message(mem: AssemblyMemory, kind: int, sysid: int, compid: int, ver
     next free output row, or ``-1 - reason`` if the message was rejected at steps 1-5
     (no row written).
     """
-    st, ic, cnt = mem.state, mem.icfg, mem.counts
+    st, ic = mem.state, mem.icfg
+    cnt = _part(st, ic, _P_COUNTS)
     cnt[_N_RECEIVED] += 1
     reason = _message_reason(mem, kind, sysid, compid, version)
     if reason >= 0:
@@ -790,7 +841,7 @@ def _ingest_message(mem: AssemblyMemory, kind: int, sysid: int, compid: int, ver
     if st[_S_PENDING_MS] >= 0 and key > st[_S_PENDING_MS]:
         n = _emit(mem, _C_LATER, out_y, out_valid, out_i, n)
     if st[_S_PENDING_MS] < 0:
-        _open(st, mem.valid_work, key, t_us)
+        _open(st, _part(st, ic, _P_VALID), key, t_us)
     if kind == K_MARKER:
         return _emit(mem, _C_MARKER, out_y, out_valid, out_i, n)
     st[_S_PENDING_MSGS] |= 1 << kind
@@ -815,8 +866,7 @@ def _ingest_message(mem: AssemblyMemory, kind: int, sysid: int, compid: int, ver
 # caller owns mem and the outputs for the whole call and nothing here allocates or keeps
 # a reference (numba refuses to compile an allocation without NRT).
 @njit(cache=True, _nrt=False)
-def ingest_records(recs: np.ndarray, n_msgs: int, mem: AssemblyMemory, out_y: np.ndarray,
-                   out_valid: np.ndarray, out_i: np.ndarray, status: np.ndarray,
+def ingest_records(recs: np.ndarray, n_msgs: int, mem: AssemblyMemory,
                    rejected: np.ndarray) -> int:
     """Decoded messages, in arrival order, through every rule; returns the sets emitted.
 
@@ -825,40 +875,47 @@ def ingest_records(recs: np.ndarray, n_msgs: int, mem: AssemblyMemory, out_y: np
     recs : float64, ``n_msgs`` flattened messages one after another: kind
         (:func:`message_kind`), sysid, compid, MAVLink version (1 or 2), then, for value
         kinds only, the payload values in wire order (``payload_fields(kind)``).
-    mem : from :func:`assembly_memory`, updated in place.
-    out_y, out_valid, out_i : (cap, 14) float64, (cap, 14) bool, (cap, N_OUT) int64: the
-        sets, one row each (y in CHANNEL_NAMES order, ENU/FLU SI, invalid channels holding
-        their last valid value; stamp, key, invalid-sensor mask, message bits, closed_by);
-        ``cap >= n_msgs + 1`` holds every set (a message closes at most the pending set
-        and its own).
-    status : int64 (>= n_msgs,): per message -1 if accepted, else its rejection reason.
+    n_msgs : how many; at most ``len(mem.status)`` are taken (the caller splits longer
+        runs), and none past the end of ``recs``.
+    mem : from :func:`assembly_memory`, updated in place.  Outputs: row k < the return
+        value of ``mem.out_y`` (y, CHANNEL_NAMES order, ENU/FLU SI, invalid channels
+        holding their last valid value), ``mem.out_valid`` and ``mem.out_i`` (stamp us,
+        key ms, invalid-sensor mask, message bits, closed_by: ``O_*`` columns) is the k-th
+        set; ``mem.status[i]`` is -1 if message i was accepted, else its rejection reason.
     rejected : int64 (N_REASON,), incremented by reason.
     """
     ic = mem.icfg
+    status = mem.status
     n = 0
     pos = 0
-    for i in range(n_msgs):
+    for i in range(min(n_msgs, status.shape[0])):
+        if pos + N_RHEAD > recs.shape[0]:
+            break
         kind = np.int64(recs[pos + R_KIND])
         k = min(max(kind, 0), K_UNKNOWN)
+        n_val = ic[_CI_NVAL + k] if k < _N_VALUE_KIND else 0
+        if pos + N_RHEAD + n_val > recs.shape[0]:
+            break
         r = _ingest_message(mem, k, np.int64(recs[pos + R_SYSID]),
                             np.int64(recs[pos + R_COMPID]), np.int64(recs[pos + R_VERSION]),
-                            recs, pos + N_RHEAD, out_y, out_valid, out_i, n, rejected)
+                            recs, pos + N_RHEAD, mem.out_y, mem.out_valid, mem.out_i, n,
+                            rejected)
         if r < 0:
             status[i] = -1 - r
         else:
             status[i] = -1
             n = r
-        pos += N_RHEAD + (ic[_CI_NVAL + k] if k < _N_VALUE_KIND else 0)
-    return min(n, out_y.shape[0])
+        pos += N_RHEAD + n_val
+    return min(n, mem.out_y.shape[0])
 
 
 @njit(cache=True, _nrt=False)
-def flush(mem: AssemblyMemory, out_y: np.ndarray, out_valid: np.ndarray,
-          out_i: np.ndarray) -> int:
-    """Close the pending set (closed_by "flush") into row 0; 1, or 0 if none is pending."""
+def flush(mem: AssemblyMemory) -> int:
+    """Close the pending set (closed_by "flush") into output row 0; 1, or 0 if none is
+    pending."""
     if mem.state[_S_PENDING_MS] < 0:
         return 0
-    return _emit(mem, _C_FLUSH, out_y, out_valid, out_i, 0)
+    return _emit(mem, _C_FLUSH, mem.out_y, mem.out_valid, mem.out_i, 0)
 
 
 @njit(cache=True, _nrt=False)
@@ -876,10 +933,11 @@ def reset_time_base(mem: AssemblyMemory) -> None:
     st[_S_ATT_OK] = 0
     st[_S_HAS_FIRST] = 0
     st[_S_PENDING_MSGS] = 0
-    for i in range(mem.sensor_seen.shape[0]):
-        mem.sensor_seen[i] = False
-    for i in range(mem.valid_work.shape[0]):
-        mem.valid_work[i] = False
+    seen, vw = _part(st, mem.icfg, _P_SEEN), _part(st, mem.icfg, _P_VALID)
+    for i in range(seen.shape[0]):
+        seen[i] = 0
+    for i in range(vw.shape[0]):
+        vw[i] = 0
 
 
 @_inline
@@ -919,7 +977,7 @@ def assemble_step(t_us: int, rec: np.ndarray, due: np.ndarray, fields_updated: i
     the last one's.
     """
     ic = mem.icfg
-    wire = mem.wire
+    wire = _part(mem.fstate, ic, _P_WIRE)
     ms = t_us // ic[_CI_US_PER_MS]
     ms_ok = 0 <= ms <= ic[_CI_MS_MAX]               # uint32 time_boot_ms
     n = 0
@@ -941,7 +999,7 @@ def assemble_step(t_us: int, rec: np.ndarray, due: np.ndarray, fields_updated: i
                     continue
                 wire[ic[_CI_TPOS + kind]] = ms
             if not _packs(rec, ic[_CI_REC_START + kind], ic[_CI_REC_LEN + kind],
-                          mem.pack_pos, wire):
+                          _part(ic, ic, _P_PACK_POS), wire):
                 continue                             # OverflowError: message dropped
         r = _ingest_message(mem, kind, ic[_CI_SYSID], ic[_CI_COMPID], 2, wire, 0,
                             mem.out_y, mem.out_valid, mem.out_i, n, rejected)
