@@ -24,10 +24,15 @@ written out here as explicit sums in index order: they are the plant's only impl
 of them (:class:`plant_sim.physics.Plant` and :mod:`plant_sim.sensor_kernels` call them),
 so no result depends on the summation order of a BLAS build or CPU kernel.
 
-Every function is compiled eagerly (explicit signatures) when this module is imported,
-or loaded from numba's cache in ``plant_sim/__pycache__`` (``cache=True``): nothing is
-compiled lazily later, e.g. inside a lockstep loop whose peer times out after 5 s.  Arrays
-must be C-contiguous float64 (``float64[::1]``), masks C-contiguous bool.
+The entry points called from Python (:func:`mix_into`, :func:`command_into`,
+:func:`plant_steps`, :func:`plant_tick`, :func:`ideal_into`) are compiled eagerly (explicit
+signatures) when this module is imported, or loaded from numba's cache in
+``plant_sim/__pycache__`` (``cache=True``): nothing is compiled lazily later, e.g. inside a
+lockstep loop whose peer times out after 5 s.  The helpers called only from compiled code
+(:func:`dynamics_into`, :func:`set_command`, :func:`_rk4_step`, :func:`mag_rotate`,
+:func:`sensor_values`, :func:`hold_and_send`) are typed by their callers and compiled into
+them, so a warm start loads no cache entry of theirs (about 0.2 s each on the busy dev VM).
+Arrays must be C-contiguous float64 (``float64[::1]``), masks C-contiguous bool.
 
 Parameter vectors (built by :func:`plant_params` and :func:`sensor_params`; index names
 below) keep the call signatures short: a numba call costs about 0.1 us per argument.
@@ -131,8 +136,7 @@ def sensor_params(af: Airframe, earth_field_enu_gauss: tuple[float, float, float
 
 
 # --------------------------------------------------------------------------- dynamics
-@njit("void(float64[::1], float64[::1], float64[::1], float64[::1], boolean, float64[::1])",
-      cache=True)
+@njit(cache=True)
 def dynamics_into(x: np.ndarray, u: np.ndarray, prm: np.ndarray, dist: np.ndarray,
                   has_dist: bool, out: np.ndarray) -> None:  # pragma: no cover (compiled)
     """``out = x'`` of :func:`design.vehicle.dynamics` (paper eq. 3), compiled.
@@ -191,7 +195,7 @@ def mix_into(prm: np.ndarray, F: np.ndarray, f0: int, out: np.ndarray,
         out[o0 + i] = acc
 
 
-@njit("UniTuple(float64, 3)(float64, float64, float64, float64, float64, float64)", cache=True)
+@njit(cache=True)
 def mag_rotate(m0: float, m1: float, m2: float, theta: float, phi: float,
                delta: float) -> tuple[float, float, float]:  # pragma: no cover (compiled)
     """``L^T Rz(-delta) L m`` with ``L = Ry(theta) Rx(phi)``: a body field turned in heading.
@@ -226,7 +230,7 @@ def mag_rotate(m0: float, m1: float, m2: float, theta: float, phi: float,
             (l02 * b0 + l12 * b1) + l22 * b2)
 
 
-@njit("void(float64[::1], float64[::1], float64, float64, float64, float64)", cache=True)
+@njit(cache=True)
 def set_command(st: np.ndarray, prm: np.ndarray, c0: float, c1: float, c2: float,
                 c3: float) -> None:  # pragma: no cover (compiled)
     """Commanded thrusts ``F_cmd = clip(c * thrust_max)`` (N) into ``st[S_FC:S_FC+4]``.
@@ -264,7 +268,7 @@ def command_into(st: np.ndarray, prm: np.ndarray, c0: float, c1: float, c2: floa
     st[S_SETTLED] = 0.0
 
 
-@njit("void(float64[::1], float64[::1], float64[::1], boolean, float64[:, ::1])", cache=True)
+@njit(cache=True)
 def _rk4_step(st: np.ndarray, prm: np.ndarray, d: np.ndarray, has_dist: bool,
               w: np.ndarray) -> None:  # pragma: no cover (compiled)
     """One classical RK4 step of ``st`` over ``dt = prm[P_DT]`` (s).
@@ -419,8 +423,7 @@ def ideal_into(x: np.ndarray, U: np.ndarray, q: np.ndarray,
     out[22] = ISA_T0_K - ISA_LAPSE_K_M * alt - 273.15
 
 
-@njit("void(float64[::1], float64[::1], float64[::1], float64[::1], float64[::1], "
-      "float64[::1], boolean, float64[::1], float64[::1])", cache=True)
+@njit(cache=True)
 def sensor_values(x: np.ndarray, U: np.ndarray, q: np.ndarray, bias: np.ndarray,
                   sigma: np.ndarray, noise: np.ndarray, noisy: bool, ideal: np.ndarray,
                   vals: np.ndarray) -> None:  # pragma: no cover (compiled)
@@ -437,7 +440,7 @@ def sensor_values(x: np.ndarray, U: np.ndarray, q: np.ndarray, bias: np.ndarray,
             vals[i] = vals[i] + sigma[i] * noise[i]
 
 
-@njit("void(float64[::1], boolean[::1], boolean[::1], float64[::1], float64[::1])", cache=True)
+@njit(cache=True)
 def hold_and_send(vals: np.ndarray, fresh: np.ndarray, due: np.ndarray, held: np.ndarray,
                   sent: np.ndarray) -> None:  # pragma: no cover (compiled)
     """``held[fresh] = vals[fresh]``; ``sent = held`` where the message is due, else NaN."""

@@ -276,9 +276,9 @@ def test_ideal_channels_kernel_matches_dense_numpy(name: str, site: str) -> None
 
 # --------------------------------------------------------------------------- compilation
 def test_kernels_are_compiled_eagerly_and_never_lazily() -> None:
-    fns = [kernels.dynamics_into, kernels.mix_into, kernels.set_command, kernels.command_into,
-           kernels._rk4_step, kernels.plant_steps, kernels.plant_tick, kernels.ideal_into,
-           kernels.sensor_values, kernels.hold_and_send, kernels.mag_rotate]
+    # The entry points called from Python (the helpers are compiled into them).
+    fns = [kernels.mix_into, kernels.command_into, kernels.plant_steps, kernels.plant_tick,
+           kernels.ideal_into]
     before = {f.__name__: len(f.signatures) for f in fns}
     assert all(n == 1 for n in before.values()), before
     sc = parse_scenario(scenario_text(duration_s=0.2, extra=(
@@ -287,6 +287,6 @@ def test_kernels_are_compiled_eagerly_and_never_lazily() -> None:
     assert {f.__name__: len(f.signatures) for f in fns} == before
     # Explicit signatures: a wrong type is refused, never compiled on the fly.
     with pytest.raises(TypeError):
-        kernels.dynamics_into(np.zeros(12, np.float32), np.zeros(4), np.zeros(40), np.zeros(12),
-                              False, np.zeros(12))
+        kernels.plant_steps(np.zeros(kernels.N_PLANT_STATE, np.float32),
+                            np.zeros(kernels.N_PLANT_PARAMS), np.zeros((1, 12)), False, 1, 0, 0, 1)
     assert kernels.load_time_s() > 0.0
