@@ -31,7 +31,9 @@ signatures) when this module is imported, or loaded from numba's cache in
 lockstep loop whose peer times out after 5 s.  The helpers called only from compiled code
 (:func:`dynamics_into`, :func:`set_command`, :func:`_rk4_step`, :func:`mag_rotate`,
 :func:`sensor_values`, :func:`hold_and_send`) are typed by their callers and compiled into
-them, so a warm start loads no cache entry of theirs (about 0.2 s each on the busy dev VM).
+them, so a warm start loads no cache entry of theirs (5 loads instead of 11: this module's
+warm import 2.1-2.6 s -> 1.9-2.4 s on the busy dev VM, load 7-9; most of it is numba's own
+import, about 1.3 s, and the set-up of its first cache load).
 Arrays must be C-contiguous float64 (``float64[::1]``), masks C-contiguous bool.
 
 Parameter vectors (built by :func:`plant_params` and :func:`sensor_params`; index names
