@@ -25,35 +25,12 @@ from typing import Any, Final
 
 import numpy as np
 
-from companion.assembly_kernels import (  # noqa: F401  (config and tables re-exported)
-    _F_HOME,
-    _P_HOLD,
-    _S_FINISHED,
-    _S_HOME_SET,
-    CLOSED_BY,
-    COUNTS,
-    K_HEARTBEAT,
-    K_STATUSTEXT,
-    K_UNKNOWN,
-    KINDS,
-    N_REASON,
-    N_WHERE,
-    REJECT_REASONS,
-    SENSORS,
-    WHERE,
-    AssemblyConfig,
-    FieldLimits,
-    assembly_memory,
-    counts,
-    flush,
-    ingest_records,
-    invalid_sensor_names,
-    message_kind,
-    message_names,
-    part,
-    payload_fields,
-    reset_time_base,
-)
+# The configuration and tables are re-exported: callers take them from here.
+from companion.assembly_kernels import (  # noqa: F401
+    _F_HOME, _P_HOLD, _S_FINISHED, _S_HOME_SET, CLOSED_BY, COUNTS, K_HEARTBEAT, K_STATUSTEXT,
+    K_UNKNOWN, KINDS, N_REASON, N_WHERE, REJECT_REASONS, SENSORS, WHERE, AssemblyConfig,
+    FieldLimits, assembly_memory, counts, flush, ingest_records, invalid_sensor_names,
+    message_kind, message_names, part, payload_fields, reset_time_base)
 from design.measurements import N_CHANNEL
 from shared.mavlink_wire import Frame
 

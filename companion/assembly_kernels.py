@@ -102,27 +102,13 @@ import numpy as np
 from numba import njit
 from pymavlink.dialects.v20 import common as mavlink2
 
-from design.conventions import (
-    DEFAULT_EARTH_FIELD_ENU_G,
-    MS_PER_S,
-    US_PER_S,
-    attitude_ned_to_enu,
-    frd_to_flu,
-    ned_to_enu,
-    rates_frd_to_flu,
-)
+from design.conventions import (DEFAULT_EARTH_FIELD_ENU_G, MS_PER_S, US_PER_S,
+                                attitude_ned_to_enu, frd_to_flu, ned_to_enu, rates_frd_to_flu)
 from design.measurements import CHANNEL_INDEX, CHANNELS, N_CHANNEL, sensors
 from shared.channels import MESSAGES
 from shared.mavlink_wire import wire_index
-from shared.records import (
-    N_REC,
-    REC_ATT,
-    REC_IMU,
-    REC_LPN,
-    Attitude,
-    HighresImu,
-    LocalPositionNed,
-)
+from shared.records import (N_REC, REC_ATT, REC_IMU, REC_LPN, Attitude, HighresImu,
+                            LocalPositionNed)
 
 # --------------------------------------------------------------------------- tables
 #: Every reason input is rejected for (module docstring, the table's third column).
@@ -699,7 +685,8 @@ def _take_simple(mem: AssemblyMemory, vals: np.ndarray, base: int, row0: int, n:
     (valid iff row r is) = sign * wire value of row ``_T_SRC`` (0 if that one is invalid):
     the LOCAL_POSITION_NED and gyro fields."""
     ic, it, ft = mem.icfg, mem.itab, mem.ftab
-    ok, yw, vw = _part(mem.state, ic, _P_OK), _part(mem.fstate, ic, _P_Y), _part(mem.state, ic, _P_VALID)
+    ok, vw = _part(mem.state, ic, _P_OK), _part(mem.state, ic, _P_VALID)
+    yw = _part(mem.fstate, ic, _P_Y)
     for r in range(row0, row0 + n):
         bit = it[r, _T_BIT]
         ok[r] = ((bit == 0 or (upd & bit) == bit)
@@ -718,7 +705,8 @@ def _take_attitude(mem: AssemblyMemory, vals: np.ndarray, base: int, t_us: int,
                    rejected: np.ndarray) -> None:
     """ATTITUDE: roll -> phi, pitch -> theta, yaw -> psi; the set's (and last) attitude."""
     ic, it, ft = mem.icfg, mem.itab, mem.ftab
-    ok, yw, vw = _part(mem.state, ic, _P_OK), _part(mem.fstate, ic, _P_Y), _part(mem.state, ic, _P_VALID)
+    ok, vw = _part(mem.state, ic, _P_OK), _part(mem.state, ic, _P_VALID)
+    yw = _part(mem.fstate, ic, _P_Y)
     for r in range(_ROW_ATT, _ROW_ATT + 3):
         ok[r] = _field_ok(mem, r, vals[base + it[r, _T_POS]], rejected)
     # roll, pitch, yaw; an invalid one enters the conversion as 0 (its output is unused).

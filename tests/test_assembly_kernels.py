@@ -24,16 +24,8 @@ import numpy as np
 import pytest
 
 from companion.assembly import REJECT_REASONS, Assembler, AssemblyConfig, RejectCounters
-from companion.assembly_kernels import (
-    N_WHERE,
-    SENSORS,
-    _heading,
-    _psi_from_yaw,
-    assemble,
-    assemble_step,
-    assembly_memory,
-    invalid_sensor_names,
-)
+from companion.assembly_kernels import (N_WHERE, SENSORS, _heading, _psi_from_yaw, assemble,
+                                        assemble_step, assembly_memory, invalid_sensor_names)
 from companion.link import Decoder, new_mavlink
 from design.conventions import IZ, attitude_ned_to_enu, heading_from_mag, wrap_pi
 from design.measurements import CHANNEL_NAMES, N_CHANNEL, output_matrix
@@ -42,15 +34,8 @@ from plant_sim.sensors import SensorSet
 from plant_sim.session import PlantSession
 from plant_sim.testing import scenario_text
 from shared.channels import MESSAGES
-from shared.records import (
-    N_REC,
-    REC_ATT,
-    REC_IMU,
-    REC_LPN,
-    Attitude,
-    HighresImu,
-    LocalPositionNed,
-)
+from shared.records import (N_REC, REC_ATT, REC_IMU, REC_LPN, Attitude, HighresImu,
+                            LocalPositionNed)
 from shared.scenario import Scenario, load_scenario, parse_scenario
 from tools.inprocess import tick_packets
 

@@ -11,28 +11,12 @@ import math
 import numpy as np
 import pytest
 
-from companion.assembly import (
-    REJECT_REASONS,
-    Assembler,
-    AssemblyConfig,
-    RejectCounters,
-    classify_bad_data,
-)
-from companion.link import (
-    Decoder,
-    load_signing_key,
-    new_mavlink,
-    parse_signing_key,
-    write_signing_key,
-)
-from design.conventions import (
-    DEFAULT_EARTH_FIELD_ENU_G,
-    attitude_enu_to_ned,
-    enu_to_ned,
-    flu_to_frd,
-    rates_flu_to_frd,
-    rotation_world_body,
-)
+from companion.assembly import (REJECT_REASONS, Assembler, AssemblyConfig, RejectCounters,
+                                classify_bad_data)
+from companion.link import (Decoder, load_signing_key, new_mavlink, parse_signing_key,
+                            write_signing_key)
+from design.conventions import (DEFAULT_EARTH_FIELD_ENU_G, attitude_enu_to_ned, enu_to_ned,
+                                flu_to_frd, rates_flu_to_frd, rotation_world_body)
 from design.measurements import CHANNEL_INDEX, CHANNEL_NAMES, N_CHANNEL
 
 ALL_FIELDS = 0x1FFF  # every HIGHRES_IMU.fields_updated bit
