@@ -59,8 +59,17 @@ from typing import NamedTuple
 
 import numpy as np
 
-from shared.channels import ALIAS, BARO_ALT, MAG_HEADING, MESSAGE, MSG_INDEX, N_RAW, RAW, \
-    RAW_CHANNELS, TARGETS
+from shared.channels import (
+    ALIAS,
+    BARO_ALT,
+    MAG_HEADING,
+    MESSAGE,
+    MSG_INDEX,
+    N_RAW,
+    RAW,
+    RAW_CHANNELS,
+    TARGETS,
+)
 from shared.fault_spec import FAULT_KINDS, FaultSpec
 
 # --------------------------------------------------------------------------- codes

@@ -48,14 +48,14 @@ import time
 
 import numpy as np
 
-from design.conventions import ISA_LAPSE_K_M, ISA_P0_PA, ISA_T0_K, N_STATE
 from design.conventions import _ISA_EXP as ISA_EXP
+from design.conventions import ISA_LAPSE_K_M, ISA_P0_PA, ISA_T0_K, N_STATE
 from design.vehicle import Airframe
 
 log = logging.getLogger(__name__)
 
 _t0 = time.perf_counter()
-from numba import njit  # noqa: E402  (timed: numba's import is a visible part of start-up)
+from numba import njit  # timed: numba's import is a visible part of start-up
 
 # --------------------------------------------------------------------------- layouts
 #: Dynamics constants (:func:`plant_params`), folded as in design.vehicle.dynamics_list_fn.

@@ -101,7 +101,14 @@ from plant_sim.faults import (
     fault_tables,
 )
 from plant_sim.kernels import Q_BX, Q_BY, Q_BZ, Q_HOME
-from shared.channels import HIGHRES_IMU, MESSAGES, MSG_INDEX, N_RAW, RAW_CHANNELS, RPRESSURE
+from shared.channels import (
+    HIGHRES_IMU,
+    MESSAGES,
+    MSG_INDEX,
+    N_RAW,
+    RAW_CHANNELS,
+    RPRESSURE,
+)
 from shared.jit_cache import drop_stale, module_files
 from shared.records import N_REC, REC_ATT, REC_IMU, REC_LPN
 from shared.scenario import Scenario

@@ -24,8 +24,15 @@ from typing import Any, NamedTuple
 
 import numpy as np
 
-from shared.records import N_REC, REC_ATT, REC_IMU, REC_LPN, Attitude, HighresImu, \
-    LocalPositionNed
+from shared.records import (
+    N_REC,
+    REC_ATT,
+    REC_IMU,
+    REC_LPN,
+    Attitude,
+    HighresImu,
+    LocalPositionNed,
+)
 from shared.scenario import Scenario
 
 # plant_sim.kernels / sensor_kernels (numba and the compiled functions: about 1 s to load,

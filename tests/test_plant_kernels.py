@@ -38,10 +38,10 @@ from design.vehicle import (
 )
 from plant_sim import kernels
 from plant_sim.physics import DisturbanceGenerator, Plant, hover_command
-from shared.scenario import DisturbanceSpec, parse_scenario
 from plant_sim.sensors import ideal_channels
 from plant_sim.session import PlantSession
 from plant_sim.testing import scenario_text
+from shared.scenario import DisturbanceSpec, parse_scenario
 
 AIRFRAMES = builtin_airframes()
 

@@ -4,6 +4,7 @@ disturbance, frames."""
 from __future__ import annotations
 
 import dataclasses
+import itertools
 import math
 
 import numpy as np
@@ -37,9 +38,9 @@ from plant_sim.physics import (
     hover_command,
     validate_command,
 )
-from shared.scenario import DisturbanceSpec, parse_scenario
 from plant_sim.session import PlantSession
 from plant_sim.testing import scenario_text
+from shared.scenario import DisturbanceSpec, parse_scenario
 
 PAPER = load_airframe("paper")
 SMALL = load_airframe("small_quad")
@@ -66,7 +67,7 @@ def test_rk4_global_error_is_fourth_order() -> None:
     # Halving dt divides the global error of RK4 by 2^4 = 16 (to within 10 % here).
     e = [_drag_decay_error(dt) for dt in (0.1, 0.05, 0.025)]
     assert e[0] > 1e-8      # far above rounding
-    for a, b in zip(e, e[1:]):
+    for a, b in itertools.pairwise(e):
         assert 16 * 0.9 < a / b < 16 * 1.1, e
 
 

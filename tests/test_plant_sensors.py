@@ -21,9 +21,9 @@ from design.conventions import (
 )
 from plant_sim.link import encode_set
 from plant_sim.physics import hover_command
-from shared.scenario import parse_scenario
 from plant_sim.session import PlantSession
 from plant_sim.testing import scenario_text
+from shared.scenario import parse_scenario
 
 K = 5.0  # tolerance in sigmas
 
