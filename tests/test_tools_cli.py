@@ -74,3 +74,48 @@ def test_companion_dying_mid_run_fails_cleanly_without_orphans(tmp_path, paper_g
                 pids = [c.pid for c in (run.plant, run.companion) if c is not None]
     assert len(pids) == 2
     assert not any(_alive(p) for p in pids)
+
+
+def test_after_compile_all_nothing_compiles_again(paper_gains_path):
+    """tools.compile leaves every kernel compiled that the engine, the plant session and the
+    companion's start-up (assembler, core) call: afterwards they trigger no numba
+    compilation (numba:compile events)."""
+    import numpy as np
+    from numba.core import event
+
+    from companion.assembly import Assembler
+    from design.gains import load
+    from design.measurements import output_matrix
+    from plant_sim.session import PlantSession
+    from shared.scenario import load_scenario
+    from tools.compile import compile_all
+    from tools.inprocess import CoreFactory, InProcessLoop, assembly_config
+
+    rep = compile_all(paper_gains_path)
+    assert list(rep.stages) == ["import", "calibrate", "plant", "companion", "engine"]
+    assert rep.total_s >= sum(rep.stages.values()) > 0
+
+    compiled = []
+
+    class Recorder(event.Listener):
+        def on_start(self, ev):
+            compiled.append(ev.data["dispatcher"].py_func.__qualname__)
+
+        def on_end(self, ev):
+            pass
+
+    rec = Recorder()
+    event.register("numba:compile", rec)
+    try:
+        sc = load_scenario("paper").with_overrides(duration_s=0.1)
+        gains = load(paper_gains_path)
+        InProcessLoop(sc, gains, CoreFactory(gains)(np.asarray(sc.initial_estimate), True)).run()
+        s = PlantSession(sc, record=False)
+        s.tick()
+        s.apply(s.last_command)
+        x0 = np.asarray(sc.initial_estimate, dtype=float)
+        Assembler(assembly_config(sc), None, output_matrix() @ x0)
+        CoreFactory(gains)(x0, True)
+    finally:
+        event.unregister("numba:compile", rec)
+    assert compiled == []

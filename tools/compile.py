@@ -15,6 +15,8 @@ What it runs, in this order (each stage timed, :class:`CompileReport`):
    the decision's calibration kernels);
 3. ``plant``: two ticks of :class:`plant_sim.session.PlantSession` (the plant process's
    own calls into :mod:`plant_sim.kernels` and :mod:`plant_sim.sensor_kernels`);
+   ``companion``: a :class:`companion.assembly.Assembler` and a core built as the
+   companion builds them at start-up (they compile, or load, their kernels there);
 4. ``engine``: a few ticks of the in-process engine (:mod:`tools.inprocess`), whose
    compiled loop calls ``sensor_step``, ``assemble_step``, ``core_step``,
    ``core_propagate`` and ``plant_tick`` with the argument types the processes use: numba
@@ -108,12 +110,13 @@ def compile_all(gains_path: Path | str | None = None, profile: bool = False) -> 
     """
     rep = CompileReport()
     t_all = time.perf_counter()
-    listener = None
+    listener = registered = None
     if profile:
         from numba.core import event
 
         listener = _CompileTimes()
-        event.register("numba:compile", _listener(listener))
+        registered = _listener(listener)
+        event.register("numba:compile", registered)
 
     def stage(name: str, t0: float) -> float:
         t1 = time.perf_counter()
@@ -146,11 +149,19 @@ def compile_all(gains_path: Path | str | None = None, profile: bool = False) -> 
             session.tick()
             session.apply(session.last_command)
         t = stage("plant", t)
+        from companion.assembly import Assembler
+        from design.measurements import output_matrix
+        from tools.inprocess import assembly_config
+
         x0 = np.asarray(sc.initial_estimate, dtype=float)
+        Assembler(assembly_config(sc), None, output_matrix() @ x0)
+        factory(x0, True)
+        t = stage("companion", t)
         InProcessLoop(sc, gains, factory(x0, True)).run(max_ticks=TICKS)
         stage("engine", t)
     rep.total_s = time.perf_counter() - t_all
     if listener is not None:
+        event.unregister("numba:compile", registered)
         rep.compiles = sorted(listener.done, key=lambda c: -c[1])
     return rep
 
