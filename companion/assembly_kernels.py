@@ -529,13 +529,14 @@ def assembly_memory(config: AssemblyConfig, y_init: np.ndarray,
 
 
 # --------------------------------------------------------------------------- kernels
-#: The per-message helpers are inlined into the entry points (numba IR inlining): a
-#: compiled call per helper passing the whole AssemblyMemory costs microseconds in
-#: reference counting and argument packing.
-_inline = njit(inline="always")
+#: The per-message helpers: compiled functions of their own (cached, each compiled once and
+#: shared by the entry points; numba's IR inlining of them made a cold compile about 1.6
+#: times longer for no measurable gain per call), without reference counting like the
+#: entry points (nothing here allocates or keeps a reference).
+_helper = njit(cache=True, _nrt=False)
 
 
-@_inline
+@njit(inline="always")      # returns a view: inlined (only the caller may own it)
 def _part(arr: np.ndarray, ic: np.ndarray, p: int) -> np.ndarray:
     """The view of part ``p`` (_P_*) in ``arr`` (its layout in ``ic``)."""
     off = ic[_CI_PARTS + 2 * p]
@@ -565,14 +566,14 @@ def _heading(m0: float, m1: float, m2: float, theta: float, phi: float, beta: fl
     return _wrap_pi(beta - math.atan2(level_y, level_x))
 
 
-@_inline
+@_helper
 def _reject(mem: AssemblyMemory, where: int, reason: int, rejected: np.ndarray) -> None:
     """Count one rejection by reason (``rejected``) and by where (``mem.detail``)."""
     rejected[reason] += 1
     mem.detail[where, reason] += 1
 
 
-@_inline
+@_helper
 def _field_ok(mem: AssemblyMemory, row: int, v: float, rejected: np.ndarray) -> bool:
     """Step 6: finite and |v| <= the row's limit, else count non_finite / out_of_range."""
     if not math.isfinite(v):
@@ -584,7 +585,7 @@ def _field_ok(mem: AssemblyMemory, row: int, v: float, rejected: np.ndarray) -> 
     return True
 
 
-@_inline
+@_helper
 def _time_reason(st: np.ndarray, ic: np.ndarray, fc: np.ndarray, kind: int,
                  t_us: int) -> int:
     """Step 5 for an in-range stamp: duplicate / backwards / stale / out_of_range, or -1."""
@@ -603,7 +604,7 @@ def _time_reason(st: np.ndarray, ic: np.ndarray, fc: np.ndarray, kind: int,
     return -1
 
 
-@_inline
+@_helper
 def _open(st: np.ndarray, vw: np.ndarray, key_ms: int, t_us: int) -> None:
     """Start the pending set (state, valid_work)."""
     st[_S_PENDING_MS] = key_ms
@@ -615,7 +616,7 @@ def _open(st: np.ndarray, vw: np.ndarray, key_ms: int, t_us: int) -> None:
         vw[i] = 0
 
 
-@_inline
+@_helper
 def _emit(mem: AssemblyMemory, closed_by: int, out_y: np.ndarray, out_valid: np.ndarray,
           out_i: np.ndarray, n: int) -> int:
     """Close the pending set into output row ``n`` (psi_mag, hold, sensor timeouts);
@@ -678,7 +679,7 @@ def _emit(mem: AssemblyMemory, closed_by: int, out_y: np.ndarray, out_valid: np.
     return n + 1
 
 
-@_inline
+@_helper
 def _take_simple(mem: AssemblyMemory, vals: np.ndarray, base: int, row0: int, n: int,
                  upd: int, rejected: np.ndarray) -> None:
     """Rows row0..row0+n: validate each fresh field, then output channel ``_T_CH`` of row r
@@ -700,7 +701,7 @@ def _take_simple(mem: AssemblyMemory, vals: np.ndarray, base: int, row0: int, n:
             vw[c] = 1
 
 
-@_inline
+@_helper
 def _take_attitude(mem: AssemblyMemory, vals: np.ndarray, base: int, t_us: int,
                    rejected: np.ndarray) -> None:
     """ATTITUDE: roll -> phi, pitch -> theta, yaw -> psi; the set's (and last) attitude."""
@@ -728,7 +729,7 @@ def _take_attitude(mem: AssemblyMemory, vals: np.ndarray, base: int, t_us: int,
         mem.fstate[_F_ATT_PHI] = phi
 
 
-@_inline
+@_helper
 def _take_mag_baro(mem: AssemblyMemory, vals: np.ndarray, base: int, upd: int,
                    rejected: np.ndarray) -> None:
     """HIGHRES_IMU after the gyro: the FLU mag vector (kept for the emit, where the set's
@@ -769,7 +770,7 @@ def _take_mag_baro(mem: AssemblyMemory, vals: np.ndarray, base: int, upd: int,
         _part(mem.state, ic, _P_COUNTS)[_N_NOT_UPDATED] += 1
 
 
-@_inline
+@_helper
 def _message_reason(mem: AssemblyMemory, kind: int, sysid: int, compid: int,
                     version: int) -> int:
     """Steps 1-4 (module docstring): the reason a message is rejected for, or -1."""
@@ -787,7 +788,7 @@ def _message_reason(mem: AssemblyMemory, kind: int, sysid: int, compid: int,
     return -1
 
 
-@_inline
+@_helper
 def _ingest_message(mem: AssemblyMemory, kind: int, sysid: int, compid: int, version: int,
                     vals: np.ndarray, base: int, out_y: np.ndarray, out_valid: np.ndarray,
                     out_i: np.ndarray, n: int, rejected: np.ndarray) -> int:
@@ -928,7 +929,7 @@ def reset_time_base(mem: AssemblyMemory) -> None:
         vw[i] = 0
 
 
-@_inline
+@_helper
 def _packs(rec: np.ndarray, start: int, n: int, pack_pos: np.ndarray, wire: np.ndarray) -> bool:
     """struct's float32 packing of rec[start:start+n]: False if one overflows (message
     dropped), else the decoded float64 values are written to their payload positions."""
