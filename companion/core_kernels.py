@@ -89,7 +89,7 @@ _TWO_PI = 2.0 * math.pi
 _no_refcount = njit(cache=True, _nrt=False)
 
 # ``CoreMemory.ints`` slots (int64 scalars).  Owner-module constants that the compiled code
-# needs (decision flags, rows, kernels' header slots) are copied in here by core_memory,
+# needs (decision flags, rows, kernels' header slots) are copied in here by build_memory,
 # not read as globals, for the cache reason above.
 (I_BANK_INIT, I_HAS_X0, I_PEAK, I_CONVERGED, I_FIRED_MASK, I_PATTERN_MASK, I_STABLE,
  I_SHRINKING, I_FDI_STATE, I_FDI_SENSOR, I_SETTLED, I_N_INVALID, I_LINK_LOST, I_DEC_FLAGS,
@@ -118,7 +118,7 @@ _N_CMD = 10
 class CoreMemory(NamedTuple):
     """Everything :func:`core_step` / :func:`core_propagate` read and write (numpy arrays).
 
-    Built by :func:`core_memory`; C-contiguous float64 / int64 / bool.  One argument in
+    Built by :func:`build_memory`; C-contiguous float64 / int64 / bool.  One argument in
     numba (a heterogeneous tuple).  Scalars live in ``ints`` / ``fs`` at the ``I_*`` /
     ``F_*`` slots of this module (e.g. ``mem.ints[I_LINK_LOST] = 1`` is
     ``Core.set_link_lost(True)``, ``mem.ints[I_WIRE_CLAMPED]`` counts the wire clamps).
@@ -754,14 +754,6 @@ def core_propagate(mem: CoreMemory) -> None:
 
 
 # =========================================================================== Python side
-def _invalid_mask(invalid_sensors) -> int:
-    """Bit mask over SENSOR_CODES of the named sensors."""
-    mask = 0
-    for s in invalid_sensors:
-        mask |= 1 << SENSOR_CODES.index(s)
-    return mask
-
-
 def feed_decision(mem: CoreMemory, t_s: float, residuals: np.ndarray, norms: np.ndarray,
                   invalid_mask: int = 0) -> tuple[int, int]:
     """:func:`decide` on given GOS residuals (a scripted stream, calibration, tests).
