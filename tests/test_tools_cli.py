@@ -66,7 +66,8 @@ def test_companion_dying_mid_run_fails_cleanly_without_orphans(tmp_path, paper_g
     cfg = sitl.SitlConfig(scenario="paper", run_dir=tmp_path / "r", gains=paper_gains_path,
                           progress=False, figures=False,
                           companion_args=["--max-duration-s", "4"])
-    with pytest.raises(sitl.SitlError, match="companion exited"):
+    with pytest.raises(sitl.SitlError, match=r"the companion died \(exit code 0\).*"
+                                             r"the plant then ended \(exit code 3\)"):
         with sitl.SitlRun(cfg) as run:
             try:
                 run.run()
@@ -74,6 +75,9 @@ def test_companion_dying_mid_run_fails_cleanly_without_orphans(tmp_path, paper_g
                 pids = [c.pid for c in (run.plant, run.companion) if c is not None]
     assert len(pids) == 2
     assert not any(_alive(p) for p in pids)
+    # the plant ended on its own command timeout and wrote its logs
+    assert (tmp_path / "r" / "truth.csv").stat().st_size > 0
+    assert (tmp_path / "r" / "run_meta.json").stat().st_size > 0
 
 
 def test_after_compile_all_nothing_compiles_again(paper_gains_path):
