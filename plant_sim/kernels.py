@@ -6,9 +6,9 @@ Python calls; compiled, it costs a few microseconds.  Everything here is a *tran
 * :func:`dynamics_into` is :func:`design.vehicle.dynamics` (paper eq. 3), the one source of
   truth, written with the airframe constants folded exactly as
   :func:`design.vehicle.dynamics_list_fn` folds them and every expression in the same
-  evaluation order, so the results are bit-identical to both (``tests/test_plant_kernels.py``
-  checks it on random states for every built-in airframe; any change to the model must be
-  made in ``design/vehicle.py`` first, then here).
+  evaluation order (``tests/test_plant_kernels.py`` holds them together to 1e-12 relative
+  on random states for every built-in airframe; any change to the model must be made in
+  ``design/vehicle.py`` first, then here).
 * :func:`plant_steps` is the plant's one RK4 (motor lag solved exactly at the stage times,
   ``R d`` held over each physics step) for one or more steps; :class:`plant_sim.physics.Plant`
   and the compiled engine (``tools/loop_kernel.py``) both call it.
