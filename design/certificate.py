@@ -164,7 +164,6 @@ def certify_observer(g: Gains, o: ObserverGains, *, margin: float = DEFAULT_MARG
         order = [c["name"] for c in g.channels if c["name"] in o.channels]
         noise_std = noise_std[[order.index(c) for c in o.channels]]
     Sv = o.noise_input_weight * np.diag(noise_std)
-    IC = np.eye(p) - Cs @ T2
     gam2 = o.gamma ** 2
     worst = -np.inf
     worst_rel = -np.inf
