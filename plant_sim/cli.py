@@ -9,7 +9,6 @@ signing key, then open the sockets, then create the log directory, then run.  Ex
 from __future__ import annotations
 
 import argparse
-import json
 import logging
 import signal
 import sys
@@ -142,7 +141,7 @@ def main(argv: Sequence[str] | None = None) -> int:
               f"{len(scenario.faults)} faults)")
         return EXIT_OK
 
-    from plant_sim.logs import TlogWriter
+    from plant_sim.logs import TlogWriter, write_json_atomic
     from plant_sim.session import PlantSession
 
     # ---- sockets
@@ -176,11 +175,35 @@ def main(argv: Sequence[str] | None = None) -> int:
     signal.signal(signal.SIGTERM, on_signal)
 
     session = PlantSession(scenario, record=log_dir is not None)
+    wall0 = time.monotonic()
+
+    def link_stats(code: int | None) -> dict:
+        """link_stats.json: the counters, ticks, wall times (``code`` None: a partial one)."""
+        now = time.monotonic()
+        loop = now - link.t_first_tick if link.t_first_tick is not None else 0.0
+        ticks, stats = session.k, linkmod.stats_dict(link)
+        return {**stats, "ticks_done": ticks, "wall_time_s": round(now - wall0, 3),
+                "loop_time_s": round(loop, 3),
+                "plant_busy_us_per_tick": round((loop - stats["wait_s"]) / ticks * 1e6, 1)
+                if ticks and args.mode == "lockstep" else None,
+                "ticks_per_s": round(ticks / loop, 1) if loop > 0 else None,
+                "exit_code": code, **({"partial": True} if code is None else {})}
+
+    if log_dir is not None:
+        # Nothing lost on a SIGKILL: truth.csv in blocks of 0.1 s sim, run_meta.json and
+        # link_stats.json rewritten (atomically) every second of sim time, the tlog
+        # flushed with each truth block.
+        def every_second(_rows: int) -> None:
+            write_json_atomic(log_dir / "link_stats.json", link_stats(None))
+
+        session.stream_logs(log_dir, {"mode": args.mode}, on_second=every_second)
+        if link.tlog is not None:
+            session.recorder.on_flush.append(lambda _rows: link.tlog.flush())
+        every_second(0)
     log.info("scenario %s (%s): %.3f s, %d ticks, %s mode, MAVLink %s%s", scenario.name,
              scenario.source, scenario.duration_s, scenario.n_ticks, args.mode, args.mavlink,
              ", signed" if key else "")
     code = EXIT_OK
-    wall0 = time.monotonic()
     try:
         if args.mode == "lockstep":
             linkmod.run_lockstep(session, link, args.command_timeout_s, args.peer_timeout_s, stop)
@@ -203,23 +226,14 @@ def main(argv: Sequence[str] | None = None) -> int:
         log.error("%s", exc)
         code = EXIT_NO_PEER
     finally:
-        now = time.monotonic()
-        wall = now - wall0
-        loop = now - link.t_first_tick if link.t_first_tick is not None else 0.0
-        ticks = session.k
-        stats = linkmod.stats_dict(link)
+        final = link_stats(code)
+        loop, ticks, stats = final["loop_time_s"], final["ticks_done"], final
         link.close()
         if link.tlog is not None:
             link.tlog.close()
         if log_dir is not None:
             session.write_logs(log_dir, {"mode": args.mode})
-            (log_dir / "link_stats.json").write_text(json.dumps({
-                **stats, "ticks_done": ticks, "wall_time_s": round(wall, 3),
-                "loop_time_s": round(loop, 3),
-                "plant_busy_us_per_tick": round((loop - stats["wait_s"]) / ticks * 1e6, 1)
-                if ticks and args.mode == "lockstep" else None,
-                "ticks_per_s": round(ticks / loop, 1) if loop > 0 else None,
-                "exit_code": code}, indent=2, sort_keys=True) + "\n")
+            write_json_atomic(log_dir / "link_stats.json", final)
         log.info("%d/%d ticks in %.2f s from tick 0 (%.0f ticks/s, %.1fx real time); rx bad %d, "
                  "bad signature %d, unknown %d, invalid commands %d%s", ticks, scenario.n_ticks,
                  loop, ticks / loop if loop > 0 else 0.0,

@@ -17,12 +17,24 @@ wall clock, so the same scenario and seed in lockstep give byte-identical files.
   :mod:`shared.channels`; NaN if not sent or dropped), then ``meas_pressure_alt_m``.
 * ``ideal_<channel>`` -- the same channel without noise, bias or fault.
 * ``fault_<n>_active`` -- 1 inside the window of scenario fault n (1-based, file order).
+
+Streaming (:meth:`TruthRecorder.open_stream`, what ``python -m plant_sim`` does): the
+header is written at once and complete rows (state *and* the command that answered the
+tick) are appended in blocks of :attr:`TruthRecorder.flush_ticks` ticks (0.1 s of sim time)
+and flushed to the OS, so a process killed with SIGKILL leaves a file complete up to its
+last block (at most 0.1 s of sim time lost, never a torn row: a block is one ``write``).
+:meth:`TruthRecorder.close_stream` appends the rest (the last, possibly unanswered, tick
+included) -- the same bytes as :meth:`TruthRecorder.write_csv` of the whole table.  The
+table stays in memory either way (``data``).
 """
 
 from __future__ import annotations
 
+import io
+import json
+import os
 import struct
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any, BinaryIO
 
@@ -61,7 +73,8 @@ def truth_columns(scenario: Scenario) -> list[str]:
 
 
 class TruthRecorder:
-    """Preallocated ground-truth table (one row per tick), written once at the end.
+    """Preallocated ground-truth table (one row per tick), written at the end
+    (:meth:`write_csv`) or as the run goes (:meth:`open_stream`, module docstring).
 
     ``record_tick`` / ``record_command`` only queue their arguments; the row values are
     written by :meth:`catch_up` -- which the lockstep loop calls once the tick's datagram
@@ -75,8 +88,19 @@ class TruthRecorder:
     #: :meth:`catch_up` keep a short queue, at most this many ticks of references)
     MAX_QUEUED = 64
 
+    #: sim time between two flushes of a streamed truth.csv (s)
+    FLUSH_EVERY_S = 0.1
+
     def __init__(self, scenario: Scenario) -> None:
         self.columns = truth_columns(scenario)
+        #: ticks per block of a streamed truth.csv (:data:`FLUSH_EVERY_S` of sim time)
+        self.flush_ticks = max(1, int(self.FLUSH_EVERY_S * 1e6 // scenario.rates.tick_us))
+        self._max_queued = self.MAX_QUEUED
+        self._fh: io.TextIOBase | None = None
+        self._flushed = 0          # rows written to the stream
+        self._complete = 0         # rows whose command is recorded too
+        #: called after each block is written, with the rows written so far
+        self.on_flush: list[Callable[[int], None]] = []
         n = scenario.n_ticks
         self._data = np.full((n, len(self.columns)), np.nan)
         self._rows = 0
@@ -108,7 +132,7 @@ class TruthRecorder:
                     sset: SensorSet) -> None:
         """Row k: state, motors and what was sent at t_k (queued, see the class docstring)."""
         self._queue.append((self._write_tick, (k, t_us, x, thrust, U, sset)))
-        if len(self._queue) >= self.MAX_QUEUED:
+        if len(self._queue) >= self._max_queued:
             self.catch_up()
 
     def record_command(self, cmd: Sequence[float], thrust_cmd: np.ndarray, source: int,
@@ -116,7 +140,7 @@ class TruthRecorder:
         """Command applied over the tick last recorded, and the disturbance at its start."""
         self._queue.append((self._write_command,
                             (cmd, thrust_cmd, source, None if d is None else np.array(d))))
-        if len(self._queue) >= self.MAX_QUEUED:
+        if len(self._queue) >= self._max_queued:
             self.catch_up()
 
     def catch_up(self) -> None:
@@ -158,18 +182,90 @@ class TruthRecorder:
         row[c + 8] = source
         if d is not None:
             row[self._c_d:self._c_cmd] = d
+        self._complete = self._k + 1
+        if self._fh is not None and self._complete - self._flushed >= self.flush_ticks:
+            self._write_block(self._complete)
 
-    def write_csv(self, path: str | Path) -> None:
-        """Write the rows recorded so far (deterministic formatting: %.10g, integers as such)."""
-        fmt = ["%d" if j in self._int_cols else "%.10g" for j in range(len(self.columns))]
-        data = self.data[:self.rows].copy()     # (both catch up first)
+    # ------------------------------------------------------------------ CSV
+    def _fmt(self) -> list[str]:
+        return ["%d" if j in self._int_cols else "%.10g" for j in range(len(self.columns))]
+
+    def _rows_text(self, lo: int, hi: int) -> str:
+        """Rows [lo, hi) formatted as in truth.csv (deterministic: %.10g, integers as such)."""
+        data = self._data[lo:hi].copy()
         # An unanswered last tick leaves NaN in cmd_source; -1 keeps the column integer.
         cs = self._c_cmd + 8
         data[np.isnan(data[:, cs]), cs] = -1
+        buf = io.StringIO()
+        if len(data):
+            np.savetxt(buf, data, fmt=self._fmt(), delimiter=",")
+        return buf.getvalue()
+
+    def write_csv(self, path: str | Path) -> None:
+        """Write the rows recorded so far (deterministic formatting: %.10g, integers as such)."""
+        n = self.rows                            # (catches up first)
         with open(path, "w", newline="\n") as fh:
             fh.write(",".join(self.columns) + "\n")
-            if len(data):
-                np.savetxt(fh, data, fmt=fmt, delimiter=",")
+            fh.write(self._rows_text(0, n))
+
+    @property
+    def streaming(self) -> bool:
+        """True between :meth:`open_stream` and :meth:`close_stream`."""
+        return self._fh is not None
+
+    @property
+    def stream_path(self) -> Path | None:
+        return Path(self._fh.name) if self._fh is not None else None
+
+    def open_stream(self, path: str | Path) -> None:
+        """Write truth.csv as the run goes (see the module docstring): header now, rows
+        recorded so far and then every :attr:`flush_ticks` complete ticks."""
+        if self._fh is not None:
+            raise RuntimeError(f"already streaming to {self._fh.name}")
+        self._fh = open(path, "w", newline="\n")  # noqa: SIM115 - open for the run
+        self._fh.write(",".join(self.columns) + "\n")
+        self._fh.flush()
+        self._flushed = 0
+        # Catch up at least once per block even if nobody calls catch_up (real time):
+        # two queued records per tick.
+        self._max_queued = min(self.MAX_QUEUED, 2 * self.flush_ticks)
+        self.catch_up()
+        if self._complete > 0:
+            self._write_block(self._complete)
+
+    def _write_block(self, hi: int) -> None:
+        """Append rows [flushed, hi) in one write and hand them to the OS."""
+        fh = self._fh
+        fh.write(self._rows_text(self._flushed, hi))
+        fh.flush()
+        self._flushed = hi
+        for hook in self.on_flush:
+            hook(hi)
+
+    def close_stream(self) -> Path | None:
+        """Append every row not yet written (the last tick even if unanswered) and close;
+        the file then holds the same bytes as :meth:`write_csv`.  Returns its path."""
+        if self._fh is None:
+            return None
+        n = self.rows
+        path = Path(self._fh.name)
+        if n > self._flushed:
+            self._fh.write(self._rows_text(self._flushed, n))
+            self._flushed = n
+        self._fh.close()
+        self._fh = None
+        self._max_queued = self.MAX_QUEUED
+        return path
+
+
+def write_json_atomic(path: str | Path, obj: Any) -> Path:
+    """Write ``obj`` as JSON (indent 2, sorted keys) to ``path`` through a temporary file and
+    a rename: a reader -- or a SIGKILL -- never sees half a file."""
+    path = Path(path)
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_text(json.dumps(obj, indent=2, sort_keys=True) + "\n")
+    os.replace(tmp, path)
+    return path
 
 
 def run_meta(scenario: Scenario, ticks_done: int, extra: dict[str, Any] | None = None) -> dict[str, Any]:
@@ -215,6 +311,11 @@ class TlogWriter:
             self._fh.write(self._HDR.pack(t_us))
             self._fh.write(packet)
             self.records += 1
+
+    def flush(self) -> None:
+        """Hand what is buffered to the OS (a SIGKILL then loses nothing written before)."""
+        if self._fh is not None:
+            self._fh.flush()
 
     def close(self) -> None:
         if self._fh is not None:

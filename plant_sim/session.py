@@ -9,20 +9,24 @@ Monte Carlo study or a test can drive directly::
         s.apply(my_controller(sset))     # command for [t_k, t_k+1), integrates to t_k+1
     s.write_logs("runs/x")               # truth.csv + run_meta.json
 
+``s.stream_logs("runs/x")`` before the first tick writes them as the run goes instead
+(``python -m plant_sim`` does): truth.csv in blocks of 0.1 s of sim time, a partial
+run_meta.json (``"partial": true``) every second of sim time, both complete up to their last
+write if the process is killed; :meth:`PlantSession.write_logs` then completes them.
+
 Random streams: one SeedSequence(scenario.seed) is split into disturbance, sensor noise and
 faults, so that the same seed gives the same disturbance and noise with or without faults.
 """
 
 from __future__ import annotations
 
-import json
 from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from plant_sim.logs import TruthRecorder, run_meta
+from plant_sim.logs import TruthRecorder, run_meta, write_json_atomic
 from plant_sim.physics import (
     DisturbanceGenerator,
     Plant,
@@ -139,13 +143,49 @@ class PlantSession:
         """run_meta.json content (deterministic for a given scenario and seed)."""
         return run_meta(self.scenario, self.k, extra)
 
-    def write_logs(self, log_dir: str | Path, extra_meta: dict[str, Any] | None = None) -> Path:
-        """Write truth.csv and run_meta.json into ``log_dir`` (created if needed)."""
+    #: sim time between two partial run_meta.json of a streamed run (s)
+    META_EVERY_S = 1.0
+
+    def stream_logs(self, log_dir: str | Path, extra_meta: dict[str, Any] | None = None,
+                    on_second: Callable[[int], None] | None = None) -> Path:
+        """Write truth.csv as the run goes and a partial run_meta.json now and every
+        :data:`META_EVERY_S` of sim time (see the module docstring); ``on_second(ticks)``
+        is called at the same moments (the MAVLink shell rewrites link_stats.json)."""
         if self.recorder is None:
             raise RuntimeError("this session does not record (record=False)")
         out = Path(log_dir)
         out.mkdir(parents=True, exist_ok=True)
-        self.recorder.write_csv(out / "truth.csv")
-        (out / "run_meta.json").write_text(json.dumps(self.meta(extra_meta), indent=2,
-                                                      sort_keys=True) + "\n")
+        rec = self.recorder
+        rec.open_stream(out / "truth.csv")
+        every = max(1, round(self.META_EVERY_S * 1e6 / self.tick_us))
+        next_at = [every]
+
+        def partial(rows: int) -> None:
+            if rows >= next_at[0]:
+                next_at[0] = (rows // every + 1) * every
+                write_json_atomic(out / "run_meta.json", self.meta({**(extra_meta or {}),
+                                                                    "partial": True}))
+                if on_second is not None:
+                    on_second(rows)
+
+        write_json_atomic(out / "run_meta.json", self.meta({**(extra_meta or {}),
+                                                            "partial": True}))
+        rec.on_flush.append(partial)
+        return out
+
+    def write_logs(self, log_dir: str | Path, extra_meta: dict[str, Any] | None = None) -> Path:
+        """Write truth.csv and run_meta.json into ``log_dir`` (created if needed); a
+        streamed truth.csv (:meth:`stream_logs`) is completed and closed."""
+        if self.recorder is None:
+            raise RuntimeError("this session does not record (record=False)")
+        out = Path(log_dir)
+        out.mkdir(parents=True, exist_ok=True)
+        rec = self.recorder
+        streamed = rec.stream_path
+        if streamed is not None and streamed.resolve() == (out / "truth.csv").resolve():
+            rec.on_flush.clear()
+            rec.close_stream()
+        else:
+            rec.write_csv(out / "truth.csv")
+        write_json_atomic(out / "run_meta.json", self.meta(extra_meta))
         return out
