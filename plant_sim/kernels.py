@@ -70,7 +70,9 @@ P_LAG = 18                      # 1.0 if tau > 0 (the motors lag), else 0.0
 P_TMAX, P_TMIN = 19, 20         # thrust per motor, N
 P_SAT = 21                      # 1.0 if the airframe saturates the motors, else 0.0
 P_MIX = 22                      # mixer matrix M (4x4, row-major): U = M F
-N_PLANT_PARAMS = 38
+P_GROUND_ON = 38                # 1.0 if there is a ground plane (else never read)
+P_GROUND = 39                   # ground height, ENU z (m)
+N_PLANT_PARAMS = 40
 
 #: Plant state vector (:class:`plant_sim.physics.Plant` keeps one and views into it).
 S_X = 0                         # x (12), STATE_NAMES order, SI, ENU/FLU
@@ -81,7 +83,11 @@ S_UC = 24                       # U = M F_cmd (4)
 S_SETTLED = 28                  # 1.0: U0 == Uc exactly, the stage inputs are Uc (no lag left)
 S_T = 29                        # plant time (s), accumulated dt by dt
 S_UNOW = 30                     # U = M F of the current thrusts (4), after plant_tick
-N_PLANT_STATE = 34
+S_CONTACT = 34                  # 1.0 while the vehicle is on the ground (ground plane)
+S_TOUCHDOWNS = 35               # ground contacts begun (count, as a float)
+N_PLANT_STATE = 36
+#: Height above the ground (m) at which a contact ends (hysteresis of the touchdown count).
+GROUND_CLEAR_M = 0.01
 
 #: plant_tick's integer controls (int64 vector).
 C_HAS_DIST, C_EVERY, C_STEP0, C_NEXT_ROW, C_N_STEPS = 0, 1, 2, 3, 4
@@ -97,8 +103,12 @@ N_IDEAL = 23                             # raw channels (shared.channels.RAW_NAM
 _NAN = math.nan
 
 
-def plant_params(af: Airframe, dt_s: float, mixer: np.ndarray | None = None) -> np.ndarray:
+def plant_params(af: Airframe, dt_s: float, mixer: np.ndarray | None = None,
+                 ground_z_m: float | None = None) -> np.ndarray:
     """Constants of :func:`plant_steps` for airframe ``af`` and physics step ``dt_s`` (s).
+
+    ``ground_z_m``: height (ENU z, m) of a ground plane (:func:`ground_contact`), or None
+    for none.
 
     The dynamics constants are folded with the same Python expressions as
     :func:`design.vehicle.dynamics_list_fn` (so ``kx / m`` is the same double there and here).
@@ -123,6 +133,8 @@ def plant_params(af: Airframe, dt_s: float, mixer: np.ndarray | None = None) -> 
     p[P_SAT] = 0.0 if af.ignore_saturation else 1.0
     if mixer is not None:
         p[P_MIX:P_MIX + 16] = np.asarray(mixer, dtype=float).reshape(16)
+    if ground_z_m is not None:
+        p[P_GROUND_ON], p[P_GROUND] = 1.0, float(ground_z_m)
     return p
 
 
@@ -271,6 +283,37 @@ def command_into(st: np.ndarray, prm: np.ndarray, c0: float, c1: float, c2: floa
 
 
 @njit(cache=True)
+def ground_contact(st: np.ndarray, prm: np.ndarray) -> None:  # pragma: no cover (compiled)
+    """The ground plane, after each physics step: touchdown and rest, no sinking.
+
+    When the step ends at or below the ground (``z <= prm[P_GROUND]``, ENU z up): ``z`` is
+    set to the ground, a downward ``w`` to 0, and the vehicle rests (legs and friction:
+    ``u = v = 0``, ``p = q = r = 0``; the angles are kept).  Nothing bounces (no
+    restitution).  A contact that begins counts one touchdown (``st[S_TOUCHDOWNS]``);
+    ``st[S_CONTACT]`` is 1.0 while it lasts; it clears when a step ends more than
+    :data:`GROUND_CLEAR_M` above the ground (lift-off: a hop of a millimetre in the
+    tick of a touchdown is not a second touchdown).  Never called without a ground plane
+    (``P_GROUND_ON``), and a step that ends above the ground changes nothing else: flights
+    that never reach the ground are bit-identical with or without one.
+    """
+    zg = prm[P_GROUND]
+    if st[S_X + 2] <= zg:
+        if st[S_CONTACT] == 0.0:
+            st[S_CONTACT] = 1.0
+            st[S_TOUCHDOWNS] = st[S_TOUCHDOWNS] + 1.0
+        st[S_X + 2] = zg
+        if st[S_X + 8] < 0.0:
+            st[S_X + 8] = 0.0
+        st[S_X + 6] = 0.0
+        st[S_X + 7] = 0.0
+        st[S_X + 9] = 0.0
+        st[S_X + 10] = 0.0
+        st[S_X + 11] = 0.0
+    elif st[S_CONTACT] != 0.0 and st[S_X + 2] > zg + GROUND_CLEAR_M:
+        st[S_CONTACT] = 0.0
+
+
+@njit(cache=True)
 def _rk4_step(st: np.ndarray, prm: np.ndarray, d: np.ndarray, has_dist: bool,
               w: np.ndarray) -> None:  # pragma: no cover (compiled)
     """One classical RK4 step of ``st`` over ``dt = prm[P_DT]`` (s).
@@ -283,7 +326,8 @@ def _rk4_step(st: np.ndarray, prm: np.ndarray, d: np.ndarray, has_dist: bool,
     lag).  Then ``F`` and ``U_0`` advance by ``exp(-dt / tau)`` and ``t`` by ``dt``.
 
     ``w`` is scratch (8, 12): rows 0-3 k1..k4, row 4 the stage state, rows 5-7 the stage
-    inputs at offsets 0, dt/2, dt.
+    inputs at offsets 0, dt/2, dt.  With a ground plane (``prm[P_GROUND_ON]``),
+    :func:`ground_contact` ends the step.
     """
     dt = prm[P_DT]
     h = 0.5 * dt
@@ -333,6 +377,8 @@ def _rk4_step(st: np.ndarray, prm: np.ndarray, d: np.ndarray, has_dist: bool,
             st[S_F + i] = st[S_FC + i]
             st[S_U0 + i] = st[S_UC + i]
         st[S_SETTLED] = 1.0
+    if prm[P_GROUND_ON] != 0.0:
+        ground_contact(st, prm)
     st[S_T] = st[S_T] + dt
 
 

@@ -16,9 +16,10 @@ Lockstep (:func:`run_lockstep`): after the first peer HEARTBEAT, set k is sent, 
 waits for the command with ``time_usec == t_k`` (timeout: :class:`LockstepTimeoutError`),
 integrates [t_k, t_k+1) and sends set k+1.  Real time (:func:`run_realtime`): ticks follow
 the wall clock (times ``speed``), the last command is held, and after
-``command_loss_timeout_s`` without a valid command a failsafe runs: equal motor thrusts at
-hover for ``failsafe_hold_s``, then 90 % of hover (a slow sink) for
-``failsafe_descend_s``, then motors cut to their minimum; a valid command ends it.
+``command_loss_timeout_s`` without a valid command the plant's own failsafe flies
+(:mod:`plant_sim.failsafe`, :class:`FailsafeConfig`): a closed-loop attitude and altitude
+hold, then a controlled descent to the ground plane, then motors at their minimum once
+landed; the next valid command ends it and is applied as it comes.
 
 Signing (optional): the key file holds 32 raw bytes, or 64 hex digits, or a passphrase
 (text, stripped) hashed with SHA-256 -- the same derivation as MAVProxy's
@@ -36,7 +37,7 @@ import struct
 import threading
 import time
 from dataclasses import asdict, dataclass
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 os.environ.setdefault("MAVLINK20", "1")  # before mavutil is imported: MAVLink 2 framing
 
@@ -47,7 +48,7 @@ from shared import mavlink_wire as _wire
 from shared.mavlink_signing import configure_signing, load_signing_key  # noqa: F401
 from plant_sim.errors import CommandError, LockstepTimeoutError, PeerTimeoutError
 from plant_sim.logs import TlogWriter
-from plant_sim.physics import hover_command, validate_command
+from plant_sim.physics import validate_command
 from plant_sim.sensors import SensorSet
 from plant_sim.session import (
     CMD_FAILSAFE_CUT,
@@ -57,6 +58,9 @@ from plant_sim.session import (
     CMD_HELD,
     PlantSession,
 )
+
+if TYPE_CHECKING:
+    from plant_sim.failsafe import Failsafe
 
 log = logging.getLogger("plant_sim.link")
 
@@ -110,6 +114,7 @@ class LinkStats:
     rx_other: int = 0
     rx_socket_errors: int = 0
     failsafe_ticks: int = 0
+    touchdowns: int = 0          # ground contacts begun (real time: plant_sim.failsafe)
     overruns: int = 0
     wait_s: float = 0.0          # wall time spent waiting for the peer's commands (lockstep)
 
@@ -544,25 +549,49 @@ def run_lockstep(session: PlantSession, link: MavlinkLink, command_timeout_s: fl
 
 @dataclass(frozen=True)
 class FailsafeConfig:
-    """Real-time command-loss failsafe (wall-clock seconds since the last valid command)."""
+    """Real-time command-loss failsafe (:mod:`plant_sim.failsafe` flies it).
+
+    After ``command_loss_timeout_s`` (wall clock) without a valid command: closed-loop
+    attitude and altitude hold for ``hold_s``, then a descent at ``descend_rate_m_s``
+    slowing to ``land_rate_m_s`` over the last ``slow_height_m`` above the ground, then the
+    motors at their minimum from touchdown on (or after ``descend_s`` of descent, a last
+    resort when there is no ground to land on).  Seconds, m, m/s.
+    """
 
     command_loss_timeout_s: float = 0.5
     hold_s: float = 2.0
-    descend_s: float = 5.0
-    descend_fraction_of_hover: float = 0.9
+    descend_s: float = 60.0
+    descend_rate_m_s: float = 0.7     # PX4's MPC_LAND_SPEED default
+    land_rate_m_s: float = 0.3
+    slow_height_m: float = 1.0
+
+    def controller(self, session: PlantSession) -> Failsafe:
+        """The failsafe controller of ``session``'s airframe and ground plane."""
+        # Imported here, not with this module: numba loads with the plant's kernels, after
+        # the socket is open (plant_sim.physics says why).
+        from plant_sim.failsafe import Failsafe, failsafe_params
+        p = session.plant
+        return Failsafe(failsafe_params(session.scenario.airframe, self.hold_s, self.descend_s,
+                                        self.descend_rate_m_s, self.land_rate_m_s,
+                                        self.slow_height_m, p.ground_z_m))
 
 
-def failsafe_command(age_s: float, cfg: FailsafeConfig, hover: tuple[float, ...]
+#: cmd_source of each plant_sim.failsafe phase (PHASE_HOLD, PHASE_DESCEND, PHASE_LANDED).
+_FS_SOURCE = (CMD_FAILSAFE_HOLD, CMD_FAILSAFE_DESCEND, CMD_FAILSAFE_CUT)
+
+
+def failsafe_command(age_s: float, cfg: FailsafeConfig, fs: Failsafe, session: PlantSession
                      ) -> tuple[tuple[float, ...] | None, int]:
-    """(command, cmd_source) for a command ``age_s`` old: None = keep the last command."""
+    """(command, cmd_source) for a command ``age_s`` old: None = keep the last command.
+
+    Past the loss timeout, :meth:`Failsafe.step` on the plant's true state at this tick
+    (hold / descend / landed -> ``cmd_source`` failsafe_hold / failsafe_descend /
+    failsafe_cut).
+    """
     if age_s <= cfg.command_loss_timeout_s:
         return None, CMD_HELD
-    t = age_s - cfg.command_loss_timeout_s
-    if t <= cfg.hold_s:
-        return tuple(hover), CMD_FAILSAFE_HOLD
-    if t <= cfg.hold_s + cfg.descend_s:
-        return tuple(c * cfg.descend_fraction_of_hover for c in hover), CMD_FAILSAFE_DESCEND
-    return (0.0, 0.0, 0.0, 0.0), CMD_FAILSAFE_CUT
+    cmd, phase = fs.step_plant(session.plant, age_s - cfg.command_loss_timeout_s)
+    return cmd, _FS_SOURCE[phase]
 
 
 def run_realtime(session: PlantSession, link: MavlinkLink, speed: float, peer_timeout_s: float,
@@ -572,11 +601,14 @@ def run_realtime(session: PlantSession, link: MavlinkLink, speed: float, peer_ti
     hb_every = session.scenario.rates.period_ticks("heartbeat")
     gcs_every = link.gcs_every(session.scenario.rates.control)
     period = session.tick_us * 1e-6 / speed
-    hover = hover_command(session.scenario.airframe)
+    if session.plant.ground_z_m is None:
+        session.plant.set_ground(session.scenario.ground_z_m)
+    fs = failsafe.controller(session)
     stats = link.stats
     t0 = link.t_first_tick = time.monotonic()
     last_cmd_wall = t0          # the initial hover command counts as the first one
     in_failsafe = False
+    prev_source = CMD_HELD
     start_k = session.k
     while not session.done and not stop.is_set():
         k, t_us = session.k, session.t_us
@@ -604,16 +636,24 @@ def run_realtime(session: PlantSession, link: MavlinkLink, speed: float, peer_ti
             if in_failsafe:
                 log.warning("t = %.3f s: commands are back, failsafe ends", t_us * 1e-6)
                 in_failsafe = False
+                fs.end()
             session.apply(fresh, CMD_FRESH)
             continue
-        cmd, source = failsafe_command(time.monotonic() - last_cmd_wall, failsafe, hover)
+        cmd, source = failsafe_command(time.monotonic() - last_cmd_wall, failsafe, fs, session)
         if cmd is not None:
             if not in_failsafe:
-                log.warning("t = %.3f s: no valid command for %.2f s, failsafe (hold hover, "
-                            "then descend, then cut)", t_us * 1e-6, failsafe.command_loss_timeout_s)
+                log.warning("t = %.3f s: no valid command for %.2f s, failsafe (attitude and "
+                            "altitude hold, then descent to the ground at z = %.2f m, then "
+                            "motors at minimum)", t_us * 1e-6,
+                            failsafe.command_loss_timeout_s, session.plant.ground_z_m)
                 in_failsafe = True
             stats.failsafe_ticks += 1
+            if source == CMD_FAILSAFE_CUT and prev_source != CMD_FAILSAFE_CUT:
+                log.warning("t = %.3f s: failsafe: %s, motors at minimum", t_us * 1e-6,
+                            "landed" if session.plant.on_ground else "descent time over")
+        prev_source = source
         session.apply(cmd, source)
+        stats.touchdowns = session.plant.touchdowns
 
 
 def stats_dict(link: MavlinkLink) -> dict[str, Any]:

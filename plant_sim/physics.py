@@ -85,12 +85,17 @@ class Plant:
     x0 : initial state (12,), :data:`design.conventions.STATE_NAMES` order, SI, ENU/FLU.
     dt_s : physics step (s).
     motor_thrust0_N : initial motor thrusts (4,) (N); default: hover (the lag starts settled).
+    ground_z_m : height (ENU z, m) of a flat ground plane, or None for none.  On reaching it
+        the vehicle touches down and rests there (:func:`plant_sim.kernels.ground_contact`);
+        a flight that never reaches it is bit-identical to one without a ground.
 
     Attributes
     ----------
     x : state (12,) at time :attr:`t_s` (a copy, numpy); psi is not wrapped (continuous).
     thrust_N : actual motor thrusts (4,) at :attr:`t_s`, N, MOTOR_NAMES order.
     thrust_cmd_N : commanded (clipped) motor thrusts (4,), N.
+    on_ground : True while the vehicle rests on the ground plane.
+    touchdowns : ground contacts begun so far.
 
     The arithmetic runs in :mod:`plant_sim.kernels` (compiled) on one float64 vector
     holding state, motors and inputs (layout ``kernels.S_*``), mixer products included
@@ -98,7 +103,8 @@ class Plant:
     """
 
     def __init__(self, af: Airframe, x0: Sequence[float], dt_s: float,
-                 motor_thrust0_N: Sequence[float] | None = None) -> None:
+                 motor_thrust0_N: Sequence[float] | None = None,
+                 ground_z_m: float | None = None) -> None:
         _load_kernels()
         self.af = af
         self.dt_s = float(dt_s)
@@ -118,7 +124,10 @@ class Plant:
         self._Unowv = st[kernels.S_UNOW:kernels.S_UNOW + 4]
         self.M = mixer_matrix(af)
         self._tau = af.motor_time_constant_s
-        self._prm = kernels.plant_params(af, self.dt_s, self.M)
+        if ground_z_m is not None and not x0a[2] >= ground_z_m:
+            raise ValueError(f"initial z {x0a[2]} m is below the ground at {ground_z_m} m")
+        self.ground_z_m = ground_z_m
+        self._prm = kernels.plant_params(af, self.dt_s, self.M, ground_z_m)
         self._ctl = np.zeros(kernels.N_CTL, dtype=np.int64)
         self._mix(kernels.S_FC, kernels.S_UC)
         self._mix(kernels.S_F, kernels.S_U0)
@@ -157,6 +166,25 @@ class Plant:
     @x.setter
     def x(self, value: Sequence[float]) -> None:
         self._xv[:] = [float(v) for v in value]
+
+    def set_ground(self, ground_z_m: float | None) -> None:
+        """Set (or remove, None) the ground plane, as the ``ground_z_m`` parameter does."""
+        if ground_z_m is not None and not self._xv[2] >= ground_z_m:
+            raise ValueError(f"z {self._xv[2]} m is below the ground at {ground_z_m} m")
+        self.ground_z_m = ground_z_m
+        on = ground_z_m is not None
+        self._prm[kernels.P_GROUND_ON] = 1.0 if on else 0.0
+        self._prm[kernels.P_GROUND] = float(ground_z_m) if on else 0.0
+
+    @property
+    def on_ground(self) -> bool:
+        """True while the vehicle rests on the ground plane (contact flag of the kernels)."""
+        return self._st[kernels.S_CONTACT] != 0.0
+
+    @property
+    def touchdowns(self) -> int:
+        """Ground contacts begun since the start (0 without a ground plane)."""
+        return int(self._st[kernels.S_TOUCHDOWNS])
 
     @property
     def thrust_N(self) -> np.ndarray:

@@ -56,6 +56,11 @@ DEFAULT_NOISE: Final[dict[str, float]] = {
     "temperature": 0.0,     # degC
 }
 DISTURBANCE_KINDS: Final[tuple[str, ...]] = ("none", "uniform", "gaussian")
+#: ``[ground] z_m`` default: a flat ground 10 m below the ENU origin.  The built-in
+#: scenarios start hovering at z = 0 (the paper's hover-linearised flight around its
+#: origin, z in [0, 2] m), so the origin is a point in the air, not the ground; 10 m
+#: below it a failsafe descent lands, and no normal flight ever touches it.
+DEFAULT_GROUND_Z_M: Final[float] = -10.0
 
 _TABLES: Final[dict[str, tuple[str, ...]]] = {
     "scenario": ("name", "description", "duration_s", "airframe", "seed"),
@@ -66,6 +71,7 @@ _TABLES: Final[dict[str, tuple[str, ...]]] = {
     "noise": tuple(DEFAULT_NOISE),
     "bias": RAW_NAMES,
     "site": ("home_alt_m", "earth_field_enu_gauss"),
+    "ground": ("z_m",),
     "fault": COMMON_KEYS,
 }
 _ARRAY_TABLES: Final[frozenset[str]] = frozenset({"reference", "fault"})
@@ -163,6 +169,7 @@ class Scenario:
     earth_field_enu_gauss: tuple[float, float, float]
     source: str
     digest: str
+    ground_z_m: float = DEFAULT_GROUND_Z_M   # [ground] z_m: flat ground height, ENU z (m)
 
     @property
     def n_ticks(self) -> int:
@@ -230,6 +237,7 @@ class Scenario:
             "bias": dict(self.bias), "faults": [f.to_dict() for f in self.faults],
             "site": {"home_alt_m": self.home_alt_m,
                      "earth_field_enu_gauss": list(self.earth_field_enu_gauss)},
+            "ground": {"z_m": self.ground_z_m},
             "source_digest": self.digest,
         }
 
@@ -468,6 +476,14 @@ def _validate(raw: dict, ck: _Checker, source: str, digest: str) -> Scenario | N
                  "must be 3 numbers (gauss, ENU) with a non-zero horizontal part")
         field = None
 
+    ground = _table(ck, raw, "ground")
+    ck.unknown("ground", None, ground, _TABLES["ground"])
+    ground_z = ck.get("ground", None, ground, "z_m", "float", default=DEFAULT_GROUND_Z_M)
+    if ground_z is not None and x0 is not None and not (math.isfinite(ground_z)
+                                                          and ground_z <= x0[2]):
+        ck.error("ground", None, "z_m", f"must be finite and at or below the initial z "
+                 f"({x0[2]} m), got {ground_z}")
+
     faults = _validate_faults(ck, _table(ck, raw, "fault").get("_list", []), duration, rates)
 
     if ck.issues:
@@ -478,7 +494,8 @@ def _validate(raw: dict, ck: _Checker, source: str, digest: str) -> Scenario | N
         airframe=airframe, seed=int(seed), initial_state=tuple(x0),
         initial_estimate=tuple(xhat0), reference=tuple(reference), disturbance=dist,
         rates=rates, noise=noise, bias=bias, faults=tuple(faults), home_alt_m=float(home_alt),
-        earth_field_enu_gauss=tuple(field), source=source, digest=digest)
+        earth_field_enu_gauss=tuple(field), source=source, digest=digest,
+        ground_z_m=float(ground_z))
 
 
 def _vec12(ck: _Checker, table: str, data: dict, key: str, required: bool) -> list[float] | None:
