@@ -10,6 +10,13 @@ Examples::
 
 Exit status: 0 after a clean stop (signal, silence, max duration), 2 on a usage or input
 error (bad gains/scenario/key file), 1 on an unexpected error.
+
+Gains are checked on load (:func:`design.gains_check.check_file`: the file's integrity
+record and the design's structural identities; no cvxpy): a file edited after the design
+wrote it is refused (exit 2) with a message naming the first field that differs, e.g.
+``gains file edited after certification: tracker.K differs from the certified hash``.
+``--allow-uncertified-gains`` flies it anyway, with that message as a warning (for
+hand-tuning experiments).
 """
 
 from __future__ import annotations
@@ -58,6 +65,10 @@ def build_parser() -> argparse.ArgumentParser:
         formatter_class=argparse.ArgumentDefaultsHelpFormatter)
     p.add_argument("--gains", required=True, type=Path,
                    help="gains file written by `python -m design` (JSON, schema quadfdi.gains)")
+    p.add_argument("--allow-uncertified-gains", action="store_true",
+                   help="fly a gains file that fails the load check (edited after the "
+                        "design wrote it, no integrity record, a broken structural "
+                        "identity): warn instead of exiting with code 2")
     p.add_argument("--scenario", default=None,
                    help="scenario name or TOML file: reference schedule, initial estimate, "
                         "home altitude (shared.scenario.load_scenario)")
@@ -149,6 +160,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     from design.errors import QuadfdiError
 
     try:
+        check_gains(args.gains, args.allow_uncertified_gains)
         cfg = config_from_args(args)
         app = build_app(cfg)
     except (QuadfdiError, ValueError, OSError) as exc:
@@ -175,6 +187,21 @@ def main(argv: Sequence[str] | None = None) -> int:
                  summary["steps"], time.monotonic() - t0, _fmt(timing["compute_median_ms"]),
                  _fmt(timing["compute_p99_ms"]), summary["rejected_total"])
     return status
+
+
+def check_gains(path: Path, allow: bool = False) -> None:
+    """The load check of a gains file (module docstring); raises GainsIntegrityError, or
+    (``allow``) logs it as a warning."""
+    from design.gains_check import GainsIntegrityError, check_file
+
+    try:
+        check_file(path)
+    except GainsIntegrityError as exc:
+        if not allow:
+            raise
+        log.warning("%s; flying it anyway (--allow-uncertified-gains)", exc)
+    else:
+        log.info("gains %s: integrity record and structural identities check", path)
 
 
 def _fmt(v: float | None) -> str:

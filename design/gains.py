@@ -19,7 +19,19 @@ vertex matrices have the vertex as first index.  Top-level keys:
 ``tracker``              tracker record (below)
 ``certified``            true when every certificate passed
 ``solve_seconds``        per LMI and ``total``
+``integrity``            hashes written by :func:`save` (below); not part of the content
 =====================  =====================================================================
+
+Integrity record (``integrity``): ``scheme`` (``"quadfdi.gains.sha256/1"``), ``fields`` (one
+16-hex-digit digest per field, in file order: top-level keys, ``lpv.A``..,
+``scheduling.*``, ``tracker.K``.., ``observers[<name>].Gamma_y``..) and ``sha256`` (over
+the ``fields`` table).  A field's digest is the SHA-256 of its canonical bytes
+(:func:`field_digests`): every number and numeric array as little-endian float64 with its
+shape (-0.0 as 0.0, one NaN), strings as UTF-8, dictionaries by sorted key -- so it does not depend on how the
+JSON writes a float (``1`` or ``1.0``), only on the values.  The companion recomputes it at
+load (:mod:`design.gains_check`) and refuses a file whose content no longer matches, naming
+the first field that differs.  A checksum, not a signature: whoever edits a file can
+recompute the table.
 
 Observer record: ``name``, ``excluded_sensor`` (null for nominal), ``channels`` (names, the
 order of its y), ``dead_reckoned_states`` (states propagated open loop), ``gamma``,
@@ -49,8 +61,10 @@ solved and are certified; a congruence, so it changes no eigenvalue sign), ``cer
 
 from __future__ import annotations
 
+import hashlib
 import json
 import math
+import struct
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -208,11 +222,94 @@ def to_dict(g: Gains) -> dict[str, Any]:
     }
 
 
+INTEGRITY_SCHEME = "quadfdi.gains.sha256/1"
+
+
+def _canon(v: Any, out: list[bytes]) -> None:
+    """Canonical bytes of a JSON value (module docstring: integrity record)."""
+    if v is None:
+        out.append(b"N")
+    elif isinstance(v, bool):
+        out.append(b"T" if v else b"F")
+    elif isinstance(v, (int, float, np.integer, np.floating)):
+        x = float(v) + 0.0                     # -0.0 -> 0.0
+        out.append(b"f" + struct.pack("<d", x if x == x else math.nan))   # one NaN
+    elif isinstance(v, str):
+        b = v.encode()
+        out.append(b"s%d:" % len(b) + b)
+    elif isinstance(v, dict):
+        out.append(b"d%d:" % len(v))
+        for k in sorted(v, key=str):
+            _canon(str(k), out)
+            _canon(v[k], out)
+    elif isinstance(v, (list, tuple, np.ndarray)):
+        try:
+            a = np.asarray(v)
+        except ValueError:            # ragged
+            a = None
+        if a is not None and a.dtype.kind in "fiu":
+            a = np.array(a, dtype="<f8") + 0.0    # a copy, C order; -0.0 -> 0.0
+            a[np.isnan(a)] = math.nan              # one NaN (JSON keeps no NaN bits)
+            out.append(b"a%d:" % a.ndim + b"".join(struct.pack("<q", n) for n in a.shape)
+                       + a.tobytes())
+        else:
+            out.append(b"l%d:" % len(v))
+            for x in v:
+                _canon(x, out)
+    else:
+        raise TypeError(f"cannot hash a {type(v).__name__} in a gains file")
+
+
+def _fields(d: dict[str, Any]) -> list[tuple[str, Any]]:
+    """(path, value) of every hashed field, in file order (the ``integrity`` key excluded)."""
+    out: list[tuple[str, Any]] = []
+    for k, v in d.items():
+        if k == "integrity":
+            continue
+        if k == "observers" and isinstance(v, list):
+            for i, o in enumerate(v):
+                name = o.get("name", i) if isinstance(o, dict) else i
+                if isinstance(o, dict):
+                    out.extend((f"observers[{name}].{kk}", vv) for kk, vv in o.items())
+                else:
+                    out.append((f"observers[{i}]", o))
+            out.append(("observers.count", len(v)))
+        elif k in ("tracker", "lpv", "scheduling") and isinstance(v, dict):
+            out.extend((f"{k}.{kk}", vv) for kk, vv in v.items())
+        else:
+            out.append((k, v))
+    return out
+
+
+def field_digests(d: dict[str, Any]) -> dict[str, str]:
+    """path -> 16-hex-digit digest of every field of a gains dictionary (file order)."""
+    digests = {}
+    for path, v in _fields(d):
+        parts: list[bytes] = []
+        _canon(v, parts)
+        digests[path] = hashlib.sha256(b"".join(parts)).hexdigest()[:16]
+    return digests
+
+
+def table_digest(fields: dict[str, str]) -> str:
+    """SHA-256 of a ``fields`` table (path and digest of each field, in order)."""
+    return hashlib.sha256("".join(f"{k}\0{v}\n" for k, v in fields.items())
+                          .encode()).hexdigest()
+
+
+def integrity_record(d: dict[str, Any]) -> dict[str, Any]:
+    """The ``integrity`` entry of a gains dictionary (module docstring)."""
+    fields = field_digests(d)
+    return {"scheme": INTEGRITY_SCHEME, "sha256": table_digest(fields), "fields": fields}
+
+
 def save(g: Gains, path: str | Path) -> Path:
-    """Write a gains file (JSON, floats round-trip exactly)."""
+    """Write a gains file (JSON, floats round-trip exactly) with its integrity record."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    path.write_text(json.dumps(to_dict(g), indent=1))
+    d = to_dict(g)
+    d["integrity"] = integrity_record(d)
+    path.write_text(json.dumps(d, indent=1))
     return path
 
 
@@ -298,7 +395,14 @@ def _check_shapes(g: Gains, source: str) -> None:
 
 
 def load(path: str | Path) -> Gains:
-    """Read a gains file written by :func:`save` (numpy + json only; no cvxpy)."""
+    """Read a gains file written by :func:`save` (numpy + json only; no cvxpy).  Checks the
+    schema and shapes only; :func:`design.gains_check.check_file` also checks the
+    integrity record and the structural identities."""
+    return from_dict(read_dict(path), source=str(path))
+
+
+def read_dict(path: str | Path) -> dict[str, Any]:
+    """The JSON content of a gains file (GainsFileError if missing or not JSON)."""
     path = Path(path)
     try:
         d = json.loads(path.read_text())
@@ -307,4 +411,6 @@ def load(path: str | Path) -> Gains:
                              f"{path}` first)") from exc
     except json.JSONDecodeError as exc:
         raise GainsFileError(f"{path}: not valid JSON: {exc}") from exc
-    return from_dict(d, source=str(path))
+    if not isinstance(d, dict):
+        raise GainsFileError(f"{path}: not a quadfdi gains file (a JSON {type(d).__name__})")
+    return d

@@ -129,7 +129,7 @@ def tracker_gains(lpv, formulation: str = "heading-frame", r_scale: float = 1.0,
     return _make(TrackerGains, formulation=formulation, tracked_states=TRACKED_STATES,
                         vertices_rad=np.asarray(verts, dtype=float), sigma_rad=lpv.sigma_rad,
                         K=K, gamma=float("nan"), alpha=alpha, X=np.eye(K.shape[2]),
-                        certificate={"scaffolding": True})
+                        scaling=np.eye(K.shape[2]), certificate={"scaffolding": True})
 
 
 def build_fixture_gains(airframe: str | Airframe = "paper", sample_time_s: float = 0.004,
