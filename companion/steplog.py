@@ -10,10 +10,13 @@ integrates, in real time for most of every tick), so the formatting stays off th
 a sensor set to its command.  The queue is bounded (:attr:`StepLog.max_pending` rows): past
 that, :meth:`write` formats the oldest rows itself, so a machine too slow to keep up loses
 throughput, never rows.  :meth:`close` writes everything left (SIGTERM and SIGINT end the
-loop and close).  A process killed with SIGKILL loses what is still queued and what sits
-in the 64 KiB file buffer: normally the queue is near empty (drained at every idle
-moment) and the buffer holds about 40 rows; at worst ``max_pending`` rows more (4 s at
-250 Hz), where the unqueued writer lost only the buffer.
+loop and close).  Nothing older than :data:`FLUSH_EVERY_S` of sensor time is held back:
+once a row is that much later than the last flush, :meth:`write` formats every queued row
+and hands the file buffer to the OS (after the step's command is out, off the round trip),
+so a process killed with SIGKILL leaves ``companion.csv`` complete up to its last flush --
+at most 0.1 s of sensor time lost (25 rows at 250 Hz).  A SIGKILL in the middle of that
+one ``write`` can leave a torn last line (no newline): readers drop it
+(:func:`complete_rows`).
 """
 
 from __future__ import annotations
@@ -27,10 +30,22 @@ import numpy as np
 from design.conventions import STATE_NAMES
 from design.measurements import CHANNEL_NAMES
 
-__all__ = ["StepLog", "columns", "FLOAT_FORMAT"]
+__all__ = ["StepLog", "columns", "complete_rows", "FLOAT_FORMAT", "FLUSH_EVERY_S"]
 
 #: printf format of every float column except ``t_s`` (repr) and ``compute_us`` (0.1 us).
 FLOAT_FORMAT = ".12g"
+
+#: sensor time between two flushes of companion.csv to the OS (s)
+FLUSH_EVERY_S = 0.1
+
+
+def complete_rows(path: Path) -> tuple[int, bool]:
+    """(complete data rows, whether a torn last line follows) of a CSV with a header line:
+    what is left of a log whose writer was killed."""
+    data = Path(path).read_bytes()
+    n = data.count(b"\n")
+    torn = bool(data) and not data.endswith(b"\n")
+    return max(n - 1, 0), torn
 
 
 def columns(observer_names: Sequence[str]) -> list[str]:
@@ -79,6 +94,9 @@ class StepLog:
         self._tail_fmt = ",".join(["%" + FLOAT_FORMAT] * (4 + 4 + 4))  # reference, U, motors
         self._queue: deque[tuple[np.ndarray, tuple[Any, ...]]] = deque()
         self.rows = 0
+        self._f.flush()                    # the header, at once
+        self._flushed_t: float | None = None   # sensor time of the last flush
+        self.flushes = 0
 
     @property
     def pending(self) -> int:
@@ -95,8 +113,20 @@ class StepLog:
         meta = (ms.t_s, ms.t_us, ms.valid, state, sensor or "", tuple(r.signature.values()),
                 ms.invalid_sensors, r.source, r.saturated, compute_us)
         self._queue.append((floats, meta))
-        if len(self._queue) > self.max_pending:
+        t = ms.t_s
+        if self._flushed_t is None:
+            self._flushed_t = t
+        elif abs(t - self._flushed_t) >= FLUSH_EVERY_S - 1e-9:   # (abs: a plant restart)
+            self.flush()
+            self._flushed_t = t
+        elif len(self._queue) > self.max_pending:
             self.drain(len(self._queue) - self.max_pending)
+
+    def flush(self) -> None:
+        """Format every queued row and hand the file's buffer to the OS."""
+        self.drain()
+        self._f.flush()
+        self.flushes += 1
 
     def drain(self, max_rows: int | None = None) -> int:
         """Format and write up to ``max_rows`` queued rows (None: all); returns how many."""
