@@ -261,7 +261,10 @@ class ZenohCapture:
         self.schema = schema
         self.vehicle = vehicle
         self._lock = threading.Lock()
-        self._files = {t: open(out_dir / f"{CAPTURE_FILES[t]}", "w") for t in CAPTURE_FILES}
+        # Line-buffered: every payload reaches the file as it arrives (a few per second),
+        # so a crash of any process leaves every captured line in it.
+        self._files = {t: open(out_dir / f"{CAPTURE_FILES[t]}", "w", buffering=1)
+                       for t in CAPTURE_FILES}
         self.counts = {t: 0 for t in self._files}
         self.invalid = 0
         self.t_sim_s: float | None = None
@@ -548,21 +551,12 @@ class SitlRun:
                         f"{self.companion.tail()}")
 
     def _file_report(self) -> str:
-        """What each process left in the run folder (name: rows or bytes)."""
+        """What each process left in the run folder: CSV rows (a torn last line, which a
+        SIGKILL in the middle of a write can leave, is named), JSON lines, JSON files (bytes,
+        ``partial`` when the writer was killed before its final write)."""
         if self.capture is not None:
             self.capture.flush()
-        out = []
-        for name in ("truth.csv", "companion.csv", "diagnoses.jsonl", "run_meta.json",
-                     "link_stats.json", "summary.json", "companion_summary.json"):
-            f = self.run_dir / name
-            if not f.exists():
-                out.append(f"{name} missing")
-            elif f.suffix in (".csv", ".jsonl"):
-                with open(f, "rb") as fh:
-                    out.append(f"{name} {sum(1 for _ in fh)} lines")
-            else:
-                out.append(f"{name} {f.stat().st_size} bytes")
-        return ", ".join(out)
+        return ", ".join(f"{name} {what}" for name, what in file_report(self.run_dir).items())
 
     def stop_companion(self, check: bool = True) -> int | None:
         """Step 5: SIGINT, wait, escalate; error on an unclean exit (``check``)."""
@@ -635,6 +629,39 @@ class SitlRun:
 
     def __exit__(self, *exc: object) -> None:
         self.close()
+
+
+# --------------------------------------------------------------------------- files left
+#: What the processes write into a run folder, in the order the crash report names them.
+RUN_FILES = ("truth.csv", "companion.csv", "diagnoses.jsonl", "run_meta.json",
+             "link_stats.json", "summary.json", "companion_summary.json")
+
+
+def file_report(run_dir: Path) -> dict[str, str]:
+    """name -> what is in it: ``missing``; CSV ``N rows`` (header not counted) with
+    ``+ a torn last line`` when the file does not end with a newline; JSON lines ``N lines``;
+    JSON ``N bytes`` (``partial`` if it says so, ``unreadable`` if it does not parse)."""
+    out: dict[str, str] = {}
+    for name in RUN_FILES:
+        f = Path(run_dir) / name
+        if not f.exists():
+            out[name] = "missing"
+            continue
+        data = f.read_bytes()
+        n = data.count(b"\n")
+        torn = bool(data) and not data.endswith(b"\n")
+        if f.suffix == ".csv":
+            out[name] = f"{max(n - 1, 0)} rows" + (" + a torn last line" if torn else "")
+        elif f.suffix == ".jsonl":
+            out[name] = f"{n} lines" + (" + a torn last line" if torn else "")
+        else:
+            try:
+                partial = bool(json.loads(data).get("partial"))
+            except (ValueError, AttributeError):
+                out[name] = f"{len(data)} bytes, unreadable"
+                continue
+            out[name] = f"{len(data)} bytes" + (", partial" if partial else "")
+    return out
 
 
 # --------------------------------------------------------------------------- summary
