@@ -160,8 +160,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     from design.errors import QuadfdiError
 
     try:
-        check_gains(args.gains, args.allow_uncertified_gains)
         cfg = config_from_args(args)
+        check_gains(args.gains, args.allow_uncertified_gains)
         app = build_app(cfg)
     except (QuadfdiError, ValueError, OSError) as exc:
         log.error("%s", exc)
