@@ -65,9 +65,21 @@ def build_parser() -> argparse.ArgumentParser:
                    help=f"real time: failsafe after this long without a valid command "
                         f"(s, default {fs.command_loss_timeout_s})")
     p.add_argument("--failsafe-hold-s", type=float, default=fs.hold_s,
-                   help=f"real time: failsafe hover hold before descending (s, default {fs.hold_s})")
+                   help=f"real time: failsafe attitude and altitude hold before the descent "
+                        f"(s, default {fs.hold_s})")
     p.add_argument("--failsafe-descend-s", type=float, default=fs.descend_s,
-                   help=f"real time: failsafe descent before the motors cut (s, default {fs.descend_s})")
+                   help=f"real time: longest failsafe descent; the motors go to their minimum "
+                        f"at touchdown, or after this without one (s, default {fs.descend_s})")
+    p.add_argument("--failsafe-descend-rate-m-s", type=float, default=fs.descend_rate_m_s,
+                   help=f"real time: failsafe descent rate above --failsafe-slow-height-m "
+                        f"(m/s, default {fs.descend_rate_m_s})")
+    p.add_argument("--failsafe-land-rate-m-s", type=float, default=fs.land_rate_m_s,
+                   help=f"real time: failsafe descent rate at the ground (m/s, default "
+                        f"{fs.land_rate_m_s})")
+    p.add_argument("--failsafe-slow-height-m", type=float, default=fs.slow_height_m,
+                   help=f"real time: height over the ground ([ground] z_m of the scenario) "
+                        f"below which the failsafe descent slows down (m, default "
+                        f"{fs.slow_height_m})")
     p.add_argument("--duration-s", type=float, help="override the scenario duration (s)")
     p.add_argument("--seed", type=int, help="override the scenario seed")
     p.add_argument("--check", action="store_true", help="validate the scenario and exit")
@@ -118,7 +130,10 @@ def main(argv: Sequence[str] | None = None) -> int:
             log.warning("fault %d (%s %s at %.3f s) starts after the end of this %.3f s run",
                         f.index, f.sensor, f.kind, f.start_s, scenario.duration_s)
     for name, v in (("--command-timeout-s", args.command_timeout_s), ("--speed", args.speed),
-                    ("--command-loss-timeout-s", args.command_loss_timeout_s)):
+                    ("--command-loss-timeout-s", args.command_loss_timeout_s),
+                    ("--failsafe-descend-rate-m-s", args.failsafe_descend_rate_m_s),
+                    ("--failsafe-land-rate-m-s", args.failsafe_land_rate_m_s),
+                    ("--failsafe-slow-height-m", args.failsafe_slow_height_m)):
         if not v > 0:
             log.error("%s must be positive, got %s", name, v)
             return EXIT_INVALID
@@ -211,7 +226,10 @@ def main(argv: Sequence[str] | None = None) -> int:
             linkmod.run_realtime(session, link, args.speed, args.peer_timeout_s,
                                  linkmod.FailsafeConfig(args.command_loss_timeout_s,
                                                         args.failsafe_hold_s,
-                                                        args.failsafe_descend_s), stop)
+                                                        args.failsafe_descend_s,
+                                                        args.failsafe_descend_rate_m_s,
+                                                        args.failsafe_land_rate_m_s,
+                                                        args.failsafe_slow_height_m), stop)
         if session.done:
             link.send_statustext(session.t_us, linkmod.mavlink2.MAV_SEVERITY_INFO,
                                  "plant_sim: run complete")

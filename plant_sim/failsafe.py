@@ -45,12 +45,19 @@ FLU body; ``x, y, z, psi, theta, phi, u, v, w, p, q, r``):
   sqrt(alpha_yaw / 0.2))`` with ``alpha_yaw = k_tau m g / (2 Iz)`` (0.47 rad/s for
   ``paper``, whose yaw authority is tiny; 4 rad/s for ``small_quad``).
 * allocation: motor thrusts ``F = A U`` (``A = M^-1``, :func:`design.vehicle.allocation_matrix`);
-  the collective is clipped to the motors' range, then the roll/pitch part is scaled by the
-  largest ``s`` in [0, 1] that keeps every motor in ``[thrust_min, thrust_max]``, then the yaw
-  part likewise with what is left (roll and pitch first, as PX4's mixer prioritises them):
-  a saturated command keeps its direction, so the PD stays a PD with a smaller gain.  The
-  normalised commands are ``F / thrust_max_per_motor`` (MOTOR_NAMES order), always within
-  the motor limits (also for ``paper``, whose plant would accept anything).
+  normalised commands ``F / thrust_max_per_motor`` (MOTOR_NAMES order).  An airframe that
+  saturates its motors (``small_quad``): the collective is clipped to the motors' range,
+  then the roll/pitch part is scaled by the largest ``s`` in [0, 1] that keeps every motor
+  in ``[thrust_min, thrust_max]``, then the yaw part likewise with what is left (roll and
+  pitch first, as PX4's mixer prioritises them): a saturated command keeps its direction, so
+  the PD stays a PD with a smaller gain.  An airframe that ignores saturation (``paper``:
+  "the paper's generalised inputs are unconstrained"; its plant applies any command, and
+  the companion's tracker swings the commands by +-1 around hover) gets ``A U`` unclipped:
+  the linear loop above.  Measured why (tests/test_reliability_restart.py, killed mid
+  reference step, pitch rate -0.8 rad/s at entry): within the paper's 4 N motors
+  (0.83 rad/s^2 at hover thrust) stopping that rate costs 0.4 rad more tilt (0.48 rad),
+  which at hover thrust accelerated the vehicle to 6 m/s sideways before it levelled;
+  unclipped, the critically damped loop peaks ``rate / (omega e)`` = 0.14 rad past entry.
 
 Everything per tick is :func:`failsafe_step` (compiled, numba, eager signature: it loads
 from numba's cache at import, never compiles inside the real-time loop); the small pieces
@@ -77,7 +84,7 @@ PHASE_NAMES = ("hold", "descend", "landed")
 K_Z_PER_S = 1.0          # altitude error -> vertical velocity reference, 1/s
 K_W_PER_S = 2.0          # vertical velocity error -> vertical acceleration, 1/s
 K_V_PER_S = 0.5          # horizontal velocity -> acceleration demand (damping), 1/s
-A_Z_MAX_M_S2 = 2.0       # |vertical acceleration| commanded, m/s^2
+A_Z_MAX_M_S2 = 3.0       # |vertical acceleration| commanded, m/s^2 (stops a 1.3 m/s climb in 0.3 m)
 TILT_REF_MAX_RAD = 0.15  # |phi_ref|, |theta_ref| from the velocity damping, rad
 ZETA = 1.0               # damping of the attitude PD (critical)
 OMEGA_MAX_RAD_S = 8.0    # cap of the attitude bandwidth, rad/s
@@ -92,7 +99,8 @@ F_HOLD_S, F_DESC_S = 11, 12                  # s
 F_RATE, F_LAND_RATE, F_SLOW_H = 13, 14, 15   # m/s, m/s, m
 F_GROUND = 16                                # ground height (ENU z, m); -inf: none
 F_ALLOC = 17                                 # A = M^-1 (4x4 row-major): F = A U
-N_FAILSAFE_PARAMS = 33
+F_SAT = 33                                   # 1.0: allocate within the motor limits
+N_FAILSAFE_PARAMS = 34
 
 # Memory of one failsafe episode (failsafe_memory): what it holds from its entry.
 M_ACTIVE, M_Z_HOLD, M_PSI_HOLD, M_LANDED = 0, 1, 2, 3
@@ -124,6 +132,7 @@ def failsafe_params(af: Airframe, hold_s: float, descend_s: float, descend_rate_
     p[F_RATE], p[F_LAND_RATE], p[F_SLOW_H] = descend_rate_m_s, land_rate_m_s, slow_height_m
     p[F_GROUND] = -math.inf if ground_z_m is None else float(ground_z_m)
     p[F_ALLOC:F_ALLOC + 16] = allocation_matrix(af).reshape(16)
+    p[F_SAT] = 0.0 if af.ignore_saturation else 1.0
     return p
 
 
@@ -197,6 +206,14 @@ def allocate(U1: float, U2: float, U3: float, U4: float, prm: np.ndarray,
     """Normalised motor commands (MOTOR_NAMES order) of ``U`` into ``out`` (4), with the
     collective first, then roll/pitch, then yaw scaled into the motor range (docstring)."""
     lo, hi = prm[F_TMIN], prm[F_TMAX]
+    if prm[F_SAT] == 0.0:
+        # The airframe ignores saturation (paper): its inputs are unconstrained, as the
+        # plant applies them and as the companion's tracker uses them.
+        for i in range(4):
+            b = F_ALLOC + 4 * i
+            out[i] = (((prm[b] * U1 + prm[b + 1] * U2) + prm[b + 2] * U3)
+                      + prm[b + 3] * U4) / hi
+        return
     U1 = min(max(U1, 4.0 * lo), 4.0 * hi)
     fc = np.empty(4)
     frp = np.empty(4)

@@ -187,3 +187,14 @@ def test_scenario_ground_key() -> None:
         parse_scenario(text + "\n[ground]\nz_m = 0.5\n")                  # above the start
     with pytest.raises(ScenarioError, match="unknown field"):
         parse_scenario(text + "\n[ground]\nheight = 1\n")
+
+
+def test_paper_stops_a_fast_entry_rate() -> None:
+    # Killed mid reference step (measured: pitch rate -0.8 rad/s, tilt 0.07 rad at entry):
+    # the critically damped loop (2.04 rad/s, unconstrained inputs of the paper airframe)
+    # peaks rate / (omega e) = 0.14 rad past the entry tilt, and the velocity stays small.
+    s = _session("paper", -10.0)
+    t, x, ph = _fly(s, FailsafeConfig(hold_s=4.0), 4.0, {4: -0.07, 10: -0.8, 6: 0.6, 7: 0.5})
+    assert np.abs(x[:, 4]).max() < 0.07 + 0.16
+    assert np.hypot(x[:, 6], x[:, 7]).max() < 2.0          # from 0.78 m/s (6 m/s if clipped)
+    assert np.abs(x[t > 3.0, 4]).max() < 0.06

@@ -46,7 +46,7 @@ log = logging.getLogger(__name__)
 KERNEL_MODULES: tuple[str, ...] = (
     "plant_sim.kernels", "plant_sim.sensor_kernels", "companion.kernels",
     "companion.decision", "companion.assembly_kernels", "companion.core_kernels",
-    "tools.loop_kernel")
+    "tools.loop_kernel", "plant_sim.failsafe")
 
 #: The scenario whose first ticks are run (every kind of code path is compiled whatever the
 #: values: numba compiles a whole function, not the branches taken).
