@@ -51,6 +51,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--gcs-rate-hz", type=float, default=50.0,
                    help="sensor sets per simulated second forwarded to --gcs (default 50; "
                         "HEARTBEAT always)")
+    p.add_argument("--peer", metavar="HOST:PORT",
+                   help="pair only with this address (the companion's source address); "
+                        "default: the first peer whose HIL_ACTUATOR_CONTROLS answers a set")
+    p.add_argument("--resend-timeout-s", type=float, default=None,
+                   help="lockstep: send an unanswered set again after this (s, default 0.1)")
     p.add_argument("--log-dir", help="directory for the run logs (default runs/<scenario>-<UTC time>)")
     p.add_argument("--no-logs", action="store_true", help="write no logs at all")
     p.add_argument("--signing-key", help="MAVLink 2 signing key file (32 raw bytes, 64 hex "
@@ -129,6 +134,9 @@ def main(argv: Sequence[str] | None = None) -> int:
         if f.start_s >= scenario.duration_s:
             log.warning("fault %d (%s %s at %.3f s) starts after the end of this %.3f s run",
                         f.index, f.sensor, f.kind, f.start_s, scenario.duration_s)
+    if args.resend_timeout_s is not None and not args.resend_timeout_s > 0:
+        log.error("--resend-timeout-s must be positive, got %s", args.resend_timeout_s)
+        return EXIT_INVALID
     for name, v in (("--command-timeout-s", args.command_timeout_s), ("--speed", args.speed),
                     ("--command-loss-timeout-s", args.command_loss_timeout_s),
                     ("--failsafe-descend-rate-m-s", args.failsafe_descend_rate_m_s),
@@ -143,6 +151,13 @@ def main(argv: Sequence[str] | None = None) -> int:
         why = linkmod.check_device(dev) if dev else None
         if why:
             log.error("%s %s", name, why)
+            return EXIT_INVALID
+    peer = None
+    if args.peer:
+        try:
+            peer = linkmod.parse_peer(args.peer)
+        except ValueError as exc:
+            log.error("--peer %s", exc)
             return EXIT_INVALID
     key = None
     if args.signing_key:
@@ -163,7 +178,13 @@ def main(argv: Sequence[str] | None = None) -> int:
     try:
         link = linkmod.MavlinkLink(args.mavlink, args.gcs, key, None,
                                    sim_stamps=args.mode == "lockstep",
-                                   gcs_rate_hz=args.gcs_rate_hz)
+                                   gcs_rate_hz=args.gcs_rate_hz, peer=peer,
+                                   resend_s=args.resend_timeout_s or linkmod.RESEND_S)
+    except linkmod.LinkOpenError as exc:
+        # e.g. the port is taken (a second plant): name the option and the address.
+        log.error("cannot open %s %s: %s", "--gcs" if exc.role == "gcs" else "--mavlink",
+                  exc.device, exc.reason)
+        return EXIT_INVALID
     except (OSError, ValueError) as exc:
         log.error("cannot open MAVLink %s: %s", args.mavlink, exc)
         return EXIT_INVALID

@@ -36,6 +36,7 @@ element count of each wire field.
 
 from __future__ import annotations
 
+import socket
 import struct
 from collections.abc import Callable, Sequence
 from operator import itemgetter
@@ -373,3 +374,23 @@ def fast_parse(mav: Any, data: bytes) -> list[Any] | None:
     out = messages(data, frames)
     commit(mav, len(data), len(out))
     return out
+
+
+#: Receive buffer the plant and the companion ask for on their UDP sockets (bytes): a
+#: loopback datagram costs its truesize (about 0.8-2.3 KiB for 1-1500 bytes), so the
+#: default 208 KiB holds 166-256 datagrams -- one burst of garbage drops the genuine set.
+RCVBUF_BYTES: Final[int] = 8 * 1024 * 1024
+
+
+def set_rcvbuf(sock: socket.socket, size: int = RCVBUF_BYTES) -> int:
+    """Ask for a ``size`` receive buffer (SO_RCVBUFFORCE when allowed, else SO_RCVBUF,
+    which the kernel caps at net.core.rmem_max); the size granted (getsockopt)."""
+    for opt in (getattr(socket, "SO_RCVBUFFORCE", None), socket.SO_RCVBUF):
+        if opt is None:
+            continue
+        try:
+            sock.setsockopt(socket.SOL_SOCKET, opt, size)
+            break
+        except OSError:
+            continue
+    return int(sock.getsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF))
