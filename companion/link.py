@@ -11,7 +11,11 @@
   MAVLink object is installed whatever the ``MAVLINK20`` environment says), reads raw
   datagrams itself (``select`` on the connection's socket, non-blocking) and sends
   HEARTBEAT (1 Hz, MAV_TYPE_ONBOARD_CONTROLLER), HIL_ACTUATOR_CONTROLS and STATUSTEXT as
-  system 1, component 191 (MAV_COMP_ID_ONBOARD_COMPUTER).
+  system 1, component 191 (MAV_COMP_ID_ONBOARD_COMPUTER).  On a numeric udpout link it
+  takes datagrams only from the plant's address (the one it sends to: anyone else's are
+  dropped unread, counted ``rx_not_from_plant``), asks for a :data:`RCVBUF_BYTES` receive
+  buffer, and answers a set that comes again byte for byte (the lockstep plant re-sends an
+  unanswered set) with its command again (``sent["HIL_ACTUATOR_CONTROLS_resent"]``).
 
 Signing key file (the rule of :mod:`shared.mavlink_signing`, shared with the plant): a
 file of exactly 32 bytes is the raw key; otherwise its UTF-8 text, stripped, is either 64
@@ -57,6 +61,8 @@ HEARTBEAT_PERIOD_S: Final[float] = 1.0
 #: HIL_ACTUATOR_CONTROLS.flags bit 0: the plant runs in lockstep (INTERFACES.md).
 HIL_FLAG_LOCKSTEP: Final[int] = 1
 STATUSTEXT_MAX: Final[int] = 50  # characters in one STATUSTEXT (no chunking)
+#: Receive buffer asked for (:func:`shared.mavlink_wire.set_rcvbuf`, 8 MiB).
+RCVBUF_BYTES: Final[int] = _wire.RCVBUF_BYTES
 
 SEVERITY: Final[dict[str, int]] = {
     "EMERGENCY": mavlink2.MAV_SEVERITY_EMERGENCY, "ALERT": mavlink2.MAV_SEVERITY_ALERT,
@@ -200,7 +206,12 @@ class MavlinkEndpoint:
         self.decoder = Decoder(self.mav, counters)
         self.max_datagrams = max_datagrams_per_poll
         self._next_heartbeat = 0.0
-        self.sent = {"HEARTBEAT": 0, "HIL_ACTUATOR_CONTROLS": 0, "STATUSTEXT": 0}
+        self.sent = {"HEARTBEAT": 0, "HIL_ACTUATOR_CONTROLS": 0, "STATUSTEXT": 0,
+                     "HIL_ACTUATOR_CONTROLS_resent": 0}
+        self.rx_not_from_plant = 0        # datagrams from another address, dropped unread
+        self.rcvbuf_bytes = 0
+        self._set_data: bytes | None = None    # the datagram that completed the last set
+        self._answered: tuple[bytes, tuple] | None = None   # (that datagram, its command)
         self._fd = self.conn.fd
         # A plain udpout socket (the rig's case): read it directly; pymavlink's recv only
         # adds an errno check per call there.  Other link kinds keep pymavlink's recv.
@@ -208,6 +219,9 @@ class MavlinkEndpoint:
         direct = (isinstance(self.conn, mavutil.mavudp) and not self.conn.udp_server
                   and not self.conn.broadcast and isinstance(port, socket.socket))
         self._recv = functools.partial(port.recv, _UDP_MAX) if direct else self.conn.recv
+        self._from: tuple[str, int] | None = None     # the plant's address, when known
+        if isinstance(port, socket.socket):
+            self.rcvbuf_bytes = _wire.set_rcvbuf(port, RCVBUF_BYTES)
         # Sending likewise: mavudp.write is sendto to its destination with socket errors
         # ignored, after a per-call broadcast and host-name check that cannot apply to a
         # numeric udpout address; other links (and host names) keep pymavlink's write.
@@ -215,6 +229,7 @@ class MavlinkEndpoint:
         dest = getattr(self.conn, "destination_addr", None)
         if direct and dest is not None and _is_ipv4(dest[0]):
             self._write = functools.partial(_send_ignoring_errors, port.sendto, tuple(dest))
+            self._from = (dest[0], int(dest[1]))
         log.info("MAVLink endpoint %s (sysid %d, compid %d, MAVLink 2, signing %s)",
                  url, sysid, compid, "on" if self.signing else "off")
 
@@ -233,7 +248,15 @@ class MavlinkEndpoint:
         out: list[MeasurementSet] = []
         feed_sets = self.decoder.feed_sets
         for data in self._receive(timeout_s):
-            out.extend(feed_sets(data, assembler))
+            answered = self._answered
+            if answered is not None and data == answered[0]:
+                # The plant sent this set again: our command for it was lost (or is late).
+                self.send_actuator_controls(*answered[1], resend=True)
+                continue
+            sets = feed_sets(data, assembler)
+            if sets:
+                self._set_data = data
+                out.extend(sets)
         return out
 
     def _receive(self, timeout_s: float) -> list[bytes]:
@@ -248,6 +271,9 @@ class MavlinkEndpoint:
         if not ready:
             return out
         recv = self._recv
+        plant = self._from
+        if plant is not None:
+            return self._receive_from(plant)
         for _ in range(self.max_datagrams):
             try:
                 data = recv()            # one datagram; empty when none is waiting
@@ -264,6 +290,25 @@ class MavlinkEndpoint:
             out.append(data)
         return out
 
+    def _receive_from(self, plant: tuple[str, int]) -> list[bytes]:
+        """:meth:`_receive` of a numeric udpout link: the plant's datagrams only."""
+        out: list[bytes] = []
+        recvfrom = self.conn.port.recvfrom
+        for _ in range(self.max_datagrams):
+            try:
+                data, addr = recvfrom(_UDP_MAX)
+            except BlockingIOError:
+                break
+            except OSError as exc:       # e.g. ECONNREFUSED after an ICMP error
+                log.debug("recv failed: %s", exc)
+                break
+            if addr != plant:
+                self.rx_not_from_plant += 1
+                continue
+            if data:
+                out.append(data)
+        return out
+
     # ------------------------------------------------------------------ send
     def heartbeat(self, now_s: float | None = None) -> bool:
         """Send a HEARTBEAT if one is due (1 Hz, monotonic time ``now_s``); True if sent."""
@@ -278,13 +323,20 @@ class MavlinkEndpoint:
         return True
 
     def send_actuator_controls(self, t_us: int, motors: Sequence[float],
-                               lockstep: bool) -> None:
+                               lockstep: bool, resend: bool = False) -> None:
         """HIL_ACTUATOR_CONTROLS answering sensor time ``t_us`` (us): controls[0..3] = motors.
 
         ``motors``: normalised motor thrusts (thrust / thrust_max_per_motor, [0, 1]) in
         :data:`design.vehicle.MOTOR_NAMES` order; the other 12 controls are 0.
         """
         mav = self.mav
+        if resend:
+            self.sent["HIL_ACTUATOR_CONTROLS_resent"] += 1
+        elif self._set_data is not None:
+            self._answered = (self._set_data, (t_us, (float(motors[0]), float(motors[1]),
+                                                      float(motors[2]), float(motors[3])),
+                                               lockstep))
+            self._set_data = None
         flags = HIL_FLAG_LOCKSTEP if lockstep else 0
         if mav.signing.sign_outgoing or mav.send_callback is not None:
             controls = [float(motors[0]), float(motors[1]), float(motors[2]), float(motors[3]),
@@ -301,7 +353,8 @@ class MavlinkEndpoint:
             mav.seq = (mav.seq + 1) % 256
             mav.total_packets_sent += 1
             mav.total_bytes_sent += len(buf)
-        self.sent["HIL_ACTUATOR_CONTROLS"] += 1
+        if not resend:
+            self.sent["HIL_ACTUATOR_CONTROLS"] += 1
 
     def send_statustext(self, severity: str, text: str) -> None:
         """STATUSTEXT with a :data:`SEVERITY` name; text cut to 50 characters."""
@@ -312,7 +365,10 @@ class MavlinkEndpoint:
         """pymavlink's own signing counters (good/bad signatures, rejected unsigned)."""
         s = self.mav.signing
         return {"goodsig": s.goodsig_count, "badsig": s.badsig_count,
-                "unsigned_rejected": s.reject_count}
+                "unsigned_rejected": s.reject_count,
+                # (not signing: the endpoint's own receive counter, carried with these
+                # because companion_summary.json's "mavlink" section reports this dict)
+                "rx_not_from_plant": self.rx_not_from_plant}
 
     def close(self) -> None:
         try:
