@@ -4,8 +4,10 @@ Plant (``--realtime``) <-> proxy <-> companion (``--realtime``).  While the vehi
 the paper-fault-free reference, the test
 
 * injects into both sides: random bytes, truncated frames, frames with a bad CRC, frames
-  with an unknown message id, and (to the plant) HIL_ACTUATOR_CONTROLS with NaN/negative
-  motor values;
+  with an unknown message id, and (to the plant, from the companion's address, i.e. the
+  paired peer's) HIL_ACTUATOR_CONTROLS with NaN/negative motor values stamped with the
+  latest set's time (so they are refused for their values, not their stamp) and with a
+  stale stamp;
 * rewrites the plant's datagrams on their way to the companion: duplicates, reordering,
   replays of old datagrams (time stamps going backwards), a NaN/inf field, an absurd gyro;
 
@@ -28,6 +30,7 @@ import pytest
 from pymavlink.dialects.v20 import common as mavlink2
 from pymavlink.generator.mavcrc import x25crc
 
+from shared import mavlink_wire as wire
 from _reliability import (UdpProxy, all_finite, read_csv, read_json, start_realtime_pair,
                           write_scenario)
 from tools.bench import process_groups, stop_group
@@ -56,6 +59,7 @@ class Mutator:
         self.rx.robust_parsing = True
         self.tx = mavlink2.MAVLink(None, srcSystem=1, srcComponent=1)
         self.held: bytes | None = None
+        self.last_t_us = 0                  # stamp of the latest set seen (SYSTEM_TIME)
         self.old: list[bytes] = []
         self.counts = {"dup": 0, "reorder": 0, "replay": 0, "nan": 0, "inf": 0, "absurd": 0}
 
@@ -72,6 +76,9 @@ class Mutator:
         return b"".join(out)
 
     def __call__(self, data: bytes, k: int) -> list[bytes]:
+        frames = wire.scan(data)
+        if frames and frames[-1][0] == mavlink2.MAVLINK_MSG_ID_SYSTEM_TIME:
+            self.last_t_us = int(frames[-1][3][1]) * 1000
         if k < 750:                 # let the loop settle first (3 s of flight)
             return [data]
         if k % 200 == 0:
@@ -101,7 +108,8 @@ class Mutator:
         return [data]
 
 
-def garbage_loop(proxy: UdpProxy, stop: threading.Event, counts: dict[str, int]) -> None:
+def garbage_loop(proxy: UdpProxy, stop: threading.Event, counts: dict[str, int],
+                 mut: Mutator) -> None:
     """Inject garbage of every class into both sides, ~every 10 ms, until ``stop``."""
     rng = random.Random(7)
     pmav = mavlink2.MAVLink(None, srcSystem=1, srcComponent=1)       # plant-looking
@@ -112,7 +120,7 @@ def garbage_loop(proxy: UdpProxy, stop: threading.Event, counts: dict[str, int])
         bad_crc_down = good_down[:-3] + bytes([good_down[-3] ^ 0xFF]) + good_down[-2:]
         bad_crc_up = good_up[:-1] + bytes([good_up[-1] ^ 0xFF])
         nan_cmd = cmav.hil_actuator_controls_encode(
-            0, [math.nan, -5.0, math.inf, 0.4] + [0.0] * 12, 0, 0).pack(cmav)
+            mut.last_t_us, [math.nan, -5.0, math.inf, 0.4] + [0.0] * 12, 0, 0).pack(cmav)
         items = [("random", bytes(rng.getrandbits(8) for _ in range(rng.randint(1, 200))),
                   bytes(rng.getrandbits(8) for _ in range(rng.randint(1, 200)))),
                  ("truncated", good_down[: len(good_down) // 2], good_up[: len(good_up) // 2]),
@@ -124,6 +132,10 @@ def garbage_loop(proxy: UdpProxy, stop: threading.Event, counts: dict[str, int])
             proxy.inject_up(up)
         proxy.inject_up(nan_cmd)
         counts["nan_cmd"] = counts.get("nan_cmd", 0) + 1
+        if mut.last_t_us > 1_000_000:     # a good command for a set 1 s old: stale
+            proxy.inject_up(cmav.hil_actuator_controls_encode(
+                mut.last_t_us - 1_000_000, [0.4] * 16, 0, 0).pack(cmav))
+            counts["stale_cmd"] = counts.get("stale_cmd", 0) + 1
         stop.wait(0.01)
 
 
@@ -144,7 +156,7 @@ def test_garbage_both_ports_while_flying(tmp_path: Path, paper_gains_path: Path)
         assert proxy.companion_addr is not None, (tmp_path / "comp.log").read_text()[-2000:]
         while proxy.stats.down_fwd < 750 and plant.poll() is None:
             time.sleep(0.05)
-        th = threading.Thread(target=garbage_loop, args=(proxy, stop, injected), daemon=True)
+        th = threading.Thread(target=garbage_loop, args=(proxy, stop, injected, mut), daemon=True)
         th.start()
         try:
             plant.wait(timeout=DURATION_S * 4 + 60)   # bounded: the scenario ends by itself
@@ -179,6 +191,10 @@ def test_garbage_both_ports_while_flying(tmp_path: Path, paper_gains_path: Path)
     # Plant: garbage and bad commands counted, never fatal.
     assert stats["rx_bad_data"] > 0 and stats["rx_unknown_id"] > 0, stats
     assert stats["rx_commands_invalid"] >= injected["nan_cmd"] // 2, stats
+    assert stats["rejected"]["invalid_values"] == stats["rx_commands_invalid"]
+    assert stats["rejected"]["stale_time"] >= injected["stale_cmd"] // 2, stats
+    assert stats["rejected"]["not_paired"] == 0 and stats["pairings"] == 1, stats
+    print("garbage (real time): plant rejected", stats["rejected"])
     # The flight went on: the scenario ran to its end on the companion's commands.
     assert stats["ticks_done"] == int(DURATION_S * 250)
     assert stats["failsafe_ticks"] == 0, stats
