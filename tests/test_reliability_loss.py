@@ -17,16 +17,15 @@ Asserted over the runs (a distribution, not a per-run verdict): the diagnosis is
 without loss (z isolated during its fault, no false alarm) in at least ``MIN_CORRECT`` of
 the ``len(SEEDS)`` runs.  Measured 2026-12-17 on the shared 2-core machine: 6 of 6 (these
 three seeds and (4, 6), (5, 7), (6, 8)), detected 64-72 ms after onset, isolated as z, no
-false alarm.  One miss in three is allowed because the companion has two known ways to be
-desynchronised by a lossy, late link, both in ``companion/`` (not the plant), which this
-file's earlier version measured as ambiguous alarms:
+false alarm.  One miss in three is allowed because a lossy, late link has desynchronised the
+companion's observer bank before (this file's earlier version measured ambiguous alarms),
+both ways in ``companion/``, not the plant:
 
-* the observer bank is propagated once per *received* measurement set
-  (``companion.app.CompanionApp.on_set`` -> ``Core.propagate``), so each lost sensor
-  datagram puts the bank one 4 ms step behind the plant (in process, 10 % set loss raised an
-  ambiguous alarm within seconds, 3 % did not);
+* a lost sensor datagram left the bank one 4 ms step behind the plant when it was propagated
+  once per *received* set; the companion now bridges a lost set by propagating with the held
+  command (docs/benchmarks.md, "Known limits");
 * with 2-4 ms added one-way delay the command for t_k reaches the plant after t_k+1, so the
-  plant applies it one tick later than the bank assumes.
+  plant applies it one tick later than the bank assumes (still so).
 """
 
 from __future__ import annotations
