@@ -14,6 +14,7 @@ tick for tick; the counters say what was refused and why.
 
 from __future__ import annotations
 
+import os
 import random
 import socket
 import struct
@@ -21,7 +22,6 @@ import threading
 import time
 from pathlib import Path
 
-import psutil
 import pytest
 from _reliability import UdpProxy, read_json, write_scenario
 from pymavlink.dialects.v20 import common as mavlink2
@@ -105,12 +105,33 @@ def flood(addr: tuple[str, int], to_plant: bool, done: dict[str, float],
         done[key] = time.monotonic()
 
 
+def udp_ports(pid: int) -> list[int]:
+    """Local ports of the IPv4 UDP sockets process ``pid`` holds (/proc: its fds' socket
+    inodes looked up in /proc/net/udp)."""
+    inodes = set()
+    for fd in os.listdir(f"/proc/{pid}/fd"):
+        try:
+            link = os.readlink(f"/proc/{pid}/fd/{fd}")
+        except OSError:
+            continue
+        if link.startswith("socket:["):
+            inodes.add(link[8:-1])
+    ports = []
+    with open("/proc/net/udp") as f:
+        next(f)
+        for line in f:
+            cols = line.split()
+            if cols[9] in inodes:
+                ports.append(int(cols[1].split(":")[1], 16))
+    return ports
+
+
 def companion_port(pid: int, plant_port: int, timeout_s: float = 30.0) -> int:
-    """The companion's UDP socket (its udpout source port), from the process's sockets."""
+    """The companion's UDP socket (its udpout source port)."""
     t_end = time.monotonic() + timeout_s
+    ports: list[int] = []
     while time.monotonic() < t_end:
-        ports = [c.laddr.port for c in psutil.Process(pid).net_connections(kind="udp")
-                 if c.laddr and c.laddr.port != plant_port]
+        ports = [p for p in udp_ports(pid) if p != plant_port]
         if len(ports) == 1:
             return ports[0]
         time.sleep(0.1)
