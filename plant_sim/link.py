@@ -152,6 +152,9 @@ class LinkStats:
     rx_commands_stale: int = 0
     rx_commands_not_paired: int = 0
     rx_commands_duplicate: int = 0
+    #: accepted commands with a motor value outside [0, 1] (only the airframes that ignore
+    #: saturation accept them; on the others they are refused, rx_commands_invalid)
+    rx_commands_out_of_range: int = 0
     rx_other: int = 0
     rx_socket_errors: int = 0
     failsafe_ticks: int = 0
@@ -579,6 +582,7 @@ class MavlinkLink:
                      addr[0], addr[1], time_usec * 1e-6)
         self.last_cmd_wall = time.monotonic()
         stats.rx_commands_ok += 1
+        _count_out_of_range(c, stats)
         return c
 
     def _poll(self, timeout_s: float, plain: bool) -> list[Any]:
@@ -852,7 +856,15 @@ def _take_command(time_usec: int, controls: Any, session: PlantSession, stats: A
     c = _check_command(time_usec, controls, session, stats, t_us)
     if c is not None:
         stats.rx_commands_ok += 1
+        _count_out_of_range(c, stats)
     return c
+
+
+def _count_out_of_range(c: tuple[float, float, float, float], stats: Any) -> None:
+    """Count an accepted command with a motor setpoint outside [0, 1] (issue 16)."""
+    if not (0.0 <= c[0] <= 1.0 and 0.0 <= c[1] <= 1.0 and 0.0 <= c[2] <= 1.0
+            and 0.0 <= c[3] <= 1.0):
+        stats.rx_commands_out_of_range += 1
 
 
 def _check_command(time_usec: int, controls: Any, session: PlantSession, stats: Any,

@@ -677,6 +677,8 @@ def summarize_folder(run_dir: Path, wall_s: float | None = None) -> dict[str, An
     summary["run_dir"] = str(run_dir)
     summary["zenoh"] = runlog.zenoh_check(run)
     summary["zenoh"]["companion_dropped"] = (run.companion_summary.get("zenoh") or {}).get("dropped")
+    from tools.setpoints import run_setpoints
+    summary["setpoints"] = run_setpoints(run.truth, run.meta)   # issue 16: from truth.csv
     summary = rounded(summary)
     (run_dir / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
     return summary
@@ -740,6 +742,8 @@ def format_summary(s: dict[str, Any]) -> str:
         lines.append(f"  during the {t['sensor']} {t['kind']} fault [{t['onset_s']:.1f}, "
                      f"{t['end_s']:.1f}] s, axis {t['axis']}, FTC {t['ftc']}: "
                      f"{_f(val) if not isinstance(val, str) else val} {t['unit']}{settled}")
+    from tools.setpoints import format_setpoints
+    lines += format_setpoints(s.get("setpoints") or {})
     lp = s["loop"]
     lines += ["", f"loop: companion compute median {_f(lp['median_ms'])} ms, p99 "
                   f"{_f(lp['p99_ms'])} ms; plant ticks without a fresh command: "
