@@ -391,7 +391,11 @@ def _percentile_ms(samples_us: array, q: float) -> float | None:
     return float(np.percentile(np.frombuffer(samples_us, dtype=np.float64), q)) / 1000.0
 
 
+#: Wall seconds between rewrites of a running companion's companion_summary.json.
+SUMMARY_PERIOD_S = 1.0
+
 STATUSTEXT_SEVERITY = {"isolated": "WARNING", "ambiguous": "CRITICAL",
+                       "loss-of-control": "EMERGENCY",
                        "sensor-invalid": "WARNING", "nominal": "INFO", "detected": "NOTICE"}
 
 
@@ -424,6 +428,8 @@ class CompanionApp:
         self.steps = 0
         self.compute_us = array("d")
         self.step_us = array("d")
+        self.send_us = array("d")
+        self._next_summary = time.monotonic() + SUMMARY_PERIOD_S
         self.diagnoses: list[dict[str, Any]] = []
         self.link_events: list[dict[str, Any]] = []
         self.link_state = "waiting"
@@ -490,8 +496,12 @@ class CompanionApp:
         self._last_set_t_s = ms.t_s
         ref = self._reference(ms)
         r = self.core.step(ms.t_s, ms.y, ms.valid, ref, ms.invalid_sensors)
-        self.link.send_actuator_controls(ms.t_us, r.motors, self.cfg.lockstep)
         t1 = time.perf_counter_ns()
+        self.link.send_actuator_controls(ms.t_us, r.motors, self.cfg.lockstep)
+        # Compute (set in -> motor command decided) and send (pack + sendto) apart: on a
+        # loaded host the sendto that wakes the plant can hand the CPU to it before it
+        # returns, which is the link's latency (tools.bench loopback), not our compute.
+        self.send_us.append((time.perf_counter_ns() - t1) / 1000.0)
         self.core.propagate(r.du)
         compute_us = (t1 - t0) / 1000.0
         self.compute_us.append(compute_us)
@@ -523,8 +533,9 @@ class CompanionApp:
                 if self._reference_from_first_set:
                     self.reference = None            # hold where this run starts
             # Tell status subscribers at the next housekeeping, not at the next 1 Hz tick
-            # (a short lockstep run can end before it).
+            # (a short lockstep run can end before it); the summary likewise.
             self._next_status = now
+            self._next_summary = now
             if ms.t_s > self.cfg.reinit_gap_s:
                 # Joining a flight under way (a restarted companion): the scenario's initial
                 # estimate belongs to t = 0, so start from this measurement set instead.
@@ -580,11 +591,12 @@ class CompanionApp:
             text = "quadfdi: fault detected, ambiguous signature"
         elif state == "sensor-invalid":
             text = f"quadfdi: sensor {sensor} invalid (no data)"
-        elif state == "nominal" and prev in ("isolated", "ambiguous", "sensor-invalid",
-                                             "detected"):
+        elif state == "detected":
+            text = "quadfdi: fault detected, isolating"
+        elif state == "nominal":
             text = "quadfdi: fault cleared, nominal"
         else:
-            return
+            text = f"quadfdi: {state}" + (f" sensor {sensor}" if sensor else "")
         self.link.send_statustext(STATUSTEXT_SEVERITY.get(state, "INFO"), text)
 
     # ------------------------------------------------------------------ publishing
@@ -615,10 +627,13 @@ class CompanionApp:
             ftc_source=r.source))
 
     def loop_timing(self) -> dict[str, Any]:
-        """Compute time per step (set ready -> command sent), ms."""
+        """Per step, ms: compute (set ready -> motor command decided), send (pack + sendto of
+        HIL_ACTUATOR_CONTROLS) and the whole step (both, the time update, logs, publishing)."""
         return {"steps": self.steps, "compute_median_ms": _percentile_ms(self.compute_us, 50),
                 "compute_p99_ms": _percentile_ms(self.compute_us, 99),
                 "compute_max_ms": (max(self.compute_us) / 1000.0) if self.compute_us else None,
+                "send_median_ms": _percentile_ms(self.send_us, 50),
+                "send_p99_ms": _percentile_ms(self.send_us, 99),
                 "step_median_ms": _percentile_ms(self.step_us, 50),
                 "step_p99_ms": _percentile_ms(self.step_us, 99)}
 
@@ -677,6 +692,11 @@ class CompanionApp:
         if now >= self._next_status:
             self._next_status = now + 1.0
             self._publish_status(now)
+        if now >= self._next_summary:
+            # Rewritten every SUMMARY_PERIOD_S of wall time, so a kill -9 leaves one at most
+            # that old (about 2 ms each: percentiles of the loop timing and the JSON).
+            self._next_summary = now + SUMMARY_PERIOD_S
+            self._write_summary(partial=True)
         if now >= self._next_reject_log:
             self._next_reject_log = now + 5.0
             total = self.counters.total
@@ -764,6 +784,8 @@ class CompanionApp:
             "zenoh": self.pub.counters(),
             "plant_statustext": list(self.asm.plant_statustext),
             "motor_commands_clamped": int(getattr(self.core, "wire_clamped", 0)),
+            "ftc_fallbacks": int(getattr(self.core, "ftc_fallbacks", 0)),
+            "loss_of_control_s": getattr(self.core, "loss_of_control_s", None),
         }
 
     def close(self) -> dict[str, Any]:
@@ -771,14 +793,23 @@ class CompanionApp:
         if self.steplog is not None:
             self.steplog.close()
         self.pub.close()
+        summary = self._write_summary(partial=False)
+        self.link.close()
+        return summary
+
+    def _write_summary(self, partial: bool) -> dict[str, Any]:
+        """Write ``companion_summary.json`` (temporary file + rename: a reader, or a kill -9,
+        sees the previous complete file or this one); ``partial`` while still running."""
         summary = self.summary()
+        if partial:
+            summary["partial"] = True
         if self.cfg.log_dir is not None:
             path = self.cfg.log_dir / "companion_summary.json"
             tmp = path.with_suffix(".json.tmp")
             tmp.write_text(json.dumps(schema._clean(summary), indent=1))
             os.replace(tmp, path)
-            log.info("summary written to %s", path)
-        self.link.close()
+            if not partial:
+                log.info("summary written to %s", path)
         return summary
 
 

@@ -534,6 +534,10 @@ def assembly_memory(config: AssemblyConfig, y_init: np.ndarray,
 #: times longer for no measurable gain per call), without reference counting like the
 #: entry points (nothing here allocates or keeps a reference).
 _helper = njit(cache=True, _nrt=False)
+#: Wraps constants passed to a helper: numba types a bare constant argument as a literal
+#: and compiles the helper once more per distinct literal (measured: ``_emit`` four times,
+#: about 25 s of a cold compile); ``_int(c)`` is an int64 like every other call's.
+_int = np.int64
 
 
 @njit(inline="always")      # returns a view: inlined (only the caller may own it)
@@ -577,10 +581,10 @@ def _reject(mem: AssemblyMemory, where: int, reason: int, rejected: np.ndarray) 
 def _field_ok(mem: AssemblyMemory, row: int, v: float, rejected: np.ndarray) -> bool:
     """Step 6: finite and |v| <= the row's limit, else count non_finite / out_of_range."""
     if not math.isfinite(v):
-        _reject(mem, _W_FIELD + row, _R_NON_FINITE, rejected)
+        _reject(mem, _W_FIELD + row, _int(_R_NON_FINITE), rejected)
         return False
     if abs(v) > mem.ftab[row, _T_LIM]:
-        _reject(mem, _W_FIELD + row, _R_OUT_OF_RANGE, rejected)
+        _reject(mem, _W_FIELD + row, _int(_R_OUT_OF_RANGE), rejected)
         return False
     return True
 
@@ -745,7 +749,7 @@ def _take_mag_baro(mem: AssemblyMemory, vals: np.ndarray, base: int, upd: int,
             m1 = vals[base + it[_ROW_MAG + 1, _T_POS]]
             m2 = vals[base + it[_ROW_MAG + 2, _T_POS]]
             if math.sqrt(m0 * m0 + m1 * m1 + m2 * m2) < fc[_CF_MAG_MIN_NORM]:
-                _reject(mem, _W_MAG_NORM, _R_OUT_OF_RANGE, rejected)
+                _reject(mem, _int(_W_MAG_NORM), _int(_R_OUT_OF_RANGE), rejected)
             else:
                 for k in range(3):                   # FLU vector (conventions.frd_to_flu)
                     r = _ROW_MAG + k
@@ -756,9 +760,9 @@ def _take_mag_baro(mem: AssemblyMemory, vals: np.ndarray, base: int, upd: int,
     if upd & it[_ROW_BARO, _T_BIT]:
         alt = vals[base + it[_ROW_BARO, _T_POS]]
         if not math.isfinite(alt):
-            _reject(mem, _W_FIELD + _ROW_BARO, _R_NON_FINITE, rejected)
+            _reject(mem, _int(_W_FIELD + _ROW_BARO), _int(_R_NON_FINITE), rejected)
         elif not (fc[_CF_ALT_LO] <= alt <= fc[_CF_ALT_HI]):
-            _reject(mem, _W_FIELD + _ROW_BARO, _R_OUT_OF_RANGE, rejected)
+            _reject(mem, _int(_W_FIELD + _ROW_BARO), _int(_R_OUT_OF_RANGE), rejected)
         else:
             if mem.state[_S_HOME_SET] == 0:          # zero-at-start: first valid altitude
                 mem.state[_S_HOME_SET] = 1
@@ -828,11 +832,11 @@ def _ingest_message(mem: AssemblyMemory, kind: int, sysid: int, compid: int, ver
     cnt[_N_ACCEPTED + kind] += 1
     key = t_us // ic[_CI_US_PER_MS]
     if st[_S_PENDING_MS] >= 0 and key > st[_S_PENDING_MS]:
-        n = _emit(mem, _C_LATER, out_y, out_valid, out_i, n)
+        n = _emit(mem, _int(_C_LATER), out_y, out_valid, out_i, n)
     if st[_S_PENDING_MS] < 0:
         _open(st, _part(st, ic, _P_VALID), key, t_us)
     if kind == K_MARKER:
-        return _emit(mem, _C_MARKER, out_y, out_valid, out_i, n)
+        return _emit(mem, _int(_C_MARKER), out_y, out_valid, out_i, n)
     st[_S_PENDING_MSGS] |= 1 << kind
     upd = ic[_CI_UPD_ALL]
     if kind == K_IMU:
@@ -875,7 +879,7 @@ def ingest_records(recs: np.ndarray, n_msgs: int, mem: AssemblyMemory,
     """
     ic = mem.icfg
     status = mem.status
-    n = 0
+    n = _int(0)
     pos = 0
     for i in range(min(n_msgs, status.shape[0])):
         if pos + N_RHEAD > recs.shape[0]:
@@ -904,7 +908,7 @@ def flush(mem: AssemblyMemory) -> int:
     pending."""
     if mem.state[_S_PENDING_MS] < 0:
         return 0
-    return _emit(mem, _C_FLUSH, mem.out_y, mem.out_valid, mem.out_i, 0)
+    return _emit(mem, _int(_C_FLUSH), mem.out_y, mem.out_valid, mem.out_i, _int(0))
 
 
 @njit(cache=True, _nrt=False)
@@ -969,7 +973,7 @@ def assemble_step(t_us: int, rec: np.ndarray, due: np.ndarray, fields_updated: i
     wire = _part(mem.fstate, ic, _P_WIRE)
     ms = t_us // ic[_CI_US_PER_MS]
     ms_ok = 0 <= ms <= ic[_CI_MS_MAX]               # uint32 time_boot_ms
-    n = 0
+    n = _int(0)
     for kind in range(_N_SET_KIND):
         if kind == K_MARKER:
             if not ms_ok:
@@ -990,7 +994,7 @@ def assemble_step(t_us: int, rec: np.ndarray, due: np.ndarray, fields_updated: i
             if not _packs(rec, ic[_CI_REC_START + kind], ic[_CI_REC_LEN + kind],
                           _part(ic, ic, _P_PACK_POS), wire):
                 continue                             # OverflowError: message dropped
-        r = _ingest_message(mem, kind, ic[_CI_SYSID], ic[_CI_COMPID], 2, wire, 0,
+        r = _ingest_message(mem, kind, ic[_CI_SYSID], ic[_CI_COMPID], _int(2), wire, _int(0),
                             mem.out_y, mem.out_valid, mem.out_i, n, rejected)
         if r >= 0:
             n = r

@@ -994,8 +994,6 @@ def run_realtime(session: PlantSession, link: MavlinkLink, speed: float, peer_ti
     hb_every = session.scenario.rates.period_ticks("heartbeat")
     gcs_every = link.gcs_every(session.scenario.rates.control)
     period = session.tick_us * 1e-6 / speed
-    if session.plant.ground_z_m is None:
-        session.plant.set_ground(session.scenario.ground_z_m)
     fs = failsafe.controller(session)
     stats = link.stats
     t0 = link.t_first_tick = time.monotonic()

@@ -69,7 +69,10 @@ class PlantSession:
         self.n_ticks = scenario.n_ticks
         self.steps_per_tick = r.physics_steps_per_tick
         dist_seed, noise_seed, fault_seed = seed_streams(scenario.seed)
-        self.plant = Plant(scenario.airframe, scenario.x0(), 1.0 / r.physics)
+        # The ground plane in every mode (lockstep, real time, the in-process engine reads
+        # this plant's parameters): a flight that never reaches it is unchanged.
+        self.plant = Plant(scenario.airframe, scenario.x0(), 1.0 / r.physics,
+                           ground_z_m=scenario.ground_z_m)
         self.disturbance = DisturbanceGenerator(scenario.disturbance, r.physics,
                                                 np.random.default_rng(dist_seed))
         self.sensors = SensorSuite(scenario, noise_seed, fault_seed)

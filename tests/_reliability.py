@@ -3,8 +3,9 @@
 Also two small programs run as *separate processes* by the tests::
 
     python tests/_reliability.py attack --port P --seconds S [--key-file K]
-        # a third MAVLink party: joins the plant's udpin port, answers every sensor set it
-        # sees with HIL_ACTUATOR_CONTROLS (motors 0) unsigned, or signed with a wrong key
+        # a third MAVLink party: sends the plant's udpin port HIL_ACTUATOR_CONTROLS (motors
+        # 0) for every tick stamp in turn, and for every sensor set it sees, unsigned and
+        # signed with a wrong key
     python tests/_reliability.py subscribe --listen EP
         # a Zenoh peer printing one line per sample received (quadfdi/**)
 """
@@ -229,7 +230,9 @@ def all_finite(rows: list[dict[str, str]], prefix: str) -> bool:
 
 # =========================================================================== third parties
 def _attack(port: int, seconds: float, key_file: str | None) -> int:
-    """Join the plant's port and answer every set with HIL_ACTUATOR_CONTROLS (motors 0)."""
+    """Spray the plant's port with forged HIL_ACTUATOR_CONTROLS (motors 0): every tick
+    stamp in turn (a plant with signing on sends no set to an unsigned client, so the
+    attacker guesses), and the stamp of any set it does see."""
     from pymavlink.dialects.v20 import common as mavlink2
 
     sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
@@ -244,22 +247,33 @@ def _attack(port: int, seconds: float, key_file: str | None) -> int:
     sent = 0
     t_end = time.monotonic() + seconds
     plant = ("127.0.0.1", port)
-    sock.sendto(unsigned.heartbeat_encode(18, 8, 0, 0, 4).pack(unsigned), plant)
+    next_hb = 0.0
+    spray = 0              # blind: the plant sends sets only to clients that pass signing
+
+    def forge(t_us: int) -> None:
+        nonlocal sent
+        for mav in (unsigned, wrong):
+            msg = mav.hil_actuator_controls_encode(t_us, [0.0] * 16, 0, 1)
+            sock.sendto(msg.pack(mav), plant)
+            mav.seq = (mav.seq + 1) % 256
+            sent += 1
+
     while time.monotonic() < t_end:
-        r, _, _ = select.select([sock], [], [], 0.2)
-        if not r:
+        now = time.monotonic()
+        if now >= next_hb:
+            next_hb = now + 0.2
             sock.sendto(unsigned.heartbeat_encode(18, 8, 0, 0, 4).pack(unsigned), plant)
+        # Commands for every tick stamp in turn (4 ms ticks, the first 60 s), 8 per ms.
+        for _ in range(8):
+            forge((spray % 15000) * 4000)
+            spray += 1
+        r, _, _ = select.select([sock], [], [], 0.001)
+        if not r:
             continue
         data, _ = sock.recvfrom(65535)
         for m in rx.parse_buffer(data) or []:
-            if m.get_type() != "SYSTEM_TIME":
-                continue
-            t_us = int(m.time_boot_ms) * 1000
-            for mav in (unsigned, wrong):
-                msg = mav.hil_actuator_controls_encode(t_us, [0.0] * 16, 0, 1)
-                sock.sendto(msg.pack(mav), plant)
-                mav.seq = (mav.seq + 1) % 256
-                sent += 1
+            if m.get_type() == "SYSTEM_TIME":    # a set seen: answer its stamp too
+                forge(int(m.time_boot_ms) * 1000)
     print(json.dumps({"sent": sent}), flush=True)
     return 0
 

@@ -208,9 +208,10 @@ def test_realtime_flag_and_garbage_between_ticks(tmp_path):
     assert summary["steps"] == 20
 
 
-def test_statustext_on_isolation_ambiguity_and_clear(tmp_path):
+def test_statustext_on_every_diagnosis_change(tmp_path):
     plant = MiniPlant()
-    core = ScriptedCore(((0.0, "nominal", None), (0.02, "isolated", "y"),
+    core = ScriptedCore(((0.0, "nominal", None), (0.012, "detected", None),
+                         (0.02, "isolated", "y"),
                          (0.04, "ambiguous", None), (0.06, "nominal", None)))
     app = make_app(tmp_path, plant, core)
     th = start(app)
@@ -224,12 +225,13 @@ def test_statustext_on_isolation_ambiguity_and_clear(tmp_path):
         stop(app, th)
         plant.close()
     texts = [(m.severity, m.text) for m in plant.received if m.get_type() == "STATUSTEXT"]
-    assert texts == [(4, "quadfdi: sensor y isolated, FTC no_y"),
+    assert texts == [(5, "quadfdi: fault detected, isolating"),
+                     (4, "quadfdi: sensor y isolated, FTC no_y"),
                      (2, "quadfdi: fault detected, ambiguous signature"),
                      (6, "quadfdi: fault cleared, nominal")]
     diag = app.pub.of("diagnosis")
     assert [d["state"] for d in diag if d["reason"] == "change"] == [
-        "nominal", "isolated", "ambiguous", "nominal"]
+        "nominal", "detected", "isolated", "ambiguous", "nominal"]
 
 
 def test_link_loss_then_resume_reinitialises_after_a_long_gap(tmp_path):

@@ -175,7 +175,10 @@ def test_companion_killed_nothing_lost(tmp_path, paper_gains_path):
     report = sitl.file_report(run_dir)
     assert report["companion.csv"].startswith(f"{len(rows)} rows")
     assert ("torn" in report["companion.csv"]) == torn
-    assert report["companion_summary.json"] == "missing"   # it had no chance to write it
+    # its summary as last rewritten while running (at the first set, then every 1 s wall)
+    assert report["companion_summary.json"].endswith(", partial"), report
+    partial = json.loads((run_dir / "companion_summary.json").read_text())
+    assert partial["partial"] is True and 0 <= partial["steps"] <= len(rows)
     # the plant: all of its logs, final
     header_t, rows_t, torn_t = _csv_rows(run_dir / "truth.csv")
     assert not torn_t and [int(r[0]) for r in rows_t] == list(range(len(rows_t)))

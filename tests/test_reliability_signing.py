@@ -2,8 +2,8 @@
 
 Lockstep is deterministic, so the proof is exact: the same scenario is flown twice with
 signing on both sides, once alone and once with an attacker *process* that joins the
-plant's port and answers every sensor set it sees with HIL_ACTUATOR_CONTROLS for the right
-time stamp (motors 0), both unsigned and signed with a wrong key.  The plant must count
+plant's port and sprays HIL_ACTUATOR_CONTROLS (motors 0) for every tick stamp in turn,
+both unsigned and signed with a wrong key (with signing on it is never sent a set).  The plant must count
 them as bad signatures and the true trajectory (truth.csv) must be identical to the
 undisturbed run.
 """
@@ -70,8 +70,11 @@ def test_unsigned_and_wrongly_signed_commands_rejected(tmp_path: Path,
     assert s_clean["ticks_done"] == s_hit["ticks_done"] == n
     assert s_clean["rx_commands_ok"] == s_hit["rx_commands_ok"] == n
     assert s_clean["rx_bad_signature"] == 0
-    # Every injected command (2 per set seen) is rejected for its signature, none applied.
+    # The attacker's forged commands (8 pairs per ms, every stamp in turn) reached the
+    # plant and every one was rejected for its signature; none was applied.
     assert s_hit["rx_bad_signature"] > n, s_hit
+    # Its unsigned HEARTBEAT is refused too: it never became a client, only the companion.
+    assert s_hit["clients"] == [s_hit["paired_peer"]], s_hit
     assert s_hit["rx_commands_invalid"] == 0 and s_hit["rx_commands_stale"] == 0, s_hit
     # The vehicle is not affected: the true trajectory is the same, tick for tick.
     cols = [c for c in read_csv(clean / "plant" / "truth.csv")[0] if c.startswith("true_")

@@ -12,8 +12,11 @@ Figures (median and p99 where a distribution exists; targets of issue 12):
   ``--no-zenoh``): the plant's ``link_stats.json`` ``ticks_per_s`` times the tick period.
   Target >= 30x.
 * ``companion_compute_us`` -- the companion's own compute time per measurement set in that
-  run (``companion_summary.json`` ``loop_timing``: assembly to command, per set).  Target
-  p99 <= 30 us.
+  run (``companion_summary.json`` ``loop_timing``: from the assembled set to the motor
+  command decided, per set).  Target p99 <= 30 us.  ``companion_send_us``: packing and
+  ``sendto`` of that command, apart (on a loaded host the ``sendto`` that wakes the plant
+  can give the CPU away before it returns: link latency, measured end to end by
+  ``loopback_latency_ms``).
 * ``loopback_latency_ms`` -- from sending a sensor set (one datagram, as ``plant_sim.link``
   builds it) to receiving the ``HIL_ACTUATOR_CONTROLS`` answering its time stamp, over UDP
   loopback, against a real ``python -m companion`` process in lockstep.  The plant side is
@@ -315,8 +318,10 @@ def bench_process_start(gains_path: Path, scenario: str = "paper",
         procs.append(start_group(plant_command(scenario, port, "--lockstep", "--duration-s",
                                                "1", "--log-dir", str(d / "plant"),
                                                "--peer-timeout-s", "30"), d / "plant.log"))
-        mav = new_mavlink(None, 255, 190)
-        hb = mav.heartbeat_encode(6, 8, 0, 0, 4).pack(mav)   # GCS, invalid autopilot, active
+        # The companion's own HEARTBEAT (onboard controller, component 191): a GCS-type one
+        # makes no lockstep peer candidate, so the plant would send it no set 0.
+        mav = new_mavlink(None, 1, 191)
+        hb = mav.heartbeat_encode(18, 8, 0, 0, 4).pack(mav)  # onboard controller, active
         sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         try:
             got = _first_datagram(sock, 60.0, lambda: sock.sendto(hb, ("127.0.0.1", port)),
@@ -483,7 +488,10 @@ def bench_lockstep(gains_path: Path, scenario: str = "paper", zenoh: bool = True
                                      "wall_s": stats.get("wall_time_s"), "zenoh": zenoh},
             "companion_compute_us": {"median": us("compute_median_ms"),
                                      "p99": us("compute_p99_ms"), "n": lt.get("steps"),
-                                     "zenoh": zenoh, "source": "companion_summary.json"}}
+                                     "zenoh": zenoh, "source": "companion_summary.json"},
+            "companion_send_us": {"median": us("send_median_ms"), "p99": us("send_p99_ms"),
+                                  "n": lt.get("steps"), "zenoh": zenoh,
+                                  "source": "companion_summary.json"}}
 
 
 def bench_design(airframe: str, repeat: int) -> dict[str, Any]:
@@ -523,6 +531,7 @@ def table(res: dict[str, Any]) -> str:
            else bool(met["loopback_latency_ms"] and met.get("loopback_latency_ms.p99")))
     specs = [("lockstep_x_real_time", "x", ">= 30", met.get("lockstep_x_real_time")),
              ("companion_compute_us", "us", "p99 <= 30", met.get("companion_compute_us")),
+             ("companion_send_us", "us", "(pack + sendto)", None),
              ("loopback_latency_ms", "ms", "med <= 0.15, p99 <= 0.5", lat),
              ("inprocess_x_real_time", "x", ">= 600", met.get("inprocess_x_real_time")),
              ("cold_start_s", "s", "<= 30", met.get("cold_start_s")),
