@@ -324,11 +324,24 @@ def certify_tracker(g: Gains, *, margin: float = DEFAULT_MARGIN,
     off = float(np.abs(X[~mask]).max()) if np.any(~mask) else 0.0
     if off > 1e-9 * max(1.0, float(np.abs(X).max())):
         ck.fail(f"X couples decoupled blocks (largest off-block entry {off:.2e})")
+    # issue 16: the noise-to-input bound of each block (design.synthesis.InputBound), if the
+    # design had one; its blocks replace Corollary 4.1 by the decay LMI with the weighted
+    # disturbance and add the input-bound and step LMIs
+    names = list(STATE_INDEX) + [f"xi_{s}" for s in t.tracked_states]
+    bounds = {tuple(b["states"]): b for b in (t.certificate.get("input_bound") or [])}
+    w_d = float(t.certificate.get("disturbance_weight", 1.0))
+    if bounds:
+        ck.figures["input_bound_blocks"] = len(bounds)
     for blk in blocks:
         inputs = [k for k in range(Bcs.shape[2]) if np.any(Bcs[:, blk, k] != 0)]
         Xb = X[np.ix_(blk, blk)]
         Smi_b = Smi[np.ix_(blk, blk)]
-        disturbed = bool(np.any(np.abs(Rcs[:, blk]) > 0))
+        Sm_b = Sm[np.ix_(blk, blk)]
+        ib = bounds.get(tuple(names[j] for j in blk))
+        if bounds and ib is None:
+            ck.fail(f"block {[names[j] for j in blk]} has no input bound in the file")
+        quiet = ib is not None and ib.get("objective", "quiet") == "quiet"
+        disturbed = bool(np.any(np.abs(Rcs[:, blk]) > 0)) and not quiet
         for i in range(len(verts)):
             Ab = Acs[i][np.ix_(blk, blk)]
             Bb = Bcs[i][np.ix_(blk, inputs)]
@@ -337,7 +350,31 @@ def certify_tracker(g: Gains, *, margin: float = DEFAULT_MARGIN,
             Xi = Kt @ Xb
             AX = Ab @ Xb - Bb @ Xi
             Zi = AX + AX.T
-            checks = [("decay", Zi + 2 * t.alpha * Xb)]
+            Zd = Zi + 2 * t.alpha * Xb
+            if quiet:
+                Zd = Zd + w_d ** 2 * Rb @ Rb.T
+            checks = [("decay", Zd)]
+            if ib is not None:
+                Ss = Sm_b @ np.diag(np.asarray(ib["noise_std"], float) ** 2) @ Sm_b.T
+                lam = float(np.linalg.eigvalsh(Ss)[-1])
+                nu = float(ib["nu"])
+                Xn = Xi / (nu * math.sqrt(lam))
+                checks.append(("input bound", -np.block([[np.eye(len(inputs)), Xn],
+                                                          [Xn.T, (2 * Xb - Ss) / lam]])))
+                if i == 0:
+                    for k, x0 in enumerate(ib.get("steps") or []):
+                        x0s = ((Sm_b @ np.asarray(x0, float)).reshape(-1, 1)
+                               * (math.sqrt(2.0) * nu / float(ib["u_bar"])) / math.sqrt(lam))
+                        checks.append((f"step {k} ellipsoid",
+                                       -np.block([[np.ones((1, 1)), x0s.T], [x0s, Xb / lam]])))
+                    # what the LMI implies, computed directly: std of K e per input <= nu
+                    Kb = t.K[i][np.ix_(inputs, blk)]
+                    sd = float(np.sqrt(np.max(np.diag(
+                        Kb @ np.diag(np.asarray(ib["noise_std"], float) ** 2) @ Kb.T))))
+                    ck.figures.setdefault("input_noise_std", {})[
+                        "/".join(ib["inputs"])] = sd
+                    if sd > nu * (1 + 1e-9):
+                        ck.fail(f"block {ib['states']}: input noise std {sd:.4g} > bound {nu:.4g}")
             if disturbed:
                 Zo = np.vstack([Smi_b @ Xb, -rho_in * Xi]) if rho_in > 0 else Smi_b @ Xb
                 nz = Zo.shape[0]

@@ -156,7 +156,7 @@ def stage_tracker(af: Airframe, model: LPVModel, opts: DesignOptions
     res = synthesize_tracker(af, model, formulation=opts.tracker_formulation,
                              vertices_rad=verts, alpha=opts.tracker_alpha,
                              radius=opts.tracker_radius, input_weight=opts.tracker_input_weight,
-                             solver=opts.solver, margin=opts.margin)
+                             solver=opts.solver, margin=opts.margin, noise_std=opts.noise_std)
     log.info("tracker (%s) gamma_c=%.4g  solve %.2f s", res.formulation, res.gamma, res.solve_s)
     return gains_io.TrackerGains(
         formulation=res.formulation, tracked_states=TRACKED_STATES,
@@ -165,7 +165,11 @@ def stage_tracker(af: Airframe, model: LPVModel, opts: DesignOptions
         scaling=res.scaling,
         certificate={"solver": res.solver, "solver_status": res.status,
                      "gamma_min": res.gamma_min, **res.margin,
-                     "decoupled_blocks": res.extra.get("blocks")}), res.solve_s
+                     "decoupled_blocks": res.extra.get("blocks"),
+                     # issue 16: noise-to-input bound per block (design.synthesis.InputBound)
+                     **{k: res.extra[k] for k in ("block_alpha", "alpha_asked", "motor_std",
+                                                  "disturbance_weight", "input_bound")
+                        if k in res.extra}}), res.solve_s
 
 
 def stage_certify(g: gains_io.Gains) -> dict[str, Check]:

@@ -71,7 +71,8 @@ from dataclasses import dataclass, field
 import numpy as np
 import scipy.linalg as sla
 
-from design.conventions import N_INPUT, N_STATE, STATE_NAMES, TRACKED_INDEX, TRACKED_STATES
+from design.conventions import (INPUT_NAMES, N_INPUT, N_STATE, STATE_NAMES, TRACKED_INDEX,
+                               TRACKED_STATES)
 from design.errors import InfeasibleLMIError
 from design.lpv import LPVModel, build_lpv
 from design.measurements import CHANNEL_INDEX, CHANNELS, output_matrix
@@ -85,6 +86,26 @@ DEFAULT_OBSERVER_RADIUS = 60.0         # rad/s, pole disk (rho * dt = 0.24 at 25
 DEFAULT_TRACKER_ALPHA = 2.0            # 1/s, the paper's alpha
 DEFAULT_TRACKER_RADIUS = 10.0          # rad/s: keeps the gains (and the noise they pass) moderate
 DEFAULT_TRACKER_INPUT_WEIGHT = 0.1     # 1/N: weight of the input in the tracker's output
+#: Noise-to-motor bound of the tracker (issue 16): the estimate noise the tracker passes to
+#: each motor setpoint has standard deviation <= this (normalised thrust, thrust / thrust_max),
+#: for an estimate error as large as the channels' noise; 0 switches the bound off.
+DEFAULT_TRACKER_MOTOR_STD = 0.06
+#: The integrator states' share of the noise ellipsoid: their tracked state's noise times this.
+INTEGRATOR_NOISE_TIME_S = 1.0
+#: With the noise-to-input bound, the disturbance input of Corollary 4.1 is weighted by this:
+#: the square root of the intensity (m^2/s^3 for R = e1 in m/s) of a white disturbance, here
+#: the paper's d (uniform +-0.5 m/s, new sample every 1 ms: 0.5^2/3 x 1e-3 = 8.3e-5, root 0.009)
+DEFAULT_TRACKER_DISTURBANCE_WEIGHT = 0.01
+#: Undisturbed tracker blocks minimise their share t of the noise bound down to this.
+NOISE_SHARE_FLOOR = 0.25
+#: gamma slacks tried after the policy's when a block has the input bound (gamma matters less
+#: than the decay rate there)
+BOUND_EXTRA_SLACKS = (0.2, 0.5, 1.0)
+#: Where a block has no decay rate down to the floor within the motor noise bound, the bound
+#: is relaxed by these factors in turn (the design says so, per block)
+MOTOR_STD_RELAX = (1.0, 2.0, 4.0, 8.0)
+#: Lowest decay rate the tracker may fall back to when alpha is out of reach within the bounds.
+DEFAULT_TRACKER_ALPHA_FLOOR = 0.2
 DEFAULT_NOISE_WEIGHT = 10.0            # noise input = weight x channel std: lower gains keep
 #                                        the x and y channels sensitive to faults (see README)
 DEFAULT_P_MAX = 1.0e4                  # bound on the observer's Lyapunov matrix
@@ -623,9 +644,46 @@ def _tracker_scaling(A: np.ndarray, B: np.ndarray, alpha: float) -> np.ndarray:
     return Lc.T / np.sqrt(np.linalg.norm(Pr, 2))
 
 
+@dataclass(frozen=True)
+class InputBound:
+    r"""Noise-to-input bound of one tracker block (issue 16), as LMIs on ``(X, Xi)``.
+
+    The tracker is fed the estimate :math:`\hat x_c = x_c - e`, so the noise part of its input
+    is :math:`\delta u = K e`; with an estimate error of covariance :math:`\Sigma` (SI, the
+    channels' noise) its covariance is :math:`K \Sigma K^T = \Xi X^{-1} \Sigma X^{-1} \Xi^T`.
+    From :math:`(X - \Sigma)^T \Sigma^{-1} (X - \Sigma) \ge 0`, :math:`X \Sigma^{-1} X \ge
+    2X - \Sigma`, so
+
+    .. math::
+        \begin{bmatrix} \nu^2 I & \Xi \\ \Xi^T & 2X - \Sigma\end{bmatrix} > 0
+        \quad\Rightarrow\quad K \Sigma K^T < \nu^2 I
+
+    (the noise the block passes to its input has standard deviation below ``nu``; the family
+    :math:`2\mu X - \mu^2 \Sigma` is no wider: mu is the scale of X, which the other LMIs
+    leave free), and also :math:`K X K^T < 2 \nu^2`: on the ellipsoid
+    :math:`\mathcal E = \{x: x^T X^{-1} x \le 1\}`, which the decay LMI keeps invariant,
+    :math:`|u| < \sqrt 2 \nu`.  A reference step ``x0`` with
+
+    .. math:: \begin{bmatrix} \bar u^2 / (2\nu^2) & x_0^T \\ x_0 & X\end{bmatrix} > 0
+
+    lies in :math:`\bar u^2/(2\nu^2)\,\mathcal E`: its response never asks for more than
+    ``u_bar`` (the thrust margin).  A disturbed block keeps its objective gamma_c; in a block
+    the disturbance does not reach the objective is ``t`` (``nu^2`` replaced by ``t nu^2``,
+    ``NOISE_SHARE_FLOOR <= t < 1``: quieter than the bound where the decay rate allows it; the
+    floor leaves the margin stage room).
+    """
+
+    cov: np.ndarray                  # (nb, nb) estimate-error covariance, SI
+    nu: float                        # bound on the input noise std (N or N m)
+    u_bar: float                     # bound on |u| over the ellipsoid (N or N m)
+    steps: tuple[np.ndarray, ...] = ()   # reference steps x0 (nb,) the ellipsoid must hold
+
+
 def _tracker_block_lmis(A: np.ndarray, B: np.ndarray, R: np.ndarray, *, alpha: float,
-                        radius: float, input_weight: float, x_max: float, eps: float):
-    """LMIs of Corollary 4.1 + disk for one block, in Riccati-scaled coordinates.
+                        radius: float, input_weight: float, x_max: float, eps: float,
+                        bound: InputBound | None = None, keep_gamma: bool = True):
+    """LMIs of Corollary 4.1 + disk for one block, in Riccati-scaled coordinates, plus the
+    noise-to-input bound (:class:`InputBound`) when ``bound`` is given.
 
     A (h, nb, nb), B (h, nb, mb), R (h, nb, nd) in SI.  Returns (t, base constraints,
     [(label, LMI expression that must be negative definite, size)], X, [Xi], Sm); ``t`` is
@@ -643,10 +701,19 @@ def _tracker_block_lmis(A: np.ndarray, B: np.ndarray, R: np.ndarray, *, alpha: f
     # its LMIs are homogeneous in (X, Xi): minimising gamma would drive X to zero.  There the
     # design is instead the smallest gain bound ||Xi_i||^2 <= kappa with X >= I under the
     # same pole region, which is well posed and gives the gentlest gain the region allows.
-    disturbed = bool(np.any(np.abs(R) > 0))
+    # With an input bound the ellipsoid's size is fixed by the noise and the steps instead
+    # (the LMIs are no longer homogeneous): X >= eps I there.
+    # With the input bound every block has the bound's objective; the disturbance (weighted
+    # by the caller) enters the decay LMI, He(A_cl X) + 2 alpha X + R R^T < 0, so X also
+    # bounds the state covariance a white disturbance of that intensity drives.
+    disturbed = bool(np.any(np.abs(R) > 0)) and (bound is None or keep_gamma)
     t = cp.Variable(nonneg=True)
-    base = [X >> (eps if disturbed else 1.0) * I_(nb), X << x_max * I_(nb)]
+    base = [X >> (eps if disturbed or bound is not None else 1.0) * I_(nb),
+            X << x_max * I_(nb)]
     lmis, Xis = [], []
+    if bound is not None:
+        Ss = Sm @ bound.cov @ Sm.T
+        lam = float(np.linalg.eigvalsh(Ss)[-1])
     for i in range(h):
         As, Bs, Rs = Sm @ A[i] @ Smi, Sm @ B[i], Sm @ R[i]
         Xi = cp.Variable((mb, nb))
@@ -663,11 +730,99 @@ def _tracker_block_lmis(A: np.ndarray, B: np.ndarray, R: np.ndarray, *, alpha: f
                          _sym(cp.bmat([[Zi + Rs @ Rs.T + 2 * alpha * X, Zo.T],
                                        [Zo, -t * I_(nz)]])), nb + nz))
         else:
-            lmis.append((f"vertex {i} decay", _sym(Zi + 2 * alpha * X), nb))
-            base.append(_sym(cp.bmat([[t * I_(mb), Xi], [Xi.T, I_(nb)]])) >> 0)
+            Zd = Zi + 2 * alpha * X + (Rs @ Rs.T if bound is not None and np.any(Rs) else 0.0)
+            lmis.append((f"vertex {i} decay", _sym(Zd), nb))
+            if bound is None:
+                base.append(_sym(cp.bmat([[t * I_(mb), Xi], [Xi.T, I_(nb)]])) >> 0)
         lmis.append((f"vertex {i} disk",
                      _sym(cp.bmat([[-radius * X, AX], [AX.T, -radius * X]])), 2 * nb))
+        if bound is not None:
+            # K X K^T < nu^2, written after the congruence diag(I / nu, I / sqrt(lam)) (same
+            # sign, entries of order one: u in units of nu, X in units of the noise
+            # ellipsoid's size lam)
+            # (undisturbed block: K X K^T < t nu^2, t the objective, see InputBound)
+            Xn = Xi / (bound.nu * math.sqrt(lam))
+            q = I_(mb) if disturbed else t * I_(mb)
+            lmis.append((f"vertex {i} input bound",
+                         -_sym(cp.bmat([[q, Xn], [Xn.T, (2 * X - Ss) / lam]])), mb + nb))
+    if bound is not None:
+        if not disturbed:
+            base.append(t >= NOISE_SHARE_FLOOR)
+            lmis.append(("noise bound", cp.reshape(t - 1.0, (1, 1), order="C"), 1))
+        for k, x0 in enumerate(bound.steps):
+            # [[(u_bar/nu)^2 / 2, x0^T], [x0, X]] > 0 after the congruence
+            # diag(sqrt(2) nu / u_bar, 1 / sqrt(lam))
+            x0s = ((Sm @ x0).reshape(nb, 1) * (math.sqrt(2.0) * bound.nu / bound.u_bar)
+                   / math.sqrt(lam))
+            lmis.append((f"step {k} ellipsoid",
+                         -_sym(cp.bmat([[np.ones((1, 1)), x0s.T], [x0s, X / lam]])), nb + 1))
     return t, base, lmis, X, Xis, Sm
+
+
+def hinf_sweep(A: np.ndarray, B: np.ndarray, C: np.ndarray, n_freq: int = 400) -> float:
+    """Largest singular value of C (jw I - A)^-1 B over a log grid 1e-3..1e3 rad/s and w = 0
+    (a lower bound of the H-infinity norm, fine on a grid for these lightly damped loops)."""
+    if not np.any(B):
+        return 0.0
+    best = 0.0
+    n = A.shape[0]
+    for w in np.concatenate([[0.0], np.logspace(-3, 3, n_freq)]):
+        G = C @ np.linalg.solve(1j * w * np.eye(n) - A, B)
+        best = max(best, float(np.linalg.svd(G, compute_uv=False)[0]))
+    return best
+
+
+def state_noise_std(noise_std: dict[str, float] | None = None) -> np.ndarray:
+    """(12,) noise std per state: the smallest of its channels' (defaults of
+    :data:`design.measurements.CHANNELS`, ``noise_std`` overriding by channel name)."""
+    over = noise_std or {}
+    out = np.full(N_STATE, np.inf)
+    for c in CHANNELS:
+        j = STATE_NAMES.index(c.state)
+        out[j] = min(out[j], float(over.get(c.name, c.noise_std)))
+    return np.where(np.isfinite(out), out, 0.0)
+
+
+def motor_input_coefficients(af) -> np.ndarray:
+    """(4,) largest |d setpoint / d U_k| over the motors: the allocation's entries divided by
+    the thrust range (normalised setpoint per N, or per N m for U4)."""
+    from design.vehicle import allocation_matrix
+    return np.abs(allocation_matrix(af)).max(axis=0) / af.thrust_max_per_motor_N
+
+
+def _block_bound(af, blk: list[int], inputs: list[int], sigma: np.ndarray, motor_std: float,
+                 steps: dict[int, float] | None, nb_inputs_per_motor: int = 3) -> InputBound:
+    """The :class:`InputBound` of one block: the motor budget ``motor_std`` shared equally
+    (in variance) by the ``nb_inputs_per_motor`` inputs each motor mixes (U1, U2 or U3, U4),
+    so that every motor's setpoint noise std stays below ``motor_std``; ``steps`` (augmented
+    state index -> step size) makes the ellipsoid hold those reference steps with the input
+    inside the thrust the airframe has at hover (its share of the smaller of the margins
+    down to the lower and up to the upper limit)."""
+    coef = motor_input_coefficients(af)[inputs].max()
+    nu = motor_std / math.sqrt(nb_inputs_per_motor) / coef
+    n = len(blk)
+    # An integrator state xi = int (r - x) gets its tracked state's noise times 1 s: the
+    # ellipsoid must not be flat along it (min-noise would squeeze X to zero there, leaving
+    # the decay LMI without margin); conservative, as int e dt is smaller than e x 1 s.
+    sig = np.array([sigma[j] if j < N_STATE else
+                    sigma[TRACKED_INDEX[j - N_STATE]] * INTEGRATOR_NOISE_TIME_S for j in blk])
+    cov = np.diag(sig ** 2)
+    x0s = []
+    if steps:
+        for k, j in enumerate(blk):
+            if j in steps:
+                x0 = np.zeros(n)
+                x0[k] = steps[j]
+                x0s.append(x0)
+    if x0s:
+        hover = af.hover_thrust_N / 4.0
+        margin = min(hover - af.thrust_min_per_motor_N, af.thrust_max_per_motor_N - hover)
+        # the same equal share of the margin as of the noise budget, less 3 noise sigmas
+        u_bar = max((margin / af.thrust_max_per_motor_N - 3 * motor_std)
+                    / math.sqrt(nb_inputs_per_motor) / coef, 1e-3 * nu)
+    else:
+        u_bar = 3.0 * nu      # any value: without steps only the ratio u_bar / nu matters
+    return InputBound(cov=cov, nu=float(nu), u_bar=float(u_bar), steps=tuple(x0s))
 
 
 def synthesize_tracker(af, model: LPVModel, *, formulation: str = "heading-frame",
@@ -677,12 +832,29 @@ def synthesize_tracker(af, model: LPVModel, *, formulation: str = "heading-frame
                        input_weight: float = DEFAULT_TRACKER_INPUT_WEIGHT,
                        x_max: float = 1.0e4, eps: float = DEFAULT_EPS,
                        solver: str = DEFAULT_SOLVER,
-                       margin: MarginPolicy = MarginPolicy()) -> TrackerResult:
+                       margin: MarginPolicy = MarginPolicy(),
+                       noise_std: dict[str, float] | None = None,
+                       motor_std: float = DEFAULT_TRACKER_MOTOR_STD,
+                       step_sizes: dict[str, float] | None = None,
+                       alpha_floor: float = DEFAULT_TRACKER_ALPHA_FLOOR,
+                       disturbance_weight: float = DEFAULT_TRACKER_DISTURBANCE_WEIGHT
+                       ) -> TrackerResult:
     """Corollary 4.1 (min gamma_c with alpha-stability) plus a pole disk, per decoupled block,
     then the largest strictness margin within the slack of :class:`MarginPolicy`.
 
     ``heading-frame`` designs one gain on the yaw-aligned model (the hover model at psi = 0);
     ``paper-lpv`` designs vertex gains over ``vertices_rad`` (default: the model's vertices).
+
+    ``motor_std`` > 0 adds the noise-to-input bound of :class:`InputBound` to every block: an
+    estimate error with the channels' noise (``noise_std``, :func:`state_noise_std`) moves
+    each motor setpoint by at most ``motor_std`` (std, normalised thrust).  ``step_sizes``
+    (tracked state -> reference step, m or rad) also makes every block's input stay within
+    the airframe's thrust margin at hover for such a step.  Where a block cannot have
+    ``alpha`` within those bounds its decay rate is the largest one that it can (bisection
+    down to ``alpha_floor``, to 2 %); ``extra["block_alpha"]`` says which, and the result's
+    ``alpha`` is the smallest (the decay the certificate checks for the whole loop).  With the
+    bound, R enters Corollary 4.1 weighted by ``disturbance_weight`` (its gamma is then per
+    unit of the weighted disturbance; ``extra["disturbance_weight"]``).
     """
     t_setup = time.perf_counter()
     if formulation == "heading-frame":
@@ -702,6 +874,9 @@ def synthesize_tracker(af, model: LPVModel, *, formulation: str = "heading-frame
     gamma2, gamma2_min, solve_s = 0.0, 0.0, 0.0
     outcomes = []
     names = list(STATE_NAMES) + [f"xi_{s}" for s in TRACKED_STATES]
+    sigma = state_noise_std(noise_std)
+    block_alpha: list[float] = []
+    input_bounds: list[dict] = []
     setup_s = time.perf_counter() - t_setup
     for blk in blocks:
         inputs = [k for k in range(m) if np.any(Bc[:, blk, k] != 0)]
@@ -710,16 +885,102 @@ def synthesize_tracker(af, model: LPVModel, *, formulation: str = "heading-frame
                                      f"states {[names[j] for j in blk]} have no input")
         t0 = time.perf_counter()
         Rb = Rc[:, blk]
-        t, base, lmis, X, Xis, Sm = _tracker_block_lmis(
-            Ac[:, blk][:, :, blk], Bc[:, blk][:, :, inputs], Rb, alpha=alpha,
-            radius=radius, input_weight=input_weight, x_max=x_max, eps=eps)
-        setup_s += time.perf_counter() - t0
+        bound = None
+        if motor_std > 0:
+
+            steps = {N_STATE + k: float(step_sizes[st]) for k, st in enumerate(TRACKED_STATES)
+                     if step_sizes and st in step_sizes}
+            bound = _block_bound(af, blk, inputs, sigma, motor_std, steps)
+        else:
+            steps = {}
         label = f"tracker ({formulation}), block {[names[j] for j in blk]}"
-        out = _solve_with_margin(
-            t, base, lmis, label, solver,
-            f"lower alpha={alpha}, raise radius={radius}, or for 'paper-lpv' narrow the "
-            f"yaw span of the tracker vertices (a common X is feasible up to about 90 deg)",
-            margin, eps)
+
+        def attempt(a_blk: float, bound: InputBound | None):
+            # quiet objective: X bounds the state covariance the disturbance of intensity
+            # w^2 R R^T drives (He(A_cl X) + w^2 R R^T < 0), and the input bound holds over
+            # it too; w sets the disturbance's size against the noise
+            Ru = Rb if mode == "gamma" or bound is None else Rb * disturbance_weight
+            t, base, lmis, X, Xis, Sm = _tracker_block_lmis(
+                Ac[:, blk][:, :, blk], Bc[:, blk][:, :, inputs], Ru, alpha=a_blk,
+                radius=radius, input_weight=input_weight, x_max=x_max, eps=eps, bound=bound,
+                keep_gamma=mode == "gamma")
+            out = _solve_with_margin(
+                t, base, lmis, label, solver,
+                f"lower alpha={a_blk:.4g}, raise radius={radius}, raise the motor noise bound "
+                f"(motor_std={motor_std}), or for 'paper-lpv' narrow the yaw span of the "
+                f"tracker vertices (a common X is feasible up to about 90 deg)",
+                pol, eps)
+            return out, X, Xis, Sm
+
+        pol = margin
+        if bound is not None and margin.fixed is None:
+            pol = MarginPolicy(slacks=tuple(margin.slacks) + BOUND_EXTRA_SLACKS,
+                               required=margin.required)
+
+        def search(bound: InputBound | None):
+            """(decay rate, solution): alpha, or the largest below it that the bound allows
+            (halve until one is found, then bisect to 2 %); None if none down to the floor."""
+            try:
+                return alpha, attempt(alpha, bound)
+            except InfeasibleLMIError:
+                if bound is None or alpha_floor >= alpha:
+                    raise
+            hi, lo, best = alpha, 0.5 * alpha, None
+            while best is None:
+                if lo < alpha_floor:
+                    return None
+                try:
+                    best = (lo, attempt(lo, bound))
+                except InfeasibleLMIError:
+                    hi, lo = lo, 0.5 * lo
+            while hi - lo > 0.02 * hi:
+                mid = 0.5 * (lo + hi)
+                try:
+                    best = (mid, attempt(mid, bound))
+                    lo = mid
+                except InfeasibleLMIError:
+                    hi = mid
+            return best
+
+        # A disturbed block keeps Corollary 4.1's gamma as its objective under the bound
+        # ("gamma": the stiffest loop the noise budget allows); where that is out of reach
+        # numerically it takes the quiet objective ("quiet", see InputBound)
+        disturbed_blk = bool(np.any(np.abs(Rb) > 0))
+        modes = ("gamma", "quiet") if bound is not None and disturbed_blk else ("quiet",)
+        found, m_std, mode = None, motor_std, modes[0]
+        for factor in (MOTOR_STD_RELAX if bound is not None else (1.0,)):
+            m_std = motor_std * factor
+            b_try = (None if bound is None else
+                     _block_bound(af, blk, inputs, sigma, m_std, steps))
+            for mode in modes:
+                found = search(b_try)
+                if found is not None:
+                    break
+            if found is not None:
+                bound = b_try
+                break
+            log.warning("%s: no decay rate down to alpha %.3g within a motor noise std of %.3g; "
+                        "the bound is relaxed", label, alpha_floor, m_std)
+        if found is None:
+            raise InfeasibleLMIError(label, f"infeasible down to alpha={alpha_floor}",
+                                     f"the noise-to-input bound (motor std up to {m_std:.3g}) "
+                                     f"is out of reach: raise it or lower the noise; raise "
+                                     f"radius={radius}, or for 'paper-lpv' narrow the yaw span "
+                                     f"of the tracker vertices (a common X is feasible up to "
+                                     f"about 90 deg)")
+        a_blk, (out, X, Xis, Sm) = found
+        if a_blk < alpha:
+            log.info("%s: alpha %.3g out of reach within a motor noise std of %.3g; decay %.3g",
+                     label, alpha, m_std, a_blk)
+        block_alpha.append(a_blk)
+        if bound is not None:
+            input_bounds.append({"states": [names[j] for j in blk],
+                                 "inputs": [INPUT_NAMES[k] for k in inputs],
+                                 "alpha": a_blk, "motor_std": m_std, "objective": mode,
+                                 "nu": bound.nu, "u_bar": bound.u_bar,
+                                 "noise_std": [float(v) for v in np.sqrt(np.diag(bound.cov))],
+                                 "steps": [x.tolist() for x in bound.steps]})
+        setup_s += time.perf_counter() - t0 - out.solve_s
         solve_s += out.solve_s
         outcomes.append((label, out))
         Xv = np.asarray(X.value)
@@ -730,13 +991,25 @@ def synthesize_tracker(af, model: LPVModel, *, formulation: str = "heading-frame
         Smi = np.linalg.inv(Sm)
         X_full[np.ix_(blk, blk)] = Smi @ Xv @ Smi.T
         S_full[np.ix_(blk, blk)] = Sm
-        if np.any(np.abs(Rb) > 0):      # t is gamma_c^2 only where the disturbance acts
+        if bound is not None and mode != "gamma":
+            pass                        # t is the noise share; gamma from the sweep below
+        elif np.any(np.abs(Rb) > 0):    # t is gamma_c^2 only where the disturbance acts
             gamma2 = max(gamma2, out.perf)
             gamma2_min = max(gamma2_min, out.perf_min)
     status = "optimal" if all(o.status == "optimal" for _, o in outcomes) else "inaccurate"
+    if motor_std > 0 and gamma2 == 0.0 and np.any(Rc):
+        # a disturbed block had the quiet objective: gamma from the closed loop instead,
+        # the H-infinity norm from d to z = [x_c; rho u] (frequency sweep, vertex 0)
+        gamma2 = gamma2_min = hinf_sweep(Ac[0] - Bc[0] @ K[0], Rc[0],
+                                         np.vstack([np.eye(n), -input_weight * K[0]])) ** 2
     return TrackerResult(formulation, tmodel.vertices_rad, tmodel.sigma_rad, Ac, Bc, Rc, K,
-                         X_full, S_full, math.sqrt(max(gamma2, 0.0)), alpha, radius, status,
-                         solve_s, setup_s, solver,
-                         extra={"blocks": [[names[j] for j in b] for b in blocks]},
+                         X_full, S_full, math.sqrt(max(gamma2, 0.0)), min(block_alpha),
+                         radius, status, solve_s, setup_s, solver,
+                         extra={"blocks": [[names[j] for j in b] for b in blocks],
+                                "block_alpha": block_alpha, "alpha_asked": alpha,
+                                "motor_std": motor_std,
+                                "disturbance_weight": disturbance_weight if motor_std > 0
+                                else 1.0,
+                                "input_bound": input_bounds},
                          gamma_min=math.sqrt(max(gamma2_min, 0.0)),
                          margin=_margin_summary(outcomes))

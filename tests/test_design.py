@@ -387,12 +387,48 @@ def test_tracker_settles_as_alpha_says_on_the_nonlinear_model(paper_gains):
     trk = list(TRACKED_INDEX)
     target = np.array([0.8, -0.4, 1.0, 1.2217 + 0.6])
     ref = step_reference([(0.0, tuple(x0[trk])), (1.0, tuple(target))])
-    run = simulate(g, load_airframe("paper"), 10.0, x0, xhat0, ref, seed=3)
-    t = np.arange(len(run.x)) * g.sample_time_s
     bound = 2 * math.log(20) / g.tracker.alpha
+    # the run lasts past the settling bound (alpha is the slowest block's, issue 16)
+    run = simulate(g, load_airframe("paper"), max(10.0, 1.0 + bound + 2.0), x0, xhat0, ref,
+                   seed=3)
+    t = np.arange(len(run.x)) * g.sample_time_s
     for j, name in enumerate(("x", "y", "z", "psi")):
         err = np.abs(run.x[:, trk[j]] - target[j])
         outside = np.flatnonzero(err > 0.05 * abs(target[j] - x0[trk[j]]))
         settle = t[outside[-1]] - 1.0
         assert settle <= bound, (name, settle, bound)
         assert err[-250:].mean() < 0.01 * abs(target[j] - x0[trk[j]]) + 0.005, name
+
+
+def test_tracker_noise_to_input_bound_is_certified(paper_gains):
+    """Issue 16: every tracker block carries its noise-to-input bound; the certificate
+    recomputes the LMIs and K Sigma K^T per input directly, and the motor setpoint noise the
+    gains pass (channel noise through K and the allocation) is within the bound asked."""
+    from design.synthesis import motor_input_coefficients
+
+    t = paper_gains.tracker
+    ib = t.certificate["input_bound"]
+    assert len(ib) == 4 and all(b["nu"] > 0 for b in ib)
+    assert t.alpha == pytest.approx(min(t.certificate["block_alpha"]))
+    assert max(t.certificate["block_alpha"]) <= t.certificate["alpha_asked"]
+    ck = certify_tracker(paper_gains)
+    assert ck.passed, ck.failures
+    for b in ib:
+        assert ck.figures["input_noise_std"]["/".join(b["inputs"])] <= b["nu"] * (1 + 1e-9)
+    # the motor figure: each motor mixes three inputs, each within its share of motor_std
+    coef = motor_input_coefficients(_gains_af(paper_gains))
+    for b in ib:
+        k = ["U1", "U2", "U3", "U4"].index(b["inputs"][0])
+        assert b["nu"] * coef[k] == pytest.approx(b["motor_std"] / math.sqrt(3))
+
+
+def test_certificate_rejects_gains_over_the_noise_bound(paper_gains):
+    g = copy.deepcopy(paper_gains)
+    g.tracker.K = g.tracker.K * 3.0
+    ck = certify_tracker(g)
+    assert not ck.passed
+    assert any("input bound" in f or "input noise std" in f for f in ck.failures), ck.failures
+
+
+def _gains_af(g):
+    return airframe_from_dict({k: v for k, v in g.airframe.items() if k != "sha256"})
