@@ -79,6 +79,10 @@ def _design_parser() -> argparse.ArgumentParser:
     ap.add_argument("--tracker-input-weight", type=float, default=d.tracker_input_weight,
                     help="weight of u in the tracker's performance output, 1/N (default: "
                          "%(default)s)")
+    ap.add_argument("--tracker-motor-std", type=float, default=None,
+                    help="noise-to-input bound of the tracker: std of the motor setpoints the "
+                         "channel noise may cause (normalised thrust; 0: none; default: 0.06 "
+                         "on an airframe with thrust limits, none where saturation is ignored)")
     ap.add_argument("--gamma-slacks", type=float, nargs="+", default=list(d.gamma_slacks),
                     help="after the minimum-gamma solve, gamma is fixed at (1 + slack) x its "
                          "minimum and every LMI's strictness margin maximised; the slacks are "
@@ -241,6 +245,7 @@ def main(argv: list[str] | None = None) -> int:
                 else tuple(args.tracker_vertices_deg),
                 tracker_alpha=args.tracker_alpha, tracker_radius=args.tracker_radius,
                 tracker_input_weight=args.tracker_input_weight, solver=args.solver,
+                tracker_motor_std=args.tracker_motor_std,
                 gamma_slacks=tuple(args.gamma_slacks))
             with warnings.catch_warnings():
                 # cvxpy warns "solution may be inaccurate"; the certificate decides instead.

@@ -51,6 +51,9 @@ class DesignOptions:
     tracker_alpha: float = DEFAULT_TRACKER_ALPHA
     tracker_radius: float = DEFAULT_TRACKER_RADIUS
     tracker_input_weight: float = DEFAULT_TRACKER_INPUT_WEIGHT
+    #: noise-to-input bound of the tracker, motor setpoint std (issue 16); None: the
+    #: airframe's default (design.synthesis.synthesize_tracker), 0: no bound
+    tracker_motor_std: float | None = None
     solver: str = DEFAULT_SOLVER
     #: gamma slacks of the margin stage, tried in turn (:class:`design.synthesis.MarginPolicy`)
     gamma_slacks: tuple[float, ...] = DEFAULT_GAMMA_SLACKS
@@ -156,7 +159,8 @@ def stage_tracker(af: Airframe, model: LPVModel, opts: DesignOptions
     res = synthesize_tracker(af, model, formulation=opts.tracker_formulation,
                              vertices_rad=verts, alpha=opts.tracker_alpha,
                              radius=opts.tracker_radius, input_weight=opts.tracker_input_weight,
-                             solver=opts.solver, margin=opts.margin, noise_std=opts.noise_std)
+                             solver=opts.solver, margin=opts.margin, noise_std=opts.noise_std,
+                             motor_std=opts.tracker_motor_std)
     log.info("tracker (%s) gamma_c=%.4g  solve %.2f s", res.formulation, res.gamma, res.solve_s)
     return gains_io.TrackerGains(
         formulation=res.formulation, tracked_states=TRACKED_STATES,

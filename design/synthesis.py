@@ -834,7 +834,7 @@ def synthesize_tracker(af, model: LPVModel, *, formulation: str = "heading-frame
                        solver: str = DEFAULT_SOLVER,
                        margin: MarginPolicy = MarginPolicy(),
                        noise_std: dict[str, float] | None = None,
-                       motor_std: float = DEFAULT_TRACKER_MOTOR_STD,
+                       motor_std: float | None = None,
                        step_sizes: dict[str, float] | None = None,
                        alpha_floor: float = DEFAULT_TRACKER_ALPHA_FLOOR,
                        disturbance_weight: float = DEFAULT_TRACKER_DISTURBANCE_WEIGHT
@@ -845,7 +845,9 @@ def synthesize_tracker(af, model: LPVModel, *, formulation: str = "heading-frame
     ``heading-frame`` designs one gain on the yaw-aligned model (the hover model at psi = 0);
     ``paper-lpv`` designs vertex gains over ``vertices_rad`` (default: the model's vertices).
 
-    ``motor_std`` > 0 adds the noise-to-input bound of :class:`InputBound` to every block: an
+    ``motor_std`` (None: :data:`DEFAULT_TRACKER_MOTOR_STD` on an airframe with thrust limits,
+    0 on one that ignores saturation, the paper's, whose thrust cannot give the paper's
+    speed, see docs/design.md) > 0 adds the noise-to-input bound of :class:`InputBound` to every block: an
     estimate error with the channels' noise (``noise_std``, :func:`state_noise_std`) moves
     each motor setpoint by at most ``motor_std`` (std, normalised thrust).  ``step_sizes``
     (tracked state -> reference step, m or rad) also makes every block's input stay within
@@ -857,6 +859,8 @@ def synthesize_tracker(af, model: LPVModel, *, formulation: str = "heading-frame
     unit of the weighted disturbance; ``extra["disturbance_weight"]``).
     """
     t_setup = time.perf_counter()
+    if motor_std is None:
+        motor_std = 0.0 if af.ignore_saturation else DEFAULT_TRACKER_MOTOR_STD
     if formulation == "heading-frame":
         tmodel = build_lpv(af, (0.0,), math.pi, R=model.R[0])
     elif formulation == "paper-lpv":

@@ -400,12 +400,34 @@ def test_tracker_settles_as_alpha_says_on_the_nonlinear_model(paper_gains):
         assert err[-250:].mean() < 0.01 * abs(target[j] - x0[trk[j]]) + 0.005, name
 
 
-def test_tracker_noise_to_input_bound_is_certified(paper_gains):
+@pytest.fixture(scope="module")
+def bounded_gains() -> gains_io.Gains:
+    """The default design on small_quad (thrust limits: the tracker has the noise bound)."""
+    import warnings
+
+    from design.pipeline import DesignOptions, run_design
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", UserWarning)
+        report = run_design(DesignOptions(airframe="small_quad"))
+    assert report.certified, report.summary()
+    return report.gains
+
+
+def test_paper_airframe_tracker_has_no_noise_bound_by_default(paper_gains):
+    """The paper airframe ignores saturation; its tracker keeps alpha = 2 without the bound
+    (its thrust cannot give that speed: docs/design.md), and the runner flags its setpoints."""
+    assert paper_gains.tracker.certificate.get("motor_std") == 0.0
+    assert paper_gains.tracker.alpha == 2.0
+
+
+def test_tracker_noise_to_input_bound_is_certified(bounded_gains):
     """Issue 16: every tracker block carries its noise-to-input bound; the certificate
     recomputes the LMIs and K Sigma K^T per input directly, and the motor setpoint noise the
     gains pass (channel noise through K and the allocation) is within the bound asked."""
     from design.synthesis import motor_input_coefficients
 
+    paper_gains = bounded_gains
     t = paper_gains.tracker
     ib = t.certificate["input_bound"]
     assert len(ib) == 4 and all(b["nu"] > 0 for b in ib)
@@ -422,8 +444,8 @@ def test_tracker_noise_to_input_bound_is_certified(paper_gains):
         assert b["nu"] * coef[k] == pytest.approx(b["motor_std"] / math.sqrt(3))
 
 
-def test_certificate_rejects_gains_over_the_noise_bound(paper_gains):
-    g = copy.deepcopy(paper_gains)
+def test_certificate_rejects_gains_over_the_noise_bound(bounded_gains):
+    g = copy.deepcopy(bounded_gains)
     g.tracker.K = g.tracker.K * 3.0
     ck = certify_tracker(g)
     assert not ck.passed

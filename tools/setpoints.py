@@ -120,6 +120,8 @@ def run_setpoints(truth: dict[str, np.ndarray], meta: dict[str, Any], *,
     lo = float(af.get("thrust_min_per_motor_N", 0.0)) / fmax
     res = setpoint_stats(truth, windows=windows, limits=(lo, 1.0))
     res["airframe_limits"] = not bool(af.get("ignore_saturation", False))
+    # paper mode: the airframe ignores saturation, so out-of-range setpoints are flown as sent
+    res["unflyable_setpoints"] = (not res["airframe_limits"]) and res["out_of_range_ticks"] > 0
     ref = (meta.get("scenario") or {}).get("reference")
     res["tracking_rmse_steady"] = steady_rmse(truth, ref, windows=windows) if ref else []
     return res
@@ -136,6 +138,10 @@ def format_setpoints(s: dict[str, Any]) -> list[str]:
              f"{100 * s['at_limit_fraction']:.1f} %, range "
              f"{min(s['min']):.3f}..{max(s['max']):.3f}",
              f"  std at hover (motors 1/2/3/4) {std}: max {s['std_max']:.3f}"]
+    if s.get("unflyable_setpoints"):
+        lines.append(f"  PAPER MODE: the airframe ignores saturation; {s['out_of_range_ticks']} "
+                     f"ticks had a setpoint outside [0, 1] that no real motor gives (the "
+                     f"paper airframe's thrust: docs/design.md, noise-to-input bound)")
     if s.get("tracking_rmse_steady"):
         lines.append("  tracking RMSE in the steady windows: " + "; ".join(
             f"[{r['window_s'][0]:.0f}, {r['window_s'][1]:.0f}] x {100 * r['x']:.1f} cm, "
