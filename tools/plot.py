@@ -5,7 +5,8 @@ PNG files written into the folder (matplotlib, Agg backend):
 * ``fig3_scheduling.png`` -- scheduling functions mu_i(psi_hat(t)) of the LPV model (paper
   Fig. 3), from the companion's estimated yaw and the gains' vertices / sigma
   (:func:`design.lpv.scheduling_weights`).
-* ``fig4_tracking.png`` -- reference vs true position, x, y, z, psi (Fig. 4).
+* ``fig4_tracking.png`` -- reference vs true position, x, y, z, psi (Fig. 4), and the four
+  motor setpoints.
 * ``fig5_residuals_fault_free.png`` -- normalised residual norms of every observer without
   faults (Fig. 5): from a fault-free run in ``<folder>/fault-free`` (or a sibling folder
   ``fault-free``) if there is one, else the part of this run before the first fault.
@@ -103,10 +104,27 @@ def fig_scheduling(run: runlog.Run, out: Path) -> Path | None:
 
 
 def fig_tracking(run: runlog.Run, out: Path) -> Path:
-    """Fig. 4: reference vs true position per axis."""
+    """Fig. 4: reference vs true position per axis, and the four motor setpoints the plant
+    applied (truth.csv ``cmd_1..4``, normalised thrust; [0, 1] marked, issue 16)."""
     t, ref, pos, _ = run.joined()
-    fig, axs = plt.subplots(4, 1, figsize=(9, 9), sharex=True)
-    for i, (ax, name) in enumerate(zip(axs, metrics.AXES)):
+    fig, axs = plt.subplots(5, 1, figsize=(9, 11), sharex=True)
+    ax_m = axs[-1]
+    tt = run.truth_t_s
+    for k in range(4):
+        c = run.truth.get(f"cmd_{k + 1}")
+        if c is not None:
+            ax_m.plot(tt, c, lw=0.6, label=f"motor {k + 1}")
+    ax_m.axhline(0.0, color="k", lw=0.8, ls=":")
+    ax_m.axhline(1.0, color="k", lw=0.8, ls=":")
+    _shade(ax_m, run.faults, label=False)
+    ax_m.set_ylabel("setpoint (-)")
+    ax_m.grid(alpha=0.3)
+    ax_m.legend(loc="upper right", fontsize=7, ncol=4)
+    cm = np.concatenate([run.truth[f"cmd_{k + 1}"] for k in range(4)
+                         if f"cmd_{k + 1}" in run.truth])
+    if cm.size:
+        _robust_ylim(ax_m, np.concatenate([cm[np.isfinite(cm)], [0.0, 1.0]]))
+    for i, (ax, name) in enumerate(zip(axs[:4], metrics.AXES)):
         ax.plot(t, ref[:, i], "k--", lw=1.2, label="reference")
         ax.plot(t, pos[:, i], "tab:blue", lw=1.0, label="true")
         _shade(ax, run.faults, label=i == 0)
@@ -114,7 +132,7 @@ def fig_tracking(run: runlog.Run, out: Path) -> Path:
         ax.grid(alpha=0.3)
         _robust_ylim(ax, np.concatenate([ref[:, i], pos[:, i]]))
     axs[0].legend(loc="upper right", fontsize=8, ncol=2)
-    axs[0].set_title(f"Fig. 4 - reference vs true position ({_title(run)})")
+    axs[0].set_title(f"Fig. 4 - reference vs true position, motor setpoints ({_title(run)})")
     axs[-1].set_xlabel("time (s)")
     return _save(fig, out / "fig4_tracking.png")
 
