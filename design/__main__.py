@@ -81,7 +81,7 @@ def _design_parser() -> argparse.ArgumentParser:
                          "%(default)s)")
     ap.add_argument("--tracker-motor-std", type=float, default=None,
                     help="noise-to-input bound of the tracker: std of the motor setpoints the "
-                         "channel noise may cause (normalised thrust; 0: none; default: 0.06 "
+                         "channel noise may cause (normalised thrust; 0: none; default: 0.09 "
                          "on an airframe with thrust limits, none where saturation is ignored)")
     ap.add_argument("--gamma-slacks", type=float, nargs="+", default=list(d.gamma_slacks),
                     help="after the minimum-gamma solve, gamma is fixed at (1 + slack) x its "

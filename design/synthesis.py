@@ -89,7 +89,7 @@ DEFAULT_TRACKER_INPUT_WEIGHT = 0.1     # 1/N: weight of the input in the tracker
 #: Noise-to-motor bound of the tracker (issue 16): the estimate noise the tracker passes to
 #: each motor setpoint has standard deviation <= this (normalised thrust, thrust / thrust_max),
 #: for an estimate error as large as the channels' noise; 0 switches the bound off.
-DEFAULT_TRACKER_MOTOR_STD = 0.06
+DEFAULT_TRACKER_MOTOR_STD = 0.09
 #: The integrator states' share of the noise ellipsoid: their tracked state's noise times this.
 INTEGRATOR_NOISE_TIME_S = 1.0
 #: With the noise-to-input bound, the disturbance input of Corollary 4.1 is weighted by this:
