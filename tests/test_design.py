@@ -292,7 +292,10 @@ def test_design_cli_json_keys(tmp_path):
         assert set(o) >= {"gamma", "gamma_min", "min_margin", "max_lmi_eig", "max_pole_real",
                           "min_pole_real"}
         assert o["min_margin"] >= d["required_margin"] == REQUIRED_MARGIN
-    assert d["tracker"]["alpha"] == 2.0
+    # the slowest block's decay: alpha = 2 where the noise-to-input bound allows (issue 16)
+    assert 0.2 <= d["tracker"]["alpha"] <= 2.0
+    tc = gains_io.load(out).tracker.certificate
+    assert max(tc["block_alpha"]) == 2.0 and min(tc["block_alpha"]) == d["tracker"]["alpha"]
     assert gains_io.load(out).airframe["name"] == "small_quad"
 
 
