@@ -25,7 +25,11 @@ Tracker:
 1. the input matrices ``B_ci`` are equal at every vertex (so the vertex conditions are
    sufficient, no cross terms);
 2. Corollary 4.1 LMI (with the input weight) and the disk LMI, recomputed with
-   ``Xi_i = K_i X``;
+   ``Xi_i = K_i X``; for a block with a noise-to-input bound (``tracker.certificate
+   ["input_bound"]``, issue 16, :class:`design.synthesis.InputBound`) the input-bound LMI
+   ``[[nu^2 I, Xi], [Xi^T, 2X - Sigma]] > 0``, the step LMIs, the decay LMI with the weighted
+   disturbance where the block had the quiet objective, and ``K Sigma K^T`` per input directly
+   (figure ``input_noise_std``, must be below ``nu``);
 3. continuous closed-loop poles at sampled headings in the region (``heading-frame``: the full
    turn, with the yaw-rotated model; ``paper-lpv``: the span of its vertices);
 4. discrete closed loop as the companion runs it (plant ZOH at dt, forward-Euler integrator):
