@@ -146,6 +146,21 @@ def _parse_disturbance(text: str | None) -> tuple[tuple[float, ...], ...] | None
     return tuple(tuple(float(x) for x in c) for c in cols)
 
 
+def _print_input_bound(t: dict, file) -> None:
+    """The tracker's noise-to-input bound per block (issue 16, design.synthesis.InputBound)."""
+    ib = t.get("input_bound") or []
+    if not ib:
+        print("  no noise-to-input bound (motor_std 0: the airframe ignores saturation; the "
+              "paper airframe's thrust-limited speed: docs/design.md)", file=file)
+        return
+    print(f"  noise-to-input bound, motor setpoint std budget {t.get('motor_std')} against the "
+          f"channel noise (per block: decay, budget, input bound nu, objective):", file=file)
+    for b in ib:
+        print(f"    {','.join(b['states']):<22} {'/'.join(b['inputs']):<3} alpha "
+              f"{b['alpha']:.3g}  budget {b['motor_std']:.3g}  nu {b['nu']:.3g}  "
+              f"{b.get('objective', '')}", file=file)
+
+
 def _fmt(v: float) -> str:
     return f"{v:.3g}" if abs(v) >= 1e-3 or v == 0 else f"{v:.2e}"
 
@@ -173,6 +188,7 @@ def print_table(summary: dict, file=sys.stdout) -> None:
           f"{_fmt(t['max_pole_real'])}], max gain {_fmt(t['max_gain'])}, "
           f"solve {secs.get('tracker', float('nan')):.2f} s, "
           f"{'certified' if t['certified'] else 'NOT certified'}", file=file)
+    _print_input_bound(t, file)
     if "required_margin" in summary:
         print(f"margins are relative to each LMI's scale; required "
               f"{summary['required_margin']:.0e} (100 x the solver's feasibility tolerance)",
