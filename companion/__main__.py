@@ -32,6 +32,10 @@ from typing import Sequence
 
 from companion.link import DEFAULT_URL
 
+#: Default --link-timeout-s (wall s) by mode (see its help).
+REALTIME_LINK_TIMEOUT_S = 0.5
+LOCKSTEP_LINK_TIMEOUT_S = 2.0
+
 log = logging.getLogger("companion")
 
 
@@ -102,8 +106,12 @@ def build_parser() -> argparse.ArgumentParser:
     z.add_argument("--residual-rate-hz", type=float, default=10.0,
                    help="decimated rate of quadfdi/<vehicle>/residuals (sensor time)")
     t = p.add_argument_group("timing and supervision")
-    t.add_argument("--link-timeout-s", type=float, default=0.5,
-                   help="wall time without a measurement set before link-lost")
+    t.add_argument("--link-timeout-s", type=float, default=None,
+                   help="wall time without a measurement set before link-lost (default "
+                        f"{REALTIME_LINK_TIMEOUT_S} s in real time, {LOCKSTEP_LINK_TIMEOUT_S} s "
+                        "in lockstep: there a loaded host or a datagram flood slows the "
+                        "plant's ticks without any loss, and it re-sends an unanswered set "
+                        "every 0.1 s while it lives)")
     t.add_argument("--sensor-timeout-s", type=float, default=0.25,
                    help="sensor time without a valid channel before sensor-invalid")
     t.add_argument("--reinit-gap-s", type=float, default=0.5,
@@ -136,6 +144,8 @@ def config_from_args(a: argparse.Namespace):
     from companion.zenoh_io import ZenohSettings
 
     check_vehicle(a.vehicle)
+    if a.link_timeout_s is None:
+        a.link_timeout_s = LOCKSTEP_LINK_TIMEOUT_S if a.lockstep else REALTIME_LINK_TIMEOUT_S
     for name in ("link_timeout_s", "sensor_timeout_s", "reinit_gap_s", "residual_rate_hz"):
         if getattr(a, name) <= 0:
             raise ValueError(f"--{name.replace('_', '-')} must be positive")
