@@ -21,7 +21,7 @@ log = logging.getLogger("design")
 
 
 def _design_parser() -> argparse.ArgumentParser:
-    from design.measurements import CHANNEL_NAMES, DEFAULT_MONITORED_SENSORS
+    from design.measurements import CHANNEL_NAMES, PAPER_MONITORED_SENSORS
     from design.pipeline import DesignOptions
     from design.vehicle import builtin_airframes
 
@@ -53,9 +53,12 @@ def _design_parser() -> argparse.ArgumentParser:
     ap.add_argument("--sample-rate-hz", type=float, default=1.0 / d.sample_time_s,
                     help="companion update rate the discrete matrices are made for "
                          "(default: %(default)s)")
-    ap.add_argument("--sensors", default=",".join(DEFAULT_MONITORED_SENSORS),
-                    help="monitored sensors of the GOS bank, comma separated (default: "
-                         "%(default)s)")
+    ap.add_argument("--monitored", "--sensors", dest="sensors", default="",
+                    metavar="UNITS",
+                    help="restrict the GOS bank to these failure units, comma separated "
+                         f"(the paper's mode: {','.join(PAPER_MONITORED_SENSORS)}); default: "
+                         "every unit the isolability analysis finds observable without its "
+                         "own channels")
     ap.add_argument("--channels", default=",".join(CHANNEL_NAMES),
                     help="measured channels the observers may use (default: all)")
     ap.add_argument("--observer-alpha", type=float, default=d.observer_alpha,
@@ -199,6 +202,9 @@ def print_table(summary: dict, file=sys.stdout) -> None:
     for o in [*summary["observers"], t]:
         for f in o.get("failures", []):
             print(f"  FAIL {o.get('name', 'tracker')}: {f}", file=file)
+    if summary.get("isolability"):
+        from design.isolability import format_table
+        print("\n" + format_table(summary["isolability"]), file=file)
     print(f"\ncertified: {'yes' if summary['certified'] else 'NO'}", file=file)
 
 
@@ -252,7 +258,7 @@ def main(argv: list[str] | None = None) -> int:
                 disturbance_matrix=_parse_disturbance(args.disturbance_matrix),
                 vertices_deg=tuple(args.vertices_deg),
                 sigma_deg=args.sigma_deg, sample_time_s=1.0 / args.sample_rate_hz,
-                monitored_sensors=tuple(s for s in args.sensors.split(",") if s),
+                monitored_sensors=tuple(s for s in args.sensors.split(",") if s) or None,
                 channels=tuple(c for c in args.channels.split(",") if c),
                 observer_alpha=args.observer_alpha, observer_radius=args.observer_radius,
                 noise_channel=not args.no_noise_channel, noise_weight=args.noise_weight,

@@ -19,6 +19,9 @@ vertex matrices have the vertex as first index.  Top-level keys:
 ``tracker``              tracker record (below)
 ``certified``            true when every certificate passed
 ``solve_seconds``        per LMI and ``total``
+``isolability``          the design's structural isolability analysis (optional;
+                         :func:`design.isolability.analyse`): units, which can have an
+                         observer, signatures, pairwise verdicts, the pattern -> units table
 ``integrity``            hashes written by :func:`save` (below); not part of the content
 =====================  =====================================================================
 
@@ -148,6 +151,9 @@ class Gains:
     solve_seconds: dict[str, float]
     state_names: tuple[str, ...] = ()
     input_names: tuple[str, ...] = ()
+    #: the design's isolability analysis (:func:`design.isolability.analyse`); None in a
+    #: file written before it (the companion then recomputes it from ``A`` and the bank)
+    isolability: dict[str, Any] | None = None
 
     @property
     def channel_names(self) -> tuple[str, ...]:
@@ -219,6 +225,7 @@ def to_dict(g: Gains) -> dict[str, Any]:
         "tracker": {k: _enc(getattr(g.tracker, k)) for k in g.tracker.__dataclass_fields__},
         "certified": bool(g.certified),
         "solve_seconds": _enc(g.solve_seconds),
+        **({} if g.isolability is None else {"isolability": _enc(g.isolability)}),
     }
 
 
@@ -367,7 +374,8 @@ def from_dict(d: dict[str, Any], source: str = "<gains>") -> Gains:
             monitored_sensors=tuple(d["monitored_sensors"]), observers=observers,
             tracker=tracker, certified=bool(d["certified"]),
             solve_seconds=dict(d.get("solve_seconds", {})),
-            state_names=tuple(d["state_names"]), input_names=tuple(d["input_names"]))
+            state_names=tuple(d["state_names"]), input_names=tuple(d["input_names"]),
+            isolability=d.get("isolability"))
     except (KeyError, TypeError) as exc:
         raise GainsFileError(f"{source}: malformed gains file ({exc!r})") from exc
     _check_shapes(g, source)

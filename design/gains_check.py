@@ -8,7 +8,7 @@
    differs, e.g. ``tracker.K``), or the record's own table digest does not match;
 2. a structural identity of the design does not hold (microseconds each, numpy only):
    the bank's incidence (``nominal`` on every channel, then one ``no_<s>`` observer per
-   monitored sensor, in order, on every channel but that sensor's), the states split into
+   monitored sensor, in order, on every channel but that sensor's; then one ``no_<a|b>`` per group of units the decision reports together, on every channel but the group's), the states split into
    Lyapunov and dead-reckoned ones, ``T2 = pinv([I; C])`` of the observer's channels (zero
    rows on the dead-reckoned states), per vertex ``N = T1 A - K C``, ``L = K + N T2``,
    ``G = T1 B`` (the dead-reckoned rows the model's), ``P`` and the tracker's ``X``
@@ -109,16 +109,20 @@ def structure_problems(g: Gains) -> list[str]:
     # incidence: nominal, then one observer per monitored sensor, in order
     expected = [None, *g.monitored_sensors]
     got = [o.excluded_sensor for o in g.observers]
-    if got != expected:
+    units = {c.get("sensor") for c in g.channels}
+    # after the GOS bank: the safe observers of the groups (excluded "a|b", every unit known)
+    extra = got[len(expected):]
+    if got[:len(expected)] != expected or any(
+            e is None or "|" not in e or not set(e.split("|")) <= units for e in extra):
         bad.append(f"observers exclude {got}, expected {expected} (nominal, then "
-                   f"monitored_sensors in order)")
+                   f"monitored_sensors in order, then groups 'a|b')")
     for o in g.observers:
         where = f"observers[{o.name}]"
         if o.name != observer_name(o.excluded_sensor):
             bad.append(f"{where}: name does not match its excluded sensor "
                        f"{o.excluded_sensor!r}")
-        want = [n for n in names if o.excluded_sensor is None
-                or sensor_of[n] != o.excluded_sensor]
+        excl = set() if o.excluded_sensor is None else set(o.excluded_sensor.split("|"))
+        want = [n for n in names if sensor_of[n] not in excl]
         if list(o.channels) != want:
             bad.append(f"{where}.channels: {list(o.channels)}, expected {want} (every "
                        f"channel but those of sensor {o.excluded_sensor})")

@@ -5,7 +5,9 @@ the paper's four monitored sensors are ``x``, ``y``, ``z`` (the position fields 
 LOCAL_POSITION_NED) and ``psi`` (the yaw of ATTITUDE).  The redundant sources that keep the
 GOS observers observable when one of those is dropped are the barometer (``z_baro``, from
 HIGHRES_IMU.pressure_alt) and the magnetometer heading (``psi_mag``, tilt-compensated from
-HIGHRES_IMU.x/y/zmag).  x and y have no second source; see :mod:`design.observer`.
+HIGHRES_IMU.x/y/zmag).  x and y have no second source.  Every unit (also attitude,
+velocity, gyro, baro, mag) gets its own GOS observer when the design's isolability
+analysis (:mod:`design.isolability`) says it can.
 """
 
 from __future__ import annotations
@@ -48,8 +50,14 @@ CHANNEL_NAMES: tuple[str, ...] = tuple(c.name for c in CHANNELS)
 CHANNEL_INDEX: dict[str, int] = {c.name: i for i, c in enumerate(CHANNELS)}
 N_CHANNEL: int = len(CHANNELS)
 
-#: The paper's four monitored sensors, in the paper's numbering (sensor 1..4).
-DEFAULT_MONITORED_SENSORS: tuple[str, ...] = ("x", "y", "z", "psi")
+#: The paper's four monitored sensors, in the paper's numbering (sensor 1..4): the mode
+#: ``python -m design --monitored x,y,z,psi``.  The design's own default
+#: (``DesignOptions.monitored_sensors = None``) is every failure unit that can have a GOS
+#: observer (:func:`design.isolability.analyse`).
+PAPER_MONITORED_SENSORS: tuple[str, ...] = ("x", "y", "z", "psi")
+#: The paper's four (kept for callers that build a bank by hand, e.g. the test fixtures);
+#: the design itself monitors every unit that passes the isolability analysis.
+DEFAULT_MONITORED_SENSORS: tuple[str, ...] = PAPER_MONITORED_SENSORS
 #: The paper's own output set (used to show why the GOS bank needs more).
 PAPER_OUTPUT_CHANNELS: tuple[str, ...] = ("x", "y", "z", "psi")
 

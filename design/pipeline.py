@@ -10,16 +10,17 @@ import logging
 import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, Sequence
 
 import numpy as np
 
 from design import gains as gains_io
+from design import isolability
 from design.certificate import Check, certify
+from design.errors import InfeasibleLMIError
 from design.conventions import INPUT_NAMES, STATE_NAMES, TRACKED_STATES
 from design.lpv import DEFAULT_VERTICES_RAD, LPVModel, build_lpv
-from design.measurements import (CHANNEL_NAMES, CHANNELS, DEFAULT_MONITORED_SENSORS,
-                                 channels_without)
+from design.measurements import CHANNEL_NAMES, CHANNELS, channels_without
 from design.synthesis import (DEFAULT_GAMMA_SLACKS, DEFAULT_NOISE_WEIGHT, DEFAULT_OBSERVER_ALPHA,
                               DEFAULT_OBSERVER_RADIUS, DEFAULT_SAMPLE_TIME_S, DEFAULT_SOLVER,
                               DEFAULT_TRACKER_ALPHA, DEFAULT_TRACKER_INPUT_WEIGHT,
@@ -38,7 +39,9 @@ class DesignOptions:
     vertices_deg: tuple[float, ...] = tuple(float(np.degrees(v)) for v in DEFAULT_VERTICES_RAD)
     sigma_deg: float | None = None
     sample_time_s: float = DEFAULT_SAMPLE_TIME_S
-    monitored_sensors: tuple[str, ...] = DEFAULT_MONITORED_SENSORS
+    #: the GOS bank's failure units; None (default): every unit the isolability analysis
+    #: finds observable without its own channels (:func:`design.isolability.analyse`)
+    monitored_sensors: tuple[str, ...] | None = None
     channels: tuple[str, ...] = CHANNEL_NAMES
     observer_alpha: float = DEFAULT_OBSERVER_ALPHA
     observer_radius: float = DEFAULT_OBSERVER_RADIUS
@@ -108,6 +111,8 @@ class DesignReport:
                         "certified": tk.passed, "failures": tk.failures,
                         "motor_std": t.certificate.get("motor_std"),
                         "input_bound": t.certificate.get("input_bound") or []},
+            "monitored_sensors": list(self.gains.monitored_sensors),
+            "isolability": self.gains.isolability,
             "solve_seconds": self.solve_seconds,
             "required_margin": tk.figures["required_margin"],
             "certified": self.certified,
@@ -123,18 +128,56 @@ def stage_model(opts: DesignOptions) -> tuple[Airframe, LPVModel]:
     return af, model
 
 
-def stage_observers(model: LPVModel, opts: DesignOptions
+def stage_isolability(model: LPVModel, opts: DesignOptions) -> dict[str, Any]:
+    """Which units can have an observer, their signatures, pairwise isolability, groups
+    (:func:`design.isolability.analyse`); ``["monitored"]`` is the bank's units."""
+    return isolability.analyse(model.A, opts.channels, opts.monitored_sensors)
+
+
+def stage_observers(model: LPVModel, opts: DesignOptions,
+                    monitored: tuple[str, ...] | None = None,
+                    skippable: tuple[str, ...] = (),
+                    skipped: dict[str, str] | None = None,
+                    extra_groups: Sequence[Sequence[str]] = (),
+                    with_nominal: bool = True
                     ) -> tuple[list[gains_io.ObserverGains], dict[str, float]]:
-    """One observer with every channel, then one per monitored sensor (GOS, eq. 24-25)."""
+    """One observer with every channel, then one per monitored sensor (GOS, eq. 24-25).
+
+    A unit of ``skippable`` whose observer LMIs are infeasible is left out (its reason
+    into ``skipped``) instead of stopping the design: the design's own choice of units
+    keeps what it can certify; units the user asked for stop it.  Then one *safe* observer
+    per group of ``extra_groups`` (units the decision reports together): on every channel
+    but the group's, named ``no_<a|b>``, for the FTC selector when the group is isolated;
+    one that cannot be designed is skipped (into ``skipped``)."""
     out, secs = [], {}
-    for sensor in (None, *opts.monitored_sensors):
+    skipped = {} if skipped is None else skipped
+    if monitored is None:
+        monitored = (tuple(opts.monitored_sensors) if opts.monitored_sensors is not None
+                     else tuple(stage_isolability(model, opts)["monitored"]))
+    groups = [tuple(gr) for gr in (extra_groups or ())]
+    first = (None,) if with_nominal else ()
+    for sensor in (*first, *monitored, *(isolability.group_name(gr) for gr in groups)):
         name = gains_io.observer_name(sensor)
-        chans = channels_without(sensor, opts.channels)
+        if sensor is not None and "|" in sensor:         # a group's safe observer
+            chans = tuple(c for c in opts.channels
+                          if c not in set().union(*(isolability.unit_channels(u, opts.channels)
+                                                    for u in sensor.split("|"))))
+        else:
+            chans = channels_without(sensor, opts.channels)
         st = observer_structure(model, chans, sensor)
-        res = synthesize_observer(model, st, alpha=opts.observer_alpha,
-                                  radius=opts.observer_radius, noise_channel=opts.noise_channel,
-                                  noise_weight=opts.noise_weight, noise_std=opts.noise_std,
-                                  solver=opts.solver, margin=opts.margin)
+        try:
+            res = synthesize_observer(model, st, alpha=opts.observer_alpha,
+                                      radius=opts.observer_radius,
+                                      noise_channel=opts.noise_channel,
+                                      noise_weight=opts.noise_weight, noise_std=opts.noise_std,
+                                      solver=opts.solver, margin=opts.margin)
+        except InfeasibleLMIError as exc:
+            if sensor is None or (sensor not in skippable and "|" not in sensor):
+                raise
+            skipped[sensor] = str(exc)
+            log.warning("no observer for unit %s (the design's choice drops it): %s",
+                        sensor, exc)
+            continue
         secs[name] = res.solve_s
         mats = observer_matrices(model, res)
         Phi, Gu, Gy = zoh(mats["N"], mats["G"], mats["L"], opts.sample_time_s)
@@ -193,7 +236,37 @@ def run_design(opts: DesignOptions | None = None) -> DesignReport:
     opts = opts or DesignOptions()
     t0 = time.perf_counter()
     af, model = stage_model(opts)
-    observers, secs = stage_observers(model, opts)
+    iso = stage_isolability(model, opts)
+    monitored = tuple(iso["monitored"])
+    skipped: dict[str, str] = {}
+    observers, secs = stage_observers(
+        model, opts, monitored, skippable=monitored if opts.monitored_sensors is None else (),
+        skipped=skipped)
+    if skipped:
+        # the analysis again, on the bank the LMIs allow
+        monitored = tuple(u for u in monitored if u not in skipped)
+        observers = [o for o in observers if o.excluded_sensor is None
+                     or o.excluded_sensor in monitored]
+        left = iso["left_out"]
+        iso = isolability.analyse(model.A, opts.channels, monitored)
+        iso["left_out"] = left
+        iso["synthesis_failed"] = skipped
+    # a safe observer per group that leaves the rest observable (FTC's target for the group)
+    safe = [gr for gr in iso["groups"]
+            if not isolability.unobservable_states(model.A, isolability.output_matrix(
+                [c for c in opts.channels if isolability.CHANNELS[
+                    isolability.CHANNEL_INDEX[c]].sensor not in gr]))]
+    failed: dict[str, str] = {}
+    if safe:
+        extra, extra_secs = stage_observers(model, opts, (), skipped=failed, extra_groups=safe,
+                                            with_nominal=False)
+        observers += extra
+        secs.update(extra_secs)
+    iso["safe_observers"] = {
+        isolability.group_name(gr): (gains_io.observer_name(isolability.group_name(gr))
+                                     if gr in safe and isolability.group_name(gr) not in failed
+                                     else None) for gr in iso["groups"]}
+    log.info("monitored units %s (groups %s)", monitored, iso["groups"])
     tracker, t_secs = stage_tracker(af, model, opts)
     secs["tracker"] = t_secs
     secs["total_solve"] = float(sum(secs.values()))
@@ -204,7 +277,8 @@ def run_design(opts: DesignOptions | None = None) -> DesignReport:
         sigma_rad=model.sigma_rad, A=model.A, B=model.B, R=model.R,
         channels=[{**asdict(c), "noise_std": float(opts.noise_std.get(c.name, c.noise_std))}
                   for c in CHANNELS if c.name in opts.channels],
-        monitored_sensors=tuple(opts.monitored_sensors), observers=observers, tracker=tracker,
+        monitored_sensors=monitored, observers=observers, tracker=tracker,
+        isolability=iso,
         certified=False, solve_seconds=secs, state_names=STATE_NAMES, input_names=INPUT_NAMES)
     secs["design_wall"] = time.perf_counter() - t0
     checks = stage_certify(g)
