@@ -223,7 +223,7 @@ class Core:
                  ramp_s: float = 0.5, anchor_guard_s: float = 0.5,
                  history_s: float = 6.0) -> None:
         from companion import core_kernels as ck
-        from companion.decision import consistent_sensors, decision_from_gains
+        from companion.decision import candidates_of, decision_from_gains, verdict_table
         from design.gains import observer_name
 
         self._ck = ck
@@ -255,16 +255,17 @@ class Core:
         self._thr.flags.writeable = False
         # tables: codes -> names, invalid-sensor tuples -> masks, pattern -> signature
         self._state_of = ck.STATE_CODES
-        self._sensor_of = ck.SENSOR_CODES + (None,)          # code -1 -> None
+        # sensor codes: the units, then the groups of the isolability analysis; -1 -> None
+        self.group_names = ck.verdict_codes(gains)[2]
+        self._sensor_of = ck.SENSOR_CODES + self.group_names + (None,)
         self._masks: dict[tuple[str, ...], int] = {(): 0}
-        inc = np.asarray(self.decision.incidence, dtype=bool)
+        table = verdict_table(gains)
         self._signature = []
         self._candidates = []
         for p in range(1 << n):
             fired = tuple(bool((p >> k) & 1) for k in range(n))
             self._signature.append(dict(zip(self.monitored_sensors, fired)))
-            self._candidates.append(tuple(self.monitored_sensors[k]
-                                          for k in consistent_sensors(fired, inc)))
+            self._candidates.append(candidates_of(p, table))
         self._motors = np.empty(4)
         self._xs = np.empty(N_STATE)
         self._codes = np.zeros(4, dtype=np.int64)
@@ -306,6 +307,17 @@ class Core:
                 self.gains, None if x0 is None else np.asarray(x0, dtype=float), self.ftc,
                 self.decision, self.airframe, **self._selector)
         return self._ck.copy_memory(t)
+
+    @property
+    def ftc_fallbacks(self) -> int:
+        """FTC fall-backs to the nominal observer so far (its own residual fired)."""
+        return int(self.mem.ints[self._ck.I_FALLBACKS])
+
+    @property
+    def loss_of_control_s(self) -> float | None:
+        """Sensor time (s) at which loss of control was diagnosed, None if not."""
+        t = float(self.mem.fs[self._ck.F_LOC_T])
+        return None if t != t else t
 
     @property
     def wire_clamped(self) -> int:

@@ -59,7 +59,8 @@ drop_stale(__file__, module_files("companion.kernels", "companion.decision"))
 
 __all__ = ["STATE_CODES", "SENSOR_CODES", "CoreMemory", "core_memory", "source_names",
            "build_memory", "copy_memory", "core_step", "core_propagate", "decide", "select",
-           "feed_decision", "I_LINK_LOST", "I_WIRE_CLAMPED"]
+           "feed_decision", "verdict_codes", "I_LINK_LOST", "I_WIRE_CLAMPED", "I_LOC",
+           "I_FALLBACKS", "F_LOC_T", "F_FALLBACK_T", "LOC_TILT_DEG", "LOC_POSITION_M"]
 
 #: State code = index in this tuple (companion.decision.STATES).
 STATE_CODES: tuple[str, ...] = STATES
@@ -68,11 +69,18 @@ SENSOR_CODES: tuple[str, ...] = _sensors()
 
 # State codes as literals: numba freezes globals into the cached machine code and
 # invalidates the cache only when *this* file changes; the assert ties them to STATES.
-_NOMINAL, _DETECTED, _ISOLATED, _AMBIGUOUS, _SENSOR_INVALID, _LINK_LOST = 0, 1, 2, 3, 4, 5
-assert STATES[:6] == ("nominal", "detected", "isolated", "ambiguous", "sensor-invalid",
-                      "link-lost"), "core_kernels state codes out of date"
-_NS, _NU, _IPSI = 12, 4, 3
-assert (_NS, _NU, _IPSI) == (N_STATE, N_INPUT, IPSI), "core_kernels constants out of date"
+_NOMINAL, _DETECTED, _ISOLATED, _AMBIGUOUS, _SENSOR_INVALID, _LINK_LOST, _LOSS_OF_CONTROL = \
+    0, 1, 2, 3, 4, 5, 6
+assert STATES[:7] == ("nominal", "detected", "isolated", "ambiguous", "sensor-invalid",
+                      "link-lost", "loss-of-control"), "core_kernels state codes out of date"
+_NS, _NU, _IPSI, _ITHETA, _IPHI = 12, 4, 3, 4, 5
+assert (_NS, _NU, _IPSI, _ITHETA, _IPHI) == (N_STATE, N_INPUT, IPSI, STATE_INDEX["theta"],
+                                             STATE_INDEX["phi"]), \
+    "core_kernels constants out of date"
+#: Loss of control (:func:`core_step`): the nominal estimate's tilt beyond this (deg), or
+#: its position this far from the reference (m), or not finite.
+LOC_TILT_DEG: float = 80.0
+LOC_POSITION_M: float = 20.0
 _PI = math.pi
 _FLOAT32_MAX: float = float(np.finfo(np.float32).max)
 _TWO_PI = 2.0 * math.pi
@@ -96,12 +104,14 @@ _no_refcount = njit(cache=True, _nrt=False)
  I_RESTART, I_WINDOW, I_MEAN_WINDOW, I_STAT_ROW, I_PERSIST, I_STABLE_SAMPLES, I_LATCH, I_FTC,
  I_RAMP_STEPS, I_SOURCE, I_HAS_OUTPUT, I_LEFT, I_SWITCHES, I_HIST_POS, I_FRESH_TRACKER,
  I_HAS_LAST, I_LAST_SAT, I_WIRE_CLAMPED, I_LAG, I_NOMINAL, I_B_NOBS, I_B_NY, I_B_STATE,
- I_B_XH, I_T_XI, I_T_NT, I_T_NA, I_SATURATED) = range(42)
-_N_INTS = 42
+ I_B_XH, I_T_XI, I_T_NT, I_T_NA, I_SATURATED, I_FALLBACK, I_FALLBACKS, I_LOC,
+ I_N_SENSORS, I_EP_ISOLATED) = range(47)
+_N_INTS = 47
 # ``CoreMemory.fs`` slots (float64 scalars; NaN stands for None in the time slots).
 (F_T0, F_EPISODE_ONSET, F_ALPHA, F_ALPHA_MEAN, F_T_CONV, F_CLEAR_TIME, F_ANCHOR_GUARD,
- F_WIRE_LO, F_WIRE_HI, F_FMAX, F_LAG_A, F_LAG_AVG) = range(12)
-_N_FS = 12
+ F_WIRE_LO, F_WIRE_HI, F_FMAX, F_LAG_A, F_LAG_AVG, F_LOC_TILT, F_LOC_POS, F_LOC_T,
+ F_FALLBACK_T) = range(16)
+_N_FS = 16
 # Rows of ``CoreMemory.dec_kf`` (per GOS residual, time or NaN = None) and ``dec_ki``.
 _K_RISE, _K_ONSET, _K_BELOW = 0, 1, 2
 _K_FIRED, _K_ABOVE = 0, 1
@@ -136,12 +146,16 @@ class CoreMemory(NamedTuple):
     dec_thr: np.ndarray     # (n_gos,) alarm thresholds
     dec_low: np.ndarray     # (n_gos,) lower (clear) thresholds
     dec_col: np.ndarray     # (n_gos,) int64 incidence column k as a bit mask over residuals
+    ver_mask: np.ndarray    # (n_ver,) int64 fired patterns that point to a unit or a group
+    ver_code: np.ndarray    # (n_ver,) int64 their sensor code (>= n_sensors: a group)
+    obs_gos: np.ndarray     # (n_obs,) int64 GOS residual index of each observer (-1 nominal)
     dec_kf: np.ndarray      # (3, n_gos) rise time, onset, below-since (s; NaN = None)
     dec_ki: np.ndarray      # (2, n_gos) int64 fired (0/1), samples above threshold
     mon_code: np.ndarray    # (n_gos,) int64 SENSOR_CODES index of monitored sensor k
     inv_order: np.ndarray   # (n_sensors,) int64 invalid sensor codes, marking order
     inv_scratch: np.ndarray  # (n_sensors,) int64
-    sens_target: np.ndarray  # (n_sensors,) int64 FTC observer row per sensor code (-1 none)
+    sens_target: np.ndarray  # (n_sensors + n_groups,) int64 FTC observer row per sensor or
+    #                          group code (-1 none: hold)
     obs_sensor: np.ndarray  # (n_obs,) int64 sensor code each observer ignores (-1 nominal)
     dr_idx: np.ndarray      # (n_obs, 12) int64 dead-reckoned state indices per observer
     dr_n: np.ndarray        # (n_obs,) int64 their count
@@ -160,6 +174,27 @@ class CoreMemory(NamedTuple):
     fs: np.ndarray          # float64 scalars (F_* slots)
 
 
+def verdict_codes(gains) -> tuple[list[int], list[int], tuple[str, ...]]:
+    """(pattern masks, their sensor codes, the group names) of the decision's verdict
+    table (:func:`companion.decision.verdict_table`): a pattern pointing to one unit has
+    that unit's SENSOR_CODES index, one pointing to a group ``len(SENSOR_CODES) + g`` with
+    ``group_names[g]`` its name (``"z|baro"``)."""
+    from companion.decision import verdict_table
+    from design.isolability import group_name
+
+    masks, codes, groups = [], [], []
+    for m, units in verdict_table(gains):
+        masks.append(int(m))
+        if len(units) == 1:
+            codes.append(SENSOR_CODES.index(units[0]))
+        else:
+            name = group_name(units)
+            if name not in groups:
+                groups.append(name)
+            codes.append(len(SENSOR_CODES) + groups.index(name))
+    return masks, codes, tuple(groups)
+
+
 def source_names(core) -> tuple[str, ...]:
     """Observer names; source code = index (``Core.observer_names``)."""
     return tuple(core.observer_names)
@@ -172,7 +207,8 @@ def _c(a, dtype=np.float64) -> np.ndarray:
 
 def build_memory(gains, x0: np.ndarray | None, ftc: bool, decision, airframe=None, *,
                  ramp_s: float = 0.5, anchor_guard_s: float = 0.5,
-                 history_s: float = 6.0) -> CoreMemory:
+                 history_s: float = 6.0, loc_tilt_deg: float = LOC_TILT_DEG,
+                 loc_position_m: float = LOC_POSITION_M) -> CoreMemory:
     """A fresh :class:`CoreMemory` for ``gains`` (nothing stepped yet).
 
     Parameters
@@ -190,6 +226,7 @@ def build_memory(gains, x0: np.ndarray | None, ftc: bool, decision, airframe=Non
     anchor_guard_s : a dead-reckoned state is re-anchored to the nominal estimate this long
         before the episode onset (s).
     history_s : length of the estimate history kept for the re-anchoring (s).
+    loc_tilt_deg, loc_position_m : loss-of-control bounds (:func:`core_step`).
 
     The bank and the tracker memories are laid out by their owners
     (:class:`companion.estimation.ObserverBank`, :class:`companion.control.Tracker`, via
@@ -216,14 +253,22 @@ def build_memory(gains, x0: np.ndarray | None, ftc: bool, decision, airframe=Non
     n = len(monitored)
     # observer j ignores sensor obs_sensor[j] (-1: nominal); sources are named by it
     obs_sensor = []
+    ver_mask, ver_code, group_names = verdict_codes(gains)
+    all_codes = SENSOR_CODES + group_names           # a group's safe observer: its code
     for name in names:
-        code = next((i for i, s in enumerate(SENSOR_CODES) if observer_name(s) == name), None)
+        code = next((i for i, s in enumerate(all_codes) if observer_name(s) == name), None)
         if code is None and name != observer_name(None):
-            raise ValueError(f"observer {name!r} is not named after a sensor")
+            raise ValueError(f"observer {name!r} is not named after a sensor or a group")
         obs_sensor.append(-1 if code is None else code)
+    # a group: its safe observer (every channel but the group's) when the design made one,
+    # else -1 (FTC holds)
     sens_target = [names.index(observer_name(s))
                    if s in monitored and observer_name(s) in names else -1
-                   for s in SENSOR_CODES]
+                   for s in SENSOR_CODES] + [names.index(observer_name(gname))
+                                             if observer_name(gname) in names else -1
+                                             for gname in group_names]
+    gos_rows = [int(r) for r in bank.gos_index]
+    obs_gos = [gos_rows.index(j) if j in gos_rows else -1 for j in range(n_obs)]
     dr_idx = np.zeros((n_obs, N_STATE), dtype=np.int64)
     dr_n = np.zeros(n_obs, dtype=np.int64)
     for o in gains.observers:
@@ -264,6 +309,10 @@ def build_memory(gains, x0: np.ndarray | None, ftc: bool, decision, airframe=Non
     fs[F_ALPHA], fs[F_ALPHA_MEAN] = dec._alpha, dec._alpha_mean
     fs[F_T_CONV], fs[F_CLEAR_TIME] = dec._t_conv, dec.config.clear_time_s
     fs[F_ANCHOR_GUARD] = float(anchor_guard_s)
+    fs[F_LOC_TILT] = math.radians(loc_tilt_deg)
+    fs[F_LOC_POS] = float(loc_position_m)
+    fs[F_LOC_T] = fs[F_FALLBACK_T] = np.nan
+    ints[I_N_SENSORS] = len(SENSOR_CODES)
     # What the plant accepts on the wire (plant_sim.physics.validate_command): [0, 1], or
     # any finite value when the airframe ignores saturation, clipped to the float32 range
     # of HIL_ACTUATOR_CONTROLS (a finite double beyond it cannot be packed).
@@ -289,6 +338,8 @@ def build_memory(gains, x0: np.ndarray | None, ftc: bool, decision, airframe=Non
         gos=_c(bank.gos_index, np.int64), gos_r=np.zeros((n, ny)), gos_norm=np.zeros(n),
         dec_res=_c(dec._res), dec_chan=_c(dec._chan), dec_thr=_c(dec.thresholds),
         dec_low=_c(dec._low), dec_col=_c(dec_col, np.int64),
+        ver_mask=_c(ver_mask, np.int64), ver_code=_c(ver_code, np.int64),
+        obs_gos=_c(obs_gos, np.int64),
         dec_kf=np.full((3, n), np.nan), dec_ki=np.zeros((2, n), dtype=np.int64),
         mon_code=_c([SENSOR_CODES.index(s) for s in monitored], np.int64),
         inv_order=np.full(n_sens, -1, dtype=np.int64),
@@ -423,6 +474,7 @@ def _evaluate_pattern(mem: CoreMemory) -> None:
         ints[I_FDI_STATE], ints[I_FDI_SENSOR] = _NOMINAL, -1
         fs[F_EPISODE_ONSET] = np.nan
         ints[I_SHRINKING] = 0
+        ints[I_EP_ISOLATED] = 0
         return
     state = ints[I_FDI_STATE]
     if ints[I_SHRINKING] != 0 and (state == _ISOLATED or state == _AMBIGUOUS):
@@ -436,19 +488,21 @@ def _evaluate_pattern(mem: CoreMemory) -> None:
     if not math.isnan(first):
         ep = fs[F_EPISODE_ONSET]
         fs[F_EPISODE_ONSET] = first if math.isnan(ep) else (first if first < ep else ep)
-    k_iso = ints[I_FDI_SENSOR]
-    if state == _ISOLATED and k_iso >= 0 and (pattern & ~mem.dec_col[k_iso]) == 0:
+    v_iso = ints[I_FDI_SENSOR]
+    if state == _ISOLATED and v_iso >= 0 and (pattern & ~mem.ver_mask[v_iso]) == 0:
         return                                # a fault fading (or re-growing) in its signature
     if ints[I_STABLE] < ints[I_STABLE_SAMPLES]:
         ints[I_FDI_STATE], ints[I_FDI_SENSOR] = _DETECTED, -1
         return
-    hit, n_hit = -1, 0                        # the unique column equal to the pattern
-    for k in range(mem.dec_col.shape[0]):
-        if mem.dec_col[k] == pattern:
-            hit = k
+    hit, n_hit = -1, 0                        # the verdict row of the pattern (unit or group)
+    for v in range(mem.ver_mask.shape[0]):
+        if mem.ver_mask[v] == pattern:
+            hit = v
             n_hit += 1
-    if n_hit == 1:
+    every = (1 << mem.dec_col.shape[0]) - 1
+    if n_hit == 1 and not (pattern == every and ints[I_EP_ISOLATED] != 0):
         ints[I_FDI_STATE], ints[I_FDI_SENSOR] = _ISOLATED, hit
+        ints[I_EP_ISOLATED] = 1
     else:
         ints[I_FDI_STATE], ints[I_FDI_SENSOR] = _AMBIGUOUS, -1
 
@@ -499,7 +553,10 @@ def decide(t_s: float, invalid_mask: int, mem: CoreMemory, codes: np.ndarray) ->
                  interruption (never with ``latch``)
 
     The residual state machine (:func:`_evaluate_pattern`) on the pattern P (bit mask of
-    the fired residuals) and the incidence columns col_k (every residual but k):
+    the fired residuals) and the verdict table's patterns col_v (``mem.ver_mask``, from
+    the design's isolability analysis: the signature of a fault on one failure unit, or
+    the common signature of a group of units that cannot be told apart; for a monitored
+    unit k, every residual but k's):
 
     ==========  ==========================================  ===========================
     from        condition (first that applies)               to
@@ -507,28 +564,39 @@ def decide(t_s: float, invalid_mask: int, mem: CoreMemory, codes: np.ndarray) ->
     any         P = 0                                         nominal
     isolated,   P lost residuals only (no new bit since the   unchanged (an episode's
     ambiguous   last change)                                  verdict holds as it fades)
-    isolated k  P a subset of col_k                           isolated k
+    isolated v  P a subset of col_v                           isolated v
     any         P changed less than ``stable`` sets ago       detected
-    any         P stable, P = col_k for exactly one k         isolated k
+    any         P stable, P = col_v for exactly one v         isolated v (but every
+                                                              residual after an isolation
+                                                              in the same episode:
+                                                              ambiguous)
     any         P stable, no column equal                     ambiguous
     ==========  ==========================================  ===========================
 
+    Every residual firing is the signature of the units without an observer of their own,
+    but also what a second fault or a large model mismatch (a vehicle thrown by a fault
+    FTC did not catch) looks like: it names that group only as an episode's first verdict.
+
     The published state (written to codes), first that applies: ``link-lost`` (sensor -1),
-    ``sensor-invalid`` (the first-marked invalid sensor; newly invalid sensors are marked in
-    code order), the residual state above (sensor = SENSOR_CODES index of monitored sensor k
-    when isolated, else -1).  The residual logic runs underneath the overrides.
+    ``loss-of-control`` (latched by :func:`core_step`, sensor -1), ``sensor-invalid`` (the
+    first-marked invalid sensor; newly invalid sensors are marked in code order), the
+    residual state above (sensor = ``ver_code[v]`` when isolated: the SENSOR_CODES index of
+    the unit, or ``len(SENSOR_CODES) + g`` for group g of :func:`verdict_codes`; else -1).
+    The residual logic runs underneath the overrides.
     """
     ints = mem.ints
     _set_invalid(invalid_mask, mem)
     _decision_update(t_s, mem)
     if ints[I_LINK_LOST] != 0:
         codes[0], codes[1] = _LINK_LOST, -1
+    elif ints[I_LOC] != 0:
+        codes[0], codes[1] = _LOSS_OF_CONTROL, -1
     elif ints[I_N_INVALID] > 0:
         codes[0], codes[1] = _SENSOR_INVALID, mem.inv_order[0]
     else:
         codes[0] = ints[I_FDI_STATE]
-        k = ints[I_FDI_SENSOR]
-        codes[1] = mem.mon_code[k] if k >= 0 else -1
+        v = ints[I_FDI_SENSOR]
+        codes[1] = mem.ver_code[v] if v >= 0 else -1
 
 
 # =========================================================================== selector
@@ -575,8 +643,15 @@ def select(t_s: float, state: int, sensor: int, mem: CoreMemory) -> None:
     """The FTC selector: the estimate fed to the tracker, into ``mem.sel_x[_X_FEED]`` (12,).
 
     Target observer (``ints[I_SOURCE]`` becomes it): FTC off -> nominal; ``isolated`` or
-    ``sensor-invalid`` on a monitored sensor s with an observer ``no_<s>`` -> that observer;
-    ``nominal`` -> nominal; otherwise (detected, ambiguous, link-lost) the current source.
+    ``sensor-invalid`` on a monitored sensor s with an observer ``no_<s>`` -> that observer,
+    but only once that observer's own GOS residual is quiet (not fired, statistic not
+    above its threshold); ``isolated`` on a group g with a safe observer ``no_<g>`` (every
+    channel but the group's; not a GOS residual, so no residual of its own to check) ->
+    that observer; ``nominal`` -> nominal; otherwise (detected, ambiguous, a group without
+    a safe observer, link-lost, loss-of-control) the current source.  Consistency after the switch: when
+    the selected observer's own residual fires, the selector falls back to the nominal
+    observer and stays there until the verdict is ``nominal`` again (``ints[I_FALLBACK]``;
+    counted in ``ints[I_FALLBACKS]``, the last at ``fs[F_FALLBACK_T]``).
     On a switch to observer j:
 
     * re-anchoring: its dead-reckoned states (``dr_idx[j]``, which no channel of j
@@ -589,15 +664,34 @@ def select(t_s: float, state: int, sensor: int, mem: CoreMemory) -> None:
     """
     ints, fs = mem.ints, mem.fs
     source = ints[I_SOURCE]
+    nominal = ints[I_NOMINAL]
+    fired = ints[I_FIRED_MASK]
+    stats = mem.dec_res[ints[I_STAT_ROW]]
+    if state == _NOMINAL:
+        ints[I_FALLBACK] = 0                  # a new episode may switch again
     if ints[I_FTC] == 0:
-        new = ints[I_NOMINAL]
+        new = nominal
+    elif ints[I_FALLBACK] != 0:
+        new = nominal                         # fell back in this episode: stay there
     elif (state == _ISOLATED or state == _SENSOR_INVALID) and sensor >= 0 \
             and mem.sens_target[sensor] >= 0:
         new = mem.sens_target[sensor]
+        k = mem.obs_gos[new]
+        if new != source and k >= 0 and (((fired >> k) & 1) != 0
+                                         or not stats[k] <= mem.dec_thr[k]):
+            new = source                      # its own residual is not quiet: not yet
     elif state == _NOMINAL:
-        new = ints[I_NOMINAL]
+        new = nominal
     else:
-        new = source                          # detected / ambiguous / link-lost: hold
+        new = source                          # detected / ambiguous / group / lost: hold
+    # after the switch: the selected observer's own residual must stay quiet, or back to
+    # the nominal observer (reported: ints[I_FALLBACKS], fs[F_FALLBACK_T])
+    k = mem.obs_gos[new]
+    if ints[I_FTC] != 0 and new != nominal and k >= 0 and ((fired >> k) & 1) != 0:
+        new = nominal
+        ints[I_FALLBACK] = 1
+        ints[I_FALLBACKS] += 1
+        fs[F_FALLBACK_T] = t_s
     xhat = mem.bank_out
     out, off = mem.sel_x[_X_OUTPUT], mem.sel_x[_X_OFFSET]
     if new != source:
@@ -645,6 +739,31 @@ def _tracker_reset(x: np.ndarray, mem: CoreMemory) -> None:
 
 # =========================================================================== the step
 @_no_refcount
+def _loss_of_control(t_s: float, reference: np.ndarray, mem: CoreMemory) -> None:
+    """Latch ``loss-of-control`` (ints[I_LOC], at fs[F_LOC_T]) when the nominal estimate
+    tilts beyond fs[F_LOC_TILT] (rad, acos(cos theta cos phi)), its position is more than
+    fs[F_LOC_POS] (m) from a finite reference on an axis, or it is not finite."""
+    o = mem.ints[I_NOMINAL] * _NS
+    xh = mem.bank_out
+    lost = False
+    for s in range(_NS):
+        if not math.isfinite(xh[o + s]):
+            lost = True
+    if not lost:
+        c = math.cos(xh[o + _ITHETA]) * math.cos(xh[o + _IPHI])
+        c = 1.0 if c > 1.0 else (-1.0 if c < -1.0 else c)
+        if math.acos(c) > mem.fs[F_LOC_TILT]:
+            lost = True
+        for a in range(3):
+            r = reference[a]
+            if math.isfinite(r) and abs(xh[o + a] - r) > mem.fs[F_LOC_POS]:
+                lost = True
+    if lost:
+        mem.ints[I_LOC] = 1
+        mem.fs[F_LOC_T] = t_s
+
+
+@_no_refcount
 def core_step(t_s: float, y: np.ndarray, valid: np.ndarray, reference: np.ndarray,
               invalid_mask: int, mem: CoreMemory, motors: np.ndarray,
               xhat_source: np.ndarray, codes: np.ndarray) -> None:
@@ -668,6 +787,8 @@ def core_step(t_s: float, y: np.ndarray, valid: np.ndarray, reference: np.ndarra
     if ints[I_BANK_INIT] == 0:
         _bank_initialise(y, valid, mem)
     bank_correct(y, valid, mem.bank_f, mem.bank_i, mem.bank_out)
+    if ints[I_LOC] == 0:
+        _loss_of_control(t_s, reference, mem)
     n_obs, ny = mem.bank_i[ints[I_B_NOBS]], mem.bank_i[ints[I_B_NY]]
     o_r = n_obs * _NS                         # bank_out: xhat, residual, rms, peak
     o_norm = o_r + n_obs * ny + (n_obs if ints[I_PEAK] != 0 else 0)

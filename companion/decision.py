@@ -93,7 +93,7 @@ from design.gains import Gains
 log = logging.getLogger(__name__)
 
 __all__ = ["NOMINAL", "DETECTED", "ISOLATED", "AMBIGUOUS", "SENSOR_INVALID", "LINK_LOST",
-           "STATES", "STATISTICS", "DecisionConfig", "ResidualFilter", "MeanFilter",
+           "LOSS_OF_CONTROL", "STATES", "isolability_of", "verdict_table", "candidates_of", "STATISTICS", "DecisionConfig", "ResidualFilter", "MeanFilter",
            "FaultDecision", "mean_channel_mask", "incidence_matrix", "consistent_sensors",
            "calibrate_thresholds", "calibrate", "Calibration", "decision_from_gains"]
 
@@ -103,9 +103,10 @@ ISOLATED: Final[str] = "isolated"
 AMBIGUOUS: Final[str] = "ambiguous"
 SENSOR_INVALID: Final[str] = "sensor-invalid"
 LINK_LOST: Final[str] = "link-lost"
+LOSS_OF_CONTROL: Final[str] = "loss-of-control"
 #: The diagnosis states (the strings of the Zenoh schema, :data:`companion.schema.STATES`).
 STATES: Final[tuple[str, ...]] = (NOMINAL, DETECTED, ISOLATED, AMBIGUOUS, SENSOR_INVALID,
-                                  LINK_LOST)
+                                  LINK_LOST, LOSS_OF_CONTROL)
 #: Decision statistics (:attr:`DecisionConfig.statistic`).
 STATISTICS: Final[tuple[str, ...]] = ("max", "rms")
 
@@ -207,6 +208,38 @@ def consistent_sensors(fired: Sequence[bool], incidence: np.ndarray) -> tuple[in
     if not f.any():
         return ()
     return tuple(int(k) for k in np.flatnonzero((incidence | ~f[:, None]).all(axis=0)))
+
+
+def isolability_of(gains: Gains) -> dict:
+    """The design's isolability analysis of ``gains`` (:func:`design.isolability.analyse`):
+    the gains file's own record when it describes this bank, else recomputed from the LPV
+    vertices and the bank's channels (a file written before the record; numpy only)."""
+    from design.isolability import analyse
+
+    a = getattr(gains, "isolability", None)
+    if a and tuple(a.get("monitored", ())) == tuple(gains.monitored_sensors):
+        return a
+    return analyse(np.asarray(gains.A), gains.channel_names, tuple(gains.monitored_sensors))
+
+
+def verdict_table(gains: Gains) -> list[tuple[int, tuple[str, ...]]]:
+    """(fired pattern as a bit mask over the GOS residuals, the failure units it points to)
+    for every pattern some unit's fault produces (:func:`design.isolability.verdict_table`):
+    one unit -> ``isolated`` on it; several -> ``isolated`` on their group (named
+    ``"a|b"``), never on one of them."""
+    a = isolability_of(gains)
+    return [(int(v["mask"]), tuple(v["units"])) for v in a["verdicts"]]
+
+
+def candidates_of(pattern: int, table: Sequence[tuple[int, tuple[str, ...]]]
+                  ) -> tuple[str, ...]:
+    """The units whose signature (in ``table``) contains every fired residual of
+    ``pattern`` (exact matches first), each once."""
+    if pattern == 0:
+        return ()
+    exact = [u for m, us in table if m == pattern for u in us]
+    sup = [u for m, us in table if m != pattern and (pattern & ~m) == 0 for u in us]
+    return tuple(dict.fromkeys(exact + sup))
 
 
 # --------------------------------------------------------------------------- compiled kernels

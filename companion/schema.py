@@ -35,9 +35,13 @@ TOPICS: Final[tuple[str, ...]] = ("diagnosis", "residuals", "status", "setpoint"
 SCHEMAS: Final[dict[str, str]] = {t: f"{PREFIX}.{t}" for t in TOPICS}
 
 #: Diagnosis states, in the order of precedence the companion applies (first wins):
-#: no data at all, then a sensor without valid data, then the decision's own verdict.
+#: no data at all, then a loss of control (latched: the vehicle's own estimate tilted
+#: beyond the bound or diverged), then a sensor without valid data, then the decision's
+#: own verdict.  ``isolated`` names a failure unit or, as ``"a|b"``, a group of units the
+#: design's isolability analysis cannot tell apart (``candidates`` lists them).
 STATES: Final[tuple[str, ...]] = (
-    "link-lost", "sensor-invalid", "ambiguous", "isolated", "detected", "nominal",
+    "link-lost", "loss-of-control", "sensor-invalid", "ambiguous", "isolated", "detected",
+    "nominal",
 )
 #: Link states carried by the status payload.
 LINK_STATES: Final[tuple[str, ...]] = ("waiting", "up", "lost")

@@ -22,6 +22,13 @@ from companion.decision import (AMBIGUOUS, DETECTED, ISOLATED, LINK_LOST, NOMINA
                                 consistent_sensors, decision_from_gains, incidence_matrix)
 
 SENSORS = ("x", "y", "z", "psi")
+#: What the paper-mode bank (the fixture: x, y, z, psi monitored, all 14 channels) reports
+#: for a fault on each monitored sensor (design.isolability, known answers): a z fault's
+#: pattern is also a constant baro bias's (no_z has only the baro for z), a psi fault's
+#: also a constant mag bias's; every residual firing is the signature of the five
+#: unmonitored units, reported as their group.
+VERDICT = {"x": "x", "y": "y", "z": "z|baro", "psi": "psi|mag"}
+ALL_FIRE = "attitude|velocity|gyro|baro|mag"
 DT = 0.004
 THR = (1.0, 1.0, 1.0, 1.0)
 N_Y = 14
@@ -53,6 +60,7 @@ class Dec:
         assert tuple(g.monitored_sensors) == SENSORS
         self.mem = ck.build_memory(g, None, False, self.fd)
         self.thresholds = self.fd.thresholds
+        self.names = ck.SENSOR_CODES + ck.verdict_codes(g)[2]
 
     def update(self, t_s: float, norms, vectors=None, invalid: tuple[str, ...] = ()) -> Out:
         mem = self.mem
@@ -61,7 +69,7 @@ class Dec:
         state, sensor = ck.feed_decision(mem, t_s, vec, np.asarray(norms, dtype=float), mask)
         pattern = int(mem.ints[ck.I_PATTERN_MASK])
         onset = float(mem.fs[ck.F_EPISODE_ONSET])
-        return Out(t_s, ck.STATE_CODES[state], None if sensor < 0 else ck.SENSOR_CODES[sensor],
+        return Out(t_s, ck.STATE_CODES[state], None if sensor < 0 else self.names[sensor],
                    tuple(bool((pattern >> k) & 1) for k in range(len(SENSORS))),
                    None if mem.ints[ck.I_FDI_STATE] == 0 or onset != onset else onset,
                    tuple(mem.dec_res[mem.ints[ck.I_STAT_ROW]].tolist()))
@@ -138,7 +146,7 @@ def test_fault_on_each_sensor_is_isolated(dec, sensor):
     out = run(dec, v)
     assert out[int(3.9 / DT)].state == NOMINAL
     last = out[-1]
-    assert (last.state, last.sensor) == (ISOLATED, sensor)
+    assert (last.state, last.sensor) == (ISOLATED, VERDICT[sensor])
     assert last.fired == tuple(j != SENSORS.index(sensor) for j in range(4))
     states = [d.state for d in out]
     first_alarm = next(i for i, s in enumerate(states) if s != NOMINAL)
@@ -148,10 +156,17 @@ def test_fault_on_each_sensor_is_isolated(dec, sensor):
 
 def test_unmatched_pattern_is_ambiguous(dec):
     v = stream(6.0)
-    v[int(4.0 / DT):, :] = 3.0        # every residual: no single-sensor signature
+    v[int(4.0 / DT):, [0, 1]] = 3.0   # residuals x and y: no unit's nor group's signature
     last = run(dec, v)[-1]
     assert last.state == AMBIGUOUS and last.sensor is None
-    assert last.candidates == ()
+    assert last.candidates == ("z", "psi")
+
+
+def test_every_residual_is_the_unmonitored_group(dec):
+    v = stream(6.0)
+    v[int(4.0 / DT):, :] = 3.0        # every residual: the unmonitored units' signature
+    last = run(dec, v)[-1]
+    assert (last.state, last.sensor) == (ISOLATED, ALL_FIRE)
 
 
 def test_subset_pattern_is_ambiguous_with_candidates(dec):
@@ -177,12 +192,24 @@ def test_fault_that_ends_clears_after_hysteresis(dec):
     assert all(d.state == ISOLATED for d in out if 4.6 < d.t_s < cleared)
 
 
-def test_fading_ambiguous_episode_is_not_reisolated(dec):
-    """All residuals fire (ambiguous); residual 1 clears first, so the fading pattern equals
-    column 'y' for a while: that must not turn into an isolation of y."""
+def test_fading_episode_is_not_reisolated(dec):
+    """All residuals fire (the unmonitored group); residual 1 clears first, so the fading
+    pattern equals column 'y' for a while: that must not turn into an isolation of y."""
     v = stream(12.0)
     v[int(4.0 / DT):int(6.0 / DT), :] = 3.0
     v[int(6.0 / DT):int(7.5 / DT), [0, 2, 3]] = 3.0
+    out = run(dec, v)
+    assert any(d.sensor == ALL_FIRE for d in out)
+    assert not any(d.sensor == "y" for d in out)
+    assert out[-1].state == NOMINAL
+
+
+def test_fading_ambiguous_episode_is_not_reisolated(dec):
+    """Residuals x, y fire (ambiguous); residual 1 clears first, so the fading pattern is
+    residual x alone: still the ambiguous episode, never an isolation."""
+    v = stream(12.0)
+    v[int(4.0 / DT):int(6.0 / DT), [0, 1]] = 3.0
+    v[int(6.0 / DT):int(7.5 / DT), [0]] = 3.0
     out = run(dec, v)
     assert any(d.state == AMBIGUOUS for d in out)
     assert not any(d.state == ISOLATED for d in out)
@@ -216,7 +243,7 @@ def test_latch_keeps_the_verdict():
     d = Dec(DecisionConfig(sample_time_s=DT, thresholds=THR, latch=True))
     v = fault_rows(stream(10.0), 4.0, 5.0, "z")
     last = run(d, v)[-1]
-    assert (last.state, last.sensor) == (ISOLATED, "z")
+    assert (last.state, last.sensor) == (ISOLATED, VERDICT["z"])
 
 
 # Binary-exact sample times (2^-8 s) so that "1 s below the lower threshold" is exactly
@@ -250,7 +277,7 @@ def test_scripted_stream_fires_isolates_and_clears_at_exact_ticks():
 def test_scripted_ambiguous_episode_then_nominal():
     d = _exact_decision()
     v = np.full((700, 4), 0.3)
-    v[100:300, :] = 2.0                       # every residual: no single-sensor column
+    v[100:300, [0, 1]] = 2.0                  # residuals x, y: no unit's or group's column
     out = run(d, v, dt=EXACT)
     states = [o.state for o in out]
     assert states[109:133] == [DETECTED] * 24 and set(states[133:556]) == {AMBIGUOUS}
@@ -373,7 +400,7 @@ def test_mean_statistic_detects_a_small_bias_that_rms_misses(k_sigma):
     out = _run_vectors(dec, v)
     assert all(d.state == NOMINAL for d in out if d.t_s < 4.0)
     last = out[-1]
-    assert (last.state, last.sensor) == (ISOLATED, "z")
+    assert (last.state, last.sensor) == (ISOLATED, VERDICT["z"])
     first = next(d.t_s for d in out if d.state != NOMINAL)
     assert first - 4.0 < (0.3 if k_sigma >= 3.0 else 0.6)
     # the moving RMS alone stays below its threshold

@@ -282,7 +282,8 @@ def _decided_hover(g, dec, bias_sigma: float, seed: int, seconds: float = 10.0,
         st, se = ck.feed_decision(mem, t, bank.gos_residual, bank.gos_residual_norm)
         pat = int(mem.ints[ck.I_PATTERN_MASK])
         out.append(SimpleNamespace(
-            t_s=t, state=ck.STATE_CODES[st], sensor=None if se < 0 else ck.SENSOR_CODES[se],
+            t_s=t, state=ck.STATE_CODES[st],
+            sensor=None if se < 0 else (ck.SENSOR_CODES + ck.verdict_codes(g)[2])[se],
             fired=tuple(bool((pat >> j) & 1) for j in range(n)),
             statistics=mem.dec_res[mem.ints[ck.I_STAT_ROW]].copy()))
         bank.propagate(np.zeros(4))
@@ -300,7 +301,9 @@ def test_moving_mean_isolates_a_z_bias_the_rms_statistic_misses(fixture_gains):
     assert dec.uses_residual_vectors
     out = _decided_hover(g, dec, 6.0, seed=3)
     assert all(d.state == "nominal" for d in out if d.t_s < 5.0)
-    assert (out[-1].state, out[-1].sensor) == ("isolated", "z")
+    # the fixture's paper-mode bank cannot tell a z fault from a constant baro bias
+    # (design.isolability): the pair is reported as its group
+    assert (out[-1].state, out[-1].sensor) == ("isolated", "z|baro")
     rms = decision_from_gains(g, DecisionConfig(statistic="rms"), seconds=20.0, seed=0)
     out_r = _decided_hover(g, rms, 6.0, seed=3)
     assert all(d.state == "nominal" for d in out_r)

@@ -105,8 +105,10 @@ def test_step_results_are_consistent(fixture_gains, decision):
         r = core.step(t, y, valid, REF, invalid)
         core.propagate(r.du)
         if r.state == "isolated":
-            assert r.sensor in r.candidates
-            assert r.signature == {s: s != r.sensor for s in core.monitored_sensors}
+            units = r.sensor.split("|")                   # a unit or a group of them
+            assert set(units) <= set(r.candidates)
+            if len(units) == 1 and r.sensor in core.monitored_sensors:
+                assert r.signature == {s: s != r.sensor for s in core.monitored_sensors}
         if r.state == "nominal":
             assert not any(r.signature.values()) and r.onset_t_s is None
         if r.state == "sensor-invalid":

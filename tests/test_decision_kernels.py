@@ -244,12 +244,14 @@ def test_decision_statistic_matches_the_reference_filters(kind, seed, over):
 def test_decision_invariants_on_random_streams(kind, seed, over):
     """Invariants of the state machine: nominal exactly when nothing is fired (without an
     override); isolated on k only on a pattern inside column k (every residual but k);
-    the overrides rank link-lost > sensor-invalid > the residual verdict; every state is
-    visited; the same stream on a fresh memory gives the same codes (determinism)."""
+    isolated on a group only on a pattern inside the group's signature; the overrides rank
+    link-lost > sensor-invalid > the residual verdict; every state but loss-of-control
+    (which needs the core's estimate) is visited; the same stream on a fresh memory gives the same codes (determinism)."""
     rng = np.random.default_rng(seed)
     cfg = _config(rng, kind, **over)
     stream = _stream(rng, 6000)
-    codes = _feed(_memory(cfg)[1], stream)
+    mem = _memory(cfg)[1]
+    codes = _feed(ck.copy_memory(mem), stream)
     S = {n: i for i, n in enumerate(ck.STATE_CODES)}
     mon = [ck.SENSOR_CODES.index(s) for s in SENSORS]
     for k, (st, se, pat) in enumerate(codes):
@@ -260,11 +262,17 @@ def test_decision_invariants_on_random_streams(kind, seed, over):
         else:
             assert (st == S["nominal"]) == (pat == 0), (k, st, pat)
             if st == S["isolated"]:
-                j = mon.index(se)
-                assert pat & (1 << j) == 0, (k, se, pat)
+                # on a pattern inside its verdict's signature (a unit's or a group's)
+                rows = [v for v in range(len(mem.ver_code)) if mem.ver_code[v] == se]
+                assert rows and any(pat & ~int(mem.ver_mask[v]) == 0 for v in rows), \
+                    (k, se, pat)
+                if se in mon:
+                    assert pat & (1 << mon.index(se)) == 0, (k, se, pat)
             else:
                 assert se == -1, k
-    want = set(ck.STATE_CODES)
+    want = set(ck.STATE_CODES) - {"loss-of-control"}
+    # (ambiguous is optional: most four-residual patterns are a unit's or a group's now)
+    want.discard("ambiguous")
     if cfg.stable_samples == 1:
         want.discard("detected")                           # isolates at the first sample
     assert {ck.STATE_CODES[c[0]] for c in codes} >= want
