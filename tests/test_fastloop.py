@@ -94,7 +94,11 @@ def test_a_sensor_fault_is_isolated_as_that_sensor(case: str, factory: tuple) ->
     ch = _changes(res)
     assert all(c.t_s >= 1.5 for c in ch if c.state != "nominal"), ch   # onset 1.5 s
     isolated = [c.sensor for c in ch if c.state == "isolated"]
-    assert isolated and set(isolated) == {sensor}, ch
+    # the unit, possibly after its group (a psi bias looks like a mag bias until the step's
+    # transient has reached no_mag's residual): never another unit
+    units = [s for s in isolated if "|" not in s]
+    assert units and set(units) == {sensor}, ch
+    assert all(sensor in s.split("|") for s in isolated), ch
     assert res.finite
 
 

@@ -91,6 +91,17 @@ class LoopResult:
     tick_s: float
     rejected: dict[str, int] = field(default_factory=dict)
     clamped: int = 0
+    #: (N,) true tilt acos(cos theta cos phi) at t_k (rad)
+    tilt: np.ndarray | None = None
+    #: FTC fall-backs to the nominal observer (the selected observer's own residual fired)
+    ftc_fallbacks: int = 0
+    #: sensor time of the companion's loss-of-control diagnosis (s), None if none
+    loss_of_control_s: float | None = None
+
+    @property
+    def max_tilt_deg(self) -> float:
+        """Largest true tilt of the run (deg)."""
+        return float(np.degrees(np.max(self.tilt))) if self.tilt is not None else float("nan")
 
     @property
     def sim_s(self) -> float:
@@ -229,6 +240,7 @@ class InProcessLoop:
         from companion.app import Core, ReferenceSchedule
         from companion.assembly import REJECT_REASONS
         from companion.assembly_kernels import assembly_memory
+        from companion import core_kernels as ck
         from companion.core_kernels import SENSOR_CODES, STATE_CODES, core_memory, source_names
         from design.measurements import output_matrix
         from plant_sim.sensor_kernels import sensor_memory
@@ -260,7 +272,7 @@ class InProcessLoop:
         lo, hi = (-np.inf, np.inf) if af.ignore_saturation else (0.0, 1.0)
         t_us = np.zeros(n, dtype=np.int64)
         codes = np.zeros((n, 4), dtype=np.int64)
-        pos = np.zeros((n, 4))
+        pos = np.zeros((n, 6))                            # x, y, z, psi, theta, phi
         refs = np.zeros((n, 4))
         rejected = np.zeros(len(REJECT_REASONS), dtype=np.int64)
         flags = np.zeros(3, dtype=np.int64)
@@ -285,7 +297,9 @@ class InProcessLoop:
             codes[have, :3] = codes[last[have], :3]
             codes[~have, :3] = (STATE_CODES.index("nominal"), -1, 0)
         state_of = np.array(STATE_CODES, dtype=object)
-        sensor_of = np.array(SENSOR_CODES + (None,), dtype=object)   # code -1 -> None
+        # code -1 -> None; codes past the units name the isolability groups
+        sensor_of = np.array(SENSOR_CODES + tuple(getattr(core, "group_names", ())) + (None,),
+                             dtype=object)
         source_of = np.array(source_names(core), dtype=object)
         states = state_of[codes[:, 0]].tolist()
         sensors = sensor_of[codes[:, 1]].tolist()
@@ -293,10 +307,14 @@ class InProcessLoop:
         wall = time.perf_counter() - t0
         return LoopResult(
             scenario=sc.name, seed=sc.seed, t_s=t_s, state=states, sensor=sensors,
-            source=sources, position=pos, reference=refs, finite=not flags[0], wall_s=wall,
-            ticks=n, tick_s=tick_us * 1e-6,
+            source=sources, position=np.ascontiguousarray(pos[:, :4]), reference=refs,
+            finite=not flags[0], wall_s=wall, ticks=n, tick_s=tick_us * 1e-6,
             rejected={r: int(v) for r, v in zip(REJECT_REASONS, rejected.tolist()) if v},
-            clamped=int(flags[1]))
+            clamped=int(flags[1]),
+            tilt=np.arccos(np.clip(np.cos(pos[:, 4]) * np.cos(pos[:, 5]), -1.0, 1.0)),
+            ftc_fallbacks=int(cmem.ints[ck.I_FALLBACKS]),
+            loss_of_control_s=(None if cmem.fs[ck.F_LOC_T] != cmem.fs[ck.F_LOC_T]
+                               else float(cmem.fs[ck.F_LOC_T])))
 
 
 def run_scenario(scenario: Scenario, gains: Gains, core: Any = None, ftc: bool = True,
@@ -347,7 +365,8 @@ def main(argv: Sequence[str] | None = None, prog: str = "python -m tools.inproce
     out = {"scenario": sc.name, "seed": sc.seed, "ticks": res.ticks, "sim_s": res.sim_s,
            "wall_s": [round(r.wall_s, 4) for r in runs], "x_real_time": round(res.speed, 2),
            "estimates_finite": res.finite, "rejected": res.rejected,
-           "motor_commands_clamped": res.clamped,
+           "motor_commands_clamped": res.clamped, "max_tilt_deg": round(res.max_tilt_deg, 2),
+           "ftc_fallbacks": res.ftc_fallbacks, "loss_of_control_s": res.loss_of_control_s,
            "changes": [[round(c.t_s, 3), c.state, c.sensor] for c in changes]}
     if args.json:
         print(json.dumps(out))
@@ -356,7 +375,9 @@ def main(argv: Sequence[str] | None = None, prog: str = "python -m tools.inproce
             print(f"{c.t_s:8.3f} s  {c.state:<15} {c.sensor or ''}")
         print(f"{res.ticks} ticks, {res.sim_s:.2f} s simulated in {res.wall_s:.3f} s wall "
               f"(fastest of {len(runs)}; {res.speed:.1f}x real time); rejected "
-              f"{res.rejected or 'none'}; clamped commands {res.clamped}")
+              f"{res.rejected or 'none'}; clamped commands {res.clamped}; max tilt "
+              f"{res.max_tilt_deg:.1f} deg; FTC fall-backs {res.ftc_fallbacks}; loss of "
+              f"control {res.loss_of_control_s if res.loss_of_control_s is not None else 'no'}")
     return 0
 
 

@@ -112,7 +112,7 @@ def run(n: int, tick_us: int, steps_per_tick: int, has_dist: bool, every: int,
             x[i] = st[S_X + i]
         for i in range(4):
             U[i] = st[S_UNOW + i]
-        for i in range(4):
+        for i in range(out_pos.shape[1]):     # x, y, z, psi (and theta, phi when 6 wide)
             out_pos[k, i] = x[i]
         t0 = _clock(timed)
         bits = sensor_step(k, t_us, x, U, sens, rec, due, active)

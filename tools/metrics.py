@@ -16,7 +16,9 @@ Definitions (times are simulation time, s):
   (default grace :data:`GRACE_S` = 3 s).  ``detection delay = detected_s - onset_s``.  An
   alarm already active at the onset gives delay 0 (and is a false alarm before it).
 * **isolation**: the sensor of the first ``isolated`` (or ``sensor-invalid``) diagnosis in
-  the same window; ``correct`` when it equals the faulty sensor mapped onto the companion's
+  the same window that names one unit (a group ``"a|b"`` of units the design cannot tell
+  apart counts only when no single unit follows it in the window: the decision may report
+  the group first and the unit once the signature has grown); ``correct`` when it equals the faulty sensor mapped onto the companion's
   failure units (:func:`failure_unit`: plant target ``z_baro`` is unit ``baro`` and so on).
 * **clearing**: the first instant ``t >= t_end`` with no alarm active (``cleared_s``); a
   fault that lasts to the end of the run has none.
@@ -24,6 +26,10 @@ Definitions (times are simulation time, s):
   minus every ``[t_on, t_end + grace_s]``.  One record per alarm episode and interval, at
   the first instant of the overlap, so an alarm that does not clear within the grace period
   after a fault shows as a false alarm at ``t_end + grace_s``.
+* **loss of control** (:func:`control_outcome`): the true tilt ``acos(cos theta cos phi)``
+  beyond :data:`LOC_TILT_DEG`, or the true position more than :data:`LOC_POSITION_M` from
+  the reference on an axis, or the companion's own ``loss-of-control`` diagnosis; the SITL
+  runner then exits with :data:`LOSS_OF_CONTROL_EXIT`.
 * **tracking RMSE** per axis x, y, z (m) and psi (rad, error wrapped to [-pi, pi)) of
   ``reference - true`` over a stated window (:func:`tracking_rmse`).
 """
@@ -37,7 +43,8 @@ from typing import Any, Iterable, Mapping, Sequence
 import numpy as np
 
 #: Diagnosis states that are an alarm.
-ALARM_STATES: tuple[str, ...] = ("detected", "isolated", "ambiguous", "sensor-invalid")
+ALARM_STATES: tuple[str, ...] = ("detected", "isolated", "ambiguous", "sensor-invalid",
+                                 "loss-of-control")
 #: States that name a sensor (isolation result).
 ISOLATING_STATES: tuple[str, ...] = ("isolated", "sensor-invalid")
 #: Initial convergence window (s): excluded from false-alarm counting and from tracking RMSE.
@@ -46,6 +53,11 @@ CONVERGENCE_S: float = 5.0
 GRACE_S: float = 3.0
 #: Settling time allowed after isolation before the FTC'd faulty axis is judged (s).
 FTC_SETTLE_S: float = 1.5
+#: Loss of control (the bounds of companion.core_kernels' own diagnosis): tilt (deg), position
+#: error on an axis (m); and the runner's exit status when a run lost control.
+LOC_TILT_DEG: float = 80.0
+LOC_POSITION_M: float = 20.0
+LOSS_OF_CONTROL_EXIT: int = 3
 #: Tracked axes, in the order of the tracker (ENU m, m, m, rad).
 AXES: tuple[str, ...] = ("x", "y", "z", "psi")
 
@@ -240,10 +252,12 @@ def fault_outcome(changes: Sequence[DiagnosisChange], fault: FaultWindow, t_end_
     prior = _state_at(changes, fault.onset_s)
     cands = ([prior] if prior is not None else []) + [
         c for c in changes if fault.onset_s < c.t_s <= b]
+    # the first verdict naming one unit; a group ("psi|mag") only if no unit follows it
     for c in cands:
-        if c.state in ISOLATING_STATES and c.sensor:
+        if c.state in ISOLATING_STATES and c.sensor and (iso_sensor is None or "|" in iso_sensor):
             iso_sensor, iso_t = c.sensor, max(c.t_s, fault.onset_s)
-            break
+            if "|" not in c.sensor:
+                break
     cleared = None
     if fault.end_s < t_end_s:
         cur = _state_at(changes, fault.end_s)
@@ -260,6 +274,41 @@ def fault_outcome(changes: Sequence[DiagnosisChange], fault: FaultWindow, t_end_
         isolated_sensor=iso_sensor, isolated_s=iso_t,
         correct=iso_sensor is not None and iso_sensor == unit,
         cleared_s=cleared, label=fault.label)
+
+
+def control_outcome(t_s: np.ndarray, tilt_rad: np.ndarray | None, position: np.ndarray,
+                    reference: np.ndarray, changes: Sequence[DiagnosisChange],
+                    tilt_bound_deg: float = LOC_TILT_DEG,
+                    position_bound_m: float = LOC_POSITION_M) -> dict[str, Any]:
+    """Whether a run lost control (module docstring) and the figures behind it.
+
+    ``tilt_rad`` (N,) true tilt on the ticks of ``t_s`` (None: not known), ``position`` /
+    ``reference`` (N, 4).  Returns ``lost`` (bool), ``t_s`` (first instant, truth or
+    diagnosis), ``max_tilt_deg``, ``max_position_error_m``, ``diagnosed_s`` (first
+    ``loss-of-control`` diagnosis or None) and the bounds."""
+    t = np.asarray(t_s, dtype=float)
+    err = np.abs(np.asarray(position)[:, :3] - np.asarray(reference)[:, :3])
+    err = np.where(np.isfinite(err), err, np.inf)
+    first = []
+    max_tilt = None
+    if tilt_rad is not None and len(tilt_rad):
+        tl = np.degrees(np.asarray(tilt_rad, dtype=float))
+        tl = np.where(np.isfinite(tl), tl, 180.0)
+        max_tilt = float(tl.max())
+        over = np.flatnonzero(tl > tilt_bound_deg)
+        if over.size:
+            first.append(float(t[over[0]]))
+    over = np.flatnonzero((err > position_bound_m).any(axis=1)) if err.size else []
+    if len(over):
+        first.append(float(t[over[0]]))
+    diag = next((c.t_s for c in changes if c.state == "loss-of-control"), None)
+    if diag is not None:
+        first.append(float(diag))
+    return {"lost": bool(first), "t_s": min(first) if first else None,
+            "max_tilt_deg": max_tilt,
+            "max_position_error_m": float(err.max()) if err.size else None,
+            "diagnosed_s": diag, "tilt_bound_deg": tilt_bound_deg,
+            "position_bound_m": position_bound_m}
 
 
 def faults_in_run(faults: Sequence[FaultWindow], t_end_s: float) -> list[FaultWindow]:
@@ -417,6 +466,7 @@ class RunRecords:
     ticks_planned: int | None = None
     ftc: str = "on"
     extra: dict[str, Any] = field(default_factory=dict)
+    tilt_rad: np.ndarray | None = None    # (N,) true tilt on the ticks of t_s (rad)
 
 
 def summarize(rec: RunRecords, settings: MetricSettings = MetricSettings(),
@@ -441,6 +491,8 @@ def summarize(rec: RunRecords, settings: MetricSettings = MetricSettings(),
                              o.isolated_s if o.correct else None)
             for f, o in zip(faults, outcomes)],
         "loop": loop_stats(rec.compute_ms, rec.cmd_source, rec.ticks_planned),
+        "loss_of_control": control_outcome(rec.t_s, rec.tilt_rad, rec.position, rec.reference,
+                                           rec.changes),
         "wall_s": wall_s,
         "sim_s": rec.t_end_s,
         "ftc": rec.ftc,

@@ -667,12 +667,22 @@ def file_report(run_dir: Path) -> dict[str, str]:
 # --------------------------------------------------------------------------- summary
 def summarize_folder(run_dir: Path, wall_s: float | None = None) -> dict[str, Any]:
     """Metrics of a finished run folder (plus the Zenoh capture check); writes summary.json."""
+    import numpy as np
+
     from tools import metrics, runlog
 
     run = runlog.load_run(run_dir)
     if wall_s is None:
         wall_s = run.info.get("wall_s")
-    summary = metrics.summarize(run.records(), wall_s=wall_s)
+    rec = run.records()
+    tr = run.truth
+    if "true_theta_rad" in tr and "true_phi_rad" in tr and len(tr["t_us"]):
+        tilt = np.arccos(np.clip(np.cos(tr["true_theta_rad"]) * np.cos(tr["true_phi_rad"]),
+                                 -1.0, 1.0))
+        rec.tilt_rad = np.interp(rec.t_s, tr["t_us"] * 1e-6, tilt)
+    summary = metrics.summarize(rec, wall_s=wall_s)
+    cs = run.companion_summary or {}
+    summary["ftc_fallbacks"] = cs.get("ftc_fallbacks")
     summary["scenario"] = run.meta.get("scenario", {}).get("name")
     summary["run_dir"] = str(run_dir)
     summary["zenoh"] = runlog.zenoh_check(run)
@@ -744,6 +754,16 @@ def format_summary(s: dict[str, Any]) -> str:
                      f"{_f(val) if not isinstance(val, str) else val} {t['unit']}{settled}")
     from tools.setpoints import format_setpoints
     lines += format_setpoints(s.get("setpoints") or {})
+    loc = s.get("loss_of_control") or {}
+    if loc:
+        lines += ["", (f"LOSS OF CONTROL at {_f(loc['t_s'], 3)} s (companion diagnosis "
+                       f"{_f(loc['diagnosed_s'], 3)} s)" if loc.get("lost") else
+                       "control kept") +
+                  f": max tilt {_f(loc.get('max_tilt_deg'), 1)} deg (bound "
+                  f"{_f(loc.get('tilt_bound_deg'), 0)}), max position error "
+                  f"{_f(loc.get('max_position_error_m'), 2)} m (bound "
+                  f"{_f(loc.get('position_bound_m'), 0)}); FTC fall-backs "
+                  f"{_f(s.get('ftc_fallbacks'))}"]
     lp = s["loop"]
     lines += ["", f"loop: companion compute median {_f(lp['median_ms'])} ms, p99 "
                   f"{_f(lp['p99_ms'])} ms; plant ticks without a fresh command: "
@@ -791,7 +811,10 @@ def build_parser() -> argparse.ArgumentParser:
                     "folder with both logs, the .tlog, diagnoses.jsonl, the paper's figures "
                     "and summary.json.",
         epilog="Exit status: 0 run complete, 1 the run failed (message says which step), "
-               "2 bad option.  Metric definitions: tools/metrics.py; files: tools/README.md.")
+               "2 bad option, 3 the vehicle lost control (true tilt beyond 80 deg, position "
+               "off the reference by more than 20 m, or the companion's loss-of-control "
+               "diagnosis; with --compare-ftc: in the FTC-on run).  Metric definitions: "
+               "tools/metrics.py; files: tools/README.md.")
     p.add_argument("--scenario", default="paper",
                    help="built-in scenario name or TOML file (default: paper)")
     p.add_argument("--out", type=Path, help="run folder (default runs/<scenario>-<UTC stamp>)")
@@ -865,6 +888,7 @@ def main(argv: Sequence[str] | None = None) -> int:
                 speed=args.speed, duration_s=args.duration_s, seed=args.seed,
                 vehicle=args.vehicle, zenoh_config=args.zenoh_config,
                 timeout_s=args.timeout_s, progress=not args.no_progress, gcs=args.gcs)
+    from tools import metrics
     try:
         if args.design_only:
             cfg = SitlConfig(**base, ftc=args.ftc, run_dir=out, figures=False)
@@ -898,10 +922,18 @@ def main(argv: Sequence[str] | None = None) -> int:
                 print(format_summary(summaries["on"]))
                 print()
                 print(format_compare(summaries["off"], summaries["on"]))
+            if (summaries["on"].get("loss_of_control") or {}).get("lost"):
+                log.error("the vehicle lost control with FTC on: exit %d",
+                          metrics.LOSS_OF_CONTROL_EXIT)
+                return metrics.LOSS_OF_CONTROL_EXIT
         else:
             cfg = SitlConfig(**base, ftc=args.ftc, run_dir=out, figures=not args.no_figures)
             s = run_one(cfg)
             print(json.dumps(s) if args.json else format_summary(s))
+            if (s.get("loss_of_control") or {}).get("lost"):
+                log.error("the vehicle lost control (loss-of-control at %s s): exit %d",
+                          s["loss_of_control"]["t_s"], metrics.LOSS_OF_CONTROL_EXIT)
+                return metrics.LOSS_OF_CONTROL_EXIT
     except SitlError as exc:
         log.error("%s", exc)
         return 1
