@@ -232,7 +232,10 @@ def test_bank_matches_numpy_reference(any_gains, schedule):
         np.testing.assert_allclose(z, ref.v[:ref.nz].reshape(ref.n, N_STATE), **TOL)
     assert nonfinite > 20 and held > 1000
     assert abs(psi_true[-1] - psi_true[0]) > 2 * math.pi          # crossed +-pi both ways
-    assert np.ptp(bank.xhat[:, IPSI]) < 0.5                        # one branch for all
+    # one branch for all that measure psi (a group's safe observer no_psi|mag dead-reckons
+    # it from this test's random inputs)
+    meas = [j for j, o in enumerate(g.observers) if "psi" not in o.dead_reckoned_states]
+    assert np.ptp(bank.xhat[meas, IPSI]) < 0.5
 
 
 def test_bank_rms_kind_and_reset_match(fixture_gains):

@@ -153,7 +153,11 @@ def test_infeasible_region_names_the_lmi_and_what_to_relax():
 def test_design_is_certified(paper_gains):
     g = paper_gains
     assert g.certified
-    assert [o.name for o in g.observers] == ["nominal", "no_x", "no_y", "no_z", "no_psi"]
+    # the design's choice of units (design.isolability), then the groups' safe observers
+    assert g.monitored_sensors == ("x", "y", "z", "psi", "gyro", "baro", "mag")
+    assert [o.name for o in g.observers] == ["nominal", *(f"no_{u}" for u in
+                                                         g.monitored_sensors),
+                                             "no_z|baro", "no_psi|mag"]
     for o in g.observers:
         ck = o.certificate
         assert ck["passed"], ck["failures"]
@@ -347,28 +351,36 @@ def _simulate_bank(g: gains_io.Gains, fault_channel: str | None, fault,
 
 
 def test_incidence_matrix_emerges_from_the_designed_bank(paper_gains):
-    """Paper Table II, numerically: fault k leaves residual k at its fault-free level and
-    raises every other GOS residual.
+    """Paper Table II, numerically, for every monitored unit: a fault on unit k leaves
+    residual k at its fault-free level, raises every GOS residual its signature reaches
+    (design.isolability, in the gains file) and leaves the others where they were.
 
     x and y have no redundant source, so a *constant* bias on them is indistinguishable
-    from a displaced vehicle once the transient has passed; they are faulted with the
-    paper's kind of time-varying fault (0.5 m, 1 Hz sinusoid), which contradicts the measured
-    velocity for as long as it lasts.  z and psi keep the barometer and the magnetometer, so
-    a step bias is seen for its whole duration.
+    from a displaced vehicle once the transient has passed; they (and the gyro) are faulted
+    with the paper's kind of time-varying fault (1 Hz sinusoid), whose signature is the
+    ``any`` one.  The others get a step bias, whose signature is the ``bias`` one: a z bias
+    is hidden from no_baro (z's only source there), a baro bias from no_z, psi / mag alike.
     """
     g = paper_gains
+    a = g.isolability
     wave = lambda t: 0.5 * math.sin(2 * math.pi * t)  # noqa: E731
-    faults = {"x": wave, "y": wave,
-              "z": lambda t: 0.3, "psi": lambda t: 0.1}
+    cases = {"x": ("x", wave, "any"), "y": ("y", wave, "any"),
+             "gyro": ("r", lambda t: 0.2 * math.sin(2 * math.pi * t), "any"),
+             "z": ("z", lambda t: 0.3, "bias"), "psi": ("psi", lambda t: 0.1, "bias"),
+             "baro": ("z_baro", lambda t: 0.6, "bias"), "mag": ("psi_mag", lambda t: 0.2, "bias")}
+    assert set(g.monitored_sensors) <= set(cases)
+    col = {u: k for k, u in enumerate(a["units"])}
     for sensor in g.monitored_sensors:
-        before, after = _simulate_bank(g, sensor, faults[sensor])
-        for other in g.monitored_sensors:
+        channel, fault, kind = cases[sensor]
+        sig = np.array(a[f"signature_{kind}"])
+        before, after = _simulate_bank(g, channel, fault)
+        for j, other in enumerate(g.monitored_sensors):
             name = gains_io.observer_name(other)
             ratio = after[name] / before[name]
-            if other == sensor:
-                assert ratio < 1.3, (sensor, other, ratio)
-            else:
+            if sig[j, col[sensor]]:
                 assert ratio > 2.0, (sensor, other, ratio)
+            else:
+                assert ratio < 1.3, (sensor, other, ratio)
 
 
 # --------------------------------------------------------------------------- tracker
