@@ -403,6 +403,9 @@ def _percentile_ms(samples_us: array, q: float) -> float | None:
     return float(np.percentile(np.frombuffer(samples_us, dtype=np.float64), q)) / 1000.0
 
 
+#: Wall seconds without a set after the plant's POWEROFF HEARTBEAT before the run counts as
+#: ended (the plant said so: no need to wait for the link timeout).
+RUN_END_GRACE_S = 0.25
 #: Wall seconds between rewrites of a running companion's companion_summary.json.
 SUMMARY_PERIOD_S = 1.0
 
@@ -670,7 +673,7 @@ class CompanionApp:
         """Heartbeat, link loss, keep-alives, status and exit conditions (wall clock)."""
         self.link.heartbeat(now)
         if (self.link_state == "up" and self._last_set_wall is not None
-                and now - self._last_set_wall > self.cfg.link_timeout_s
+                and now - self._last_set_wall > min(self.cfg.link_timeout_s, RUN_END_GRACE_S)
                 and self.asm.plant_finished):
             # The plant said its run is complete (HEARTBEAT POWEROFF): no link-lost alarm;
             # wait for a new run, which starts the observers again.
