@@ -263,10 +263,11 @@ def _attack(port: int, seconds: float, key_file: str | None) -> int:
         if now >= next_hb:
             next_hb = now + 0.2
             sock.sendto(unsigned.heartbeat_encode(18, 8, 0, 0, 4).pack(unsigned), plant)
-        # Commands for every tick stamp in turn (4 ms ticks, the first 60 s), 8 per ms.
-        for _ in range(8):
-            forge((spray % 15000) * 4000)
-            spray += 1
+        # Commands for every tick stamp in turn (4 ms ticks, the first 60 s), one pair per
+        # millisecond or so: a signing test, not a flood (8 pairs per ms, with the plant's
+        # signature check per packet, starved its pairing on a loaded host).
+        forge((spray % 15000) * 4000)
+        spray += 1
         r, _, _ = select.select([sock], [], [], 0.001)
         if not r:
             continue

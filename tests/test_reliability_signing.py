@@ -70,7 +70,7 @@ def test_unsigned_and_wrongly_signed_commands_rejected(tmp_path: Path,
     assert s_clean["ticks_done"] == s_hit["ticks_done"] == n
     assert s_clean["rx_commands_ok"] == s_hit["rx_commands_ok"] == n
     assert s_clean["rx_bad_signature"] == 0
-    # The attacker's forged commands (8 pairs per ms, every stamp in turn) reached the
+    # The attacker's forged commands (a pair per ms, every stamp in turn) reached the
     # plant and every one was rejected for its signature; none was applied.
     assert s_hit["rx_bad_signature"] > n, s_hit
     # Its unsigned HEARTBEAT is refused too: it never became a client, only the companion.
