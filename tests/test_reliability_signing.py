@@ -52,7 +52,8 @@ def _fly(tmp: Path, name: str, gains: Path, scn: Path, key: Path, attack: bool) 
         procs.append(comp)
         plant.wait(timeout=180)
         comp.wait(timeout=60)
-    assert plant.returncode == 0, (out / "plant.log").read_text()[-3000:]
+    assert plant.returncode == 0, ((out / "plant.log").read_text()[-3000:] + "\n--- companion:\n"
+                                   + (out / "comp.log").read_text()[-3000:])
     return out
 
 
