@@ -23,10 +23,11 @@ import time
 from pathlib import Path
 
 import pytest
-from _reliability import UdpProxy, read_json, write_scenario
+from _reliability import UdpProxy, write_scenario
 from pymavlink.dialects.v20 import common as mavlink2
 from pymavlink.generator.mavcrc import x25crc
-from test_reliability_pairing import same_truth, start_companion, start_plant, wait_log
+from test_reliability_pairing import (finished_run, same_truth, start_companion, start_plant,
+                                      wait_log)
 
 from shared import mavlink_wire as wire
 from shared.net import free_udp_port
@@ -162,10 +163,9 @@ def _fly(tmp: Path, gains: Path, scn: Path, with_flood: bool) -> dict:
         for th in threads:
             th.join(timeout=120)
         comp.wait(timeout=60)
-    assert plant.returncode == 0, (tmp / "plant.log").read_text()[-3000:]
-    return {"stats": read_json(tmp / "plant" / "link_stats.json"),
-            "summary": read_json(tmp / "comp" / "companion_summary.json"),
-            "done": done, "sent": sent, "plant_end": plant_end}
+    stats, summary = finished_run(tmp, plant)
+    return {"stats": stats, "summary": summary, "done": done, "sent": sent,
+            "plant_end": plant_end}
 
 
 def test_flood_both_ports_lockstep_same_diagnoses(tmp_path: Path,
@@ -225,9 +225,7 @@ def test_lost_sets_and_commands_are_sent_again_lockstep(tmp_path: Path,
                 comp.wait(timeout=60)
         finally:
             proxy.close()
-        assert plant.returncode == 0, (out / "plant.log").read_text()[-3000:]
-        runs[name] = (read_json(out / "plant" / "link_stats.json"),
-                      read_json(out / "comp" / "companion_summary.json"), proxy.stats)
+        runs[name] = (*finished_run(out, plant), proxy.stats)
     st, summ, ps = runs["lossy"]
     print("lossy lockstep: proxy dropped", ps.down_drop, "sets /", ps.up_drop,
           "to the plant; plant re-sent", st["tx_resent_sets"], "sets, companion re-sent",

@@ -21,10 +21,11 @@ import subprocess
 from pathlib import Path
 
 import pytest
-from _reliability import read_json, write_scenario
+from _reliability import write_scenario
 from pymavlink import mavutil
 from pymavlink.dialects.v20 import common as mavlink2
-from test_reliability_pairing import Station, start_companion, start_plant, wait_log
+from test_reliability_pairing import (Station, finished_run, start_companion, start_plant,
+                                      wait_log)
 
 from shared.net import free_udp_port
 from tools.bench import REPO_ROOT, plant_command, process_groups, start_group
@@ -82,9 +83,7 @@ def test_companion_statustext_reaches_every_ground_station(tmp_path: Path,
         finally:
             client.close()
             out_listener.close()
-    assert plant.returncode == 0, (tmp_path / "plant.log").read_text()[-3000:]
-    st = read_json(tmp_path / "plant" / "link_stats.json")
-    summary = read_json(tmp_path / "comp" / "companion_summary.json")
+    st, summary = finished_run(tmp_path, plant)
     print("row 9: forwarded", st["tx_forwarded"], "clients", st["clients"], "rejected",
           st["rejected"], "| --gcs output", out_listener.statustext, "| client",
           client.statustext)

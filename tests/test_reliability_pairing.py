@@ -151,6 +151,14 @@ def start_companion(gains: Path, scn: Path, port: int, out: Path, *args: str
                        out / "comp.log")
 
 
+def finished_run(out: Path, plant: subprocess.Popen) -> tuple[dict, dict]:
+    """The plant's ``link_stats.json`` and the companion's summary of a run in ``out`` whose
+    plant exited 0 (else the assertion shows the plant's log)."""
+    assert plant.returncode == 0, (out / "plant.log").read_text()[-3000:]
+    return (read_json(out / "plant" / "link_stats.json"),
+            read_json(out / "comp" / "companion_summary.json"))
+
+
 def same_truth(a: Path, b: Path) -> bool:
     ra, rb = read_csv(a / "plant" / "truth.csv"), read_csv(b / "plant" / "truth.csv")
     cols = [c for c in ra[0] if c.startswith(("true_", "cmd_"))]
@@ -182,9 +190,7 @@ def test_gcs_and_stale_peer_before_companion_lockstep(tmp_path: Path,
         finally:
             gcs.close()
             stale.close()
-    assert plant.returncode == 0, (tmp_path / "plant.log").read_text()[-3000:]
-    st = read_json(tmp_path / "plant" / "link_stats.json")
-    summary = read_json(tmp_path / "comp" / "companion_summary.json")
+    st, summary = finished_run(tmp_path, plant)
     print("row 3 plant", {k: st[k] for k in ("ticks_done", "rx_commands_ok", "tx_resent_sets",
                                               "pairings", "paired_peer", "rejected")})
     assert st["ticks_done"] == st["rx_commands_ok"] == summary["steps"] == n, st
@@ -282,9 +288,7 @@ def test_random_commands_from_third_process_realtime(tmp_path: Path,
         finally:
             stop.set()
             th.join(timeout=5)
-    assert plant.returncode == 0, (tmp_path / "plant.log").read_text()[-3000:]
-    st = read_json(tmp_path / "plant" / "link_stats.json")
-    summary = read_json(tmp_path / "comp" / "companion_summary.json")
+    st, summary = finished_run(tmp_path, plant)
     print("row 4 real time:", st["rejected"], "ok", st["rx_commands_ok"], "ticks",
           st["ticks_done"], "blasted", sent[0], "companion sent",
           summary["mavlink"]["sent"]["HIL_ACTUATOR_CONTROLS"])

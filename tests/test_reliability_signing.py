@@ -10,7 +10,6 @@ undisturbed run.
 
 from __future__ import annotations
 
-import json
 import subprocess
 import sys
 from pathlib import Path
