@@ -144,10 +144,13 @@ def config_from_args(a: argparse.Namespace):
     from companion.zenoh_io import ZenohSettings
 
     check_vehicle(a.vehicle)
-    if a.link_timeout_s is None:
-        a.link_timeout_s = LOCKSTEP_LINK_TIMEOUT_S if a.lockstep else REALTIME_LINK_TIMEOUT_S
-    for name in ("link_timeout_s", "sensor_timeout_s", "reinit_gap_s", "residual_rate_hz"):
-        if getattr(a, name) <= 0:
+    link_timeout_s = a.link_timeout_s if a.link_timeout_s is not None else (
+        LOCKSTEP_LINK_TIMEOUT_S if a.lockstep else REALTIME_LINK_TIMEOUT_S)
+    for name, value in (("link_timeout_s", link_timeout_s),
+                        ("sensor_timeout_s", a.sensor_timeout_s),
+                        ("reinit_gap_s", a.reinit_gap_s),
+                        ("residual_rate_hz", a.residual_rate_hz)):
+        if value <= 0:
             raise ValueError(f"--{name.replace('_', '-')} must be positive")
     return AppConfig(
         gains_path=a.gains, scenario=a.scenario, vehicle=a.vehicle, mavlink_url=a.mavlink,
@@ -158,7 +161,7 @@ def config_from_args(a: argparse.Namespace):
         lockstep=a.lockstep, max_duration_s=a.max_duration_s,
         exit_after_silence_s=a.exit_after_silence_s,
         setpoint=parse_setpoint_arg(a.setpoint) if a.setpoint else None,
-        link_timeout_s=a.link_timeout_s, reinit_gap_s=a.reinit_gap_s,
+        link_timeout_s=link_timeout_s, reinit_gap_s=a.reinit_gap_s,
         sensor_timeout_s=a.sensor_timeout_s, residual_rate_hz=a.residual_rate_hz,
         home_alt_m=a.home_alt_m, baro_zero_at_start=a.baro_zero_at_start)
 

@@ -775,8 +775,10 @@ class CompanionApp:
         self.stop_reason = reason
 
     # ------------------------------------------------------------------ shutdown
-    def summary(self) -> dict[str, Any]:
-        """``companion_summary.json`` content."""
+    def summary(self, timing: bool = True) -> dict[str, Any]:
+        """``companion_summary.json`` content (``timing`` False: ``loop_timing`` None, for
+        the partial rewrites inside the loop: its percentiles sort every step's sample,
+        tens of ms after an hour at 250 Hz)."""
         return {
             "schema": "quadfdi.companion_summary", "version": 1,
             "vehicle": self.cfg.vehicle, "stop_reason": self.stop_reason,
@@ -793,7 +795,7 @@ class CompanionApp:
             "rejected": dict(self.counters.by_reason),
             "rejected_detail": dict(self.counters.by_detail),
             "rejected_total": self.counters.total,
-            "loop_timing": self.loop_timing(),
+            "loop_timing": self.loop_timing() if timing else None,
             "diagnoses": self.diagnoses, "link_events": self.link_events,
             "baro_home_alt_m": self.asm.home_alt_m,
             "zenoh": self.pub.counters(),
@@ -815,7 +817,7 @@ class CompanionApp:
     def _write_summary(self, partial: bool) -> dict[str, Any]:
         """Write ``companion_summary.json`` (temporary file + rename: a reader, or a kill -9,
         sees the previous complete file or this one); ``partial`` while still running."""
-        summary = self.summary()
+        summary = self.summary(timing=not partial)
         if partial:
             summary["partial"] = True
         if self.cfg.log_dir is not None:

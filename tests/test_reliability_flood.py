@@ -26,8 +26,8 @@ import pytest
 from _reliability import UdpProxy, write_scenario
 from pymavlink.dialects.v20 import common as mavlink2
 from pymavlink.generator.mavcrc import x25crc
-from test_reliability_pairing import (finished_run, same_truth, start_companion, start_plant,
-                                      wait_log)
+from test_reliability_pairing import (companion_to_the_end, finished_run, same_truth,
+                                      start_companion, start_plant, wait_log)
 
 from shared import mavlink_wire as wire
 from shared.net import free_udp_port
@@ -218,11 +218,8 @@ def test_lost_sets_and_commands_are_sent_again_lockstep(tmp_path: Path,
             with process_groups() as procs:
                 plant = start_plant(scn, port, out, "--lockstep")
                 procs.append(plant)
-                comp = start_companion(paper_gains_path, scn, proxy.listen_port, out,
-                                       "--exit-after-silence-s", "3")
-                procs.append(comp)
-                plant.wait(timeout=300)
-                comp.wait(timeout=60)
+                companion_to_the_end(paper_gains_path, scn, proxy.listen_port, out, plant,
+                                     procs, silence_s=3, plant_timeout_s=300)
         finally:
             proxy.close()
         runs[name] = (*finished_run(out, plant), proxy.stats)

@@ -24,7 +24,7 @@ import pytest
 from _reliability import write_scenario
 from pymavlink import mavutil
 from pymavlink.dialects.v20 import common as mavlink2
-from test_reliability_pairing import (Station, finished_run, start_companion, start_plant,
+from test_reliability_pairing import (Station, companion_to_the_end, finished_run, start_plant,
                                       wait_log)
 
 from shared.net import free_udp_port
@@ -75,11 +75,7 @@ def test_companion_statustext_reaches_every_ground_station(tmp_path: Path,
                 n_clients = 2
             wait_log(tmp_path / "plant.log", "ground station", plant, count=n_clients,
                      timeout_s=180)
-            comp = start_companion(paper_gains_path, scn, port, tmp_path,
-                                   "--exit-after-silence-s", "2")
-            procs.append(comp)
-            plant.wait(timeout=240)
-            comp.wait(timeout=60)
+            companion_to_the_end(paper_gains_path, scn, port, tmp_path, plant, procs)
         finally:
             client.close()
             out_listener.close()

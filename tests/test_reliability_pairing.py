@@ -151,6 +151,18 @@ def start_companion(gains: Path, scn: Path, port: int, out: Path, *args: str
                        out / "comp.log")
 
 
+def companion_to_the_end(gains: Path, scn: Path, port: int, out: Path,
+                         plant: subprocess.Popen, procs: list, silence_s: float = 2.0,
+                         plant_timeout_s: float = 240.0) -> subprocess.Popen:
+    """Start the companion (it exits ``silence_s`` after the last set), wait for the plant's
+    run to end and for the companion to exit; returns the companion's process."""
+    comp = start_companion(gains, scn, port, out, "--exit-after-silence-s", str(silence_s))
+    procs.append(comp)
+    plant.wait(timeout=plant_timeout_s)
+    comp.wait(timeout=60)
+    return comp
+
+
 def finished_run(out: Path, plant: subprocess.Popen) -> tuple[dict, dict]:
     """The plant's ``link_stats.json`` and the companion's summary of a run in ``out`` whose
     plant exited 0 (else the assertion shows the plant's log)."""
@@ -182,11 +194,7 @@ def test_gcs_and_stale_peer_before_companion_lockstep(tmp_path: Path,
             wait_log(tmp_path / "plant.log", "client 127.0.0.1:", plant, count=2)
             time.sleep(1.0)              # set 0 goes to the stale peer, again and again
             assert plant.poll() is None
-            comp = start_companion(paper_gains_path, scn, port, tmp_path,
-                                   "--exit-after-silence-s", "2")
-            procs.append(comp)
-            plant.wait(timeout=240)
-            comp.wait(timeout=60)
+            companion_to_the_end(paper_gains_path, scn, port, tmp_path, plant, procs)
         finally:
             gcs.close()
             stale.close()
