@@ -24,7 +24,6 @@ compiled core's memory), so the I/O shell can be tested with a stand-in core.
 
 from __future__ import annotations
 
-import bisect
 import functools
 import json
 import logging
@@ -46,6 +45,7 @@ from companion.steplog import StepLog
 from companion.zenoh_io import LatestValue, NullPublisher, ZenohPublisher, ZenohSettings
 from design.conventions import DEFAULT_EARTH_FIELD_ENU_G, IZ, N_STATE
 from design.measurements import CHANNEL_INDEX, CHANNEL_NAMES
+from shared.reference import reference_at, reference_table
 
 log = logging.getLogger(__name__)
 
@@ -87,23 +87,29 @@ class AppConfig:
 
 # =========================================================================== reference
 class ReferenceSchedule:
-    """Piecewise-constant reference (x_m, y_m, z_m, psi_rad), ENU, by sensor time (s)."""
+    """The reference w(t) = (x_m, y_m, z_m, psi_rad), ENU, by sensor time (s).
 
-    def __init__(self, entries: Sequence[tuple[float, float, float, float, float]]) -> None:
-        if not entries:
-            raise ValueError("a reference schedule needs at least one entry")
-        rows = sorted((float(e[0]), *map(float, e[1:5])) for e in entries)
-        self.times = [r[0] for r in rows]
-        self.values = [np.array(r[1:5]) for r in rows]
+    ``entries``: ``(t_s, x_m, y_m, z_m, psi_rad)`` (held from ``t_s``) or with
+    ``psi_rate_rad_s, ramp`` appended (a scenario's ``ReferencePoint.as_row``); evaluated
+    by the compiled :func:`shared.reference.reference_at` (held, ramped, yaw-rate entries;
+    psi unwrapped), the one the in-process engine calls.  ``table``: the packed entries;
+    ``times``, ``values``: each entry's time and its (4,) values at that time.
+    """
+
+    def __init__(self, entries: Sequence[Sequence[float]]) -> None:
+        self.table = reference_table(entries)     # ValueError on bad entries, sorted by time
+        self.times = [float(t) for t in self.table[:, 0]]
+        self.values = [self.table[k, 1:5].copy() for k in range(len(self.times))]
 
     @classmethod
     def constant(cls, x: float, y: float, z: float, psi: float) -> "ReferenceSchedule":
         return cls([(0.0, x, y, z, psi)])
 
     def at(self, t_s: float) -> np.ndarray:
-        """Reference in force at ``t_s`` (the first entry before the schedule starts)."""
-        k = bisect.bisect_right(self.times, t_s) - 1
-        return self.values[max(k, 0)]
+        """w(t_s), a new (4,) array (before the first entry: the first entry's values)."""
+        out = np.empty(4)
+        reference_at(float(t_s), self.table, out)
+        return out
 
 
 def parse_setpoint_arg(text: str) -> tuple[float, float, float, float]:
@@ -123,7 +129,7 @@ class ScenarioInputs:
 
     name: str
     initial_estimate: np.ndarray | None
-    reference: list[tuple[float, float, float, float, float]]
+    reference: list[tuple[float, ...]]      # ReferenceSchedule entries (ReferencePoint.as_row)
     home_alt_m: float
     earth_field_enu_g: tuple[float, float, float]
     control_rate_hz: float | None
@@ -137,7 +143,7 @@ def scenario_inputs(name_or_path: str) -> ScenarioInputs:
     return ScenarioInputs(
         name=scn.name,
         initial_estimate=np.asarray(scn.initial_estimate, dtype=float),
-        reference=[(r.t_s, r.x_m, r.y_m, r.z_m, r.psi_rad) for r in scn.reference],
+        reference=[r.as_row() for r in scn.reference],
         home_alt_m=float(scn.home_alt_m),
         earth_field_enu_g=tuple(float(v) for v in scn.earth_field_enu_gauss),  # type: ignore
         control_rate_hz=float(scn.rates.control))

@@ -28,11 +28,20 @@ spikes          probability, magnitude                with probability per sampl
                                                       ``+/- magnitude`` (random sign)
 garbage         low, high (channel default range)     uniform random in ``[low, high]``
 dropout         -                                     field dropped / message not sent
-slow            rate_hz                               refreshed only at ``rate_hz``
-delayed         delay_s                               value measured ``delay_s`` earlier
+slow            rate_hz (any, 0 < rate_hz < the       refreshed only at the first nominal
+                target's nominal rate)                refresh at or after each multiple of
+                                                      ``1 / rate_hz`` s (simulation time)
+delayed         delay_s (whole ticks)                 value measured ``delay_s`` earlier
 intermittent    period_s, duty (0.5)                  dropout during the first
                                                       ``duty * period_s`` of each period
+loss            probability                           dropout of each tick's sample with
+                                                      ``probability``, independently
 ==============  ====================================  =====================================
+
+``slow`` at a rate that does not divide the nominal one gives uneven gaps (each a whole
+number of nominal periods, averaging ``1 / rate_hz``); at a divisor it is the regular
+``nominal / rate_hz``-th refresh, on ticks that are multiples of it.  ``loss`` on a
+message target drops the message, on a channel or group its fields (as ``dropout``).
 
 Dropped and stale fields: in HIGHRES_IMU a stale or dropped field keeps its last sent value
 and its ``fields_updated`` bits are clear; in LOCAL_POSITION_NED and ATTITUDE (no such
@@ -47,8 +56,9 @@ channel, a sign-flipped alias (``p q r`` = FLU gyro), the barometric altitude ``
 
 Random streams: fault ``k`` draws from child ``k`` of the fault seed sequence (so adding a
 fault never changes another's numbers): ``standard_normal()`` per view and active tick
-(noise), ``random(2)`` (spikes: hit, sign -- both drawn whatever the outcome) and
-``uniform(lo, hi)`` (garbage).
+(noise), ``random(2)`` (spikes: hit, sign -- both drawn whatever the outcome),
+``uniform(lo, hi)`` (garbage) and ``random()`` per active tick (loss: drawn whether or not
+the target is due that tick, so the stream does not depend on the rates).
 """
 
 from __future__ import annotations
@@ -71,6 +81,7 @@ from shared.channels import (
     TARGETS,
 )
 from shared.fault_spec import FAULT_KINDS, FaultSpec
+from shared.scenario import Rates, nominal_rate_hz
 
 # --------------------------------------------------------------------------- codes
 #: View kinds of a target scalar (shared.channels target views).
@@ -79,21 +90,23 @@ VIEW_CODE = {RAW: V_RAW, ALIAS: V_ALIAS, BARO_ALT: V_BARO, MAG_HEADING: V_MAG}
 
 #: Fault kinds, in shared.fault_spec.FAULT_KINDS order (value faults first, up to garbage).
 (K_BIAS, K_DRIFT, K_SINUSOID, K_STUCK, K_NOISE, K_SCALE, K_SPIKES, K_GARBAGE, K_DROPOUT,
- K_SLOW, K_DELAYED, K_INTERMITTENT) = range(12)
+ K_SLOW, K_DELAYED, K_INTERMITTENT, K_LOSS) = range(13)
 KIND_CODE = {k: i for i, k in enumerate(FAULT_KINDS)}
 assert list(FAULT_KINDS) == ["bias", "drift", "sinusoid", "stuck", "noise", "scale", "spikes",
-                             "garbage", "dropout", "slow", "delayed", "intermittent"]
+                             "garbage", "dropout", "slow", "delayed", "intermittent", "loss"]
 
-#: Columns of the integer table (per fault, int64).
-(FI_KIND, FI_START_US, FI_END_US, FI_MSG, FI_SLOW_TICKS, FI_DELAY_TICKS, FI_PERIOD_US,
- FI_OFF_US, FI_N_VIEWS, FI_N_CHAN, FI_HAS_VALUE, FI_N_DRAWS) = range(12)
-N_FI = 12
+#: Columns of the integer table (per fault, int64).  FI_PERIOD_US: intermittent's period,
+#: or slow's nominal refresh period of the target.
+(FI_KIND, FI_START_US, FI_END_US, FI_MSG, FI_DELAY_TICKS, FI_PERIOD_US,
+ FI_OFF_US, FI_N_VIEWS, FI_N_CHAN, FI_HAS_VALUE, FI_N_DRAWS) = range(11)
+N_FI = 11
 #: Columns of the float table (per fault): the kind's parameters, in PARAM_NAMES order.
 FP_A, FP_B, FP_C = 0, 1, 2
 N_FP = 3
 PARAM_NAMES = {K_BIAS: ("magnitude",), K_DRIFT: ("rate",),
                K_SINUSOID: ("amplitude", "frequency_hz", "phase_rad"), K_STUCK: ("value",),
-               K_NOISE: ("sigma",), K_SCALE: ("factor",), K_SPIKES: ("probability", "magnitude")}
+               K_NOISE: ("sigma",), K_SCALE: ("factor",), K_SPIKES: ("probability", "magnitude"),
+               K_SLOW: ("rate_hz",), K_LOSS: ("probability",)}
 
 
 def view_garbage_range(view: tuple[str, int, float]) -> tuple[float, float]:
@@ -131,18 +144,22 @@ def _draws(rng: np.random.Generator, kind: int, views: Sequence[tuple[str, int, 
         lo = np.array([r[0] for r in ranges])
         hi = np.array([r[1] for r in ranges])
         return rng.uniform(lo, hi, (n_active, nv)).reshape(-1)
+    if kind == K_LOSS:
+        return rng.random(n_active)
     return np.zeros(0)
 
 
-def fault_tables(faults: Sequence[FaultSpec], duration_us: int, control_hz: int,
-                 n_ticks: int, tick_us: int, seed: np.random.SeedSequence) -> FaultTables:
+def fault_tables(faults: Sequence[FaultSpec], duration_us: int, rates: Rates,
+                 n_ticks: int, seed: np.random.SeedSequence) -> FaultTables:
     """Tables of ``faults`` (file order) for the compiled sensor tick, draws included.
 
-    Windows in integer microseconds (``end_s`` None: ``duration_us``); ``slow`` and
-    ``delayed`` in ticks of ``control_hz``; ``intermittent`` period and off time in us.
+    Windows in integer microseconds (``end_s`` None: ``duration_us``); ``delayed`` in
+    control ticks; ``intermittent`` period and off time in us; ``slow``: its rate (Hz) and
+    the target's nominal refresh period (us, :func:`shared.scenario.nominal_rate_hz`).
     Draws cover the active ticks ``start_us <= tick * tick_us < end_us``, ``tick < n_ticks``.
     ``seed`` is spawned from (``max(1, len(faults))`` children): pass a copy to keep it.
     """
+    control_hz, tick_us = rates.control, rates.tick_us
     children = seed.spawn(max(1, len(faults)))
     nf = max(1, len(faults))
     f_int = np.zeros((nf, N_FI), dtype=np.int64)
@@ -164,7 +181,8 @@ def fault_tables(faults: Sequence[FaultSpec], duration_us: int, control_hz: int,
         if target.kind == MESSAGE:
             row[FI_MSG] = MSG_INDEX[target.message]
         if kind == K_SLOW:
-            row[FI_SLOW_TICKS] = round(control_hz / float(p["rate_hz"]))
+            # Nominal refreshes fall on ticks that are multiples of this period.
+            row[FI_PERIOD_US] = control_hz // nominal_rate_hz(spec.sensor, rates) * tick_us
         if kind == K_DELAYED:
             row[FI_DELAY_TICKS] = round(float(p["delay_s"]) * control_hz)
         if kind == K_INTERMITTENT:

@@ -79,7 +79,6 @@ from plant_sim.faults import (
     FI_N_VIEWS,
     FI_OFF_US,
     FI_PERIOD_US,
-    FI_SLOW_TICKS,
     FI_START_US,
     FP_A,
     FP_B,
@@ -89,6 +88,7 @@ from plant_sim.faults import (
     K_DRIFT,
     K_DROPOUT,
     K_GARBAGE,
+    K_LOSS,
     K_NOISE,
     K_SCALE,
     K_SINUSOID,
@@ -332,10 +332,13 @@ def _apply_fault(mem: SensorMemory, k: int, tick: int, t_us: int, theta: float,
 
     stuck (no value): the target's raw values at onset, frozen; value faults:
     :func:`_value_fault`; dropout: the message not sent, or the fields not fresh and
-    dropped; slow: not fresh (message not sent) except every ``slow_ticks``-th tick;
-    delayed: the pre-fault values of ``delay_ticks`` ticks ago (the first tick's values
-    stand in before t = 0); intermittent: dropout over the first ``off_us`` of each
-    ``period_us`` since the onset.
+    dropped; slow at ``r`` Hz: not fresh (message not sent) except at the first nominal
+    refresh at or after each instant ``n / r`` s -- with the target's nominal refreshes
+    every ``P = period_us`` (on multiples of P), the one tick with ``floor(t r) >
+    floor((t - P) r)`` (t in s), stateless; delayed: the pre-fault values of
+    ``delay_ticks`` ticks ago (the first tick's values stand in before t = 0);
+    intermittent: dropout over the first ``off_us`` of each ``period_us`` since the onset;
+    loss: dropout when the tick's draw is below the probability.
     """
     fi = mem.f_int[k]
     kind = fi[FI_KIND]
@@ -353,7 +356,8 @@ def _apply_fault(mem: SensorMemory, k: int, tick: int, t_us: int, theta: float,
     elif kind == K_DROPOUT:
         _drop(fi, mem.chan[k], mem.msg_due, mem.fresh, mem.dropped)
     elif kind == K_SLOW:
-        if tick % fi[FI_SLOW_TICKS] == 0:
+        r = mem.f_par[k, FP_A]
+        if math.floor(t_us * r / 1e6) > math.floor((t_us - fi[FI_PERIOD_US]) * r / 1e6):
             return
         if fi[FI_MSG] >= 0:
             mem.msg_due[fi[FI_MSG]] = False
@@ -366,6 +370,11 @@ def _apply_fault(mem: SensorMemory, k: int, tick: int, t_us: int, theta: float,
         for c in range(fi[FI_N_CHAN]):
             i = mem.chan[k, c]
             vals[i] = mem.hist[row, i]
+    elif kind == K_LOSS:
+        # One draw per active tick, whatever the outcome (the stream ignores the rates).
+        p = _take(mem.draw_pos, k, 1, fi[FI_N_DRAWS])
+        if mem.draws[k, p] < mem.f_par[k, FP_A]:
+            _drop(fi, mem.chan[k], mem.msg_due, mem.fresh, mem.dropped)
     else:  # K_INTERMITTENT
         if (t_us - fi[FI_START_US]) % fi[FI_PERIOD_US] < fi[FI_OFF_US]:
             _drop(fi, mem.chan[k], mem.msg_due, mem.fresh, mem.dropped)
@@ -527,8 +536,8 @@ def sensor_memory(scenario: Scenario, noise_seed: np.random.SeedSequence,
     else:
         noise = np.zeros((1, N_RAW))
     pat_msg, pat_fresh, pat_bits = refresh_pattern(scenario)
-    ft = fault_tables(scenario.faults, scenario.duration_us, rates.control, n_ticks,
-                      rates.tick_us, _copy_seed(fault_seed))
+    ft = fault_tables(scenario.faults, scenario.duration_us, rates, n_ticks,
+                      _copy_seed(fault_seed))
     nf = ft.f_int.shape[0]
     n_hist = ft.max_delay_ticks + 1
 

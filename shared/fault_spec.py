@@ -2,6 +2,13 @@
 
 What a fault does to a signal is the plant's (:mod:`plant_sim.faults`); what a scenario may
 say about it is here, shared by the scenario parser and the plant.
+
+Timing kinds in short (the full table: :mod:`plant_sim.faults`): ``slow`` (``rate_hz``, any
+rate above 0 and below the target's nominal rate: refreshed at the first nominal refresh
+at or after each multiple of ``1 / rate_hz`` s of simulation time), ``delayed``
+(``delay_s``, whole control ticks), ``intermittent`` (periodic: ``period_s``, ``duty``) and
+``loss`` (random: each nominal sample, or message, lost with ``probability``, independently,
+from the fault's own random stream).
 """
 
 from __future__ import annotations
@@ -25,9 +32,11 @@ FAULT_KINDS: Final[dict[str, dict[str, Any]]] = {
     "slow": {"rate_hz": _REQ},
     "delayed": {"delay_s": _REQ},
     "intermittent": {"period_s": _REQ, "duty": 0.5},
+    "loss": {"probability": _REQ},
 }
 #: Kinds that change availability rather than values (allowed on message targets as such).
-AVAILABILITY_KINDS: Final[frozenset[str]] = frozenset({"dropout", "slow", "intermittent"})
+AVAILABILITY_KINDS: Final[frozenset[str]] = frozenset({"dropout", "slow", "intermittent",
+                                                       "loss"})
 #: Common keys of every [[fault]] table.
 COMMON_KEYS: Final[tuple[str, ...]] = ("sensor", "kind", "start_s", "end_s", "label")
 

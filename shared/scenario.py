@@ -65,7 +65,7 @@ DEFAULT_GROUND_Z_M: Final[float] = -10.0
 _TABLES: Final[dict[str, tuple[str, ...]]] = {
     "scenario": ("name", "description", "duration_s", "airframe", "seed"),
     "initial": ("state", "estimate"),
-    "reference": ("t_s", "x_m", "y_m", "z_m", "psi_rad"),
+    "reference": ("t_s", "x_m", "y_m", "z_m", "psi_rad", "ramp", "psi_rate_rad_s"),
     "disturbance": ("kind", "amplitude", "rate_hz", "matrix", "correlation_time_s"),
     "rates": tuple(DEFAULT_RATES_HZ),
     "noise": tuple(DEFAULT_NOISE),
@@ -80,17 +80,29 @@ _ARRAY_TABLES: Final[frozenset[str]] = frozenset({"reference", "fault"})
 # --------------------------------------------------------------------------- data
 @dataclass(frozen=True)
 class ReferencePoint:
-    """One step of the piecewise-constant reference (held from ``t_s`` on); ENU, SI."""
+    """One ``[[reference]]`` entry, in force from ``t_s`` to the next entry; ENU, SI.
+
+    Held (piecewise constant) by default; ``ramp``: linear from these values to the next
+    entry's; ``psi_rate_rad_s`` (non-zero): psi grows at that rate from ``psi_rad``
+    (unwrapped).  Evaluation: :func:`shared.reference.reference_at`.
+    """
 
     t_s: float
     x_m: float
     y_m: float
     z_m: float
     psi_rad: float
+    psi_rate_rad_s: float = 0.0
+    ramp: bool = False
 
     def as_array(self) -> np.ndarray:
-        """(x, y, z, psi) as shape (4,), :data:`design.conventions.TRACKED_STATES` order."""
+        """(x, y, z, psi) at ``t_s``, shape (4,), :data:`design.conventions.TRACKED_STATES`."""
         return np.array([self.x_m, self.y_m, self.z_m, self.psi_rad])
+
+    def as_row(self) -> tuple[float, ...]:
+        """The entry as a :func:`shared.reference.reference_table` row (7 numbers)."""
+        return (self.t_s, self.x_m, self.y_m, self.z_m, self.psi_rad, self.psi_rate_rad_s,
+                1.0 if self.ramp else 0.0)
 
 
 @dataclass(frozen=True)
@@ -188,15 +200,19 @@ class Scenario:
         """Companion's initial estimate, shape (12,)."""
         return np.array(self.initial_estimate, dtype=float)
 
-    def reference_at(self, t_s: float) -> np.ndarray:
-        """Reference (x, y, z, psi) in force at ``t_s`` (piecewise constant), shape (4,)."""
-        current = self.reference[0]
-        for p in self.reference:
-            if p.t_s <= t_s:
-                current = p
-            else:
-                break
-        return current.as_array()
+    def reference_table(self) -> np.ndarray:
+        """The ``[[reference]]`` entries packed for :func:`shared.reference.reference_at`."""
+        from shared.reference import reference_table   # numba: only where w(t) is evaluated
+        return reference_table([p.as_row() for p in self.reference])
+
+    def reference_at(self, t_s: float | np.ndarray) -> np.ndarray:
+        """Reference (x, y, z, psi) at ``t_s`` (s): (4,), or (N, 4) for an array of times.
+
+        The compiled :func:`shared.reference.reference_at` (held, ramped or yaw-rate
+        entries; psi unwrapped).
+        """
+        from shared.reference import reference_values
+        return reference_values(self.reference_table(), t_s)
 
     def with_overrides(self, duration_s: float | None = None,
                        seed: int | None = None) -> Scenario:
@@ -316,6 +332,8 @@ class _Checker:
             want = "an integer"
         elif kind == "str":
             ok, want = isinstance(v, str), "a string"
+        elif kind == "bool":
+            ok, want = isinstance(v, bool), "true or false"
         elif kind == "vec":
             ok = isinstance(v, list) and all(isinstance(c, (int, float)) and not isinstance(c, bool)
                                              and math.isfinite(c) for c in v)
@@ -543,16 +561,32 @@ def _validate_rates(ck: _Checker, data: dict) -> Rates | None:
     return Rates(**vals) if ok else None
 
 
+#: Largest |psi_rate_rad_s| of a reference entry (rad/s): a 2 rad/s yaw rate is beyond what a
+#: position-hold tracker follows; a larger number is a unit slip (deg/s), said so.
+MAX_PSI_RATE_RAD_S: Final[float] = 2.0
+
+
 def _validate_reference(ck: _Checker, items: list[dict], duration: float | None,
                         x0: list[float] | None) -> list[ReferencePoint]:
     out: list[ReferencePoint] = []
     for k, item in enumerate(items, start=1):
         ck.unknown("reference", k, item, _TABLES["reference"])
         vals = [ck.get("reference", k, item, key, "float", required=True)
-                for key in _TABLES["reference"]]
-        if any(v is None for v in vals):
+                for key in _TABLES["reference"][:5]]
+        ramp = ck.get("reference", k, item, "ramp", "bool", default=False)
+        rate = ck.get("reference", k, item, "psi_rate_rad_s", "float", default=0.0)
+        if rate is not None and abs(rate) > MAX_PSI_RATE_RAD_S:
+            ck.error("reference", k, "psi_rate_rad_s",
+                     f"{rate} rad/s exceeds {MAX_PSI_RATE_RAD_S} rad/s in magnitude "
+                     f"(radians per second, not degrees)")
+            rate = None
+        if ramp and k == len(items):
+            ck.error("reference", k, "ramp", "the last entry cannot ramp: a ramp goes "
+                                             "linearly to the next entry's values")
+            ramp = None
+        if any(v is None for v in vals) or ramp is None or rate is None:
             continue
-        p = ReferencePoint(*vals)
+        p = ReferencePoint(*vals, psi_rate_rad_s=rate, ramp=ramp)
         if p.t_s < 0 or (duration is not None and p.t_s >= duration):
             ck.error("reference", k, "t_s", f"{p.t_s} s lies outside the run [0, {duration}) s")
         if out and p.t_s <= out[-1].t_s:
@@ -660,7 +694,7 @@ def _check_fault_params(ck: _Checker, k: int, kind: str, p: dict[str, Any], sens
 
     if kind == "noise" and present("sigma") and p["sigma"] < 0:
         bad("sigma", "must be >= 0")
-    if kind == "spikes" and present("probability") and not 0 <= p["probability"] <= 1:
+    if kind in ("spikes", "loss") and present("probability") and not 0 <= p["probability"] <= 1:
         bad("probability", "must be within [0, 1]")
     if kind == "sinusoid" and present("frequency_hz") and p["frequency_hz"] < 0:
         bad("frequency_hz", "must be >= 0")
@@ -673,22 +707,28 @@ def _check_fault_params(ck: _Checker, k: int, kind: str, p: dict[str, Any], sens
             bad("duty", "must be within (0, 1) (fraction of each period dropped)")
     if rates is None or sensor not in TARGETS:
         return
-    target = TARGETS[sensor]
-    nominal = _nominal_rate(target, rates)
+    nominal = nominal_rate_hz(sensor, rates)
     if kind == "slow" and present("rate_hz"):
         r = p["rate_hz"]
-        if not (r > 0 and float(r).is_integer() and r < nominal and nominal % int(r) == 0):
-            bad("rate_hz", f"must be a whole divisor of the target's nominal rate ({nominal} Hz) "
-                           f"and below it")
+        if not 0 < r < nominal:
+            bad("rate_hz", f"must be positive and below the target's nominal rate "
+                           f"({nominal} Hz)")
     if kind == "delayed" and present("delay_s"):
         n = p["delay_s"] * rates.control
         if not (p["delay_s"] > 0 and abs(n - round(n)) < 1e-6):
             bad("delay_s", f"must be positive and a whole number of ticks (1/{rates.control} s)")
 
 
-def _nominal_rate(target: Any, rates: Rates) -> int:
-    """Slowest nominal refresh rate (Hz) among the raw channels of a target."""
+def nominal_rate_hz(sensor: str, rates: Rates) -> int:
+    """Nominal refresh rate (Hz) of fault target ``sensor`` (a :data:`TARGETS` name).
+
+    A message target: its message's rate; otherwise the slowest rate among the target's
+    raw channels (a channel's rate divides its message's, so that is when it is fresh).
+    """
     from shared.channels import RAW_CHANNELS
+    target = TARGETS[sensor]
+    if target.message is not None:
+        return int(getattr(rates, target.message))
     return min(int(getattr(rates, RAW_CHANNELS[i].rate_key)) for i in target.channels)
 
 
@@ -702,6 +742,7 @@ __all__ = [
     "Scenario",
     "builtin_scenarios",
     "load_scenario",
+    "nominal_rate_hz",
     "parse_scenario",
     "scenario_path",
 ]

@@ -87,7 +87,7 @@ def test_fault_on_unknown_sensor_and_window_outside_duration() -> None:
     ('[[fault]]\nsensor = "y"\nkind = "wobble"\nstart_s = 0.1\n', "fault[1].kind", "unknown kind"),
     ('[[fault]]\nsensor = "y"\nkind = "bias"\nstart_s = 0.1\nmagnitude = 1\namplitude = 2\n',
      "fault[1].amplitude", "unknown field"),
-    ('[[fault]]\nsensor = "mag_x"\nkind = "slow"\nstart_s = 0.1\nrate_hz = 7\n', "fault[1].rate_hz", "divisor"),
+    ('[[fault]]\nsensor = "mag_x"\nkind = "slow"\nstart_s = 0.1\nrate_hz = 250\n', "fault[1].rate_hz", "below"),
     ('[[fault]]\nsensor = "x"\nkind = "delayed"\nstart_s = 0.1\ndelay_s = 0.005\n', "fault[1].delay_s", "ticks"),
     ('[[fault]]\nsensor = "x"\nkind = "spikes"\nstart_s = 0.1\nprobability = 2\nmagnitude = 1\n',
      "fault[1].probability", "[0, 1]"),

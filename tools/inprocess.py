@@ -263,10 +263,7 @@ class InProcessLoop:
         sens = sensor_memory(sc, noise_seed, fault_seed)
         asm = assembly_memory(assembly_config(sc), output_matrix() @ x0)
         cmem = core_memory(core)
-        schedule = ReferenceSchedule([(r.t_s, r.x_m, r.y_m, r.z_m, r.psi_rad)
-                                      for r in sc.reference])
-        ref_t = np.array(schedule.times, dtype=float)
-        ref_v = np.ascontiguousarray(np.array(schedule.values, dtype=float).reshape(-1, 4))
+        ref = ReferenceSchedule([r.as_row() for r in sc.reference]).table
         tick_us = session.tick_us
         af = sc.airframe
         lo, hi = (-np.inf, np.inf) if af.ignore_saturation else (0.0, 1.0)
@@ -277,7 +274,7 @@ class InProcessLoop:
         rejected = np.zeros(len(REJECT_REASONS), dtype=np.int64)
         flags = np.zeros(3, dtype=np.int64)
         err = loop_kernel.run(n, tick_us, steps, bool(dist.enabled), int(dist.every), st, prm,
-                              rows, ctl, sens, asm, cmem, ref_t, ref_v, len(sc.faults), lo, hi,
+                              rows, ctl, sens, asm, cmem, ref, len(sc.faults), lo, hi,
                               np.array(session.last_command, dtype=float),
                               t_us, codes, pos, refs, rejected, flags, cycles is not None,
                               np.zeros(loop_kernel.N_PARTS + 2) if cycles is None else cycles)

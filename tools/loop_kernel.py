@@ -21,13 +21,14 @@ from shared.jit_cache import drop_stale, module_files
 drop_stale(__file__, module_files(
     "companion.assembly_kernels", "companion.core_kernels", "companion.kernels",
     "companion.decision", "plant_sim.kernels", "plant_sim.sensor_kernels",
-    "design.conventions"))
+    "design.conventions", "shared.reference"))
 
 from companion.assembly_kernels import assemble_step  # noqa: E402 (after the cache check)
 from companion.core_kernels import core_propagate, core_step  # noqa: E402
 from plant_sim import kernels as pk  # noqa: E402
 from plant_sim.sensor_kernels import sensor_step  # noqa: E402
 from shared.records import N_REC  # noqa: E402
+from shared.reference import reference_at  # noqa: E402
 
 S_X, S_UNOW = pk.S_X, pk.S_UNOW
 C_HAS_DIST, C_EVERY, C_STEP0, C_NEXT_ROW, C_N_STEPS = (
@@ -74,7 +75,7 @@ def _clock(timed: bool) -> int:  # pragma: no cover (compiled)
 @njit(cache=True)
 def run(n: int, tick_us: int, steps_per_tick: int, has_dist: bool, every: int,
         st: np.ndarray, prm: np.ndarray, rows: np.ndarray, ctl: np.ndarray,
-        sens: Any, asm: Any, core: Any, ref_t: np.ndarray, ref_v: np.ndarray,
+        sens: Any, asm: Any, core: Any, ref: np.ndarray,
         n_faults: int, lo: float, hi: float, c_init: np.ndarray,
         out_t_us: np.ndarray, out_codes: np.ndarray, out_pos: np.ndarray,
         out_ref: np.ndarray, rejected: np.ndarray, flags: np.ndarray,
@@ -88,7 +89,9 @@ def run(n: int, tick_us: int, steps_per_tick: int, has_dist: bool, every: int,
     (hover) command, held if the first tick has no set.  ``timed``: add the cycle-counter
     ticks of each part of :data:`PARTS` to ``tm`` (``N_PARTS + 2``,), the kernels' time
     inside the real loop (``python -m tools.bench_kernels``); ``tm`` is not read otherwise.
-    The arithmetic is the same either way.
+    The arithmetic is the same either way.  ``ref``: the scenario's reference table
+    (:func:`shared.reference.reference_table`), evaluated at each set's time
+    (``out_ref[k]``, the companion's ``ReferenceSchedule.at``).
     """
     x = np.empty(12)
     U = np.empty(4)
@@ -131,10 +134,8 @@ def run(n: int, tick_us: int, steps_per_tick: int, has_dist: bool, every: int,
             set_t_us = asm.set_t_us[0]
             out_t_us[k] = set_t_us
             t_s = set_t_us / 1e6              # MeasurementSet.t_s
-        # ReferenceSchedule.at: the entry in force at t_s (the first before the start).
-        j = max(np.searchsorted(ref_t, t_s, side="right") - 1, 0)
-        for i in range(4):
-            out_ref[k, i] = ref_v[j, i]
+        # ReferenceSchedule.at: w(t_s), the same compiled evaluation.
+        reference_at(t_s, ref, out_ref[k])
         if inv >= 0:
             t0 = _clock(timed)
             core_step(t_s, y, valid, out_ref[k], inv, core, motors, xsrc, codes)

@@ -20,7 +20,8 @@ Figures (:func:`setpoint_stats`):
   excluded), the mean and the standard deviation of each motor, and ``std_max`` the largest
   of those standard deviations (the "std at hover" of the issue);
 * ``tracking_rmse_steady`` (:func:`steady_rmse`): reference - true position per axis in each
-  window, the reference being the scenario's piecewise-constant one from run_meta.json.
+  window, the reference being the scenario's (held, ramped or yaw-rate entries) from
+  run_meta.json.
 """
 
 from __future__ import annotations
@@ -85,13 +86,11 @@ def setpoint_stats(truth: dict[str, np.ndarray], *, t_from_s: float = DEFAULT_T_
 
 
 def reference_at(reference: Sequence[dict[str, float]], t_s: np.ndarray) -> np.ndarray:
-    """(N, 4) piecewise-constant reference (x, y, z, psi) of a scenario's ``reference`` list
-    (entries ``t_s, x_m, y_m, z_m, psi_rad``; each holds from its ``t_s``)."""
-    ref = sorted(reference, key=lambda r: r["t_s"])
-    ts = np.array([r["t_s"] for r in ref])
-    vals = np.array([[r["x_m"], r["y_m"], r["z_m"], r["psi_rad"]] for r in ref])
-    idx = np.clip(np.searchsorted(ts, t_s, side="right") - 1, 0, len(ts) - 1)
-    return vals[idx]
+    """(N, 4) reference (x, y, z, psi) of a scenario's ``reference`` list (run_meta.json
+    entries ``t_s, x_m, y_m, z_m, psi_rad`` and the optional ``psi_rate_rad_s``, ``ramp``),
+    by the compiled :func:`shared.reference.reference_at` the companion evaluates."""
+    from shared.reference import reference_table, reference_values, rows_from_dicts
+    return reference_values(reference_table(rows_from_dicts(reference)), np.asarray(t_s))
 
 
 def steady_rmse(truth: dict[str, np.ndarray], reference: Sequence[dict[str, float]], *,
