@@ -84,6 +84,16 @@ class RunTask:
     fault_start_s: float
     fault_end_s: float
     sine_hz: float = 1.0
+    #: base scenario (built-in name or TOML path) the fault table is appended to
+    base: str = BASE_SCENARIO
+    #: gains file of this run ('' = the campaign's ``--gains``)
+    gains: str = ""
+    #: alarm logic of the companion core (``companion.detectors.DETECTORS``)
+    detector: str = "gos"
+    #: factor on every alarm threshold of the detector (``tools.inprocess.CoreFactory``)
+    threshold_scale: float = 1.0
+    #: time the core with the loop's cycle counters (row keys ``core_us``, ``core_sets``)
+    timed: bool = False
 
     @property
     def fault_free(self) -> bool:
@@ -107,11 +117,12 @@ def fault_table(task: RunTask) -> str:
             f'label = "campaign {kind} {m:g}"\n{params[kind]}\n')
 
 
-def make_scenario(task: RunTask, base: str = BASE_SCENARIO) -> Any:
-    """The validated scenario of a task: ``base`` TOML + the fault table, with overrides."""
+def make_scenario(task: RunTask, base: str | None = None) -> Any:
+    """The validated scenario of a task: ``base`` (default ``task.base``) TOML + the fault
+    table, with overrides."""
     from shared.scenario import parse_scenario, scenario_path
 
-    path = scenario_path(base)
+    path = scenario_path(task.base if base is None else base)
     sc = parse_scenario(path.read_text() + fault_table(task), source=str(path))
     return sc.with_overrides(duration_s=task.duration_s, seed=task.seed)
 
@@ -136,19 +147,45 @@ def build_grid(seeds: Sequence[int], kinds: Sequence[str], sensors: Sequence[str
 
 
 # =========================================================================== one run
-_CACHE: dict[str, Any] = {}
+_CACHE: dict[tuple[str, str, float], Any] = {}
+_CACHE_MAX = 16          # factories kept per worker (a threshold search makes many scales)
 
 
-def _factory(gains_path: str) -> tuple[Any, Any]:
-    """(gains, CoreFactory) per worker process, calibrated once."""
-    if gains_path not in _CACHE:
+def _factory(gains_path: str, detector: str = "gos",
+             threshold_scale: float = 1.0) -> tuple[Any, Any]:
+    """(gains, CoreFactory) per worker process and (gains, detector, scale), calibrated once."""
+    key = (gains_path, detector, float(threshold_scale))
+    if key not in _CACHE:
         from design.gains import load as load_gains
         from tools.inprocess import CoreFactory
 
         logging.getLogger("companion").setLevel(logging.ERROR)
         g = load_gains(gains_path)
-        _CACHE[gains_path] = (g, CoreFactory(g))
-    return _CACHE[gains_path]
+        if len(_CACHE) >= _CACHE_MAX:
+            _CACHE.pop(next(iter(_CACHE)))
+        import inspect
+
+        if "detector" in inspect.signature(CoreFactory).parameters:
+            f = CoreFactory(g, detector=detector, threshold_scale=threshold_scale)
+        else:  # BRIDGE until companion.detectors lands: gos at its own thresholds only
+            if detector != "gos":
+                raise ValueError(f"detector {detector!r}: this CoreFactory knows only gos")
+            f = CoreFactory(g)
+        _CACHE[key] = (g, f)
+    return _CACHE[key]
+
+
+_CYCLES_PER_US: list[float] = []
+
+
+def _cycles_per_us() -> float:
+    """The loop's cycle counter ticks per us, measured once per process (tools.bench_kernels)."""
+    if not _CYCLES_PER_US:
+        from tools import loop_kernel
+        from tools.bench_kernels import _cycles_per_us as measure
+
+        _CYCLES_PER_US.append(measure(loop_kernel.cycles))
+    return _CYCLES_PER_US[0]
 
 
 def evaluate(task: RunTask, t_s: np.ndarray, states: Sequence[str],
@@ -183,15 +220,27 @@ def run_one(task: RunTask, gains_path: str) -> dict[str, Any]:
     """Run and score one task (worker entry point; loads gains once per process)."""
     from tools.inprocess import InProcessLoop
 
-    gains, factory = _factory(gains_path)
+    gains, factory = _factory(task.gains or gains_path, task.detector, task.threshold_scale)
     sc = make_scenario(task)
     core = factory(np.asarray(sc.initial_estimate, dtype=float), True)
+    cycles = None
+    if task.timed:
+        from tools import loop_kernel
+
+        cycles = np.zeros(loop_kernel.N_PARTS + 2)
+        per_us = _cycles_per_us()
     t0 = time.perf_counter()
-    res = InProcessLoop(sc, gains, core).run()
+    res = InProcessLoop(sc, gains, core).run(cycles=cycles)
     row = evaluate(task, res.t_s, res.state, res.sensor, sc.duration_s)
     row.update({"wall_s": time.perf_counter() - t0, "sim_s": res.sim_s,
                 "estimates_finite": res.finite, "motor_commands_clamped": res.clamped,
                 "rejected": res.rejected})
+    if cycles is not None:
+        from tools import loop_kernel
+
+        # the core's compute: its step (bank, decision, FTC, tracker) and its propagation
+        core = sum(cycles[loop_kernel.PARTS.index(p)] for p in ("core_step", "core_propagate"))
+        row.update({"core_us": float(core / per_us), "core_sets": int(cycles[loop_kernel.N_PARTS + 1])})
     return row
 
 
@@ -202,48 +251,86 @@ def _progress(total: int, desc: str) -> Any:
     return tqdm(total=total, desc=desc, unit="run", file=sys.stderr, dynamic_ncols=True)
 
 
+class Runner:
+    """Runs tasks on a local process pool or a Dask cluster, kept open between batches.
+
+    ``workers`` local processes (1 = in this process) or ``scheduler`` (a Dask address or
+    an existing ``Client``).  :meth:`imap` yields each task's row as it completes; a
+    consumer that stops early (closes the generator) cancels the tasks not yet started, so
+    a search can stop a batch whose answer is already known.
+    """
+
+    def __init__(self, gains_path: str, workers: int = 1, scheduler: str | Any = None) -> None:
+        self.gains_path, self.workers, self.scheduler = gains_path, workers, scheduler
+        self._pool: Any = None
+        self._client: Any = None
+        self._own_client = False
+
+    def __enter__(self) -> "Runner":
+        if self.scheduler is not None:
+            from dask.distributed import Client
+
+            self._own_client = not isinstance(self.scheduler, Client)
+            self._client = Client(self.scheduler) if self._own_client else self.scheduler
+        elif self.workers > 1:
+            import multiprocessing as mp
+
+            self._pool = ProcessPoolExecutor(max_workers=self.workers,
+                                             mp_context=mp.get_context("spawn"))
+        return self
+
+    def __exit__(self, *exc: Any) -> None:
+        if self._pool is not None:
+            self._pool.shutdown(wait=True, cancel_futures=True)
+        if self._client is not None and self._own_client:
+            self._client.close()
+
+    @property
+    def executor(self) -> str:
+        """What runs the tasks, for the summary."""
+        return f"dask {self.scheduler}" if self.scheduler is not None else \
+            f"processes x{self.workers}"
+
+    def imap(self, tasks: Sequence[RunTask], desc: str = "campaign") -> Iterable[dict[str, Any]]:
+        """Rows of ``tasks`` in completion order, with a tqdm bar (``desc``)."""
+        bar = _progress(len(tasks), desc)
+        futs: list[Any] = []
+        try:
+            if self._client is not None:
+                from dask.distributed import as_completed as dask_completed
+
+                futs = self._client.map(run_one, list(tasks), gains_path=self.gains_path,
+                                        pure=False)
+                done: Iterable[Any] = dask_completed(futs)
+            elif self._pool is not None:
+                futs = [self._pool.submit(run_one, t, self.gains_path) for t in tasks]
+                done = as_completed(futs)
+            else:
+                done = ()
+                for t in tasks:
+                    yield run_one(t, self.gains_path)
+                    bar.update(1)
+            for f in done:
+                yield f.result()
+                bar.update(1)
+        finally:
+            bar.close()
+            for f in futs:
+                f.cancel()
+
+
 def run_local(tasks: Sequence[RunTask], gains_path: str,
               workers: int) -> list[dict[str, Any]]:
     """Run on a local process pool (``workers`` processes; 1 = in this process)."""
-    rows: list[dict[str, Any]] = []
-    bar = _progress(len(tasks), "campaign")
-    try:
-        if workers <= 1:
-            for t in tasks:
-                rows.append(run_one(t, gains_path))
-                bar.update(1)
-            return rows
-        import multiprocessing as mp
-
-        with ProcessPoolExecutor(max_workers=workers, mp_context=mp.get_context("spawn")) as ex:
-            futs = [ex.submit(run_one, t, gains_path) for t in tasks]
-            for f in as_completed(futs):
-                rows.append(f.result())
-                bar.update(1)
-    finally:
-        bar.close()
-    return rows
+    with Runner(gains_path, workers) as r:
+        return list(r.imap(tasks))
 
 
 def run_dask(tasks: Sequence[RunTask], gains_path: str,
              scheduler: str | Any) -> list[dict[str, Any]]:
     """Run on a Dask distributed cluster (``scheduler`` address or an existing Client)."""
-    from dask.distributed import Client, as_completed as dask_completed
-
-    own = not isinstance(scheduler, Client)
-    client = Client(scheduler) if own else scheduler
-    rows: list[dict[str, Any]] = []
-    bar = _progress(len(tasks), "campaign (dask)")
-    try:
-        futs = client.map(run_one, list(tasks), gains_path=gains_path, pure=False)
-        for f in dask_completed(futs):
-            rows.append(f.result())
-            bar.update(1)
-    finally:
-        bar.close()
-        if own:
-            client.close()
-    return rows
+    with Runner(gains_path, scheduler=scheduler) as r:
+        return list(r.imap(tasks, "campaign (dask)"))
 
 
 # =========================================================================== report (pure)
@@ -443,14 +530,14 @@ def main(argv: Sequence[str] | None = None) -> int:
         from tools.compile import compile_all
 
         compile_all(gp)
-    rows = (run_dask(tasks, gp, a.scheduler) if a.scheduler
-            else run_local(tasks, gp, a.workers))
+    with Runner(gp, a.workers, a.scheduler) as runner:
+        rows = list(runner.imap(tasks))
     wall = time.monotonic() - t0
     rows.sort(key=lambda r: (not r["fault_free"], r["sensor"] or "", r["kind"] or "",
                              r["magnitude"], r["seed"]))
     summary = summarize(rows, a.detect_rate)
     summary["wall_s"] = wall
-    summary["executor"] = f"dask {a.scheduler}" if a.scheduler else f"processes x{a.workers}"
+    summary["executor"] = runner.executor
     text = table(summary)
     if a.out is not None:
         a.out.mkdir(parents=True, exist_ok=True)
