@@ -100,6 +100,7 @@ class ReferenceSchedule:
         self.table = reference_table(entries)     # ValueError on bad entries, sorted by time
         self.times = [float(t) for t in self.table[:, 0]]
         self.values = [self.table[k, 1:5].copy() for k in range(len(self.times))]
+        self.at(self.times[0])      # compile, or load from the cache, now: not at a set
 
     @classmethod
     def constant(cls, x: float, y: float, z: float, psi: float) -> "ReferenceSchedule":

@@ -186,6 +186,9 @@ def test_reference_kernel_matches_the_dense_formula_and_old_files() -> None:
     entries = sc.to_dict()["reference"]
     np.testing.assert_allclose(sc.reference_at(t), _dense_reference(entries, t),
                                rtol=0, atol=1e-12)
+    # The run analysis reads run_meta.json's entries (dicts): the same values.
+    from tools.setpoints import reference_at as analysis_reference_at
+    assert np.array_equal(analysis_reference_at(entries, t), sc.reference_at(t))
     # psi is not wrapped: the yaw-rate entry takes psi past pi (1.5 + 0.4 * 2 = 2.3 at 5 s,
     # then further by the ramp); continuity where the file states the continuing value.
     assert abs(sc.reference_at(4.999999)[3] - 2.3) < 1e-6
