@@ -6,9 +6,10 @@
   a given time, the last entry held) and against the old piecewise-constant rule on the
   built-ins (old files mean what they meant); the companion's ``ReferenceSchedule.at``
   (built as the companion builds it) and a short in-process run follow the same values;
-* ``loss``: the fraction of samples lost over a long window within 5 binomial sigmas of the
-  stated probability (``|k - N p| <= 5 sqrt(N p (1 - p))``; seeded, so the test is
-  deterministic, and the bound says it is not a tuned number); reproducible per seed;
+* ``loss`` (on a channel, a group, a message, a raw field): the fraction of samples lost
+  over a long window within 5 binomial sigmas of the stated probability (``|k - N p| <= 5
+  sqrt(N p (1 - p))``; seeded, so the test is deterministic, and the bound says it is not a
+  tuned number); reproducible per seed;
 * ``slow`` at rates that do not divide the nominal one: the refreshed ticks are exactly the
   first nominal refresh at or after each ``n / rate_hz`` (integer arithmetic here);
 * ``delayed``: a known ramp signal, sent ``delay_s`` late to the tick.
@@ -238,7 +239,8 @@ def test_inprocess_engine_logs_the_moving_reference(paper_gains_path: Path) -> N
 
 
 # --------------------------------------------------------------------------- loss
-@pytest.mark.parametrize("sensor,p", [("x", 0.3), ("attitude", 0.05), ("gyro_x", 0.5)])
+@pytest.mark.parametrize("sensor,p", [("x", 0.3), ("velocity", 0.2), ("attitude", 0.05),
+                                      ("gyro_x", 0.5)])
 def test_random_loss_fraction_is_binomial(sensor: str, p: float) -> None:
     start, end, dur = 2.0, 38.0, 40.0
     sc = parse_scenario(scenario_text(extra=_fault(sensor, "loss", f"probability = {p}",
@@ -261,9 +263,12 @@ def test_random_loss_fraction_is_binomial(sensor: str, p: float) -> None:
 
 def _lost(sets: list[SensorSet], sensor: str) -> np.ndarray:
     """Per tick: the target's sample was lost (how each message says so)."""
-    if sensor == "x":          # LOCAL_POSITION_NED has no bitmask: a lost field is NaN
+    if sensor in ("x", "velocity"):   # LOCAL_POSITION_NED has no bitmask: lost fields are NaN
         assert all(s.local_position_ned is not None for s in sets)
-        return np.array([math.isnan(s.sent[RAW_INDEX["x"]]) for s in sets])
+        names = ("x",) if sensor == "x" else ("u", "v", "w")
+        nan = np.array([[math.isnan(s.sent[RAW_INDEX[c]]) for c in names] for s in sets])
+        assert np.all(nan == nan[:, :1])     # a group's fields are lost together
+        return nan[:, 0]
     if sensor == "attitude":   # the whole message
         return np.array([s.attitude is None for s in sets])
     return ~_fresh_bits(sets, sensor)     # HIGHRES_IMU: the field's bit clear
