@@ -31,6 +31,7 @@ from pathlib import Path
 from typing import Sequence
 
 from companion.link import DEFAULT_URL
+from companion.detectors import DETECTORS
 
 #: Default --link-timeout-s (wall s) by mode (see its help).
 REALTIME_LINK_TIMEOUT_S = 0.5
@@ -91,6 +92,10 @@ def build_parser() -> argparse.ArgumentParser:
                       help="set HIL_ACTUATOR_CONTROLS.flags bit 0 (plant waits for us)")
     mode.add_argument("--realtime", dest="lockstep", action="store_false",
                       help="clear the lockstep flag (plant runs on the wall clock)")
+    p.add_argument("--detector", choices=DETECTORS, default="gos",
+                   help="fault detector: the GOS bank or a peer (docs/detectors.md)")
+    p.add_argument("--threshold-scale", type=float, default=1.0,
+                   help="multiplies every alarm threshold of the detector")
     p.add_argument("--ftc", choices=("on", "off"), default="on",
                    help="fault-tolerant control: feed the tracker from the observer that "
                         "ignores the isolated sensor")
@@ -163,7 +168,8 @@ def config_from_args(a: argparse.Namespace):
         setpoint=parse_setpoint_arg(a.setpoint) if a.setpoint else None,
         link_timeout_s=link_timeout_s, reinit_gap_s=a.reinit_gap_s,
         sensor_timeout_s=a.sensor_timeout_s, residual_rate_hz=a.residual_rate_hz,
-        home_alt_m=a.home_alt_m, baro_zero_at_start=a.baro_zero_at_start)
+        home_alt_m=a.home_alt_m, baro_zero_at_start=a.baro_zero_at_start,
+        detector=a.detector, threshold_scale=a.threshold_scale)
 
 
 def main(argv: Sequence[str] | None = None) -> int:

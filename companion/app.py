@@ -83,6 +83,8 @@ class AppConfig:
     plant_sysid: int = 1
     plant_compid: int = 1
     zenoh_queue_size: int = 256
+    detector: str = "gos"                      # companion.detectors.DETECTORS
+    threshold_scale: float = 1.0               # multiplies the detector's alarm thresholds
 
 
 # =========================================================================== reference
@@ -223,14 +225,21 @@ class Core:
     ramp_s, anchor_guard_s, history_s : the FTC selector's bumpless ramp (s), re-anchoring
         guard before the onset (s) and estimate history (s)
         (:func:`companion.core_kernels.build_memory`).
+    detector : the fault detector (:data:`companion.detectors.DETECTORS`, default
+        ``gos``), or a prepared :class:`companion.detectors.DetectorSetup` (calibrated
+        once, :class:`tools.inprocess.CoreFactory`; its decision is used when
+        ``decision`` is None).  The tracker and FTC keep the GOS bank's estimates.
+    threshold_scale : multiplies every alarm threshold of the detector (a name only).
     """
 
     def __init__(self, gains: Any, x0: np.ndarray | None, ftc: bool,
                  decision: Any | None = None, airframe: Any | None = None, *,
                  ramp_s: float = 0.5, anchor_guard_s: float = 0.5,
-                 history_s: float = 6.0) -> None:
+                 history_s: float = 6.0, detector: Any = "gos",
+                 threshold_scale: float = 1.0) -> None:
         from companion import core_kernels as ck
-        from companion.decision import candidates_of, decision_from_gains, verdict_table
+        from companion import detectors
+        from companion.decision import candidates_of, verdict_table
         from design.gains import observer_name
 
         self._ck = ck
@@ -242,8 +251,15 @@ class Core:
         self.observer_names = tuple(o.name for o in gains.observers)
         self.monitored_sensors = tuple(gains.monitored_sensors)
         t0 = time.perf_counter()
-        self.decision = decision if decision is not None else decision_from_gains(gains)
-        log.info("fault decision ready (thresholds %s, %.2f s)",
+        if isinstance(detector, str):
+            # gos scales a given decision; the others calibrate their own
+            detector = detectors.setup(gains, detector, threshold_scale, decision)
+            decision = None
+        #: the detector's setup (companion.detectors.DetectorSetup); name in .detector
+        self.detector_setup = detector
+        self.detector: str = detector.name
+        self.decision = decision if decision is not None else detector.decision
+        log.info("fault decision ready (detector %s, thresholds %s, %.2f s)", self.detector,
                  dict(zip(self.monitored_sensors,
                           (round(t, 3) for t in self.decision.thresholds))),
                  time.perf_counter() - t0)
@@ -287,7 +303,7 @@ class Core:
         """core_step / core_propagate, compiled (or loaded from numba's cache) now, on a
         throwaway copy of the memory: no compile may fall on the first control step (a
         lockstep plant waits at most a few seconds for an answer).  Returned as their
-        compiled entry points, without the dispatcher's type resolution of the 34 arrays
+        compiled entry points, without the dispatcher's type resolution of the 43 arrays
         (``step`` checks its inputs' class, dtype and shape; the rest is our own memory)."""
         from numba import typeof
 
@@ -312,7 +328,7 @@ class Core:
         if t is None:
             t = self._templates[key] = self._ck.build_memory(
                 self.gains, None if x0 is None else np.asarray(x0, dtype=float), self.ftc,
-                self.decision, self.airframe, **self._selector)
+                self.decision, self.airframe, detector=self.detector_setup, **self._selector)
         return self._ck.copy_memory(t)
 
     @property
@@ -877,7 +893,8 @@ def build_app(cfg: AppConfig, core: CoreLike | None = None) -> CompanionApp:
         y_init = output_matrix() @ x0
     assembler = Assembler(acfg, counters, y_init)
     if core is None:
-        core = Core(gains, x0, cfg.ftc)
+        core = Core(gains, x0, cfg.ftc, detector=cfg.detector,
+                    threshold_scale=cfg.threshold_scale)
     key = load_signing_key(cfg.signing_key_file) if cfg.signing_key_file else None
     link = MavlinkEndpoint(cfg.mavlink_url, counters, key)
     setpoint = LatestValue()

@@ -45,8 +45,9 @@ from numba import njit
 
 from companion import decision as _decision_mod
 from companion.decision import STATES, _decision_step
-from companion.kernels import (B_NOBS, B_NY, B_STATE, B_XH, T_XI, T_NT, T_NA, bank_correct,
-                               bank_initialise, bank_propagate, desaturate_into,
+from companion.kernels import (B_NOBS, B_NY, B_STATE, B_XH, DET_CUSUM, DET_GATES, DET_GOS,
+                               DET_KF_BANK, T_XI, T_NT, T_NA, bank_correct, bank_initialise,
+                               bank_propagate, desaturate_into, detector_step,
                                lagged_input_into, matvec_into, tracker_reset, tracker_step)
 from design.conventions import IPSI, N_INPUT, N_STATE, STATE_INDEX
 from design.gains import observer_name
@@ -85,7 +86,7 @@ _PI = math.pi
 _FLOAT32_MAX: float = float(np.finfo(np.float32).max)
 _TWO_PI = 2.0 * math.pi
 
-# The per-step functions below take the whole CoreMemory (34 arrays).  numba increfs every
+# The per-step functions below take the whole CoreMemory (43 arrays).  numba increfs every
 # array of a tuple argument on entry to a compiled function and decrefs it on exit (atomic
 # operations through NRT_incref/NRT_decref): about 1 us per call of such a function, most
 # of the core's time.  They allocate nothing and are compiled without reference counting
@@ -105,8 +106,8 @@ _no_refcount = njit(cache=True, _nrt=False)
  I_RAMP_STEPS, I_SOURCE, I_HAS_OUTPUT, I_LEFT, I_SWITCHES, I_HIST_POS, I_FRESH_TRACKER,
  I_HAS_LAST, I_LAST_SAT, I_WIRE_CLAMPED, I_LAG, I_NOMINAL, I_B_NOBS, I_B_NY, I_B_STATE,
  I_B_XH, I_T_XI, I_T_NT, I_T_NA, I_SATURATED, I_FALLBACK, I_FALLBACKS, I_LOC,
- I_N_SENSORS, I_EP_ISOLATED) = range(47)
-_N_INTS = 47
+ I_N_SENSORS, I_EP_ISOLATED, I_DETECTOR, I_DET_INIT, I_DET_ALARM, I_DET_N) = range(51)
+_N_INTS = 51
 # ``CoreMemory.fs`` slots (float64 scalars; NaN stands for None in the time slots).
 (F_T0, F_EPISODE_ONSET, F_ALPHA, F_ALPHA_MEAN, F_T_CONV, F_CLEAR_TIME, F_ANCHOR_GUARD,
  F_WIRE_LO, F_WIRE_HI, F_FMAX, F_LAG_A, F_LAG_AVG, F_LOC_TILT, F_LOC_POS, F_LOC_T,
@@ -172,6 +173,18 @@ class CoreMemory(NamedTuple):
     cmd: np.ndarray         # (_N_CMD, 4) command rows (see the _C_* slots)
     ints: np.ndarray        # int64 scalars (I_* slots)
     fs: np.ndarray          # float64 scalars (F_* slots)
+    # The alternative detector (companion.detectors; ints[I_DETECTOR] != DET_GOS): its
+    # Kalman bank in the GOS bank's layout, and the single-filter detectors' tables.  For
+    # gos one-element placeholders (the same array types, so one compiled core_step).
+    det_f: np.ndarray       # Kalman bank fmem (companion.kernels.bank_memory layout)
+    det_i: np.ndarray       # Kalman bank imem
+    det_out: np.ndarray     # its bank_correct output: xhat, residual, rms, peak
+    det_gos: np.ndarray     # (n_gos,) int64 kf-bank rows of the filters leaving out unit k
+    det_p: np.ndarray       # (3, n_y) detector_step params: 1/sqrt(S_cc), limit, deadband
+    det_c: np.ndarray       # (3, n_y) int64 unit slot (-1 untested), state, yaw flag
+    det_s: np.ndarray       # (2, n_y) normalised innovation, test ratio (gates) or g (cusum)
+    det_w: np.ndarray       # (n_units, M + 2) int64 gate outcome ring, position, count
+    det_y: np.ndarray       # (n_y,) the measurement the Kalman filter is corrected with
 
 
 def verdict_codes(gains) -> tuple[list[int], list[int], tuple[str, ...]]:
@@ -208,7 +221,7 @@ def _c(a, dtype=np.float64) -> np.ndarray:
 def build_memory(gains, x0: np.ndarray | None, ftc: bool, decision, airframe=None, *,
                  ramp_s: float = 0.5, anchor_guard_s: float = 0.5,
                  history_s: float = 6.0, loc_tilt_deg: float = LOC_TILT_DEG,
-                 loc_position_m: float = LOC_POSITION_M) -> CoreMemory:
+                 loc_position_m: float = LOC_POSITION_M, detector=None) -> CoreMemory:
     """A fresh :class:`CoreMemory` for ``gains`` (nothing stepped yet).
 
     Parameters
@@ -227,6 +240,8 @@ def build_memory(gains, x0: np.ndarray | None, ftc: bool, decision, airframe=Non
         before the episode onset (s).
     history_s : length of the estimate history kept for the re-anchoring (s).
     loc_tilt_deg, loc_position_m : loss-of-control bounds (:func:`core_step`).
+    detector : a :class:`companion.detectors.DetectorSetup` (its ``decision`` is the one
+        to pass as ``decision``), or None: the GOS bank decides.
 
     The bank and the tracker memories are laid out by their owners
     (:class:`companion.estimation.ObserverBank`, :class:`companion.control.Tracker`, via
@@ -332,6 +347,9 @@ def build_memory(gains, x0: np.ndarray | None, ftc: bool, decision, airframe=Non
     cmd[_C_HOVER_U] = u0                      # the command before the tracker's first step
     cmd[_C_HOVER_MOTORS] = F_hover / fs[F_FMAX]
     n_sens = len(SENSOR_CODES)
+    det = _detector_arrays(detector, x0, ny, n)
+    ints[I_DETECTOR] = det.pop("code")
+    ints[I_DET_N] = det.pop("n_of")
     return CoreMemory(
         bank_f=_c(bank._fmem), bank_i=_c(bank._imem, np.int64),
         bank_out=np.zeros(n_obs * (N_STATE + ny + 2)), x0=x0m,
@@ -350,7 +368,38 @@ def build_memory(gains, x0: np.ndarray | None, ftc: bool, decision, airframe=Non
         sel_x=np.zeros((4, N_STATE)), trk_f=_c(trk._fmem), trk_i=_c(trk._imem, np.int64),
         trk_out=np.zeros(4 * N_INPUT + trk.nt),
         alloc=alloc, mixer=mixer, u0=u0, F_lag=F_hover.copy(),
-        cmd=cmd, ints=ints, fs=fs)
+        cmd=cmd, ints=ints, fs=fs, **det)
+
+
+def _detector_arrays(detector, x0: np.ndarray | None, ny: int, n_gos: int) -> dict:
+    """The ``det_*`` arrays of :class:`CoreMemory` (and ``code``, ``n_of``) for a
+    :class:`companion.detectors.DetectorSetup` (None or gos: placeholders)."""
+    from companion.estimation import ObserverBank
+
+    one_f, one_i = np.zeros(1), np.zeros(1, dtype=np.int64)
+    out = dict(code=DET_GOS, n_of=1, det_f=one_f, det_i=one_i.copy(), det_out=one_f.copy(),
+               det_gos=np.zeros(0, dtype=np.int64), det_p=np.zeros((3, ny)),
+               det_c=np.full((3, ny), -1, dtype=np.int64), det_s=np.zeros((2, ny)),
+               det_w=np.zeros((1, 3), dtype=np.int64), det_y=np.zeros(ny))
+    if detector is None or detector.code == DET_GOS:
+        return out
+    kal = detector.kalman
+    bank = ObserverBank(kal, None if x0 is None else np.asarray(x0, dtype=float))
+    if bank.n_y != ny:
+        raise ValueError(f"the Kalman bank has {bank.n_y} channels, the GOS bank {ny}")
+    n_obs = bank.n_obs
+    out.update(code=int(detector.code), det_f=_c(bank._fmem), det_i=_c(bank._imem, np.int64),
+               det_out=np.zeros(n_obs * (N_STATE + ny + 2)),
+               det_gos=_c(bank.gos_index, np.int64))
+    if detector.code == DET_KF_BANK:
+        if len(bank.gos_index) != n_gos or int(bank._peak) != 1:
+            raise ValueError("the Kalman bank must have the GOS bank's residuals (peak norm)")
+    else:
+        m = int(detector.window) if detector.code == DET_GATES else 1
+        out.update(n_of=int(detector.n_of), det_p=_c(detector.params),
+                   det_c=_c(detector.chan, np.int64),
+                   det_w=np.zeros((max(n_gos, 1), m + 2), dtype=np.int64))
+    return out
 
 
 def copy_memory(mem: CoreMemory) -> CoreMemory:
@@ -508,6 +557,56 @@ def _evaluate_pattern(mem: CoreMemory) -> None:
 
 
 @_no_refcount
+def _detector_slots(mem: CoreMemory) -> int:
+    """The alarmed units A (``ints[I_DET_ALARM]``) as GOS residual statistics: slot k is
+    1 when A is not empty and k is not in A (the pattern AND of col_j over A), else 0;
+    returns the bit mask of the slots above their lower threshold (as _decision_step)."""
+    alarm = mem.ints[I_DET_ALARM]
+    stats = mem.dec_res[mem.ints[I_STAT_ROW]]
+    up = 0
+    for k in range(stats.shape[0]):
+        s = 1.0 if alarm != 0 and ((alarm >> k) & 1) == 0 else 0.0
+        stats[k] = s
+        if not s <= mem.dec_low[k]:
+            up |= 1 << k
+    return up
+
+
+@_no_refcount
+def _detector_correct(t_s: float, y: np.ndarray, valid: np.ndarray, mem: CoreMemory) -> None:
+    """The alternative detector's correction of one set (``ints[I_DETECTOR]``).
+
+    kf-bank: the Kalman bank corrected with the set, its normalised innovations replace
+    the GOS residuals the decision filters read (``gos_r``, ``gos_norm``).  ekf-gates,
+    cusum: companion.kernels.detector_step on the nominal filter's prior (gating after the
+    decision's convergence window), the alarmed units into ``ints[I_DET_ALARM]``, then
+    the filter corrected with the measurement it returns (rejected channels kept out).
+    """
+    ints, det = mem.ints, mem.ints[I_DETECTOR]
+    if ints[I_DET_INIT] == 0:
+        bank_initialise(y, valid, mem.x0, True, mem.det_f, mem.det_i)
+        ints[I_DET_INIT] = 1
+    if det == DET_KF_BANK:
+        bank_correct(y, valid, mem.det_f, mem.det_i, mem.det_out)
+        bi = mem.det_i
+        n_obs, ny = bi[ints[I_B_NOBS]], bi[ints[I_B_NY]]
+        o_r = n_obs * _NS
+        o_norm = o_r + n_obs * ny + n_obs
+        for k in range(mem.det_gos.shape[0]):
+            row = mem.det_gos[k]
+            for c in range(ny):
+                mem.gos_r[k, c] = mem.det_out[o_r + row * ny + c]
+            mem.gos_norm[k] = mem.det_out[o_norm + row]
+        return
+    t0 = mem.fs[F_T0]
+    gating = (not math.isnan(t0)) and t_s - t0 >= mem.fs[F_T_CONV]
+    ints[I_DET_ALARM] = detector_step(y, valid, mem.det_f[:_NS], mem.det_p, mem.det_c,
+                                      mem.det_s, mem.det_w, det, ints[I_DET_N], gating,
+                                      mem.det_y)
+    bank_correct(mem.det_y, valid, mem.det_f, mem.det_i, mem.det_out)
+
+
+@_no_refcount
 def _decision_update(t_s: float, mem: CoreMemory) -> None:
     """Filters, then the residual state machine, on this step's GOS residuals
     (mem.gos_r, mem.gos_norm): see :func:`decide`."""
@@ -520,8 +619,12 @@ def _decision_update(t_s: float, mem: CoreMemory) -> None:
         # the end of the convergence window: the kernel restarts both filters
         ints[I_CONVERGED] = 1
         flags |= ints[I_RESTART]
-    up = _decision_step(mem.gos_r, mem.gos_norm, mem.dec_res, mem.dec_chan, fs[F_ALPHA],
-                        fs[F_ALPHA_MEAN], ints[I_WINDOW], ints[I_MEAN_WINDOW], flags)
+    det = ints[I_DETECTOR]
+    if det == DET_GATES or det == DET_CUSUM:
+        up = _detector_slots(mem)
+    else:
+        up = _decision_step(mem.gos_r, mem.gos_norm, mem.dec_res, mem.dec_chan, fs[F_ALPHA],
+                            fs[F_ALPHA_MEAN], ints[I_WINDOW], ints[I_MEAN_WINDOW], flags)
     if converged and (up != ints[I_FIRED_MASK] or ints[I_SETTLED] == 0):
         _step_residuals(t_s, mem)
         ints[I_SETTLED] = 1 if up == ints[I_FIRED_MASK] else 0
@@ -797,6 +900,8 @@ def core_step(t_s: float, y: np.ndarray, valid: np.ndarray, reference: np.ndarra
         for c in range(ny):
             mem.gos_r[k, c] = mem.bank_out[o_r + row * ny + c]
         mem.gos_norm[k] = mem.bank_out[o_norm + row]
+    if ints[I_DETECTOR] != DET_GOS:
+        _detector_correct(t_s, y, valid, mem)
     # ---- overrides, the fault decision, the FTC selector
     decide(t_s, invalid_mask, mem, codes)
     state, sensor = codes[0], codes[1]
@@ -870,8 +975,13 @@ def core_propagate(mem: CoreMemory) -> None:
                           mem.fs[F_LAG_AVG], d)
         if ints[I_BANK_INIT] != 0:
             bank_propagate(d, mem.bank_f, mem.bank_i)
-    elif ints[I_BANK_INIT] != 0:
-        bank_propagate(du, mem.bank_f, mem.bank_i)
+        if ints[I_DET_INIT] != 0:
+            bank_propagate(d, mem.det_f, mem.det_i)
+    else:
+        if ints[I_BANK_INIT] != 0:
+            bank_propagate(du, mem.bank_f, mem.bank_i)
+        if ints[I_DET_INIT] != 0:
+            bank_propagate(du, mem.det_f, mem.det_i)
 
 
 # =========================================================================== Python side

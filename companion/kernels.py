@@ -42,9 +42,10 @@ from numba import njit, types
 from design.conventions import IPSI, N_INPUT, N_STATE
 
 __all__ = ["bank_memory", "bank_initialise", "bank_correct", "bank_propagate", "tracker_memory",
-           "tracker_step", "tracker_gain", "tracker_reset", "lagged_input", "lagged_input_into",
+           "tracker_step", "tracker_gain", "tracker_reset", "lagged_input_into",
            "matvec_into", "desaturate_into", "weights", "entry_point", "fresh_outputs",
-           "NONFINITE", "HELD", "HEADING_FRAME", "PAPER_LPV"]
+           "NONFINITE", "HELD", "HEADING_FRAME", "PAPER_LPV", "detector_step", "DET_GOS",
+           "DET_GATES", "DET_CUSUM", "DET_KF_BANK"]
 
 # The kernels use these literals, not the design.conventions names: numba freezes globals
 # into the cached machine code and invalidates the cache only when *this* file changes, so a
@@ -768,6 +769,94 @@ def desaturate_into(U_demand: np.ndarray, alloc: np.ndarray, f_max: float,
     s_yaw = _max_step(F, yaw, f_max)
     for i in range(m):
         F[i] = _clip(F[i] + s_yaw * yaw[i], 0.0, f_max)
+
+
+# =========================================================================== detectors
+#: detector_step kinds (companion.detectors.DETECTOR_CODES).
+DET_GOS, DET_GATES, DET_CUSUM, DET_KF_BANK = 0, 1, 2, 3
+_DET_GATES, _DET_CUSUM = 1, 2     # literals for the cache reason above
+_RI2 = types.Array(_i8, 2, "C", readonly=True)
+
+
+@njit(_i8(_A1, _AB1, _A1, _R2, _RI2, _F2, types.int64[:, ::1], _i8, _i8, _b1, _F1),
+      cache=True, _nrt=False)
+def detector_step(y: np.ndarray, valid: np.ndarray, z: np.ndarray, params: np.ndarray,
+                  chan: np.ndarray, state: np.ndarray, ring: np.ndarray, kind: int,
+                  n_of: int, gating: bool, y_out: np.ndarray) -> int:
+    """One set of the single-filter detectors (ekf-gates, cusum) on the nominal Kalman
+    predictor's prior ``z`` (12,): the bit mask of the alarmed unit slots.
+
+    Per channel c of a tested unit (``chan[0, c] >= 0``), valid and finite: the
+    normalised innovation ``nu_c = (y_c - z[chan[1, c]]) params[0, c]`` (yaw channels,
+    ``chan[2, c] = 1``: the difference wrapped into [-pi, pi)), into ``state[0, c]``
+    (0 otherwise); then
+
+    * ``kind == DET_GATES``: test ratio ``nu_c^2 / gate_c^2`` (gate ``params[1, c]``) into
+      ``state[1, c]``; above 1 the unit's test fails this set and (``gating``) the
+      measurement is rejected: ``y_out[c]`` = the prediction (zero innovation in the
+      filter's update).  Per unit slot u a ring of the last M = ``ring.shape[1] - 2``
+      outcomes (``ring[u, M]`` position, ``ring[u, M + 1]`` count of failures): alarmed
+      while the count is >= ``n_of``.
+    * ``kind == DET_CUSUM``: ``g_c = max(0, g_c + |nu_c| - k_c)`` (``state[1, c]``, deadband
+      ``params[2, c]``), saturated at 2 h; unit u alarmed while ``max_c g_c > h``
+      (``params[1, c]``).
+
+    Without ``gating`` (the decision's convergence window) nothing is rejected, the
+    statistics stay at zero and no unit is alarmed.  While a unit is alarmed every one of
+    its channels is kept out of the update (``y_out[c]`` = the prediction), as EKF2 stops
+    fusing a failed sensor.  ``y_out`` (n_y,) is the measurement to correct the filter
+    with (``y`` elsewhere).  Allocation-free.
+    """
+    ny = y.shape[0]
+    n_units = ring.shape[0]
+    m = ring.shape[1] - 2
+    fail = 0
+    alarm = 0
+    for c in range(ny):
+        yc = y[c]
+        y_out[c] = yc
+        u = chan[0, c]
+        if u < 0 or not valid[c] or not math.isfinite(yc):
+            state[0, c] = 0.0
+            continue
+        d = yc - z[chan[1, c]]
+        if chan[2, c] != 0:
+            d = (d + _PI) % _TWO_PI - _PI
+        nu = d * params[0, c]
+        state[0, c] = nu
+        if kind == _DET_GATES:
+            gate = params[1, c]
+            ratio = (nu * nu) / (gate * gate)
+            state[1, c] = ratio
+            if gating and ratio > 1.0:
+                fail |= 1 << u
+                y_out[c] = yc - d
+        elif kind == _DET_CUSUM:
+            g = state[1, c] + abs(nu) - params[2, c] if gating else 0.0
+            g = g if g > 0.0 else 0.0
+            cap = 2.0 * params[1, c]          # saturating: a fault's end clears in ~h / k sets
+            state[1, c] = g if g < cap else cap
+            if g > params[1, c]:
+                alarm |= 1 << u
+    if kind == _DET_GATES:
+        for u in range(n_units):
+            pos, count = ring[u, m], ring[u, m + 1]
+            new = (fail >> u) & 1 if gating else 0
+            count += new - ring[u, pos]
+            ring[u, pos] = new
+            ring[u, m] = (pos + 1) % m
+            ring[u, m + 1] = count
+            if count >= n_of:
+                alarm |= 1 << u
+    if alarm != 0:
+        for c in range(ny):
+            u = chan[0, c]
+            if u >= 0 and (alarm >> u) & 1 and valid[c] and math.isfinite(y[c]):
+                d = y[c] - z[chan[1, c]]
+                if chan[2, c] != 0:
+                    d = (d + _PI) % _TWO_PI - _PI
+                y_out[c] = y[c] - d
+    return alarm
 
 
 # =========================================================================== calling

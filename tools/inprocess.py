@@ -51,6 +51,7 @@ import numpy as np
 from pymavlink.dialects.v20 import common as mavlink2
 
 from companion.assembly import AssemblyConfig
+from companion.detectors import DETECTORS
 from design.conventions import IZ
 from design.gains import Gains
 from design.gains import load as load_gains
@@ -185,20 +186,29 @@ def assembly_config(scenario: Scenario) -> AssemblyConfig:
 
 # --------------------------------------------------------------------------- core factory
 class CoreFactory:
-    """Builds a fresh :class:`companion.app.Core` per run, calibrating the decision once.
+    """Builds a fresh :class:`companion.app.Core` per run, calibrating the detector once.
 
     The companion calibrates its thresholds at start-up (about 1 s); a Monte Carlo worker
-    runs many scenarios with the same gains, so the calibrated, never-updated
-    :class:`companion.decision.FaultDecision` is kept and deep-copied for every run (the
-    thresholds are exactly those ``python -m companion`` computes for these gains).
+    runs many scenarios with the same gains, so the calibrated, never-updated detector
+    (:func:`companion.detectors.setup`: its :class:`companion.decision.FaultDecision`,
+    Kalman gains, gates or CUSUM limits) is kept, its decision deep-copied for every run
+    (the thresholds are exactly those ``python -m companion --detector NAME
+    --threshold-scale S`` computes for these gains).
+
+    ``detector``: one of :data:`companion.detectors.DETECTORS` (ValueError listing them
+    otherwise); ``threshold_scale`` multiplies all its alarm thresholds.
     """
 
-    def __init__(self, gains: Gains) -> None:
-        from companion.decision import decision_from_gains
+    def __init__(self, gains: Gains, detector: str = "gos",
+                 threshold_scale: float = 1.0) -> None:
+        from companion import detectors
 
         self.gains = gains
+        self.detector = detectors.check_detector(detector)
+        self.threshold_scale = float(threshold_scale)
         t0 = time.perf_counter()
-        self._decision = decision_from_gains(gains)
+        self._setup = detectors.setup(gains, detector, threshold_scale)
+        self._decision = self._setup.decision
         self.calibration_s = time.perf_counter() - t0
 
     def __call__(self, x0: np.ndarray | None, ftc: bool) -> Any:
@@ -206,7 +216,7 @@ class CoreFactory:
 
         dec = copy.deepcopy(self._decision)
         dec.reset()
-        return Core(self.gains, x0, ftc, decision=dec)
+        return Core(self.gains, x0, ftc, decision=dec, detector=self._setup)
 
 
 # --------------------------------------------------------------------------- the engine
@@ -334,6 +344,10 @@ def build_parser(prog: str = "python -m tools.inprocess") -> argparse.ArgumentPa
     ap.add_argument("--duration-s", type=float, default=None, help="override duration (s)")
     ap.add_argument("--seed", type=int, default=None, help="override the seed")
     ap.add_argument("--ftc", choices=("on", "off"), default="on", help="fault-tolerant control")
+    ap.add_argument("--detector", choices=DETECTORS, default="gos",
+                    help="fault detector (companion.detectors, docs/detectors.md)")
+    ap.add_argument("--threshold-scale", type=float, default=1.0,
+                    help="multiplies every alarm threshold of the detector")
     ap.add_argument("--repeat", type=int, default=1,
                     help="runs; the fastest counts (the loop is loaded, or compiled, by a "
                          "short run before them)")
@@ -350,7 +364,7 @@ def main(argv: Sequence[str] | None = None, prog: str = "python -m tools.inproce
 
     sc = load_scenario(args.scenario).with_overrides(duration_s=args.duration_s, seed=args.seed)
     gains = load_gains(args.gains)
-    factory = CoreFactory(gains)
+    factory = CoreFactory(gains, args.detector, args.threshold_scale)
     x0 = np.asarray(sc.initial_estimate, dtype=float)
     ftc = args.ftc == "on"
     # Load (or compile) the loop outside the timed runs, as tools.bench does.
@@ -359,7 +373,8 @@ def main(argv: Sequence[str] | None = None, prog: str = "python -m tools.inproce
             for _ in range(max(args.repeat, 1))]
     res = min(runs, key=lambda r: r.wall_s)
     changes = metrics.changes_from_samples(res.t_s, res.state, res.sensor)
-    out = {"scenario": sc.name, "seed": sc.seed, "ticks": res.ticks, "sim_s": res.sim_s,
+    out = {"scenario": sc.name, "seed": sc.seed, "detector": args.detector,
+           "ticks": res.ticks, "sim_s": res.sim_s,
            "wall_s": [round(r.wall_s, 4) for r in runs], "x_real_time": round(res.speed, 2),
            "estimates_finite": res.finite, "rejected": res.rejected,
            "motor_commands_clamped": res.clamped, "max_tilt_deg": round(res.max_tilt_deg, 2),

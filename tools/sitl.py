@@ -39,6 +39,7 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import IO, Any, Callable, Sequence
+from companion.detectors import DETECTORS
 from shared.net import free_tcp_port, free_udp_port
 
 log = logging.getLogger("tools.sitl")
@@ -353,6 +354,7 @@ class SitlConfig:
     gcs: str | None = None
     companion_args: list[str] = field(default_factory=list)
     plant_args: list[str] = field(default_factory=list)
+    detector: str = "gos"        # python -m companion --detector (companion.detectors)
 
 
 def default_run_dir(scenario: str, root: Path = Path("runs")) -> Path:
@@ -415,6 +417,8 @@ class SitlRun:
         if self.cfg.zenoh_config:
             argv += ["--zenoh-config", str(Path(self.cfg.zenoh_config).resolve())]
         argv.append("--realtime" if self.cfg.realtime else "--lockstep")
+        if self.cfg.detector != "gos":
+            argv += ["--detector", self.cfg.detector]
         return argv + list(self.cfg.companion_args)
 
     def plant_argv(self) -> list[str]:
@@ -818,6 +822,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--scenario", default="paper",
                    help="built-in scenario name or TOML file (default: paper)")
     p.add_argument("--out", type=Path, help="run folder (default runs/<scenario>-<UTC stamp>)")
+    p.add_argument("--detector", choices=DETECTORS, default="gos",
+                   help="the companion's fault detector (python -m companion --detector)")
     p.add_argument("--gains", type=Path, help="gains file; default: run `python -m design` for "
                                               "the scenario's airframe (cached next to the run "
                                               "folder in .gains-cache)")
@@ -887,7 +893,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     base = dict(scenario=args.scenario, gains=args.gains, realtime=args.realtime,
                 speed=args.speed, duration_s=args.duration_s, seed=args.seed,
                 vehicle=args.vehicle, zenoh_config=args.zenoh_config,
-                timeout_s=args.timeout_s, progress=not args.no_progress, gcs=args.gcs)
+                timeout_s=args.timeout_s, progress=not args.no_progress, gcs=args.gcs,
+                detector=args.detector)
     from tools import metrics
     try:
         if args.design_only:
