@@ -163,15 +163,7 @@ def _factory(gains_path: str, detector: str = "gos",
         g = load_gains(gains_path)
         if len(_CACHE) >= _CACHE_MAX:
             _CACHE.pop(next(iter(_CACHE)))
-        import inspect
-
-        if "detector" in inspect.signature(CoreFactory).parameters:
-            f = CoreFactory(g, detector=detector, threshold_scale=threshold_scale)
-        else:  # BRIDGE until companion.detectors lands: gos at its own thresholds only
-            if detector != "gos":
-                raise ValueError(f"detector {detector!r}: this CoreFactory knows only gos")
-            f = CoreFactory(g)
-        _CACHE[key] = (g, f)
+        _CACHE[key] = (g, CoreFactory(g, detector=detector, threshold_scale=threshold_scale))
     return _CACHE[key]
 
 

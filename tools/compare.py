@@ -78,6 +78,8 @@ UNIT_TARGETS: dict[str, tuple[str, str]] = {
     "baro": ("z_baro", "z_baro"), "mag": ("psi_mag", "psi_mag"), "gyro": ("gyro", "p")}
 KINDS: tuple[str, ...] = ("bias", "drift", "sinusoid", "noise", "stuck", "spikes")
 SIGMAS: tuple[float, ...] = (0.5, 1.0, 2.0, 5.0, 10.0, 20.0)
+#: delays drawn no lower than one control tick (s; log axis)
+DELAY_FLOOR_S = 0.004
 #: the delay bounds of min_detectable (s)
 WITHIN_S: tuple[float, ...] = (1.0, 10.0)
 QUICK: dict[str, Any] = {"units": ("y", "z"), "kinds": ("bias", "drift"), "sigmas": (2.0, 20.0),
@@ -88,10 +90,8 @@ QUICK_Z_STEP_M = 1.0
 
 def detector_names() -> tuple[str, ...]:
     """The companion's detectors (``companion.detectors.DETECTORS``)."""
-    try:
-        from companion.detectors import DETECTORS
-    except ImportError:  # BRIDGE until companion.detectors lands: the GOS bank only
-        return ("gos",)
+    from companion.detectors import DETECTORS
+
     return tuple(DETECTORS)
 
 
@@ -412,7 +412,8 @@ def table(summary: Mapping[str, Any]) -> str:
 def plot(rows: Sequence[Mapping[str, Any]], detectors: Sequence[str], kinds: Sequence[str],
          paths: Sequence[Path]) -> None:
     """PNG: median detection delay against magnitude (sigma), one line per detector, one
-    panel per kind (units and scenarios pooled; stuck, without a magnitude, as one point)."""
+    panel per kind (units and scenarios pooled; stuck, without a magnitude, as one point;
+    delays below :data:`DELAY_FLOOR_S` drawn at it)."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -431,11 +432,15 @@ def plot(rows: Sequence[Mapping[str, Any]], detectors: Sequence[str], kinds: Seq
                 d = [r["delay_s"] for r in rs if r["magnitude_sigma"] == m and r["detected"]]
                 if d:
                     x.append(m if m > 0 else 1.0)
-                    y.append(float(np.median(d)))
+                    # a delay under one control tick (alarm on the onset's own set) at 4 ms
+                    y.append(max(float(np.median(d)), DELAY_FLOOR_S))
             ax.plot(x, y, marker="o", label=det)
-        ax.set_title(kind + (" (no magnitude)" if kind == "stuck" else ""))
+        ticks = sorted({float(r["magnitude_sigma"]) or 1.0 for r in faulty if r["kind"] == kind})
+        ax.set_title(kind + (" (no magnitude, drawn at 1)" if kind == "stuck" else ""))
         ax.set_xscale("log")
         ax.set_yscale("log")
+        ax.set_xticks(ticks, [f"{t:g}" for t in ticks])
+        ax.minorticks_off()
         ax.set_xlabel("magnitude (sigma of the unit's noise" +
                       (", per s)" if kind == "drift" else ")"))
         ax.set_ylabel("median delay of detected runs (s)")
@@ -502,6 +507,20 @@ def tune(runner: campaign.Runner, rows: _Log, scenario: str, base: str, gains: s
     log.info("%s/%s: threshold scale %.4g, %d alarms in %.2f h (%d evaluations)", detector,
              scenario, t.scale, t.alarms, ff_hours, len(t.evaluations))
     return t
+
+
+def code_state() -> dict[str, Any]:
+    """The commit the comparison ran on and the files that differed from it (for the record)."""
+    import subprocess
+
+    def git(*args: str) -> str:
+        try:
+            return subprocess.run(["git", *args], cwd=REPO_ROOT, capture_output=True,
+                                  text=True, timeout=10).stdout.strip()
+        except (OSError, subprocess.SubprocessError):
+            return ""
+    dirty = [ln[3:] for ln in git("status", "--porcelain", "--untracked-files=no").splitlines()]
+    return {"commit": git("rev-parse", "HEAD"), "modified": dirty}
 
 
 def resolve_gains(scenarios: Sequence[str], given: Mapping[str, str], out: Path) -> dict[str, str]:
@@ -635,6 +654,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     out.mkdir(parents=True, exist_ok=True)
     (out / "rows.jsonl").write_text("")
     t0 = time.monotonic()
+    code = code_state()
     try:
         gains = resolve_gains(scenarios, given, out)
     except Exception as exc:  # a design that fails or a missing file: say which
@@ -666,6 +686,9 @@ def main(argv: Sequence[str] | None = None) -> int:
                 t = tune(runner, rows, sc, SCENARIOS[sc], gains[sc], det, hours,
                          a.fault_free_run_s, a.target_per_hour, rel_tol)
                 tunings[f"{sc}/{det}"] = t.to_dict()
+                (out / "tuning.json").write_text(json.dumps(
+                    {"tunings": tunings, "detectors": list(detectors), "kinds": list(kinds),
+                     "settings": {"code": code, "partial": True}}, indent=1, default=float))
         t_tuned = time.monotonic()
         grid: list[tuple[RunTask, str, bool]] = []
         for sc in scenarios:
@@ -684,7 +707,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             sc, ex = ctx[_task_key(row)]
             rows.add(annotate(row, sc, sigma_of[sc], ex))
         executor = runner.executor
-    settings = {"scenarios": scenarios, "gains": gains, "fault_free_hours_target": hours,
+    settings = {"code": code, "scenarios": scenarios, "gains": gains, "fault_free_hours_target": hours,
                 "fault_free_run_s": a.fault_free_run_s, "target_per_hour": a.target_per_hour,
                 "rel_tol": rel_tol, "units": units, "sigma": sigma_of, "sigmas": list(sigmas),
                 "seeds": len(seeds), "fault_window_s": [a.fault_start_s, a.fault_end_s],
