@@ -137,12 +137,13 @@ def _output_matrix(gains: Gains, channels: tuple[str, ...]) -> np.ndarray:
     return C
 
 
-def kalman_observer(gains: Gains, obs: ObserverGains) -> tuple[ObserverGains, np.ndarray,
-                                                                 np.ndarray]:
+def kalman_observer(gains: Gains, obs: ObserverGains
+                    ) -> tuple[ObserverGains, np.ndarray, np.ndarray, np.ndarray]:
     """The steady-state Kalman predictor on ``obs``'s channels, in the bank's form.
 
     Returns (observer record, K (h, 12, p) per-vertex Kalman gains, S (h, p, p) per-vertex
-    innovation covariances); see the module docstring for the equations.  ValueError if a
+    innovation covariances, P (h, 12, 12) per-vertex prior covariances, zero on the
+    dead-reckoned states); see the module docstring for the equations.  ValueError if a
     dead-reckoned state feeds another state (the open-loop split would be wrong).
     """
     import scipy.linalg as sla
@@ -159,6 +160,7 @@ def kalman_observer(gains: Gains, obs: ObserverGains) -> tuple[ObserverGains, np
     Phi, Gu, Gy = (np.zeros((h, N_STATE, N_STATE)), np.zeros((h, N_STATE, N_INPUT)),
                    np.zeros((h, N_STATE, len(ch))))
     Ks, Ss = np.zeros((h, N_STATE, len(ch))), np.zeros((h, len(ch), len(ch)))
+    Ps = np.zeros((h, N_STATE, N_STATE))
     for i in range(h):
         A, B, R = (np.asarray(gains.A[i], float), np.asarray(gains.B[i], float),
                    np.asarray(gains.R[i], float))
@@ -173,12 +175,13 @@ def kalman_observer(gains: Gains, obs: ObserverGains) -> tuple[ObserverGains, np
         K = np.zeros((N_STATE, len(ch)))
         K[ob] = np.linalg.solve(S, Co @ P).T          # P C' S^-1 (S symmetric)
         Ks[i], Ss[i] = K, S
+        Ps[i][np.ix_(ob, ob)] = P
         IKC = np.eye(N_STATE) - K @ C
         Phi[i], Gu[i], Gy[i] = Ad @ IKC, Bd, Ad @ K
     W = np.diag(1.0 / np.sqrt(np.mean(np.diagonal(Ss, axis1=1, axis2=2), axis=0)))
     rec = dataclasses.replace(obs, T2=np.zeros((N_STATE, len(ch))), W=W, Phi=Phi,
                               Gamma_u=Gu, Gamma_y=Gy, K=Ks)
-    return rec, Ks, Ss
+    return rec, Ks, Ss, Ps
 
 
 def kalman_gains(gains: Gains, bank: bool = True) -> Gains:
