@@ -30,7 +30,7 @@ def test_known_answers_on_a_hand_built_table() -> None:
     c[14, 2] = 1.3                                  # t = 7.0: motor 3 above 1
     c[14, 3] = 1.1                                  # same tick: counted once
     c[2, 1] = 5.0                                   # t = 1.0: before t_from, not counted
-    c[16:20, 1] = [0.4, 0.6, 0.4, 0.6]              # window [8, 9.5]: std 0.1 on motor 2
+    c[16:20, 1] = [0.4, 0.6, 0.4, 0.6]              # t = 8, 8.5, 9, 9.5 on motor 2
     c[-1, 0] = np.nan                               # a never-answered last tick is dropped
     s = setpoint_stats(_table(t, c), t_from_s=5.0, windows=[(8.0, 9.0), (20.0, 30.0)])
     assert s["ticks"] == 9
@@ -40,10 +40,10 @@ def test_known_answers_on_a_hand_built_table() -> None:
     assert s["min"][0] == pytest.approx(-0.2) and s["max"][2] == pytest.approx(1.3)
     assert s["max"][1] == pytest.approx(0.6)        # the 5.0 at t = 1 s is not counted
     (h,) = s["hover"]                               # the empty window is left out
-    assert h["window_s"] == [8.0, 9.0] and h["ticks"] == 3
-    assert h["std"][1] == pytest.approx(np.std([0.4, 0.6, 0.4]))
+    assert h["window_s"] == [8.0, 9.0] and h["ticks"] == 2   # [8, 9): the step tick is out
+    assert h["std"][1] == pytest.approx(np.std([0.4, 0.6]))
     assert h["std"][0] == 0.0 and h["mean"][3] == pytest.approx(0.5)
-    assert s["std_max"] == pytest.approx(np.std([0.4, 0.6, 0.4]))
+    assert s["std_max"] == pytest.approx(np.std([0.4, 0.6]))
     lim = setpoint_stats(_table(t, np.clip(c, 0.0, 1.0)), limits=(0.0, 1.0), windows=[])
     assert lim["out_of_range_fraction"] == 0.0
     assert lim["at_limit_fraction"] == pytest.approx(2 / 9)
@@ -90,7 +90,7 @@ def test_statistics_come_from_the_plants_truth_log(tmp_path: Path) -> None:
     assert st["out_of_range_ticks"] == int(oor.sum()) > 0
     assert st["out_of_range_fraction"] == pytest.approx(0.1, abs=0.01)
     assert st["max"] == pytest.approx(c[sel].max(axis=0).tolist(), abs=1e-8)
-    w = (t >= 1.0 - 1e-9) & (t <= 1.9 + 1e-9)
+    w = (t >= 1.0 - 1e-9) & (t < 1.9 - 1e-9)           # half-open window
     assert st["hover"][0]["std"] == pytest.approx(c[w].std(axis=0).tolist(), abs=1e-8)
 
 

@@ -34,6 +34,8 @@ import numpy as np
 #: Steady windows of the built-in scenarios ``paper`` and ``realistic`` (s): 7 s after the
 #: step at 5 s to the y fault at 20 s; from 3 s after the y fault's end to the step at 35 s;
 #: 5 s after that step to the z fault at 45 s.
+#: Windows are half-open, [a, b): b is a reference step time, and the one tick at the step
+#: (a 0.5 m error) would otherwise add 0.5 / sqrt(ticks), about 1.1 cm, to an 8 s window's RMSE.
 STEADY_WINDOWS: tuple[tuple[float, float], ...] = ((12.0, 20.0), (30.0, 35.0), (40.0, 45.0))
 #: Ticks before this are the initial convergence, not counted (the runner's convergence window).
 DEFAULT_T_FROM_S = 5.0
@@ -74,7 +76,7 @@ def setpoint_stats(truth: dict[str, np.ndarray], *, t_from_s: float = DEFAULT_T_
     }
     hover = []
     for a, b in windows:
-        w = (t >= a) & (t <= b)
+        w = (t >= a) & (t < b)
         if not np.any(w):
             continue
         hover.append({"window_s": [float(a), float(b)], "ticks": int(w.sum()),
@@ -102,7 +104,7 @@ def steady_rmse(truth: dict[str, np.ndarray], reference: Sequence[dict[str, floa
     err[:, 3] = (err[:, 3] + math.pi) % (2 * math.pi) - math.pi
     out = []
     for a, b in windows:
-        w = (t >= a) & (t <= b)
+        w = (t >= a) & (t < b)
         if not np.any(w):
             continue
         rm = np.sqrt(np.mean(err[w] ** 2, axis=0))
