@@ -799,7 +799,8 @@ def detector_step(y: np.ndarray, valid: np.ndarray, z: np.ndarray, params: np.nd
       while the count is >= ``n_of``.
     * ``kind == DET_CUSUM``: ``g_c = max(0, g_c + |nu_c| - k_c)`` (``state[1, c]``, deadband
       ``params[2, c]``), saturated at 2 h; unit u alarmed while ``max_c g_c > h``
-      (``params[1, c]``).
+      (``params[1, c]``); when its alarm clears, its g are reset to 0 (``ring[u, 0]``:
+      alarmed on the last set).
 
     Without ``gating`` (the decision's convergence window) nothing is rejected, the
     statistics stay at zero and no unit is alarmed.  While a unit is alarmed every one of
@@ -838,6 +839,16 @@ def detector_step(y: np.ndarray, valid: np.ndarray, z: np.ndarray, params: np.nd
             state[1, c] = g if g < cap else cap
             if g > params[1, c]:
                 alarm |= 1 << u
+    if kind == _DET_CUSUM:
+        # reset on clear: a unit alarmed on the last set and not now starts from zero
+        for u in range(n_units):
+            was = ring[u, 0]
+            now = (alarm >> u) & 1
+            ring[u, 0] = now
+            if was != 0 and now == 0:
+                for c in range(ny):
+                    if chan[0, c] == u:
+                        state[1, c] = 0.0
     if kind == _DET_GATES:
         for u in range(n_units):
             pos, count = ring[u, m], ring[u, m + 1]

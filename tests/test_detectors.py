@@ -6,7 +6,8 @@
 * companion.kernels.detector_step: the gate test ratio of a scripted innovation, the
   rejection (the prediction replaces the measurement), the N-of-M rule with its exact
   first alarmed set, yaw wrapping; CUSUM on a scripted sequence with its exact fire tick,
-  the saturation, the exclusion of an alarmed unit; no gating: nothing;
+  the saturation, the exclusion of an alarmed unit, the reset on clear; no gating:
+  nothing;
 * the CUSUM limit solves its run-length equation;
 * threshold_scale and bad names;
 * the in-process engine: every detector isolates a 1 m z step as z and stays nominal on
@@ -173,16 +174,25 @@ def test_cusum_fires_at_the_exact_tick_and_saturates() -> None:
         assert state[1, 1] == 0.0 and state[1, 2] == 0.0
     assert fired.index(1) == 4 and all(f == 1 for f in fired[4:])
     assert yo[0] == 0.0 and yo[1] == 0.0                  # unit 0 kept out
+    # the fault ends: |nu| = 0 lowers g by k a set, 9 -> 7.5 -> 6 -> 4.5 (= h: clear), reset
+    quiet = np.zeros(3)
+    got = [detector_step(quiet, valid, z, params, chan, state, ring, DET_CUSUM, 1, True, yo)
+           for _ in range(3)]
+    assert got == [1, 1, 0] and state[1, 0] == 0.0
     # a scripted sequence against the recursion in numpy
     rng = np.random.default_rng(1)
     nus = rng.normal(0.0, 2.0, 200)
-    g, ref_fire = 0.0, None
+    g, ref_fire, was = 0.0, None, False
     state[:] = 0.0
+    ring[:] = 0
     got_fire = None
     for t, nu in enumerate(nus):
         g = min(max(0.0, g + abs(nu) - k), 2 * h)
         if ref_fire is None and g > h:
             ref_fire = t
+        if was and not g > h:
+            g = 0.0                                      # reset on clear
+        was = g > h
         a = detector_step(np.array([nu, 0.0, 0.0]), valid, z, params, chan, state, ring,
                           DET_CUSUM, 1, True, yo)
         assert state[1, 0] == pytest.approx(g, rel=1e-12, abs=1e-12)
