@@ -164,6 +164,22 @@ def _print_input_bound(t: dict, file) -> None:
               f"{b.get('objective', '')}", file=file)
 
 
+def _print_authority(a: dict, t: dict, file) -> None:
+    """The airframe's thrust authority about hover and the tracker poles it allows
+    (:func:`design.vehicle.thrust_authority`), against the tracker's decay rate."""
+    beyond = float(t["alpha"]) > a["horizontal_pole_max"]
+    print(f"  thrust authority about hover: roll/pitch {a['roll_pitch_rad_s2']:.3g} rad/s^2, yaw "
+          f"{a['yaw_rad_s2']:.3g} rad/s^2; every tracker pole at -a stays within it on a "
+          f"{a['step_m']:g} m step for a <= {a['horizontal_pole_max']:.3g} 1/s, on a "
+          f"{a['step_rad']:g} rad yaw step for a <= {a['yaw_pole_max']:.3g} 1/s", file=file)
+    if beyond:
+        print(f"  the tracker's decay rate alpha {t['alpha']:g} is beyond this airframe's thrust"
+              + (": it ignores saturation, so runs flag every setpoint outside [0, 1] "
+                 "(PAPER MODE)" if a["ignores_saturation"] else
+                 ": the companion desaturates the commands (setpoints at their limits)"),
+              file=file)
+
+
 def _fmt(v: float) -> str:
     return f"{v:.3g}" if abs(v) >= 1e-3 or v == 0 else f"{v:.2e}"
 
@@ -192,6 +208,8 @@ def print_table(summary: dict, file=sys.stdout) -> None:
           f"solve {secs.get('tracker', float('nan')):.2f} s, "
           f"{'certified' if t['certified'] else 'NOT certified'}", file=file)
     _print_input_bound(t, file)
+    if summary.get("thrust_authority"):
+        _print_authority(summary["thrust_authority"], t, file)
     if "required_margin" in summary:
         print(f"margins are relative to each LMI's scale; required "
               f"{summary['required_margin']:.0e} (100 x the solver's feasibility tolerance)",

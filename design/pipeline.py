@@ -26,7 +26,7 @@ from design.synthesis import (DEFAULT_GAMMA_SLACKS, DEFAULT_NOISE_WEIGHT, DEFAUL
                               DEFAULT_TRACKER_ALPHA, DEFAULT_TRACKER_INPUT_WEIGHT,
                               DEFAULT_TRACKER_RADIUS, MarginPolicy, observer_matrices,
                               observer_structure, synthesize_observer, synthesize_tracker, zoh)
-from design.vehicle import Airframe, load_airframe
+from design.vehicle import Airframe, load_airframe, thrust_authority
 
 log = logging.getLogger(__name__)
 
@@ -111,6 +111,7 @@ class DesignReport:
                         "certified": tk.passed, "failures": tk.failures,
                         "motor_std": t.certificate.get("motor_std"),
                         "input_bound": t.certificate.get("input_bound") or []},
+            "thrust_authority": thrust_authority(load_airframe(self.options.airframe)),
             "monitored_sensors": list(self.gains.monitored_sensors),
             "isolability": self.gains.isolability,
             "solve_seconds": self.solve_seconds,

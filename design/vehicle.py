@@ -171,6 +171,38 @@ def allocation_matrix(af: Airframe) -> np.ndarray:
     return np.linalg.inv(mixer_matrix(af))
 
 
+def thrust_authority(af: Airframe, step_m: float = 1.0, step_rad: float = 0.5) -> dict[str, float]:
+    r"""What the motors can do about hover, whatever the design (issue 16's physical limit).
+
+    At hover every motor gives :math:`F_h = m g / 4` and can move by
+    :math:`d = \min(F_h - F_{min}, F_{max} - F_h)` each way with the total thrust kept, so
+
+    * roll / pitch: :math:`U_{2,3} \le 2 d` (N), angular acceleration
+      :math:`\dot p_{max} = 2 d\, l / J_{x,y}` (rad/s^2);
+    * yaw: :math:`U_4 \le 4 k d` (N m), :math:`\dot r_{max} = 4 k d / J_z`.
+
+    A tracker with integral action and every closed-loop pole at :math:`-a` asks, for a
+    horizontal step of ``step_m`` through :math:`x'' = g\theta,\ \theta'' = (l/J) U_3` (five
+    poles), an initial :math:`U_3 = 5 a^4 \,\text{step} / (g\, l / J)`; for a yaw step of
+    ``step_rad`` through :math:`\psi'' = U_4 / J_z` (three poles) :math:`U_4 = 3 a^2
+    \,\text{step}\, J_z`.  The largest ``a`` within the authority is returned as
+    ``horizontal_pole_max`` / ``yaw_pole_max`` (1/s): a decay rate above it saturates the
+    motors on such a step (or, on an airframe that ignores saturation, asks for thrust no
+    motor gives).  Uses the physical ``thrust_max_per_motor_N`` even where saturation is
+    ignored (``ignores_saturation`` says so).
+    """
+    f_h = af.hover_thrust_N / 4.0
+    d = min(f_h - af.thrust_min_per_motor_N, af.thrust_max_per_motor_N - f_h)
+    jx, jy, jz = af.inertia_kg_m2
+    l, k, g = af.arm_m, af.yaw_torque_per_thrust_m, af.gravity_m_s2
+    rp = 2.0 * d * l / max(jx, jy)
+    yaw = 4.0 * k * d / jz
+    return {"motor_headroom_N": d, "roll_pitch_rad_s2": rp, "yaw_rad_s2": yaw,
+            "horizontal_pole_max": (g * rp / (5.0 * step_m)) ** 0.25, "step_m": step_m,
+            "yaw_pole_max": math.sqrt(yaw / (3.0 * step_rad)), "step_rad": step_rad,
+            "ignores_saturation": af.ignore_saturation}
+
+
 def saturate_motors(thrusts_N: np.ndarray, af: Airframe) -> np.ndarray:
     """Clip motor thrusts to the airframe's limits (unless it ignores saturation)."""
     if af.ignore_saturation:

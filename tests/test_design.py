@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import copy
+import dataclasses
 import json
 import math
 import subprocess
@@ -427,6 +428,26 @@ def bounded_gains() -> gains_io.Gains:
         report = run_design(DesignOptions(airframe="small_quad"))
     assert report.certified, report.summary()
     return report.gains
+
+
+def test_thrust_authority_known_answers():
+    """The paper airframe's physical limit (issue 16), by hand from Table I: 0.7 kg, 4 N per
+    motor, 0.3 m arm, 1.241 kg m^2, k = 0.016 m; hover 0.7 x 9.81 / 4 = 1.71675 N per motor."""
+    from design.vehicle import thrust_authority
+
+    a = thrust_authority(load_airframe("paper"))
+    assert a["motor_headroom_N"] == pytest.approx(1.71675)      # min(1.71675, 4 - 1.71675)
+    assert a["roll_pitch_rad_s2"] == pytest.approx(2 * 1.71675 * 0.3 / 1.241)   # 0.830
+    assert a["yaw_rad_s2"] == pytest.approx(4 * 0.016 * 1.71675 / 1.241)        # 0.0885
+    # U3 = 5 a^4 / (g l / J) per metre within 2 d  <=>  a^4 = g x 0.830 / 5
+    assert a["horizontal_pole_max"] == pytest.approx((9.81 * 0.83002 / 5) ** 0.25, rel=1e-4)
+    assert a["horizontal_pole_max"] < 2.0 and a["ignores_saturation"] is True
+    # a motor's headroom is the nearer limit: an airframe hovering at 3/4 of its thrust
+    heavy = dataclasses.replace(load_airframe("paper"), mass_kg=4 * 3.0 / 9.81)
+    assert thrust_authority(heavy)["motor_headroom_N"] == pytest.approx(1.0)
+    r = subprocess.run([sys.executable, "-m", "design", "--airframe", "paper"],
+                       capture_output=True, text=True, cwd=ROOT)
+    assert "alpha 2 is beyond this airframe's thrust" in r.stdout, r.stdout[-2000:]
 
 
 def test_paper_airframe_tracker_has_no_noise_bound_by_default(paper_gains):
