@@ -25,7 +25,8 @@ measures the companion process, ``python -m tools.bench_kernels`` the kernels in
 this loop).  The first call compiles, or loads from numba's cache
 (``python -m tools.compile`` does it for every kernel at once).
 
-``python -m tools.inprocess --gains GAINS --scenario paper [--repeat 5]`` runs one scenario
+``python -m tools.inprocess --gains GAINS --scenario paper [--repeat 5] [--detector NAME
+[--threshold-scale S]]`` runs one scenario
 and prints the diagnosis changes and the speed; ``python -m tools.fastloop`` is the same
 command (a thin alias, its old name).
 
