@@ -11,7 +11,8 @@
 * the CUSUM limit solves its run-length equation;
 * threshold_scale and bad names;
 * the in-process engine: every detector isolates a 1 m z step as z and stays nominal on
-  60 s of paper-fault-free.
+  60 s of paper-fault-free;
+* ``gos`` builds the core's memory as before; the runner passes ``--detector`` on.
 """
 
 from __future__ import annotations
@@ -273,3 +274,37 @@ def test_every_detector_is_quiet_on_60s_fault_free(detector: str, factories: dic
     sc = load_scenario("paper-fault-free").with_overrides(duration_s=60.0)
     res = InProcessLoop(sc, g, factory(np.asarray(sc.initial_estimate, float), True)).run()
     assert set(res.state) == {"nominal"}
+
+
+def test_gos_setup_builds_the_default_memory(paper_gains) -> None:
+    """``detector="gos"`` is the core as it was: the same memory, placeholders for the rest."""
+    from companion import core_kernels as ck
+    from companion.decision import decision_from_gains
+
+    dec = decision_from_gains(paper_gains)
+    x0 = np.zeros(12)
+    a = ck.build_memory(paper_gains, x0, True, dec)
+    b = ck.build_memory(paper_gains, x0, True, dec,
+                        detector=detectors.setup(paper_gains, "gos", 1.0, dec))
+    for name, u, v in zip(ck.CoreMemory._fields, a, b):
+        np.testing.assert_array_equal(u, v, err_msg=name)
+    assert a.ints[ck.I_DETECTOR] == 0 and a.det_f.shape == (1,)
+
+
+def test_the_runner_passes_the_detector_to_the_companion(tmp_path: Path,
+                                                         paper_gains_path: Path) -> None:
+    from tools import sitl
+
+    cfg = sitl.SitlConfig(scenario="paper", run_dir=tmp_path / "r", gains=paper_gains_path,
+                          detector="cusum")
+    run = sitl.SitlRun(cfg)
+    run.prepare_gains()
+    argv = run.companion_argv()
+    assert argv[argv.index("--detector") + 1] == "cusum"
+    run_gos = sitl.SitlRun(sitl.SitlConfig(scenario="paper", run_dir=tmp_path / "g",
+                                           gains=paper_gains_path))
+    run_gos.prepare_gains()
+    assert "--detector" not in run_gos.companion_argv()
+    assert sitl.build_parser().parse_args(["--detector", "kf-bank"]).detector == "kf-bank"
+    with pytest.raises(SystemExit):
+        sitl.build_parser().parse_args(["--detector", "px4"])
