@@ -807,6 +807,8 @@ class CompanionApp:
             "vehicle": self.cfg.vehicle, "stop_reason": self.stop_reason,
             "wall_s": time.monotonic() - self._t_start,
             "lockstep": self.cfg.lockstep, "ftc": self.cfg.ftc,
+            "detector": getattr(self.core, "detector", self.cfg.detector),
+            "threshold_scale": self.cfg.threshold_scale,
             "mavlink": {"url": self.cfg.mavlink_url,
                         "signing": self.cfg.signing_key_file is not None,
                         "sent": dict(getattr(self.link, "sent", {})),
