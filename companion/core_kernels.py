@@ -7,6 +7,9 @@ that owns the memory and decodes the codes), the in-process engine (:mod:`tools.
 :mod:`tools.loop_kernel`) calls them from its own compiled loop.  Per set::
 
     bank correction                  companion.kernels.bank_correct (first set: bank_initialise)
+    alternative detector             (``--detector`` not gos, companion.detectors) the Kalman
+                                     bank's correction, ekf-gates / cusum:
+                                     companion.kernels.detector_step (_detector_correct)
     fault decision (:func:`decide`)  invalid-sensor overrides, companion.decision._decision_step
                                      (filters), persistence / hysteresis / isolation
     FTC selector (:func:`select`)    target observer, re-anchoring, bumpless ramp
@@ -15,7 +18,9 @@ that owns the memory and decodes the codes), the in-process engine (:mod:`tools.
                                      outside what the plant accepts
 
 and :func:`core_propagate`: companion.kernels.lagged_input_into (motor lag) then
-companion.kernels.bank_propagate.  The state machine's states and transitions are written
+companion.kernels.bank_propagate (of the Kalman bank too, with the same input).  The
+tracker and the FTC selector always use the GOS bank's estimates; a detector other than
+gos only changes what the decision reads (docs/detectors.md).  The state machine's states and transitions are written
 once, in :func:`decide`'s docstring.
 
 Codes (what ``codes`` returns): the state is the index in :data:`STATE_CODES`, the sensor the
@@ -645,7 +650,10 @@ def decide(t_s: float, invalid_mask: int, mem: CoreMemory, codes: np.ndarray) ->
     ``mem.gos_norm`` (n_gos,) (dimensionless, channel-noise sigmas), residual k from the
     observer that ignores monitored sensor k; ``invalid_mask`` (bit i: SENSOR_CODES[i] has
     had no valid channel for the sensor timeout); ``mem.ints[I_LINK_LOST]`` (set by the I/O
-    shell).  Filters: companion.decision._decision_step gives the statistic s_k.
+    shell).  Filters: companion.decision._decision_step gives the statistic s_k.  With
+    ``--detector kf-bank`` the residuals are the Kalman bank's normalised innovations; with
+    ekf-gates / cusum s_k is 1 when some unit but k is alarmed and k is not
+    (:func:`_detector_slots`), instead of the filters.
 
     Per residual k (:func:`_step_residuals`), only after the convergence window
     ``t - t0 >= t_conv`` (t0 = the first set's time)::
@@ -870,7 +878,8 @@ def _loss_of_control(t_s: float, reference: np.ndarray, mem: CoreMemory) -> None
 def core_step(t_s: float, y: np.ndarray, valid: np.ndarray, reference: np.ndarray,
               invalid_mask: int, mem: CoreMemory, motors: np.ndarray,
               xhat_source: np.ndarray, codes: np.ndarray) -> None:
-    """One measurement set on ``mem``: bank correction, decision, FTC, tracker, wire clamp.
+    """One measurement set on ``mem``: bank correction, decision, FTC, tracker, wire clamp
+    (with an alternative detector, its correction before the decision: _detector_correct).
 
     Parameters
     ----------
