@@ -516,11 +516,13 @@ def code_state() -> dict[str, Any]:
     def git(*args: str) -> str:
         try:
             return subprocess.run(["git", *args], cwd=REPO_ROOT, capture_output=True,
-                                  text=True, timeout=10).stdout.strip()
+                                  text=True, timeout=10).stdout
         except (OSError, subprocess.SubprocessError):
             return ""
-    dirty = [ln[3:] for ln in git("status", "--porcelain", "--untracked-files=no").splitlines()]
-    return {"commit": git("rev-parse", "HEAD"), "modified": dirty}
+    # porcelain lines are "XY path": the first column may be a space, so no strip before
+    dirty = [ln[3:] for ln in git("status", "--porcelain", "--untracked-files=no").splitlines()
+             if len(ln) > 3]
+    return {"commit": git("rev-parse", "HEAD").strip(), "modified": dirty}
 
 
 def resolve_gains(scenarios: Sequence[str], given: Mapping[str, str], out: Path) -> dict[str, str]:
