@@ -192,3 +192,21 @@ def test_from_recomputes_the_same_summary(quick, capsys) -> None:
 def test_bad_input_is_a_clear_error(tmp_path: Path) -> None:
     assert compare.main(["--detectors", "nope", "--out", str(tmp_path)]) == 2
     assert compare.main(["--from", str(tmp_path)]) == 2
+
+
+def test_runner_stops_when_the_consumer_stops(monkeypatch) -> None:
+    """An over-budget evaluation closes its batch: the serial runner runs nothing more."""
+    from tools import campaign
+
+    ran: list[int] = []
+    monkeypatch.setattr(campaign, "run_one",
+                        lambda task, gains_path: ran.append(task.seed) or
+                        {"seed": task.seed, "false_alarms": 1})
+    tasks = compare.fault_free_tasks("paper-fault-free", "", "gos", hours=0.1, run_s=50.0)
+    assert len(tasks) == 8                                   # ceil(360 s / 45 s)
+    with campaign.Runner("unused", workers=1) as runner:
+        def run_batch(scale: float, idx: list[int]) -> Iterator[tuple[int, int]]:
+            for row in runner.imap([tasks[i] for i in idx], "test"):
+                yield row["seed"] - 1000, row["false_alarms"]
+        e = AlarmCounter(len(tasks), budget=2, run_batch=run_batch)(1.0)
+    assert (e.alarms, e.runs_made, len(ran)) == (3, 3, 3)
