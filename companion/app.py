@@ -343,6 +343,20 @@ class Core:
         return None if t != t else t
 
     @property
+    def outliers(self) -> dict[str, int]:
+        """Samples the outlier gate kept out of the bank, per channel (those with any;
+        companion.kernels.bank_gate)."""
+        return self._ck.outlier_counts(self.mem, self.gains.channel_names)
+
+    def outliers_reported(self, sets: int) -> list[str]:
+        """Channels whose gated fraction of ``sets`` measurement sets exceeds the bound
+        ``1 - percentile / 100`` (1e-3 by default): the calibration's gate is ``margin``
+        times that percentile of the fault-free innovation, so fault-free flight gates far
+        fewer."""
+        bound = 1.0 - self.decision.config.percentile / 100.0
+        return [c for c, n in self.outliers.items() if sets > 0 and n / sets > bound]
+
+    @property
     def wire_clamped(self) -> int:
         """Motor commands clamped to what the plant accepts so far."""
         return int(self.mem.ints[self._ck.I_WIRE_CLAMPED])
@@ -828,6 +842,9 @@ class CompanionApp:
             "motor_commands_clamped": int(getattr(self.core, "wire_clamped", 0)),
             "ftc_fallbacks": int(getattr(self.core, "ftc_fallbacks", 0)),
             "loss_of_control_s": getattr(self.core, "loss_of_control_s", None),
+            "outliers": dict(getattr(self.core, "outliers", {})),
+            "outliers_reported": (self.core.outliers_reported(self.steps)
+                                  if hasattr(self.core, "outliers_reported") else []),
         }
 
     def close(self) -> dict[str, Any]:

@@ -6,6 +6,11 @@ after it, on one packed :class:`CoreMemory` built from the gains by :func:`build
 that owns the memory and decodes the codes), the in-process engine (:mod:`tools.fastloop`,
 :mod:`tools.loop_kernel`) calls them from its own compiled loop.  Per set::
 
+    outlier gate                     companion.kernels.bank_gate (after the convergence
+                                     window): a channel far outside its gate is corrected
+                                     with the prediction of the observer feeding the
+                                     tracker; the residuals get the raw y back
+                                     (bank_raw_residual)
     bank correction                  companion.kernels.bank_correct (first set: bank_initialise)
     alternative detector             (``--detector`` not gos, companion.detectors) the Kalman
                                      bank's correction, ekf-gates / cusum:
@@ -51,13 +56,15 @@ from numba import njit
 from companion import decision as _decision_mod
 from companion.decision import STATES, _decision_step
 from companion.kernels import (B_NOBS, B_NY, B_STATE, B_XH, DET_CUSUM, DET_GATES, DET_GOS,
-                               DET_KF_BANK, T_XI, T_NT, T_NA, bank_correct, bank_initialise,
-                               bank_propagate, desaturate_into, detector_step,
+                               DET_KF_BANK, G_COUNT, G_DY, G_ENDED, G_INV_SIGMA, G_LIMIT, G_ROWS,
+                               G_SINCE, T_XI, T_NT, T_NA, bank_correct, bank_gate,
+                               bank_initialise, bank_propagate, bank_raw_residual,
+                               desaturate_into, detector_step,
                                lagged_input_into, matvec_into, tracker_reset, tracker_step)
 from design.conventions import IPSI, N_INPUT, N_STATE, STATE_INDEX
 from design.gains import observer_name
 from shared.jit_cache import drop_stale, module_files
-from design.measurements import sensors as _sensors
+from design.measurements import CHANNELS as _CHANNELS, sensors as _sensors
 
 # The compiled functions here have the bank, tracker and decision kernels compiled into
 # their cache: drop it when one of those modules changed (shared.jit_cache).
@@ -66,7 +73,8 @@ drop_stale(__file__, module_files("companion.kernels", "companion.decision"))
 __all__ = ["STATE_CODES", "SENSOR_CODES", "CoreMemory", "core_memory", "source_names",
            "build_memory", "copy_memory", "core_step", "core_propagate", "decide", "select",
            "feed_decision", "verdict_codes", "I_LINK_LOST", "I_WIRE_CLAMPED", "I_LOC",
-           "I_FALLBACKS", "F_LOC_T", "F_FALLBACK_T", "LOC_TILT_DEG", "LOC_POSITION_M"]
+           "I_FALLBACKS", "F_LOC_T", "F_FALLBACK_T", "LOC_TILT_DEG", "LOC_POSITION_M",
+           "I_GATED_SETS", "outlier_counts"]
 
 #: State code = index in this tuple (companion.decision.STATES).
 STATE_CODES: tuple[str, ...] = STATES
@@ -111,13 +119,14 @@ _no_refcount = njit(cache=True, _nrt=False)
  I_RAMP_STEPS, I_SOURCE, I_HAS_OUTPUT, I_LEFT, I_SWITCHES, I_HIST_POS, I_FRESH_TRACKER,
  I_HAS_LAST, I_LAST_SAT, I_WIRE_CLAMPED, I_LAG, I_NOMINAL, I_B_NOBS, I_B_NY, I_B_STATE,
  I_B_XH, I_T_XI, I_T_NT, I_T_NA, I_SATURATED, I_FALLBACK, I_FALLBACKS, I_LOC,
- I_N_SENSORS, I_EP_ISOLATED, I_DETECTOR, I_DET_INIT, I_DET_ALARM, I_DET_N) = range(51)
-_N_INTS = 51
+ I_N_SENSORS, I_EP_ISOLATED, I_DETECTOR, I_DET_INIT, I_DET_ALARM, I_DET_N,
+ I_GATED_SETS, I_GATE_END, I_GATE_EXIT_N) = range(54)
+_N_INTS = 54
 # ``CoreMemory.fs`` slots (float64 scalars; NaN stands for None in the time slots).
 (F_T0, F_EPISODE_ONSET, F_ALPHA, F_ALPHA_MEAN, F_T_CONV, F_CLEAR_TIME, F_ANCHOR_GUARD,
  F_WIRE_LO, F_WIRE_HI, F_FMAX, F_LAG_A, F_LAG_AVG, F_LOC_TILT, F_LOC_POS, F_LOC_T,
- F_FALLBACK_T) = range(16)
-_N_FS = 16
+ F_FALLBACK_T, F_GATE_HOLD, F_GATE_EXIT, F_GATE_MIN) = range(19)
+_N_FS = 19
 # Rows of ``CoreMemory.dec_kf`` (per GOS residual, time or NaN = None) and ``dec_ki``.
 _K_RISE, _K_ONSET, _K_BELOW = 0, 1, 2
 _K_FIRED, _K_ABOVE = 0, 1
@@ -190,6 +199,12 @@ class CoreMemory(NamedTuple):
     det_s: np.ndarray       # (2, n_y) normalised innovation, test ratio (gates) or g (cusum)
     det_w: np.ndarray       # (n_units, M + 2) int64 gate outcome ring, position, count
     det_y: np.ndarray       # (n_y,) the measurement the Kalman filter is corrected with
+    # The outlier gate (companion.kernels.bank_gate; G_* rows): 1/sigma, gate (sigmas; 0:
+    # never gated), gated-since, count, re-admitted, |nu|/sigma, y - y_sub; and y_sub.
+    gate: np.ndarray        # (G_ROWS, n_y)
+    y_sub: np.ndarray       # (n_y,) the measurement the bank is corrected with
+    gate_units: np.ndarray  # (n_sensors + n_groups,) int64 bit mask of each sensor's or
+    #                         group's channels (an isolated one's gated runs are kept out)
 
 
 def verdict_codes(gains) -> tuple[list[int], list[int], tuple[str, ...]]:
@@ -355,6 +370,24 @@ def build_memory(gains, x0: np.ndarray | None, ftc: bool, decision, airframe=Non
     det = _detector_arrays(detector, x0, ny, n)
     ints[I_DETECTOR] = det.pop("code")
     ints[I_DET_N] = det.pop("n_of")
+    gate = np.zeros((G_ROWS, ny))
+    gate[G_SINCE] = np.nan
+    if dec.gates:
+        if len(dec.gates) != ny:
+            raise ValueError(f"{len(dec.gates)} gates for {ny} channels")
+        sig = np.asarray(dec.gate_noise_std, dtype=float)
+        gate[G_INV_SIGMA] = np.where(sig > 0, 1.0 / np.where(sig > 0, sig, 1.0), 0.0)
+        gate[G_LIMIT] = dec.gates
+    fs[F_GATE_HOLD] = float(dec.config.gate_hold_s)
+    unit_of = {c.name: c.sensor for c in _CHANNELS}
+    gate_units = [sum(1 << c for c, name in enumerate(gains.channel_names)
+                      if unit_of[name] in code.split("|")) for code in all_codes]
+    fs[F_GATE_EXIT] = float(dec.config.clear_ratio)
+    # a run ends after one filter time constant back inside (an oscillating fault, whose
+    # zero crossings are brief, is one run)
+    ints[I_GATE_EXIT_N] = max(int(round(dec.config.tau_s / dt)), 1)
+    # a gated run this long could have fired a residual: its end restarts the decision
+    fs[F_GATE_MIN] = dec.config.persistence_samples * dt
     return CoreMemory(
         bank_f=_c(bank._fmem), bank_i=_c(bank._imem, np.int64),
         bank_out=np.zeros(n_obs * (N_STATE + ny + 2)), x0=x0m,
@@ -373,7 +406,8 @@ def build_memory(gains, x0: np.ndarray | None, ftc: bool, decision, airframe=Non
         sel_x=np.zeros((4, N_STATE)), trk_f=_c(trk._fmem), trk_i=_c(trk._imem, np.int64),
         trk_out=np.zeros(4 * N_INPUT + trk.nt),
         alloc=alloc, mixer=mixer, u0=u0, F_lag=F_hover.copy(),
-        cmd=cmd, ints=ints, fs=fs, **det)
+        cmd=cmd, ints=ints, fs=fs, **det, gate=gate, y_sub=np.zeros(ny),
+        gate_units=_c(gate_units, np.int64))
 
 
 def _detector_arrays(detector, x0: np.ndarray | None, ny: int, n_gos: int) -> dict:
@@ -625,11 +659,24 @@ def _decision_update(t_s: float, mem: CoreMemory) -> None:
         ints[I_CONVERGED] = 1
         flags |= ints[I_RESTART]
     det = ints[I_DETECTOR]
+    glitch_over = converged and ints[I_GATE_END] != 0
+    ints[I_GATE_END] = 0
+    if glitch_over and det != DET_GATES and det != DET_CUSUM:
+        flags |= ints[I_RESTART]
     if det == DET_GATES or det == DET_CUSUM:
         up = _detector_slots(mem)
     else:
         up = _decision_step(mem.gos_r, mem.gos_norm, mem.dec_res, mem.dec_chan, fs[F_ALPHA],
                             fs[F_ALPHA_MEAN], ints[I_WINDOW], ints[I_MEAN_WINDOW], flags)
+    if glitch_over:
+        # A gated run ended inside the gate: the outliers never reached the estimates, so
+        # the evidence ended with them.  The filters restarted above (from the last median,
+        # the mean from zero); a fired residual now below its lower threshold clears at once.
+        stats = mem.dec_res[ints[I_STAT_ROW]]
+        for k in range(stats.shape[0]):
+            if mem.dec_ki[_K_FIRED, k] != 0 and stats[k] <= mem.dec_low[k]:
+                mem.dec_kf[_K_BELOW, k] = t_s - fs[F_CLEAR_TIME]
+                ints[I_SETTLED] = 0
     if converged and (up != ints[I_FIRED_MASK] or ints[I_SETTLED] == 0):
         _step_residuals(t_s, mem)
         ints[I_SETTLED] = 1 if up == ints[I_FIRED_MASK] else 0
@@ -661,7 +708,10 @@ def decide(t_s: float, invalid_mask: int, mem: CoreMemory, codes: np.ndarray) ->
         fires  after ``persistence`` consecutive sets with s_k > T_k
                  (onset_k = first set of the rise with s_k > low_k, back-tracked)
         clears after s_k < low_k = clear_ratio T_k for ``clear_time`` s without
-                 interruption (never with ``latch``)
+                 interruption (never with ``latch``); at once when a gated run of at
+                 least ``persistence`` sets has just ended inside its gate (the outliers
+                 never reached the estimates: both filters restart, as at the end of the
+                 convergence window, and a fired residual then below low_k clears)
 
     The residual state machine (:func:`_evaluate_pattern`) on the pattern P (bit mask of
     the fired residuals) and the verdict table's patterns col_v (``mem.ver_mask``, from
@@ -895,10 +945,30 @@ def core_step(t_s: float, y: np.ndarray, valid: np.ndarray, reference: np.ndarra
         wire clamp (desaturate) acted this step.
     """
     ints, fs, cmd = mem.ints, mem.fs, mem.cmd
-    # ---- bank.correct
+    # ---- outlier gate, bank.correct
     if ints[I_BANK_INIT] == 0:
         _bank_initialise(y, valid, mem)
-    bank_correct(y, valid, mem.bank_f, mem.bank_i, mem.bank_out)
+    t0 = fs[F_T0]
+    active = ints[I_LOC] == 0 and not math.isnan(t0) and t_s - t0 >= fs[F_T_CONV]
+    keep = 0                                  # the isolated unit's channels stay out
+    if ints[I_FDI_STATE] == _ISOLATED and ints[I_FDI_SENSOR] >= 0:
+        keep = mem.gate_units[mem.ver_code[ints[I_FDI_SENSOR]]]
+    # the prediction of the observer feeding the tracker: after an isolation the nominal
+    # one has absorbed part of the fault (a drifting baro pulls its z away from GNSS z)
+    n_gated = bank_gate(t_s, y, valid, ints[I_SOURCE], active, fs[F_GATE_HOLD],
+                        fs[F_GATE_EXIT], ints[I_GATE_EXIT_N], keep, mem.gate, mem.bank_f,
+                        mem.bank_i, mem.y_sub)
+    ended = mem.gate[G_ENDED]
+    for c in range(ended.shape[0]):
+        if ended[c] >= fs[F_GATE_MIN]:
+            ints[I_GATE_END] = 1              # read (and reset) by _decision_update
+    if n_gated > 0:
+        # the estimate is corrected with the prediction, the residuals keep the raw y
+        bank_correct(mem.y_sub, valid, mem.bank_f, mem.bank_i, mem.bank_out)
+        bank_raw_residual(mem.gate[G_DY], mem.bank_f, mem.bank_i, mem.bank_out)
+        ints[I_GATED_SETS] += 1
+    else:
+        bank_correct(y, valid, mem.bank_f, mem.bank_i, mem.bank_out)
     if ints[I_LOC] == 0:
         _loss_of_control(t_s, reference, mem)
     n_obs, ny = mem.bank_i[ints[I_B_NOBS]], mem.bank_i[ints[I_B_NY]]
@@ -994,6 +1064,13 @@ def core_propagate(mem: CoreMemory) -> None:
 
 
 # =========================================================================== Python side
+def outlier_counts(mem: CoreMemory, channel_names) -> dict[str, int]:
+    """Gated samples (outliers kept out of the bank, companion.kernels.bank_gate) per
+    channel name, the channels with at least one."""
+    cnt = mem.gate[G_COUNT]
+    return {str(n): int(cnt[c]) for c, n in enumerate(channel_names) if cnt[c] > 0}
+
+
 def feed_decision(mem: CoreMemory, t_s: float, residuals: np.ndarray, norms: np.ndarray,
                   invalid_mask: int = 0) -> tuple[int, int]:
     """:func:`decide` on given GOS residuals (a scripted stream, calibration, tests).

@@ -146,6 +146,16 @@ class DecisionConfig:
         redundant sources); None: the bank's residual norm over every channel.
     rms_channels : per GOS residual, per channel, 1.0 where the channel enters that peak
         (set with the mean part by :func:`decision_from_gains`); None: every channel.
+    gate_states : states whose channels are gated against outliers (glitches) before the
+        bank's correction (companion.kernels.bank_gate); None: no gate.  The kinematic
+        channels are left out for the reason the statistics leave them out.
+    gate_margin : gate = margin x P99.9 of the channel's normalised one-step innovation
+        ``|y_c - yhat_c| / sigma_c`` of the nominal observer in the calibration run.
+    gate_hold_s : a channel gated this long without a break is re-admitted (s).
+    gates : per channel (``gains.channel_names`` order) the gate in sigmas, 0 = not gated;
+        None until calibrated (given thresholds without gates: no gate).
+    gate_noise_std : per channel the 1-sigma noise (state units) the gates are counted in
+        (the calibration's); set with ``gates``.
     """
 
     sample_time_s: float = 0.004
@@ -167,6 +177,11 @@ class DecisionConfig:
     mean_thresholds: tuple[float, ...] | None = None
     rms_states: tuple[str, ...] | None = ("x", "y", "z", "psi")
     rms_channels: tuple[tuple[float, ...], ...] | None = None
+    gate_states: tuple[str, ...] | None = ("x", "y", "z")
+    gate_margin: float = 3.0
+    gate_hold_s: float = 2.0
+    gates: tuple[float, ...] | None = None
+    gate_noise_std: tuple[float, ...] | None = None
 
     def __post_init__(self) -> None:
         if self.statistic not in STATISTICS:
@@ -190,6 +205,13 @@ class DecisionConfig:
         if self.thresholds is not None and not all(
                 math.isfinite(t) and t > 0 for t in self.thresholds):
             raise ValueError(f"thresholds must be positive and finite, got {self.thresholds}")
+        if not (self.gate_margin > 0 and self.gate_hold_s > 0):
+            raise ValueError("gate_margin and gate_hold_s must be positive")
+        if self.gates is not None and not all(math.isfinite(g) and g >= 0 for g in self.gates):
+            raise ValueError(f"gates must be finite and >= 0 (0: not gated), got {self.gates}")
+        if (self.gates is None) != (self.gate_noise_std is None) or (
+                self.gates is not None and len(self.gates) != len(self.gate_noise_std)):
+            raise ValueError("gates and gate_noise_std go together, one value per channel")
 
 
 # --------------------------------------------------------------------------- pure helpers
@@ -627,6 +649,9 @@ class FaultDecision:
         self.thresholds: tuple[float, ...] = tuple(float(t) for t in config.thresholds)
         self._low = [config.clear_ratio * t for t in self.thresholds]
         self.incidence = incidence_matrix(self.sensors)
+        #: per channel gate in sigmas (0: not gated; empty: no gate)
+        self.gates: tuple[float, ...] = tuple(config.gates or ())
+        self.gate_noise_std: tuple[float, ...] = tuple(config.gate_noise_std or ())
         mean_on = config.statistic == "max" and config.mean_thresholds is not None
         if mean_on and (len(config.mean_thresholds) != n or len(config.mean_weights or ()) != n):
             raise ValueError("mean_weights / mean_thresholds need one row per monitored "
@@ -687,14 +712,18 @@ def _fault_free_run(gains: Gains, seconds: float, rng: np.random.Generator,
                     disturbance_amplitude: float, psi_rad: float,
                     residual_kind: str, means: bool = False,
                     rms_channels: np.ndarray | None = None
-                    ) -> tuple[np.ndarray, np.ndarray | None]:
+                    ) -> tuple[np.ndarray, np.ndarray | None, np.ndarray]:
     """One fault-free linear run of the bank, warm-up discarded.
 
     Returns the (steps, n_gos) moving-RMS statistic (of the bank's residual norm, or with
-    ``rms_channels`` (n_gos, n_y) of the peak over those channels) and, if ``means``, the
-    (steps, n_gos, n_y) absolute per-channel moving means of the GOS residuals (else None).
+    ``rms_channels`` (n_gos, n_y) of the peak over those channels), if ``means`` the
+    (steps, n_gos, n_y) absolute per-channel moving means of the GOS residuals (else None),
+    and the (steps, n_y) normalised one-step innovations ``|y_c - yhat_c| / sigma_c`` of
+    the nominal observer (companion.kernels.bank_gate, gating off).
     """
-    from companion.estimation import ObserverBank  # local: estimation imports nothing of us
+    from companion import kernels  # local: estimation imports nothing of us
+    from companion.estimation import ObserverBank
+    from design.gains import observer_name
 
     dt = gains.sample_time_s
     steps = int(round(seconds / dt))
@@ -713,8 +742,22 @@ def _fault_free_run(gains: Gains, seconds: float, rng: np.random.Generator,
     vec = np.empty((steps, n_gos, bank.n_y)) if (means or rms_channels is not None) else None
     noise = rng.standard_normal((steps, len(noise_std))) * noise_std
     nd = R.shape[1]
+    ny = bank.n_y
+    gate = np.zeros((kernels.G_ROWS, ny))
+    gate[kernels.G_INV_SIGMA] = np.where(noise_std > 0, 1.0 / np.where(noise_std > 0,
+                                                                       noise_std, 1.0), 0.0)
+    gate[kernels.G_SINCE] = np.nan
+    nu = np.zeros((steps, ny))
+    y_sub = np.zeros(ny)
+    nominal = bank.index(observer_name(None))
+    valid = np.ones(ny, dtype=bool)
     for k in range(steps):
-        bank.correct(C @ (x + x_dev) + noise[k])
+        yk = C @ (x + x_dev) + noise[k]
+        if k > 0:                  # (the first set initialises the bank)
+            kernels.bank_gate(k * dt, yk, valid, nominal, False, 1.0, 0.5, 1, 0, gate,
+                              bank._fmem, bank._imem, y_sub)
+            nu[k] = gate[kernels.G_NU]
+        bank.correct(yk)
         if vec is None:
             out[k] = filt.update(bank.gos_residual_norm)
         else:
@@ -741,7 +784,7 @@ def _fault_free_run(gains: Gains, seconds: float, rng: np.random.Generator,
             am = 1.0 - math.exp(-dt / config.tau_mean_s)
             mout = np.abs(_ema(_median3(vec) if config.median_window >= 3 else vec, am))
     warm = min(int(round((5.0 * max(config.tau_s, config.tau_mean_s) + 1.0) / dt)), steps - 1)
-    return out[warm:], (None if mout is None else mout[warm:])
+    return out[warm:], (None if mout is None else mout[warm:]), nu[warm:]
 
 
 def _median3(x: np.ndarray) -> np.ndarray:
@@ -795,12 +838,17 @@ class Calibration:
     mean_weights : per GOS residual, per channel, ``1 / P99.9(|moving mean|)`` (0: unused);
         None when not calibrated.
     mean_thresholds : per GOS residual, threshold of the weighted moving-mean statistic.
+    gates : per channel, the outlier gate in sigmas (0: not gated); None without
+        ``gate_states``.
+    gate_noise_std : per channel, the sigma the gates count in (the run's noise).
     """
 
     thresholds: tuple[float, ...]
     mean_weights: tuple[tuple[float, ...], ...] | None = None
     mean_thresholds: tuple[float, ...] | None = None
     rms_channels: tuple[tuple[float, ...], ...] | None = None
+    gates: tuple[float, ...] | None = None
+    gate_noise_std: tuple[float, ...] | None = None
 
 
 def calibrate(gains: Gains, seconds: float = 60.0, seed: int = 0,
@@ -836,18 +884,28 @@ def calibrate(gains: Gains, seconds: float = 60.0, seed: int = 0,
         if not rms_ch.any(axis=1).all():
             raise ValueError(f"rms_states {cfg.rms_states} leave a GOS residual without channel")
     worst = np.zeros(n_gos)
+    nu_worst = np.zeros(len(sigma))
     runs = []
     for psi in headings_rad:
-        s, m = _fault_free_run(gains, per, rng, cfg, sigma, disturbance_amplitude, psi, kind,
-                               means=with_means, rms_channels=rms_ch)
+        s, m, nu = _fault_free_run(gains, per, rng, cfg, sigma, disturbance_amplitude, psi,
+                                   kind, means=with_means, rms_channels=rms_ch)
         worst = np.maximum(worst, np.percentile(s, cfg.percentile, axis=0))
+        nu_worst = np.maximum(nu_worst, np.percentile(nu, cfg.percentile, axis=0))
         if m is not None:
             runs.append(m)
     thr = tuple(float(cfg.margin * w) for w in worst)
     log.info("calibrated GOS thresholds %s", dict(zip(gains.monitored_sensors,
                                                       (round(t, 3) for t in thr))))
+    gates = None
+    if cfg.gate_states is not None:
+        gated = mean_channel_mask(gains, cfg.gate_states).any(axis=0) & (sigma > 0)
+        gates = tuple(float(cfg.gate_margin * w) if g else 0.0
+                      for g, w in zip(gated, nu_worst))
+        log.info("calibrated outlier gates (sigmas) %s",
+                 {gains.channel_names[c]: round(gates[c], 2) for c in np.flatnonzero(gated)})
+    gnoise = None if gates is None else tuple(float(v) for v in sigma)
     if not with_means:
-        return Calibration(thr)
+        return Calibration(thr, gates=gates, gate_noise_std=gnoise)
     mask = mean_channel_mask(gains, cfg.mean_states)
     if not mask.any(axis=1).all():
         raise ValueError(f"mean_states {cfg.mean_states} leave a GOS residual without channel")
@@ -861,7 +919,7 @@ def calibrate(gains: Gains, seconds: float = 60.0, seed: int = 0,
              [gains.channel_names[c] for c in np.flatnonzero(mask.any(axis=0))])
     return Calibration(thr, tuple(tuple(float(w) for w in row) for row in weights), mthr,
                        None if rms_ch is None else tuple(tuple(float(w) for w in row)
-                                                         for row in rms_ch))
+                                                         for row in rms_ch), gates, gnoise)
 
 
 def calibrate_thresholds(gains: Gains, seconds: float = 60.0, seed: int = 0,
@@ -914,7 +972,8 @@ def decision_from_gains(gains: Gains, config: DecisionConfig | None = None,
     if cfg.thresholds is None:
         cal = calibrate(gains, seconds, seed, cfg, means=need_mean,
                         **calibration)  # type: ignore[arg-type]
-        cfg = replace(cfg, thresholds=cal.thresholds)
+        cfg = replace(cfg, thresholds=cal.thresholds, gates=cal.gates,
+                      gate_noise_std=cal.gate_noise_std)
         if need_mean:
             cfg = replace(cfg, mean_weights=cal.mean_weights, mean_thresholds=cal.mean_thresholds,
                           rms_channels=cal.rms_channels)

@@ -45,7 +45,9 @@ __all__ = ["bank_memory", "bank_initialise", "bank_correct", "bank_propagate", "
            "tracker_step", "tracker_gain", "tracker_reset", "lagged_input_into",
            "matvec_into", "desaturate_into", "weights", "entry_point", "fresh_outputs",
            "NONFINITE", "HELD", "HEADING_FRAME", "PAPER_LPV", "detector_step", "DET_GOS",
-           "DET_GATES", "DET_CUSUM", "DET_KF_BANK"]
+           "DET_GATES", "DET_CUSUM", "DET_KF_BANK", "bank_gate", "bank_raw_residual", "G_INV_SIGMA",
+           "G_LIMIT", "G_SINCE", "G_COUNT", "G_READMIT", "G_NU", "G_DY", "G_ROWS", "G_IN",
+           "G_ENDED"]
 
 # The kernels use these literals, not the design.conventions names: numba freezes globals
 # into the cached machine code and invalidates the cache only when *this* file changes, so a
@@ -285,6 +287,22 @@ def bank_initialise(y: np.ndarray, valid: np.ndarray, x0: np.ndarray, has_x0: bo
             fmem[o_xh + z0 + s] = x0[s]
 
 
+@njit(cache=True, _nrt=False)
+def _rms_peak(residual: np.ndarray, j: int, p: int, rms: np.ndarray,
+              peak: np.ndarray) -> None:
+    """Observer j's ``rms[j] = ||r_j||_2 / sqrt(p)`` (p channels used) and
+    ``peak[j] = ||r_j||_inf`` from ``residual`` (n_obs, n_y)."""
+    ss = 0.0
+    mx = 0.0
+    for r in range(residual.shape[1]):
+        a = residual[j, r]
+        ss += a * a
+        if abs(a) > mx:
+            mx = abs(a)
+    rms[j] = math.sqrt(ss * (1.0 / p)) if p > 0 else 0.0
+    peak[j] = mx
+
+
 @njit(_i8(_A1, _AB1, _F1, _I1, _F1), cache=True, _nrt=False)
 def bank_correct(y: np.ndarray, valid: np.ndarray, fmem: np.ndarray, imem: np.ndarray,
                  out: np.ndarray) -> int:
@@ -355,18 +373,154 @@ def bank_correct(y: np.ndarray, valid: np.ndarray, fmem: np.ndarray, imem: np.nd
             r, c = imem[o_pair + 2 * t], imem[o_pair + 2 * t + 1]
             # W's nonzero columns are channels j uses: the innovation y_c - xhat_j[state(c)]
             residual[j, r] += fmem[o_val + t] * (fmem[iy + c] - xhat[j, imem[o_state + c]])
-        ss = 0.0
-        mx = 0.0
-        for r in range(ny):
-            a = residual[j, r]
-            ss += a * a
-            if abs(a) > mx:
-                mx = abs(a)
-        rms[j] = math.sqrt(ss * (1.0 / p)) if p > 0 else 0.0
-        peak[j] = mx
+        _rms_peak(residual, j, p, rms, peak)
         for s in range(_NS):
             fmem[o_xh + z0 + s] = xhat[j, s]
     return status
+
+
+# Rows of the gate table (G_ROWS, n_y) of :func:`bank_gate` (float64).
+G_INV_SIGMA = 0   # 1 / channel noise sigma (state units^-1)
+G_LIMIT = 1       # gate in sigmas (0: channel never gated)
+G_SINCE = 2       # time the channel's current gated run began (s; NaN: not gated)
+G_COUNT = 3       # gated samples so far (outliers)
+G_READMIT = 4     # 1: re-admitted after hold_s, until its innovation is back inside
+G_NU = 5          # last normalised innovation |y - yhat| / sigma (0 when not tested)
+G_DY = 6          # y - y_sub of this set (0 where not gated): what the residuals add back
+G_IN = 7          # consecutive samples back inside while gated
+G_ENDED = 8       # length (s) of a gated run that ended inside the gate in this set, else 0
+G_ROWS = 9
+
+
+@njit(_i8(_f8, _A1, _AB1, _i8, _b1, _f8, _f8, _i8, _i8, _F2, _F1, _I1, _F1), cache=True,
+      _nrt=False)
+def bank_gate(t_s: float, y: np.ndarray, valid: np.ndarray, row: int, active: bool,
+              hold_s: float, exit_ratio: float, exit_samples: int, keep: int,
+              gate: np.ndarray, fmem: np.ndarray, imem: np.ndarray,
+              y_sub: np.ndarray) -> int:
+    """Innovation gate of one set, before :func:`bank_correct`: ``y_sub`` is y with the
+    outliers replaced by observer ``row``'s prediction.
+
+    Prediction (before this set's correction): ``yhat_c = [z_row + T2_row y_held]_s``,
+    s the state channel c measures, y_held the bank's held measurement of the last set
+    (the estimate the bank would give with every channel held).  Normalised innovation
+    ``g_c = |y_c - yhat_c| / sigma_c`` (yaw: wrapped to [-pi, pi)), into ``gate[G_NU]``.
+
+    Per channel with ``G_LIMIT = L > 0`` (a received finite sample; a missing one changes
+    nothing): a run of outliers starts when ``g_c > L`` and no other channel of the same
+    state is further outside its gate (``g / L`` larger) (``active`` only: after the
+    decision's convergence window) and lasts until ``g_c <= exit_ratio L`` for
+    ``exit_samples`` samples in a row (``G_ENDED`` = its length, s: the glitch
+    is over and the estimates never took it).  While it lasts the sample is counted
+    (``G_COUNT``) and replaced, ``y_sub_c = y_c - nu_c`` (= yhat_c on y's branch),
+    ``gate[G_DY, c] = nu_c`` (:func:`bank_raw_residual` restores the raw residual).
+    Re-admission: a run that reaches ``hold_s`` s is let through (``G_READMIT``) until
+    ``g_c <= exit_ratio L`` again (a real step, or the sensor really moved: the estimators
+    follow it), unless bit c of ``keep`` is set (the decision has isolated the channel's
+    unit: FTC has taken over, the run lasts while the isolation does).  Returns the number
+    of channels replaced.
+    """
+    ny = imem[B_NY]
+    iy = imem[B_NOBS] * _NS + _NU
+    o_val, o_state, o_ptr, o_pair = imem[B_CVAL], imem[B_STATE], imem[B_PTR], imem[B_PAIR]
+    n = 0
+    for c in range(ny):                       # pass 1: the innovations
+        v = y[c]
+        y_sub[c] = v
+        gate[G_DY, c] = 0.0
+        gate[G_NU, c] = 0.0
+        gate[G_ENDED, c] = 0.0
+        if not (math.isfinite(v) and valid[c]) or gate[G_INV_SIGMA, c] <= 0.0:
+            continue
+        s = imem[o_state + c]
+        pred = fmem[row * _NS + s]
+        for t in range(imem[o_ptr + 2 * row], imem[o_ptr + 2 * row + 1]):
+            if imem[o_pair + 2 * t] == s:
+                pred += fmem[o_val + t] * fmem[iy + imem[o_pair + 2 * t + 1]]
+        nu = v - pred
+        if s == _IPSI:
+            nu = (nu + _PI) % _TWO_PI - _PI
+        gate[G_DY, c] = nu                    # (pass 2 keeps it only where it gates)
+        gate[G_NU, c] = abs(nu) * gate[G_INV_SIGMA, c]
+    for c in range(ny):                       # pass 2: the gate
+        g, lim, nu = gate[G_NU, c], gate[G_LIMIT, c], gate[G_DY, c]
+        gate[G_DY, c] = 0.0
+        v = y[c]
+        if not (math.isfinite(v) and valid[c]) or gate[G_INV_SIGMA, c] <= 0.0 or lim <= 0.0:
+            continue
+        # Of the channels of one state only the one furthest outside its gate may start a
+        # run: the prediction follows a faulty redundant source (a stuck magnetometer
+        # while the heading turns), which pushes the healthy channel out too.
+        s = imem[o_state + c]
+        dominated = False
+        for c2 in range(ny):
+            if c2 != c and imem[o_state + c2] == s and gate[G_LIMIT, c2] > 0.0 \
+                    and gate[G_NU, c2] * lim > g * gate[G_LIMIT, c2]:
+                dominated = True
+        if not active:
+            gate[G_SINCE, c] = np.nan
+            gate[G_READMIT, c] = 0.0
+            continue
+        if gate[G_READMIT, c] != 0.0:
+            if g <= exit_ratio * lim:
+                gate[G_READMIT, c] = 0.0
+            continue
+        if math.isnan(gate[G_SINCE, c]):
+            if g <= lim or dominated:
+                continue
+            gate[G_SINCE, c] = t_s
+            gate[G_IN, c] = 0.0
+        else:
+            if g <= exit_ratio * lim:
+                gate[G_IN, c] += 1.0
+                if gate[G_IN, c] >= exit_samples:
+                    gate[G_ENDED, c] = t_s - gate[G_SINCE, c]
+                    gate[G_SINCE, c] = np.nan
+                    continue
+            else:
+                gate[G_IN, c] = 0.0
+            if t_s - gate[G_SINCE, c] >= hold_s and ((keep >> c) & 1) == 0:
+                gate[G_READMIT, c] = 1.0
+                gate[G_SINCE, c] = np.nan
+                continue
+        y_sub[c] = v - nu
+        gate[G_DY, c] = nu
+        gate[G_COUNT, c] += 1.0
+        n += 1
+    return n
+
+
+@njit(types.void(_R1, _F1, _I1, _F1), cache=True, _nrt=False)
+def bank_raw_residual(dy: np.ndarray, fmem: np.ndarray, imem: np.ndarray,
+                      out: np.ndarray) -> None:
+    """After :func:`bank_correct` on a gated set: the residuals of the raw measurement.
+
+    ``r_j += W_j dy`` (dy = y - y_sub, :func:`bank_gate`'s ``G_DY`` row), i.e.
+    ``r_j = W_j (y - C xhat_j)`` with xhat_j the estimate corrected with y_sub: the
+    decision sees the outlier, the estimate does not move with it.  rms and peak of
+    ``out`` (bank_correct's layout) are recomputed for the observers that use a gated
+    channel.
+    """
+    n_obs, ny = imem[B_NOBS], imem[B_NY]
+    o_val, o_uses, o_ptr, o_pair = imem[B_CVAL], imem[B_USES], imem[B_PTR], imem[B_PAIR]
+    nz = n_obs * _NS
+    residual = out[nz:nz + n_obs * ny].reshape((n_obs, ny))
+    rms = out[nz + n_obs * ny:nz + n_obs * ny + n_obs]
+    peak = out[nz + n_obs * ny + n_obs:nz + n_obs * ny + 2 * n_obs]
+    for j in range(n_obs):
+        touched = False
+        for t in range(imem[o_ptr + 2 * j + 1], imem[o_ptr + 2 * j + 2]):
+            r, c = imem[o_pair + 2 * t], imem[o_pair + 2 * t + 1]
+            if dy[c] != 0.0:
+                residual[j, r] += fmem[o_val + t] * dy[c]
+                touched = True
+        if not touched:
+            continue
+        p = 0
+        for c in range(ny):
+            if imem[o_uses + j * ny + c] != 0:
+                p += 1
+        _rms_peak(residual, j, p, rms, peak)
 
 
 @njit(_i8(_A1, _F1, _I1), cache=True, _nrt=False)

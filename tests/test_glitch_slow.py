@@ -1,0 +1,218 @@
+"""Issue 14, glitches: the outlier gate before the bank's correction.
+
+* companion.kernels.bank_gate against a dense numpy reference (the prediction
+  ``z_row + T2_row y_held`` of the state a channel measures, the normalised innovation,
+  the substitute), its run rules (exit after ``exit_samples`` back inside half the gate,
+  re-admission after ``hold_s`` unless the unit is isolated, one channel per state);
+* companion.kernels.bank_raw_residual: the residuals of the raw measurement at the
+  estimate corrected with the substitute, against ``W_j (y - C xhat_j)`` in numpy;
+* the calibrated gates (margin x P99.9 of the fault-free innovation, position channels);
+* the glitch scenarios (shared/scenarios/*-glitch-y.toml: y +2 m for 1 s at 25 s) on the
+  in-process engine: isolated as y, tilt below GLITCH_TILT_MAX_DEG, the diagnosis back to
+  nominal within CLEAR_MAX_S of the glitch's end, nothing before it.
+"""
+
+from __future__ import annotations
+
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from companion import kernels as K
+from companion.decision import DecisionConfig, calibrate
+from companion.estimation import ObserverBank
+from design.gains import load, observer_name
+from shared.scenario import load_scenario
+from tools import metrics
+from tools.inprocess import CoreFactory, InProcessLoop
+
+ROOT = Path(__file__).resolve().parents[1]
+SCEN = ROOT / "shared" / "scenarios"
+GLITCH_START_S, GLITCH_END_S = 25.0, 26.0
+GLITCH_TILT_MAX_DEG = 20.0     # issue 14's bound
+CLEAR_MAX_S = 1.0              # issue 14's bound
+
+
+def _bank(gains) -> ObserverBank:
+    bank = ObserverBank(gains, x0=np.zeros(12))
+    rng = np.random.default_rng(3)
+    y0 = rng.normal(0.0, 0.05, bank.n_y)
+    bank.correct(y0)
+    bank.propagate(rng.normal(0.0, 0.1, 4))
+    return bank
+
+
+def _gate_table(gains, limit: float) -> np.ndarray:
+    ny = len(gains.channel_names)
+    g = np.zeros((K.G_ROWS, ny))
+    g[K.G_SINCE] = np.nan
+    sig = np.array([c["noise_std"] for c in gains.channels])
+    g[K.G_INV_SIGMA] = 1.0 / sig
+    pos = [gains.channel_names.index(n) for n in ("x", "y", "z", "z_baro")]
+    g[K.G_LIMIT, pos] = limit
+    return g
+
+
+def _prediction(bank: ObserverBank, row: int) -> np.ndarray:
+    """Dense reference: the state each channel measures, of z_row + T2_row y_held."""
+    n_obs, ny = bank.n_obs, bank.n_y
+    z = bank._fmem[row * 12:(row + 1) * 12]
+    y_held = bank._fmem[n_obs * 12 + 4:n_obs * 12 + 4 + ny]
+    x = z + bank.T2_full[row] @ y_held
+    return bank.C @ x
+
+
+def test_gate_prediction_substitute_and_raw_residual_match_numpy(paper_gains):
+    bank = _bank(paper_gains)
+    row = bank.index(observer_name(None))
+    pred = _prediction(bank, row)
+    ny = bank.n_y
+    iy = paper_gains.channel_names.index("y")
+    y = pred + np.random.default_rng(5).normal(0.0, 0.02, ny)
+    y[iy] += 2.0                              # a 100-sigma glitch on y
+    gate = _gate_table(paper_gains, 10.0)
+    y_sub = np.zeros(ny)
+    valid = np.ones(ny, dtype=bool)
+    n = K.bank_gate(30.0, y, valid, row, True, 2.0, 0.5, 50, 0, gate, bank._fmem, bank._imem,
+                    y_sub)
+    sig = np.array([c["noise_std"] for c in paper_gains.channels])
+    tested = gate[K.G_INV_SIGMA] > 0
+    np.testing.assert_allclose(gate[K.G_NU][tested], (np.abs(y - pred) / sig)[tested],
+                               rtol=1e-12, atol=1e-12)
+    assert n == 1 and gate[K.G_COUNT, iy] == 1 and gate[K.G_SINCE, iy] == 30.0
+    assert y_sub[iy] == pytest.approx(pred[iy], abs=1e-12)
+    others = np.arange(ny) != iy
+    np.testing.assert_array_equal(y_sub[others], y[others])
+    assert gate[K.G_DY, iy] == pytest.approx(y[iy] - pred[iy], abs=1e-12)
+    # correction with the substitute, then the raw residuals
+    out = np.zeros(bank.n_obs * (12 + ny + 2))
+    K.bank_correct(y_sub, valid, bank._fmem, bank._imem, out)
+    K.bank_raw_residual(gate[K.G_DY], bank._fmem, bank._imem, out)
+    nz = bank.n_obs * 12
+    xhat = out[:nz].reshape(bank.n_obs, 12)
+    r = out[nz:nz + bank.n_obs * ny].reshape(bank.n_obs, ny)
+    peak = out[nz + bank.n_obs * ny + bank.n_obs:]
+    for j in range(bank.n_obs):
+        ref = bank.W_full[j] @ (y - bank.C @ xhat[j])
+        np.testing.assert_allclose(r[j], ref, rtol=1e-10, atol=1e-10)
+        assert peak[j] == pytest.approx(np.abs(ref).max(), rel=1e-10, abs=1e-12)
+    # the estimate did not take the glitch: it is the one corrected with y_sub
+    assert abs(xhat[row, 1] - pred[iy]) < 0.5
+
+
+def _step(gate, bank, row, t, y, *, keep=0, hold=2.0, exit_n=3):
+    y_sub = np.zeros(bank.n_y)
+    n = K.bank_gate(t, y, np.ones(bank.n_y, dtype=bool), row, True, hold, 0.5, exit_n, keep,
+                    gate, bank._fmem, bank._imem, y_sub)
+    return n, y_sub
+
+
+def test_gate_run_rules(paper_gains):
+    """Exit after exit_n samples inside half the gate (G_ENDED = the run's length);
+    re-admission after hold_s, not while the unit is isolated (keep)."""
+    bank = _bank(paper_gains)
+    row = bank.index(observer_name(None))
+    pred = _prediction(bank, row)
+    iy = paper_gains.channel_names.index("y")
+    sig_y = paper_gains.channels[iy]["noise_std"]
+    dt = 0.004
+    out_y, in_y, mid_y = pred.copy(), pred.copy(), pred.copy()
+    out_y[iy] += 20.0 * sig_y                 # outside the gate of 10 sigma
+    mid_y[iy] += 7.0 * sig_y                  # inside the gate, outside its half
+    # (the bank is not corrected between the calls: the prediction stays pred)
+    gate = _gate_table(paper_gains, 10.0)
+    assert _step(gate, bank, row, 0.0, out_y)[0] == 1
+    assert _step(gate, bank, row, dt, mid_y)[0] == 1          # still in the run
+    for k in range(2):
+        assert _step(gate, bank, row, (2 + k) * dt, in_y)[0] == 1
+        assert gate[K.G_ENDED, iy] == 0.0
+    assert _step(gate, bank, row, 4 * dt, in_y)[0] == 0       # third sample inside: ended
+    assert gate[K.G_ENDED, iy] == pytest.approx(4 * dt)
+    assert np.isnan(gate[K.G_SINCE, iy]) and gate[K.G_COUNT, iy] == 4
+    # re-admission after hold_s
+    gate = _gate_table(paper_gains, 10.0)
+    t = 0.0
+    while t < 2.0 - 1e-9:
+        assert _step(gate, bank, row, t, out_y)[0] == 1
+        t += dt
+    assert _step(gate, bank, row, t, out_y)[0] == 0 and gate[K.G_READMIT, iy] == 1.0
+    assert _step(gate, bank, row, t + dt, out_y)[0] == 0     # admitted until back inside
+    assert _step(gate, bank, row, t + 2 * dt, in_y)[0] == 0 and gate[K.G_READMIT, iy] == 0.0
+    # ... but not while the unit is isolated
+    gate = _gate_table(paper_gains, 10.0)
+    for k in range(int(3.0 / dt)):
+        assert _step(gate, bank, row, k * dt, out_y, keep=1 << iy)[0] == 1
+
+
+def test_one_channel_per_state_is_gated(paper_gains):
+    """z and z_baro both outside: only the one further outside its gate starts a run."""
+    bank = _bank(paper_gains)
+    row = bank.index(observer_name(None))
+    pred = _prediction(bank, row)
+    names = paper_gains.channel_names
+    iz, ib = names.index("z"), names.index("z_baro")
+    sig = np.array([c["noise_std"] for c in paper_gains.channels])
+    y = pred.copy()
+    y[iz] += 15.0 * sig[iz]
+    y[ib] += 40.0 * sig[ib]
+    gate = _gate_table(paper_gains, 10.0)
+    n, y_sub = _step(gate, bank, row, 0.0, y)
+    assert n == 1 and y_sub[iz] == y[iz] and y_sub[ib] == pytest.approx(pred[ib], abs=1e-12)
+
+
+def test_calibrated_gates(paper_gains):
+    """gate = margin x P99.9 of the fault-free normalised innovation, position channels
+    only (DecisionConfig.gate_states); proportional to the margin."""
+    a = calibrate(paper_gains, seconds=8.0, seed=2)
+    b = calibrate(paper_gains, seconds=8.0, seed=2, config=DecisionConfig(gate_margin=1.5))
+    names = paper_gains.channel_names
+    gated = {names[c] for c, g in enumerate(a.gates) if g > 0}
+    assert gated == {"x", "y", "z", "z_baro"}
+    # a one-step innovation of Gaussian noise: P99.9 at least the noise's own 3.29 sigma
+    assert all(g > 3.0 * 3.29 for g in a.gates if g > 0)
+    np.testing.assert_allclose(np.array(b.gates) * 2.0, a.gates, rtol=1e-12)
+    assert a.gate_noise_std == tuple(float(c["noise_std"]) for c in paper_gains.channels)
+    off = calibrate(paper_gains, seconds=8.0, seed=2, config=DecisionConfig(gate_states=None))
+    assert off.gates is None and off.thresholds == a.thresholds
+    with pytest.raises(ValueError, match="gate_noise_std"):
+        replace(DecisionConfig(), gates=(1.0,))
+
+
+def _glitch_run(gains, scenario: Path, seed: int):
+    fac = CoreFactory(gains)
+    sc = load_scenario(scenario).with_overrides(seed=seed)
+    core = fac(np.asarray(sc.initial_estimate, dtype=float), True)
+    r = InProcessLoop(sc, gains, core).run()
+    return r, metrics.changes_from_samples(r.t_s, r.state, r.sensor)
+
+
+def _check_glitch(r, changes):
+    assert all(c.state == "nominal" for c in changes if 5.0 <= c.t_s < GLITCH_START_S), changes
+    verdicts = {(c.state, c.sensor) for c in changes if c.state != "nominal"}
+    assert verdicts <= {("detected", None), ("isolated", "y")}, changes
+    assert ("isolated", "y") in verdicts, changes
+    cleared = [c for c in changes if c.t_s > GLITCH_START_S and c.state == "nominal"]
+    assert cleared and cleared[0].t_s - GLITCH_END_S <= CLEAR_MAX_S, changes
+    assert all(c.t_s <= cleared[0].t_s for c in changes), changes
+    assert r.max_tilt_deg < GLITCH_TILT_MAX_DEG
+    assert r.loss_of_control_s is None and r.finite
+
+
+@pytest.mark.parametrize("seed", (1, 2))
+def test_paper_glitch_keeps_flying_and_clears(paper_gains_path, seed):
+    r, changes = _glitch_run(load(paper_gains_path), SCEN / "paper-glitch-y.toml", seed)
+    _check_glitch(r, changes)
+
+
+def test_realistic_glitch_keeps_flying_and_clears(tmp_path_factory):
+    """small_quad, GPS-like noise (0.15 m), wind: gains designed for the scenario's sensors
+    as tools.sitl does."""
+    from tools.sitl import ensure_gains
+
+    sc = load_scenario(SCEN / "realistic-glitch-y.toml")
+    d = tmp_path_factory.mktemp("realistic-glitch")
+    g = load(ensure_gains(sc, d / "run", None, cache_dir=ROOT / "runs" / ".gains-cache"))
+    r, changes = _glitch_run(g, SCEN / "realistic-glitch-y.toml", 1)
+    _check_glitch(r, changes)
