@@ -125,8 +125,9 @@ _N_INTS = 54
 # ``CoreMemory.fs`` slots (float64 scalars; NaN stands for None in the time slots).
 (F_T0, F_EPISODE_ONSET, F_ALPHA, F_ALPHA_MEAN, F_T_CONV, F_CLEAR_TIME, F_ANCHOR_GUARD,
  F_WIRE_LO, F_WIRE_HI, F_FMAX, F_LAG_A, F_LAG_AVG, F_LOC_TILT, F_LOC_POS, F_LOC_T,
- F_FALLBACK_T, F_GATE_HOLD, F_GATE_EXIT, F_GATE_MIN) = range(19)
-_N_FS = 19
+ F_FALLBACK_T, F_GATE_HOLD, F_GATE_EXIT, F_GATE_MIN, F_GATE_OVER_T,
+ F_GATE_TAU) = range(21)
+_N_FS = 21
 # Rows of ``CoreMemory.dec_kf`` (per GOS residual, time or NaN = None) and ``dec_ki``.
 _K_RISE, _K_ONSET, _K_BELOW = 0, 1, 2
 _K_FIRED, _K_ABOVE = 0, 1
@@ -386,6 +387,8 @@ def build_memory(gains, x0: np.ndarray | None, ftc: bool, decision, airframe=Non
     # a run ends after one filter time constant back inside (an oscillating fault, whose
     # zero crossings are brief, is one run)
     ints[I_GATE_EXIT_N] = max(int(round(dec.config.tau_s / dt)), 1)
+    fs[F_GATE_OVER_T] = np.nan
+    fs[F_GATE_TAU] = float(dec.config.tau_s)
     # a gated run this long could have fired a residual: its end restarts the decision
     fs[F_GATE_MIN] = dec.config.persistence_samples * dt
     return CoreMemory(
@@ -669,9 +672,12 @@ def _decision_update(t_s: float, mem: CoreMemory) -> None:
         up = _decision_step(mem.gos_r, mem.gos_norm, mem.dec_res, mem.dec_chan, fs[F_ALPHA],
                             fs[F_ALPHA_MEAN], ints[I_WINDOW], ints[I_MEAN_WINDOW], flags)
     if glitch_over:
+        fs[F_GATE_OVER_T] = t_s
+    if t_s - fs[F_GATE_OVER_T] <= fs[F_GATE_TAU]:
         # A gated run ended inside the gate: the outliers never reached the estimates, so
         # the evidence ended with them.  The filters restarted above (from the last median,
-        # the mean from zero); a fired residual now below its lower threshold clears at once.
+        # the mean from zero); a fired residual below its lower threshold within one filter
+        # time constant of that clears at once.
         stats = mem.dec_res[ints[I_STAT_ROW]]
         for k in range(stats.shape[0]):
             if mem.dec_ki[_K_FIRED, k] != 0 and stats[k] <= mem.dec_low[k]:
@@ -709,9 +715,10 @@ def decide(t_s: float, invalid_mask: int, mem: CoreMemory, codes: np.ndarray) ->
                  (onset_k = first set of the rise with s_k > low_k, back-tracked)
         clears after s_k < low_k = clear_ratio T_k for ``clear_time`` s without
                  interruption (never with ``latch``); at once when a gated run of at
-                 least ``persistence`` sets has just ended inside its gate (the outliers
-                 never reached the estimates: both filters restart, as at the end of the
-                 convergence window, and a fired residual then below low_k clears)
+                 least ``persistence`` sets has ended inside its gate (the outliers never
+                 reached the estimates: both filters restart, as at the end of the
+                 convergence window, and a fired residual below low_k within ``tau`` s
+                 of that clears)
 
     The residual state machine (:func:`_evaluate_pattern`) on the pattern P (bit mask of
     the fired residuals) and the verdict table's patterns col_v (``mem.ver_mask``, from
@@ -762,6 +769,20 @@ def decide(t_s: float, invalid_mask: int, mem: CoreMemory, codes: np.ndarray) ->
 
 # =========================================================================== selector
 @_no_refcount
+def _gate_holds(t_s: float, channels: int, mem: CoreMemory) -> bool:
+    """True when one of ``channels`` (bit mask) is in a gated run younger than the gate's
+    hold time (companion.kernels.bank_gate): the outliers are kept out of every observer
+    already, and the nominal one (which still fuses every other channel) flies through
+    a glitch better than the observer built without the unit."""
+    since = mem.gate[G_SINCE]
+    for c in range(since.shape[0]):
+        if (channels >> c) & 1 and not math.isnan(since[c]) \
+                and t_s - since[c] < mem.fs[F_GATE_HOLD]:
+            return True
+    return False
+
+
+@_no_refcount
 def _reanchor(j: int, t_anchor: float, mem: CoreMemory) -> None:
     """Shift observer j's dead-reckoned states to the nominal estimate at ``t_anchor`` (s):
     the history row latest at or before it (the oldest kept if none)."""
@@ -803,7 +824,9 @@ def _reanchor(j: int, t_anchor: float, mem: CoreMemory) -> None:
 def select(t_s: float, state: int, sensor: int, mem: CoreMemory) -> None:
     """The FTC selector: the estimate fed to the tracker, into ``mem.sel_x[_X_FEED]`` (12,).
 
-    Target observer (``ints[I_SOURCE]`` becomes it): FTC off -> nominal; ``isolated`` or
+    Target observer (``ints[I_SOURCE]`` becomes it): FTC off -> nominal; ``isolated`` on a
+    unit one of whose channels is in a gated run younger than the gate's hold time
+    (:func:`_gate_holds`: a glitch, kept out of every observer) -> nominal; ``isolated`` or
     ``sensor-invalid`` on a monitored sensor s with an observer ``no_<s>`` -> that observer,
     but only once that observer's own GOS residual is quiet (not fired, statistic not
     above its threshold); ``isolated`` on a group g with a safe observer ``no_<g>`` (every
@@ -834,6 +857,9 @@ def select(t_s: float, state: int, sensor: int, mem: CoreMemory) -> None:
         new = nominal
     elif ints[I_FALLBACK] != 0:
         new = nominal                         # fell back in this episode: stay there
+    elif state == _ISOLATED and sensor >= 0 and sensor < ints[I_N_SENSORS] \
+            and _gate_holds(t_s, mem.gate_units[sensor], mem):
+        new = nominal                         # the gate keeps the unit out of the nominal
     elif (state == _ISOLATED or state == _SENSOR_INVALID) and sensor >= 0 \
             and mem.sens_target[sensor] >= 0:
         new = mem.sens_target[sensor]
@@ -949,10 +975,14 @@ def core_step(t_s: float, y: np.ndarray, valid: np.ndarray, reference: np.ndarra
     if ints[I_BANK_INIT] == 0:
         _bank_initialise(y, valid, mem)
     t0 = fs[F_T0]
-    active = ints[I_LOC] == 0 and not math.isnan(t0) and t_s - t0 >= fs[F_T_CONV]
+    # the gate is part of FTC: with FTC off nothing could take over from a channel held out
+    # (a long fault would leave the nominal open-loop on it, then re-admit it with a jump)
+    active = ints[I_FTC] != 0 and ints[I_LOC] == 0 and not math.isnan(t0) \
+        and t_s - t0 >= fs[F_T_CONV]
     keep = 0                                  # the isolated unit's channels stay out
     if ints[I_FDI_STATE] == _ISOLATED and ints[I_FDI_SENSOR] >= 0:
         keep = mem.gate_units[mem.ver_code[ints[I_FDI_SENSOR]]]
+    # (FTC takes over after the hold time)
     # the prediction of the observer feeding the tracker: after an isolation the nominal
     # one has absorbed part of the fault (a drifting baro pulls its z away from GNSS z)
     n_gated = bank_gate(t_s, y, valid, ints[I_SOURCE], active, fs[F_GATE_HOLD],

@@ -178,7 +178,7 @@ class DecisionConfig:
     rms_states: tuple[str, ...] | None = ("x", "y", "z", "psi")
     rms_channels: tuple[tuple[float, ...], ...] | None = None
     gate_states: tuple[str, ...] | None = ("x", "y", "z")
-    gate_margin: float = 3.0
+    gate_margin: float = 2.0
     gate_hold_s: float = 2.0
     gates: tuple[float, ...] | None = None
     gate_noise_std: tuple[float, ...] | None = None

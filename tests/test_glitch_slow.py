@@ -166,13 +166,14 @@ def test_calibrated_gates(paper_gains):
     """gate = margin x P99.9 of the fault-free normalised innovation, position channels
     only (DecisionConfig.gate_states); proportional to the margin."""
     a = calibrate(paper_gains, seconds=8.0, seed=2)
-    b = calibrate(paper_gains, seconds=8.0, seed=2, config=DecisionConfig(gate_margin=1.5))
+    b = calibrate(paper_gains, seconds=8.0, seed=2, config=DecisionConfig(gate_margin=1.0))
     names = paper_gains.channel_names
     gated = {names[c] for c, g in enumerate(a.gates) if g > 0}
     assert gated == {"x", "y", "z", "z_baro"}
     # a one-step innovation of Gaussian noise: P99.9 at least the noise's own 3.29 sigma
-    assert all(g > 3.0 * 3.29 for g in a.gates if g > 0)
-    np.testing.assert_allclose(np.array(b.gates) * 2.0, a.gates, rtol=1e-12)
+    assert all(g > DecisionConfig().gate_margin * 3.29 for g in a.gates if g > 0)
+    np.testing.assert_allclose(np.array(b.gates) * DecisionConfig().gate_margin, a.gates,
+                               rtol=1e-12)
     assert a.gate_noise_std == tuple(float(c["noise_std"]) for c in paper_gains.channels)
     off = calibrate(paper_gains, seconds=8.0, seed=2, config=DecisionConfig(gate_states=None))
     assert off.gates is None and off.thresholds == a.thresholds
