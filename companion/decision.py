@@ -148,7 +148,8 @@ class DecisionConfig:
         (set with the mean part by :func:`decision_from_gains`); None: every channel.
     gate_states : states whose channels are gated against outliers (glitches) before the
         bank's correction (companion.kernels.bank_gate); None: no gate.  The kinematic
-        channels are left out for the reason the statistics leave them out.
+        channels are left out for the reason the statistics leave them out, the states with
+        a redundant source (z, psi) because the gate would keep out the good source.
     gate_margin : gate = margin x P99.9 of the channel's normalised one-step innovation
         ``|y_c - yhat_c| / sigma_c`` of the nominal observer in the calibration run.
     gate_hold_s : a channel gated this long without a break is re-admitted (s).
@@ -177,7 +178,12 @@ class DecisionConfig:
     mean_thresholds: tuple[float, ...] | None = None
     rms_states: tuple[str, ...] | None = ("x", "y", "z", "psi")
     rms_channels: tuple[tuple[float, ...], ...] | None = None
-    gate_states: tuple[str, ...] | None = ("x", "y", "z")
+    # x and y only: a state with two sources (z: GNSS z and baro; psi: ATTITUDE yaw and the
+    # magnetometer) is not gated, because a fault on one source pulls the nominal prediction
+    # toward it and the gate then holds out the *good* source (measured: a 5 m baro bias
+    # gated GNSS z, the nominal followed the baro and every residual fired, isolated as
+    # attitude|velocity, where without the gate it is `baro` in 0.05 s).
+    gate_states: tuple[str, ...] | None = ("x", "y")
     gate_margin: float = 2.0
     gate_hold_s: float = 2.0
     gates: tuple[float, ...] | None = None

@@ -2,8 +2,8 @@
 
 * the paper scenario: the y sinusoid detected at 20.092 s and isolated as y, cleared at
   about 25.16 s (27.58 s before the outlier gate: a gated run that ends restarts the
-  decision, companion.kernels.bank_gate); the z bias detected at 45.044 s (45.056 s before:
-  the gated step is not absorbed by the estimates) and isolated as z; no alarm before the
+  decision, companion.kernels.bank_gate); the z bias detected at 45.048 s (z has two
+  sources and is not gated) and isolated as z; no alarm before the
   first onset (the behaviour the paper run is known for, within ``DETECT_TOL_S``);
 * a fault of each monitored sensor is isolated as that sensor after its onset, and never
   alarmed before it; a fault-free run raises no alarm, rejects nothing, clamps nothing;
@@ -73,7 +73,7 @@ def test_paper_scenario_known_detections(factory: tuple) -> None:
     cleared = next(c for c in ch if c.state == "nominal" and c.t_s > first_y.t_s)
     assert cleared.t_s == pytest.approx(25.16, abs=CLEAR_TOL_S), ch
     first_z = next(c for c in alarms if c.t_s > 30.0)
-    assert first_z.t_s == pytest.approx(45.044, abs=DETECT_TOL_S), ch
+    assert first_z.t_s == pytest.approx(45.048, abs=DETECT_TOL_S), ch
     iso_z = [c for c in alarms if c.state == "isolated" and c.t_s > 30.0]
     assert iso_z and {c.sensor for c in iso_z} == {"z"}, ch
     assert all(c.t_s >= 20.0 for c in alarms), "an alarm before the first onset"

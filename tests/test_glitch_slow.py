@@ -169,7 +169,7 @@ def test_calibrated_gates(paper_gains):
     b = calibrate(paper_gains, seconds=8.0, seed=2, config=DecisionConfig(gate_margin=1.0))
     names = paper_gains.channel_names
     gated = {names[c] for c, g in enumerate(a.gates) if g > 0}
-    assert gated == {"x", "y", "z", "z_baro"}
+    assert gated == {"x", "y"}          # z and psi have two sources: not gated
     # a one-step innovation of Gaussian noise: P99.9 at least the noise's own 3.29 sigma
     assert all(g > DecisionConfig().gate_margin * 3.29 for g in a.gates if g > 0)
     np.testing.assert_allclose(np.array(b.gates) * DecisionConfig().gate_margin, a.gates,
