@@ -769,20 +769,6 @@ def decide(t_s: float, invalid_mask: int, mem: CoreMemory, codes: np.ndarray) ->
 
 # =========================================================================== selector
 @_no_refcount
-def _gate_holds(t_s: float, channels: int, mem: CoreMemory) -> bool:
-    """True when one of ``channels`` (bit mask) is in a gated run younger than the gate's
-    hold time (companion.kernels.bank_gate): the outliers are kept out of every observer
-    already, and the nominal one (which still fuses every other channel) flies through
-    a glitch better than the observer built without the unit."""
-    since = mem.gate[G_SINCE]
-    for c in range(since.shape[0]):
-        if (channels >> c) & 1 and not math.isnan(since[c]) \
-                and t_s - since[c] < mem.fs[F_GATE_HOLD]:
-            return True
-    return False
-
-
-@_no_refcount
 def _reanchor(j: int, t_anchor: float, mem: CoreMemory) -> None:
     """Shift observer j's dead-reckoned states to the nominal estimate at ``t_anchor`` (s):
     the history row latest at or before it (the oldest kept if none)."""
@@ -824,9 +810,7 @@ def _reanchor(j: int, t_anchor: float, mem: CoreMemory) -> None:
 def select(t_s: float, state: int, sensor: int, mem: CoreMemory) -> None:
     """The FTC selector: the estimate fed to the tracker, into ``mem.sel_x[_X_FEED]`` (12,).
 
-    Target observer (``ints[I_SOURCE]`` becomes it): FTC off -> nominal; ``isolated`` on a
-    unit one of whose channels is in a gated run younger than the gate's hold time
-    (:func:`_gate_holds`: a glitch, kept out of every observer) -> nominal; ``isolated`` or
+    Target observer (``ints[I_SOURCE]`` becomes it): FTC off -> nominal; ``isolated`` or
     ``sensor-invalid`` on a monitored sensor s with an observer ``no_<s>`` -> that observer,
     but only once that observer's own GOS residual is quiet (not fired, statistic not
     above its threshold); ``isolated`` on a group g with a safe observer ``no_<g>`` (every
@@ -857,9 +841,6 @@ def select(t_s: float, state: int, sensor: int, mem: CoreMemory) -> None:
         new = nominal
     elif ints[I_FALLBACK] != 0:
         new = nominal                         # fell back in this episode: stay there
-    elif state == _ISOLATED and sensor >= 0 and sensor < ints[I_N_SENSORS] \
-            and _gate_holds(t_s, mem.gate_units[sensor], mem):
-        new = nominal                         # the gate keeps the unit out of the nominal
     elif (state == _ISOLATED or state == _SENSOR_INVALID) and sensor >= 0 \
             and mem.sens_target[sensor] >= 0:
         new = mem.sens_target[sensor]
