@@ -438,6 +438,21 @@ def plot(summary: dict[str, Any], rows: Sequence[dict[str, Any]], path: Path) ->
 
 
 # =========================================================================== CLI
+def comma_list(text: str) -> tuple[str, ...]:
+    """``"a, b,,c"`` -> ``("a", "b", "c")`` (a command-line list)."""
+    return tuple(v.strip() for v in text.split(",") if v.strip())
+
+
+def add_execution_arguments(ap: argparse.ArgumentParser) -> None:
+    """``--workers N`` | ``--scheduler ADDRESS``: where the runs of a grid command go
+    (:class:`Runner`), for the campaign and ``tools.compare`` alike."""
+    ex = ap.add_mutually_exclusive_group()
+    ex.add_argument("--workers", type=int, default=os.cpu_count() or 1,
+                    help="local worker processes (1: in this process)")
+    ex.add_argument("--scheduler", default=None, metavar="ADDRESS",
+                    help="Dask distributed scheduler, e.g. tcp://127.0.0.1:8786")
+
+
 def _floats(text: str) -> tuple[float, ...]:
     return tuple(float(v) for v in text.split(",") if v.strip())
 
@@ -467,11 +482,7 @@ def build_parser() -> argparse.ArgumentParser:
                     help="detection rate defining the smallest detectable magnitude")
     ap.add_argument("--quick", action="store_true",
                     help="tiny grid (1 seed, bias+sinusoid, y+z, 2 magnitudes, 1 fault-free)")
-    ex = ap.add_mutually_exclusive_group()
-    ex.add_argument("--workers", type=int, default=os.cpu_count() or 1,
-                    help="local worker processes (1: in this process)")
-    ex.add_argument("--scheduler", default=None, metavar="ADDRESS",
-                    help="Dask distributed scheduler, e.g. tcp://127.0.0.1:8786")
+    add_execution_arguments(ap)
     ap.add_argument("--out", type=Path, default=None,
                     help="write campaign.json, campaign.txt, campaign.png here")
     ap.add_argument("--json", action="store_true", help="print the summary as one JSON object")
@@ -485,8 +496,8 @@ def tasks_from_args(a: argparse.Namespace) -> list[RunTask]:
         return build_grid(list(range(1, QUICK["seeds"] + 1)), QUICK["kinds"], QUICK["sensors"],
                           QUICK["magnitudes"], QUICK["fault_free_runs"], a.duration_s,
                           a.fault_start_s, a.fault_end_s, a.sine_hz)
-    sensors = tuple(s.strip() for s in a.sensors.split(",") if s.strip())
-    kinds = tuple(k.strip() for k in a.kinds.split(",") if k.strip())
+    sensors = comma_list(a.sensors)
+    kinds = comma_list(a.kinds)
     bad = [k for k in kinds if k not in MAGNITUDE_KINDS + FIXED_KINDS]
     if bad:
         raise ValueError(f"unknown kinds {bad}")

@@ -55,7 +55,6 @@ import argparse
 import json
 import logging
 import math
-import os
 import sys
 import time
 from dataclasses import asdict, dataclass, field, replace
@@ -543,10 +542,6 @@ def resolve_gains(scenarios: Sequence[str], given: Mapping[str, str], out: Path)
 
 
 # =========================================================================== CLI
-def _list(text: str) -> tuple[str, ...]:
-    return tuple(v.strip() for v in text.split(",") if v.strip())
-
-
 def build_parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(
         prog="python -m tools.compare",
@@ -581,11 +576,7 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--quick", action="store_true",
                     help="tiny grid: units y,z; bias, drift; 2 and 20 sigma; a 1 m z step; "
                          "1 seed; 0.05 h fault-free; bisection to a factor 2")
-    ex = ap.add_mutually_exclusive_group()
-    ex.add_argument("--workers", type=int, default=None,
-                    help="local worker processes (default: the CPU count; 1: in this process)")
-    ex.add_argument("--scheduler", default=None, metavar="ADDRESS",
-                    help="Dask distributed scheduler, e.g. tcp://127.0.0.1:8786")
+    campaign.add_execution_arguments(ap)
     ap.add_argument("--out", type=Path, default=None,
                     help="run folder (default runs/compare-<UTC stamp>)")
     ap.add_argument("--from", dest="from_dir", type=Path, default=None, metavar="DIR",
@@ -631,9 +622,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     if a.from_dir is not None:
         return _recompute(a)
     known = detector_names()
-    detectors = _list(a.detectors) if a.detectors else known
-    scenarios = _list(a.scenarios)
-    kinds = QUICK["kinds"] if a.quick else _list(a.kinds)
+    detectors = campaign.comma_list(a.detectors) if a.detectors else known
+    scenarios = campaign.comma_list(a.scenarios)
+    kinds = QUICK["kinds"] if a.quick else campaign.comma_list(a.kinds)
     try:
         bad = ([d for d in detectors if d not in known] + [s for s in scenarios
                if s not in SCENARIOS] + [k for k in kinds if k not in KINDS])
@@ -645,7 +636,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         if a.fault_free_hours <= 0 or a.target_per_hour <= 0:
             raise ValueError("--fault-free-hours and --target-per-hour must be positive")
         given = dict(g.split("=", 1) for g in a.gains)
-        sigmas = QUICK["sigmas"] if a.quick else tuple(float(s) for s in _list(a.sigmas))
+        sigmas = QUICK["sigmas"] if a.quick else tuple(float(s) for s in campaign.comma_list(a.sigmas))
         hours = QUICK["fault_free_hours"] if a.quick else a.fault_free_hours
         rel_tol = QUICK["rel_tol"] if a.quick else a.rel_tol
         seeds = list(range(1, (QUICK["seeds"] if a.quick else a.seeds) + 1))
@@ -665,7 +656,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     from design.gains import load as load_gains
 
     monitored = {sc: grid_units(load_gains(gains[sc]).monitored_sensors) for sc in scenarios}
-    units = {sc: (QUICK["units"] if a.quick else _list(a.units) if a.units else monitored[sc])
+    units = {sc: (QUICK["units"] if a.quick else campaign.comma_list(a.units) if a.units else monitored[sc])
              for sc in scenarios}
     for sc in scenarios:
         missing = [u for u in units[sc] if u not in monitored[sc]]
@@ -674,15 +665,14 @@ def main(argv: Sequence[str] | None = None) -> int:
                       ", ".join(monitored[sc]))
             return 2
     sigma_of = {sc: unit_sigmas(SCENARIOS[sc], units[sc]) for sc in scenarios}
-    workers = a.workers if a.workers is not None else (os.cpu_count() or 1)
-    if a.scheduler is None and workers > 1:
+    if a.scheduler is None and a.workers > 1:
         from tools.compile import compile_all
 
         for sc in scenarios:   # compile (or load) once here, not in every worker at once
             compile_all(gains[sc])
     rows = _Log(out / "rows.jsonl")
     tunings: dict[str, Any] = {}
-    with campaign.Runner(gains[scenarios[0]], workers, a.scheduler) as runner:
+    with campaign.Runner(gains[scenarios[0]], a.workers, a.scheduler) as runner:
         for sc in scenarios:
             for det in detectors:
                 t = tune(runner, rows, sc, SCENARIOS[sc], gains[sc], det, hours,
