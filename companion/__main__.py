@@ -122,8 +122,12 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--reinit-gap-s", type=float, default=0.5,
                    help="sensor-time gap across a link loss that re-initialises the bank")
     t.add_argument("--exit-after-silence-s", type=float, default=None,
-                   help="exit when no measurement set arrived for this long (wall s; "
-                        "counted from start until the first set)")
+                   help="exit when no measurement set arrived for this long after the "
+                        "last one (wall s; never before the first set: see "
+                        "--first-set-timeout-s)")
+    t.add_argument("--first-set-timeout-s", type=float, default=None,
+                   help="exit when no measurement set arrived this long after start (wall "
+                        "s; default: wait for the plant until --max-duration-s)")
     t.add_argument("--max-duration-s", type=float, default=None,
                    help="exit after this much wall time")
     b = p.add_argument_group("barometer")
@@ -165,6 +169,7 @@ def config_from_args(a: argparse.Namespace):
         ftc=a.ftc == "on", log_dir=a.log_dir, signing_key_file=a.signing_key,
         lockstep=a.lockstep, max_duration_s=a.max_duration_s,
         exit_after_silence_s=a.exit_after_silence_s,
+        first_set_timeout_s=a.first_set_timeout_s,
         setpoint=parse_setpoint_arg(a.setpoint) if a.setpoint else None,
         link_timeout_s=link_timeout_s, reinit_gap_s=a.reinit_gap_s,
         sensor_timeout_s=a.sensor_timeout_s, residual_rate_hz=a.residual_rate_hz,

@@ -73,6 +73,9 @@ class AppConfig:
     lockstep: bool = True
     max_duration_s: float | None = None        # wall clock
     exit_after_silence_s: float | None = None  # wall clock, no accepted set for this long
+    #                                            (counted from the last set: never before
+    #                                            the first, whose wait is the next bound)
+    first_set_timeout_s: float | None = None   # wall clock from start, no first set: exit
     setpoint: tuple[float, float, float, float] | None = None  # x_m, y_m, z_m, psi_rad
     link_timeout_s: float = 0.5                # wall clock -> link-lost
     reinit_gap_s: float = 0.5                  # sensor time gap that re-initialises the bank
@@ -756,9 +759,17 @@ class CompanionApp:
                 log.warning("rejected input: %d new in the last 5 s (%s)",
                             total - self._rejects_logged, self.counters.as_dict())
                 self._rejects_logged = total
-        silence_ref = self._last_set_wall if self._last_set_wall is not None else self._t_start
-        if (self.cfg.exit_after_silence_s is not None
-                and now - silence_ref > self.cfg.exit_after_silence_s):
+        # Silence is counted from the last set only: before the first one the plant may
+        # still be starting (a slower import than ours, a first compile), and a companion
+        # that gave up on it after a couple of seconds would leave the plant waiting for
+        # a peer that has gone.  The wait for the first set has its own bound.
+        if self._last_set_wall is None:
+            if (self.cfg.first_set_timeout_s is not None
+                    and now - self._t_start > self.cfg.first_set_timeout_s):
+                self.stop_reason = (f"no measurement set within {self.cfg.first_set_timeout_s}"
+                                    f" s of start")
+        elif (self.cfg.exit_after_silence_s is not None
+                and now - self._last_set_wall > self.cfg.exit_after_silence_s):
             self.stop_reason = f"no measurement set for {self.cfg.exit_after_silence_s} s"
         if self.cfg.max_duration_s is not None and now - self._t_start > self.cfg.max_duration_s:
             self.stop_reason = f"max duration {self.cfg.max_duration_s} s reached"

@@ -27,7 +27,13 @@ landed; the next valid command ends it and is applied as it comes.
 Signing (optional): the key file holds 32 raw bytes, or 64 hex digits, or a passphrase
 (text, stripped) hashed with SHA-256 -- the same derivation as MAVProxy's
 ``signing setup <passphrase>``.  With a key, outgoing packets are signed and unsigned or
-wrongly signed incoming packets are rejected and counted.
+wrongly signed incoming packets are rejected and counted.  A lockstep set is resent as the
+same bytes, so the sets are signed on a signing stream of their own (link id
+:data:`SET_LINK_ID`) and everything else (the 1 Hz HEARTBEAT while a set waits, STATUSTEXT)
+on :data:`SIDE_LINK_ID`: a receiver keeps one replay window per (link id, system,
+component), and a fresher side packet on the sets' stream would make every later copy of
+the waiting set a replay (a peer that first heard the plant's HEARTBEAT could then never
+answer set 0).
 """
 
 from __future__ import annotations
@@ -106,6 +112,9 @@ RCVBUF_BYTES = _wire.RCVBUF_BYTES
 #: Lockstep: a set not answered within this (wall s) is sent again, the same bytes (a lost
 #: set or a lost command then costs this, not the run).
 RESEND_S = 0.1
+#: MAVLink 2 signing link ids (module docstring): the sets' stream, and the rest's.
+SET_LINK_ID = 0
+SIDE_LINK_ID = 1
 #: A paired peer silent (no valid command) for this long (wall s) loses the pairing: the
 #: next peer that answers a set pairs (a restarted companion has a new address).
 PEER_RELEASE_S = 1.0
@@ -348,9 +357,11 @@ class MavlinkLink:
     def _stamp(self, t_us: int) -> int:
         return t_us if self.sim_stamps else int(time.time() * 1e6)
 
-    def _pack(self, msg: Any, t_us: int) -> bytes | None:
-        """Pack (and sign) one message with the next sequence number; log it in the tlog."""
+    def _pack(self, msg: Any, t_us: int, link_id: int = SIDE_LINK_ID) -> bytes | None:
+        """Pack (and sign, on signing stream ``link_id``) one message with the next sequence
+        number; log it in the tlog."""
         mav = self.mav
+        mav.signing.link_id = link_id
         try:
             buf = msg.pack(mav)
         except (OverflowError, ValueError, TypeError, struct.error) as exc:
@@ -493,7 +504,8 @@ class MavlinkLink:
         msgs = encode_set(self.mav, sset)
         if heartbeat_state is not None:
             msgs.insert(0, self.heartbeat_msg(heartbeat_state))
-        return self._flush([self._pack(m, sset.t_us) for m in msgs], msgs, to_gcs)
+        return self._flush([self._pack(m, sset.t_us, SET_LINK_ID) for m in msgs], msgs,
+                           to_gcs)
 
     # ------------------------------------------------------------------ receiving
     def poll(self, timeout_s: float) -> list[Any]:

@@ -439,17 +439,21 @@ def test_cli_help_and_usage_errors(tmp_path):
     assert r.returncode == 2 and "4 comma-separated" in r.stderr
 
 
-def test_cli_exits_after_silence_and_on_sigterm_with_a_summary(tmp_path):
+def test_cli_exits_without_a_plant_and_on_sigterm_with_a_summary(tmp_path):
     gains = fixture_gains_file(tmp_path)
     port = free_udp_port()
     r = run_cli("--gains", str(gains), "--no-zenoh", "--mavlink", f"udpout:127.0.0.1:{port}",
-                "--exit-after-silence-s", "0.5", "--log-dir", str(tmp_path / "a"), "--log-json")
+                "--first-set-timeout-s", "0.5", "--log-dir", str(tmp_path / "a"), "--log-json")
     assert r.returncode == 0, r.stderr
     s = json.loads((tmp_path / "a" / "companion_summary.json").read_text())
-    assert s["stop_reason"].startswith("no measurement set for 0.5 s")
+    assert s["stop_reason"].startswith("no measurement set within 0.5 s of start")
     assert all(json.loads(line)["level"] for line in r.stderr.splitlines() if line.strip())
+    # --exit-after-silence-s counts from the last set only: with no plant yet, a companion
+    # told to leave after 0.2 s of silence is still waiting 1 s later (a plant that starts
+    # slower than the companion must still find its peer), and stops on SIGTERM.
     p = subprocess.Popen([sys.executable, "-m", "companion", "--gains", str(gains),
                           "--no-zenoh", "--mavlink", f"udpout:127.0.0.1:{port}",
+                          "--exit-after-silence-s", "0.2",
                           "--log-dir", str(tmp_path / "b")], cwd=ROOT,
                          stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:
@@ -458,7 +462,8 @@ def test_cli_exits_after_silence_and_on_sigterm_with_a_summary(tmp_path):
             if (tmp_path / "b" / "companion.csv").exists():
                 break
             time.sleep(0.1)
-        time.sleep(0.3)
+        time.sleep(1.0)
+        assert p.poll() is None, p.communicate(timeout=10)[1][-2000:]
         p.send_signal(signal.SIGTERM)
         _, err = p.communicate(timeout=10)
     finally:

@@ -234,3 +234,63 @@ def test_help_runs() -> None:
         out = subprocess.run([sys.executable, "-m", mod, "--help"], capture_output=True,
                              text=True, cwd=REPO_ROOT, env=env, timeout=60, check=False)
         assert out.returncode == 0 and "usage" in out.stdout
+
+
+def test_signed_set_resent_after_a_side_heartbeat_is_not_a_replay(tmp_path: Path) -> None:
+    """A peer whose first packet from the plant is the 1 Hz HEARTBEAT sent while set 0 waits
+    (it registered between two resends) can still answer set 0.
+
+    The set is resent as the same signed bytes; were it signed on the HEARTBEAT's signing
+    stream, that fresher HEARTBEAT would make every later copy a replay for the peer's
+    window (MAVLink 2 keeps one per link id, system, component), and the plant would wait
+    for an answer that cannot come.  The peer here checks signatures as the companion does
+    (:func:`shared.mavlink_signing.configure_signing`) and reads nothing of the plant's but
+    lone HEARTBEAT datagrams until one has come.
+    """
+    import socket
+
+    from shared.mavlink_signing import configure_signing, write_signing_key
+
+    key_file = tmp_path / "key"
+    key = write_signing_key(key_file)
+    proc, port, logs = _plant(tmp_path, "--signing-key", str(key_file), "--peer-timeout-s",
+                              "20", duration=0.2)
+    mav = mavlink2.MAVLink(None, srcSystem=1, srcComponent=191)
+    configure_signing(mav, key)
+    mav.robust_parsing = True            # a rejected packet is dropped, as the companion does
+    sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    sock.settimeout(0.05)
+    plant = ("127.0.0.1", port)
+    heard_side_heartbeat = False
+    answered = skipped = 0
+    deadline = time.monotonic() + 60
+    next_hb = 0.0
+    try:
+        while proc.poll() is None and time.monotonic() < deadline:
+            if time.monotonic() >= next_hb:
+                sock.sendto(mav.heartbeat_encode(18, 8, 0, 0, 4).pack(mav), plant)
+                next_hb = time.monotonic() + 0.2
+            try:
+                data = sock.recv(65535)
+            except socket.timeout:
+                continue
+            lone_heartbeat = (data[0] == 0xFD and data[7:10] == b"\x00\x00\x00"
+                              and len(data) == 12 + data[1] + 13)
+            if not heard_side_heartbeat and not lone_heartbeat:
+                skipped += 1
+                continue
+            for m in mav.parse_buffer(data) or []:
+                if m.get_type() == "HEARTBEAT" and lone_heartbeat:
+                    heard_side_heartbeat = True
+                elif m.get_type() == "SYSTEM_TIME":
+                    t_us = m.time_boot_ms * 1000
+                    sock.sendto(mav.hil_actuator_controls_encode(
+                        t_us, HOVER + [0.0] * 12, 0, 1).pack(mav), plant)
+                    answered += 1
+    finally:
+        sock.close()
+    code, err = _finish(proc)
+    assert heard_side_heartbeat and skipped > 0      # set-0 copies came before it, unread
+    assert code == 0 and answered == 50, err
+    st = json.loads((logs / "link_stats.json").read_text())
+    assert st["rx_commands_ok"] == 50 and st["tx_resent_sets"] > 0, st

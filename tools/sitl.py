@@ -413,6 +413,7 @@ class SitlRun:
                 *[a for ep in (self.capture.listen if self.capture else [])
                   for a in ("--zenoh-connect", ep)],
                 "--exit-after-silence-s", str(COMPANION_SILENCE_S),
+                "--first-set-timeout-s", str(COMPANION_SILENCE_S),
                 "--log-dir", str(self.run_dir.resolve())]
         if self.cfg.zenoh_config:
             argv += ["--zenoh-config", str(Path(self.cfg.zenoh_config).resolve())]
