@@ -195,18 +195,34 @@ def _drop_late_references(text: str, duration_s: float) -> str:
     return "".join(keep)
 
 
+#: Wall seconds without input before the real-time failsafe / link-lost alarm of
+#: :func:`start_realtime_pair` (why not the 0.5 s defaults: there).
+REALTIME_STALL_S = 2.0
+
+
 def start_realtime_pair(procs: list, scn: Path, plant_port: int, companion_port: int,
                         gains: Path, tmp_path: Path) -> tuple[Any, Any]:
     """Start plant (``plant_port``) and companion (to ``companion_port``, e.g. a proxy) in
-    real time, each in its own process group appended to ``procs``; logs in ``tmp_path``."""
+    real time, each in its own process group appended to ``procs``; logs in ``tmp_path``.
+
+    The plant's command-loss failsafe and the companion's link-lost alarm wait
+    :data:`REALTIME_STALL_S` instead of their 0.5 s defaults: these tests are about what
+    lost, late or mangled datagrams do (0.5 s of input lost by chance, 125 datagrams in a
+    row at 10 % loss, does not happen), and with the defaults a host that deschedules one
+    process for half a second (a loaded 2-core CI runner) would fail them.  The failsafe
+    and the link-lost alarm themselves are tested with short timeouts elsewhere.
+    """
     from tools.bench import companion_command, plant_command, start_group
 
+    stall = str(REALTIME_STALL_S)
     plant = start_group(plant_command(str(scn), plant_port, "--realtime", "--log-dir",
                                       str(tmp_path / "plant"), "--peer-timeout-s", "60",
+                                      "--command-loss-timeout-s", stall,
                                       "--log-level", "WARNING"), tmp_path / "plant.log")
     procs.append(plant)
     comp = start_group(companion_command(gains, str(scn), companion_port, "--realtime",
                                          "--no-zenoh", "--log-dir", str(tmp_path / "comp"),
+                                         "--link-timeout-s", stall,
                                          "--max-duration-s", "120", "--log-level", "warning"),
                        tmp_path / "comp.log")
     procs.append(comp)
