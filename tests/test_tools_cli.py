@@ -14,7 +14,7 @@ from tools import listen, sitl
 ROOT = Path(__file__).resolve().parents[1]
 
 
-@pytest.mark.parametrize("mod", ["tools.sitl", "tools.plot", "tools.listen"])
+@pytest.mark.parametrize("mod", ["tools.sitl", "tools.plot", "tools.listen", "tools.ftc_seeds"])
 def test_help(mod):
     r = subprocess.run([sys.executable, "-m", mod, "--help"], cwd=ROOT, capture_output=True,
                        text=True, timeout=60)
