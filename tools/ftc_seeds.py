@@ -11,7 +11,8 @@ unit has no such window and is counted apart.
 
 Why many seeds: the per-seed figure moves by a factor of two between seeds (disturbance and
 noise), and a small change elsewhere reshuffles it, so a mean over six seeds cannot tell a
-10 % regression from noise (its standard error is about 8 %); over 100 seeds it is about 3 %.
+10 % regression from noise (its standard error is about 10 %: paper y, per-seed standard
+deviation 0.007 m on a 0.029 m mean); over 100 seeds it is about 2.5 %.
 
 Example::
 
