@@ -392,6 +392,22 @@ G_ENDED = 8       # length (s) of a gated run that ended inside the gate in this
 G_ROWS = 9
 
 
+@njit(cache=True, _nrt=False)
+def _gate_dominated(c: int, g: float, lim: float, gate: np.ndarray, imem: np.ndarray,
+                    o_state: int, ny: int) -> bool:
+    """True if another gated channel of channel c's state (``imem[o_state + c]``) is
+    further outside its gate (``g2 / lim2 > g / lim``).  Of the channels of one state only
+    the one furthest out may start a run: the prediction follows a faulty redundant source
+    (a stuck magnetometer while the heading turns), which pushes the healthy channel out
+    too."""
+    s = imem[o_state + c]
+    for c2 in range(ny):
+        if c2 != c and imem[o_state + c2] == s and gate[G_LIMIT, c2] > 0.0 \
+                and gate[G_NU, c2] * lim > g * gate[G_LIMIT, c2]:
+            return True
+    return False
+
+
 @njit(_i8(_f8, _A1, _AB1, _i8, _b1, _f8, _f8, _i8, _i8, _F2, _F1, _I1, _F1), cache=True,
       _nrt=False)
 def bank_gate(t_s: float, y: np.ndarray, valid: np.ndarray, row: int, active: bool,
@@ -448,15 +464,6 @@ def bank_gate(t_s: float, y: np.ndarray, valid: np.ndarray, row: int, active: bo
         v = y[c]
         if not (math.isfinite(v) and valid[c]) or gate[G_INV_SIGMA, c] <= 0.0 or lim <= 0.0:
             continue
-        # Of the channels of one state only the one furthest outside its gate may start a
-        # run: the prediction follows a faulty redundant source (a stuck magnetometer
-        # while the heading turns), which pushes the healthy channel out too.
-        s = imem[o_state + c]
-        dominated = False
-        for c2 in range(ny):
-            if c2 != c and imem[o_state + c2] == s and gate[G_LIMIT, c2] > 0.0 \
-                    and gate[G_NU, c2] * lim > g * gate[G_LIMIT, c2]:
-                dominated = True
         if not active:
             gate[G_SINCE, c] = np.nan
             gate[G_READMIT, c] = 0.0
@@ -466,7 +473,7 @@ def bank_gate(t_s: float, y: np.ndarray, valid: np.ndarray, row: int, active: bo
                 gate[G_READMIT, c] = 0.0
             continue
         if math.isnan(gate[G_SINCE, c]):
-            if g <= lim or dominated:
+            if g <= lim or _gate_dominated(c, g, lim, gate, imem, o_state, ny):
                 continue
             gate[G_SINCE, c] = t_s
             gate[G_IN, c] = 0.0

@@ -35,13 +35,14 @@ log = logging.getLogger(__name__)
 
 
 def fault_windows(scenario: Any) -> list[Any]:
-    """The scenario's faults as :class:`tools.metrics.FaultWindow` (open ends at the end)."""
+    """The scenario's faults as :class:`tools.metrics.FaultWindow` (open ends at the end),
+    those of the run only (:func:`tools.metrics.faults_in_run`)."""
     from tools import metrics
 
     end = scenario.duration_s
-    return [metrics.FaultWindow(f.sensor, f.kind, f.start_s,
-                                end if f.end_s is None else min(f.end_s, end), f.label)
-            for f in scenario.faults if f.start_s < end]
+    return metrics.faults_in_run(
+        [metrics.FaultWindow(f.sensor, f.kind, f.start_s, end if f.end_s is None else f.end_s,
+                             f.label) for f in scenario.faults], end)
 
 
 def settled_rmse(result: Any, faults: Sequence[Any], t_end_s: float, ftc: bool
