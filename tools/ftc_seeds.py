@@ -14,6 +14,16 @@ noise), and a small change elsewhere reshuffles it, so a mean over six seeds can
 10 % regression from noise (its standard error is about 10 %: paper y, per-seed standard
 deviation 0.007 m on a 0.029 m mean); over 100 seeds it is about 2.5 %.
 
+What the figure measures: in ``paper`` the y fault starts with the reference step of 20 s
+(y 1.0 -> 1.5 m), so its window [isolation + 1.5 s, 25 s] holds the tail of the tracker's
+step response, which a fault-free flight has too.  Each seed is therefore also flown
+without faults (same seed: the same noise and disturbance draws, so the two runs are equal
+to the bit until the onset), and per fault two more figures are given over the same
+window: ``fault_free`` (reference - true position of the fault-free run) and
+``deviation`` (faulty run's true position - fault-free run's: what the fault did to the
+flight, the benefit FTC is there for).  Measured (100 seeds, docs/fault-decision.md): the
+fault-free tail alone is 0.040 m on y, larger than the faulty run's 0.029 m.
+
 Example::
 
     python -m tools.ftc_seeds --gains gains/paper.json --scenario paper --seeds 100
@@ -22,6 +32,7 @@ Example::
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import logging
 import math
@@ -45,21 +56,36 @@ def fault_windows(scenario: Any) -> list[Any]:
                              f.label) for f in scenario.faults], end)
 
 
-def settled_rmse(result: Any, faults: Sequence[Any], t_end_s: float, ftc: bool
-                 ) -> list[float | None]:
-    """Per fault: the faulty axis RMSE from isolation + settle to the fault's end (m or
-    rad), None when the fault was not isolated on its unit (or that window is empty)."""
+def settled_rmse(result: Any, faults: Sequence[Any], t_end_s: float, ftc: bool,
+                 fault_free: Any = None) -> list[dict[str, float] | None]:
+    """Per fault, over [isolation + settle, fault end]: ``rmse`` (reference - true position
+    on the faulty axis, m or rad) and, given the same seed's ``fault_free`` result,
+    ``fault_free`` (its reference - true position) and ``deviation`` (true position of
+    this run - of the fault-free one); None when the fault was not isolated on its unit
+    (or that window is empty)."""
     from tools import metrics
 
     changes = metrics.changes_from_samples(result.t_s, result.state, result.sensor)
-    out: list[float | None] = []
+    out: list[dict[str, float] | None] = []
     for f in faults:
         o = metrics.fault_outcome(changes, f, t_end_s)
         r = metrics.faulty_axis_rmse(result.t_s, result.reference, result.position, f,
                                      "on" if ftc else "off",
                                      o.isolated_s if o.correct else None)
-        v = r["rmse_settled"]
-        out.append(float(v) if isinstance(v, (int, float)) else None)
+        v, w, axis = r["rmse_settled"], r["settled_window_s"], r["axis"]
+        if not isinstance(v, (int, float)):
+            out.append(None)
+            continue
+        row = {"rmse": float(v)}
+        if fault_free is not None:
+            if not np.array_equal(fault_free.t_s, result.t_s):
+                raise ValueError("the fault-free run has other sample times")
+            row["fault_free"] = float(metrics.tracking_rmse(
+                result.t_s, fault_free.reference, fault_free.position, tuple(w))[axis])
+            # the fault-free flight as the "reference": how far the fault moved the vehicle
+            row["deviation"] = float(metrics.tracking_rmse(
+                result.t_s, fault_free.position, result.position, tuple(w))[axis])
+        out.append(row)
     return out
 
 
@@ -91,12 +117,18 @@ def run(gains_path: Path, scenario_name: str, seeds: Sequence[int], ftc: bool = 
     for seed in tqdm(seeds, desc=f"{base.name} FTC {'on' if ftc else 'off'}", unit="run",
                      disable=not progress):
         sc = base.with_overrides(seed=seed)
-        res = InProcessLoop(sc, gains, factory(np.asarray(sc.initial_estimate, float),
-                                               ftc)).run()
-        per_seed.append(settled_rmse(res, faults, sc.duration_s, ftc))
+        x0 = np.asarray(sc.initial_estimate, float)
+        res = InProcessLoop(sc, gains, factory(x0, ftc)).run()
+        clean = InProcessLoop(dataclasses.replace(sc, faults=()), gains,
+                              factory(x0, ftc)).run()
+        per_seed.append(settled_rmse(res, faults, sc.duration_s, ftc, clean))
     out_faults = []
     for i, f in enumerate(faults):
-        s = summarise([row[i] for row in per_seed])
+        rows = [seed_row[i] for seed_row in per_seed]
+        s = summarise([None if r is None else r["rmse"] for r in rows])
+        for key in ("fault_free", "deviation"):
+            part = summarise([None if r is None else r[key] for r in rows])
+            s[key] = {k: part[k] for k in ("mean", "sem", "min", "max")}
         out_faults.append({"sensor": f.sensor, "kind": f.kind, "onset_s": f.onset_s,
                            "end_s": f.end_s, "axis": tracked_axis(f.sensor), **s})
     return {"scenario": base.name, "gains": str(gains_path), "ftc": "on" if ftc else "off",
@@ -109,7 +141,9 @@ def build_parser() -> argparse.ArgumentParser:
         prog="python -m tools.ftc_seeds",
         description="Faulty-axis RMSE from isolation + 1.5 s to the fault's end, per fault "
                     "of a scenario, over seeds 1..N on the in-process engine (the "
-                    "--compare-ftc figure of tools.sitl, as a distribution).",
+                    "--compare-ftc figure of tools.sitl, as a distribution), with the same "
+                    "seed's fault-free run over that window and the faulty run's deviation "
+                    "from it.",
         formatter_class=argparse.ArgumentDefaultsHelpFormatter)
     p.add_argument("--gains", type=Path, default=Path("gains/paper.json"),
                    help="gains file of python -m design")
@@ -144,11 +178,13 @@ def main(argv: Sequence[str] | None = None) -> int:
         if f["mean"] is None:
             print(f"  {f['sensor']} {f['kind']}: never isolated on its unit")
             continue
-        sem = f"{f['sem']:.4f}" if f["sem"] is not None else "-"
         print(f"  {f['sensor']} {f['kind']} [{f['onset_s']:g}, {f['end_s']:g}] s, axis "
-              f"{f['axis']}: mean {f['mean']:.4f} {unit} (standard error {sem}), "
-              f"min {f['min']:.4f}, max {f['max']:.4f}; isolated in {f['isolated']} of "
-              f"{f['runs']} runs")
+              f"{f['axis']}, isolated in {f['isolated']} of {f['runs']} runs:")
+        for label, d in (("reference - position", f), ("fault-free run", f["fault_free"]),
+                         ("deviation from it", f["deviation"])):
+            sem = f"{d['sem']:.4f}" if d["sem"] is not None else "-"
+            print(f"    {label:22s} mean {d['mean']:.4f} {unit} (standard error {sem}), "
+                  f"min {d['min']:.4f}, max {d['max']:.4f}")
     return 0
 
 
