@@ -14,6 +14,7 @@ ENTRY_POINTS = [
     ["design"], ["design", "verify"], ["plant_sim"], ["companion"], ["tools.sitl"],
     ["tools.plot"], ["tools.listen"], ["tools.bench"], ["tools.bench_design"],
     ["tools.campaign"], ["tools.inprocess"], ["tools.fastloop"], ["tools.bench_kernels"],
+    ["tools.compare"], ["tools.compile"], ["tools.ftc_seeds"],
 ]
 
 
