@@ -254,8 +254,7 @@ class InProcessLoop:
         from companion import core_kernels as ck
         from companion.core_kernels import SENSOR_CODES, STATE_CODES, core_memory, source_names
         from design.measurements import output_matrix
-        from plant_sim.sensor_kernels import sensor_memory
-        from plant_sim.session import PlantSession, seed_streams
+        from plant_sim.session import PlantSession
         from tools import loop_kernel  # numba and the compiled loop: about 1 s to import
 
         sc, gains = self.scenario, self.gains
@@ -270,8 +269,10 @@ class InProcessLoop:
         steps = session.steps_per_tick
         dist = session.disturbance
         rows = dist.draw_rows(n * steps)
-        _, noise_seed, fault_seed = seed_streams(sc.seed)
-        sens = sensor_memory(sc, noise_seed, fault_seed)
+        # the session's own sensor memory: fresh (its warm-up ran on a copy), drawn from
+        # seed_streams(sc.seed) as the plant process draws it; building another would draw
+        # every noise row of the run a second time
+        sens = session.sensors.mem
         asm = assembly_memory(assembly_config(sc), output_matrix() @ x0)
         cmem = core_memory(core)
         ref = ReferenceSchedule([r.as_row() for r in sc.reference]).table
