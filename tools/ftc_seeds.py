@@ -65,6 +65,8 @@ def settled_rmse(result: Any, faults: Sequence[Any], t_end_s: float, ftc: bool,
     (or that window is empty)."""
     from tools import metrics
 
+    if fault_free is not None and not np.array_equal(fault_free.t_s, result.t_s):
+        raise ValueError("the fault-free run has other sample times")
     changes = metrics.changes_from_samples(result.t_s, result.state, result.sensor)
     out: list[dict[str, float] | None] = []
     for f in faults:
@@ -78,8 +80,6 @@ def settled_rmse(result: Any, faults: Sequence[Any], t_end_s: float, ftc: bool,
             continue
         row = {"rmse": float(v)}
         if fault_free is not None:
-            if not np.array_equal(fault_free.t_s, result.t_s):
-                raise ValueError("the fault-free run has other sample times")
             row["fault_free"] = float(metrics.tracking_rmse(
                 result.t_s, fault_free.reference, fault_free.position, tuple(w))[axis])
             # the fault-free flight as the "reference": how far the fault moved the vehicle
