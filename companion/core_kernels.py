@@ -675,9 +675,9 @@ def _decision_update(t_s: float, mem: CoreMemory) -> None:
         fs[F_GATE_OVER_T] = t_s
     if t_s - fs[F_GATE_OVER_T] <= fs[F_GATE_TAU]:
         # A gated run ended inside the gate: the outliers never reached the estimates, so
-        # the evidence ended with them.  The filters restarted above (from the last median,
-        # the mean from zero); a fired residual below its lower threshold within one filter
-        # time constant of that clears at once.
+        # the evidence ended with them.  The filters restarted above (both from zero); a
+        # fired residual below its lower threshold within one filter time constant of that
+        # clears at once.
         stats = mem.dec_res[ints[I_STAT_ROW]]
         for k in range(stats.shape[0]):
             if mem.dec_ki[_K_FIRED, k] != 0 and stats[k] <= mem.dec_low[k]:

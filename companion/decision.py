@@ -45,23 +45,25 @@ Statistic (per residual k), ``DecisionConfig.statistic``:
 
 Threshold rule (one threshold per statistic and residual), :func:`calibrate`:
     ``threshold_k = margin x P99.9(s_k)`` with ``margin = 3`` and ``P99.9`` the 99.9th
-    percentile of the statistic of residual k in a fault-free, disturbance-free (by default)
-    linear simulation of the bank itself: the plant held at hover (two headings: the first
-    scheduling vertex and the midpoint to the next, half the time each), every channel
-    corrupted by white Gaussian noise of the design's ``gains.channels[*]['noise_std']``
-    at ``gains.sample_time_s``, the observers started at the true state, the first
-    ``5 tau + 1 s`` discarded.  For ``"max"`` the same run gives both thresholds ``T`` (the
-    moving RMS of the restricted peak) and ``Tm`` (the weighted moving mean, computed after
-    the channel weights ``w``).  The margin covers what the simulation leaves out (the
-    nonlinear model, the disturbance d, reference steps, the 50 Hz baro/magnetometer held
-    between updates).  The lower (clear) threshold is ``clear_ratio x threshold``
+    percentile of the statistic of residual k in a fault-free linear simulation of the bank
+    itself, driven by the disturbance process the design is for (``Gains.disturbance``, the
+    gains file's record: the paper's d uniform +-0.5 m/s at 1 kHz through R = e1 by default,
+    drawn by the plant's generator and averaged over each step; a file without the record:
+    none) with its amplitude times ``disturbance_margin`` (1): the plant held at hover (two
+    headings: the first scheduling vertex and the midpoint to the next, half the time each),
+    every channel corrupted by white Gaussian noise of the design's
+    ``gains.channels[*]['noise_std']`` at ``gains.sample_time_s``, the observers started at
+    the true state, the first ``5 tau + 1 s`` discarded.  For ``"max"`` the same run gives
+    both thresholds ``T`` (the moving RMS of the restricted peak) and ``Tm`` (the weighted
+    moving mean, computed after the channel weights ``w``).  The margin covers what the
+    simulation leaves out (the nonlinear model, a disturbance beyond the margin's, reference
+    steps, the 50 Hz baro/magnetometer held between updates).  The lower (clear) threshold is ``clear_ratio x threshold``
     (default 0.5).  Thresholds given in the config are used as given (the mean part only
     if its weights and thresholds are given too; otherwise the decision is ``"rms"``).
 
 Decision (compiled, :func:`companion.core_kernels.decide`, whose docstring tables the
 states and transitions): a convergence window of ``t_conv_s`` (default 3 s) after the first
-set (no residual fires; at its end the moving RMS restarts from the current sample and the
-moving mean from zero); persistence (``persistence_samples`` consecutive samples above
+set (no residual fires; at its end both filters restart from zero); persistence (``persistence_samples`` consecutive samples above
 threshold fire a residual), hysteresis (``clear_time_s`` below ``clear_ratio x threshold``
 clears it, never with ``latch``); the fired pattern matched to the columns of the incidence
 matrix (a fault on sensor k fires every residual but k): ``nominal`` / ``detected`` (the
@@ -81,7 +83,7 @@ from __future__ import annotations
 import logging
 import math
 from dataclasses import dataclass, replace
-from typing import Final, Mapping, Sequence
+from typing import Any, Final, Mapping, Sequence
 
 import numpy as np
 from numba import njit
@@ -157,6 +159,7 @@ class DecisionConfig:
         None until calibrated (given thresholds without gates: no gate).
     gate_noise_std : per channel the 1-sigma noise (state units) the gates are counted in
         (the calibration's); set with ``gates``.
+    disturbance_margin : the calibration's disturbance amplitude over the design's.
     """
 
     sample_time_s: float = 0.004
@@ -188,6 +191,10 @@ class DecisionConfig:
     gate_hold_s: float = 2.0
     gates: tuple[float, ...] | None = None
     gate_noise_std: tuple[float, ...] | None = None
+    #: the calibration run's disturbance is the design's (``Gains.disturbance``) with its
+    #: amplitude times this (1: the disturbance designed for; ``margin`` covers the rest,
+    #: a disturbance twice as large included: docs/fault-decision.md)
+    disturbance_margin: float = 1.0
 
     def __post_init__(self) -> None:
         if self.statistic not in STATISTICS:
@@ -345,12 +352,17 @@ def _rf_feed(v: float, k: int, res: np.ndarray, r0: int, window: int, count: int
 
 @njit(cache=True)
 def _rf_restart_rows(res: np.ndarray, r0: int, window: int) -> None:
-    """Moving RMS restarted from the last median: s2 = m^2, statistic |m|."""
+    """Moving RMS restarted from zero (s2 = 0, statistic 0; the median's ring is kept).
+
+    From zero, not from the last sample: restarted from one sample, the statistic *is*
+    that sample's |m| for the first samples after a restart, and one large sample at the
+    end of the convergence window fired residuals (``realistic`` seeds 1533, 1579, 3.036 s);
+    from zero it rises to its level within about tau, so a residual must stay large to fire.
+    """
     b = r0 + window
     for k in range(res.shape[1]):
-        m = res[b + _RF_M, k]
-        res[b + _RF_S2, k] = m * m
-        res[b + _RF_STAT, k] = abs(m)
+        res[b + _RF_S2, k] = 0.0
+        res[b + _RF_STAT, k] = 0.0
 
 
 @njit(cache=True)
@@ -520,7 +532,7 @@ class ResidualFilter:
         self._res[self._r0:self._r0 + self.window + _RF_ROWS] = 0.0
 
     def restart(self) -> None:
-        """Restart the moving RMS from the last (median-filtered) sample: forget the past."""
+        """Restart the moving RMS from zero: forget the past (the median's ring is kept)."""
         _rf_restart_rows(self._res, self._r0, self.window)
 
     def update(self, values: Sequence[float] | np.ndarray) -> np.ndarray:
@@ -715,11 +727,16 @@ class FaultDecision:
 # --------------------------------------------------------------------------- thresholds
 def _fault_free_run(gains: Gains, seconds: float, rng: np.random.Generator,
                     config: DecisionConfig, noise_std: np.ndarray,
-                    disturbance_amplitude: float, psi_rad: float,
+                    disturbance: Mapping[str, Any] | None, psi_rad: float,
                     residual_kind: str, means: bool = False,
                     rms_channels: np.ndarray | None = None
                     ) -> tuple[np.ndarray, np.ndarray | None, np.ndarray]:
     """One fault-free linear run of the bank, warm-up discarded.
+
+    ``disturbance``: the process record of the gains file (``Gains.disturbance``: kind,
+    amplitude, rate_hz, correlation_time_s) driving ``x' = A x + R w`` with ``w`` the
+    process averaged over each step (:func:`shared.disturbance.step_means`, the plant's
+    generator); None or kind ``none``: measurement noise only.
 
     Returns the (steps, n_gos) moving-RMS statistic (of the bank's residual norm, or with
     ``rms_channels`` (n_gos, n_y) of the peak over those channels), if ``means`` the
@@ -747,7 +764,7 @@ def _fault_free_run(gains: Gains, seconds: float, rng: np.random.Generator,
     out = np.empty((steps, n_gos))
     vec = np.empty((steps, n_gos, bank.n_y)) if (means or rms_channels is not None) else None
     noise = rng.standard_normal((steps, len(noise_std))) * noise_std
-    nd = R.shape[1]
+    w = _disturbance_steps(disturbance, R, dt, steps, rng)
     ny = bank.n_y
     gate = np.zeros((kernels.G_ROWS, ny))
     gate[kernels.G_INV_SIGMA] = np.where(noise_std > 0, 1.0 / np.where(noise_std > 0,
@@ -769,10 +786,10 @@ def _fault_free_run(gains: Gains, seconds: float, rng: np.random.Generator,
         else:
             vec[k] = bank.gos_residual   # the filters run vectorised after the loop
         bank.propagate(du)
-        if disturbance_amplitude > 0.0:
-            d = rng.uniform(-disturbance_amplitude, disturbance_amplitude, nd)
-            # RK4 of the linear model over one step with d held (pure numpy, 4th order).
-            f = lambda s: A @ s + R @ d  # noqa: E731 - local one-liner
+        if w is not None:
+            wk = w[k]
+            # RK4 of the linear model over one step with R d held at its mean (4th order).
+            f = lambda s: A @ s + wk  # noqa: E731 - local one-liner
             k1 = f(x_dev); k2 = f(x_dev + 0.5 * dt * k1)
             k3 = f(x_dev + 0.5 * dt * k2); k4 = f(x_dev + dt * k3)
             x_dev = x_dev + dt / 6.0 * (k1 + 2 * k2 + 2 * k3 + k4)
@@ -791,6 +808,24 @@ def _fault_free_run(gains: Gains, seconds: float, rng: np.random.Generator,
             mout = np.abs(_ema(_median3(vec) if config.median_window >= 3 else vec, am))
     warm = min(int(round((5.0 * max(config.tau_s, config.tau_mean_s) + 1.0) / dt)), steps - 1)
     return out[warm:], (None if mout is None else mout[warm:]), nu[warm:]
+
+
+def _disturbance_steps(disturbance: Mapping[str, Any] | None, R: np.ndarray, dt: float,
+                       steps: int, rng: np.random.Generator) -> np.ndarray | None:
+    """(steps, 12) ``R d`` per step of the calibration run, or None without a disturbance."""
+    from shared.disturbance import step_means
+    from shared.scenario import DisturbanceSpec
+
+    if not disturbance or disturbance.get("kind", "none") == "none" \
+            or not float(disturbance.get("amplitude", 0.0)) > 0.0:
+        return None
+    spec = DisturbanceSpec(kind=str(disturbance["kind"]),
+                           amplitude=float(disturbance["amplitude"]),
+                           rate_hz=int(disturbance["rate_hz"]),
+                           matrix=tuple(tuple(float(v) for v in col) for col in R.T),
+                           matrix_name="gains",
+                           correlation_time_s=float(disturbance.get("correlation_time_s", 0.0)))
+    return step_means(spec, dt, steps, rng)
 
 
 def _median3(x: np.ndarray) -> np.ndarray:
@@ -825,10 +860,10 @@ def _ema(x: np.ndarray, alpha: float, block: int = 256) -> np.ndarray:
 
 def _fault_free_statistics(gains: Gains, seconds: float, rng: np.random.Generator,
                            config: DecisionConfig, noise_std: np.ndarray,
-                           disturbance_amplitude: float, psi_rad: float,
+                           disturbance: Mapping[str, Any] | None, psi_rad: float,
                            residual_kind: str) -> np.ndarray:
     """(steps, n_gos) moving-RMS statistic of the GOS residuals in one fault-free linear run."""
-    return _fault_free_run(gains, seconds, rng, config, noise_std, disturbance_amplitude,
+    return _fault_free_run(gains, seconds, rng, config, noise_std, disturbance,
                            psi_rad, residual_kind)[0]
 
 
@@ -860,7 +895,7 @@ class Calibration:
 def calibrate(gains: Gains, seconds: float = 60.0, seed: int = 0,
               config: DecisionConfig | None = None,
               noise_std: Mapping[str, float] | None = None,
-              disturbance_amplitude: float = 0.0,
+              disturbance: Mapping[str, Any] | None = None,
               headings_rad: Sequence[float] | None = None,
               residual_kind: str | None = None,
               means: bool | None = None) -> Calibration:
@@ -884,6 +919,10 @@ def calibrate(gains: Gains, seconds: float = 60.0, seed: int = 0,
     rng = np.random.default_rng(seed)
     per = seconds / len(headings_rad)
     n_gos = len(gains.monitored_sensors)
+    proc = gains.disturbance if disturbance is None else disturbance
+    if proc and proc.get("kind", "none") != "none":
+        proc = {**proc, "amplitude": float(proc["amplitude"]) * cfg.disturbance_margin}
+    log.info("calibration disturbance %s", proc or "none (measurement noise only)")
     rms_ch = None
     if with_means and cfg.rms_states is not None:
         rms_ch = mean_channel_mask(gains, cfg.rms_states).astype(float)
@@ -893,7 +932,7 @@ def calibrate(gains: Gains, seconds: float = 60.0, seed: int = 0,
     nu_worst = np.zeros(len(sigma))
     runs = []
     for psi in headings_rad:
-        s, m, nu = _fault_free_run(gains, per, rng, cfg, sigma, disturbance_amplitude, psi,
+        s, m, nu = _fault_free_run(gains, per, rng, cfg, sigma, proc, psi,
                                    kind, means=with_means, rms_channels=rms_ch)
         worst = np.maximum(worst, np.percentile(s, cfg.percentile, axis=0))
         nu_worst = np.maximum(nu_worst, np.percentile(nu, cfg.percentile, axis=0))
@@ -931,7 +970,7 @@ def calibrate(gains: Gains, seconds: float = 60.0, seed: int = 0,
 def calibrate_thresholds(gains: Gains, seconds: float = 60.0, seed: int = 0,
                          config: DecisionConfig | None = None,
                          noise_std: Mapping[str, float] | None = None,
-                         disturbance_amplitude: float = 0.0,
+                         disturbance: Mapping[str, Any] | None = None,
                          headings_rad: Sequence[float] | None = None,
                          residual_kind: str | None = None) -> tuple[float, ...]:
     """Alarm thresholds of the moving-RMS statistic per GOS residual (fault-free simulation).
@@ -948,8 +987,11 @@ def calibrate_thresholds(gains: Gains, seconds: float = 60.0, seed: int = 0,
     config : supplies tau_s, median_window, margin, percentile (defaults if None).
     noise_std : per channel name, 1-sigma noise (state units) overriding the design's
         ``gains.channels[*]['noise_std']`` (e.g. a scenario's noise table).
-    disturbance_amplitude : uniform disturbance d in [-a, a] through ``gains.R`` (state
-        units/s), new sample every step; 0 (default) for measurement noise only.
+    disturbance : the disturbance process through ``gains.R`` (the gains file's record:
+        kind, amplitude, rate_hz, correlation_time_s; :mod:`shared.disturbance` draws it as
+        the plant does), its amplitude times ``config.disturbance_margin``; None (default):
+        ``gains.disturbance``, the process the design is for (none in a file written
+        before it); ``{"kind": "none"}``: noise only.
     headings_rad : yaw angles of the hover runs (default: the first vertex and the midpoint
         between the first two vertices, where the blend is most mixed).
     residual_kind : the bank's residual scalar (``"peak"`` or ``"rms"``); must be the one
@@ -959,7 +1001,7 @@ def calibrate_thresholds(gains: Gains, seconds: float = 60.0, seed: int = 0,
     -------
     tuple of float, one per ``gains.monitored_sensors``.
     """
-    return calibrate(gains, seconds, seed, config, noise_std, disturbance_amplitude,
+    return calibrate(gains, seconds, seed, config, noise_std, disturbance,
                      headings_rad, residual_kind, means=False).thresholds
 
 

@@ -41,6 +41,12 @@ def _design_parser() -> argparse.ArgumentParser:
                     help="disturbance input matrix R: a JSON list of 12 numbers (one column) "
                          "or of 12-number columns, STATE_NAMES order (default: the paper's "
                          "R = e1)")
+    ap.add_argument("--disturbance", default=None, metavar="JSON",
+                    help="the disturbance process through R the design is for, a JSON object "
+                         "with the scenario format's [disturbance] keys kind (none | uniform | "
+                         "gaussian), amplitude, rate_hz, correlation_time_s; written to the "
+                         "gains file, the companion calibrates its thresholds with it "
+                         "(default: the paper's, uniform +-0.5 at 1000 Hz)")
     ap.add_argument("--scenario", default=None, help=argparse.SUPPRESS)
     ap.add_argument("--json", action="store_true", help="print one JSON object, not a table")
     ap.add_argument("--write-uncertified", action="store_true",
@@ -147,6 +153,20 @@ def _parse_disturbance(text: str | None) -> tuple[tuple[float, ...], ...] | None
         raise ValueError(f"--disturbance-matrix: expected a list of {N_STATE} finite numbers "
                          f"or a list of such columns, got {text!r}")
     return tuple(tuple(float(x) for x in c) for c in cols)
+
+
+def _parse_disturbance_process(text: str) -> dict:
+    """``--disturbance`` -> a checked process record (design.lpv.check_disturbance)."""
+    from design.lpv import check_disturbance
+
+    try:
+        v = json.loads(text)
+    except json.JSONDecodeError as exc:
+        raise ValueError(f"--disturbance: not JSON ({exc})") from None
+    try:
+        return check_disturbance(v)
+    except ValueError as exc:
+        raise ValueError(f"--disturbance: {exc}") from None
 
 
 def _print_input_bound(t: dict, file) -> None:
@@ -274,6 +294,8 @@ def main(argv: list[str] | None = None) -> int:
             opts = DesignOptions(
                 airframe=args.airframe, noise_std=_parse_noise(args.noise_std),
                 disturbance_matrix=_parse_disturbance(args.disturbance_matrix),
+                **({} if args.disturbance is None
+                   else {"disturbance": _parse_disturbance_process(args.disturbance)}),
                 vertices_deg=tuple(args.vertices_deg),
                 sigma_deg=args.sigma_deg, sample_time_s=1.0 / args.sample_rate_hz,
                 monitored_sensors=tuple(s for s in args.sensors.split(",") if s) or None,

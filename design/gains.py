@@ -19,6 +19,10 @@ vertex matrices have the vertex as first index.  Top-level keys:
 ``tracker``              tracker record (below)
 ``certified``            true when every certificate passed
 ``solve_seconds``        per LMI and ``total``
+``disturbance``          the disturbance the design is for (optional): ``{"kind", "amplitude",
+                         "rate_hz", "correlation_time_s"}`` of d entering through ``lpv.R``
+                         (the scenario format's ``[disturbance]``); the companion calibrates
+                         its thresholds with it
 ``isolability``          the design's structural isolability analysis (optional;
                          :func:`design.isolability.analyse`): units, which can have an
                          observer, signatures, pairwise verdicts, the pattern -> units table
@@ -154,6 +158,9 @@ class Gains:
     #: the design's isolability analysis (:func:`design.isolability.analyse`); None in a
     #: file written before it (the companion then recomputes it from ``A`` and the bank)
     isolability: dict[str, Any] | None = None
+    #: the disturbance process the design is for (schema above); None in a file written
+    #: before it (the companion then calibrates with measurement noise only)
+    disturbance: dict[str, Any] | None = None
 
     @property
     def channel_names(self) -> tuple[str, ...]:
@@ -225,6 +232,7 @@ def to_dict(g: Gains) -> dict[str, Any]:
         "tracker": {k: _enc(getattr(g.tracker, k)) for k in g.tracker.__dataclass_fields__},
         "certified": bool(g.certified),
         "solve_seconds": _enc(g.solve_seconds),
+        **({} if g.disturbance is None else {"disturbance": _enc(g.disturbance)}),
         **({} if g.isolability is None else {"isolability": _enc(g.isolability)}),
     }
 
@@ -375,7 +383,7 @@ def from_dict(d: dict[str, Any], source: str = "<gains>") -> Gains:
             tracker=tracker, certified=bool(d["certified"]),
             solve_seconds=dict(d.get("solve_seconds", {})),
             state_names=tuple(d["state_names"]), input_names=tuple(d["input_names"]),
-            isolability=d.get("isolability"))
+            isolability=d.get("isolability"), disturbance=d.get("disturbance"))
     except (KeyError, TypeError) as exc:
         raise GainsFileError(f"{source}: malformed gains file ({exc!r})") from exc
     _check_shapes(g, source)

@@ -19,7 +19,15 @@ from design.vehicle import Airframe, dynamics
 
 #: Default yaw vertices (rad): a full turn in four quarter steps, so that every heading lies
 #: between two vertices (wrapped).  The paper uses h = 4 (Fig. 3).
-DEFAULT_VERTICES_RAD: tuple[float, ...] = tuple(math.radians(a) for a in (0.0, 90.0, 180.0, 270.0))
+#: Eight yaw vertices, every 45 deg (the paper uses four, every 90 deg: ``--vertices-deg 0 90
+#: 180 270``).  The Gaussian blend of the vertex models rotates the horizontal dynamics by
+#: ``sum mu_i Rot(psi_i)`` instead of ``Rot(psi)``: with four vertices that is off by up to
+#: 0.32 (0.26 at the paper's 70 deg heading), and the tilts of a reference step then leave
+#: model mismatch in the position residuals (fault-free alarms 0.8-1.1 s after the paper's
+#: steps, 1.2 per hour); with eight, 0.086 (docs/fault-decision.md).
+DEFAULT_VERTICES_RAD: tuple[float, ...] = tuple(math.radians(a) for a in
+                                                (0.0, 45.0, 90.0, 135.0, 180.0, 225.0, 270.0,
+                                                 315.0))
 
 
 def hover_state(psi: float = 0.0) -> np.ndarray:
@@ -74,6 +82,38 @@ def paper_disturbance_matrix() -> np.ndarray:
     R = np.zeros((N_STATE, 1))
     R[IX, 0] = 1.0
     return R
+
+
+#: The paper scenario's disturbance process (d uniform in [-0.5, 0.5] m/s, a new sample every
+#: 1 ms, through R = e1): the default the design states in the gains file, as R = e1 is the
+#: default matrix.  Keys of the scenario format's ``[disturbance]`` (shared.scenario).
+PAPER_DISTURBANCE: dict[str, float | str] = {"kind": "uniform", "amplitude": 0.5,
+                                              "rate_hz": 1000, "correlation_time_s": 0.0}
+DISTURBANCE_KINDS: tuple[str, ...] = ("none", "uniform", "gaussian")
+
+
+def check_disturbance(d: dict) -> dict:
+    """A disturbance process record (``PAPER_DISTURBANCE``'s keys), checked; ValueError
+    naming the key otherwise.  Returns a normalised copy (floats, int rate)."""
+    if not isinstance(d, dict):
+        raise ValueError(f"disturbance: expected an object, got {d!r}")
+    unknown = set(d) - set(PAPER_DISTURBANCE)
+    if unknown:
+        raise ValueError(f"disturbance: unknown keys {sorted(unknown)} (expected "
+                         f"{sorted(PAPER_DISTURBANCE)})")
+    out = {**PAPER_DISTURBANCE, **d}
+    if out["kind"] not in DISTURBANCE_KINDS:
+        raise ValueError(f"disturbance.kind: {out['kind']!r} is not one of {DISTURBANCE_KINDS}")
+    for k in ("amplitude", "correlation_time_s"):
+        v = out[k]
+        if not (isinstance(v, (int, float)) and math.isfinite(v) and v >= 0):
+            raise ValueError(f"disturbance.{k}: must be a finite number >= 0, got {v!r}")
+        out[k] = float(v)
+    r = out["rate_hz"]
+    if not (isinstance(r, (int, float)) and float(r).is_integer() and r > 0):
+        raise ValueError(f"disturbance.rate_hz: must be a positive integer, got {r!r}")
+    out["rate_hz"] = int(r)
+    return out
 
 
 def default_sigma(vertices_rad: tuple[float, ...] | np.ndarray) -> float:

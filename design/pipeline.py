@@ -15,7 +15,7 @@ from typing import Any, Sequence
 import numpy as np
 
 from design import gains as gains_io
-from design import isolability
+from design import isolability, lpv
 from design.certificate import Check, certify
 from design.errors import InfeasibleLMIError
 from design.conventions import INPUT_NAMES, STATE_NAMES, TRACKED_STATES
@@ -49,6 +49,10 @@ class DesignOptions:
     noise_weight: float = DEFAULT_NOISE_WEIGHT
     noise_std: dict[str, float] = field(default_factory=dict)   # channel -> 1-sigma override
     disturbance_matrix: tuple[tuple[float, ...], ...] | None = None  # R as columns; None: e1
+    #: the disturbance process through R the design is for (design.lpv.PAPER_DISTURBANCE's
+    #: keys; the default is the paper's), written to the gains file for the companion's
+    #: threshold calibration
+    disturbance: dict[str, Any] = field(default_factory=lambda: dict(lpv.PAPER_DISTURBANCE))
     tracker_formulation: str = "heading-frame"
     tracker_vertices_deg: tuple[float, ...] | None = None
     tracker_alpha: float = DEFAULT_TRACKER_ALPHA
@@ -279,7 +283,7 @@ def run_design(opts: DesignOptions | None = None) -> DesignReport:
         channels=[{**asdict(c), "noise_std": float(opts.noise_std.get(c.name, c.noise_std))}
                   for c in CHANNELS if c.name in opts.channels],
         monitored_sensors=monitored, observers=observers, tracker=tracker,
-        isolability=iso,
+        isolability=iso, disturbance=lpv.check_disturbance(dict(opts.disturbance)),
         certified=False, solve_seconds=secs, state_names=STATE_NAMES, input_names=INPUT_NAMES)
     secs["design_wall"] = time.perf_counter() - t0
     checks = stage_certify(g)

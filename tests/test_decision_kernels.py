@@ -53,8 +53,8 @@ class RefRMS:
         return self.stat
 
     def restart(self) -> None:
-        self.s2 = [m * m for m in self.m]
-        self.stat = [abs(m) for m in self.m]
+        self.s2 = [0.0 for _ in self.m]          # from zero (the median's ring is kept)
+        self.stat = [0.0 for _ in self.m]
 
 
 class RefMean:

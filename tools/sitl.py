@@ -178,7 +178,8 @@ def design_inputs(scenario) -> tuple[list[str], str]:
     """(``python -m design`` arguments, cache key material) for a scenario's gains.
 
     The design takes the scenario's airframe, sensor noise (mapped onto the measured channels
-    by :func:`shared.scenario.measurement_noise_std`) and disturbance matrix, passed as
+    by :func:`shared.scenario.measurement_noise_std`), disturbance matrix and disturbance
+    process (kind, amplitude, rate, correlation time: the companion's calibration), passed as
     arguments (design sits below plant_sim and reads no scenario); two scenarios that agree
     on those share the gains.
     """
@@ -186,13 +187,16 @@ def design_inputs(scenario) -> tuple[list[str], str]:
 
     noise = measurement_noise_std(scenario)
     R = [list(c) for c in scenario.disturbance.matrix]
+    ds = scenario.disturbance
+    process = {"kind": ds.kind, "amplitude": float(ds.amplitude), "rate_hz": int(ds.rate_hz),
+               "correlation_time_s": float(ds.correlation_time_s)}
     airframe = scenario.airframe_name
     if airframe.endswith(".toml") and (Path(scenario.source).parent / airframe).is_file():
         airframe = str(Path(scenario.source).parent / airframe)   # relative to the scenario
-    material = json.dumps([scenario.airframe.digest(), noise, R], sort_keys=True)
+    material = json.dumps([scenario.airframe.digest(), noise, R, process], sort_keys=True)
     args = ["--airframe", airframe,
             "--noise-std", ",".join(f"{k}={v!r}" for k, v in noise.items()),
-            "--disturbance-matrix", json.dumps(R)]
+            "--disturbance-matrix", json.dumps(R), "--disturbance", json.dumps(process)]
     return args, material
 
 
