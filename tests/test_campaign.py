@@ -36,6 +36,20 @@ def test_build_grid_counts() -> None:
     assert len(g) == 3 + 2 * (2 * 3 + 2 * 1)
 
 
+def test_fault_free_only_on_another_base_scenario() -> None:
+    a = campaign.build_parser().parse_args(
+        ["--seeds", "0", "--fault-free-runs", "3", "--duration-s", "50",
+         "--base", "paper-fault-free-disturbance-x2"])
+    tasks = campaign.tasks_from_args(a)
+    assert [t.seed for t in tasks] == [1000, 1001, 1002] and all(t.fault_free for t in tasks)
+    sc = campaign.make_scenario(tasks[0])
+    assert sc.name == "paper-fault-free-disturbance-x2" and sc.disturbance.amplitude == 1.0
+    assert sc.faults == () and sc.duration_s == 50.0
+    with pytest.raises(ValueError, match="nothing to run"):
+        campaign.tasks_from_args(campaign.build_parser().parse_args(
+            ["--seeds", "0", "--fault-free-runs", "0"]))
+
+
 def test_evaluate_pure() -> None:
     t = np.arange(0, 8.0, 0.004)
     st = ["nominal"] * len(t)

@@ -130,11 +130,12 @@ def make_scenario(task: RunTask, base: str | None = None) -> Any:
 def build_grid(seeds: Sequence[int], kinds: Sequence[str], sensors: Sequence[str],
                magnitudes: dict[str, Sequence[float]], fault_free_runs: int,
                duration_s: float, fault_start_s: float, fault_end_s: float,
-               sine_hz: float = 1.0) -> list[RunTask]:
-    """Every task: fault-free runs first (``fault_free_runs`` seeds), then the fault grid."""
+               sine_hz: float = 1.0, base: str = BASE_SCENARIO) -> list[RunTask]:
+    """Every task: fault-free runs first (``fault_free_runs`` seeds from 1000), then the
+    fault grid; each on the ``base`` scenario."""
     tasks = [RunTask(seed=1000 + i, sensor=None, kind=None, magnitude=0.0,
                      duration_s=duration_s, fault_start_s=fault_start_s,
-                     fault_end_s=fault_end_s) for i in range(fault_free_runs)]
+                     fault_end_s=fault_end_s, base=base) for i in range(fault_free_runs)]
     for seed in seeds:
         for kind in kinds:
             for sensor in sensors:
@@ -142,7 +143,7 @@ def build_grid(seeds: Sequence[int], kinds: Sequence[str], sensors: Sequence[str
                 for m in mags:
                     tasks.append(RunTask(seed=seed, sensor=sensor, kind=kind, magnitude=m,
                                          duration_s=duration_s, fault_start_s=fault_start_s,
-                                         fault_end_s=fault_end_s, sine_hz=sine_hz))
+                                         fault_end_s=fault_end_s, sine_hz=sine_hz, base=base))
     return tasks
 
 
@@ -465,7 +466,13 @@ def build_parser() -> argparse.ArgumentParser:
         formatter_class=argparse.ArgumentDefaultsHelpFormatter)
     ap.add_argument("--gains", type=Path, default=REPO_ROOT / "gains" / "paper.json",
                     help="gains file (python -m design)")
-    ap.add_argument("--seeds", type=int, default=5, help="seeds per grid point")
+    ap.add_argument("--seeds", type=int, default=5,
+                    help="seeds per grid point (0: fault-free runs only)")
+    ap.add_argument("--base", default=BASE_SCENARIO,
+                    help="scenario every run is built on (built-in name or TOML file; its "
+                         "airframe must be the gains'), e.g. paper-fault-free-disturbance-x2 "
+                         "with --seeds 0 --fault-free-runs 800 --duration-s 50 for 10 h of "
+                         "fault-free flight")
     ap.add_argument("--kinds", default="bias,drift,sinusoid,noise",
                     help=f"comma list of {', '.join(MAGNITUDE_KINDS + FIXED_KINDS)}")
     ap.add_argument("--sensors", default="x,y,z,psi", help="monitored sensors to fault")
@@ -508,8 +515,11 @@ def tasks_from_args(a: argparse.Namespace) -> list[RunTask]:
     ff = a.fault_free_runs if a.fault_free_runs is not None else 4 * a.seeds
     if not 0 < a.fault_start_s < a.fault_end_s <= a.duration_s:
         raise ValueError("need 0 < --fault-start-s < --fault-end-s <= --duration-s")
+    if a.seeds < 0 or ff < 0 or a.seeds + ff == 0:
+        raise ValueError("nothing to run: --seeds and --fault-free-runs must be >= 0, not "
+                         "both 0")
     return build_grid(list(range(1, a.seeds + 1)), kinds, sensors, mags, ff, a.duration_s,
-                      a.fault_start_s, a.fault_end_s, a.sine_hz)
+                      a.fault_start_s, a.fault_end_s, a.sine_hz, a.base)
 
 
 def main(argv: Sequence[str] | None = None) -> int:
