@@ -239,6 +239,27 @@ def test_no_decision_in_convergence_window(dec):
     assert all(d.state == NOMINAL for d in out)
 
 
+def test_filters_restart_from_zero_at_the_end_of_the_convergence_window():
+    """At the window's end the moving RMS restarts from zero, not from the last sample: a
+    level of 1.2 x threshold in the samples around the restart (what a still-settling
+    residual leaves) does not fire; a level of 3 x threshold that stays fires after the
+    RMS has risen past the threshold (6 samples, tau = 0.2 s: 9 (1 - 0.98^n) > 1) and the
+    10 samples of persistence."""
+    cfg = DecisionConfig(sample_time_s=DT, thresholds=THR, t_conv_s=1.0)
+    k0 = int(round(1.0 / DT))                  # first sample with t - t0 >= t_conv
+    v = stream(3.0)
+    v[k0 - 3:k0 + 2, :3] = 1.2
+    out = run(Dec(cfg), v)
+    assert out[k0].statistics[0] == 0.0        # restarted from zero, median ring kept
+    assert all(d.state == NOMINAL for d in out)
+    v = stream(3.0)
+    v[k0 - 3:, :3] = 3.0                       # a fault present at the window's end
+    out = run(Dec(cfg), v)
+    first = next(i for i, d in enumerate(out) if d.state != NOMINAL)
+    assert first - k0 == 6 + 9
+    assert out[first].fired == (True, True, True, False)
+
+
 def test_latch_keeps_the_verdict():
     d = Dec(DecisionConfig(sample_time_s=DT, thresholds=THR, latch=True))
     v = fault_rows(stream(10.0), 4.0, 5.0, "z")
