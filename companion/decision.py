@@ -57,13 +57,15 @@ Threshold rule (one threshold per statistic and residual), :func:`calibrate`:
     both thresholds ``T`` (the moving RMS of the restricted peak) and ``Tm`` (the weighted
     moving mean, computed after the channel weights ``w``).  The margin covers what the
     simulation leaves out (the nonlinear model, a disturbance beyond the margin's, reference
-    steps, the 50 Hz baro/magnetometer held between updates).  The lower (clear) threshold is ``clear_ratio x threshold``
+    steps, the 50 Hz baro/magnetometer held between updates).  The lower (clear) threshold
+    is ``clear_ratio x threshold``
     (default 0.5).  Thresholds given in the config are used as given (the mean part only
     if its weights and thresholds are given too; otherwise the decision is ``"rms"``).
 
 Decision (compiled, :func:`companion.core_kernels.decide`, whose docstring tables the
 states and transitions): a convergence window of ``t_conv_s`` (default 3 s) after the first
-set (no residual fires; at its end both filters restart from zero); persistence (``persistence_samples`` consecutive samples above
+set (no residual fires; at its end both filters restart from zero); persistence
+(``persistence_samples`` consecutive samples above
 threshold fire a residual), hysteresis (``clear_time_s`` below ``clear_ratio x threshold``
 clears it, never with ``latch``); the fired pattern matched to the columns of the incidence
 matrix (a fault on sensor k fires every residual but k): ``nominal`` / ``detected`` (the

@@ -26,7 +26,7 @@ import numpy as np
 
 from design.conventions import DEFAULT_EARTH_FIELD_ENU_G, N_STATE, STATE_NAMES
 from design.errors import AirframeError
-from design.lpv import paper_disturbance_matrix
+from design.lpv import DISTURBANCE_KINDS, paper_disturbance_matrix
 from design.vehicle import Airframe, airframe_path, load_airframe
 from shared.channels import MESSAGES, RAW_NAMES, TARGETS
 from shared.errors import Issue, ScenarioError
@@ -55,7 +55,6 @@ DEFAULT_NOISE: Final[dict[str, float]] = {
     "baro_pressure": 0.0,   # Pa
     "temperature": 0.0,     # degC
 }
-DISTURBANCE_KINDS: Final[tuple[str, ...]] = ("none", "uniform", "gaussian")
 #: ``[ground] z_m`` default: a flat ground 10 m below the ENU origin.  The built-in
 #: scenarios start hovering at z = 0 (the paper's hover-linearised flight around its
 #: origin, z in [0, 2] m), so the origin is a point in the air, not the ground; 10 m
