@@ -23,8 +23,10 @@ instead of ~100 us of numpy call overhead on these tiny arrays); this class keep
 the logging and the attributes.
 
 * correct: ``xhat_j = z_j + T2_j y``, then ``r_j = W_j (y - C xhat_j)`` and its norms;
-* propagate: per observer and vertex ``[Phi_ji | Gamma_u_ji | Gamma_y_ji] [z_j; du; y]``,
-  blended with ``mu_j``.
+* propagate: ``z_j <- M_j [z_j; du; y]`` with ``M_j = sum_i mu_ji [Phi_ji | Gamma_u_ji |
+  Gamma_y_ji]``, ``mu_j = mu(psi_j)``; the blend ``M_j`` is kept until psi_j moves more than
+  ``blend_step_rad`` from where it was made (:data:`companion.kernels.DEFAULT_BLEND_STEP_RAD`
+  says why the observer stays certified).
 
 The arrays :meth:`ObserverBank.correct` and :meth:`ObserverBank.propagate` publish
 (``xhat``, ``residual``, ``residual_*``, ``mu``) are new every step, never reused buffers:
@@ -149,6 +151,9 @@ class ObserverBank:
     schedule_source : ``"own"`` (each observer on its own psi estimate) or the name of the
         observer whose psi estimate schedules the whole bank.
     residual_kind : ``"peak"`` (default) or ``"rms"``, see :data:`RESIDUAL_KINDS`.
+    blend_step_rad : how far the scheduling psi may move before an observer's time-update
+        matrices are blended again (:data:`companion.kernels.DEFAULT_BLEND_STEP_RAD`, rad);
+        0 blends at every change of psi.
 
     Attributes (read-only for callers; refreshed by :meth:`correct`)
     ----------
@@ -163,12 +168,15 @@ class ObserverBank:
         decision evaluates and the Zenoh stream publishes).  With W normalising by the
         channel noise both are O(1) in fault-free steady state.
     affected : (n_obs,) True where the observer was fed at least one held (invalid) channel.
-    mu : (n_obs, h) scheduling weights used by the last :meth:`propagate`.
+    mu : (n_obs, h) scheduling weights of the blends the last :meth:`propagate` used,
+        ``mu(blend_psi)``.
+    blend_psi : (n_obs,) psi (rad) those blends were made at (NaN before the first).
     """
 
     def __init__(self, gains: Gains, x0: np.ndarray | None = None,
                  schedule_source: str = "own",
-                 residual_kind: str = DEFAULT_RESIDUAL_KIND) -> None:
+                 residual_kind: str = DEFAULT_RESIDUAL_KIND,
+                 blend_step_rad: float = kernels.DEFAULT_BLEND_STEP_RAD) -> None:
         if residual_kind not in RESIDUAL_KINDS:
             raise ValueError(f"residual_kind must be one of {RESIDUAL_KINDS}, got {residual_kind!r}")
         self.residual_kind = residual_kind
@@ -211,7 +219,7 @@ class ObserverBank:
         self._fmem, self._imem = kernels.bank_memory(
             T2, W, uses, state_of_channel, [np.asarray(o.Phi, dtype=float) for o in gains.observers],
             [np.asarray(o.Gamma_u, dtype=float) for o in gains.observers], Gamma_y,
-            gains.vertices_rad, float(gains.sigma_rad))
+            gains.vertices_rad, float(gains.sigma_rad), float(blend_step_rad))
         self._h = h
         im = self._imem
         # Named views into the packed memory (kernels.bank_memory documents the layout).
@@ -225,6 +233,8 @@ class ObserverBank:
         o = int(im[kernels.B_MU])
         self._mu_mem = self._fmem[o:o + n_obs * h].reshape(n_obs, h)   # written by propagate
         self._mu: np.ndarray | None = None
+        o = int(im[kernels.B_PSIB])
+        self._blend_psi = self._fmem[o:o + n_obs]                       # NaN: blend at next propagate
         # Shared read-only values of valid/affected for the usual all-valid step (no copy).
         self._all_valid = np.ones(ny, dtype=bool)
         self._all_valid.flags.writeable = False
@@ -307,13 +317,19 @@ class ObserverBank:
             self._y[:] = self.C @ self._x0
         self._initialised = False
         self._mu_mem[:] = self._weights(0.0 if x0 is None else float(self._x0[IPSI]))
+        self._blend_psi[:] = np.nan
         self._mu = None
         self.nonfinite_samples = 0
 
     @property
+    def blend_psi(self) -> np.ndarray:
+        """(n_obs,) psi (rad) of each observer's current blend (a copy; NaN: none yet)."""
+        return self._blend_psi.copy()
+
+    @property
     def mu(self) -> np.ndarray:
-        """(n_obs, h) scheduling weights used by the last :meth:`propagate` (a new array per
-        propagate, made on first read)."""
+        """(n_obs, h) scheduling weights of the blends used by the last :meth:`propagate`,
+        ``mu(blend_psi)`` (a new array per propagate, made on first read)."""
         if self._mu is None:
             self._mu = self._mu_mem.copy()
         return self._mu

@@ -153,13 +153,32 @@ B_PTR = 13        # imem offset: T2_j entries [ptr[2j], ptr[2j+1]), W_j [ptr[2j+
 B_PAIR = 14       # imem offset: (row, channel) of each cval entry
 B_MU = 15         # weights of the last propagate (n_obs, h)
 B_SCR = 16        # bank_propagate's scratch: acc (h * 12), v_j (12 + 4 + n_y)
-_B_HEADER = 17
+B_STEP = 17       # blend step (rad): re-blend when psi has moved farther from the blend's
+B_PSIB = 18       # psi (rad) of each observer's current blend (n_obs; NaN: none yet)
+B_MB = 19         # each observer's blended [Phi | Gamma_u | Gamma_y] (n_obs, nv, 12)
+B_NBLEND = 20     # count of re-blends since the memory was made (imem value, not offset)
+_B_HEADER = 21
+
+DEFAULT_BLEND_STEP_RAD = 0.02
+"""How far (rad) the scheduling psi may move from the psi of an observer's blended matrices
+before they are blended again.
+
+Between re-blends the time update costs one (12, nv) product instead of h.  The observer LMIs
+(design.synthesis) hold with one Lyapunov matrix P at every vertex, so they hold for every mu
+in the simplex: a blend kept while psi moves is still a certified observer, whose model is off
+by about ``step * ||d Rot / d psi|| = step`` (0.02 rad = 1.1 deg here) against 0.086, the
+eight-vertex blend's own worst departure from Rot(psi) (design.lpv).  The step sits above the
+scheduling psi's own noise: the estimates carry the yaw channels' noise through T2, about
+0.01 rad from one step to the next (with a 0.01 rad step 15 % of observer steps re-blend on
+``paper``, with 0.02 rad 2 %, ``realistic`` 6 %); the paper and realistic scenarios' diagnosis
+times are the same as with a blend at every step."""
 
 
 def bank_memory(T2_full: np.ndarray, W_full: np.ndarray, uses: np.ndarray,
                 state_of_channel: np.ndarray, Phi: list[np.ndarray], Gamma_u: list[np.ndarray],
                 Gamma_y_full: list[np.ndarray], vertices_rad: np.ndarray,
-                sigma_rad: float) -> tuple[np.ndarray, np.ndarray]:
+                sigma_rad: float,
+                blend_step_rad: float = DEFAULT_BLEND_STEP_RAD) -> tuple[np.ndarray, np.ndarray]:
     """The bank's packed memory ``(fmem, imem)`` for :func:`bank_correct` / :func:`bank_propagate`.
 
     Parameters (n_obs observers, n_y channels, h vertices)
@@ -171,6 +190,7 @@ def bank_memory(T2_full: np.ndarray, W_full: np.ndarray, uses: np.ndarray,
     Phi, Gamma_u, Gamma_y_full : per observer (h, 12, 12), (h, 12, 4), (h, 12, n_y)
         (Gamma_y scattered into the 14 channels, zero columns where unused).
     vertices_rad, sigma_rad : scheduling vertices and width (rad).
+    blend_step_rad : :data:`DEFAULT_BLEND_STEP_RAD`; 0 blends at every change of psi.
 
     Layout
     ------
@@ -181,7 +201,9 @@ def bank_memory(T2_full: np.ndarray, W_full: np.ndarray, uses: np.ndarray,
     [Phi_ji | Gamma_u_ji | Gamma_y_ji][s, k]`` acting on ``v_j = [z_j; du; y]`` -- dense
     although about half zero: a sparse row format measured slower than this layout, whose
     inner loop covers every vertex's 12 rows at once (48 contiguous values, vectorised) --
-    the weights mu (n_obs, h) of the last propagate and bank_propagate's scratch.
+    the weights mu (n_obs, h) of each observer's current blend, bank_propagate's scratch, the
+    blend step (rad), the psi of each current blend (NaN: none) and the blended matrices
+    ``Mb[j, k, s] = sum_i mu_ji Mt[j, k, i*12 + s]``.
     imem (int64): the header (``B_*`` slots, sizes, schedule rows, offsets), then mask, uses,
     state_of_channel, pointers, pairs.  The schedule rows are written by the bank.
     """
@@ -204,7 +226,11 @@ def bank_memory(T2_full: np.ndarray, W_full: np.ndarray, uses: np.ndarray,
         Mt[j] = blk.transpose(2, 0, 1).reshape(blk.shape[2], h * _NS)
     f_parts = [np.zeros(nv), np.zeros(nz), [1.0 / float(sigma_rad)],
                np.asarray(vertices_rad, dtype=float).ravel(), np.asarray(vals, dtype=float),
-               Mt.ravel(), np.zeros(n_obs * h), np.zeros(h * _NS + nv - nz + _NS)]
+               Mt.ravel(), np.zeros(n_obs * h), np.zeros(h * _NS + nv - nz + _NS),
+               [float(blend_step_rad)], np.full(n_obs, np.nan),
+               np.zeros(n_obs * (nv - nz + _NS) * _NS)]
+    if not 0.0 <= blend_step_rad < math.pi:          # (NaN fails too)
+        raise ValueError(f"blend_step_rad must be in [0, pi) rad, got {blend_step_rad!r}")
     f_off = np.cumsum([0] + [len(p) for p in f_parts])
     i_parts = [np.zeros(_B_HEADER, dtype=np.int64), np.zeros(ny + n_obs, dtype=np.int64),
                np.asarray(uses, dtype=np.int64).ravel(),
@@ -216,7 +242,8 @@ def bank_memory(T2_full: np.ndarray, W_full: np.ndarray, uses: np.ndarray,
     imem[B_NOBS], imem[B_NY], imem[B_H] = n_obs, ny, h
     imem[B_SCHED], imem[B_UNWRAP] = -1, 0
     imem[B_XH], imem[B_INVSIG], imem[B_VERT], imem[B_CVAL], imem[B_MT], imem[B_MU] = f_off[1:7]
-    imem[B_SCR] = f_off[7]
+    imem[B_SCR], imem[B_STEP], imem[B_PSIB], imem[B_MB] = f_off[7:11]
+    imem[B_NBLEND] = 0
     imem[B_MASK], imem[B_USES], imem[B_STATE], imem[B_PTR], imem[B_PAIR] = i_off[1:6]
     return fmem, imem
 
@@ -530,20 +557,43 @@ def bank_raw_residual(dy: np.ndarray, fmem: np.ndarray, imem: np.ndarray,
         _rms_peak(residual, j, p, rms, peak)
 
 
+@njit(cache=True, _nrt=False)
+def _blend(j: int, mu: np.ndarray, Mt: np.ndarray, Mb: np.ndarray) -> None:
+    """Observer j's blended time-update matrix ``Mb[j, k, s] = sum_i mu[j, i] Mt[j, k, i*12+s]``
+    (the transpose of ``sum_i mu_ji [Phi_ji | Gamma_u_ji | Gamma_y_ji]``, vertices summed in
+    order from 0.0)."""
+    h = mu.shape[1]
+    for k in range(Mt.shape[1]):
+        for s in range(_NS):
+            Mb[j, k, s] = 0.0
+        for i in range(h):       # 12 contiguous values of Mt and Mb per vertex
+            m = mu[j, i]
+            o = i * _NS
+            for s in range(_NS):
+                Mb[j, k, s] += m * Mt[j, k, o + s]
+
+
 @njit(_i8(_A1, _F1, _I1), cache=True, _nrt=False)
 def bank_propagate(du: np.ndarray, fmem: np.ndarray, imem: np.ndarray) -> int:
-    """Time update ``z_j <- sum_i mu_ji (Phi_ji z_j + Gamma_u_ji du + Gamma_y_ji y)``.
+    """Time update ``z_j <- M_j(mu_j) [z_j; du; y]``, ``M_j(mu) = sum_i mu_i [Phi_ji | Gamma_u_ji |
+    Gamma_y_ji]``.
 
     Parameters
     ----------
     du : (4,) ``u_applied - u0`` (N, N, N, N m); non-finite entries enter as 0.
-    fmem, imem : :func:`bank_memory`; z and du of the work vector are updated, and the
-        weights mu (n_obs, h) used, from the psi (rad) of the xhat copy: each observer's
-        own (``imem[B_SCHED]`` = -1) or that of row ``imem[B_SCHED]`` for all.
+    fmem, imem : :func:`bank_memory`; z and du of the work vector are updated.  The
+        scheduling psi (rad) is read from the xhat copy: each observer's own
+        (``imem[B_SCHED]`` = -1) or that of row ``imem[B_SCHED]`` for all.
 
     Returns
     -------
     1 if a du entry was non-finite (replaced by 0), else 0.
+
+    The blend ``M_j(mu_j)`` is kept between steps and made again, with the weights
+    ``mu_j = mu(psi_j)`` (stored for readers), only when psi_j has moved more than the blend
+    step from the psi of the kept blend (wrapped difference; a NaN psi or no blend yet always
+    re-blends): :data:`DEFAULT_BLEND_STEP_RAD` says why that keeps the observer certified.
+    A kept blend costs one (12, nv) product per observer, a re-blend h more.
 
     Runs every control step: allocation-free (scratch in fmem) and without reference
     counting (``_nrt=False``: the caller owns the arrays; views made here do not escape).
@@ -554,9 +604,12 @@ def bank_propagate(du: np.ndarray, fmem: np.ndarray, imem: np.ndarray) -> int:
     hs = h * _NS
     o_xh = imem[B_XH]
     inv_sigma = fmem[imem[B_INVSIG]]
+    step = fmem[imem[B_STEP]]
     vertices = fmem[imem[B_VERT]:imem[B_VERT] + h]
     Mt = fmem[imem[B_MT]:imem[B_MT] + n_obs * nv * hs].reshape((n_obs, nv, hs))
+    Mb = fmem[imem[B_MB]:imem[B_MB] + n_obs * nv * _NS].reshape((n_obs, nv, _NS))
     mu = fmem[imem[B_MU]:imem[B_MU] + n_obs * h].reshape((n_obs, h))
+    o_psib = imem[B_PSIB]
     sched = imem[B_SCHED]
     status = 0
     for k in range(_NU):
@@ -565,43 +618,31 @@ def bank_propagate(du: np.ndarray, fmem: np.ndarray, imem: np.ndarray) -> int:
             d = 0.0
             status = 1
         fmem[nz + k] = d
-    if sched < 0:
-        for j in range(n_obs):
-            weights(fmem[o_xh + j * _NS + _IPSI], vertices, inv_sigma, mu[j])
-    else:
-        weights(fmem[o_xh + sched * _NS + _IPSI], vertices, inv_sigma, mu[0])
-        for j in range(1, n_obs):
-            for i in range(h):
-                mu[j, i] = mu[0, i]
     o_scr = imem[B_SCR]          # scratch in fmem: no allocation per step
-    acc = fmem[o_scr:o_scr + hs]  # every vertex's z_j+ side by side (vertex-major)
+    zn = fmem[o_scr:o_scr + _NS]
     v = fmem[o_scr + hs:o_scr + hs + nv]
     for j in range(n_obs):
+        row = j if sched < 0 else sched
+        psi = fmem[o_xh + row * _NS + _IPSI]
+        moved = psi - fmem[o_psib + j]
+        if not abs(moved) <= step:           # (a step < pi: no wrap needed to keep it)
+            moved = ((moved + _PI) % _TWO_PI) - _PI
+        if not abs(moved) <= step:           # NaN (no blend yet, or psi) re-blends too
+            weights(psi, vertices, inv_sigma, mu[j])
+            _blend(j, mu, Mt, Mb)
+            fmem[o_psib + j] = psi
+            imem[B_NBLEND] += 1
         z0 = j * _NS
         for k in range(nv):      # v_j = [z_j; du; y]: z_j from this observer's slot
             v[k] = fmem[z0 + k] if k < _NS else fmem[nz + k - _NS]
-        for q in range(hs):
-            acc[q] = 0.0
-        # acc += Mt[j, k] v[k], four columns per pass: a quarter of the acc loads/stores
-        # (measured 0.6 us less per call); the additions keep the column order, so the
-        # sums are bit-identical to one column at a time.
-        k = 0
-        while k + 4 <= nv:
-            v0, v1, v2, v3 = v[k], v[k + 1], v[k + 2], v[k + 3]
-            for q in range(hs):
-                acc[q] = (((acc[q] + Mt[j, k, q] * v0) + Mt[j, k + 1, q] * v1)
-                          + Mt[j, k + 2, q] * v2) + Mt[j, k + 3, q] * v3
-            k += 4
-        while k < nv:
+        for s in range(_NS):
+            zn[s] = 0.0
+        for k in range(nv):      # zn += Mb[j, k] v[k]: 12 contiguous values per column
             vk = v[k]
-            for q in range(hs):
-                acc[q] += Mt[j, k, q] * vk
-            k += 1
+            for s in range(_NS):
+                zn[s] += Mb[j, k, s] * vk
         for s in range(_NS):      # observer j's update reads only z_j: safe to write back now
-            zs = 0.0
-            for i in range(h):
-                zs += mu[j, i] * acc[i * _NS + s]
-            fmem[z0 + s] = zs
+            fmem[z0 + s] = zn[s]
     return status
 
 

@@ -62,11 +62,15 @@ def test_initial_estimate_from_y_averages_channels(fixture_gains):
 
 
 # --------------------------------------------------------------------------- the equations
-def reference_bank_run(g, x0, ys, dus):
-    """The gains.py update written naively, one observer at a time (no scattering)."""
+def reference_bank_run(g, x0, ys, dus, blend_step=kernels.DEFAULT_BLEND_STEP_RAD):
+    """The gains.py update written naively, one observer at a time (no scattering); each
+    observer's weights are those of its own yaw estimate, made again when that estimate has
+    moved more than ``blend_step`` (rad) from the one they were made at."""
     names = g.channel_names
     out = []
     z = None
+    psi_b = [math.nan] * len(g.observers)
+    mus = [None] * len(g.observers)
     for k, (y, du) in enumerate(zip(ys, dus)):
         if z is None:
             z = [x0 - o.T2 @ y[[names.index(c) for c in o.channels]] for o in g.observers]
@@ -83,14 +87,18 @@ def reference_bank_run(g, x0, ys, dus):
             rn.append(np.max(np.abs(r)))
         out.append((np.array(xh), np.array(rn)))
         for j, o in enumerate(g.observers):
-            mu = scheduling_weights(xh[j][IPSI], g.vertices_rad, g.sigma_rad)  # its own yaw
+            if not abs(wrap_pi(xh[j][IPSI] - psi_b[j])) <= blend_step:     # its own yaw
+                psi_b[j] = xh[j][IPSI]
+                mus[j] = scheduling_weights(psi_b[j], g.vertices_rad, g.sigma_rad)
+            mu = mus[j]
             yj = y[[names.index(c) for c in o.channels]]
             z[j] = sum(mu[i] * (o.Phi[i] @ z[j] + o.Gamma_u[i] @ du + o.Gamma_y[i] @ yj)
                        for i in range(len(mu)))
     return out
 
 
-def test_bank_equals_naive_equations(any_gains):
+@pytest.mark.parametrize("blend_step", [0.0, kernels.DEFAULT_BLEND_STEP_RAD])
+def test_bank_equals_naive_equations(any_gains, blend_step):
     g = any_gains
     rng = np.random.default_rng(0)
     n = 300
@@ -98,8 +106,8 @@ def test_bank_equals_naive_equations(any_gains):
     ys = np.array([ObserverBank(g).C @ x for _ in range(n)]) + rng.standard_normal((n, 14)) * noise_std(g)
     ys[:, [3, 13]] += np.linspace(0.0, 2.0, n)[:, None]   # a yaw ramp across vertices, unwrapped
     dus = rng.standard_normal((n, 4)) * 0.1
-    ref = reference_bank_run(g, PAPER_XHAT0, ys, dus)
-    bank = ObserverBank(g, PAPER_XHAT0)
+    ref = reference_bank_run(g, PAPER_XHAT0, ys, dus, blend_step)
+    bank = ObserverBank(g, PAPER_XHAT0, blend_step_rad=blend_step)
     for k in range(n):
         bank.correct(ys[k])
         np.testing.assert_allclose(bank.xhat, ref[k][0], rtol=1e-9, atol=1e-9)

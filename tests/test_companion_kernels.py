@@ -20,6 +20,7 @@ import pytest
 
 from _fixture_gains import any_gains, cached_fixture_gains, design_gains, fixture_gains  # noqa: F401
 from companion import kernels
+from companion.kernels import DEFAULT_BLEND_STEP_RAD
 from companion.control import Command, Tracker
 from companion.estimation import ObserverBank, output_matrix_from_gains
 from design.conventions import IPSI, N_INPUT, N_STATE, STATE_INDEX, wrap_pi
@@ -35,8 +36,10 @@ TOL = dict(rtol=1e-12, atol=1e-12)
 class RefBank:
     """The bank's math in numpy (dense E and per-vertex M), with the same measurement hygiene."""
 
-    def __init__(self, g, x0: np.ndarray, schedule_source: str = "own") -> None:
+    def __init__(self, g, x0: np.ndarray, schedule_source: str = "own",
+                 blend_step: float = 0.0) -> None:
         self.g = g
+        self.blend_step = blend_step
         self.names = [o.name for o in g.observers]
         n, ny, h = len(g.observers), len(g.channels), len(g.vertices_rad)
         self.n, self.ny, self.h, self.nz = n, ny, h, n * N_STATE
@@ -76,6 +79,9 @@ class RefBank:
         self.y = self.C @ x0
         self.x0 = x0
         self.started = False
+        self.blend_psi = np.full(n, np.nan)
+        self.mu = np.zeros((n, h))
+        self.reblends = 0
 
     def set_schedule(self, name: str) -> None:
         self.sched = None if name == "own" else self.names.index(name)
@@ -108,8 +114,14 @@ class RefBank:
         self.v[self.nz:self.nz + N_INPUT] = du
         psis = self.xhat[:, IPSI] if self.sched is None else \
             np.full(self.n, self.xhat[self.sched, IPSI])
-        self.mu = np.array([scheduling_weights(p, self.g.vertices_rad, self.g.sigma_rad)
-                            for p in psis])
+        # the documented rule: observer j keeps its blend until its scheduling psi has moved
+        # more than blend_step (wrapped) from the psi the blend was made at
+        moved = np.abs(wrap_pi(psis - self.blend_psi))
+        again = ~(moved <= self.blend_step)
+        for j in np.flatnonzero(again):
+            self.mu[j] = scheduling_weights(psis[j], self.g.vertices_rad, self.g.sigma_rad)
+            self.blend_psi[j] = psis[j]
+        self.reblends += int(again.sum())
         per_vertex = (self.M @ self.v).reshape(self.h, self.n, N_STATE)   # M_i v
         self.v[:self.nz] = np.einsum("ji,ijs->js", self.mu, per_vertex).ravel()
 
@@ -167,13 +179,14 @@ def _noise(g) -> np.ndarray:
     return np.array([c["noise_std"] for c in g.channels])
 
 
+@pytest.mark.parametrize("blend_step", [0.0, DEFAULT_BLEND_STEP_RAD])
 @pytest.mark.parametrize("schedule", ["own", "nominal", "no_psi"])
-def test_bank_matches_numpy_reference(any_gains, schedule):
+def test_bank_matches_numpy_reference(any_gains, schedule, blend_step):
     g = any_gains
     rng = np.random.default_rng(11)
     x0 = np.array([0.2, 0.5, 0.0, 2.9, 0, 0, 0, 0, 0, 0, 0, 0], float)
-    bank = ObserverBank(g, x0, schedule_source=schedule)
-    ref = RefBank(g, x0, schedule)
+    bank = ObserverBank(g, x0, schedule_source=schedule, blend_step_rad=blend_step)
+    ref = RefBank(g, x0, schedule, blend_step)
     C, noise = ref.C, _noise(g)
     w_max = max(np.abs(o.W).max() for o in g.observers)
     n_steps = 3000
@@ -222,9 +235,13 @@ def test_bank_matches_numpy_reference(any_gains, schedule):
         # the reference's to what the psi estimates' agreement allows: they agree to
         # TOL (1e-12 of |psi| <= ~20 rad) and |d mu / d psi| <= 2 pi / sigma^2 (about 10
         # for sigma = pi / 4), so 1e-9
+        # (before this propagate's correct: propagate schedules on the corrected estimate)
         psis = bank.xhat[:, IPSI] if ref.sched is None else \
             np.full(ref.n, bank.xhat[ref.sched, IPSI])
-        own = np.array([scheduling_weights(p, g.vertices_rad, g.sigma_rad) for p in psis])
+        # every blend is within the step of the psi it serves, and mu is mu(blend_psi)
+        assert (np.abs(wrap_pi(psis - bank.blend_psi)) <= blend_step).all()
+        own = np.array([scheduling_weights(p, g.vertices_rad, g.sigma_rad)
+                        for p in bank.blend_psi])
         np.testing.assert_allclose(bank.mu, own, rtol=0, atol=1e-14)
         np.testing.assert_allclose(bank.mu, ref.mu, rtol=0, atol=1e-9)
         z = bank.z
@@ -232,6 +249,12 @@ def test_bank_matches_numpy_reference(any_gains, schedule):
         np.testing.assert_allclose(z, ref.v[:ref.nz].reshape(ref.n, N_STATE), **TOL)
     assert nonfinite > 20 and held > 1000
     assert abs(psi_true[-1] - psi_true[0]) > 2 * math.pi          # crossed +-pi both ways
+    # the step is what the kept blends are for: with it, far fewer re-blends than steps;
+    # without it, a blend whenever psi changes (every step of this random walk)
+    if blend_step > 0.0:
+        assert ref.reblends < 0.5 * n_steps * ref.n
+    else:
+        assert ref.reblends == n_steps * ref.n
     # one branch for all that measure psi (a group's safe observer no_psi|mag dead-reckons
     # it from this test's random inputs)
     meas = [j for j, o in enumerate(g.observers) if "psi" not in o.dead_reckoned_states]
