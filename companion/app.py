@@ -225,8 +225,9 @@ class Core:
     decision : a calibrated :class:`companion.decision.FaultDecision` (thresholds, filter
         layout); None: calibrated here (``decision_from_gains``, a second or so).
     airframe : default the one recorded in the gains file.
-    ramp_s, anchor_guard_s, history_s : the FTC selector's bumpless ramp (s), re-anchoring
-        guard before the onset (s) and estimate history (s)
+    ramp_s, anchor_guard_s, anchor_window_s, history_s : the FTC selector's bumpless ramp
+        (s), re-anchoring guard before the onset (s), the window the anchor is averaged
+        over (s) and estimate history (s)
         (:func:`companion.core_kernels.build_memory`).
     detector : the fault detector (:data:`companion.detectors.DETECTORS`, default
         ``gos``), or a prepared :class:`companion.detectors.DetectorSetup` (calibrated
@@ -238,6 +239,7 @@ class Core:
     def __init__(self, gains: Any, x0: np.ndarray | None, ftc: bool,
                  decision: Any | None = None, airframe: Any | None = None, *,
                  ramp_s: float = 0.5, anchor_guard_s: float = 0.5,
+                 anchor_window_s: float = 1.0,
                  history_s: float = 6.0, detector: Any = "gos",
                  threshold_scale: float = 1.0) -> None:
         from companion import core_kernels as ck
@@ -250,7 +252,7 @@ class Core:
         self.ftc = ftc
         self.airframe = airframe
         self._selector = {"ramp_s": ramp_s, "anchor_guard_s": anchor_guard_s,
-                          "history_s": history_s}
+                          "anchor_window_s": anchor_window_s, "history_s": history_s}
         self.observer_names = tuple(o.name for o in gains.observers)
         self.monitored_sensors = tuple(gains.monitored_sensors)
         t0 = time.perf_counter()

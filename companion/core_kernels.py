@@ -126,8 +126,8 @@ _N_INTS = 54
 (F_T0, F_EPISODE_ONSET, F_ALPHA, F_ALPHA_MEAN, F_T_CONV, F_CLEAR_TIME, F_ANCHOR_GUARD,
  F_WIRE_LO, F_WIRE_HI, F_FMAX, F_LAG_A, F_LAG_AVG, F_LOC_TILT, F_LOC_POS, F_LOC_T,
  F_FALLBACK_T, F_GATE_HOLD, F_GATE_EXIT, F_GATE_MIN, F_GATE_OVER_T,
- F_GATE_TAU) = range(21)
-_N_FS = 21
+ F_GATE_TAU, F_ANCHOR_WINDOW) = range(22)
+_N_FS = 22
 # Rows of ``CoreMemory.dec_kf`` (per GOS residual, time or NaN = None) and ``dec_ki``.
 _K_RISE, _K_ONSET, _K_BELOW = 0, 1, 2
 _K_FIRED, _K_ABOVE = 0, 1
@@ -241,6 +241,7 @@ def _c(a, dtype=np.float64) -> np.ndarray:
 
 def build_memory(gains, x0: np.ndarray | None, ftc: bool, decision, airframe=None, *,
                  ramp_s: float = 0.5, anchor_guard_s: float = 0.5,
+                 anchor_window_s: float = 1.0,
                  history_s: float = 6.0, loc_tilt_deg: float = LOC_TILT_DEG,
                  loc_position_m: float = LOC_POSITION_M, detector=None) -> CoreMemory:
     """A fresh :class:`CoreMemory` for ``gains`` (nothing stepped yet).
@@ -259,6 +260,10 @@ def build_memory(gains, x0: np.ndarray | None, ftc: bool, decision, airframe=Non
     ramp_s : bumpless FTC switch, the offset decays linearly over this time (s).
     anchor_guard_s : a dead-reckoned state is re-anchored to the nominal estimate this long
         before the episode onset (s).
+    anchor_window_s : that nominal estimate is averaged over this long a window ending there
+        (s; 0: the one sample): the nominal estimate carries the position channels' noise through T2
+        (on ``realistic`` 0.07 m of its 0.15 m), the dead-reckoned state keeps the anchor's
+        error for the whole fault.
     history_s : length of the estimate history kept for the re-anchoring (s).
     loc_tilt_deg, loc_position_m : loss-of-control bounds (:func:`core_step`).
     detector : a :class:`companion.detectors.DetectorSetup` (its ``decision`` is the one
@@ -345,6 +350,10 @@ def build_memory(gains, x0: np.ndarray | None, ftc: bool, decision, airframe=Non
     fs[F_ALPHA], fs[F_ALPHA_MEAN] = dec._alpha, dec._alpha_mean
     fs[F_T_CONV], fs[F_CLEAR_TIME] = dec._t_conv, dec.config.clear_time_s
     fs[F_ANCHOR_GUARD] = float(anchor_guard_s)
+    fs[F_ANCHOR_WINDOW] = float(anchor_window_s)
+    if not 0.0 <= anchor_window_s <= history_s:
+        raise ValueError(f"anchor_window_s must be in [0, history_s = {history_s}] s, got "
+                         f"{anchor_window_s!r}")
     fs[F_LOC_TILT] = math.radians(loc_tilt_deg)
     fs[F_LOC_POS] = float(loc_position_m)
     fs[F_LOC_T] = fs[F_FALLBACK_T] = np.nan
@@ -770,8 +779,13 @@ def decide(t_s: float, invalid_mask: int, mem: CoreMemory, codes: np.ndarray) ->
 # =========================================================================== selector
 @_no_refcount
 def _reanchor(j: int, t_anchor: float, mem: CoreMemory) -> None:
-    """Shift observer j's dead-reckoned states to the nominal estimate at ``t_anchor`` (s):
-    the history row latest at or before it (the oldest kept if none)."""
+    """Shift observer j's dead-reckoned states s by ``delta_s = mean(xhat_nom,s - xhat_j,s)``
+    over the history rows in ``[t_anchor - F_ANCHOR_WINDOW, t_anchor]`` (s), or, with none
+    there, at the row latest at or before ``t_anchor`` (the oldest kept if none).
+
+    Averaging the difference (j dead-reckons s smoothly, the nominal measures it through the
+    noisy channel) takes the channel noise out of the anchor; psi differences are wrapped
+    near the first one (no branch mixing)."""
     ht, hx = mem.hist_t, mem.hist_x
     size = ht.shape[0]
     any_finite = False
@@ -794,9 +808,19 @@ def _reanchor(j: int, t_anchor: float, mem: CoreMemory) -> None:
     delta = mem.sel_x[_X_DELTA]
     for s in range(_NS):
         delta[s] = 0.0
+    t_lo = t_anchor - mem.fs[F_ANCHOR_WINDOW]
     for q in range(mem.dr_n[j]):
         s = mem.dr_idx[j, q]
-        delta[s] = hx[row, nom, s] - hx[row, j, s]
+        first = hx[row, nom, s] - hx[row, j, s]
+        acc, n = 0.0, 0
+        for i in range(size):
+            if math.isfinite(ht[i]) and t_lo <= ht[i] and ht[i] <= t_anchor:
+                d = hx[i, nom, s] - hx[i, j, s]
+                if s == _IPSI:
+                    d = first + ((d - first + math.pi) % (2.0 * math.pi) - math.pi)
+                acc += d
+                n += 1
+        delta[s] = acc / n if n > 0 else first
     bf, bi = mem.bank_f, mem.bank_i
     o_xh = bi[mem.ints[I_B_XH]]
     for s in range(_NS):
@@ -825,7 +849,8 @@ def select(t_s: float, state: int, sensor: int, mem: CoreMemory) -> None:
     * re-anchoring: its dead-reckoned states (``dr_idx[j]``, which no channel of j
       measures) take the nominal estimate of ``anchor_guard`` s before the episode onset
       (from the estimate history ``hist_*``) plus j's own motion since:
-      ``z_j += delta``, ``xhat_j += delta``, ``delta = xhat_nom(t_a) - xhat_j(t_a)``;
+      ``z_j += delta``, ``xhat_j += delta``, ``delta = mean(xhat_nom - xhat_j)`` over the
+      history rows of the ``anchor_window`` s up to that time (:func:`_reanchor`);
     * bumpless: ``offset = fed_before - xhat_j`` (psi wrapped to [-pi, pi)), then the fed
       estimate is ``xhat_source + (left / ramp_steps) offset``, ``left`` counting down from
       ``ramp_steps`` to 1 (one set each).

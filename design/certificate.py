@@ -49,6 +49,7 @@ from design.conventions import N_STATE, STATE_INDEX
 from design.gains import Gains, ObserverGains, TrackerGains, heading_transform
 from design.lpv import linearise, scheduling_weights
 from design.measurements import output_matrix
+from design.observer_form import vertex_matrices
 # numpy only: synthesis imports cvxpy lazily
 from design.synthesis import REQUIRED_MARGIN, decoupled_blocks, lmi_extremes
 from design.vehicle import airframe_from_dict
@@ -149,7 +150,6 @@ def certify_observer(g: Gains, o: ObserverGains, *, margin: float = DEFAULT_MARG
     D = [STATE_INDEX[s] for s in o.dead_reckoned_states]
     C = output_matrix(o.channels)
     Cs = C[:, S]
-    p = Cs.shape[0]
     h = len(g.vertices_rad)
     dt = g.sample_time_s
     T1, T2 = _pinv_T(Cs)
@@ -181,17 +181,8 @@ def certify_observer(g: Gains, o: ObserverGains, *, margin: float = DEFAULT_MARG
         Ks = o.K[i][S]
         Ns = T1 @ As - Ks @ Cs
         Ns_list.append(Ns)
-        # structure of the stored full-size matrices
-        N_ref = np.zeros((N_STATE, N_STATE))
-        N_ref[np.ix_(S, S)] = Ns
-        G_ref = np.zeros((N_STATE, B.shape[1]))
-        G_ref[S] = T1 @ B[S]
-        L_ref = np.zeros((N_STATE, p))
-        L_ref[S] = Ks + Ns @ T2
-        if D:
-            N_ref[np.ix_(D, S)] = A[np.ix_(D, S)]
-            G_ref[D] = B[D]
-            L_ref[D] = A[np.ix_(D, S)] @ T2
+        # structure of the stored full-size matrices (design.observer_form's definition)
+        N_ref, G_ref, L_ref = vertex_matrices(A, B, S, D, Cs, T1, T2, Ks)
         Phi, Gu, Gy = _zoh(N_ref, G_ref, L_ref, dt)
         for name, mine, theirs in (("N", N_ref, o.N[i]), ("G", G_ref, o.G[i]),
                                    ("L", L_ref, o.L[i]), ("Phi", Phi, o.Phi[i]),

@@ -11,7 +11,7 @@
    monitored sensor, in order, on every channel but that sensor's; then one ``no_<a|b>`` per group of units the decision reports together, on every channel but the group's), the states split into
    Lyapunov and dead-reckoned ones, ``T2 = pinv([I; C])`` of the observer's channels (zero
    rows on the dead-reckoned states), per vertex ``N = T1 A - K C``, ``L = K + N T2``,
-   ``G = T1 B`` (the dead-reckoned rows the model's), ``P`` and the tracker's ``X``
+   ``G = T1 B`` (dead-reckoned rows: :mod:`design.observer_form`), ``P`` and the tracker's ``X``
    symmetric positive definite, the tracker's gain count (one for ``heading-frame``).
 
 What it does not redo: the LMIs, the pole regions, the ZOH discretisation (``Phi``,
@@ -37,6 +37,7 @@ from design.gains import (
     table_digest,
 )
 from design.measurements import output_matrix
+from design.observer_form import vertex_matrices
 
 STRUCT_TOL = 1.0e-7        # relative, as the certificate's structure check
 
@@ -149,18 +150,7 @@ def structure_problems(g: Gains) -> list[str]:
             bad.append(f"{where}.P {why}")
         for i in range(len(g.vertices_rad)):
             A, B = g.A[i], g.B[i]
-            Ks = o.K[i][S]
-            Ns = T1 @ A[np.ix_(S, S)] - Ks @ Cs
-            N_ref = np.zeros((N_STATE, N_STATE))
-            N_ref[np.ix_(S, S)] = Ns
-            G_ref = np.zeros((N_STATE, B.shape[1]))
-            G_ref[S] = T1 @ B[S]
-            L_ref = np.zeros((N_STATE, len(o.channels)))
-            L_ref[S] = Ks + Ns @ T2
-            if D:
-                N_ref[np.ix_(D, S)] = A[np.ix_(D, S)]
-                G_ref[D] = B[D]
-                L_ref[D] = A[np.ix_(D, S)] @ T2
+            N_ref, G_ref, L_ref = vertex_matrices(A, B, S, D, Cs, T1, T2, o.K[i][S])
             for name, mine, theirs in (("N", N_ref, o.N[i]), ("G", G_ref, o.G[i]),
                                        ("L", L_ref, o.L[i])):
                 e = _rel(mine, theirs)

@@ -35,7 +35,8 @@ split) and in Riccati-scaled coordinates for the tracker.  The certificate
 
 States that no measurement reaches and that feed no other state (x when the x sensor is
 dropped, y for y) are not observable; the observer is designed on the observable subsystem
-and those states are dead-reckoned from the estimated velocity (rows of the model), see
+and those states are dead-reckoned (rows of the model on the measured velocity, see
+:mod:`design.observer_form`), see
 :func:`observer_structure`.  Why not a redundant source: a quadrotor has no second
 horizontal-position sensor in this rig; z keeps the barometer and psi the magnetometer.
 
@@ -76,6 +77,7 @@ from design.conventions import (INPUT_NAMES, N_INPUT, N_STATE, STATE_NAMES, TRAC
 from design.errors import InfeasibleLMIError
 from design.lpv import LPVModel, build_lpv
 from design.measurements import CHANNEL_INDEX, CHANNELS, output_matrix
+from design.observer_form import vertex_matrices
 
 log = logging.getLogger(__name__)
 
@@ -569,11 +571,9 @@ def _margin_summary(outcomes: list[tuple[str, MarginOutcome]]) -> dict:
 
 
 def observer_matrices(model: LPVModel, res: ObserverResult) -> dict[str, np.ndarray]:
-    """Full-size (12-state) continuous observer matrices N, G, L, T2 and the reduced K.
-
-    Rows of dead-reckoned states integrate the model rows from the estimate:
-    ``xhat_D' = A_DS xhat_S + B_D du`` with ``xhat_S = z_S + T2 y``.
-    """
+    """Full-size (12-state) continuous observer matrices N, G, L, T2 per vertex
+    (:func:`design.observer_form.vertex_matrices`: dead-reckoned rows integrate the model on
+    the measured states' channels and the estimate of the rest)."""
     S = list(res.structure.feedback_states)
     D = list(res.structure.dead_reckoned)
     Cs = res.structure.C[:, S]
@@ -585,15 +585,8 @@ def observer_matrices(model: LPVModel, res: ObserverResult) -> dict[str, np.ndar
     T2 = np.zeros((N_STATE, p))
     T2[S] = res.T2
     for i in range(h):
-        A, B = model.A[i], model.B[i]
-        Ns = res.T1 @ A[np.ix_(S, S)] - res.K[i] @ Cs
-        N[i][np.ix_(S, S)] = Ns
-        G[i][S] = res.T1 @ B[S]
-        L[i][S] = res.K[i] + Ns @ res.T2
-        if D:
-            N[i][np.ix_(D, S)] = A[np.ix_(D, S)]
-            G[i][D] = B[D]
-            L[i][D] = A[np.ix_(D, S)] @ res.T2
+        N[i], G[i], L[i] = vertex_matrices(model.A[i], model.B[i], S, D, Cs, res.T1, res.T2,
+                                           res.K[i])
     return {"N": N, "G": G, "L": L, "T2": T2}
 
 

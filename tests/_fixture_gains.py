@@ -6,8 +6,8 @@ classical tools:
 
 * observers: per vertex, a Kalman-dual gain from the continuous Riccati equation on the pair
   ``(T1 A_i, C)`` restricted to the observable states (the dead-reckoned state of ``no_x`` /
-  ``no_y`` keeps a zero gain row, so its row of ``N = T1 A - K C`` is the model's, as
-  :mod:`design.gains` describes); ``L = K + N T2``, ``G = T1 B``; ZOH discretisation by the
+  ``no_y`` keeps a zero gain row and integrates the model on the measured velocity, as
+  :mod:`design.observer_form` defines the full-size matrices); ZOH discretisation by the
   matrix exponential of the augmented matrix;
 * tracker: LQR on the augmented integral-comparator model (SPEC section 6), heading-frame
   (one gain at psi = 0) or paper-lpv (one gain per vertex).
@@ -25,6 +25,7 @@ import scipy.linalg as sla
 from design.conventions import N_STATE, STATE_NAMES, TRACKED_INDEX, TRACKED_STATES
 from design.gains import Gains, ObserverGains, TrackerGains, observer_name
 from design.lpv import build_lpv
+from design.observer_form import vertex_matrices
 from design.measurements import (CHANNEL_INDEX, CHANNEL_NAMES, CHANNELS, DEFAULT_MONITORED_SENSORS,
                                  channels_without, output_matrix)
 from design.vehicle import Airframe, load_airframe
@@ -81,9 +82,8 @@ def observer_gains(lpv, channels: tuple[str, ...], excluded: str | None, dt: flo
         Pc = sla.solve_continuous_are(As.T, Cs.T, np.diag(q_scale * _Q_OBS[obs]), Rn)
         K = np.zeros((N_STATE, p))
         K[obs, :] = Pc @ Cs.T @ np.linalg.inv(Rn)
-        N = TA - K @ C
-        L = K + N @ T2
-        G = T1 @ B
+        N, G, L = vertex_matrices(A, B, obs, [STATE_NAMES.index(d) for d in dead], Cs,
+                                  T1[np.ix_(obs, obs)], T2[obs], K[obs])
         Phi, Gam = _zoh(N, np.hstack([G, L]), dt)
         Ns.append(N); Gs.append(G); Ls.append(L); Ks.append(K)
         Phis.append(Phi); Gus.append(Gam[:, :4]); Gys.append(Gam[:, 4:])

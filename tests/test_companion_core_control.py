@@ -238,6 +238,41 @@ def test_selector_switches_without_bump_and_reanchors(fixture_gains):
     assert sel.mem.ints[ck.I_SWITCHES] == 2
 
 
+@pytest.mark.parametrize("window_s", [0.0, 1.0])
+def test_reanchor_averages_the_nominal_over_its_window(fixture_gains, window_s):
+    """Known answer of _reanchor: the dead-reckoned y of no_y moves by the mean of
+    (nominal y - no_y y) over the history rows in [t_a - window, t_a] (window 0: the row at
+    t_a), here a 0.3 m offset under +-0.1 m alternating noise: 0.3 + 0.1 / n over the n = 251
+    rows of 1 s (odd: one more +0.1), 0.4 for the one row."""
+    g = fixture_gains
+    dt = g.sample_time_s
+    mem = ck.build_memory(g, PAPER_X0, True, FaultDecision(
+        g.monitored_sensors, DecisionConfig(thresholds=(1.0,) * len(g.monitored_sensors))),
+        PAPER, anchor_window_s=window_s)
+    names = tuple(o.name for o in g.observers)
+    nom, j = names.index("nominal"), names.index("no_y")
+    n = mem.hist_t.shape[0]
+    k = np.arange(n)
+    mem.hist_t[:] = k * dt
+    mem.hist_x[:] = PAPER_X0
+    mem.hist_x[:, j, IY] = 0.2
+    mem.hist_x[:, nom, IY] = 0.5 + 0.1 * (-1.0) ** k
+    mem.bank_out[12 * j:12 * (j + 1)] = PAPER_X0
+    mem.bank_out[12 * j + IY] = 0.25
+    t_a = 1000 * dt                                     # row 1000: +0.1
+    ck._reanchor(j, t_a, mem)
+    inside = (mem.hist_t >= t_a - window_s) & (mem.hist_t <= t_a)
+    want = float(np.mean(mem.hist_x[inside, nom, IY] - 0.2))
+    assert inside.sum() == (1 if window_s == 0.0 else int(round(window_s / dt)) + 1)
+    assert want == pytest.approx(0.4 if window_s == 0.0 else 0.3 + 0.1 / inside.sum(), abs=1e-12)
+    assert mem.bank_out[12 * j + IY] == pytest.approx(0.25 + want, abs=1e-12)
+    # only the dead-reckoned state moves
+    assert mem.bank_out[12 * j + STATE_INDEX["x"]] == PAPER_X0[STATE_INDEX["x"]]
+    with pytest.raises(ValueError, match="anchor_window_s"):
+        ck.build_memory(g, PAPER_X0, True, FaultDecision(g.monitored_sensors, DecisionConfig(
+            thresholds=(1.0,) * len(g.monitored_sensors))), PAPER, anchor_window_s=7.0)
+
+
 def test_ramp_is_linear_offset_decay(fixture_gains):
     """Known answer of the bumpless ramp: at a switch the fed estimate is
     x_new + (left / ramp_steps) (x_fed_before - x_new), left = ramp_steps .. 1."""
