@@ -261,8 +261,8 @@ def build_memory(gains, x0: np.ndarray | None, ftc: bool, decision, airframe=Non
     anchor_guard_s : a dead-reckoned state is re-anchored to the nominal estimate this long
         before the episode onset (s).
     anchor_window_s : that nominal estimate is averaged over this long a window ending there
-        (s; 0: the one sample): the nominal estimate carries the position channels' noise through T2
-        (on ``realistic`` 0.07 m of its 0.15 m), the dead-reckoned state keeps the anchor's
+        (s; 0: the one sample): it carries the position channels' noise through T2 (on
+        ``realistic`` 0.07 m of the 0.15 m), and the dead-reckoned state keeps the anchor's
         error for the whole fault.
     history_s : length of the estimate history kept for the re-anchoring (s).
     loc_tilt_deg, loc_position_m : loss-of-control bounds (:func:`core_step`).

@@ -151,7 +151,7 @@ B_USES = 11       # imem offset: uses (n_obs, n_y) 0/1
 B_STATE = 12      # imem offset: state index measured by each channel (n_y)
 B_PTR = 13        # imem offset: T2_j entries [ptr[2j], ptr[2j+1]), W_j [ptr[2j+1], ptr[2j+2])
 B_PAIR = 14       # imem offset: (row, channel) of each cval entry
-B_MU = 15         # weights of the last propagate (n_obs, h)
+B_MU = 15         # weights of each observer's current blend (n_obs, h)
 B_SCR = 16        # bank_propagate's scratch: acc (h * 12), v_j (12 + 4 + n_y)
 B_STEP = 17       # blend step (rad): re-blend when psi has moved farther from the blend's
 B_PSIB = 18       # psi (rad) of each observer's current blend (n_obs; NaN: none yet)
@@ -170,8 +170,9 @@ by about ``step * ||d Rot / d psi|| = step`` (0.02 rad = 1.1 deg here) against 0
 eight-vertex blend's own worst departure from Rot(psi) (design.lpv).  The step sits above the
 scheduling psi's own noise: the estimates carry the yaw channels' noise through T2, about
 0.01 rad from one step to the next (with a 0.01 rad step 15 % of observer steps re-blend on
-``paper``, with 0.02 rad 2 %, ``realistic`` 6 %); the paper and realistic scenarios' diagnosis
-times are the same as with a blend at every step."""
+``paper``, with 0.02 rad 2 %, ``realistic`` 6 %).  Against a blend at every step the paper
+and realistic scenarios keep their detection and isolation times (paper's y alarm clears one
+4 ms set later, 25.176 s) and the 10 h fault-free campaigns their alarm counts."""
 
 
 def bank_memory(T2_full: np.ndarray, W_full: np.ndarray, uses: np.ndarray,
@@ -200,7 +201,7 @@ def bank_memory(T2_full: np.ndarray, W_full: np.ndarray, uses: np.ndarray,
     pseudo-inverse and a noise normalisation), ``Mt[j, k, i*12 + s] =
     [Phi_ji | Gamma_u_ji | Gamma_y_ji][s, k]`` acting on ``v_j = [z_j; du; y]`` -- dense
     although about half zero: a sparse row format measured slower than this layout, whose
-    inner loop covers every vertex's 12 rows at once (48 contiguous values, vectorised) --
+    blend loop reads 12 contiguous values per vertex (vectorised) --
     the weights mu (n_obs, h) of each observer's current blend, bank_propagate's scratch, the
     blend step (rad), the psi of each current blend (NaN: none) and the blended matrices
     ``Mb[j, k, s] = sum_i mu_ji Mt[j, k, i*12 + s]``.
