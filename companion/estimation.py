@@ -234,7 +234,7 @@ class ObserverBank:
         self._mu_mem = self._fmem[o:o + n_obs * h].reshape(n_obs, h)   # written by propagate
         self._mu: np.ndarray | None = None
         o = int(im[kernels.B_PSIB])
-        self._blend_psi = self._fmem[o:o + n_obs]                       # NaN: blend at next propagate
+        self._blend_psi = self._fmem[o:o + n_obs]      # NaN: blend at the next propagate
         # Shared read-only values of valid/affected for the usual all-valid step (no copy).
         self._all_valid = np.ones(ny, dtype=bool)
         self._all_valid.flags.writeable = False
