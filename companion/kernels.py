@@ -152,7 +152,7 @@ B_STATE = 12      # imem offset: state index measured by each channel (n_y)
 B_PTR = 13        # imem offset: T2_j entries [ptr[2j], ptr[2j+1]), W_j [ptr[2j+1], ptr[2j+2])
 B_PAIR = 14       # imem offset: (row, channel) of each cval entry
 B_MU = 15         # weights of each observer's current blend (n_obs, h)
-B_SCR = 16        # bank_propagate's scratch: acc (h * 12), v_j (12 + 4 + n_y)
+B_SCR = 16        # scratch: propagate's z_j+ (12), then v_j (12 + 4 + n_y)
 B_STEP = 17       # blend step (rad): re-blend when psi has moved farther from the blend's
 B_PSIB = 18       # psi (rad) of each observer's current blend (n_obs; NaN: none yet)
 B_MB = 19         # each observer's blended [Phi | Gamma_u | Gamma_y] (n_obs, nv, 12)
@@ -227,7 +227,7 @@ def bank_memory(T2_full: np.ndarray, W_full: np.ndarray, uses: np.ndarray,
         Mt[j] = blk.transpose(2, 0, 1).reshape(blk.shape[2], h * _NS)
     f_parts = [np.zeros(nv), np.zeros(nz), [1.0 / float(sigma_rad)],
                np.asarray(vertices_rad, dtype=float).ravel(), np.asarray(vals, dtype=float),
-               Mt.ravel(), np.zeros(n_obs * h), np.zeros(h * _NS + nv - nz + _NS),
+               Mt.ravel(), np.zeros(n_obs * h), np.zeros(_NS + nv - nz + _NS),
                [float(blend_step_rad)], np.full(n_obs, np.nan),
                np.zeros(n_obs * (nv - nz + _NS) * _NS)]
     if not 0.0 <= blend_step_rad < math.pi:          # (NaN fails too)
@@ -621,7 +621,7 @@ def bank_propagate(du: np.ndarray, fmem: np.ndarray, imem: np.ndarray) -> int:
         fmem[nz + k] = d
     o_scr = imem[B_SCR]          # scratch in fmem: no allocation per step
     zn = fmem[o_scr:o_scr + _NS]
-    v = fmem[o_scr + hs:o_scr + hs + nv]
+    v = fmem[o_scr + _NS:o_scr + _NS + nv]
     for j in range(n_obs):
         row = j if sched < 0 else sched
         psi = fmem[o_xh + row * _NS + _IPSI]

@@ -179,10 +179,10 @@ def certify_observer(g: Gains, o: ObserverGains, *, margin: float = DEFAULT_MARG
         A, B, R = g.A[i], g.B[i], g.R[i]
         As, Rs = A[np.ix_(S, S)], R[S]
         Ks = o.K[i][S]
-        Ns = T1 @ As - Ks @ Cs
-        Ns_list.append(Ns)
         # structure of the stored full-size matrices (design.observer_form's definition)
         N_ref, G_ref, L_ref = vertex_matrices(A, B, S, D, Cs, T1, T2, Ks)
+        Ns = N_ref[np.ix_(S, S)]                  # T1 A_SS - K C_S
+        Ns_list.append(Ns)
         Phi, Gu, Gy = _zoh(N_ref, G_ref, L_ref, dt)
         for name, mine, theirs in (("N", N_ref, o.N[i]), ("G", G_ref, o.G[i]),
                                    ("L", L_ref, o.L[i]), ("Phi", Phi, o.Phi[i]),
