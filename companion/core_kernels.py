@@ -817,7 +817,7 @@ def _reanchor(j: int, t_anchor: float, mem: CoreMemory) -> None:
             if math.isfinite(ht[i]) and t_lo <= ht[i] and ht[i] <= t_anchor:
                 d = hx[i, nom, s] - hx[i, j, s]
                 if s == _IPSI:
-                    d = first + ((d - first + math.pi) % (2.0 * math.pi) - math.pi)
+                    d = first + _wrap(d - first)
                 acc += d
                 n += 1
         delta[s] = acc / n if n > 0 else first
