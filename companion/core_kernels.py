@@ -55,6 +55,7 @@ from numba import njit
 
 from companion import decision as _decision_mod
 from companion.decision import STATES, _decision_step
+from companion.drift_test import D_Q, drift_memory, drift_restart, drift_update
 from companion.kernels import (B_NOBS, B_NY, B_STATE, B_XH, DET_CUSUM, DET_GATES, DET_GOS,
                                DET_KF_BANK, G_COUNT, G_DY, G_ENDED, G_INV_SIGMA, G_LIMIT, G_ROWS,
                                G_SINCE, T_XI, T_NT, T_NA, bank_correct, bank_gate,
@@ -68,7 +69,8 @@ from design.measurements import CHANNELS as _CHANNELS, sensors as _sensors
 
 # The compiled functions here have the bank, tracker and decision kernels compiled into
 # their cache: drop it when one of those modules changed (shared.jit_cache).
-drop_stale(__file__, module_files("companion.kernels", "companion.decision"))
+drop_stale(__file__, module_files("companion.kernels", "companion.decision",
+                                  "companion.drift_test"))
 
 __all__ = ["STATE_CODES", "SENSOR_CODES", "CoreMemory", "core_memory", "source_names",
            "build_memory", "copy_memory", "core_step", "core_propagate", "decide", "select",
@@ -206,6 +208,12 @@ class CoreMemory(NamedTuple):
     y_sub: np.ndarray       # (n_y,) the measurement the bank is corrected with
     gate_units: np.ndarray  # (n_sensors + n_groups,) int64 bit mask of each sensor's or
     #                         group's channels (an isolated one's gated runs are kept out)
+    # The kinematic drift test (companion.drift_test, D_* rows / C_* rows): per pair the
+    # tracker, mean, statistic and constants; channels and count; per GOS residual the bit
+    # mask of the pairs it includes.
+    drift_f: np.ndarray     # (D_ROWS, n_pairs)
+    drift_c: np.ndarray     # (3, n_pairs) int64
+    drift_k: np.ndarray     # (n_gos,) int64
 
 
 def verdict_codes(gains) -> tuple[list[int], list[int], tuple[str, ...]]:
@@ -419,7 +427,16 @@ def build_memory(gains, x0: np.ndarray | None, ftc: bool, decision, airframe=Non
         trk_out=np.zeros(4 * N_INPUT + trk.nt),
         alloc=alloc, mixer=mixer, u0=u0, F_lag=F_hover.copy(),
         cmd=cmd, ints=ints, fs=fs, **det, gate=gate, y_sub=np.zeros(ny),
-        gate_units=_c(gate_units, np.int64))
+        gate_units=_c(gate_units, np.int64), **_drift_arrays(gains, dec.config, bank))
+
+
+def _drift_arrays(gains, config, bank) -> dict:
+    """The drift test's arrays (companion.drift_test.drift_memory) for the GOS observers."""
+    by_name = {o.name: o for o in gains.observers}
+    chans = [tuple(by_name[bank.names[int(r)]].channels) for r in bank.gos_index]
+    f, c, k = drift_memory(gains, tuple(config.drift_states), float(config.drift_tau_s),
+                           float(config.drift_tau_mean_s), float(config.drift_sigmas), chans)
+    return {"drift_f": f, "drift_c": c, "drift_k": k}
 
 
 def _detector_arrays(detector, x0: np.ndarray | None, ny: int, n_gos: int) -> dict:
@@ -658,6 +675,34 @@ def _detector_correct(t_s: float, y: np.ndarray, valid: np.ndarray, mem: CoreMem
 
 
 @_no_refcount
+def _fold_drift(mem: CoreMemory) -> int:
+    """The drift test into the GOS statistics (companion.drift_test): s_k = max(s_k,
+    q_k T_k), q_k the largest statistic of the pairs residual k includes; every pair
+    restarts instead while a fast statistic is above its threshold.  Returns the bit mask
+    of the residuals the drift part puts above their lower threshold."""
+    stats = mem.dec_res[mem.ints[I_STAT_ROW]]
+    f, c = mem.drift_f, mem.drift_c
+    for k in range(stats.shape[0]):
+        if stats[k] > mem.dec_thr[k]:
+            for i in range(f.shape[1]):
+                drift_restart(i, f, c)
+            return 0
+    up = 0
+    for k in range(stats.shape[0]):
+        mask = mem.drift_k[k]
+        q = 0.0
+        for i in range(f.shape[1]):
+            if (mask >> i) & 1 and f[D_Q, i] > q:
+                q = f[D_Q, i]
+        s = q * mem.dec_thr[k]
+        if s > stats[k]:
+            stats[k] = s
+            if s > mem.dec_low[k]:
+                up |= 1 << k
+    return up
+
+
+@_no_refcount
 def _decision_update(t_s: float, mem: CoreMemory) -> None:
     """Filters, then the residual state machine, on this step's GOS residuals
     (mem.gos_r, mem.gos_norm): see :func:`decide`."""
@@ -680,6 +725,7 @@ def _decision_update(t_s: float, mem: CoreMemory) -> None:
     else:
         up = _decision_step(mem.gos_r, mem.gos_norm, mem.dec_res, mem.dec_chan, fs[F_ALPHA],
                             fs[F_ALPHA_MEAN], ints[I_WINDOW], ints[I_MEAN_WINDOW], flags)
+        up |= _fold_drift(mem)
     if glitch_over:
         fs[F_GATE_OVER_T] = t_s
     if t_s - fs[F_GATE_OVER_T] <= fs[F_GATE_TAU]:
@@ -1017,6 +1063,8 @@ def core_step(t_s: float, y: np.ndarray, valid: np.ndarray, reference: np.ndarra
         mem.gos_norm[k] = mem.bank_out[o_norm + row]
     if ints[I_DETECTOR] != DET_GOS:
         _detector_correct(t_s, y, valid, mem)
+    else:
+        drift_update(t_s, y, valid, mem.drift_f, mem.drift_c)
     # ---- overrides, the fault decision, the FTC selector
     decide(t_s, invalid_mask, mem, codes)
     state, sensor = codes[0], codes[1]

@@ -162,6 +162,10 @@ class DecisionConfig:
     gate_noise_std : per channel the 1-sigma noise (state units) the gates are counted in
         (the calibration's); set with ``gates``.
     disturbance_margin : the calibration's disturbance amplitude over the design's.
+    drift_states, drift_tau_s, drift_tau_mean_s, drift_sigmas : the kinematic drift test
+        (:mod:`companion.drift_test`): the position states whose channel is tested against
+        the integral of its velocity channel (empty: no test), the tracker's and the moving
+        mean's time constants (s), the threshold in stationary stds of the mean.
     """
 
     sample_time_s: float = 0.004
@@ -197,10 +201,19 @@ class DecisionConfig:
     #: amplitude times this (1: the disturbance designed for; ``margin`` covers the rest,
     #: a disturbance twice as large included: docs/fault-decision.md)
     disturbance_margin: float = 1.0
+    #: the kinematic drift test (companion.drift_test): position states tested against
+    #: their velocity channel (empty: off), its tracker and mean time constants (s) and its
+    #: threshold in stationary standard deviations of the mean
+    drift_states: tuple[str, ...] = ("x", "y", "z")
+    drift_tau_s: float = 4.0
+    drift_tau_mean_s: float = 2.0
+    drift_sigmas: float = 5.5
 
     def __post_init__(self) -> None:
         if self.statistic not in STATISTICS:
             raise ValueError(f"statistic must be one of {STATISTICS}, got {self.statistic!r}")
+        if not (self.drift_tau_s > 0 and self.drift_tau_mean_s > 0 and self.drift_sigmas > 0):
+            raise ValueError("drift_tau_s, drift_tau_mean_s and drift_sigmas must be positive")
         if not self.tau_mean_s > 0:
             raise ValueError("tau_mean_s must be positive")
         if (self.mean_weights is None) != (self.mean_thresholds is None):

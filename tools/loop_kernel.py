@@ -20,7 +20,7 @@ from shared.jit_cache import drop_stale, module_files
 # run() has the code of every kernel it calls compiled into its cache.
 drop_stale(__file__, module_files(
     "companion.assembly_kernels", "companion.core_kernels", "companion.kernels",
-    "companion.decision", "plant_sim.kernels", "plant_sim.sensor_kernels",
+    "companion.decision", "companion.drift_test", "plant_sim.kernels", "plant_sim.sensor_kernels",
     "design.conventions", "shared.reference"))
 
 from companion.assembly_kernels import assemble_step  # noqa: E402 (after the cache check)
