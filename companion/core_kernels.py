@@ -435,7 +435,8 @@ def _drift_arrays(gains, config, bank) -> dict:
     by_name = {o.name: o for o in gains.observers}
     chans = [tuple(by_name[bank.names[int(r)]].channels) for r in bank.gos_index]
     f, c, k = drift_memory(gains, tuple(config.drift_states), float(config.drift_tau_s),
-                           float(config.drift_tau_mean_s), float(config.drift_sigmas), chans)
+                           float(config.drift_tau_mean_s), float(config.drift_sigmas), chans,
+                           float(config.drift_disturbance_factor))
     return {"drift_f": f, "drift_c": c, "drift_k": k}
 
 

@@ -166,6 +166,8 @@ class DecisionConfig:
         (:mod:`companion.drift_test`): the position states whose channel is tested against
         the integral of its velocity channel (empty: no test), the tracker's and the moving
         mean's time constants (s), the threshold in stationary stds of the mean.
+    drift_disturbance_factor : the drift test's thresholds hold for the design's
+        disturbance with its amplitude times this.
     """
 
     sample_time_s: float = 0.004
@@ -208,12 +210,17 @@ class DecisionConfig:
     drift_tau_s: float = 4.0
     drift_tau_mean_s: float = 2.0
     drift_sigmas: float = 5.5
+    #: the drift test's threshold is for the design's disturbance with its amplitude times
+    #: this (a disturbance twice the design's, as the fast thresholds' margin covers)
+    drift_disturbance_factor: float = 2.0
 
     def __post_init__(self) -> None:
         if self.statistic not in STATISTICS:
             raise ValueError(f"statistic must be one of {STATISTICS}, got {self.statistic!r}")
-        if not (self.drift_tau_s > 0 and self.drift_tau_mean_s > 0 and self.drift_sigmas > 0):
-            raise ValueError("drift_tau_s, drift_tau_mean_s and drift_sigmas must be positive")
+        if not (self.drift_tau_s > 0 and self.drift_tau_mean_s > 0 and self.drift_sigmas > 0
+                and self.drift_disturbance_factor >= 0):
+            raise ValueError("drift_tau_s, drift_tau_mean_s and drift_sigmas must be positive "
+                             "(drift_disturbance_factor >= 0)")
         if not self.tau_mean_s > 0:
             raise ValueError("tau_mean_s must be positive")
         if (self.mean_weights is None) != (self.mean_thresholds is None):

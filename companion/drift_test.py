@@ -120,7 +120,8 @@ def statistic_std(sigma_p: float, sigma_v: float, dt: float, tau_s: float,
 
 
 def drift_memory(gains: Any, states: Sequence[str], tau_s: float, tau_mean_s: float,
-                 sigmas: float, observer_channels: Sequence[Sequence[str]]
+                 sigmas: float, observer_channels: Sequence[Sequence[str]],
+                 disturbance_factor: float = 2.0
                  ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """The test's arrays for ``gains``: ``f`` (D_ROWS, n_pairs), ``c`` (3, n_pairs) int64,
     ``k`` (n_gos,) int64 (bit i: GOS residual k includes pair i).
@@ -129,7 +130,9 @@ def drift_memory(gains: Any, states: Sequence[str], tau_s: float, tau_mean_s: fl
     channel in the stream; empty: no test).  ``observer_channels``: the channels of each
     GOS observer (``gains.observers[...].channels``, GOS order).  Thresholds from
     :func:`statistic_std` with the design's channel noise (``gains.channels[*].noise_std``)
-    and the disturbance of :func:`disturbance_step_variance`.
+    and the disturbance of :func:`disturbance_step_variance` with its amplitude times
+    ``disturbance_factor`` (measured on ``paper``, whose d enters the x row: with the
+    design's amplitude, 6.7 alarms per hour with the disturbance doubled; 2 covers that).
     """
     names = list(gains.channel_names)
     noise = {c["name"]: float(c["noise_std"]) for c in gains.channels}
@@ -147,7 +150,7 @@ def drift_memory(gains: Any, states: Sequence[str], tau_s: float, tau_mean_s: fl
         if not (tau_s > 0 and tau_mean_s > 0 and sigmas > 0):
             raise ValueError("drift test time constants and sigmas must be positive")
         s = statistic_std(noise[p], noise[v], dt, tau_s, tau_mean_s,
-                          disturbance_step_variance(gains, p, dt))
+                          disturbance_factor ** 2 * disturbance_step_variance(gains, p, dt))
         f[D_INV_THR, i] = 1.0 / (sigmas * s)
         f[D_KAPPA, i] = dt / tau_s
         f[D_ALPHA, i] = 1.0 - math.exp(-dt / tau_mean_s)
