@@ -43,6 +43,10 @@ Statistic (per residual k), ``DecisionConfig.statistic``:
     (1.5 x threshold on ``no_y`` on ``paper`` after the y isolation, 0.97 x fault-free on
     ``realistic``).  A psi *bias* is therefore seen by the peak's moving RMS only.
 
+    With the GOS bank the compiled core adds a third part, the kinematic drift test of
+    :mod:`companion.drift_test` (each position channel against the integral of its velocity
+    channel; ``drift_*`` fields), as ``max(s_k, q_k T_k)``: slow drifts that both parts miss.
+
 Threshold rule (one threshold per statistic and residual), :func:`calibrate`:
     ``threshold_k = margin x P99.9(s_k)`` with ``margin = 3`` and ``P99.9`` the 99.9th
     percentile of the statistic of residual k in a fault-free linear simulation of the bank
