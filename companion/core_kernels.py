@@ -212,8 +212,9 @@ class CoreMemory(NamedTuple):
     # tracker, mean, statistic and constants; channels and count; per GOS residual the bit
     # mask of the pairs it includes.
     drift_f: np.ndarray     # (D_ROWS, n_pairs)
-    drift_c: np.ndarray     # (3, n_pairs) int64
+    drift_c: np.ndarray     # (C_ROWS, n_pairs) int64
     drift_k: np.ndarray     # (n_gos,) int64
+    drift_t: np.ndarray     # (n_pairs, MAX_PERIOD_SETS) 1 / threshold per sampling period
 
 
 def verdict_codes(gains) -> tuple[list[int], list[int], tuple[str, ...]]:
@@ -434,10 +435,11 @@ def _drift_arrays(gains, config, bank) -> dict:
     """The drift test's arrays (companion.drift_test.drift_memory) for the GOS observers."""
     by_name = {o.name: o for o in gains.observers}
     chans = [tuple(by_name[bank.names[int(r)]].channels) for r in bank.gos_index]
-    f, c, k = drift_memory(gains, tuple(config.drift_states), float(config.drift_tau_s),
+    f, c, k, t = drift_memory(gains, tuple(config.drift_channels), float(config.drift_tau_s),
                            float(config.drift_tau_mean_s), float(config.drift_sigmas), chans,
-                           float(config.drift_disturbance_factor))
-    return {"drift_f": f, "drift_c": c, "drift_k": k}
+                           float(config.drift_disturbance_factor),
+                           float(config.drift_mag_inclination_deg))
+    return {"drift_f": f, "drift_c": c, "drift_k": k, "drift_t": t}
 
 
 def _detector_arrays(detector, x0: np.ndarray | None, ny: int, n_gos: int) -> dict:
@@ -678,16 +680,23 @@ def _detector_correct(t_s: float, y: np.ndarray, valid: np.ndarray, mem: CoreMem
 @_no_refcount
 def _fold_drift(mem: CoreMemory) -> int:
     """The drift test into the GOS statistics (companion.drift_test): s_k = max(s_k,
-    q_k T_k), q_k the largest statistic of the pairs residual k includes; every pair
-    restarts instead while a fast statistic is above its threshold.  Returns the bit mask
-    of the residuals the drift part puts above their lower threshold."""
+    q_k^2 T_k), q_k the largest statistic of the pairs residual k includes.  Squared, so
+    that it fires at q > 1 as before but its fault-free level (q about 0.2-0.6: |m| of one
+    to three of the 5.5 standard deviations) stays below the lower threshold (0.5 T: clear
+    at q < 0.71) and cannot hold an alarm that the other parts have let go.  Every pair
+    restarts instead while a fault is isolated and another part's statistic is over its
+    threshold (they hold that fault).  Returns the bit mask of the residuals the drift part
+    puts above their lower threshold."""
     stats = mem.dec_res[mem.ints[I_STAT_ROW]]
-    f, c = mem.drift_f, mem.drift_c
-    for k in range(stats.shape[0]):
-        if stats[k] > mem.dec_thr[k]:
-            for i in range(f.shape[1]):
-                drift_restart(i, f, c)
-            return 0
+    f = mem.drift_f
+    if mem.ints[I_FDI_STATE] == _ISOLATED:
+        for k in range(stats.shape[0]):
+            if stats[k] > mem.dec_thr[k]:
+                # the other parts see the isolated fault: they hold it and clear it; the
+                # slow memory of it would outlive it (a sinusoid leaves the mean high)
+                for i in range(f.shape[1]):
+                    drift_restart(i, f, mem.drift_c)
+                return 0
     up = 0
     for k in range(stats.shape[0]):
         mask = mem.drift_k[k]
@@ -695,7 +704,7 @@ def _fold_drift(mem: CoreMemory) -> int:
         for i in range(f.shape[1]):
             if (mask >> i) & 1 and f[D_Q, i] > q:
                 q = f[D_Q, i]
-        s = q * mem.dec_thr[k]
+        s = q * q * mem.dec_thr[k]
         if s > stats[k]:
             stats[k] = s
             if s > mem.dec_low[k]:
@@ -1065,7 +1074,7 @@ def core_step(t_s: float, y: np.ndarray, valid: np.ndarray, reference: np.ndarra
     if ints[I_DETECTOR] != DET_GOS:
         _detector_correct(t_s, y, valid, mem)
     else:
-        drift_update(t_s, y, valid, mem.drift_f, mem.drift_c)
+        drift_update(t_s, y, valid, mem.drift_f, mem.drift_c, mem.drift_t)
     # ---- overrides, the fault decision, the FTC selector
     decide(t_s, invalid_mask, mem, codes)
     state, sensor = codes[0], codes[1]

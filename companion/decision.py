@@ -45,7 +45,7 @@ Statistic (per residual k), ``DecisionConfig.statistic``:
 
     With the GOS bank the compiled core adds a third part, the kinematic drift test of
     :mod:`companion.drift_test` (each position channel against the integral of its velocity
-    channel; ``drift_*`` fields), as ``max(s_k, q_k T_k)``: slow drifts that both parts miss.
+    or heading rate; ``drift_*`` fields), as ``max(s_k, q_k^2 T_k)``: slow drifts that both parts miss.
 
 Threshold rule (one threshold per statistic and residual), :func:`calibrate`:
     ``threshold_k = margin x P99.9(s_k)`` with ``margin = 3`` and ``P99.9`` the 99.9th
@@ -166,12 +166,14 @@ class DecisionConfig:
     gate_noise_std : per channel the 1-sigma noise (state units) the gates are counted in
         (the calibration's); set with ``gates``.
     disturbance_margin : the calibration's disturbance amplitude over the design's.
-    drift_states, drift_tau_s, drift_tau_mean_s, drift_sigmas : the kinematic drift test
-        (:mod:`companion.drift_test`): the position states whose channel is tested against
-        the integral of its velocity channel (empty: no test), the tracker's and the moving
+    drift_channels, drift_tau_s, drift_tau_mean_s, drift_sigmas : the kinematic drift test
+        (:mod:`companion.drift_test`): the position and heading channels tested against the
+        integral of their rate (empty: no test), the tracker's and the moving
         mean's time constants (s), the threshold in stationary stds of the mean.
     drift_disturbance_factor : the drift test's thresholds hold for the design's
         disturbance with its amplitude times this.
+    drift_mag_inclination_deg : the magnetometer heading's noise in the drift test
+        includes the levelling error for a field of this inclination (deg).
     """
 
     sample_time_s: float = 0.004
@@ -207,16 +209,18 @@ class DecisionConfig:
     #: amplitude times this (1: the disturbance designed for; ``margin`` covers the rest,
     #: a disturbance twice as large included: docs/fault-decision.md)
     disturbance_margin: float = 1.0
-    #: the kinematic drift test (companion.drift_test): position states tested against
-    #: their velocity channel (empty: off), its tracker and mean time constants (s) and its
+    #: the kinematic drift test (companion.drift_test): channels tested against the
+    #: integral of their rate (empty: off), its tracker and mean time constants (s) and its
     #: threshold in stationary standard deviations of the mean
-    drift_states: tuple[str, ...] = ("x", "y", "z")
+    drift_channels: tuple[str, ...] = ("x", "y", "z", "z_baro", "psi", "psi_mag")
     drift_tau_s: float = 4.0
     drift_tau_mean_s: float = 2.0
     drift_sigmas: float = 5.5
     #: the drift test's threshold is for the design's disturbance with its amplitude times
     #: this (a disturbance twice the design's, as the fast thresholds' margin covers)
     drift_disturbance_factor: float = 2.0
+    #: the field inclination the magnetometer heading's levelling error is counted for
+    drift_mag_inclination_deg: float = 70.0
 
     def __post_init__(self) -> None:
         if self.statistic not in STATISTICS:
