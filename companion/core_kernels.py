@@ -67,6 +67,8 @@ from design.gains import observer_name
 from shared.jit_cache import drop_stale, module_files
 from design.measurements import CHANNELS as _CHANNELS, sensors as _sensors
 
+_STATE_OF = {c.name: c.state for c in _CHANNELS}
+
 # The compiled functions here have the bank, tracker and decision kernels compiled into
 # their cache: drop it when one of those modules changed (shared.jit_cache).
 drop_stale(__file__, module_files("companion.kernels", "companion.decision",
@@ -397,6 +399,19 @@ def build_memory(gains, x0: np.ndarray | None, ftc: bool, decision, airframe=Non
         sig = np.asarray(dec.gate_noise_std, dtype=float)
         gate[G_INV_SIGMA] = np.where(sig > 0, 1.0 / np.where(sig > 0, sig, 1.0), 0.0)
         gate[G_LIMIT] = dec.gates
+        # z has two sources (GNSS z, baro) and is not gated at the calibrated gate (a fault
+        # on one source pulls the prediction towards it, and the gate would then hold out
+        # the good one) but at ``far_gate_sigmas``: a sample that far out is no sensor
+        # reading (a pressure scaled by 1.1 puts the baro 850 m below home, and took the
+        # nominal estimate, and the vehicle, with it), and at its first sample the
+        # prediction has not been pulled yet.  Not psi: an angle is at most pi off, and a
+        # stuck magnetometer in a yaw turn, gated that way, ended in a loss of control
+        # (realistic, seed 1).
+        far = float(dec.config.far_gate_sigmas)
+        for c, name in enumerate(gains.channel_names):
+            if gate[G_LIMIT, c] <= 0.0 and far > 0.0 and sig[c] > 0.0 and \
+                    _STATE_OF[name] == "z":
+                gate[G_LIMIT, c] = far
     fs[F_GATE_HOLD] = float(dec.config.gate_hold_s)
     unit_of = {c.name: c.sensor for c in _CHANNELS}
     gate_units = [sum(1 << c for c, name in enumerate(gains.channel_names)
@@ -897,9 +912,10 @@ def select(t_s: float, state: int, sensor: int, mem: CoreMemory) -> None:
     channel but the group's; not a GOS residual, so no residual of its own to check) ->
     that observer; ``nominal`` -> nominal; otherwise (detected, ambiguous, a group without
     a safe observer, link-lost, loss-of-control) the current source.  Consistency after the switch: when
-    the selected observer's own residual fires, the selector falls back to the nominal
-    observer and stays there until the verdict is ``nominal`` again (``ints[I_FALLBACK]``;
-    counted in ``ints[I_FALLBACKS]``, the last at ``fs[F_FALLBACK_T]``).
+    the selected observer's own residual fires while some other residual is quiet, the
+    selector falls back to the nominal observer and stays there until the verdict is
+    ``nominal`` again (``ints[I_FALLBACK]``; counted in ``ints[I_FALLBACKS]``, the last at
+    ``fs[F_FALLBACK_T]``); when every residual fires it holds the selected observer.
     On a switch to observer j:
 
     * re-anchoring: its dead-reckoned states (``dr_idx[j]``, which no channel of j
@@ -934,9 +950,14 @@ def select(t_s: float, state: int, sensor: int, mem: CoreMemory) -> None:
     else:
         new = source                          # detected / ambiguous / group / lost: hold
     # after the switch: the selected observer's own residual must stay quiet, or back to
-    # the nominal observer (reported: ints[I_FALLBACKS], fs[F_FALLBACK_T])
+    # the nominal observer (reported: ints[I_FALLBACKS], fs[F_FALLBACK_T]) -- unless every
+    # residual fires: that says nothing against the selected observer in particular (a
+    # vehicle shaken by the fault's first samples breaks the hover model of all of them),
+    # while the nominal one still reads the isolated unit's channels
     k = mem.obs_gos[new]
-    if ints[I_FTC] != 0 and new != nominal and k >= 0 and ((fired >> k) & 1) != 0:
+    every = (1 << mem.dec_col.shape[0]) - 1
+    if ints[I_FTC] != 0 and new != nominal and k >= 0 and ((fired >> k) & 1) != 0 \
+            and fired != every:
         new = nominal
         ints[I_FALLBACK] = 1
         ints[I_FALLBACKS] += 1

@@ -161,6 +161,8 @@ class DecisionConfig:
     gate_margin : gate = margin x P99.9 of the channel's normalised one-step innovation
         ``|y_c - yhat_c| / sigma_c`` of the nominal observer in the calibration run.
     gate_hold_s : a channel gated this long without a break is re-admitted (s).
+    far_gate_sigmas : the gate of the z channels (GNSS z, baro), in channel sigmas (0: not
+        gated): far beyond the calibrated gates, only samples no sensor gives.
     gates : per channel (``gains.channel_names`` order) the gate in sigmas, 0 = not gated;
         None until calibrated (given thresholds without gates: no gate).
     gate_noise_std : per channel the 1-sigma noise (state units) the gates are counted in
@@ -203,6 +205,9 @@ class DecisionConfig:
     gate_states: tuple[str, ...] | None = ("x", "y")
     gate_margin: float = 2.0
     gate_hold_s: float = 2.0
+    #: the gate of the z channels (GNSS z, baro: two sources of one state), in channel
+    #: sigmas: only samples no sensor gives (0: not gated)
+    far_gate_sigmas: float = 100.0
     gates: tuple[float, ...] | None = None
     gate_noise_std: tuple[float, ...] | None = None
     #: the calibration run's disturbance is the design's (``Gains.disturbance``) with its

@@ -86,6 +86,29 @@ def test_summarize_pure() -> None:
     assert "false alarms" in campaign.table(s)
 
 
+def test_wrong_and_group_isolations_and_tilt() -> None:
+    base = {"fault_free": False, "kind": "bias", "magnitude": 0.1, "detected": True,
+            "masked": False, "delay_s": 0.3, "false_alarms": 0, "fault_free_s": 5.0}
+    rows = [{**base, "sensor": "mag", "isolated_sensor": "mag", "correct": True,
+             "max_tilt_deg": 3.0},
+            {**base, "sensor": "mag", "isolated_sensor": "psi|mag", "correct": False,
+             "max_tilt_deg": 7.5},
+            {**base, "sensor": "mag", "isolated_sensor": "psi", "correct": False,
+             "max_tilt_deg": 4.0, "loss_of_control_s": 12.0},
+            {**base, "sensor": "mag", "isolated_sensor": None, "correct": False,
+             "max_tilt_deg": 2.0}]
+    assert [campaign.is_wrong_isolation(r) for r in rows] == [False, False, True, False]
+    assert [campaign.is_group_isolation(r) for r in rows] == [False, True, False, False]
+    s = campaign.summarize(rows)
+    (p,) = s["per_sensor_kind"]
+    assert (p["wrong_isolations"], p["group_isolations"], p["max_tilt_deg"],
+            p["loss_of_control_runs"]) == (1, 1, 7.5, 1)
+    assert p["delay_p95_s"] == pytest.approx(0.3)
+    assert s["wrong_isolations"] == 1 and s["max_tilt_deg"] == 7.5
+    text = campaign.table(s)
+    assert "wrong isolations: 1" in text and "7.5" in text
+
+
 @pytest.fixture(scope="module")
 def small_tasks() -> list[RunTask]:
     return [RunTask(1000, None, None, 0.0, 8.0, 5.5, 7.5), _task("z", "bias", 0.5)]

@@ -129,20 +129,25 @@ def test_ftc_off_stuck_mag_is_a_loss_of_control(factory):
 SENSORS = ("x", "y", "z", "psi")
 
 
-def test_selector_falls_back_when_the_selected_observers_own_residual_fires():
-    """Isolated x -> no_x; no_x's own residual (GOS residual 0) fires -> back to nominal,
-    counted, and held there for the episode; a new episode may switch again.  Before the
-    switch: a target whose own residual is above its threshold is not taken."""
+def _selector_memory():
+    """A fresh core memory on the scaffolding gains (thresholds 1), the state codes, the
+    code of x and a function naming the current source."""
     from _fixture_gains import cached_fixture_gains
 
     g = cached_fixture_gains()
     dec = FaultDecision(SENSORS, DecisionConfig(thresholds=(1.0,) * 4))
     mem = ck.build_memory(g, None, True, dec)
-    S = {n: i for i, n in enumerate(ck.STATE_CODES)}
-    X = ck.SENSOR_CODES.index("x")
     names = [o.name for o in g.observers]
+    return (mem, {n: i for i, n in enumerate(ck.STATE_CODES)}, ck.SENSOR_CODES.index("x"),
+            lambda: names[mem.ints[ck.I_SOURCE]])
+
+
+def test_selector_falls_back_when_the_selected_observers_own_residual_fires():
+    """Isolated x -> no_x; no_x's own residual (GOS residual 0) fires -> back to nominal,
+    counted, and held there for the episode; a new episode may switch again.  Before the
+    switch: a target whose own residual is above its threshold is not taken."""
+    mem, S, X, src = _selector_memory()
     stats = mem.dec_res[mem.ints[ck.I_STAT_ROW]]
-    src = lambda: names[mem.ints[ck.I_SOURCE]]                       # noqa: E731
     stats[0] = 2.0                              # no_x's own statistic above its threshold
     ck.select(0.0, S["isolated"], X, mem)
     assert src() == "nominal"                   # not yet
@@ -159,6 +164,23 @@ def test_selector_falls_back_when_the_selected_observers_own_residual_fires():
     ck.select(0.016, S["nominal"], -1, mem)
     ck.select(0.020, S["isolated"], X, mem)
     assert src() == "no_x"                      # a new episode
+
+
+def test_selector_holds_when_every_residual_fires():
+    """Isolated x -> no_x; then every residual fires (no_x's among them): nothing points
+    at no_x in particular, and the nominal observer still reads x, so no_x is held (no
+    fall-back).  Measured: realistic, x sinusoid 1 m at 1 Hz, seed 2 -- the fall-back to
+    the nominal observer chased the sinusoid to a loss of control (tilt 172 deg); held,
+    the tilt stays under 35 deg."""
+    mem, S, X, src = _selector_memory()
+    ck.select(0.0, S["isolated"], X, mem)
+    assert src() == "no_x"
+    mem.ints[ck.I_FIRED_MASK] = (1 << len(SENSORS)) - 1               # every residual
+    ck.select(0.004, S["ambiguous"], -1, mem)
+    assert src() == "no_x" and mem.ints[ck.I_FALLBACKS] == 0
+    mem.ints[ck.I_FIRED_MASK] = 0b0011                                # no_x's and one more
+    ck.select(0.008, S["ambiguous"], -1, mem)
+    assert src() == "nominal" and mem.ints[ck.I_FALLBACKS] == 1
 
 
 def test_group_verdict_selects_the_groups_safe_observer(paper_gains_path):

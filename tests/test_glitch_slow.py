@@ -217,3 +217,36 @@ def test_realistic_glitch_keeps_flying_and_clears(tmp_path_factory):
     g = load(ensure_gains(sc, d / "run", None, cache_dir=ROOT / "runs" / ".gains-cache"))
     r, changes = _glitch_run(g, SCEN / "realistic-glitch-y.toml", 1)
     _check_glitch(r, changes)
+
+
+def test_far_gate_on_the_z_channels_only(paper_gains):
+    """GNSS z and baro (two sources of z) are gated at DecisionConfig.far_gate_sigmas, the
+    heading channels not at all, x and y at their calibrated gates."""
+    from companion import core_kernels as ck
+    from companion.decision import decision_from_gains
+
+    dec = decision_from_gains(paper_gains, seconds=10.0, seed=0)
+    mem = ck.build_memory(paper_gains, None, True, dec)
+    lim = dict(zip(paper_gains.channel_names, mem.gate[K.G_LIMIT]))
+    far = dec.config.far_gate_sigmas
+    assert far == 100.0 and lim["z"] == far and lim["z_baro"] == far
+    assert lim["psi"] == 0.0 and lim["psi_mag"] == 0.0
+    assert 5.0 < lim["x"] < 20.0 and 5.0 < lim["y"] < 20.0
+
+
+@pytest.mark.parametrize("seed", (1, 2))
+def test_absurd_baro_is_isolated_and_the_vehicle_flies_on(paper_gains_path, seed):
+    """A pressure scaled by 1.1 (the baro 850 m below home): before the far gate the
+    nominal estimate followed it, a loss of control at the onset and the vehicle upside
+    down (tilt 178 deg, seeds 1-3); now isolated as baro within 0.5 s, no loss of control."""
+    from tools.campaign import RunTask, make_scenario
+
+    gains = load(paper_gains_path)
+    sc = make_scenario(RunTask(seed=seed, sensor="baro", kind="scale", magnitude=0.1,
+                               duration_s=14.0, fault_start_s=6.0, fault_end_s=12.0))
+    core = CoreFactory(gains)(np.asarray(sc.initial_estimate, dtype=float), True)
+    r = InProcessLoop(sc, gains, core).run()
+    changes = metrics.changes_from_samples(r.t_s, r.state, r.sensor)
+    first = next(c for c in changes if c.t_s >= 6.0 and c.state == "isolated")
+    assert first.sensor == "baro" and first.t_s - 6.0 <= 0.5, changes
+    assert r.loss_of_control_s is None and r.max_tilt_deg < 20.0

@@ -21,9 +21,11 @@ Kinds and what "magnitude" means (target units: m for x, y, z; rad for psi):
 
 Report (pure functions :func:`summarize`, :func:`table`):
 
-* detection delay per sensor x kind (all magnitudes pooled): median and p90 (s) of the
+* detection delay per sensor x kind (all magnitudes pooled): median, p90 and p95 (s) of the
   detected runs; detection rate;
 * isolation rate per sensor x kind: runs whose first isolation names the faulty sensor;
+  how many named a group with it (``a|b``: units the design cannot tell apart) and how many
+  a wrong unit; the largest tilt (deg) and the runs with a loss of control;
 * false alarms per hour of fault-free flight, from the fault-free runs only (the time after
   the convergence window);
 * smallest detectable magnitude per sensor x kind: the lowest magnitude with detection rate
@@ -66,6 +68,7 @@ FIXED_KINDS: tuple[str, ...] = ("stuck", "dropout")
 DEFAULT_MAGNITUDES: dict[str, tuple[float, ...]] = {
     "x": (0.05, 0.1, 0.2, 0.5, 1.0), "y": (0.05, 0.1, 0.2, 0.5, 1.0),
     "z": (0.05, 0.1, 0.2, 0.5, 1.0), "psi": (0.02, 0.05, 0.1, 0.2, 0.5),
+    "baro": (0.1, 0.2, 0.5, 1.0, 2.0), "mag": (0.02, 0.05, 0.1, 0.2, 0.5),
 }
 QUICK = {"seeds": 1, "kinds": ("bias", "sinusoid"), "sensors": ("y", "z"),
          "magnitudes": {"y": (0.2, 1.0), "z": (0.2, 1.0)}, "fault_free_runs": 1}
@@ -227,7 +230,8 @@ def run_one(task: RunTask, gains_path: str) -> dict[str, Any]:
     row = evaluate(task, res.t_s, res.state, res.sensor, sc.duration_s)
     row.update({"wall_s": time.perf_counter() - t0, "sim_s": res.sim_s,
                 "estimates_finite": res.finite, "motor_commands_clamped": res.clamped,
-                "rejected": res.rejected})
+                "rejected": res.rejected, "max_tilt_deg": round(float(res.max_tilt_deg), 2),
+                "loss_of_control_s": res.loss_of_control_s})
     if cycles is not None:
         from tools import loop_kernel
 
@@ -332,6 +336,19 @@ def _q(values: Sequence[float], q: float) -> float | None:
     return float(np.percentile(v, q)) if v else None
 
 
+def is_group_isolation(row: dict[str, Any]) -> bool:
+    """The run's first isolation named a group (``"a|b"``) that contains its faulty unit."""
+    iso = row.get("isolated_sensor")
+    return bool(iso) and not row.get("correct") and "|" in iso and \
+        row["sensor"] in iso.split("|")
+
+
+def is_wrong_isolation(row: dict[str, Any]) -> bool:
+    """The run's first isolation named neither its faulty unit nor a group with it."""
+    iso = row.get("isolated_sensor")
+    return bool(iso) and not row.get("correct") and row["sensor"] not in iso.split("|")
+
+
 def summarize(rows: Iterable[dict[str, Any]], detect_rate: float = 0.9) -> dict[str, Any]:
     """Campaign figures from the per-run rows (see the module docstring)."""
     rows = list(rows)
@@ -351,12 +368,18 @@ def summarize(rows: Iterable[dict[str, Any]], detect_rate: float = 0.9) -> dict[
         rate_by_mag = {m: sum(r["detected"] for r in v) / len(v)
                        for m, v in sorted(by_mag.items())}
         smallest = next((m for m, rate in rate_by_mag.items() if rate >= detect_rate), None)
+        tilts = [r["max_tilt_deg"] for r in rs if r.get("max_tilt_deg") is not None]
         per.append({
             "sensor": sensor, "kind": kind, "runs": len(rs),
             "detection_rate": sum(r["detected"] for r in rs) / len(rs),
             "masked": sum(bool(r.get("masked")) for r in rs),
             "delay_median_s": _q(delays, 50), "delay_p90_s": _q(delays, 90),
+            "delay_p95_s": _q(delays, 95),
             "isolation_rate": sum(r["correct"] for r in rs) / len(rs),
+            "group_isolations": sum(is_group_isolation(r) for r in rs),
+            "wrong_isolations": sum(is_wrong_isolation(r) for r in rs),
+            "max_tilt_deg": max(tilts) if tilts else None,
+            "loss_of_control_runs": sum(r.get("loss_of_control_s") is not None for r in rs),
             "detection_rate_by_magnitude": {f"{m:g}": v for m, v in rate_by_mag.items()},
             "smallest_detectable_magnitude": smallest,
         })
@@ -365,6 +388,9 @@ def summarize(rows: Iterable[dict[str, Any]], detect_rate: float = 0.9) -> dict[
         "false_alarms": n_fa, "fault_free_hours": ff_hours,
         "false_alarms_per_hour": (n_fa / ff_hours) if ff_hours > 0 else None,
         "detect_rate_threshold": detect_rate, "per_sensor_kind": per,
+        "wrong_isolations": sum(p["wrong_isolations"] for p in per),
+        "max_tilt_deg": max((r["max_tilt_deg"] for r in rows
+                             if r.get("max_tilt_deg") is not None), default=None),
         "runs_with_non_finite_estimates": sum(not r.get("estimates_finite", True) for r in rows),
         "runs_with_clamped_commands": sum(r.get("motor_commands_clamped", 0) > 0 for r in rows),
         "sim_s": sum(r.get("sim_s", 0.0) for r in rows),
@@ -383,19 +409,23 @@ def _fmt(v: Any, nd: int = 3) -> str:
 def table(summary: dict[str, Any]) -> str:
     """Text table of :func:`summarize` (one line per sensor x kind, then false alarms)."""
     head = (f"{'sensor':<7}{'kind':<10}{'runs':>5}{'det.rate':>9}{'masked':>7}"
-            f"{'delay med s':>12}{'delay p90 s':>12}{'iso.rate':>9}{'min detect.':>12}")
+            f"{'delay med s':>12}{'delay p95 s':>12}{'iso.rate':>9}{'group':>6}{'wrong':>6}"
+            f"{'max tilt':>9}{'min detect.':>12}")
     lines = [head, "-" * len(head)]
     for p in summary["per_sensor_kind"]:
         lines.append(f"{p['sensor']:<7}{p['kind']:<10}{p['runs']:>5}"
                      f"{p['detection_rate']:>9.2f}{p['masked']:>7}"
-                     f"{_fmt(p['delay_median_s']):>12}{_fmt(p['delay_p90_s']):>12}"
-                     f"{p['isolation_rate']:>9.2f}"
+                     f"{_fmt(p['delay_median_s']):>12}{_fmt(p['delay_p95_s']):>12}"
+                     f"{p['isolation_rate']:>9.2f}{p['group_isolations']:>6}"
+                     f"{p['wrong_isolations']:>6}{_fmt(p['max_tilt_deg'], 1):>9}"
                      f"{_fmt(p['smallest_detectable_magnitude'], 3):>12}")
     fa = summary["false_alarms_per_hour"]
     lines.append("")
     lines.append(f"false alarms: {summary['false_alarms']} in {summary['fault_free_hours'] * 3600:.1f} s "
                  f"of fault-free flight ({summary['fault_free_runs']} fault-free runs) = "
                  f"{_fmt(fa, 1)} per hour")
+    lines.append(f"wrong isolations: {summary['wrong_isolations']}; max tilt "
+                 f"{_fmt(summary['max_tilt_deg'], 1)} deg")
     lines.append(f"runs {summary['runs']}, simulated {summary['sim_s']:.0f} s; runs with "
                  f"non-finite estimates {summary['runs_with_non_finite_estimates']}, with "
                  f"clamped motor commands {summary['runs_with_clamped_commands']}")
