@@ -67,8 +67,6 @@ from design.gains import observer_name
 from shared.jit_cache import drop_stale, module_files
 from design.measurements import CHANNELS as _CHANNELS, sensors as _sensors
 
-_STATE_OF = {c.name: c.state for c in _CHANNELS}
-
 # The compiled functions here have the bank, tracker and decision kernels compiled into
 # their cache: drop it when one of those modules changed (shared.jit_cache).
 drop_stale(__file__, module_files("companion.kernels", "companion.decision",
@@ -408,9 +406,8 @@ def build_memory(gains, x0: np.ndarray | None, ftc: bool, decision, airframe=Non
         # stuck magnetometer in a yaw turn, gated that way, ended in a loss of control
         # (realistic, seed 1).
         far = float(dec.config.far_gate_sigmas)
-        for c, name in enumerate(gains.channel_names):
-            if gate[G_LIMIT, c] <= 0.0 and far > 0.0 and sig[c] > 0.0 and \
-                    _STATE_OF[name] == "z":
+        for c, ch in enumerate(gains.channels):
+            if gate[G_LIMIT, c] <= 0.0 and far > 0.0 and sig[c] > 0.0 and ch["state"] == "z":
                 gate[G_LIMIT, c] = far
     fs[F_GATE_HOLD] = float(dec.config.gate_hold_s)
     unit_of = {c.name: c.sensor for c in _CHANNELS}
@@ -750,7 +747,8 @@ def _decision_update(t_s: float, mem: CoreMemory) -> None:
     else:
         up = _decision_step(mem.gos_r, mem.gos_norm, mem.dec_res, mem.dec_chan, fs[F_ALPHA],
                             fs[F_ALPHA_MEAN], ints[I_WINDOW], ints[I_MEAN_WINDOW], flags)
-        up |= _fold_drift(mem)
+        if det == DET_GOS:                    # the drift test is the GOS bank's (core_step)
+            up |= _fold_drift(mem)
     if glitch_over:
         fs[F_GATE_OVER_T] = t_s
     if t_s - fs[F_GATE_OVER_T] <= fs[F_GATE_TAU]:

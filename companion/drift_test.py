@@ -89,8 +89,8 @@ MAX_PERIOD_SETS: Final[int] = 25
 
 # Rows of the per-pair float table ``f`` (D_ROWS, n_pairs).
 (D_PRED, D_MEAN, D_Q, D_SIGN, D_T_LAST, D_T_POS, D_T_ANCHOR, D_V_LAST, D_KAPPA_RATE,
- D_ALPHA_TAU, D_WARM_S, D_GAP) = range(12)
-D_ROWS: Final[int] = 12
+ D_ALPHA_TAU, D_WARM_S, D_GAP, D_DT) = range(13)
+D_ROWS: Final[int] = 13
 # Rows of the per-pair int table ``c`` (C_ROWS, n_pairs): channel, rate channel (-1 for the
 # yaw rate; the other source of a difference), updates since the restart, kind (0
 # velocity, 1 yaw rate, 2 difference), q, r, phi, theta, angle (1: wrapped to [-pi, pi)).
@@ -225,6 +225,7 @@ def drift_memory(gains: Any, channels: Sequence[str], tau_s: float, tau_mean_s: 
         f[D_ALPHA_TAU, i] = tau_mean_s
         f[D_WARM_S, i] = max(tau_s, 2.0 * tau_mean_s)
         f[D_GAP, i] = 2.5 * dt
+        f[D_DT, i] = dt
         f[D_T_LAST, i] = f[D_T_POS, i] = np.nan
         c[C_POS, i] = names.index(p)
         c[C_COUNT, i] = 0
@@ -319,7 +320,7 @@ def drift_update(t_s: float, y: np.ndarray, valid: np.ndarray, f: np.ndarray,
         f[D_MEAN, i] = m
         pred = f[D_PRED, i] + kappa * nu
         f[D_PRED, i] = _wrap_pi(pred) if yaw else pred
-        col = int(round(h / f[D_GAP, i] * 2.5)) - 1   # the period in sets - 1
+        col = int(round(h / f[D_DT, i])) - 1  # the channel's period in sets - 1
         if col < 0:
             col = 0
         elif col >= thr.shape[1]:

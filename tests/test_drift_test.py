@@ -27,7 +27,8 @@ from numba import njit
 from companion.decision import DecisionConfig
 from companion.drift_test import (C_ANGLE, C_COUNT, C_KIND, C_PHI, C_POS, C_Q, C_R, C_ROWS,
                                   C_THETA, C_VEL, D_ALPHA_TAU, D_GAP, D_KAPPA_RATE, D_MEAN,
-                                  D_Q, D_ROWS, D_T_LAST, D_T_POS, D_WARM_S, MAX_PERIOD_SETS,
+                                  D_Q, D_ROWS, D_DT, D_T_LAST, D_T_POS, D_WARM_S,
+                                  MAX_PERIOD_SETS,
                                   disturbance_step_variance, drift_memory, drift_update,
                                   heading_noise, statistic_std)
 from design.gains import load
@@ -55,6 +56,7 @@ def _pair(inv_thr: float = 1.0, warm_s: float = 0.0, kind: int = 0, angle: int =
     f[D_ALPHA_TAU, 0] = TAU_M
     f[D_WARM_S, 0] = warm_s
     f[D_GAP, 0] = 2.5 * DT
+    f[D_DT, 0] = DT
     f[D_T_LAST, 0] = f[D_T_POS, 0] = np.nan
     thr = np.full((1, MAX_PERIOD_SETS), inv_thr)
     return f, c, thr

@@ -336,17 +336,21 @@ def _q(values: Sequence[float], q: float) -> float | None:
     return float(np.percentile(v, q)) if v else None
 
 
+def wrong_isolation(unit: str, isolated: str | None) -> bool:
+    """An isolation (``None``: none) that names neither ``unit`` nor a group (``"a|b"``)
+    containing it: the one rule of a wrong isolation (here and in tools.compare)."""
+    return bool(isolated) and unit not in isolated.split("|")
+
+
 def is_group_isolation(row: dict[str, Any]) -> bool:
     """The run's first isolation named a group (``"a|b"``) that contains its faulty unit."""
     iso = row.get("isolated_sensor")
-    return bool(iso) and not row.get("correct") and "|" in iso and \
-        row["sensor"] in iso.split("|")
+    return bool(iso) and "|" in iso and not wrong_isolation(row["sensor"], iso)
 
 
 def is_wrong_isolation(row: dict[str, Any]) -> bool:
     """The run's first isolation named neither its faulty unit nor a group with it."""
-    iso = row.get("isolated_sensor")
-    return bool(iso) and not row.get("correct") and row["sensor"] not in iso.split("|")
+    return wrong_isolation(row["sensor"], row.get("isolated_sensor"))
 
 
 def summarize(rows: Iterable[dict[str, Any]], detect_rate: float = 0.9) -> dict[str, Any]:

@@ -310,7 +310,7 @@ def fault_figures(rows: Sequence[Mapping[str, Any]], detect_rate: float = 0.9) -
         iso = r["isolated_sensor"] or "none"
         row = confusion.setdefault(r["unit"], {})
         row[iso] = row.get(iso, 0) + 1
-        wrong += iso != "none" and r["unit"] not in iso.split("|")
+        wrong += campaign.wrong_isolation(r["unit"], r["isolated_sensor"])
     return {"runs": len(rows),
             "detection_rate": len(detected) / len(rows) if rows else None,
             "median_delay_s": campaign._q(delays, 50), "p95_delay_s": campaign._q(delays, 95),
