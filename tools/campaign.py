@@ -4,7 +4,8 @@
 
 Each run is a short scenario derived from ``paper-fault-free`` (same airframe, noise,
 disturbance, reference): the TOML of that file with one ``[[fault]]`` table appended
-(``--fault-start-s`` to ``--fault-end-s`` on one monitored sensor, one kind and magnitude),
+(``--fault-start-s`` to ``--fault-end-s``, a glitch ``--glitch-s`` long, on one monitored
+sensor, one kind and magnitude),
 validated by :func:`shared.scenario.parse_scenario` and shortened / re-seeded with
 ``Scenario.with_overrides(duration_s, seed)``.  Fault-free runs (the same file without a
 fault, one per seed and ``--fault-free-runs``) give the false-alarm rate.  Every run goes
@@ -14,10 +15,14 @@ run is scored with
 :mod:`tools.metrics` (detection, isolation, false alarms; convergence window and grace
 period as defined there).
 
-Kinds and what "magnitude" means (target units: m for x, y, z; rad for psi):
-``bias`` magnitude; ``drift`` rate (unit/s); ``sinusoid`` amplitude at ``--sine-hz``;
+Kinds and what "magnitude" means (target units: m for x, y, z and baro; rad for psi and
+mag): ``bias`` magnitude; ``drift`` rate (unit/s); ``sinusoid`` amplitude at ``--sine-hz``;
 ``noise`` sigma; ``spikes`` magnitude with probability 0.05 per sample; ``scale`` factor
-``1 + magnitude``; ``stuck`` and ``dropout`` have none (one run per seed, magnitude 0).
+``1 + magnitude``; ``glitch`` a ``bias`` of the magnitude held for ``--glitch-s`` (1 s) from
+``--fault-start-s``, whatever ``--fault-end-s`` says (a GNSS-like jump and back; its own
+ladders :data:`DEFAULT_GLITCH_MAGNITUDES`); ``stuck`` and ``dropout`` have none (one run per
+seed, magnitude 0).  Every kind but ``glitch`` lasts from ``--fault-start-s`` to
+``--fault-end-s``: :attr:`RunTask.end_s` is the end every run is scored with.
 
 Report (pure functions :func:`summarize`, :func:`table`):
 
@@ -26,6 +31,9 @@ Report (pure functions :func:`summarize`, :func:`table`):
 * isolation rate per sensor x kind: runs whose first isolation names the faulty sensor;
   how many named a group with it (``a|b``: units the design cannot tell apart) and how many
   a wrong unit; the largest tilt (deg) and the runs with a loss of control;
+* clearing per sensor x kind, over the detected runs: the clear delay ``cleared_s`` minus the
+  fault's end (median, p95, s) and the runs whose alarm was still on :data:`CLEAR_LATE_S`
+  (1 s) after the end (``clear_late_runs``; a run never cleared counts as late);
 * false alarms per hour of fault-free flight, from the fault-free runs only (the time after
   the convergence window);
 * smallest detectable magnitude per sensor x kind: the lowest magnitude with detection rate
@@ -63,12 +71,25 @@ log = logging.getLogger(__name__)
 
 REPO_ROOT = Path(__file__).resolve().parent.parent
 BASE_SCENARIO = "paper-fault-free"
-MAGNITUDE_KINDS: tuple[str, ...] = ("bias", "drift", "sinusoid", "noise", "spikes", "scale")
+MAGNITUDE_KINDS: tuple[str, ...] = ("bias", "drift", "sinusoid", "noise", "spikes", "scale",
+                                     "glitch")
 FIXED_KINDS: tuple[str, ...] = ("stuck", "dropout")
+#: a bias held ``glitch_s`` from the onset (a GNSS-like jump and back), not to fault_end_s
+GLITCH_KIND = "glitch"
+DEFAULT_GLITCH_S = 1.0
+#: an alarm still on this long (s) after the fault's end counts as a late clearing
+CLEAR_LATE_S = 1.0
 DEFAULT_MAGNITUDES: dict[str, tuple[float, ...]] = {
     "x": (0.05, 0.1, 0.2, 0.5, 1.0), "y": (0.05, 0.1, 0.2, 0.5, 1.0),
     "z": (0.05, 0.1, 0.2, 0.5, 1.0), "psi": (0.02, 0.05, 0.1, 0.2, 0.5),
     "baro": (0.1, 0.2, 0.5, 1.0, 2.0), "mag": (0.02, 0.05, 0.1, 0.2, 0.5),
+}
+#: glitch ladders (m; rad for psi, mag), in noise sigmas of ``realistic`` (``paper``):
+#: positions 3-33 (25-250) of 0.15 m (0.02), baro 4-40 (12-120) of 0.25 m (0.083), headings
+#: 8-40 (20-100) of the magnetometer's 0.025 rad (0.01) and 20-100 (40-200) of the yaw's
+DEFAULT_GLITCH_MAGNITUDES: dict[str, tuple[float, ...]] = {
+    "x": (0.5, 1.0, 2.0, 5.0), "y": (0.5, 1.0, 2.0, 5.0), "z": (0.5, 1.0, 2.0, 5.0),
+    "psi": (0.2, 0.5, 1.0), "mag": (0.2, 0.5, 1.0), "baro": (1.0, 2.0, 5.0, 10.0),
 }
 QUICK = {"seeds": 1, "kinds": ("bias", "sinusoid"), "sensors": ("y", "z"),
          "magnitudes": {"y": (0.2, 1.0), "z": (0.2, 1.0)}, "fault_free_runs": 1}
@@ -97,10 +118,20 @@ class RunTask:
     threshold_scale: float = 1.0
     #: time the core with the loop's cycle counters (row keys ``core_us``, ``core_sets``)
     timed: bool = False
+    #: length (s) of a ``glitch`` (its window is [fault_start_s, fault_start_s + glitch_s))
+    glitch_s: float = DEFAULT_GLITCH_S
 
     @property
     def fault_free(self) -> bool:
         return self.sensor is None
+
+    @property
+    def end_s(self) -> float:
+        """End (s) of the injected fault: ``fault_start_s + glitch_s`` for a glitch, else
+        ``fault_end_s``."""
+        if self.kind == GLITCH_KIND:
+            return self.fault_start_s + self.glitch_s
+        return self.fault_end_s
 
 
 def fault_table(task: RunTask) -> str:
@@ -108,15 +139,17 @@ def fault_table(task: RunTask) -> str:
     if task.fault_free:
         return ""
     kind, m = task.kind, float(task.magnitude)
-    params = {"bias": f"magnitude = {m!r}", "drift": f"rate = {m!r}",
+    params = {"bias": f"magnitude = {m!r}", GLITCH_KIND: f"magnitude = {m!r}",
+              "drift": f"rate = {m!r}",
               "sinusoid": f"amplitude = {m!r}\nfrequency_hz = {float(task.sine_hz)!r}",
               "noise": f"sigma = {m!r}",
               "spikes": f"probability = 0.05\nmagnitude = {m!r}",
               "scale": f"factor = {1.0 + m!r}", "stuck": "", "dropout": ""}
     if kind not in params:
         raise ValueError(f"campaign kind {kind!r} not supported ({', '.join(params)})")
-    return (f'\n[[fault]]\nsensor = "{task.sensor}"\nkind = "{kind}"\n'
-            f"start_s = {float(task.fault_start_s)!r}\nend_s = {float(task.fault_end_s)!r}\n"
+    plant_kind = "bias" if kind == GLITCH_KIND else kind
+    return (f'\n[[fault]]\nsensor = "{task.sensor}"\nkind = "{plant_kind}"\n'
+            f"start_s = {float(task.fault_start_s)!r}\nend_s = {float(task.end_s)!r}\n"
             f'label = "campaign {kind} {m:g}"\n{params[kind]}\n')
 
 
@@ -133,20 +166,26 @@ def make_scenario(task: RunTask, base: str | None = None) -> Any:
 def build_grid(seeds: Sequence[int], kinds: Sequence[str], sensors: Sequence[str],
                magnitudes: dict[str, Sequence[float]], fault_free_runs: int,
                duration_s: float, fault_start_s: float, fault_end_s: float,
-               sine_hz: float = 1.0, base: str = BASE_SCENARIO) -> list[RunTask]:
+               sine_hz: float = 1.0, base: str = BASE_SCENARIO,
+               glitch_s: float = DEFAULT_GLITCH_S,
+               glitch_magnitudes: dict[str, Sequence[float]] | None = None) -> list[RunTask]:
     """Every task: fault-free runs first (``fault_free_runs`` seeds from 1000), then the
-    fault grid; each on the ``base`` scenario."""
+    fault grid; each on the ``base`` scenario.  ``glitch`` runs take their magnitudes from
+    ``glitch_magnitudes`` (default ``magnitudes``) and last ``glitch_s``."""
     tasks = [RunTask(seed=1000 + i, sensor=None, kind=None, magnitude=0.0,
                      duration_s=duration_s, fault_start_s=fault_start_s,
                      fault_end_s=fault_end_s, base=base) for i in range(fault_free_runs)]
     for seed in seeds:
         for kind in kinds:
             for sensor in sensors:
-                mags = (0.0,) if kind in FIXED_KINDS else tuple(magnitudes[sensor])
+                ladder = (glitch_magnitudes if kind == GLITCH_KIND and glitch_magnitudes
+                          else magnitudes)
+                mags = (0.0,) if kind in FIXED_KINDS else tuple(ladder[sensor])
                 for m in mags:
                     tasks.append(RunTask(seed=seed, sensor=sensor, kind=kind, magnitude=m,
                                          duration_s=duration_s, fault_start_s=fault_start_s,
-                                         fault_end_s=fault_end_s, sine_hz=sine_hz, base=base))
+                                         fault_end_s=fault_end_s, sine_hz=sine_hz, base=base,
+                                         glitch_s=glitch_s))
     return tasks
 
 
@@ -186,13 +225,15 @@ def _cycles_per_us() -> float:
 
 def evaluate(task: RunTask, t_s: np.ndarray, states: Sequence[str],
              sensors: Sequence[str | None], t_end_s: float) -> dict[str, Any]:
-    """Score one run with :mod:`tools.metrics` (pure): detection, isolation, false alarms."""
+    """Score one run with :mod:`tools.metrics` (pure): detection, isolation, false alarms,
+    clearing; the fault's window is [``fault_start_s``, :attr:`RunTask.end_s`] (at most
+    ``t_end_s``), recorded as ``window_end_s``."""
     from tools import metrics
 
     changes = metrics.changes_from_samples(t_s, states, sensors)
     faults = [] if task.fault_free else [metrics.FaultWindow(
         sensor=task.sensor, kind=task.kind or "", onset_s=task.fault_start_s,
-        end_s=min(task.fault_end_s, t_end_s))]
+        end_s=min(task.end_s, t_end_s))]
     settings = metrics.MetricSettings()
     fa = metrics.false_alarms(changes, faults, t_end_s, settings)
     ff_s = sum(b - a for a, b in metrics.fault_free_intervals(faults, t_end_s, settings))
@@ -208,7 +249,7 @@ def evaluate(task: RunTask, t_s: np.ndarray, states: Sequence[str],
                     "masked": masked,
                     "delay_s": None if masked else out.detection_delay_s,
                     "isolated_sensor": out.isolated_sensor, "correct": bool(out.correct),
-                    "cleared_s": out.cleared_s})
+                    "window_end_s": faults[0].end_s, "cleared_s": out.cleared_s})
     return row
 
 
@@ -353,6 +394,19 @@ def is_wrong_isolation(row: dict[str, Any]) -> bool:
     return wrong_isolation(row["sensor"], row.get("isolated_sensor"))
 
 
+def clear_delay_s(row: dict[str, Any]) -> float | None:
+    """How long (s) the run's alarm outlived its fault: ``cleared_s - window_end_s`` (0 when
+    nothing was on at the end; None when it never cleared)."""
+    cleared = row.get("cleared_s")
+    return None if cleared is None else float(cleared) - float(row["window_end_s"])
+
+
+def is_late_clear(row: dict[str, Any], late_s: float = CLEAR_LATE_S) -> bool:
+    """The run's alarm was still on ``late_s`` after its fault's end (or never cleared)."""
+    delay = clear_delay_s(row)
+    return delay is None or delay > late_s
+
+
 def summarize(rows: Iterable[dict[str, Any]], detect_rate: float = 0.9) -> dict[str, Any]:
     """Campaign figures from the per-run rows (see the module docstring)."""
     rows = list(rows)
@@ -365,7 +419,9 @@ def summarize(rows: Iterable[dict[str, Any]], detect_rate: float = 0.9) -> dict[
         groups.setdefault((r["sensor"], r["kind"]), []).append(r)
     per: list[dict[str, Any]] = []
     for (sensor, kind), rs in sorted(groups.items()):
-        delays = [r["delay_s"] for r in rs if r["detected"]]
+        detected = [r for r in rs if r["detected"]]
+        delays = [r["delay_s"] for r in detected]
+        clears = [d for d in map(clear_delay_s, detected) if d is not None]
         by_mag: dict[float, list[dict[str, Any]]] = {}
         for r in rs:
             by_mag.setdefault(float(r["magnitude"]), []).append(r)
@@ -383,6 +439,8 @@ def summarize(rows: Iterable[dict[str, Any]], detect_rate: float = 0.9) -> dict[
             "group_isolations": sum(is_group_isolation(r) for r in rs),
             "wrong_isolations": sum(is_wrong_isolation(r) for r in rs),
             "max_tilt_deg": max(tilts) if tilts else None,
+            "clear_median_s": _q(clears, 50), "clear_p95_s": _q(clears, 95),
+            "clear_late_runs": sum(is_late_clear(r) for r in detected),
             "loss_of_control_runs": sum(r.get("loss_of_control_s") is not None for r in rs),
             "detection_rate_by_magnitude": {f"{m:g}": v for m, v in rate_by_mag.items()},
             "smallest_detectable_magnitude": smallest,
@@ -393,6 +451,7 @@ def summarize(rows: Iterable[dict[str, Any]], detect_rate: float = 0.9) -> dict[
         "false_alarms_per_hour": (n_fa / ff_hours) if ff_hours > 0 else None,
         "detect_rate_threshold": detect_rate, "per_sensor_kind": per,
         "wrong_isolations": sum(p["wrong_isolations"] for p in per),
+        "clear_late_runs": sum(p["clear_late_runs"] for p in per),
         "max_tilt_deg": max((r["max_tilt_deg"] for r in rows
                              if r.get("max_tilt_deg") is not None), default=None),
         "runs_with_non_finite_estimates": sum(not r.get("estimates_finite", True) for r in rows),
@@ -414,7 +473,8 @@ def table(summary: dict[str, Any]) -> str:
     """Text table of :func:`summarize` (one line per sensor x kind, then false alarms)."""
     head = (f"{'sensor':<7}{'kind':<10}{'runs':>5}{'det.rate':>9}{'masked':>7}"
             f"{'delay med s':>12}{'delay p95 s':>12}{'iso.rate':>9}{'group':>6}{'wrong':>6}"
-            f"{'max tilt':>9}{'min detect.':>12}")
+            f"{'max tilt':>9}{'min detect.':>12}{'clear med s':>12}{'clear p95 s':>12}"
+            f"{'late':>5}")
     lines = [head, "-" * len(head)]
     for p in summary["per_sensor_kind"]:
         lines.append(f"{p['sensor']:<7}{p['kind']:<10}{p['runs']:>5}"
@@ -422,14 +482,17 @@ def table(summary: dict[str, Any]) -> str:
                      f"{_fmt(p['delay_median_s']):>12}{_fmt(p['delay_p95_s']):>12}"
                      f"{p['isolation_rate']:>9.2f}{p['group_isolations']:>6}"
                      f"{p['wrong_isolations']:>6}{_fmt(p['max_tilt_deg'], 1):>9}"
-                     f"{_fmt(p['smallest_detectable_magnitude'], 3):>12}")
+                     f"{_fmt(p['smallest_detectable_magnitude'], 3):>12}"
+                     f"{_fmt(p['clear_median_s']):>12}{_fmt(p['clear_p95_s']):>12}"
+                     f"{p['clear_late_runs']:>5}")
     fa = summary["false_alarms_per_hour"]
     lines.append("")
     lines.append(f"false alarms: {summary['false_alarms']} in {summary['fault_free_hours'] * 3600:.1f} s "
                  f"of fault-free flight ({summary['fault_free_runs']} fault-free runs) = "
                  f"{_fmt(fa, 1)} per hour")
     lines.append(f"wrong isolations: {summary['wrong_isolations']}; max tilt "
-                 f"{_fmt(summary['max_tilt_deg'], 1)} deg")
+                 f"{_fmt(summary['max_tilt_deg'], 1)} deg; detected runs still alarmed "
+                 f"{CLEAR_LATE_S:g} s after the fault's end: {summary['clear_late_runs']}")
     lines.append(f"runs {summary['runs']}, simulated {summary['sim_s']:.0f} s; runs with "
                  f"non-finite estimates {summary['runs_with_non_finite_estimates']}, with "
                  f"clamped motor commands {summary['runs_with_clamped_commands']}")
@@ -511,13 +574,18 @@ def build_parser() -> argparse.ArgumentParser:
                     help=f"comma list of {', '.join(MAGNITUDE_KINDS + FIXED_KINDS)}")
     ap.add_argument("--sensors", default="x,y,z,psi", help="monitored sensors to fault")
     ap.add_argument("--magnitudes", default=None,
-                    help="comma list used for every sensor (default: per-sensor ladders "
-                         "0.05..1 m, 0.02..0.5 rad)")
+                    help="comma list used for every sensor and kind (default: per-sensor "
+                         "ladders 0.05..1 m, 0.02..0.5 rad; glitch 0.5..5 m, baro 1..10 m, "
+                         "0.2..1 rad)")
     ap.add_argument("--fault-free-runs", type=int, default=None,
                     help="fault-free runs for the false-alarm rate (default: 4 x seeds)")
     ap.add_argument("--duration-s", type=float, default=12.0, help="run length (s)")
     ap.add_argument("--fault-start-s", type=float, default=6.0, help="fault onset (s)")
-    ap.add_argument("--fault-end-s", type=float, default=10.0, help="fault end (s)")
+    ap.add_argument("--fault-end-s", type=float, default=10.0,
+                    help="fault end (s) of every kind but glitch")
+    ap.add_argument("--glitch-s", type=float, default=DEFAULT_GLITCH_S,
+                    help="length (s) of a glitch kind: a bias of the magnitude from "
+                         "--fault-start-s to --fault-start-s + --glitch-s")
     ap.add_argument("--sine-hz", type=float, default=1.0, help="sinusoid frequency (Hz)")
     ap.add_argument("--detect-rate", type=float, default=0.9,
                     help="detection rate defining the smallest detectable magnitude")
@@ -543,17 +611,25 @@ def tasks_from_args(a: argparse.Namespace) -> list[RunTask]:
     if bad:
         raise ValueError(f"unknown kinds {bad}")
     if a.magnitudes:
-        mags = {s: _floats(a.magnitudes) for s in sensors}
+        mags = glitch_mags = {s: _floats(a.magnitudes) for s in sensors}
     else:
         mags = {s: DEFAULT_MAGNITUDES.get(s, DEFAULT_MAGNITUDES["x"]) for s in sensors}
+        glitch_mags = {s: DEFAULT_GLITCH_MAGNITUDES.get(s, DEFAULT_GLITCH_MAGNITUDES["x"])
+                       for s in sensors}
     ff = a.fault_free_runs if a.fault_free_runs is not None else 4 * a.seeds
-    if not 0 < a.fault_start_s < a.fault_end_s <= a.duration_s:
+    if any(k != GLITCH_KIND for k in kinds) and \
+            not 0 < a.fault_start_s < a.fault_end_s <= a.duration_s:
         raise ValueError("need 0 < --fault-start-s < --fault-end-s <= --duration-s")
+    if GLITCH_KIND in kinds and not (a.fault_start_s > 0 and a.glitch_s > 0 and
+                                     a.fault_start_s + a.glitch_s <= a.duration_s):
+        raise ValueError("a glitch needs 0 < --fault-start-s, 0 < --glitch-s and "
+                         "--fault-start-s + --glitch-s <= --duration-s")
     if a.seeds < 0 or ff < 0 or a.seeds + ff == 0:
         raise ValueError("nothing to run: --seeds and --fault-free-runs must be >= 0, not "
                          "both 0")
     return build_grid(list(range(1, a.seeds + 1)), kinds, sensors, mags, ff, a.duration_s,
-                      a.fault_start_s, a.fault_end_s, a.sine_hz, a.base)
+                      a.fault_start_s, a.fault_end_s, a.sine_hz, a.base, a.glitch_s,
+                      glitch_mags)
 
 
 def main(argv: Sequence[str] | None = None) -> int:
