@@ -56,9 +56,9 @@ from numba import njit
 from companion import decision as _decision_mod
 from companion.decision import STATES, _decision_step
 from companion.drift_test import D_Q, drift_memory, drift_restart, drift_update
-from companion.kernels import (B_NOBS, B_NY, B_STATE, B_XH, DET_CUSUM, DET_GATES, DET_GOS,
-                               DET_KF_BANK, G_COUNT, G_DY, G_ENDED, G_INV_SIGMA, G_LIMIT, G_ROWS,
-                               G_SINCE, T_XI, T_NT, T_NA, bank_correct, bank_gate,
+from companion.kernels import (B_NOBS, B_NY, B_STATE, B_USES, B_XH, DET_CUSUM, DET_GATES,
+                               DET_GOS, DET_KF_BANK, G_COUNT, G_DY, G_ENDED, G_HEND, G_HOLD,
+                               G_HSINCE, G_INV_SIGMA, G_LIMIT, G_ROWS, G_SINCE, T_XI, T_NT, T_NA, bank_correct, bank_gate,
                                bank_initialise, bank_propagate, bank_raw_residual,
                                desaturate_into, detector_step,
                                lagged_input_into, matvec_into, tracker_reset, tracker_step)
@@ -122,14 +122,14 @@ _no_refcount = njit(cache=True, _nrt=False)
  I_HAS_LAST, I_LAST_SAT, I_WIRE_CLAMPED, I_LAG, I_NOMINAL, I_B_NOBS, I_B_NY, I_B_STATE,
  I_B_XH, I_T_XI, I_T_NT, I_T_NA, I_SATURATED, I_FALLBACK, I_FALLBACKS, I_LOC,
  I_N_SENSORS, I_EP_ISOLATED, I_DETECTOR, I_DET_INIT, I_DET_ALARM, I_DET_N,
- I_GATED_SETS, I_GATE_END, I_GATE_EXIT_N) = range(54)
-_N_INTS = 54
+ I_GATED_SETS, I_GATE_END, I_GATE_EXIT_N, I_B_USES) = range(55)
+_N_INTS = 55
 # ``CoreMemory.fs`` slots (float64 scalars; NaN stands for None in the time slots).
 (F_T0, F_EPISODE_ONSET, F_ALPHA, F_ALPHA_MEAN, F_T_CONV, F_CLEAR_TIME, F_ANCHOR_GUARD,
  F_WIRE_LO, F_WIRE_HI, F_FMAX, F_LAG_A, F_LAG_AVG, F_LOC_TILT, F_LOC_POS, F_LOC_T,
  F_FALLBACK_T, F_GATE_HOLD, F_GATE_EXIT, F_GATE_MIN, F_GATE_OVER_T,
- F_GATE_TAU, F_ANCHOR_WINDOW) = range(22)
-_N_FS = 22
+ F_GATE_TAU, F_ANCHOR_WINDOW, F_HOLD_BACKOFF, F_HOLD_EXIT) = range(24)
+_N_FS = 24
 # Rows of ``CoreMemory.dec_kf`` (per GOS residual, time or NaN = None) and ``dec_ki``.
 _K_RISE, _K_ONSET, _K_BELOW = 0, 1, 2
 _K_FIRED, _K_ABOVE = 0, 1
@@ -354,6 +354,7 @@ def build_memory(gains, x0: np.ndarray | None, ftc: bool, decision, airframe=Non
     ints[I_FRESH_TRACKER] = 1
     # the kernels' header slots, copied for the cache reason above
     ints[I_B_NOBS], ints[I_B_NY], ints[I_B_STATE], ints[I_B_XH] = B_NOBS, B_NY, B_STATE, B_XH
+    ints[I_B_USES] = B_USES
     ints[I_T_XI], ints[I_T_NT], ints[I_T_NA] = T_XI, T_NT, T_NA
     fs[F_T0] = fs[F_EPISODE_ONSET] = np.nan
     fs[F_ALPHA], fs[F_ALPHA_MEAN] = dec._alpha, dec._alpha_mean
@@ -390,7 +391,7 @@ def build_memory(gains, x0: np.ndarray | None, ftc: bool, decision, airframe=Non
     ints[I_DETECTOR] = det.pop("code")
     ints[I_DET_N] = det.pop("n_of")
     gate = np.zeros((G_ROWS, ny))
-    gate[G_SINCE] = np.nan
+    gate[G_SINCE] = gate[G_HSINCE] = gate[G_HEND] = np.nan
     if dec.gates:
         if len(dec.gates) != ny:
             raise ValueError(f"{len(dec.gates)} gates for {ny} channels")
@@ -409,6 +410,10 @@ def build_memory(gains, x0: np.ndarray | None, ftc: bool, decision, airframe=Non
         for c, ch in enumerate(gains.channels):
             if gate[G_LIMIT, c] <= 0.0 and far > 0.0 and sig[c] > 0.0 and ch["state"] == "z":
                 gate[G_LIMIT, c] = far
+        if dec.config.isolation_hold and dec.holds:
+            gate[G_HOLD] = dec.holds
+    fs[F_HOLD_BACKOFF] = float(dec.config.hold_backoff_s)
+    fs[F_HOLD_EXIT] = float(dec.config.hold_exit_s)
     fs[F_GATE_HOLD] = float(dec.config.gate_hold_s)
     unit_of = {c.name: c.sensor for c in _CHANNELS}
     gate_units = [sum(1 << c for c, name in enumerate(gains.channel_names)
@@ -971,6 +976,10 @@ def select(t_s: float, state: int, sensor: int, mem: CoreMemory) -> None:
             for s in range(_NS):
                 off[s] = out[s] - xhat[new * _NS + s]
             off[_IPSI] = _wrap(off[_IPSI])
+            # no ramp on the re-anchored states: their difference is what the faulty unit
+            # put into the estimate fed so far, which the ramp would keep feeding
+            for q in range(mem.dr_n[new]):
+                off[mem.dr_idx[new, q]] = 0.0
             ints[I_LEFT] = ints[I_RAMP_STEPS]
         ints[I_SOURCE] = source = new
         ints[I_SWITCHES] += 1
@@ -1032,6 +1041,22 @@ def _loss_of_control(t_s: float, reference: np.ndarray, mem: CoreMemory) -> None
 
 
 @_no_refcount
+def _held_channels(unit_mask: int, source: int, mem: CoreMemory) -> int:
+    """The channels of ``unit_mask`` (an isolated unit's) that observer ``source`` does
+    not use: bank_gate holds them out of every observer while the isolation lasts, on
+    ``source``'s prediction, which the fault cannot have reached.  (Before FTC has
+    switched to the unit's observer the source still reads them: nothing is held.)"""
+    bi = mem.bank_i
+    ny = bi[mem.ints[I_B_NY]]
+    o = bi[mem.ints[I_B_USES]] + source * ny
+    hold = 0
+    for c in range(ny):
+        if (unit_mask >> c) & 1 and bi[o + c] == 0:
+            hold |= 1 << c
+    return hold
+
+
+@_no_refcount
 def core_step(t_s: float, y: np.ndarray, valid: np.ndarray, reference: np.ndarray,
               invalid_mask: int, mem: CoreMemory, motors: np.ndarray,
               xhat_source: np.ndarray, codes: np.ndarray) -> None:
@@ -1061,14 +1086,16 @@ def core_step(t_s: float, y: np.ndarray, valid: np.ndarray, reference: np.ndarra
     active = ints[I_FTC] != 0 and ints[I_LOC] == 0 and not math.isnan(t0) \
         and t_s - t0 >= fs[F_T_CONV]
     keep = 0                                  # the isolated unit's channels stay out
+    hold = 0
     if ints[I_FDI_STATE] == _ISOLATED and ints[I_FDI_SENSOR] >= 0:
         keep = mem.gate_units[mem.ver_code[ints[I_FDI_SENSOR]]]
+        hold = _held_channels(keep, ints[I_SOURCE], mem)
     # (FTC takes over after the hold time)
     # the prediction of the observer feeding the tracker: after an isolation the nominal
     # one has absorbed part of the fault (a drifting baro pulls its z away from GNSS z)
     n_gated = bank_gate(t_s, y, valid, ints[I_SOURCE], active, fs[F_GATE_HOLD],
-                        fs[F_GATE_EXIT], ints[I_GATE_EXIT_N], keep, mem.gate, mem.bank_f,
-                        mem.bank_i, mem.y_sub)
+                        fs[F_GATE_EXIT], ints[I_GATE_EXIT_N], keep, hold, fs[F_HOLD_EXIT],
+                        fs[F_HOLD_BACKOFF], mem.gate, mem.bank_f, mem.bank_i, mem.y_sub)
     ended = mem.gate[G_ENDED]
     for c in range(ended.shape[0]):
         if ended[c] >= fs[F_GATE_MIN]:

@@ -167,6 +167,16 @@ class DecisionConfig:
         None until calibrated (given thresholds without gates: no gate).
     gate_noise_std : per channel the 1-sigma noise (state units) the gates are counted in
         (the calibration's); set with ``gates``.
+    isolation_hold : while a unit is isolated and FTC flies on an observer that does not
+        read it, its channels are held out of every observer (companion.kernels.bank_gate's
+        isolation hold): the others do not absorb the fault, and its end is seen at once.
+    hold_exit_s : a hold ends after its samples have been back inside for this long (s).
+    hold_backoff_s : a channel's hold ends that way at most once in this long (s); within
+        it the isolation clears the usual way (a stuck sensor agreeing with a vehicle
+        that holds still would flap).
+    holds : per channel the isolation hold's limit in sigmas (0: never held), calibrated
+        as the gates (``gate_margin`` x P99.9 of the one-step innovation) for the channels
+        not gated; set with ``gates``.
     disturbance_margin : the calibration's disturbance amplitude over the design's.
     drift_channels, drift_tau_s, drift_tau_mean_s, drift_sigmas : the kinematic drift test
         (:mod:`companion.drift_test`): the position and heading channels tested against the
@@ -210,6 +220,10 @@ class DecisionConfig:
     far_gate_sigmas: float = 100.0
     gates: tuple[float, ...] | None = None
     gate_noise_std: tuple[float, ...] | None = None
+    isolation_hold: bool = True
+    hold_exit_s: float = 0.5
+    hold_backoff_s: float = 10.0
+    holds: tuple[float, ...] | None = None
     #: the calibration run's disturbance is the design's (``Gains.disturbance``) with its
     #: amplitude times this (1: the disturbance designed for; ``margin`` covers the rest,
     #: a disturbance twice as large included: docs/fault-decision.md)
@@ -255,6 +269,13 @@ class DecisionConfig:
             raise ValueError(f"thresholds must be positive and finite, got {self.thresholds}")
         if not (self.gate_margin > 0 and self.gate_hold_s > 0):
             raise ValueError("gate_margin and gate_hold_s must be positive")
+        if not (self.hold_backoff_s >= 0 and self.hold_exit_s >= 0):
+            raise ValueError(f"hold_exit_s and hold_backoff_s must be >= 0, got "
+                             f"{self.hold_exit_s}, {self.hold_backoff_s}")
+        if self.holds is not None and (self.gates is None or len(self.holds) != len(self.gates)
+                                       or not all(math.isfinite(h) and h >= 0
+                                                  for h in self.holds)):
+            raise ValueError("holds go with gates, one finite value >= 0 per channel")
         if self.gates is not None and not all(math.isfinite(g) and g >= 0 for g in self.gates):
             raise ValueError(f"gates must be finite and >= 0 (0: not gated), got {self.gates}")
         if (self.gates is None) != (self.gate_noise_std is None) or (
@@ -705,6 +726,8 @@ class FaultDecision:
         #: per channel gate in sigmas (0: not gated; empty: no gate)
         self.gates: tuple[float, ...] = tuple(config.gates or ())
         self.gate_noise_std: tuple[float, ...] = tuple(config.gate_noise_std or ())
+        #: per channel isolation hold limit in sigmas (0: never held; empty: none)
+        self.holds: tuple[float, ...] = tuple(config.holds or ())
         mean_on = config.statistic == "max" and config.mean_thresholds is not None
         if mean_on and (len(config.mean_thresholds) != n or len(config.mean_weights or ()) != n):
             raise ValueError("mean_weights / mean_thresholds need one row per monitored "
@@ -812,7 +835,8 @@ def _fault_free_run(gains: Gains, seconds: float, rng: np.random.Generator,
     for k in range(steps):
         yk = C @ (x + x_dev) + noise[k]
         if k > 0:                  # (the first set initialises the bank)
-            kernels.bank_gate(k * dt, yk, valid, nominal, False, 1.0, 0.5, 1, 0, gate,
+            kernels.bank_gate(k * dt, yk, valid, nominal, False, 1.0, 0.5, 1, 0, 0, 1.0, 1.0,
+                              gate,
                               bank._fmem, bank._imem, y_sub)
             nu[k] = gate[kernels.G_NU]
         bank.correct(yk)
@@ -917,6 +941,8 @@ class Calibration:
     gates : per channel, the outlier gate in sigmas (0: not gated); None without
         ``gate_states``.
     gate_noise_std : per channel, the sigma the gates count in (the run's noise).
+    holds : per channel, the isolation hold's limit in sigmas (0: never held: the gated
+        channels); None without ``gate_states``.
     """
 
     thresholds: tuple[float, ...]
@@ -925,6 +951,7 @@ class Calibration:
     rms_channels: tuple[tuple[float, ...], ...] | None = None
     gates: tuple[float, ...] | None = None
     gate_noise_std: tuple[float, ...] | None = None
+    holds: tuple[float, ...] | None = None
 
 
 def calibrate(gains: Gains, seconds: float = 60.0, seed: int = 0,
@@ -976,16 +1003,18 @@ def calibrate(gains: Gains, seconds: float = 60.0, seed: int = 0,
     thr = tuple(float(cfg.margin * w) for w in worst)
     log.info("calibrated GOS thresholds %s", dict(zip(gains.monitored_sensors,
                                                       (round(t, 3) for t in thr))))
-    gates = None
+    gates = holds = None
     if cfg.gate_states is not None:
         gated = mean_channel_mask(gains, cfg.gate_states).any(axis=0) & (sigma > 0)
         gates = tuple(float(cfg.gate_margin * w) if g else 0.0
                       for g, w in zip(gated, nu_worst))
+        holds = tuple(float(cfg.gate_margin * w) if s > 0 and not g else 0.0
+                      for g, s, w in zip(gated, sigma, nu_worst))
         log.info("calibrated outlier gates (sigmas) %s",
                  {gains.channel_names[c]: round(gates[c], 2) for c in np.flatnonzero(gated)})
     gnoise = None if gates is None else tuple(float(v) for v in sigma)
     if not with_means:
-        return Calibration(thr, gates=gates, gate_noise_std=gnoise)
+        return Calibration(thr, gates=gates, gate_noise_std=gnoise, holds=holds)
     mask = mean_channel_mask(gains, cfg.mean_states)
     if not mask.any(axis=1).all():
         raise ValueError(f"mean_states {cfg.mean_states} leave a GOS residual without channel")
@@ -999,7 +1028,8 @@ def calibrate(gains: Gains, seconds: float = 60.0, seed: int = 0,
              [gains.channel_names[c] for c in np.flatnonzero(mask.any(axis=0))])
     return Calibration(thr, tuple(tuple(float(w) for w in row) for row in weights), mthr,
                        None if rms_ch is None else tuple(tuple(float(w) for w in row)
-                                                         for row in rms_ch), gates, gnoise)
+                                                         for row in rms_ch), gates, gnoise,
+                       holds)
 
 
 def calibrate_thresholds(gains: Gains, seconds: float = 60.0, seed: int = 0,
@@ -1056,7 +1086,7 @@ def decision_from_gains(gains: Gains, config: DecisionConfig | None = None,
         cal = calibrate(gains, seconds, seed, cfg, means=need_mean,
                         **calibration)  # type: ignore[arg-type]
         cfg = replace(cfg, thresholds=cal.thresholds, gates=cal.gates,
-                      gate_noise_std=cal.gate_noise_std)
+                      gate_noise_std=cal.gate_noise_std, holds=cal.holds)
         if need_mean:
             cfg = replace(cfg, mean_weights=cal.mean_weights, mean_thresholds=cal.mean_thresholds,
                           rms_channels=cal.rms_channels)

@@ -47,7 +47,7 @@ __all__ = ["bank_memory", "bank_initialise", "bank_correct", "bank_propagate", "
            "NONFINITE", "HELD", "HEADING_FRAME", "PAPER_LPV", "detector_step", "DET_GOS",
            "DET_GATES", "DET_CUSUM", "DET_KF_BANK", "bank_gate", "bank_raw_residual", "G_INV_SIGMA",
            "G_LIMIT", "G_SINCE", "G_COUNT", "G_READMIT", "G_NU", "G_DY", "G_ROWS", "G_IN",
-           "G_ENDED"]
+           "G_ENDED", "G_HOLD", "G_HSINCE", "G_ARMED", "G_HEND"]
 
 # The kernels use these literals, not the design.conventions names: numba freezes globals
 # into the cached machine code and invalidates the cache only when *this* file changes, so a
@@ -415,9 +415,13 @@ G_COUNT = 3       # gated samples so far (outliers)
 G_READMIT = 4     # 1: re-admitted after hold_s, until its innovation is back inside
 G_NU = 5          # last normalised innovation |y - yhat| / sigma (0 when not tested)
 G_DY = 6          # y - y_sub of this set (0 where not gated): what the residuals add back
-G_IN = 7          # consecutive samples back inside while gated
+G_IN = 7          # consecutive samples back inside while gated (held: the time they came back)
 G_ENDED = 8       # length (s) of a gated run that ended inside the gate in this set, else 0
-G_ROWS = 9
+G_HOLD = 9        # isolation hold limit in sigmas (0: never held; see bank_gate)
+G_HSINCE = 10     # time the channel's current isolation hold began (s; NaN: not held)
+G_ARMED = 11      # 1: the held channel has been beyond G_HOLD in this hold
+G_HEND = 12       # time the channel's last armed hold ended inside (s; NaN: never)
+G_ROWS = 13
 
 
 @njit(cache=True, _nrt=False)
@@ -436,11 +440,40 @@ def _gate_dominated(c: int, g: float, lim: float, gate: np.ndarray, imem: np.nda
     return False
 
 
-@njit(_i8(_f8, _A1, _AB1, _i8, _b1, _f8, _f8, _i8, _i8, _F2, _F1, _I1, _F1), cache=True,
-      _nrt=False)
+@njit(cache=True, _nrt=False)
+def _hold_step(t_s: float, c: int, g: float, exit_ratio: float, exit_s: float,
+               backoff_s: float, gate: np.ndarray) -> bool:
+    """One fresh sample of held channel c (:func:`bank_gate`'s isolation hold): True
+    while the hold lasts (the sample is replaced), False when it ends with this sample
+    (``G_IN``: the time the samples came back inside, NaN while outside)."""
+    recent = t_s - gate[G_HEND, c] < backoff_s      # (False while G_HEND is NaN)
+    if math.isnan(gate[G_HSINCE, c]):
+        gate[G_HSINCE, c] = t_s
+        gate[G_ARMED, c] = 0.0
+        gate[G_IN, c] = np.nan
+    lim = gate[G_HOLD, c]
+    if g > lim:
+        gate[G_ARMED, c] = 1.0
+    if gate[G_ARMED, c] == 0.0:
+        return False
+    if g <= exit_ratio * lim:
+        if math.isnan(gate[G_IN, c]):
+            gate[G_IN, c] = t_s
+        if t_s - gate[G_IN, c] >= exit_s and not recent:
+            gate[G_ENDED, c] = t_s - gate[G_HSINCE, c]
+            gate[G_HSINCE, c] = np.nan
+            gate[G_HEND, c] = t_s
+            return False
+    else:
+        gate[G_IN, c] = np.nan
+    return True
+
+
+@njit(_i8(_f8, _A1, _AB1, _i8, _b1, _f8, _f8, _i8, _i8, _i8, _f8, _f8, _F2, _F1, _I1,
+          _F1), cache=True, _nrt=False)
 def bank_gate(t_s: float, y: np.ndarray, valid: np.ndarray, row: int, active: bool,
-              hold_s: float, exit_ratio: float, exit_samples: int, keep: int,
-              gate: np.ndarray, fmem: np.ndarray, imem: np.ndarray,
+              hold_s: float, exit_ratio: float, exit_samples: int, keep: int, hold: int,
+              hold_exit_s: float, hold_backoff_s: float, gate: np.ndarray, fmem: np.ndarray, imem: np.ndarray,
               y_sub: np.ndarray) -> int:
     """Innovation gate of one set, before :func:`bank_correct`: ``y_sub`` is y with the
     outliers replaced by observer ``row``'s prediction.
@@ -461,8 +494,23 @@ def bank_gate(t_s: float, y: np.ndarray, valid: np.ndarray, row: int, active: bo
     Re-admission: a run that reaches ``hold_s`` s is let through (``G_READMIT``) until
     ``g_c <= exit_ratio L`` again (a real step, or the sensor really moved: the estimators
     follow it), unless bit c of ``keep`` is set (the decision has isolated the channel's
-    unit: FTC has taken over, the run lasts while the isolation does).  Returns the number
-    of channels replaced.
+    unit: FTC has taken over, the run lasts while the isolation does).
+
+    Isolation hold, per channel with bit c of ``hold`` set (``active`` only; the caller
+    sets it for the channels of an isolated unit that observer ``row`` does not use, so
+    its prediction is free of the fault) and ``G_HOLD = H > 0``: once ``g_c > H`` (the
+    hold is *armed*) every sample is replaced as above, whatever its size, so no observer
+    absorbs the fault while FTC flies on ``row`` (the residuals still see it,
+    :func:`bank_raw_residual`), until its samples have stayed within ``g_c <= exit_ratio
+    H`` for ``hold_exit_s`` s (``G_ENDED`` = the hold's length, s: the fault is over, and
+    the estimates never took it) or the bit is cleared (the isolation is over).  Within
+    ``hold_backoff_s`` of the channel's last such end a hold does not end that way (a
+    sensor stuck near the truth agrees with it while the vehicle holds still: its episodes
+    would otherwise flap on and off); it lasts while the isolation does.  A fault
+    smaller than H is not held (sample by sample it cannot be told from the noise: held,
+    the observers would take the source's prediction error as well, and the residuals
+    could hold the isolation up themselves).  A held channel has no gated run.  Returns
+    the number of channels replaced.
     """
     ny = imem[B_NY]
     iy = imem[B_NOBS] * _NS + _NU
@@ -490,7 +538,20 @@ def bank_gate(t_s: float, y: np.ndarray, valid: np.ndarray, row: int, active: bo
         g, lim, nu = gate[G_NU, c], gate[G_LIMIT, c], gate[G_DY, c]
         gate[G_DY, c] = 0.0
         v = y[c]
-        if not (math.isfinite(v) and valid[c]) or gate[G_INV_SIGMA, c] <= 0.0 or lim <= 0.0:
+        held = active and ((hold >> c) & 1) != 0 and gate[G_HOLD, c] > 0.0
+        if not held:
+            gate[G_HSINCE, c] = np.nan        # (a hold ends with the isolation)
+        if not (math.isfinite(v) and valid[c]) or gate[G_INV_SIGMA, c] <= 0.0:
+            continue
+        if held:
+            gate[G_SINCE, c] = np.nan
+            gate[G_READMIT, c] = 0.0
+            if _hold_step(t_s, c, g, exit_ratio, hold_exit_s, hold_backoff_s, gate):
+                y_sub[c] = v - nu
+                gate[G_DY, c] = nu
+                n += 1
+            continue
+        if lim <= 0.0:
             continue
         if not active:
             gate[G_SINCE, c] = np.nan

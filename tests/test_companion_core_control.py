@@ -203,8 +203,9 @@ def test_selector_targets(fixture_gains):
 def test_selector_switches_without_bump_and_reanchors(fixture_gains):
     """y biased by 0.3 m from 2 s: the nominal estimate follows it, no_y does not.
 
-    Switching to no_y at 3 s and back at 6 s must not jump the fed estimate, and no_y's
-    dead-reckoned y must be re-anchored to the pre-fault nominal estimate.
+    Switching to no_y at 3 s: no_y's dead-reckoned y is re-anchored to the pre-fault nominal
+    estimate and fed at once (no ramp there: the difference is the bias the nominal took),
+    the other states without a jump; back to nominal at 6 s without a jump.
     """
     g = fixture_gains
     dt = g.sample_time_s
@@ -229,11 +230,14 @@ def test_selector_switches_without_bump_and_reanchors(fixture_gains):
     out = np.array(out)
     k_on, k_off = int(round(3.0 / dt)), int(round(6.0 / dt))
     assert src[k_on - 1] == "nominal" and src[k_on] == "no_y" and src[k_off] == "nominal"
-    steps = np.abs(np.diff(out[:, IY]))
-    quiet = steps[int(0.5 / dt):int(1.9 / dt)].max()             # noise-level change per step
-    assert steps[k_on - 1] <= 2 * quiet and steps[k_off - 1] <= 2 * quiet
-    assert steps[k_on:k_on + int(0.5 / dt)].max() < 0.3 * dt / 0.5 + 2 * quiet
-    # re-anchored: after the ramp the fed y is the true 0.5 m (not 0.3 = xhat0, not 0.8 = faulty)
+    steps = np.abs(np.diff(out, axis=0))
+    quiet = steps[int(0.5 / dt):int(1.9 / dt)].max(axis=0)      # noise-level change per step
+    others = np.arange(out.shape[1]) != IY
+    assert (steps[k_on - 1, others] <= 2 * quiet[others] + 1e-12).all()
+    assert (steps[k_off - 1] <= 2 * quiet + 1e-12).all()
+    # re-anchored and fed at once: the true 0.5 m (not 0.3 = xhat0, not 0.8 = faulty)
+    assert out[k_on - 1, IY] > PAPER_X0[IY] + 0.2               # the nominal took the bias
+    assert abs(out[k_on, IY] - PAPER_X0[IY]) < 0.05
     assert abs(out[int(4.5 / dt), IY] - PAPER_X0[IY]) < 0.05
     assert sel.mem.ints[ck.I_SWITCHES] == 2
 

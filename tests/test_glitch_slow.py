@@ -47,7 +47,7 @@ def _bank(gains) -> ObserverBank:
 def _gate_table(gains, limit: float) -> np.ndarray:
     ny = len(gains.channel_names)
     g = np.zeros((K.G_ROWS, ny))
-    g[K.G_SINCE] = np.nan
+    g[K.G_SINCE] = g[K.G_HSINCE] = g[K.G_HEND] = np.nan
     sig = np.array([c["noise_std"] for c in gains.channels])
     g[K.G_INV_SIGMA] = 1.0 / sig
     pos = [gains.channel_names.index(n) for n in ("x", "y", "z", "z_baro")]
@@ -75,8 +75,8 @@ def test_gate_prediction_substitute_and_raw_residual_match_numpy(paper_gains):
     gate = _gate_table(paper_gains, 10.0)
     y_sub = np.zeros(ny)
     valid = np.ones(ny, dtype=bool)
-    n = K.bank_gate(30.0, y, valid, row, True, 2.0, 0.5, 50, 0, gate, bank._fmem, bank._imem,
-                    y_sub)
+    n = K.bank_gate(30.0, y, valid, row, True, 2.0, 0.5, 50, 0, 0, 0.2, 10.0, gate,
+                    bank._fmem, bank._imem, y_sub)
     sig = np.array([c["noise_std"] for c in paper_gains.channels])
     tested = gate[K.G_INV_SIGMA] > 0
     np.testing.assert_allclose(gate[K.G_NU][tested], (np.abs(y - pred) / sig)[tested],
@@ -102,10 +102,11 @@ def test_gate_prediction_substitute_and_raw_residual_match_numpy(paper_gains):
     assert abs(xhat[row, 1] - pred[iy]) < 0.5
 
 
-def _step(gate, bank, row, t, y, *, keep=0, hold=2.0, exit_n=3):
+def _step(gate, bank, row, t, y, *, keep=0, hold=2.0, exit_n=3, held=0, hold_exit_s=0.2,
+          backoff_s=10.0):
     y_sub = np.zeros(bank.n_y)
     n = K.bank_gate(t, y, np.ones(bank.n_y, dtype=bool), row, True, hold, 0.5, exit_n, keep,
-                    gate, bank._fmem, bank._imem, y_sub)
+                    held, hold_exit_s, backoff_s, gate, bank._fmem, bank._imem, y_sub)
     return n, y_sub
 
 
@@ -250,3 +251,104 @@ def test_absurd_baro_is_isolated_and_the_vehicle_flies_on(paper_gains_path, seed
     first = next(c for c in changes if c.t_s >= 6.0 and c.state == "isolated")
     assert first.sensor == "baro" and first.t_s - 6.0 <= 0.5, changes
     assert r.loss_of_control_s is None and r.max_tilt_deg < 20.0
+
+
+def test_isolation_hold_rules(paper_gains):
+    """The isolation hold (bank_gate's ``hold`` bits, G_HOLD): nothing is replaced until
+    the channel is beyond its limit (armed); then every sample is, whatever its size,
+    until the samples have been inside half the limit for ``hold_exit_s``: G_ENDED is the
+    hold's length and the sample that ends it goes through.  Within ``backoff_s`` of that
+    end a new hold does not end that way; a cleared bit ends the hold."""
+    bank = _bank(paper_gains)
+    row = bank.index(observer_name("z"))       # the source: it does not read GNSS z
+    pred = _prediction(bank, row)
+    iz = paper_gains.channel_names.index("z")
+    sig_z = paper_gains.channels[iz]["noise_std"]
+    dt = 0.004
+    gate = _gate_table(paper_gains, 0.0)
+    gate[K.G_HOLD, iz] = 8.0
+    small, big, back = pred.copy(), pred.copy(), pred.copy()
+    small[iz] += 5.0 * sig_z                  # below the limit: not held
+    big[iz] += 12.0 * sig_z                   # beyond it: armed
+    back[iz] += 1.0 * sig_z                   # inside half the limit
+    bits = 1 << iz
+    n, y_sub = _step(gate, bank, row, 0.0, small, held=bits, hold_exit_s=0.02)
+    assert n == 0 and y_sub[iz] == small[iz] and gate[K.G_ARMED, iz] == 0.0
+    assert gate[K.G_HSINCE, iz] == 0.0
+    n, y_sub = _step(gate, bank, row, dt, big, held=bits, hold_exit_s=0.02)
+    assert n == 1 and y_sub[iz] == pytest.approx(pred[iz], abs=1e-12)
+    assert gate[K.G_DY, iz] == pytest.approx(12.0 * sig_z, rel=1e-9)
+    assert gate[K.G_COUNT, iz] == 0          # a held sample is no outlier
+    t = 2 * dt
+    n, _ = _step(gate, bank, row, t, small, held=bits, hold_exit_s=0.02)
+    assert n == 1                             # armed: held whatever its size
+    for k in range(5):                        # back inside from 3 dt: 0.02 s = 5 samples
+        t += dt
+        n, y_sub = _step(gate, bank, row, t, back, held=bits, hold_exit_s=0.02)
+        assert n == 1 and gate[K.G_ENDED, iz] == 0.0
+    t += dt
+    n, y_sub = _step(gate, bank, row, t, back, held=bits, hold_exit_s=0.02)
+    assert n == 0 and y_sub[iz] == back[iz]
+    assert gate[K.G_ENDED, iz] == pytest.approx(t)   # the hold began at 0
+    assert gate[K.G_HEND, iz] == pytest.approx(t) and np.isnan(gate[K.G_HSINCE, iz])
+    # a new hold within the backoff: armed, held, but it does not end inside
+    t_end = t
+    for k in range(20):
+        t += dt
+        n, _ = _step(gate, bank, row, t, big if k == 0 else back, held=bits,
+                     hold_exit_s=0.02, backoff_s=1.0)
+        assert n == 1 and gate[K.G_ENDED, iz] == 0.0
+    # after the backoff it does
+    t = t_end + 1.0
+    _step(gate, bank, row, t, big, held=bits, hold_exit_s=0.0, backoff_s=1.0)
+    n, _ = _step(gate, bank, row, t + dt, back, held=bits, hold_exit_s=0.0, backoff_s=1.0)
+    assert n == 0 and gate[K.G_ENDED, iz] > 0.0
+    # the bit cleared (the isolation over): the hold ends, nothing replaced
+    _step(gate, bank, row, t + 2 * dt, big, held=bits, hold_exit_s=0.02)
+    n, _ = _step(gate, bank, row, t + 3 * dt, big, held=0, hold_exit_s=0.02)
+    assert n == 0 and np.isnan(gate[K.G_HSINCE, iz])
+
+
+def test_held_channels_are_the_units_that_the_source_does_not_read(paper_gains):
+    """core_kernels._held_channels: of an isolated unit's channels, those the FTC source
+    does not use (none while the source is still the nominal observer)."""
+    from companion import core_kernels as ck
+    from companion.decision import decision_from_gains
+
+    dec = decision_from_gains(paper_gains, seconds=10.0, seed=0)
+    mem = ck.build_memory(paper_gains, None, True, dec)
+    names = [o.name for o in paper_gains.observers]
+    ch = paper_gains.channel_names
+    unit = mem.gate_units[ck.SENSOR_CODES.index("z")]
+    assert unit == 1 << ch.index("z")
+    assert ck._held_channels(unit, names.index(observer_name("z")), mem) == unit
+    assert ck._held_channels(unit, names.index(observer_name(None)), mem) == 0
+    mag = mem.gate_units[ck.SENSOR_CODES.index("mag")]
+    assert ck._held_channels(mag, names.index(observer_name("mag")), mem) == mag
+    holds = dict(zip(ch, mem.gate[K.G_HOLD]))
+    assert holds["x"] == holds["y"] == 0.0    # gated channels have the gate instead
+    # margin x P99.9 of a one-step innovation (Gaussian: 3.29 sigma; a 10 s run's estimate)
+    assert all(holds[c] > DecisionConfig().gate_margin * 3.0 for c in ("z", "z_baro", "psi",
+                                                                        "psi_mag"))
+
+
+@pytest.mark.parametrize("sensor,magnitude", (("z", 0.5), ("psi", 0.2), ("mag", 0.2)))
+def test_isolated_fault_clears_within_a_second_of_its_end(paper_gains_path, sensor,
+                                                          magnitude):
+    """A bias isolated with FTC on: its channels are held out of every observer, so none
+    absorbs it and its end is seen at once: back to nominal within CLEAR_MAX_S (it took
+    2.1-2.7 s before the hold: z 2.65 s, psi 2.14 s, mag 2.24 s on seeds 1-2)."""
+    from tools.campaign import RunTask, make_scenario
+
+    gains = load(paper_gains_path)
+    for seed in (1, 2):
+        sc = make_scenario(RunTask(seed=seed, sensor=sensor, kind="bias", magnitude=magnitude,
+                                   duration_s=16.0, fault_start_s=6.0, fault_end_s=12.0))
+        core = CoreFactory(gains)(np.asarray(sc.initial_estimate, dtype=float), True)
+        r = InProcessLoop(sc, gains, core).run()
+        changes = metrics.changes_from_samples(r.t_s, r.state, r.sensor)
+        iso = [c for c in changes if c.state == "isolated"]
+        assert iso and iso[0].sensor == sensor and iso[0].t_s < 7.0, changes
+        back = [c for c in changes if c.t_s >= 12.0 and c.state == "nominal"]
+        assert back and back[0].t_s - 12.0 <= CLEAR_MAX_S, changes
+        assert all(c.t_s <= back[0].t_s for c in changes), changes

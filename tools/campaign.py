@@ -15,8 +15,9 @@ run is scored with
 :mod:`tools.metrics` (detection, isolation, false alarms; convergence window and grace
 period as defined there).
 
-Kinds and what "magnitude" means (target units: m for x, y, z and baro; rad for psi and
-mag): ``bias`` magnitude; ``drift`` rate (unit/s); ``sinusoid`` amplitude at ``--sine-hz``;
+Kinds and what "magnitude" means (target units: m for x, y, z; rad for psi and mag; for
+``baro``, the unit's group target, Pa on the pressure and degC on the temperature, about
+0.083 m of altitude per Pa): ``bias`` magnitude; ``drift`` rate (unit/s); ``sinusoid`` amplitude at ``--sine-hz``;
 ``noise`` sigma; ``spikes`` magnitude with probability 0.05 per sample; ``scale`` factor
 ``1 + magnitude``; ``glitch`` a ``bias`` of the magnitude held for ``--glitch-s`` (1 s) from
 ``--fault-start-s``, whatever ``--fault-end-s`` says (a GNSS-like jump and back; its own
@@ -84,12 +85,13 @@ DEFAULT_MAGNITUDES: dict[str, tuple[float, ...]] = {
     "z": (0.05, 0.1, 0.2, 0.5, 1.0), "psi": (0.02, 0.05, 0.1, 0.2, 0.5),
     "baro": (0.1, 0.2, 0.5, 1.0, 2.0), "mag": (0.02, 0.05, 0.1, 0.2, 0.5),
 }
-#: glitch ladders (m; rad for psi, mag), in noise sigmas of ``realistic`` (``paper``):
-#: positions 3-33 (25-250) of 0.15 m (0.02), baro 4-40 (12-120) of 0.25 m (0.083), headings
-#: 8-40 (20-100) of the magnetometer's 0.025 rad (0.01) and 20-100 (40-200) of the yaw's
+#: glitch ladders (m; rad for psi, mag; Pa for baro), in noise sigmas of ``realistic``
+#: (``paper``): positions 3-33 (25-250) of 0.15 m (0.02), baro 1.7-17 (5-50) of its 3 Pa
+#: (1 Pa; 0.4-4 m), headings 8-40 (20-100) of the magnetometer's 0.025 rad (0.01) and 20-100
+#: (40-200) of the yaw's
 DEFAULT_GLITCH_MAGNITUDES: dict[str, tuple[float, ...]] = {
     "x": (0.5, 1.0, 2.0, 5.0), "y": (0.5, 1.0, 2.0, 5.0), "z": (0.5, 1.0, 2.0, 5.0),
-    "psi": (0.2, 0.5, 1.0), "mag": (0.2, 0.5, 1.0), "baro": (1.0, 2.0, 5.0, 10.0),
+    "psi": (0.2, 0.5, 1.0), "mag": (0.2, 0.5, 1.0), "baro": (5.0, 10.0, 25.0, 50.0),
 }
 QUICK = {"seeds": 1, "kinds": ("bias", "sinusoid"), "sensors": ("y", "z"),
          "magnitudes": {"y": (0.2, 1.0), "z": (0.2, 1.0)}, "fault_free_runs": 1}
