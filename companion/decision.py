@@ -56,14 +56,15 @@ Threshold rule (one threshold per statistic and residual), :func:`calibrate`:
     none) with its amplitude times ``disturbance_margin`` (1): the plant held at hover (two
     headings: the first scheduling vertex and the midpoint to the next, half the time each),
     every channel corrupted by white Gaussian noise of the design's
-    ``gains.channels[*]['noise_std']`` at ``gains.sample_time_s``, the observers started at
-    the true state, the first ``5 tau + 1 s`` discarded.  For ``"max"`` the same run gives
+    ``gains.channels[*]['noise_std']`` and delivered at its own rate as the assembly
+    delivers it (:func:`channel_periods`: a channel of ``rate_hz`` gets a fresh sample every
+    ``n = round(1 / (rate_hz x sample_time_s))`` sets and is held, marked invalid, in
+    between; every set without a ``rate_hz`` record), the observers started at the true
+    state, the first ``5 tau + 1 s`` discarded.  For ``"max"`` the same run gives
     both thresholds ``T`` (the moving RMS of the restricted peak) and ``Tm`` (the weighted
     moving mean, computed after the channel weights ``w``).  The margin covers what the
     simulation leaves out (the nonlinear model, a disturbance beyond the margin's, reference
-    steps, the 50 Hz baro/magnetometer held between updates).  The lower (clear) threshold
-    is ``clear_ratio x threshold``
-    (default 0.5).  Thresholds given in the config are used as given (the mean part only
+    steps).  The lower (clear) threshold is ``clear_ratio x threshold`` (default 0.5).  Thresholds given in the config are used as given (the mean part only
     if its weights and thresholds are given too; otherwise the decision is ``"rms"``).
 
 Decision (compiled, :func:`companion.core_kernels.decide`, whose docstring tables the
@@ -103,7 +104,8 @@ log = logging.getLogger(__name__)
 __all__ = ["NOMINAL", "DETECTED", "ISOLATED", "AMBIGUOUS", "SENSOR_INVALID", "LINK_LOST",
            "LOSS_OF_CONTROL", "STATES", "isolability_of", "verdict_table", "candidates_of", "STATISTICS", "DecisionConfig", "ResidualFilter", "MeanFilter",
            "FaultDecision", "mean_channel_mask", "incidence_matrix", "consistent_sensors",
-           "calibrate_thresholds", "calibrate", "Calibration", "decision_from_gains"]
+           "calibrate_thresholds", "calibrate", "Calibration", "decision_from_gains",
+           "channel_periods"]
 
 NOMINAL: Final[str] = "nominal"
 DETECTED: Final[str] = "detected"
@@ -764,9 +766,15 @@ def _fault_free_run(gains: Gains, seconds: float, rng: np.random.Generator,
                     config: DecisionConfig, noise_std: np.ndarray,
                     disturbance: Mapping[str, Any] | None, psi_rad: float,
                     residual_kind: str, means: bool = False,
-                    rms_channels: np.ndarray | None = None
+                    rms_channels: np.ndarray | None = None,
+                    periods: np.ndarray | None = None
                     ) -> tuple[np.ndarray, np.ndarray | None, np.ndarray]:
     """One fault-free linear run of the bank, warm-up discarded.
+
+    ``periods``: (n_y,) sets between two fresh samples of each channel
+    (:func:`channel_periods`); a channel with n > 1 is delivered as the assembly delivers
+    it (:func:`_deliver`: fresh at the sets k with ``k % n == 0``, held and invalid in
+    between); None: every channel fresh in every set.
 
     ``disturbance``: the process record of the gains file (``Gains.disturbance``: kind,
     amplitude, rate_hz, correlation_time_s) driving ``x' = A x + R w`` with ``w`` the
@@ -809,13 +817,18 @@ def _fault_free_run(gains: Gains, seconds: float, rng: np.random.Generator,
     y_sub = np.zeros(ny)
     nominal = bank.index(observer_name(None))
     valid = np.ones(ny, dtype=bool)
+    every = None if periods is None or not (np.asarray(periods) > 1).any() \
+        else np.asarray(periods, dtype=np.int64)
+    held = np.zeros(ny)
     for k in range(steps):
         yk = C @ (x + x_dev) + noise[k]
+        if every is not None:
+            yk = _deliver(k, yk, every, held, valid)
         if k > 0:                  # (the first set initialises the bank)
             kernels.bank_gate(k * dt, yk, valid, nominal, False, 1.0, 0.5, 1, 0, gate,
                               bank._fmem, bank._imem, y_sub)
             nu[k] = gate[kernels.G_NU]
-        bank.correct(yk)
+        bank.correct(yk, valid)
         if vec is None:
             out[k] = filt.update(bank.gos_residual_norm)
         else:
@@ -843,6 +856,41 @@ def _fault_free_run(gains: Gains, seconds: float, rng: np.random.Generator,
             mout = np.abs(_ema(_median3(vec) if config.median_window >= 3 else vec, am))
     warm = min(int(round((5.0 * max(config.tau_s, config.tau_mean_s) + 1.0) / dt)), steps - 1)
     return out[warm:], (None if mout is None else mout[warm:]), nu[warm:]
+
+
+def channel_periods(gains: Gains, rates_hz: Mapping[str, float] | None = None) -> np.ndarray:
+    """(n_y,) int64: the sets between two fresh samples of each channel of ``gains``.
+
+    ``n_c = round(1 / (rate_hz_c x gains.sample_time_s))`` with ``rate_hz_c`` (Hz) from
+    ``rates_hz`` (by channel name) or the channel record's ``rate_hz`` (the rate the design
+    was told the stream refreshes it at, ``python -m design --channel-rates``; the
+    ``realistic`` barometer and magnetometer: 50 Hz, n = 5 at 250 Hz); 1 (every set)
+    without either (a gains file written before the record).  ValueError for a rate that is
+    not positive and finite or above the set rate.
+    """
+    dt = float(gains.sample_time_s)
+    out = np.ones(len(gains.channels), dtype=np.int64)
+    for c, ch in enumerate(gains.channels):
+        rate = (rates_hz or {}).get(ch["name"], ch.get("rate_hz"))
+        if rate is None:
+            continue
+        rate = float(rate)
+        if not (math.isfinite(rate) and rate > 0 and rate * dt <= 1.0 + 1e-9):
+            raise ValueError(f"channel {ch['name']}: rate_hz must be positive and at most the "
+                             f"set rate {1.0 / dt:g} Hz, got {rate}")
+        out[c] = max(1, int(round(1.0 / (rate * dt))))
+    return out
+
+
+def _deliver(k: int, y: np.ndarray, periods: np.ndarray, held: np.ndarray,
+             valid: np.ndarray) -> np.ndarray:
+    """Set k of the calibration run as the assembly delivers it: channel c is fresh
+    (``valid[c]``, ``held[c] = y[c]``) when ``k % periods[c] == 0`` and otherwise keeps its
+    last fresh value, invalid.  ``held`` and ``valid`` (n_y,) are updated in place; returns
+    ``held`` (so a sample is ``y`` of the last set k' <= k with ``k' % n == 0``)."""
+    np.equal(k % periods, 0, out=valid)
+    np.copyto(held, y, where=valid)
+    return held
 
 
 def _disturbance_steps(disturbance: Mapping[str, Any] | None, R: np.ndarray, dt: float,
@@ -933,7 +981,8 @@ def calibrate(gains: Gains, seconds: float = 60.0, seed: int = 0,
               disturbance: Mapping[str, Any] | None = None,
               headings_rad: Sequence[float] | None = None,
               residual_kind: str | None = None,
-              means: bool | None = None) -> Calibration:
+              means: bool | None = None,
+              rates_hz: Mapping[str, float] | None = None) -> Calibration:
     """Thresholds (and moving-mean weights) from a fault-free linear simulation of the bank.
 
     Parameters as :func:`calibrate_thresholds`; ``means`` (default: ``config.statistic ==
@@ -966,9 +1015,14 @@ def calibrate(gains: Gains, seconds: float = 60.0, seed: int = 0,
     worst = np.zeros(n_gos)
     nu_worst = np.zeros(len(sigma))
     runs = []
+    periods = channel_periods(gains, rates_hz)
+    if (periods > 1).any():
+        log.info("calibration channels held between fresh samples (sets) %s",
+                 {gains.channel_names[c]: int(periods[c]) for c in np.flatnonzero(periods > 1)})
     for psi in headings_rad:
         s, m, nu = _fault_free_run(gains, per, rng, cfg, sigma, proc, psi,
-                                   kind, means=with_means, rms_channels=rms_ch)
+                                   kind, means=with_means, rms_channels=rms_ch,
+                                   periods=periods)
         worst = np.maximum(worst, np.percentile(s, cfg.percentile, axis=0))
         nu_worst = np.maximum(nu_worst, np.percentile(nu, cfg.percentile, axis=0))
         if m is not None:
@@ -1007,7 +1061,8 @@ def calibrate_thresholds(gains: Gains, seconds: float = 60.0, seed: int = 0,
                          noise_std: Mapping[str, float] | None = None,
                          disturbance: Mapping[str, Any] | None = None,
                          headings_rad: Sequence[float] | None = None,
-                         residual_kind: str | None = None) -> tuple[float, ...]:
+                         residual_kind: str | None = None,
+                         rates_hz: Mapping[str, float] | None = None) -> tuple[float, ...]:
     """Alarm thresholds of the moving-RMS statistic per GOS residual (fault-free simulation).
 
     ``threshold_k = config.margin x percentile(config.percentile) of the statistic of
@@ -1031,13 +1086,16 @@ def calibrate_thresholds(gains: Gains, seconds: float = 60.0, seed: int = 0,
         between the first two vertices, where the blend is most mixed).
     residual_kind : the bank's residual scalar (``"peak"`` or ``"rms"``); must be the one
         the running bank uses (default: :data:`companion.estimation.DEFAULT_RESIDUAL_KIND`).
+    rates_hz : per channel name, the refresh rate (Hz) overriding the channel record's
+        ``rate_hz`` (:func:`channel_periods`); the run delivers each channel at its rate,
+        held and invalid between fresh samples, as the assembly does.
 
     Returns
     -------
     tuple of float, one per ``gains.monitored_sensors``.
     """
     return calibrate(gains, seconds, seed, config, noise_std, disturbance,
-                     headings_rad, residual_kind, means=False).thresholds
+                     headings_rad, residual_kind, means=False, rates_hz=rates_hz).thresholds
 
 
 def decision_from_gains(gains: Gains, config: DecisionConfig | None = None,

@@ -37,6 +37,11 @@ def _design_parser() -> argparse.ArgumentParser:
     ap.add_argument("--out", type=Path, help="write the gains file here (JSON)")
     ap.add_argument("--noise-std", default="",
                     help="channel noise overrides, e.g. x=0.15,y=0.15 (channel units, 1-sigma)")
+    ap.add_argument("--channel-rates", default="",
+                    help="channels the stream refreshes slower than every set, e.g. "
+                         "z_baro=50,psi_mag=50 (Hz); written to the gains file's channel "
+                         "records (rate_hz), the companion calibrates its thresholds with "
+                         "each channel at its rate (default: every channel every set)")
     ap.add_argument("--disturbance-matrix", default=None, metavar="JSON",
                     help="disturbance input matrix R: a JSON list of 12 numbers (one column) "
                          "or of 12-number columns, STATE_NAMES order (default: the paper's "
@@ -114,8 +119,9 @@ def _verify_parser() -> argparse.ArgumentParser:
     return ap
 
 
-def _parse_noise(text: str) -> dict[str, float]:
-    """``x=0.15,y=0.15`` -> {"x": 0.15, "y": 0.15}; names checked against the channels."""
+def _parse_channel_values(text: str, flag: str) -> dict[str, float]:
+    """``x=0.15,y=0.15`` -> {"x": 0.15, "y": 0.15}; names checked against the channels,
+    values positive (``flag`` names the option in the errors)."""
     from design.measurements import CHANNEL_NAMES
 
     out: dict[str, float] = {}
@@ -123,14 +129,14 @@ def _parse_noise(text: str) -> dict[str, float]:
         name, _, val = item.partition("=")
         name = name.strip()
         if name not in CHANNEL_NAMES:
-            raise ValueError(f"--noise-std: unknown channel '{name}' (channels: "
+            raise ValueError(f"{flag}: unknown channel '{name}' (channels: "
                              f"{', '.join(CHANNEL_NAMES)})")
         try:
             v = float(val)
         except ValueError:
-            raise ValueError(f"--noise-std: '{item}' is not channel=number") from None
+            raise ValueError(f"{flag}: '{item}' is not channel=number") from None
         if not v > 0:
-            raise ValueError(f"--noise-std: {name} must be positive, got {v}")
+            raise ValueError(f"{flag}: {name} must be positive, got {v}")
         out[name] = v
     return out
 
@@ -292,7 +298,9 @@ def main(argv: list[str] | None = None) -> int:
                     "for a scenario's airframe, sensor noise and disturbance matrix, or pass "
                     "--airframe, --noise-std and --disturbance-matrix")
             opts = DesignOptions(
-                airframe=args.airframe, noise_std=_parse_noise(args.noise_std),
+                airframe=args.airframe,
+                noise_std=_parse_channel_values(args.noise_std, "--noise-std"),
+                channel_rates_hz=_parse_channel_values(args.channel_rates, "--channel-rates"),
                 disturbance_matrix=_parse_disturbance(args.disturbance_matrix),
                 **({} if args.disturbance is None
                    else {"disturbance": _parse_disturbance_process(args.disturbance)}),

@@ -13,7 +13,10 @@ vertex matrices have the vertex as first index.  Top-level keys:
 ``sample_time_s``        the companion's update period (the discrete matrices use it)
 ``scheduling``           ``{"variable": "psi", "vertices_rad", "sigma_rad"}`` (eq. 35, wrapped)
 ``lpv``                  ``{"A", "B", "R"}`` vertex stacks (deviation model about u0)
-``channels``             list of ``{"name", "state", "sensor", "source", "noise_std"}``
+``channels``             list of ``{"name", "state", "sensor", "source", "noise_std",
+                         "rate_hz"}``: ``rate_hz`` the rate (Hz) the stream refreshes the
+                         channel at (optional; absent: every set); the companion's
+                         calibration delivers each channel at it, held in between
 ``monitored_sensors``    the GOS bank's sensors, in order (residual k <-> sensor k)
 ``observers``            list of observer records (below); the first is ``nominal``
 ``tracker``              tracker record (below)

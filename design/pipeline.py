@@ -48,6 +48,11 @@ class DesignOptions:
     noise_channel: bool = True
     noise_weight: float = DEFAULT_NOISE_WEIGHT
     noise_std: dict[str, float] = field(default_factory=dict)   # channel -> 1-sigma override
+    #: channel -> the rate (Hz) the stream refreshes it at (the scenario's ``[rates]``:
+    #: ``realistic``'s barometer and magnetometer at 50 Hz), written to the channel records
+    #: (``rate_hz``) for the companion's threshold calibration; absent: every set
+    #: (``1 / sample_time_s``).  Not used by the LMIs.
+    channel_rates_hz: dict[str, float] = field(default_factory=dict)
     disturbance_matrix: tuple[tuple[float, ...], ...] | None = None  # R as columns; None: e1
     #: the disturbance process through R the design is for (design.lpv.PAPER_DISTURBANCE's
     #: keys; the default is the paper's), written to the gains file for the companion's
@@ -122,6 +127,24 @@ class DesignReport:
             "required_margin": tk.figures["required_margin"],
             "certified": self.certified,
         }
+
+
+def channel_rates(opts: DesignOptions) -> dict[str, float]:
+    """Every channel's refresh rate (Hz) for the gains file's channel records:
+    ``opts.channel_rates_hz``, else the set rate ``1 / opts.sample_time_s``.  ValueError
+    for an unknown channel, or a rate not positive or above the set rate (a channel can
+    be fresh at most once per set)."""
+    set_rate = 1.0 / float(opts.sample_time_s)
+    unknown = sorted(set(opts.channel_rates_hz) - set(CHANNEL_NAMES))
+    if unknown:
+        raise ValueError(f"channel rates: unknown channels {unknown} (channels: "
+                         f"{', '.join(CHANNEL_NAMES)})")
+    out = {c: float(opts.channel_rates_hz.get(c, set_rate)) for c in CHANNEL_NAMES}
+    for c, r in out.items():
+        if not (np.isfinite(r) and 0.0 < r <= set_rate * (1.0 + 1e-9)):
+            raise ValueError(f"channel rate of {c} must be positive and at most the set "
+                             f"rate {set_rate:g} Hz, got {r}")
+    return out
 
 
 def stage_model(opts: DesignOptions) -> tuple[Airframe, LPVModel]:
@@ -240,6 +263,7 @@ def run_design(opts: DesignOptions | None = None) -> DesignReport:
     """Run every stage; nothing is written (see :func:`design.gains.save`)."""
     opts = opts or DesignOptions()
     t0 = time.perf_counter()
+    rates = channel_rates(opts)
     af, model = stage_model(opts)
     iso = stage_isolability(model, opts)
     monitored = tuple(iso["monitored"])
@@ -280,7 +304,8 @@ def run_design(opts: DesignOptions | None = None) -> DesignReport:
         airframe={**asdict(af), "sha256": af.digest()}, model_sha256=model.digest(),
         sample_time_s=opts.sample_time_s, trim_input=model.u0, vertices_rad=model.vertices_rad,
         sigma_rad=model.sigma_rad, A=model.A, B=model.B, R=model.R,
-        channels=[{**asdict(c), "noise_std": float(opts.noise_std.get(c.name, c.noise_std))}
+        channels=[{**asdict(c), "noise_std": float(opts.noise_std.get(c.name, c.noise_std)),
+                   "rate_hz": rates[c.name]}
                   for c in CHANNELS if c.name in opts.channels],
         monitored_sensors=monitored, observers=observers, tracker=tracker,
         isolability=iso, disturbance=lpv.check_disturbance(dict(opts.disturbance)),

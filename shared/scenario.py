@@ -741,6 +741,7 @@ __all__ = [
     "Scenario",
     "builtin_scenarios",
     "load_scenario",
+    "measurement_rates_hz",
     "nominal_rate_hz",
     "parse_scenario",
     "scenario_path",
@@ -770,3 +771,18 @@ def measurement_noise_std(sc: Scenario) -> dict[str, float]:
         "mag": n["mag"] / b_h if b_h > 0 else math.pi,
     }
     return {c.name: max(float(by_sensor[c.sensor]), 0.1 * c.noise_std) for c in CHANNELS}
+
+
+def measurement_rates_hz(sc: Scenario) -> dict[str, float]:
+    """Refresh rate (Hz) of each :data:`design.measurements.CHANNEL_NAMES` channel in the
+    stream the companion receives: the rate of the channel's fault target (same name,
+    :func:`nominal_rate_hz`: its message's, or the slowest of the raw channels behind it;
+    ``z_baro`` the barometer's ``[rates] baro``, ``psi_mag`` the magnetometer's ``mag``),
+    at most the control rate (one measurement set per tick).  What the design records
+    (``--channel-rates``) for the companion's threshold calibration, which delivers each
+    channel at its rate and holds it in between, as the assembly does.
+    """
+    from design.measurements import CHANNELS
+
+    return {c.name: float(min(nominal_rate_hz(c.name, sc.rates), sc.rates.control))
+            for c in CHANNELS}

@@ -8,9 +8,9 @@ sides, the .tlog, the captured diagnoses, the figures and ``summary.json``.
 Order of work (each step awaited on an event, with a deadline and a clear error):
 
 1. gains: ``--gains FILE``, else ``python -m design --airframe .. --noise-std ..
-   --disturbance-matrix ..`` with the scenario's airframe, sensor noise and disturbance
-   matrix (:func:`design_inputs`; cached in ``<out>/../.gains-cache`` keyed by those and the
-   design sources);
+   --channel-rates .. --disturbance-matrix ..`` with the scenario's airframe, sensor noise,
+   channel rates and disturbance matrix (:func:`design_inputs`; cached in
+   ``<out>/../.gains-cache`` keyed by those and the design sources);
 2. companion (``--zenoh-listen tcp/127.0.0.1:<free>``, ``--mavlink udpout:127.0.0.1:<free>``);
 3. the runner's Zenoh session connects to that endpoint; the first ``status`` payload proves
    the path works (``before_plant`` hooks, e.g. a test's own subscriber, run here);
@@ -178,14 +178,17 @@ def design_inputs(scenario) -> tuple[list[str], str]:
     """(``python -m design`` arguments, cache key material) for a scenario's gains.
 
     The design takes the scenario's airframe, sensor noise (mapped onto the measured channels
-    by :func:`shared.scenario.measurement_noise_std`), disturbance matrix and disturbance
-    process (kind, amplitude, rate, correlation time: the companion's calibration), passed as
+    by :func:`shared.scenario.measurement_noise_std`), each channel's refresh rate
+    (:func:`shared.scenario.measurement_rates_hz`: the 50 Hz barometer and magnetometer of
+    ``realistic``), disturbance matrix and disturbance process (kind, amplitude, rate,
+    correlation time), the rates and the process for the companion's calibration, passed as
     arguments (design sits below plant_sim and reads no scenario); two scenarios that agree
     on those share the gains.
     """
-    from shared.scenario import measurement_noise_std
+    from shared.scenario import measurement_noise_std, measurement_rates_hz
 
     noise = measurement_noise_std(scenario)
+    rates = measurement_rates_hz(scenario)
     R = [list(c) for c in scenario.disturbance.matrix]
     ds = scenario.disturbance
     process = {"kind": ds.kind, "amplitude": float(ds.amplitude), "rate_hz": int(ds.rate_hz),
@@ -193,9 +196,11 @@ def design_inputs(scenario) -> tuple[list[str], str]:
     airframe = scenario.airframe_name
     if airframe.endswith(".toml") and (Path(scenario.source).parent / airframe).is_file():
         airframe = str(Path(scenario.source).parent / airframe)   # relative to the scenario
-    material = json.dumps([scenario.airframe.digest(), noise, R, process], sort_keys=True)
+    material = json.dumps([scenario.airframe.digest(), noise, R, process, rates],
+                          sort_keys=True)
     args = ["--airframe", airframe,
             "--noise-std", ",".join(f"{k}={v!r}" for k, v in noise.items()),
+            "--channel-rates", ",".join(f"{k}={v!r}" for k, v in rates.items()),
             "--disturbance-matrix", json.dumps(R), "--disturbance", json.dumps(process)]
     return args, material
 
