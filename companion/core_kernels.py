@@ -215,6 +215,8 @@ class CoreMemory(NamedTuple):
     drift_c: np.ndarray     # (C_ROWS, n_pairs) int64
     drift_k: np.ndarray     # (n_gos,) int64
     drift_t: np.ndarray     # (n_pairs, MAX_PERIOD_SETS) 1 / threshold per sampling period
+    inv_t: np.ndarray       # (n_sensors,) sensor time each sensor was last marked invalid
+    #                         (s; -inf: never)
 
 
 def verdict_codes(gains) -> tuple[list[int], list[int], tuple[str, ...]]:
@@ -445,7 +447,8 @@ def build_memory(gains, x0: np.ndarray | None, ftc: bool, decision, airframe=Non
         trk_out=np.zeros(4 * N_INPUT + trk.nt),
         alloc=alloc, mixer=mixer, u0=u0, F_lag=F_hover.copy(),
         cmd=cmd, ints=ints, fs=fs, **det, gate=gate, y_sub=np.zeros(ny),
-        gate_units=_c(gate_units, np.int64), **_drift_arrays(gains, dec.config, bank))
+        gate_units=_c(gate_units, np.int64), **_drift_arrays(gains, dec.config, bank),
+        inv_t=np.full(n_sens, -np.inf))
 
 
 def _drift_arrays(gains, config, bank) -> dict:
@@ -747,6 +750,11 @@ def _decision_update(t_s: float, mem: CoreMemory) -> None:
     ints[I_GATE_END] = 0
     if glitch_over and det != DET_GATES and det != DET_CUSUM:
         flags |= ints[I_RESTART]
+        if det == DET_GOS:
+            # the drift test's pairs too: re-anchored on samples back inside, not on the
+            # faulty ones they may have tracked (the jump back would read as a new fault)
+            for i in range(mem.drift_f.shape[1]):
+                drift_restart(i, mem.drift_f, mem.drift_c)
     if det == DET_GATES or det == DET_CUSUM:
         up = _detector_slots(mem)
     else:
@@ -837,6 +845,9 @@ def decide(t_s: float, invalid_mask: int, mem: CoreMemory, codes: np.ndarray) ->
     """
     ints = mem.ints
     _set_invalid(invalid_mask, mem)
+    for i in range(mem.inv_t.shape[0]):
+        if (invalid_mask >> i) & 1:
+            mem.inv_t[i] = t_s
     _decision_update(t_s, mem)
     if ints[I_LINK_LOST] != 0:
         codes[0], codes[1] = _LINK_LOST, -1
@@ -968,18 +979,24 @@ def select(t_s: float, state: int, sensor: int, mem: CoreMemory) -> None:
     xhat = mem.bank_out
     out, off = mem.sel_x[_X_OUTPUT], mem.sel_x[_X_OFFSET]
     if new != source:
+        # the episode onset unless the residual verdict is nominal
+        onset = fs[F_EPISODE_ONSET] if ints[I_FDI_STATE] != _NOMINAL else np.nan
+        t_anchor = (t_s if math.isnan(onset) else onset) - fs[F_ANCHOR_GUARD]
         if mem.dr_n[new] > 0:
-            # the episode onset unless the residual verdict is nominal
-            onset = fs[F_EPISODE_ONSET] if ints[I_FDI_STATE] != _NOMINAL else np.nan
-            _reanchor(new, (t_s if math.isnan(onset) else onset) - fs[F_ANCHOR_GUARD], mem)
+            _reanchor(new, t_anchor, mem)
         if ints[I_HAS_OUTPUT] != 0 and ints[I_RAMP_STEPS] > 0:
             for s in range(_NS):
                 off[s] = out[s] - xhat[new * _NS + s]
             off[_IPSI] = _wrap(off[_IPSI])
-            # no ramp on the re-anchored states: their difference is what the faulty unit
-            # put into the estimate fed so far, which the ramp would keep feeding
-            for q in range(mem.dr_n[new]):
-                off[mem.dr_idx[new, q]] = 0.0
+            # an isolated unit that was valid over the anchor's window: no ramp on the
+            # re-anchored states, their difference is what it put into the estimate fed so
+            # far, which the ramp would keep feeding (a sensor-invalid unit put nothing in,
+            # and one invalid in the window leaves the anchor no better than the
+            # observer's own dead reckoning: the ramp smooths those switches)
+            if state == _ISOLATED and 0 <= sensor < mem.inv_t.shape[0] \
+                    and mem.inv_t[sensor] < t_anchor - fs[F_ANCHOR_WINDOW]:
+                for q in range(mem.dr_n[new]):
+                    off[mem.dr_idx[new, q]] = 0.0
             ints[I_LEFT] = ints[I_RAMP_STEPS]
         ints[I_SOURCE] = source = new
         ints[I_SWITCHES] += 1

@@ -47,7 +47,8 @@ __all__ = ["bank_memory", "bank_initialise", "bank_correct", "bank_propagate", "
            "NONFINITE", "HELD", "HEADING_FRAME", "PAPER_LPV", "detector_step", "DET_GOS",
            "DET_GATES", "DET_CUSUM", "DET_KF_BANK", "bank_gate", "bank_raw_residual", "G_INV_SIGMA",
            "G_LIMIT", "G_SINCE", "G_COUNT", "G_READMIT", "G_NU", "G_DY", "G_ROWS", "G_IN",
-           "G_ENDED", "G_HOLD", "G_HSINCE", "G_ARMED", "G_HEND"]
+           "G_ENDED", "G_HOLD", "G_HSINCE", "G_ARMED", "G_HEND",
+           "G_HMEAN", "G_HLAST"]
 
 # The kernels use these literals, not the design.conventions names: numba freezes globals
 # into the cached machine code and invalidates the cache only when *this* file changes, so a
@@ -421,7 +422,9 @@ G_HOLD = 9        # isolation hold limit in sigmas (0: never held; see bank_gate
 G_HSINCE = 10     # time the channel's current isolation hold began (s; NaN: not held)
 G_ARMED = 11      # 1: the held channel has been beyond G_HOLD in this hold
 G_HEND = 12       # time the channel's last armed hold ended inside (s; NaN: never)
-G_ROWS = 13
+G_HMEAN = 13      # the held channel's moving mean of nu / sigma since its hold began
+G_HLAST = 14      # time of its last fresh sample in the hold (s)
+G_ROWS = 15
 
 
 @njit(cache=True, _nrt=False)
@@ -441,18 +444,23 @@ def _gate_dominated(c: int, g: float, lim: float, gate: np.ndarray, imem: np.nda
 
 
 @njit(cache=True, _nrt=False)
-def _hold_step(t_s: float, c: int, g: float, exit_ratio: float, exit_s: float,
+def _hold_step(t_s: float, c: int, e: float, exit_ratio: float, exit_s: float,
                backoff_s: float, gate: np.ndarray) -> bool:
-    """One fresh sample of held channel c (:func:`bank_gate`'s isolation hold): True
-    while the hold lasts (the sample is replaced), False when it ends with this sample
-    (``G_IN``: the time the samples came back inside, NaN while outside)."""
+    """One fresh sample of held channel c (:func:`bank_gate`'s isolation hold), ``e =
+    nu / sigma``: True while the hold lasts (the sample is replaced), False when it ends
+    with this sample (``G_IN``: the time the samples came back inside, NaN while outside;
+    ``G_HMEAN``: the moving mean of e over ``exit_s``, from the hold's start)."""
     recent = t_s - gate[G_HEND, c] < backoff_s      # (False while G_HEND is NaN)
     if math.isnan(gate[G_HSINCE, c]):
-        gate[G_HSINCE, c] = t_s
-        gate[G_ARMED, c] = 0.0
+        gate[G_HSINCE, c] = gate[G_HLAST, c] = t_s
+        gate[G_ARMED, c] = gate[G_HMEAN, c] = 0.0
         gate[G_IN, c] = np.nan
+    a = 1.0 - math.exp(-(t_s - gate[G_HLAST, c]) / exit_s) if exit_s > 0.0 else 1.0
+    gate[G_HMEAN, c] += a * (e - gate[G_HMEAN, c])
+    gate[G_HLAST, c] = t_s
+    g = abs(e)
     lim = gate[G_HOLD, c]
-    if g > lim:
+    if abs(gate[G_HMEAN, c]) > exit_ratio * lim:
         gate[G_ARMED, c] = 1.0
     if gate[G_ARMED, c] == 0.0:
         return False
@@ -498,8 +506,10 @@ def bank_gate(t_s: float, y: np.ndarray, valid: np.ndarray, row: int, active: bo
 
     Isolation hold, per channel with bit c of ``hold`` set (``active`` only; the caller
     sets it for the channels of an isolated unit that observer ``row`` does not use, so
-    its prediction is free of the fault) and ``G_HOLD = H > 0``: once ``g_c > H`` (the
-    hold is *armed*) every sample is replaced as above, whatever its size, so no observer
+    its prediction is free of the fault) and ``G_HOLD = H > 0``: once the moving mean of
+    the signed ``nu_c / sigma_c`` over ``hold_exit_s`` (from the isolation on) is beyond
+    ``exit_ratio H`` (the hold is *armed*: a persistent offset, which added noise or spikes
+    are not) every sample is replaced as above, whatever its size, so no observer
     absorbs the fault while FTC flies on ``row`` (the residuals still see it,
     :func:`bank_raw_residual`), until its samples have stayed within ``g_c <= exit_ratio
     H`` for ``hold_exit_s`` s (``G_ENDED`` = the hold's length, s: the fault is over, and
@@ -509,8 +519,9 @@ def bank_gate(t_s: float, y: np.ndarray, valid: np.ndarray, row: int, active: bo
     would otherwise flap on and off); it lasts while the isolation does.  A fault
     smaller than H is not held (sample by sample it cannot be told from the noise: held,
     the observers would take the source's prediction error as well, and the residuals
-    could hold the isolation up themselves).  A held channel has no gated run.  Returns
-    the number of channels replaced.
+    could hold the isolation up themselves); until armed the channel's own gate applies as
+    without a hold, an armed hold replaces its gated run.  Returns the number of channels
+    replaced.
     """
     ny = imem[B_NY]
     iy = imem[B_NOBS] * _NS + _NU
@@ -544,13 +555,17 @@ def bank_gate(t_s: float, y: np.ndarray, valid: np.ndarray, row: int, active: bo
         if not (math.isfinite(v) and valid[c]) or gate[G_INV_SIGMA, c] <= 0.0:
             continue
         if held:
-            gate[G_SINCE, c] = np.nan
-            gate[G_READMIT, c] = 0.0
-            if _hold_step(t_s, c, g, exit_ratio, hold_exit_s, hold_backoff_s, gate):
+            if _hold_step(t_s, c, nu * gate[G_INV_SIGMA, c], exit_ratio, hold_exit_s,
+                          hold_backoff_s, gate):
+                gate[G_SINCE, c] = np.nan      # armed: the hold replaces any gated run
+                gate[G_READMIT, c] = 0.0
                 y_sub[c] = v - nu
                 gate[G_DY, c] = nu
                 n += 1
-            continue
+                continue
+            if gate[G_ARMED, c] != 0.0:
+                continue                       # the hold ended with this sample: admitted
+            # not armed (yet): the channel's own gate, if any, as without a hold
         if lim <= 0.0:
             continue
         if not active:

@@ -365,3 +365,34 @@ def test_paper_like_faults_isolated_and_ftc_keeps_tracking(any_gains, ftc):
             assert z_err < 0.1
     else:
         assert z_err > 0.3                                                  # biased z followed
+
+
+def test_selector_ramps_a_unit_invalid_in_the_anchor_window(fixture_gains):
+    """The same switch to no_y, but y was sensor-invalid within the anchor's window (the
+    anchor is then no better than no_y's own dead reckoning): the fed y ramps from the
+    nominal estimate instead of jumping (core_kernels.select, mem.inv_t)."""
+    g = fixture_gains
+    dt = g.sample_time_s
+    C = ObserverBank(g).C
+    sel = Sel(g, PAPER_XHAT0, ftc=True, ramp_s=0.5)
+    iy = g.channel_names.index("y")
+    y_code = ck.SENSOR_CODES.index("y")
+    out = []
+    for k in range(int(3.6 / dt)):
+        t = k * dt
+        y = C @ PAPER_X0
+        if t >= 2.0:
+            y[iy] += 0.3
+        sel.correct(y)
+        if t >= 3.0:
+            sel.mem.inv_t[y_code] = 1.0          # invalid at 1 s: inside [0.5, 1.5] s
+            out.append(sel.update("isolated", "y", t, onset=2.0))
+        else:
+            out.append(sel.update("nominal", None, t))
+        sel.propagate()
+    out = np.array(out)
+    k_on = int(round(3.0 / dt))
+    assert sel.source == "no_y"
+    # the first fed sample after the switch is the one before it (bumpless), then it ramps
+    assert abs(out[k_on, IY] - out[k_on - 1, IY]) < 0.3 * dt / 0.5 + 1e-3
+    assert out[k_on - 1, IY] > PAPER_X0[IY] + 0.2

@@ -14,6 +14,7 @@
 
 from __future__ import annotations
 
+import math
 from dataclasses import replace
 from pathlib import Path
 
@@ -235,77 +236,100 @@ def test_far_gate_on_the_z_channels_only(paper_gains):
     assert 5.0 < lim["x"] < 20.0 and 5.0 < lim["y"] < 20.0
 
 
+def _campaign_run(gains, seed: int, sensor: str, kind: str, magnitude: float,
+                  duration_s: float, end_s: float = 12.0):
+    """One tools.campaign fault (from 6 s to ``end_s``) on ``paper-fault-free``, in process,
+    FTC on: (the loop's result, its decision changes)."""
+    from tools.campaign import RunTask, make_scenario
+
+    sc = make_scenario(RunTask(seed=seed, sensor=sensor, kind=kind, magnitude=magnitude,
+                               duration_s=duration_s, fault_start_s=6.0, fault_end_s=end_s))
+    core = CoreFactory(gains)(np.asarray(sc.initial_estimate, dtype=float), True)
+    r = InProcessLoop(sc, gains, core).run()
+    return r, metrics.changes_from_samples(r.t_s, r.state, r.sensor)
+
+
 @pytest.mark.parametrize("seed", (1, 2))
 def test_absurd_baro_is_isolated_and_the_vehicle_flies_on(paper_gains_path, seed):
     """A pressure scaled by 1.1 (the baro 850 m below home): before the far gate the
     nominal estimate followed it, a loss of control at the onset and the vehicle upside
     down (tilt 178 deg, seeds 1-3); now isolated as baro within 0.5 s, no loss of control."""
-    from tools.campaign import RunTask, make_scenario
-
-    gains = load(paper_gains_path)
-    sc = make_scenario(RunTask(seed=seed, sensor="baro", kind="scale", magnitude=0.1,
-                               duration_s=14.0, fault_start_s=6.0, fault_end_s=12.0))
-    core = CoreFactory(gains)(np.asarray(sc.initial_estimate, dtype=float), True)
-    r = InProcessLoop(sc, gains, core).run()
-    changes = metrics.changes_from_samples(r.t_s, r.state, r.sensor)
+    r, changes = _campaign_run(load(paper_gains_path), seed, "baro", "scale", 0.1, 14.0)
     first = next(c for c in changes if c.t_s >= 6.0 and c.state == "isolated")
     assert first.sensor == "baro" and first.t_s - 6.0 <= 0.5, changes
     assert r.loss_of_control_s is None and r.max_tilt_deg < 20.0
 
 
 def test_isolation_hold_rules(paper_gains):
-    """The isolation hold (bank_gate's ``hold`` bits, G_HOLD): nothing is replaced until
-    the channel is beyond its limit (armed); then every sample is, whatever its size,
-    until the samples have been inside half the limit for ``hold_exit_s``: G_ENDED is the
-    hold's length and the sample that ends it goes through.  Within ``backoff_s`` of that
-    end a new hold does not end that way; a cleared bit ends the hold."""
+    """The isolation hold (bank_gate's ``hold`` bits, G_HOLD = H): nothing is replaced until
+    the moving mean of nu / sigma (time constant ``hold_exit_s``) is beyond H / 2 (armed: a
+    persistent offset; alternating samples of the same size never arm it); then every sample
+    is, whatever its size, until the samples have been inside H / 2 for ``hold_exit_s``:
+    G_ENDED is the hold's length and the sample that ends it goes through.  Within
+    ``backoff_s`` of that end a new hold does not end that way; a cleared bit ends it."""
     bank = _bank(paper_gains)
     row = bank.index(observer_name("z"))       # the source: it does not read GNSS z
     pred = _prediction(bank, row)
     iz = paper_gains.channel_names.index("z")
     sig_z = paper_gains.channels[iz]["noise_std"]
-    dt = 0.004
+    dt, tau = 0.004, 0.02
+    a = 1.0 - math.exp(-dt / tau)
     gate = _gate_table(paper_gains, 0.0)
     gate[K.G_HOLD, iz] = 8.0
-    small, big, back = pred.copy(), pred.copy(), pred.copy()
-    small[iz] += 5.0 * sig_z                  # below the limit: not held
-    big[iz] += 12.0 * sig_z                   # beyond it: armed
+    up, down, back = pred.copy(), pred.copy(), pred.copy()
+    up[iz] += 12.0 * sig_z
+    down[iz] -= 12.0 * sig_z
     back[iz] += 1.0 * sig_z                   # inside half the limit
     bits = 1 << iz
-    n, y_sub = _step(gate, bank, row, 0.0, small, held=bits, hold_exit_s=0.02)
-    assert n == 0 and y_sub[iz] == small[iz] and gate[K.G_ARMED, iz] == 0.0
-    assert gate[K.G_HSINCE, iz] == 0.0
-    n, y_sub = _step(gate, bank, row, dt, big, held=bits, hold_exit_s=0.02)
-    assert n == 1 and y_sub[iz] == pytest.approx(pred[iz], abs=1e-12)
-    assert gate[K.G_DY, iz] == pytest.approx(12.0 * sig_z, rel=1e-9)
-    assert gate[K.G_COUNT, iz] == 0          # a held sample is no outlier
-    t = 2 * dt
-    n, _ = _step(gate, bank, row, t, small, held=bits, hold_exit_s=0.02)
-    assert n == 1                             # armed: held whatever its size
-    for k in range(5):                        # back inside from 3 dt: 0.02 s = 5 samples
+    t = 0.0
+    for k in range(50):                       # +-12 sigma in turn: a mean near 0, not armed
+        n, y_sub = _step(gate, bank, row, t, up if k % 2 else down, held=bits,
+                         hold_exit_s=tau)
+        assert n == 0 and gate[K.G_ARMED, iz] == 0.0
         t += dt
-        n, y_sub = _step(gate, bank, row, t, back, held=bits, hold_exit_s=0.02)
+    assert abs(gate[K.G_HMEAN, iz]) < 12.0 * a
+    mean = gate[K.G_HMEAN, iz]
+    k_arm = None
+    for k in range(20):                       # +12 sigma held: the mean rises past 4
+        n, y_sub = _step(gate, bank, row, t, up, held=bits, hold_exit_s=tau)
+        mean += a * (12.0 - mean)
+        assert gate[K.G_HMEAN, iz] == pytest.approx(mean, rel=1e-12)
+        assert (n == 1) == (mean > 4.0)
+        if n == 1 and k_arm is None:
+            k_arm = k
+            assert y_sub[iz] == pytest.approx(pred[iz], abs=1e-12)
+            assert gate[K.G_DY, iz] == pytest.approx(12.0 * sig_z, rel=1e-9)
+        t += dt
+    assert k_arm is not None and gate[K.G_COUNT, iz] == 0     # a held sample is no outlier
+    t_start = 0.0
+    for k in range(5):                        # back inside: 0.02 s = 5 samples
+        n, _ = _step(gate, bank, row, t, back, held=bits, hold_exit_s=tau)
         assert n == 1 and gate[K.G_ENDED, iz] == 0.0
-    t += dt
-    n, y_sub = _step(gate, bank, row, t, back, held=bits, hold_exit_s=0.02)
+        t += dt
+    n, y_sub = _step(gate, bank, row, t, back, held=bits, hold_exit_s=tau)
     assert n == 0 and y_sub[iz] == back[iz]
-    assert gate[K.G_ENDED, iz] == pytest.approx(t)   # the hold began at 0
+    assert gate[K.G_ENDED, iz] == pytest.approx(t - t_start)
     assert gate[K.G_HEND, iz] == pytest.approx(t) and np.isnan(gate[K.G_HSINCE, iz])
-    # a new hold within the backoff: armed, held, but it does not end inside
     t_end = t
-    for k in range(20):
+    # a new hold within the backoff: armed, held, but it does not end inside
+    for k in range(40):
         t += dt
-        n, _ = _step(gate, bank, row, t, big if k == 0 else back, held=bits,
-                     hold_exit_s=0.02, backoff_s=1.0)
-        assert n == 1 and gate[K.G_ENDED, iz] == 0.0
+        n, _ = _step(gate, bank, row, t, up if k < 20 else back, held=bits,
+                     hold_exit_s=tau, backoff_s=1.0)
+        assert gate[K.G_ENDED, iz] == 0.0
+    assert n == 1
     # after the backoff it does
     t = t_end + 1.0
-    _step(gate, bank, row, t, big, held=bits, hold_exit_s=0.0, backoff_s=1.0)
-    n, _ = _step(gate, bank, row, t + dt, back, held=bits, hold_exit_s=0.0, backoff_s=1.0)
+    for k in range(20):
+        _step(gate, bank, row, t + k * dt, up, held=bits, hold_exit_s=tau, backoff_s=1.0)
+    n, _ = _step(gate, bank, row, t + 20 * dt, back, held=bits, hold_exit_s=0.0,
+                 backoff_s=1.0)
     assert n == 0 and gate[K.G_ENDED, iz] > 0.0
     # the bit cleared (the isolation over): the hold ends, nothing replaced
-    _step(gate, bank, row, t + 2 * dt, big, held=bits, hold_exit_s=0.02)
-    n, _ = _step(gate, bank, row, t + 3 * dt, big, held=0, hold_exit_s=0.02)
+    for k in range(20):
+        _step(gate, bank, row, t + (21 + k) * dt, up, held=bits, hold_exit_s=tau)
+    assert gate[K.G_ARMED, iz] == 1.0
+    n, _ = _step(gate, bank, row, t + 42 * dt, up, held=0, hold_exit_s=tau)
     assert n == 0 and np.isnan(gate[K.G_HSINCE, iz])
 
 
@@ -338,17 +362,26 @@ def test_isolated_fault_clears_within_a_second_of_its_end(paper_gains_path, sens
     """A bias isolated with FTC on: its channels are held out of every observer, so none
     absorbs it and its end is seen at once: back to nominal within CLEAR_MAX_S (it took
     2.1-2.7 s before the hold: z 2.65 s, psi 2.14 s, mag 2.24 s on seeds 1-2)."""
-    from tools.campaign import RunTask, make_scenario
-
     gains = load(paper_gains_path)
     for seed in (1, 2):
-        sc = make_scenario(RunTask(seed=seed, sensor=sensor, kind="bias", magnitude=magnitude,
-                                   duration_s=16.0, fault_start_s=6.0, fault_end_s=12.0))
-        core = CoreFactory(gains)(np.asarray(sc.initial_estimate, dtype=float), True)
-        r = InProcessLoop(sc, gains, core).run()
-        changes = metrics.changes_from_samples(r.t_s, r.state, r.sensor)
+        r, changes = _campaign_run(gains, seed, sensor, "bias", magnitude, 16.0)
         iso = [c for c in changes if c.state == "isolated"]
         assert iso and iso[0].sensor == sensor and iso[0].t_s < 7.0, changes
         back = [c for c in changes if c.t_s >= 12.0 and c.state == "nominal"]
         assert back and back[0].t_s - 12.0 <= CLEAR_MAX_S, changes
         assert all(c.t_s <= back[0].t_s for c in changes), changes
+
+
+@pytest.mark.parametrize("seed", (1, 2))
+def test_stuck_magnetometer_stays_isolated_and_its_end_is_no_new_fault(paper_gains_path, seed):
+    """A magnetometer stuck from 6 to 12 s on ``paper``: isolated as mag for the whole fault
+    (the hold is armed by a persistent offset and only ends when the samples are back),
+    nominal within CLEAR_MAX_S of its end and nothing after (the drift test's pairs
+    restart with the hold's end; before, the return read as a new fault 0.6 s later, and
+    a hold armed by one sample ended in the middle of the fault)."""
+    r, changes = _campaign_run(load(paper_gains_path), seed, "mag", "stuck", 0.0, 16.0)
+    during = [c for c in changes if 6.0 <= c.t_s < 12.0 and c.state != "detected"]
+    assert during and all((c.state, c.sensor) == ("isolated", "mag") for c in during), changes
+    after = [c for c in changes if c.t_s >= 12.0]
+    assert [c.state for c in after] == ["nominal"], changes
+    assert after[0].t_s - 12.0 <= CLEAR_MAX_S
