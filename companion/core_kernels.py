@@ -58,7 +58,8 @@ from companion.decision import STATES, _decision_step
 from companion.drift_test import D_Q, drift_memory, drift_restart, drift_update
 from companion.kernels import (B_NOBS, B_NY, B_STATE, B_USES, B_XH, DET_CUSUM, DET_GATES,
                                DET_GOS, DET_KF_BANK, G_COUNT, G_DY, G_ENDED, G_HEND, G_HOLD,
-                               G_HSINCE, G_INV_SIGMA, G_LIMIT, G_ROWS, G_SINCE, T_XI, T_NT, T_NA, bank_correct, bank_gate,
+                               G_HSINCE, G_INV_SIGMA, G_LIMIT, G_ROWS, G_SINCE, T_XI, T_NT,
+                               T_NA, bank_correct, bank_gate,
                                bank_initialise, bank_propagate, bank_raw_residual,
                                desaturate_into, detector_step,
                                lagged_input_into, matvec_into, tracker_reset, tracker_step)

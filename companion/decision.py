@@ -64,8 +64,9 @@ Threshold rule (one threshold per statistic and residual), :func:`calibrate`:
     both thresholds ``T`` (the moving RMS of the restricted peak) and ``Tm`` (the weighted
     moving mean, computed after the channel weights ``w``).  The margin covers what the
     simulation leaves out (the nonlinear model, a disturbance beyond the margin's, reference
-    steps).  The lower (clear) threshold is ``clear_ratio x threshold`` (default 0.5).  Thresholds given in the config are used as given (the mean part only
-    if its weights and thresholds are given too; otherwise the decision is ``"rms"``).
+    steps).  The lower (clear) threshold is ``clear_ratio x threshold`` (default 0.5).
+    Thresholds given in the config are used as given (the mean part only if its weights
+    and thresholds are given too; otherwise the decision is ``"rms"``).
 
 Decision (compiled, :func:`companion.core_kernels.decide`, whose docstring tables the
 states and transitions): a convergence window of ``t_conv_s`` (default 3 s) after the first

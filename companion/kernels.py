@@ -47,8 +47,7 @@ __all__ = ["bank_memory", "bank_initialise", "bank_correct", "bank_propagate", "
            "NONFINITE", "HELD", "HEADING_FRAME", "PAPER_LPV", "detector_step", "DET_GOS",
            "DET_GATES", "DET_CUSUM", "DET_KF_BANK", "bank_gate", "bank_raw_residual", "G_INV_SIGMA",
            "G_LIMIT", "G_SINCE", "G_COUNT", "G_READMIT", "G_NU", "G_DY", "G_ROWS", "G_IN",
-           "G_ENDED", "G_HOLD", "G_HSINCE", "G_ARMED", "G_HEND",
-           "G_HMEAN", "G_HLAST"]
+           "G_ENDED", "G_HOLD", "G_HSINCE", "G_ARMED", "G_HEND", "G_HMEAN", "G_HLAST"]
 
 # The kernels use these literals, not the design.conventions names: numba freezes globals
 # into the cached machine code and invalidates the cache only when *this* file changes, so a
@@ -420,7 +419,7 @@ G_IN = 7          # consecutive samples back inside while gated (held: the time 
 G_ENDED = 8       # length (s) of a gated run that ended inside the gate in this set, else 0
 G_HOLD = 9        # isolation hold limit in sigmas (0: never held; see bank_gate)
 G_HSINCE = 10     # time the channel's current isolation hold began (s; NaN: not held)
-G_ARMED = 11      # 1: the held channel has been beyond G_HOLD in this hold
+G_ARMED = 11      # 1: the held channel's mean has been beyond G_HOLD / 2 in this hold
 G_HEND = 12       # time the channel's last armed hold ended inside (s; NaN: never)
 G_HMEAN = 13      # the held channel's moving mean of nu / sigma since its hold began
 G_HLAST = 14      # time of its last fresh sample in the hold (s)
@@ -481,8 +480,8 @@ def _hold_step(t_s: float, c: int, e: float, exit_ratio: float, exit_s: float,
           _F1), cache=True, _nrt=False)
 def bank_gate(t_s: float, y: np.ndarray, valid: np.ndarray, row: int, active: bool,
               hold_s: float, exit_ratio: float, exit_samples: int, keep: int, hold: int,
-              hold_exit_s: float, hold_backoff_s: float, gate: np.ndarray, fmem: np.ndarray, imem: np.ndarray,
-              y_sub: np.ndarray) -> int:
+              hold_exit_s: float, hold_backoff_s: float, gate: np.ndarray,
+              fmem: np.ndarray, imem: np.ndarray, y_sub: np.ndarray) -> int:
     """Innovation gate of one set, before :func:`bank_correct`: ``y_sub`` is y with the
     outliers replaced by observer ``row``'s prediction.
 
