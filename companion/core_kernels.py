@@ -538,13 +538,17 @@ def _bank_initialise(y: np.ndarray, valid: np.ndarray, mem: CoreMemory) -> None:
 
 # =========================================================================== decision
 @_no_refcount
-def _set_invalid(mask: int, mem: CoreMemory) -> None:
-    """Mark / clear the invalid sensors (``mask``: bit i <=> SENSOR_CODES[i]).
+def _set_invalid(t_s: float, mask: int, mem: CoreMemory) -> None:
+    """Mark / clear the invalid sensors (``mask``: bit i <=> SENSOR_CODES[i]) at sensor time
+    ``t_s`` (each marked sensor's ``mem.inv_t``).
 
     The marked ones keep their marking order;
     newly invalid ones are appended in code order.
     """
     ints, order, scratch = mem.ints, mem.inv_order, mem.inv_scratch
+    for i in range(mem.inv_t.shape[0]):
+        if (mask >> i) & 1:
+            mem.inv_t[i] = t_s
     n_old = ints[I_N_INVALID]
     n = 0
     seen = 0
@@ -845,10 +849,7 @@ def decide(t_s: float, invalid_mask: int, mem: CoreMemory, codes: np.ndarray) ->
     The residual logic runs underneath the overrides.
     """
     ints = mem.ints
-    _set_invalid(invalid_mask, mem)
-    for i in range(mem.inv_t.shape[0]):
-        if (invalid_mask >> i) & 1:
-            mem.inv_t[i] = t_s
+    _set_invalid(t_s, invalid_mask, mem)
     _decision_update(t_s, mem)
     if ints[I_LINK_LOST] != 0:
         codes[0], codes[1] = _LINK_LOST, -1

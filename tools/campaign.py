@@ -577,8 +577,8 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--sensors", default="x,y,z,psi", help="monitored sensors to fault")
     ap.add_argument("--magnitudes", default=None,
                     help="comma list used for every sensor and kind (default: per-sensor "
-                         "ladders 0.05..1 m, 0.02..0.5 rad; glitch 0.5..5 m, baro 1..10 m, "
-                         "0.2..1 rad)")
+                         "ladders 0.05..1 m, 0.02..0.5 rad, baro 0.1..2 Pa; glitch 0.5..5 m, "
+                         "0.2..1 rad, baro 5..50 Pa)")
     ap.add_argument("--fault-free-runs", type=int, default=None,
                     help="fault-free runs for the false-alarm rate (default: 4 x seeds)")
     ap.add_argument("--duration-s", type=float, default=12.0, help="run length (s)")
